@@ -1,0 +1,1 @@
+"""Session recording and replay drivers."""

@@ -1,0 +1,100 @@
+"""Per-device settings as they appear in a lab file's `[devices.*]` tables.
+
+`driver` selects the implementation; the remaining keys belong to that driver. Each model is
+strict (unknown keys are errors) so that a typo in a lab file is caught when it loads.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SimArmSettings(_Strict):
+    driver: Literal["sim"] = "sim"
+
+
+class FrankyArmSettings(_Strict):
+    driver: Literal["franky"]
+    hostname: str = "172.16.0.2"
+    realtime: bool = True  # False for franky-sim (RealtimeConfig.Ignore)
+    motion_timeout_s: float = Field(default=60.0, gt=0)
+    connect_timeout_s: float = Field(default=10.0, gt=0)
+
+
+class SimGripperSettings(_Strict):
+    driver: Literal["sim"] = "sim"
+
+
+class RobotiqRtuSettings(_Strict):
+    driver: Literal["robotiq-rtu"]
+    port: str = "/dev/ttyUSB0"
+    baudrate: int = 115200
+    device_id: int = Field(default=9, ge=0, le=247)
+    timeout_s: float = Field(default=1.0, gt=0)
+    activation_timeout_s: float = Field(default=10.0, gt=0)
+    motion_timeout_s: float = Field(default=5.0, gt=0)
+
+
+class SimScaleSettings(_Strict):
+    driver: Literal["sim"] = "sim"
+    readability_mg: float = Field(default=0.1, gt=0)
+    noise_mg: float = Field(default=0.05, ge=0)
+    settle_time_s: float = Field(default=1.5, ge=0)
+
+
+class SerialSettings(_Strict):
+    port: str = "/dev/ttyUSB0"
+    baudrate: int = 9600
+    bytesize: Literal[7, 8] = 8
+    parity: Literal["N", "E", "O"] = "O"
+    stopbits: Literal[1, 2] = 1
+    rtscts: bool = False
+    timeout_s: float = Field(default=2.0, gt=0)
+
+
+class SartoriusSbiSettings(SerialSettings):
+    driver: Literal["sartorius-sbi"]
+    readability_mg: float = Field(default=1.0, gt=0)
+
+
+class FisherbrandSettings(SerialSettings):
+    driver: Literal["fisherbrand"]
+    parity: Literal["N", "E", "O"] = "N"
+    readability_mg: float = Field(default=1.0, gt=0)
+
+
+class MtSicsSettings(SerialSettings):
+    driver: Literal["mt-sics"]
+    parity: Literal["N", "E", "O"] = "N"
+    readability_mg: float = Field(default=0.1, gt=0)
+
+
+class SimCameraSettings(_Strict):
+    driver: Literal["sim"] = "sim"
+    lux: float = Field(default=130.0, gt=0)
+    fps: float = Field(default=30.0, gt=0)
+
+
+class RealSenseSettings(_Strict):
+    driver: Literal["realsense"]
+    serial: str | None = None  # live device by serial number
+    playback_file: str | None = None  # or a .db3 recording
+    width: int = 640
+    height: int = 480
+    fps: int = 30
+    align_depth: bool = False
+
+
+ArmSettings = Annotated[SimArmSettings | FrankyArmSettings, Field(discriminator="driver")]
+GripperSettings = Annotated[SimGripperSettings | RobotiqRtuSettings, Field(discriminator="driver")]
+ScaleSettings = Annotated[
+    SimScaleSettings | SartoriusSbiSettings | FisherbrandSettings | MtSicsSettings,
+    Field(discriminator="driver"),
+]
+CameraSettings = Annotated[SimCameraSettings | RealSenseSettings, Field(discriminator="driver")]

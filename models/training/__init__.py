@@ -1,0 +1,1 @@
+"""Training the FLIP policy in the simulated lab (optional extra `train`): env, trainer, ONNX export."""
