@@ -34,6 +34,7 @@ class MaterialSpec(BaseModel):
     clump_diameter_mm: float | None = Field(default=None, gt=0.0, le=10.0)
     lump_diameter_mm: float | None = Field(default=None, gt=0.0, le=20.0)
     lump_rate: float | None = Field(default=None, ge=0.0, le=20.0)
+    stroke_shedding_per_mm: float = Field(default=0.0, ge=0.0, le=0.5)
 
     @field_validator("color")
     @classmethod
@@ -58,6 +59,7 @@ class Material:
     clump_diameter_mm: float
     lump_diameter_mm: float
     lump_rate: float
+    stroke_shedding_per_mm: float = 0.0
     aliases: tuple[str, ...] = field(default=())
 
     @property
@@ -92,7 +94,8 @@ def material_from_spec(spec: MaterialSpec) -> Material:
     - cohesion c = clip((AoR − 25°) / 30°, 0, 1), USP ⟨1174⟩ classes mapped onto [0, 1];
     - start/stop hysteresis δθ = 2° + 8°·c (2–5° free-flowing, up to 10° cohesive);
     - agglomerate diameter 0.3 mm + 2.2 mm·c² (≈2 mm for flour, a grain's size for sand);
-    - scoop-scale lumps of diameter 1.5 mm + 2.5 mm·c, at a rate 3·max(0, c − 0.45) per scoop.
+    - scoop-scale lumps of diameter 1.5 mm + 2.5 mm·c, at a rate 3·max(0, c − 0.45) per scoop;
+    - no stroke-length shedding unless measured (`stroke_shedding_per_mm`, fraction lost per mm).
     """
     c = spec.cohesion if spec.cohesion is not None else derived_cohesion(spec.angle_of_repose_deg)
     hex_rgb = spec.color.lstrip("#")
@@ -111,6 +114,7 @@ def material_from_spec(spec: MaterialSpec) -> Material:
         ),
         lump_diameter_mm=spec.lump_diameter_mm if spec.lump_diameter_mm is not None else 1.5 + 2.5 * c,
         lump_rate=spec.lump_rate if spec.lump_rate is not None else 3.0 * max(0.0, c - 0.45),
+        stroke_shedding_per_mm=spec.stroke_shedding_per_mm,
     )
 
 
@@ -125,8 +129,11 @@ _BUILTIN: list[dict[str, object]] = [
          bulk_density_g_per_cm3=1.30, particle_size_um=350, color="#eef0f2"),
     dict(name="semolina", aliases=[], angle_of_repose_deg=40.91,
          bulk_density_g_per_cm3=0.68, particle_size_um=290, color="#e8c872"),
+    # Section 3.2: the only powder whose scooped mass fell with stroke length (13.8 mg over
+    # L = 21→29 mm); the shedding rate reproduces that measurement.
     dict(name="NaHCO3", aliases=["bicarbonate", "baking_soda", "sodium_bicarbonate"],
-         angle_of_repose_deg=43.14, bulk_density_g_per_cm3=0.78, particle_size_um=100, color="#f7f7f5"),
+         angle_of_repose_deg=43.14, bulk_density_g_per_cm3=0.78, particle_size_um=100, color="#f7f7f5",
+         stroke_shedding_per_mm=0.04),
     dict(name="pectin", aliases=[], angle_of_repose_deg=46.35,
          bulk_density_g_per_cm3=0.60, particle_size_um=180, color="#d9c48e"),
     dict(name="flour", aliases=["wheat_flour"], angle_of_repose_deg=51.21,

@@ -30,3 +30,15 @@ class SafetyViolation(DeviceError):
 
 class DeviceNotConnected(DeviceError):
     """A command was issued to a device that is not connected."""
+
+
+class ScaleOverload(DeviceFault):
+    """The balance reports a load above its capacity (SBI `Stat High`, MT-SICS `S +`)."""
+
+
+class ScaleUnderload(DeviceFault):
+    """The balance reports a load below its zero range, usually a missing pan (SBI `Low`, `S -`)."""
+
+
+class CommandRejected(DeviceFault):
+    """The device understood the framing but refused the command (Ohaus/MT-SICS `ES`, `EL`)."""

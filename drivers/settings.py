@@ -25,6 +25,12 @@ class FrankyArmSettings(_Strict):
     realtime: bool = True  # False for franky-sim (RealtimeConfig.Ignore)
     motion_timeout_s: float = Field(default=60.0, gt=0)
     connect_timeout_s: float = Field(default=10.0, gt=0)
+    # Flange → spatula TCP: offset in flange coordinates and turn about flange z (fr3_kinematics).
+    tcp_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.10)
+    tcp_flange_yaw_deg: float = -45.0
+    # Cartesian impedance (stiffness) only acts when the robot's internal controller runs in this mode.
+    controller_mode: Literal["cartesian_impedance", "joint_impedance"] = "cartesian_impedance"
+    arrival_tolerance_m: float = Field(default=0.005, gt=0)  # a finished motion must end this close
 
 
 class SimGripperSettings(_Strict):

@@ -1,0 +1,126 @@
+"""Simulated FR3: executes Cartesian waypoint paths with FR3 kinematics, limits and timing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from powderbot.controller.config import SafeZone
+from powderbot.drivers.errors import DeviceNotConnected
+from powderbot.drivers.fr3_kinematics import READY_Q, Fr3Kinematics
+from powderbot.drivers.protocols import ArmState, Clock, DynamicsFactor, ToolPose, Waypoint
+from powderbot.drivers.safety import check_path
+from powderbot.drivers.sim.world import PowderWorld
+
+# Cartesian speed of the TCP at a velocity factor of 1 (FR3 allows 3 m/s; the authors' paths are
+# scaled by 0.25–0.4 of a far lower planner speed), and rotation speed at factor 1.
+MAX_SPEED_M_S = 0.5
+MAX_ROTATION_DEG_S = 90.0
+SETTLE_OVERHEAD_S = 0.15  # acceleration, deceleration and the controller's motion start-up
+
+
+class SimArm:
+    """An FR3 that refuses unsafe paths before moving and takes realistic robot time to move."""
+
+    name = "sim arm"
+
+    def __init__(self, world: PowderWorld, clock: Clock, safe_zone: SafeZone) -> None:
+        self.world = world
+        self.clock = clock
+        self.safe_zone = safe_zone
+        self.kinematics = Fr3Kinematics()
+        self._connected = False
+        self._q = READY_Q.copy()
+        self.stopped = False
+        self.path_log: list[list[ToolPose]] = []
+
+    async def connect(self) -> None:
+        home = self.world.tcp
+        q = self.kinematics.inverse(home, READY_Q)
+        if q is None:
+            raise ValueError(f"the lab's home pose {home} is out of the FR3's reach")
+        self._q = q
+        self._connected = True
+
+    async def close(self) -> None:
+        self._connected = False
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise DeviceNotConnected(self.name, "connect() first")
+
+    async def state(self) -> ArmState:
+        self._require()
+        return ArmState(self.world.tcp, tuple(float(v) for v in self._q), False)
+
+    async def move_path(
+        self,
+        waypoints: list[Waypoint],
+        dynamics: DynamicsFactor,
+        stiffness: tuple[float, ...] | None = None,
+    ) -> ArmState:
+        self._require()
+        poses = [w.pose for w in waypoints]
+        self.world.check_path(poses)
+        joints = check_path(waypoints, self.safe_zone, self.kinematics, self._q, device=self.name)
+        self.stopped = False
+        durations = _segment_durations(self.world.tcp, waypoints, dynamics.velocity)
+        done = 0
+        try:
+            for pose_index, duration in enumerate(durations):
+                await self.clock.sleep(duration)
+                done = pose_index + 1
+        finally:
+            # A cancelled motion stops where it got to, with the consequences of the part it ran.
+            if done:
+                self.world.on_path(poses[:done], dynamics.velocity, self.clock.now())
+                self._q = joints[done - 1]
+                self.path_log.append(poses[:done])
+        return await self.state()
+
+    async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
+        self._require()
+        tcp = self.world.tcp
+        yaw = math.radians(tcp.yaw_deg)
+        dx, dy = amplitude_m * math.cos(yaw), amplitude_m * math.sin(yaw)
+        out = tcp.with_position(tcp.x_m + dx, tcp.y_m + dy, tcp.z_m)
+        check_path([Waypoint(out), Waypoint(tcp)], self.safe_zone, self.kinematics, self._q, device=self.name)
+        speed = MAX_SPEED_M_S * dynamics.velocity
+        await self.clock.sleep(cycles * (2 * amplitude_m / speed + 2 * SETTLE_OVERHEAD_S))
+        for _ in range(cycles):
+            self.world.on_shake(amplitude_m, dynamics.velocity, self.clock.now())
+        return await self.state()
+
+    async def stop(self) -> None:
+        self.stopped = True
+
+    async def recover(self) -> None:
+        self.stopped = False
+
+
+def _segment_durations(start: ToolPose, waypoints: list[Waypoint], velocity: float) -> list[float]:
+    """Robot time to reach each waypoint from the previous one at the path's dynamics."""
+    durations = []
+    previous = start
+    for i, waypoint in enumerate(waypoints):
+        pose = waypoint.pose
+        distance = math.dist(previous.position(), pose.position())
+        rotation = max(
+            abs(pose.roll_deg - previous.roll_deg),
+            abs(pose.pitch_deg - previous.pitch_deg),
+            abs(pose.yaw_deg - previous.yaw_deg),
+        )
+        scale = velocity * max(waypoint.speed_scale, 0.05)
+        t = max(distance / (MAX_SPEED_M_S * scale), rotation / (MAX_ROTATION_DEG_S * scale))
+        if i == 0 or i == len(waypoints) - 1:
+            t += SETTLE_OVERHEAD_S / 2
+        durations.append(t)
+        previous = pose
+    return durations
+
+
+def joint_array(state: ArmState) -> np.ndarray:
+    return np.asarray(state.joint_positions_rad)
+
+

@@ -1,0 +1,256 @@
+"""Reduced-order, stochastic powder physics for the simulated lab (no hidden state, no I/O).
+
+A particle simulation is far too slow to train or evaluate a policy on two CPU cores
+(shared/reference/powder-physics.md), so the lab runs on these closed-form models instead:
+
+- scooping: the blade keeps what its bowl and heap can hold at the stroke's pitch, scaled by how
+  deep it went, with random packing and, for cohesive powders, lumps;
+- dispensing: start/stop hysteresis around the angle of repose, avalanches when tilting,
+  shake-driven release near the angle of repose, granular quanta and falling lumps, and a speed
+  (dynamics factor) that makes free-flowing powders overrun.
+
+Every constant is named below with its reasoning; calibration is against Section 3.2 of the paper
+and Table 1 only. `docs/simulation.md` gives the formulas.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from powderbot.controller.materials import Material
+
+# The spatula's blade (mm): a small scoop like the authors' printed spatula.
+BLADE_LENGTH_MM = 12.0
+BLADE_WIDTH_MM = 6.0
+BOWL_DEPTH_MM = 0.6
+# Cohesive powders stand steeper than their angle of repose when lifted out of a bed.
+COHESIVE_HEAP_EXTRA_DEG = 8.0
+# Depth below the surface at the central scoop (D = 15 mm from a point A 3 mm above the surface).
+REFERENCE_PENETRATION_MM = 12.0
+PENETRATION_EXPONENT = 0.8
+REFERENCE_CHORD_MM = 22.4  # submerged chord of the central stroke (L = 25 mm)
+# Packing of the retained powder (powder-physics: η ≈ 0.6–1.0).
+PACKING_MEAN, PACKING_SD = 0.82, 0.08
+LUMP_SIZE_SIGMA = 0.5  # log-normal spread of lump masses
+
+# Dispensing.
+BOWL_HOLD_EXTRA_DEG = 35.0  # the bowl keeps its layer until well past the angle of repose
+SHAKE_RELEASE_FULL = 0.15  # fraction of the load a full 15.4 mm shake releases near the AoR
+SHAKE_MAX_MM = 1000.0 / 65.0
+SHAKE_ONSET_BELOW_AOR_DEG = 14.0  # vibration lowers the effective slope ("angle of fall")
+SHAKE_ONSET_WIDTH_DEG = 4.0
+REFERENCE_VELOCITY = 0.25  # dynamics factor of the authors' default profile
+SPEED_OVERRUN_GAIN = 0.6  # extra release of free-flowing powder per unit of relative speed
+LUMP_FALL_TILT_MARGIN_DEG = 6.0
+
+
+def _softplus_clip(x: float) -> float:
+    return max(0.0, x)
+
+
+@dataclass(frozen=True)
+class StrokeGeometry:
+    """What the executed path did relative to the powder surface."""
+
+    pitch_deg: float  # mean tool pitch while under the surface
+    penetration_mm: float  # deepest point below the surface
+    chord_mm: float  # horizontal length travelled under the surface
+
+
+@dataclass
+class SpoonLoad:
+    """The powder on the spatula: bulk volume of free powder plus discrete lumps (mg each)."""
+
+    powder_mm3: float = 0.0
+    lumps_mg: list[float] = field(default_factory=list)
+
+    def mass_mg(self, material: Material) -> float:
+        return self.powder_mm3 * material.density_mg_per_mm3 + sum(self.lumps_mg)
+
+    def volume_mm3(self, material: Material) -> float:
+        return self.powder_mm3 + sum(self.lumps_mg) / material.density_mg_per_mm3
+
+    def copy(self) -> SpoonLoad:
+        return SpoonLoad(self.powder_mm3, list(self.lumps_mg))
+
+
+def heap_angle_deg(material: Material) -> float:
+    return material.angle_of_repose_deg + COHESIVE_HEAP_EXTRA_DEG * material.cohesion
+
+
+def bowl_volume_mm3() -> float:
+    return BLADE_LENGTH_MM * BLADE_WIDTH_MM * BOWL_DEPTH_MM
+
+
+def heap_volume_mm3(angle_deg: float) -> float:
+    """Heap on the blade at a slope angle: V ≈ ℓ·w²·tan θ / 4 (powder-physics notes)."""
+    return BLADE_LENGTH_MM * BLADE_WIDTH_MM**2 * math.tan(math.radians(angle_deg)) / 4.0
+
+
+def swept_volume_mm3(stroke: StrokeGeometry) -> float:
+    """Powder the blade passes through: a parabolic segment (⅔·chord·depth) times the blade width."""
+    return BLADE_WIDTH_MM * (2.0 / 3.0) * stroke.chord_mm * stroke.penetration_mm
+
+
+def holding_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
+    """What the blade can carry out of the bed at this pitch and depth.
+
+    The bowl layer tilts away with cos θ; the heap above it is limited by the heap angle and is
+    shed as the pitch steepens (1 − sin θ); a deeper stroke loads a taller heap.
+    """
+    theta = math.radians(stroke.pitch_deg)
+    depth_factor = (max(stroke.penetration_mm, 0.0) / REFERENCE_PENETRATION_MM) ** PENETRATION_EXPONENT
+    bowl = bowl_volume_mm3() * max(0.0, math.cos(theta))
+    heap = heap_volume_mm3(heap_angle_deg(material)) * max(0.0, 1.0 - math.sin(theta)) * depth_factor
+    return bowl + heap
+
+
+def expected_scoop_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
+    """Mean retained bulk volume of powder (without lumps or packing noise)."""
+    if stroke.penetration_mm <= 0.0 or stroke.chord_mm <= 0.0:
+        return 0.0
+    hold = holding_volume_mm3(material, stroke)
+    swept = swept_volume_mm3(stroke)
+    # Saturating: a shallow stroke fills the blade only partly, a full one up to what it holds.
+    retained = hold * (1.0 - math.exp(-swept / max(hold, 1e-9)))
+    shedding = math.exp(-material.stroke_shedding_per_mm * (stroke.chord_mm - REFERENCE_CHORD_MM))
+    return retained * shedding
+
+
+def expected_lump_count(material: Material, stroke: StrokeGeometry) -> float:
+    """Lumps caught per scoop: cohesive powders at shallow pitch and depth catch the most."""
+    if stroke.penetration_mm <= 0.0 or material.lump_rate <= 0.0:
+        return 0.0
+    pitch_term = max(0.0, 1.0 - math.sin(math.radians(stroke.pitch_deg))) / (1.0 - math.sin(math.radians(40.0)))
+    depth_term = stroke.penetration_mm / REFERENCE_PENETRATION_MM
+    return material.lump_rate * pitch_term**2 * depth_term
+
+
+def scoop(material: Material, stroke: StrokeGeometry, rng: np.random.Generator) -> SpoonLoad:
+    """One stochastic scoop: packing noise on the retained volume, Poisson lumps of log-normal mass."""
+    volume = expected_scoop_volume_mm3(material, stroke)
+    packing = float(np.clip(rng.normal(PACKING_MEAN, PACKING_SD), 0.6, 1.0))
+    n_lumps = int(rng.poisson(expected_lump_count(material, stroke)))
+    lumps = [float(m) for m in _lognormal(rng, material.lump_mass_mg, LUMP_SIZE_SIGMA, n_lumps)]
+    return SpoonLoad(powder_mm3=volume * packing, lumps_mg=lumps)
+
+
+def _lognormal(rng: np.random.Generator, mean: float, sigma: float, n: int) -> np.ndarray:
+    mu = math.log(max(mean, 1e-9)) - sigma**2 / 2.0
+    return rng.lognormal(mu, sigma, size=n)
+
+
+def quantised_release(mass_mg: float, unit_mg: float, rng: np.random.Generator) -> float:
+    """Powder leaves as a compound Poisson sum of grains or agglomerates (powder-physics notes)."""
+    if mass_mg <= 0.0:
+        return 0.0
+    n = int(rng.poisson(mass_mg / unit_mg))
+    if n == 0:
+        return 0.0
+    if n > 400:  # central-limit shortcut: same mean and variance, much cheaper
+        sd = math.sqrt(n) * unit_mg * math.sqrt(math.exp(0.3**2))
+        return max(0.0, float(rng.normal(n * unit_mg, sd)))
+    return float(_lognormal(rng, unit_mg, 0.3, n).sum())
+
+
+def dispense_capacity_mm3(material: Material, tilt_deg: float) -> float:
+    """Bulk volume the spoon retains at a tip-down tilt: bowl layer plus the heap above it.
+
+    Both fall to zero as tan(tilt) approaches the tan of their holding angle.
+    """
+    t = math.tan(math.radians(max(0.0, min(tilt_deg, 89.0))))
+    bowl_angle = math.radians(min(material.angle_of_repose_deg + BOWL_HOLD_EXTRA_DEG, 89.0))
+    bowl = bowl_volume_mm3() * max(0.0, 1.0 - t / math.tan(bowl_angle))
+    heap_angle = math.radians(heap_angle_deg(material))
+    heap = heap_volume_mm3(heap_angle_deg(material)) * max(0.0, 1.0 - t / math.tan(heap_angle)) ** 1.5
+    return bowl + heap
+
+
+def speed_overrun(material: Material, velocity: float) -> float:
+    """Fraction by which a fast motion over-releases a free-flowing powder (inertia of the flow)."""
+    relative = max(0.0, velocity / REFERENCE_VELOCITY - 1.0)
+    return SPEED_OVERRUN_GAIN * relative * (1.0 - material.cohesion)
+
+
+@dataclass
+class DispenseModel:
+    """The spoon over the vial: tilt it and shake it, powder falls. Synchronous and pure-Python fast.
+
+    `tilt_deg` is the tool pitch (tip down). Returns of `tilt_to` and `shake` are the mg that fell.
+    """
+
+    material: Material
+    load: SpoonLoad
+    tilt_deg: float
+    rng: np.random.Generator
+
+    def spoon_mass_mg(self) -> float:
+        return self.load.mass_mg(self.material)
+
+    def tilt_to(self, tilt_deg: float, velocity: float) -> float:
+        """Avalanche when the load exceeds what the new tilt holds plus the start/stop hysteresis."""
+        m = self.material
+        rho = m.density_mg_per_mm3
+        previous, self.tilt_deg = self.tilt_deg, tilt_deg
+        released = 0.0
+        hold_start = dispense_capacity_mm3(m, tilt_deg - m.hysteresis_deg)
+        if tilt_deg > previous and self.load.powder_mm3 > hold_start:
+            stop = dispense_capacity_mm3(m, tilt_deg)
+            excess = (self.load.powder_mm3 - stop) * (1.0 + speed_overrun(m, velocity))
+            released += self._release_powder(excess * rho)
+        released += self._release_lumps(shaking=0.0)
+        return released
+
+    def shake(self, amplitude_mm: float, velocity: float) -> float:
+        """A back-and-forth pulse: releases a share of the load that grows with amplitude and tilt."""
+        m = self.material
+        if amplitude_mm <= 0.0:
+            return 0.0
+        onset = m.angle_of_repose_deg - SHAKE_ONSET_BELOW_AOR_DEG
+        near = 1.0 / (1.0 + math.exp(-(self.tilt_deg - onset) / SHAKE_ONSET_WIDTH_DEG))
+        share = SHAKE_RELEASE_FULL * min(amplitude_mm / SHAKE_MAX_MM, 1.0) * near
+        share *= 1.0 + speed_overrun(m, velocity)
+        expected = self.load.powder_mm3 * m.density_mg_per_mm3 * min(share, 1.0)
+        released = self._release_powder(expected)
+        released += self._release_lumps(shaking=amplitude_mm / SHAKE_MAX_MM)
+        return released
+
+    def _release_powder(self, expected_mg: float) -> float:
+        available = self.load.powder_mm3 * self.material.density_mg_per_mm3
+        out = min(available, quantised_release(min(expected_mg, available), self.material.flow_unit_mg, self.rng))
+        self.load.powder_mm3 = max(0.0, self.load.powder_mm3 - out / self.material.density_mg_per_mm3)
+        return out
+
+    def _release_lumps(self, shaking: float) -> float:
+        """A lump rolls off once the tilt nears the heap angle, sooner when shaken."""
+        if not self.load.lumps_mg:
+            return 0.0
+        threshold = heap_angle_deg(self.material) - LUMP_FALL_TILT_MARGIN_DEG - 20.0 * shaking
+        p = 1.0 / (1.0 + math.exp(-(self.tilt_deg - threshold) / 3.0))
+        kept, fell = [], 0.0
+        for lump in self.load.lumps_mg:
+            if self.rng.random() < p * 0.5:
+                fell += lump
+            else:
+                kept.append(lump)
+        self.load.lumps_mg = kept
+        return fell
+
+
+def fill_fraction_percent(volume_mm3: float) -> float:
+    """Share of the spoon ROI the camera sees covered by `volume_mm3` of powder.
+
+    A heap's visible area grows like V^(2/3); the blade fills at most `FILL_MAX_PERCENT` of the
+    ROI. Because it is a volume, a light powder looks fuller than a dense one of the same mass —
+    the bulk-density sensitivity the paper warns about (Section 3.3).
+    """
+    if volume_mm3 <= 0.0:
+        return 0.0
+    return min(FILL_MAX_PERCENT, FILL_MAX_PERCENT * (volume_mm3 / FILL_SATURATION_MM3) ** (2.0 / 3.0))
+
+
+FILL_MAX_PERCENT = 45.0
+FILL_SATURATION_MM3 = 150.0

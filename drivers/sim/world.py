@@ -1,0 +1,264 @@
+"""The simulated lab's single source of truth: where things are and how much powder is where.
+
+Only the simulated drivers touch this object. They report what the robot physically did (a path it
+executed, a shake, a gripper closing) and the world works out the consequences from the geometry:
+a path that dips under the powder surface is a scoop, a pitch change over the vial pours.
+All randomness comes from one seed, split into one stream per device so that concurrent tasks
+cannot change each other's draws.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from powderbot.controller.config import LabConfig, PoseConfig
+from powderbot.controller.materials import Material
+from powderbot.drivers.errors import DeviceFault, SafetyViolation
+from powderbot.drivers.protocols import ToolPose
+from powderbot.drivers.sim import physics
+
+GRASP_TOLERANCE_M = 0.015  # how close the TCP must be to a holder to grasp or release there
+VIAL_RADIUS_M = 0.012  # powder tilted out within this radius of the vial axis lands in the vial
+
+
+class Place(Enum):
+    HOLDER = "holder"
+    STATION = "station"
+    GRIPPER = "gripper"
+    LOST = "lost"
+
+
+@dataclass
+class WorldEvent:
+    """What the world noticed, for logs and tests (never read by the controller)."""
+
+    kind: str
+    time_s: float
+    detail: dict[str, float | str] = field(default_factory=dict)
+
+
+class PowderWorld:
+    """Container, spatula, vial and scale pan of the simulated lab."""
+
+    def __init__(
+        self,
+        lab: LabConfig,
+        material: Material,
+        seed: int = 0,
+        *,
+        fill_height_mm: float | None = None,
+        container_mass_g: float | None = None,
+    ) -> None:
+        self.lab = lab
+        self.material = material
+        self.seed = seed
+        streams = np.random.SeedSequence(seed).spawn(4)
+        self.scoop_rng, self.dispense_rng, self.scale_rng, self.camera_rng = (
+            np.random.default_rng(s) for s in streams
+        )
+        geometry = lab.container
+        self.container_area_mm2 = math.pi * geometry.inner_radius_mm**2
+        if container_mass_g is None:
+            container_mass_g = lab.sim.container_mass_g
+        if container_mass_g is None:
+            height = lab.sim.fill_height_mm if fill_height_mm is None else fill_height_mm
+            container_mass_g = height * self.container_area_mm2 * material.density_mg_per_mm3 / 1000.0
+        self.container_mass_mg = container_mass_g * 1000.0
+        self.container_place = Place.HOLDER
+        self.tool_place = Place.HOLDER
+        self.gripper_closed = False
+        self.tcp = lab.locations.home.pose()
+        self.spoon = physics.SpoonLoad()
+        self.dispenser = physics.DispenseModel(material, self.spoon, 0.0, self.dispense_rng)
+        self.vial_mg = 0.0
+        self.spilled_mg = 0.0
+        self.pan_changed_at_s = -1e9
+        self.events: list[WorldEvent] = []
+
+    # --- geometry -------------------------------------------------------------------------------
+    def surface_height_mm(self) -> float:
+        """Powder surface above the container floor (a flat bed: scoops are small against it)."""
+        volume = self.container_mass_mg / self.material.density_mg_per_mm3
+        return volume / self.container_area_mm2
+
+    def _station_axis(self) -> tuple[float, float]:
+        station = self.lab.locations.scoop_station
+        return station.x_m, station.y_m
+
+    def surface_z_m(self) -> float:
+        return self.lab.container.bottom_z_m + self.surface_height_mm() / 1000.0
+
+    def _near(self, pose: ToolPose, target: PoseConfig) -> bool:
+        return math.dist(pose.position(), (target.x_m, target.y_m, target.z_m)) <= GRASP_TOLERANCE_M
+
+    def check_path(self, poses: list[ToolPose]) -> None:
+        """Refuse a path that would drive the held spatula into the container's wall or floor."""
+        if self.tool_place is not Place.GRIPPER or self.container_place is not Place.STATION:
+            return
+        geometry = self.lab.container
+        cx, cy = self._station_axis()
+        rim_z = geometry.bottom_z_m + geometry.depth_mm / 1000.0
+        half_blade = physics.BLADE_LENGTH_MM / 2000.0
+        for i, pose in enumerate(poses):
+            if pose.z_m >= rim_z:
+                continue
+            radial = math.hypot(pose.x_m - cx, pose.y_m - cy)
+            if radial + half_blade > geometry.inner_radius_mm / 1000.0:
+                raise SafetyViolation(
+                    "sim arm",
+                    f"waypoint {i} at ({pose.x_m:.4f}, {pose.y_m:.4f}, {pose.z_m:.4f}) m would drive the "
+                    f"spatula into the container wall ({radial * 1000:.1f} mm from the axis, "
+                    f"inner radius {geometry.inner_radius_mm:.1f} mm)",
+                )
+            if pose.z_m < geometry.bottom_z_m + 0.001:
+                raise SafetyViolation(
+                    "sim arm",
+                    f"waypoint {i} at z = {pose.z_m:.4f} m would hit the container floor "
+                    f"(floor at {geometry.bottom_z_m:.4f} m)",
+                )
+
+    # --- what the robot did ---------------------------------------------------------------------
+    def on_path(self, poses: list[ToolPose], velocity: float, now_s: float) -> None:
+        """Apply the consequences of an executed path, waypoint by waypoint.
+
+        While the blade is under the powder surface it is scooping; the load forms as it leaves
+        the bed (at the stroke's pitch, which the scoop model already accounts for). Any other
+        pitch change of a loaded spatula tilts it, and what falls lands where the spatula is.
+        """
+        if not poses:
+            return
+        if self.tool_place is not Place.GRIPPER:
+            self.tcp = poses[-1]
+            return
+        stroke_poses: list[ToolPose] = []
+        for pose in poses:
+            if self._in_bed(pose):
+                stroke_poses.append(pose)
+                continue
+            if stroke_poses:
+                self._scoop(self._stroke(stroke_poses), now_s)
+                self.dispenser.tilt_deg = stroke_poses[-1].pitch_deg
+                stroke_poses = []
+            if abs(pose.pitch_deg - self.dispenser.tilt_deg) > 1e-9:
+                released = self.dispenser.tilt_to(pose.pitch_deg, velocity)
+                self._land(released, pose, now_s, "tilt")
+        if stroke_poses:  # the path ended in the bed: the blade is still buried
+            self._scoop(self._stroke(stroke_poses), now_s)
+            self.dispenser.tilt_deg = stroke_poses[-1].pitch_deg
+        self.tcp = poses[-1]
+
+    def on_shake(self, amplitude_m: float, velocity: float, now_s: float) -> None:
+        if self.tool_place is not Place.GRIPPER:
+            return
+        released = self.dispenser.shake(amplitude_m * 1000.0, velocity)
+        self._land(released, self.tcp, now_s, "shake")
+
+    def _in_bed(self, pose: ToolPose) -> bool:
+        if self.container_place is not Place.STATION:
+            return False
+        cx, cy = self._station_axis()
+        inside = math.hypot(pose.x_m - cx, pose.y_m - cy) <= self.lab.container.inner_radius_mm / 1000.0
+        return inside and pose.z_m < self.surface_z_m()
+
+    def _stroke(self, under: list[ToolPose]) -> physics.StrokeGeometry:
+        xs = [p.x_m for p in under]
+        ys = [p.y_m for p in under]
+        chord_m = math.hypot(max(xs) - min(xs), max(ys) - min(ys))
+        penetration_m = self.surface_z_m() - min(p.z_m for p in under)
+        pitch = float(np.mean([p.pitch_deg for p in under]))
+        return physics.StrokeGeometry(pitch, penetration_m * 1000.0, chord_m * 1000.0)
+
+    def _scoop(self, stroke: physics.StrokeGeometry, now_s: float) -> None:
+        # Whatever was on the blade goes back into the bed before the new stroke loads it.
+        self.container_mass_mg += self.spoon.mass_mg(self.material)
+        load = physics.scoop(self.material, stroke, self.scoop_rng)
+        taken = min(load.mass_mg(self.material), self.container_mass_mg)
+        if taken < load.mass_mg(self.material):  # the bed ran out
+            load = physics.SpoonLoad(taken / self.material.density_mg_per_mm3, [])
+        self.container_mass_mg -= taken
+        self.spoon.powder_mm3, self.spoon.lumps_mg = load.powder_mm3, load.lumps_mg
+        self.events.append(
+            WorldEvent(
+                "scoop",
+                now_s,
+                {
+                    "pitch_deg": stroke.pitch_deg,
+                    "penetration_mm": stroke.penetration_mm,
+                    "chord_mm": stroke.chord_mm,
+                    "mass_mg": taken,
+                    "lumps": float(len(load.lumps_mg)),
+                },
+            )
+        )
+
+    def _land(self, released_mg: float, pose: ToolPose, now_s: float, how: str) -> None:
+        """Powder that leaves the spatula falls into the vial, back into the container, or is spilled."""
+        if released_mg <= 0.0:
+            return
+        vial = self.lab.locations.vial
+        cx, cy = self._station_axis()
+        if math.hypot(pose.x_m - vial.x_m, pose.y_m - vial.y_m) <= VIAL_RADIUS_M:
+            self.vial_mg += released_mg
+            self.pan_changed_at_s = now_s
+            where = "vial"
+        elif self.container_place is Place.STATION and math.hypot(pose.x_m - cx, pose.y_m - cy) <= (
+            self.lab.container.inner_radius_mm / 1000.0
+        ):
+            self.container_mass_mg += released_mg
+            where = "container"
+        else:
+            self.spilled_mg += released_mg
+            where = "spilled"
+        self.events.append(WorldEvent(how, now_s, {"released_mg": released_mg, "into": where}))
+
+    def on_gripper_close(self) -> bool:
+        """Close the fingers; return whether they closed on something."""
+        self.gripper_closed = True
+        locations = self.lab.locations
+        if self.tool_place is Place.HOLDER and self._near(self.tcp, locations.tool_holder):
+            self.tool_place = Place.GRIPPER
+            self.dispenser.tilt_deg = self.tcp.pitch_deg
+            return True
+        for place, location in ((Place.HOLDER, locations.container_holder), (Place.STATION, locations.scoop_station)):
+            if self.container_place is place and self._near(self.tcp, location):
+                self.container_place = Place.GRIPPER
+                return True
+        return False
+
+    def on_gripper_open(self) -> None:
+        self.gripper_closed = False
+        locations = self.lab.locations
+        if self.tool_place is Place.GRIPPER:
+            if not self._near(self.tcp, locations.tool_holder):
+                raise DeviceFault("sim gripper", "refusing to release the spatula away from its holder")
+            self.tool_place = Place.HOLDER
+            # Powder left on a parked spatula is brushed back into the container by the operator.
+            self.spilled_mg += self.spoon.mass_mg(self.material)
+            self.spoon.powder_mm3, self.spoon.lumps_mg = 0.0, []
+        elif self.container_place is Place.GRIPPER:
+            if self._near(self.tcp, locations.scoop_station):
+                self.container_place = Place.STATION
+            elif self._near(self.tcp, locations.container_holder):
+                self.container_place = Place.HOLDER
+            else:
+                raise DeviceFault("sim gripper", "refusing to release the container away from a holder")
+
+    @property
+    def holding(self) -> bool:
+        return Place.GRIPPER in (self.tool_place, self.container_place)
+
+    def spoon_visible(self) -> bool:
+        """The fixed camera sees the blade when it is held just above the container at the station."""
+        if self.tool_place is not Place.GRIPPER or self.container_place is not Place.STATION:
+            return False
+        cx, cy = self._station_axis()
+        rim_z = self.lab.container.bottom_z_m + self.lab.container.depth_mm / 1000.0
+        horizontal = math.hypot(self.tcp.x_m - cx, self.tcp.y_m - cy)
+        return horizontal <= 0.06 and rim_z - 0.01 <= self.tcp.z_m <= rim_z + 0.10
+
+    def spoon_volume_mm3(self) -> float:
+        return self.spoon.volume_mm3(self.material)
