@@ -16,6 +16,7 @@ import numpy as np
 from powderbot.controller.config import load_lab
 from powderbot.controller.errors import ConfigError
 from powderbot.controller.materials import library_with
+from powderbot.drivers.protocols import Camera
 
 DEFAULT_SIM_FRAMES = 30
 DEFAULT_MATERIAL = "SiO2"
@@ -124,7 +125,7 @@ def _sim_frames(args: argparse.Namespace, n: int) -> Iterator[np.ndarray]:
     return _camera_frames(camera, n)
 
 
-def _camera_frames(camera, n: int) -> Iterator[np.ndarray]:  # noqa: ANN001 - any Camera
+def _camera_frames(camera: Camera, n: int) -> Iterator[np.ndarray]:
     """Pull `n` frames lazily from an async camera, one event loop for the whole run."""
     with asyncio.Runner() as runner:
         runner.run(camera.connect())

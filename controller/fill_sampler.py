@@ -111,9 +111,8 @@ class FillSampler:
 
     def start(self) -> asyncio.Task[FillMeasurement]:
         """Run `measure()` in the background (the controller awaits it after a scoop)."""
-        if self._task is not None and not self._task.done():
-            raise RuntimeError(f"fill sampler on {self.camera.name}: a measurement is already running")
-        self._task = asyncio.create_task(self.measure(), name=f"fill-sampler:{self.camera.name}")
+        self._refuse_if_running()
+        self._task = asyncio.create_task(self._run(), name=f"fill-sampler:{self.camera.name}")
         return self._task
 
     async def cancel(self) -> None:
@@ -131,8 +130,15 @@ class FillSampler:
 
     async def measure(self) -> FillMeasurement:
         """Algorithm 1: N samples Δt_update apart (after t_update = now), reduced to one P_fill."""
-        if self._busy:
+        self._refuse_if_running()
+        return await self._run()
+
+    def _refuse_if_running(self) -> None:
+        # One camera stream: two measurements would split its frames between them.
+        if self._busy or (self._task is not None and not self._task.done()):
             raise RuntimeError(f"fill sampler on {self.camera.name}: a measurement is already running")
+
+    async def _run(self) -> FillMeasurement:
         self._busy = True
         try:
             return await self._measure()
@@ -146,10 +152,11 @@ class FillSampler:
         while True:
             await self.clock.sleep(t_update + cfg.update_interval_s - self.clock.now())
             frame = await self._frame(len(history))
+            arrived_s = self.clock.now()
             estimate = self._estimate(frame)
             sample = FillSample(
                 index=len(history),
-                timestamp_s=self.clock.now(),
+                timestamp_s=arrived_s,
                 p_fill=estimate.p_fill,
                 low_confidence=estimate.low_confidence,
                 frame_index=frame.index,

@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
@@ -22,7 +22,13 @@ import numpy as np
 import structlog
 
 from powderbot.controller.config import SafeZone
-from powderbot.drivers.errors import DeviceError, DeviceFault, DeviceNotConnected, DeviceTimeout
+from powderbot.drivers.errors import (
+    DeviceError,
+    DeviceFault,
+    DeviceNotConnected,
+    DeviceTimeout,
+    SafetyViolation,
+)
 from powderbot.drivers.fr3_kinematics import Fr3Kinematics, matrix_to_pose, pose_to_matrix, tool_transform
 from powderbot.drivers.protocols import ArmState, DynamicsFactor, ToolPose, Waypoint
 from powderbot.drivers.safety import check_path
@@ -33,6 +39,7 @@ log = structlog.get_logger(__name__)
 T = TypeVar("T")
 
 JOIN_SLICE_S = 0.05
+STANDSTILL_RAD_S = 0.01
 DEFAULT_STIFFNESS = (3000.0, 3000.0, 3000.0, 300.0, 300.0, 300.0)  # libfranka's default K_x
 
 
@@ -260,6 +267,39 @@ class FrankaArm:
         log.info("arm_stopped", device=self.name)
 
     async def recover(self) -> None:
+        """Clear the robot's errors, then wait until it stands still so the next motion can plan."""
         robot = self._robot_or_raise()
         await self._call(robot.recover_from_errors, "recover from errors", self.settings.connect_timeout_s)
+        deadline = time.monotonic() + self.settings.motion_timeout_s
+        while True:
+            speed = await self._call(
+                lambda: float(np.max(np.abs(robot.current_joint_state.velocity))),
+                "read joint velocity",
+                self.settings.connect_timeout_s,
+            )
+            if speed < STANDSTILL_RAD_S:
+                break
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(self._label, f"still moving ({speed:.2f} rad/s) after recovery")
+            await asyncio.sleep(JOIN_SLICE_S)
         log.info("arm_recovered", device=self.name)
+
+    async def move_joints(self, q_rad: Sequence[float], dynamics: DynamicsFactor) -> ArmState:
+        """Joint-space move (e.g. back to a known configuration after a fault); joint limits only.
+
+        Not part of the `Arm` protocol: the straight Cartesian path is not checked against the
+        safe zone here, so use it only for retreats the operator has cleared.
+        """
+        franky = _franky()
+        robot = self._robot_or_raise()
+        q = [float(v) for v in q_rad]
+        if len(q) != 7 or not self.kinematics.within_limits(q):
+            raise SafetyViolation(self._label, f"joint target {q} outside the joint limits")
+
+        def start_motion() -> None:
+            rdf = franky.RelativeDynamicsFactor(dynamics.velocity, dynamics.acceleration, dynamics.jerk)
+            robot.move(franky.JointMotion(np.array(q), relative_dynamics_factor=rdf), asynchronous=True)
+
+        await self._call(start_motion, "start joint motion", self.settings.connect_timeout_s)
+        await self._join(robot)
+        return await self.state()

@@ -55,27 +55,46 @@ class SimScaleSettings(_Strict):
 
 
 class SerialSettings(_Strict):
-    port: str = "/dev/ttyUSB0"
+    port: str = "/dev/ttyUSB0"  # a device path, a pty, or a pyserial URL such as socket://host:port
     baudrate: int = 9600
     bytesize: Literal[7, 8] = 8
     parity: Literal["N", "E", "O"] = "O"
     stopbits: Literal[1, 2] = 1
     rtscts: bool = False
-    timeout_s: float = Field(default=2.0, gt=0)
+    timeout_s: float = Field(default=2.0, gt=0)  # per reply line
+    reconnect_attempts: int = Field(default=3, ge=0)  # reopen the port this often after an I/O error
+    reconnect_delay_s: float = Field(default=0.5, ge=0)  # wait before each reopen
 
 
-class SartoriusSbiSettings(SerialSettings):
+class BalanceSettings(SerialSettings):
+    """What every serial balance driver shares on top of the port settings."""
+
+    readability_mg: float = Field(default=1.0, gt=0)
+    poll_interval_s: float = Field(default=0.1, gt=0)  # between reads while waiting for stability
+    # after tare/zero a stable reading within this of 0 ends the wait; None: 2 × readability_mg
+    zero_tolerance_mg: float | None = Field(default=None, gt=0)
+    stream_timeout_s: float = Field(default=5.0, gt=0)  # longest gap between auto-print lines
+
+    def zero_band_mg(self) -> float:
+        return self.zero_tolerance_mg if self.zero_tolerance_mg is not None else 2 * self.readability_mg
+
+
+class SartoriusSbiSettings(BalanceSettings):
     driver: Literal["sartorius-sbi"]
     readability_mg: float = Field(default=1.0, gt=0)
+    # SBI leaves the unit blank on unstable lines; this is the unit the display is set to
+    display_unit: Literal["mg", "g", "kg"] = "g"
 
 
-class FisherbrandSettings(SerialSettings):
+class FisherbrandSettings(BalanceSettings):
+    """Ohaus-style protocol, unverified on the FPRS22: every serial setting is a guess to check."""
+
     driver: Literal["fisherbrand"]
     parity: Literal["N", "E", "O"] = "N"
     readability_mg: float = Field(default=1.0, gt=0)
 
 
-class MtSicsSettings(SerialSettings):
+class MtSicsSettings(BalanceSettings):
     driver: Literal["mt-sics"]
     parity: Literal["N", "E", "O"] = "N"
     readability_mg: float = Field(default=0.1, gt=0)

@@ -208,7 +208,7 @@ WEIGHING = Statechart(
                 _s(
                     "dispense",
                     watchdog="dispense_s",
-                    doc="Algorithm 2 lines 24-34: policy steps until |error| < E_threshold or episode length.",
+                    doc="Algorithm 2 lines 24-34: steps until |error| < E_threshold or episode end.",
                     children=(
                         _s("prepare", activity="do_prepare_dispense", done="prepared"),
                         _s("step", activity="do_dispense_step", done="stepped"),

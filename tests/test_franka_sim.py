@@ -20,6 +20,7 @@ from powderbot.drivers.settings import FrankyArmSettings
 ZONE = SafeZone(x_min_m=0.2, x_max_m=0.8, y_min_m=-0.4, y_max_m=0.4, z_min_m=0.05, z_max_m=0.8)
 FAST = DynamicsFactor(0.6, 0.4, 0.4)
 ABOVE = ToolPose(0.5, 0.0, 0.35)
+START_Q = (0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785)  # where franky-sim starts
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +38,7 @@ async def arm(sim_hostname: str) -> AsyncIterator[FrankaArm]:
     arm = FrankaArm(settings, ZONE)
     await arm.connect()
     await arm.recover()
+    await arm.move_joints(START_Q, FAST)
     await arm.move_path([Waypoint(ABOVE)], FAST)
     yield arm
     await arm.close()
@@ -92,8 +94,9 @@ async def test_unreachable_target_past_the_check_faults_and_recovers(
     with pytest.raises(DeviceFault, match="fr3 at 127.0.0.1: motion ended .* from its last waypoint"):
         await arm.move_path([Waypoint(ToolPose(1.2, 0.0, 0.35))], FAST)
     monkeypatch.undo()
-    await arm.recover()
-    # The sim leaves the arm somewhere odd: return with a joint-space-safe path via the check.
+    await arm.recover()  # franky-sim lets the arm fall; recover waits until it rests
+    assert not (await arm.state()).has_errors
+    await arm.move_joints(START_Q, FAST)
     await arm.move_path([Waypoint(ABOVE)], FAST)
     assert_near((await arm.state()).pose, ABOVE)
 
