@@ -24,8 +24,11 @@ EXIT_INTERRUPTED = 130
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
 COMMAND_MODULES = [
     "powderbot.controller.cli_sim",
+    "powderbot.controller.cli_emulate",
     "powderbot.controller.cli_fill",
     "powderbot.controller.cli_camera",
+    "powderbot.controller.cli_policy",
+    "powderbot.controller.cli_statechart",
 ]
 
 

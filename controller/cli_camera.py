@@ -30,13 +30,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "plays back like a D405 recording (for replay tests and for checking the fill estimate).",
     )
     record.add_argument("out", type=Path, metavar="OUT.db3", help="the recording to write")
-    record.add_argument("--frames", type=int, metavar="N", help=f"how many frames (sim: {DEFAULT_SIM_FRAMES}; "
-                        "folder: all PNGs)")
-    record.add_argument("--source", default="sim", metavar="sim|IMAGE_DIR",
-                        help="'sim' for the simulated camera, or a folder of PNG frames in name order")
+    record.add_argument(
+        "--frames",
+        type=int,
+        metavar="N",
+        help=f"how many frames (sim: {DEFAULT_SIM_FRAMES}; folder: all PNGs)",
+    )
+    record.add_argument(
+        "--source",
+        default="sim",
+        metavar="sim|IMAGE_DIR",
+        help="'sim' for the simulated camera, or a folder of PNG frames in name order",
+    )
     record.add_argument("--fps", type=int, default=30, help="frame rate stored in the recording")
     record.add_argument("--lab", type=Path, metavar="FILE", help="lab file (default: the simulated lab)")
-    record.add_argument("--material", default=DEFAULT_MATERIAL, metavar="M", help="powder in the simulated container")
+    record.add_argument(
+        "--material", default=DEFAULT_MATERIAL, metavar="M", help="powder in the simulated container"
+    )
     record.add_argument("--lux", type=float, metavar="L", help="simulated illuminance (default: the lab's)")
     record.set_defaults(func=run_record)
 
@@ -58,7 +68,9 @@ def run_record(args: argparse.Namespace) -> int:
 
     out: Path = args.out
     if out.suffix != ".db3":
-        raise ConfigError(f"{out}: RealSense recordings must end in .db3 (librealsense ≥ 2.58 writes no .bag)")
+        raise ConfigError(
+            f"{out}: RealSense recordings must end in .db3 (librealsense ≥ 2.58 writes no .bag)"
+        )
     if args.frames is not None and args.frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {args.frames}")
     if args.fps < 1:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import numpy as np
 from powderbot.controller.config import load_lab
 from powderbot.controller.errors import ConfigError
 from powderbot.controller.materials import library_with
+from powderbot.drivers.clock import run_fast
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -70,7 +70,7 @@ def _run_scoop(args: argparse.Namespace) -> int:
     async def run() -> list:
         return [await rig.scoop(args.pitch_deg, args.depth_mm, args.length_mm) for _ in range(args.trials)]
 
-    trials = asyncio.run(run())
+    trials = run_fast(run())
     masses = [round(t.mass_mg, 3) for t in trials]
     fills = [round(t.p_fill, 2) for t in trials]
     result = {
@@ -115,7 +115,7 @@ def _run_pour(args: argparse.Namespace) -> int:
     material = library_with(args.materials).get(args.material)
     actions = _parse_actions(args.actions)
     rig = SimScoopRig(lab, material, args.seed)
-    trial = asyncio.run(rig.scoop(args.pitch_deg, args.depth_mm, lab.scoop.length_mm))
+    trial = run_fast(rig.scoop(args.pitch_deg, args.depth_mm, lab.scoop.length_mm))
     world = rig.sim.world
     model = DispenseModel(material, world.spoon, args.start_pitch_deg, world.dispense_rng)
     pitch, poured, steps = args.start_pitch_deg, 0.0, []

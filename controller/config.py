@@ -144,7 +144,6 @@ class ScoopConfig(_Strict):
     t_clumps: float = 28.0  # % fill, Section 3.4
     waypoints: int = Field(default=100, ge=3)  # authors' code
     max_attempts: int = Field(default=20, ge=1)
-    depleted_after: int = Field(default=2, ge=1)  # empty scoops at the most aggressive parameters
     lift_mm: float = Field(default=40.0, gt=0)  # lift after the stroke, before measuring
 
     @model_validator(mode="after")

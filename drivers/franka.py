@@ -20,7 +20,6 @@ from typing import Any, TypeVar
 
 import numpy as np
 import structlog
-
 from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import (
     DeviceError,
@@ -39,7 +38,7 @@ log = structlog.get_logger(__name__)
 T = TypeVar("T")
 
 JOIN_SLICE_S = 0.05
-STANDSTILL_RAD_S = 0.01
+STANDSTILL_RAD_S = 0.2  # franky-sim reports up to ~0.1 rad/s at rest
 DEFAULT_STIFFNESS = (3000.0, 3000.0, 3000.0, 300.0, 300.0, 300.0)  # libfranka's default K_x
 
 
@@ -125,7 +124,11 @@ class FrankaArm:
             f_t_ee = np.array(robot.state.F_T_EE.matrix, dtype=float)
             return robot, f_t_ee
 
-        robot, f_t_ee = await self._call(open_robot, "connect", self.settings.connect_timeout_s)
+        try:
+            robot, f_t_ee = await self._call(open_robot, "connect", self.settings.connect_timeout_s)
+        except DeviceError:
+            await self.close()
+            raise
         self._robot = robot
         self._ee_to_tcp = np.linalg.inv(f_t_ee) @ self.kinematics.tcp
         log.info("arm_connected", device=self.name, hostname=self.settings.hostname)

@@ -105,7 +105,7 @@ def parse_reply(line: bytes, *, device: str = DEVICE) -> SicsReply:
         raise ProtocolError(device, f"not an MT-SICS reply: {line!r}")
     ident, code, payload = status.group("id"), status.group("status"), status.group("text") or ""
     if code == "A":
-        return SicsAck(ident, payload.strip().strip('"'))
+        return SicsAck(ident, payload.strip().strip('"').strip())
     if code == "I":
         return SicsBusy(ident)
     if code == "L":

@@ -87,10 +87,7 @@ def parse_line(line: bytes, *, device: str = DEVICE) -> OhausWeight:
     words = text.split()
     stable = "?" not in text
     words = [w.rstrip("?") for w in words if w != "?"]
-    if words and words[-1].upper() in _MODES:
-        mode = _MODES[words.pop().upper()]
-    else:
-        mode = ""
+    mode = _MODES[words.pop()] if len(words) >= 3 and words[-1] in _MODES else ""
     if len(words) == 3 and words[0] in ("+", "-"):  # a sign set apart from the digits
         words = [words[0] + words[1], words[2]]
     if len(words) != 2 or not _VALUE.fullmatch(words[0]):

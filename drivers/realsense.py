@@ -166,13 +166,22 @@ class RealSenseCamera:
         available = stream_specs(_load_recording(path, self.device_label))
         colour = next((s for s in available if s.stream == "color"), None)
         if colour is None or colour.format not in ("bgr8", "rgb8"):
-            raise DeviceError(self.device_label, f"no bgr8/rgb8 colour stream in {path}; it holds: {_listing(available)}")
+            raise DeviceError(
+                self.device_label, f"no bgr8/rgb8 colour stream in {path}; it holds: {_listing(available)}"
+            )
         wants_depth = self.settings.align_depth
         if wants_depth and not any(s.stream == "depth" for s in available):
-            raise DeviceError(self.device_label, f"align_depth is set but {path} has no depth stream; it holds: {_listing(available)}")
+            raise DeviceError(
+                self.device_label,
+                f"align_depth is set but {path} has no depth stream; it holds: {_listing(available)}",
+            )
         if (colour.width, colour.height) != (self.settings.width, self.settings.height):
-            log.warning("realsense_recording_size", camera=self.name, recording=str(colour),
-                        configured=f"{self.settings.width}x{self.settings.height}")
+            log.warning(
+                "realsense_recording_size",
+                camera=self.name,
+                recording=str(colour),
+                configured=f"{self.settings.width}x{self.settings.height}",
+            )
         config = rs.config()
         config.enable_device_from_file(str(path), repeat_playback=False)
         config.enable_stream(rs.stream.color)
@@ -196,12 +205,14 @@ class RealSenseCamera:
             "realsense_live_unverified",
             camera=self.name,
             serial=serial,
-            message="live D405 capture was never checked on hardware here; verify frames before relying on it",
+            message="live D405 capture was never checked on hardware here; check frames before use",
         )
         devices = {d.get_info(rs.camera_info.serial_number): d for d in rs.context().query_devices()}
         if serial not in devices:
             found = ", ".join(sorted(devices)) or "none"
-            raise DeviceNotConnected(self.device_label, f"no RealSense with serial {serial} (connected: {found})")
+            raise DeviceNotConnected(
+                self.device_label, f"no RealSense with serial {serial} (connected: {found})"
+            )
         device = devices[serial]
         available = stream_specs(device)
         s = self.settings
@@ -219,7 +230,9 @@ class RealSenseCamera:
             depth = pick_depth_profile(available, s.width, s.height, s.fps)
             if depth is None:
                 offered = [x for x in available if x.stream == "depth"]
-                raise DeviceError(self.device_label, f"no z16 depth profile at {s.fps} fps; offered: {_listing(offered)}")
+                raise DeviceError(
+                    self.device_label, f"no z16 depth profile at {s.fps} fps; offered: {_listing(offered)}"
+                )
             config.enable_stream(rs.stream.depth, depth.width, depth.height, rs.format.z16, depth.fps)
         pipeline = rs.pipeline()
         try:
@@ -277,8 +290,11 @@ def _load_recording(path: Path, label: str) -> rs.device:
 
 
 def _camera_info(device: rs.device) -> dict[str, str]:
-    fields = {"name": rs.camera_info.name, "serial": rs.camera_info.serial_number,
-              "firmware": rs.camera_info.firmware_version}
+    fields = {
+        "name": rs.camera_info.name,
+        "serial": rs.camera_info.serial_number,
+        "firmware": rs.camera_info.firmware_version,
+    }
     return {key: device.get_info(info) for key, info in fields.items() if device.supports(info)}
 
 

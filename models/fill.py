@@ -93,7 +93,7 @@ def estimate_fill_naive(
 
 def roi_tuple(roi: RoiLike) -> RoiTuple:
     """(x, y, w, h) of a tuple or a config `Roi`."""
-    values = roi.as_tuple() if hasattr(roi, "as_tuple") else tuple(roi)  # type: ignore[arg-type]
+    values = tuple(roi) if isinstance(roi, tuple | list) else roi.as_tuple()
     if len(values) != 4:
         raise ValueError(f"an ROI is (x, y, w, h), got {values!r}")
     x, y, w, h = (int(v) for v in values)

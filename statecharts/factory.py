@@ -31,7 +31,7 @@ import structlog
 from powderbot.controller.config import WatchdogConfig
 from powderbot.statecharts.weighing import SEP, WEIGHING, Statechart, StateSpec, TransitionSpec, validate
 from transitions import MachineError
-from transitions.core import EventData
+from transitions.extensions.asyncio import AsyncEventData as EventData
 from transitions.extensions.asyncio import AsyncMachine, AsyncState, AsyncTimeout, HierarchicalAsyncMachine
 from transitions.extensions.factory import HierarchicalAsyncGraphMachine
 from transitions.extensions.states import add_state_features
@@ -76,14 +76,14 @@ class Activity(AsyncState):
         self._runs: dict[int, asyncio.Task[None]] = {}
         super().__init__(*args, **kwargs)
 
-    async def enter(self, event_data: EventData) -> None:
+    async def enter(self, event_data: Any) -> None:  # type: ignore[override]
         await super().enter(event_data)
         if self.activity:
             machine: PowderbotMachine = event_data.machine
             run = self._run(event_data, self.name)  # name is the full nested name while entering
             self._runs[id(event_data.model)] = machine.spawn(run)
 
-    async def exit(self, event_data: EventData) -> None:
+    async def exit(self, event_data: Any) -> None:  # type: ignore[override]
         task = self._runs.pop(id(event_data.model), None)
         if task is not None and task is not asyncio.current_task() and not task.done():
             task.cancel(f"left {self.name} on {event_data.event.name if event_data.event else '?'}")
@@ -93,11 +93,11 @@ class Activity(AsyncState):
                 log.warning("statechart.activity_not_cancelled", state=self.name, grace_wall_s=grace)
         await super().exit(event_data)
 
-    async def _run(self, event_data: EventData, state: str) -> None:
+    async def _run(self, event_data: Any, state: str) -> None:
         machine: PowderbotMachine = event_data.machine
         model = event_data.model
         try:
-            await machine.callback(self.activity, event_data)
+            await machine.callback(str(self.activity), event_data)
         except asyncio.CancelledError:
             raise
         except Exception as err:  # the activity failed: that is what the fault path is for
@@ -105,10 +105,7 @@ class Activity(AsyncState):
             return
         if not self.done:
             return
-        taken = await machine.fire(model, self.done, **{ORIGIN: state})
-        if taken is False and machine.state_of(model) == state:
-            error = NoTransitionTaken(state, self.done)
-            await machine.fire(model, machine.chart.fault_event, error=error, **{ORIGIN: state})
+        await machine.fire(model, self.done, **{ORIGIN: state})
 
 
 class _Behaviour:
@@ -138,7 +135,7 @@ class _Behaviour:
             queued=True,
             send_event=True,
             auto_transitions=False,
-            on_exception=self._on_exception,
+            on_exception=self._handle_exception,
             after_state_change=[*chart.after_state_change, self._notify],
             **extra,
         )
@@ -175,9 +172,20 @@ class _Behaviour:
         if origin is not None:
             current = self.state_of(event_data.model)
             if current != origin and not current.startswith(origin + SEP):
-                log.info("statechart.stale_event_dropped", event=trigger, origin=origin, state=current)
+                log.info("statechart.stale_event_dropped", trigger=trigger, origin=origin, state=current)
                 return False
-        return await super()._trigger_event(event_data, trigger)  # type: ignore[misc]
+        result = await super()._trigger_event(event_data, trigger)  # type: ignore[misc]
+        fault = self.chart.fault_event
+        if (
+            origin is not None
+            and result is False
+            and trigger != fault
+            and self.state_of(event_data.model) == origin
+        ):
+            # Checked here, not by the caller: a queued trigger reports True before it is processed.
+            error = NoTransitionTaken(origin, trigger)
+            self.spawn(self.fire(event_data.model, fault, error=error, **{ORIGIN: origin}))
+        return result
 
     def state_of(self, model: object) -> str:
         return str(getattr(model, self.model_attribute))
@@ -194,7 +202,7 @@ class _Behaviour:
         try:
             return bool(await self.trigger_event(model, trigger, **kwargs))  # type: ignore[attr-defined]
         except Exception:
-            log.exception("statechart.event_failed", event=trigger, state=self.state_of(model))
+            log.exception("statechart.event_failed", trigger=trigger, state=self.state_of(model))
             return False
 
     async def wait_for(self, *states: str) -> str:
@@ -216,16 +224,18 @@ class _Behaviour:
             if not future.done() and _matches(current, wanted):
                 future.set_result(current)
 
-    def _on_exception(self, event_data: EventData) -> None:
+    def _handle_exception(self, event_data: EventData) -> None:
         """Turn an error in a guard or action into a scheduled `fault` (never a nested trigger)."""
         err = event_data.error
         event = event_data.event.name if event_data.event is not None else None
-        if isinstance(err, MachineError | asyncio.CancelledError) or not isinstance(err, Exception):
+        if err is None:
+            return
+        if isinstance(err, MachineError) or not isinstance(err, Exception):
             raise err  # a wrong trigger is the caller's bug; cancellation must propagate
         if event == self.chart.fault_event:
             raise err  # the fault path itself failed: re-faulting would loop
         state = self.state_of(event_data.model)
-        log.error("statechart.callback_failed", event=event, state=state, error=repr(err))
+        log.error("statechart.callback_failed", trigger=event, state=state, error=repr(err))
         self.spawn(self.fire(event_data.model, self.chart.fault_event, error=err))
 
     def _watchdog_expired(self, state: str, limit_s: float, event_data: EventData) -> None:
@@ -239,12 +249,12 @@ def _matches(state: str, wanted: frozenset[str]) -> bool:
 
 
 @add_state_features(AsyncTimeout, Activity)
-class PowderbotMachine(_Behaviour, HierarchicalAsyncMachine):
+class PowderbotMachine(_Behaviour, HierarchicalAsyncMachine):  # type: ignore[misc]
     """Hierarchical async machine with activities and watchdog states."""
 
 
 @add_state_features(AsyncTimeout, Activity)
-class PowderbotGraphMachine(_Behaviour, HierarchicalAsyncGraphMachine):
+class PowderbotGraphMachine(_Behaviour, HierarchicalAsyncGraphMachine):  # type: ignore[misc]
     """The same machine, able to draw itself (graphviz)."""
 
 

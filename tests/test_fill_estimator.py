@@ -21,11 +21,11 @@ BACKGROUND_BGR = (40, 30, 20)  # far from the powder in LAB
 
 
 def lab_of(bgr: tuple[int, int, int]) -> np.ndarray:
-    return cv2.cvtColor(np.uint8([[bgr]]), cv2.COLOR_BGR2LAB)[0, 0].astype(int)
+    return cv2.cvtColor(np.array([[bgr]], np.uint8), cv2.COLOR_BGR2LAB)[0, 0].astype(int)
 
 
 def bgr_of(lab: tuple[int, int, int] | np.ndarray) -> tuple[int, int, int]:
-    b, g, r = cv2.cvtColor(np.uint8([[lab]]), cv2.COLOR_LAB2BGR)[0, 0]
+    b, g, r = cv2.cvtColor(np.array([[lab]], np.uint8), cv2.COLOR_LAB2BGR)[0, 0]
     return (int(b), int(g), int(r))
 
 

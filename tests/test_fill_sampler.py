@@ -47,6 +47,7 @@ class ScriptedCamera:
         self.script = list(script)
         self.calls = 0
         self.delivered = 0
+        self.called = asyncio.Event()
 
     async def connect(self) -> None: ...
     async def close(self) -> None: ...
@@ -54,6 +55,7 @@ class ScriptedCamera:
     async def frame(self, timeout_s: float = 1.0) -> Frame:
         item = self.script[min(self.calls, len(self.script) - 1)]
         self.calls += 1
+        self.called.set()
         if isinstance(item, str) and item == "drop":
             await self.clock.sleep(timeout_s)
             raise DeviceTimeout(self.name, f"no frame within {timeout_s} s")
@@ -214,8 +216,7 @@ async def test_cancelling_during_a_camera_read_leaves_no_task_behind():
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, ["stall"])
     task = FillSampler(camera, clock, config(frame_timeout_s=100.0), CAMERA).start()
-    while camera.calls == 0:
-        await asyncio.sleep(0)
+    await asyncio.wait_for(camera.called.wait(), timeout=5)
     task.cancel()
     with pytest.raises(asyncio.CancelledError):
         await task

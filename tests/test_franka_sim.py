@@ -9,7 +9,6 @@ from collections.abc import AsyncIterator, Iterator
 import pytest
 from franky_sim import SimulationServer
 from franky_sim.mujoco_simulator import MujocoSimulator
-
 from powderbot.controller.config import SafeZone
 from powderbot.drivers import franka as franka_module
 from powderbot.drivers.errors import DeviceFault, SafetyViolation
@@ -37,11 +36,13 @@ async def arm(sim_hostname: str) -> AsyncIterator[FrankaArm]:
     settings = FrankyArmSettings(driver="franky", hostname=sim_hostname, realtime=False, motion_timeout_s=10)
     arm = FrankaArm(settings, ZONE)
     await arm.connect()
-    await arm.recover()
-    await arm.move_joints(START_Q, FAST)
-    await arm.move_path([Waypoint(ABOVE)], FAST)
-    yield arm
-    await arm.close()
+    try:
+        await arm.recover()
+        await arm.move_joints(START_Q, FAST)
+        await arm.move_path([Waypoint(ABOVE)], FAST)
+        yield arm
+    finally:
+        await arm.close()
 
 
 def assert_near(got: ToolPose, want: ToolPose, tol_m: float = 0.002, tol_deg: float = 1.0) -> None:

@@ -136,7 +136,7 @@ async def test_end_of_recording_is_typed_and_prompt(recording) -> None:
 
 
 class StalledPipeline:
-    """A live pipeline whose camera stopped sending: each wait blocks its full timeout, as librealsense does."""
+    """A live pipeline whose camera went quiet: each wait blocks for its whole timeout."""
 
     def __init__(self, real) -> None:
         self.real = real

@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 from powderbot.controller.config import LabConfig
 from powderbot.controller.materials import Material
-from powderbot.drivers.clock import ScaledClock
+from powderbot.drivers.clock import LoopClock
+from powderbot.drivers.protocols import Clock
 from powderbot.drivers.settings import SimCameraSettings, SimScaleSettings
 from powderbot.drivers.sim.arm import SimArm
 from powderbot.drivers.sim.camera import SimCamera
@@ -18,7 +19,7 @@ from powderbot.drivers.sim.world import PowderWorld
 @dataclass
 class SimLab:
     world: PowderWorld
-    clock: ScaledClock
+    clock: Clock
     arm: SimArm
     gripper: SimGripper
     scale: SimScale
@@ -30,12 +31,15 @@ def build_sim_lab(
     material: Material,
     *,
     seed: int | None = None,
-    clock: ScaledClock | None = None,
+    clock: Clock | None = None,
     lux: float | None = None,
     fill_height_mm: float | None = None,
     container_mass_g: float | None = None,
 ) -> SimLab:
-    """The simulated lab for one source container of `material`; devices not yet connected."""
+    """The simulated lab for one source container of `material`; devices not yet connected.
+
+    The default clock is the event loop's: run it on a `FastForwardLoop` for simulated time.
+    """
     world = PowderWorld(
         lab,
         material,
@@ -43,7 +47,7 @@ def build_sim_lab(
         fill_height_mm=fill_height_mm,
         container_mass_g=container_mass_g,
     )
-    clock = clock or ScaledClock(lab.sim.speedup)
+    clock = clock or LoopClock()
     scale_settings = lab.devices.scale if isinstance(lab.devices.scale, SimScaleSettings) else SimScaleSettings()
     camera_settings = (
         lab.devices.camera if isinstance(lab.devices.camera, SimCameraSettings) else SimCameraSettings()

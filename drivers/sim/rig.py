@@ -14,7 +14,6 @@ import numpy as np
 from powderbot.controller import motions
 from powderbot.controller.config import LabConfig
 from powderbot.controller.materials import Material
-from powderbot.drivers.clock import ScaledClock
 from powderbot.drivers.protocols import DynamicsFactor
 from powderbot.drivers.sim.lab import SimLab, build_sim_lab
 from powderbot.drivers.sim.world import Place
@@ -33,7 +32,10 @@ class ScoopTrial:
 
 
 class SimScoopRig:
-    """Scoops from a container at the scoop station with the spatula already in the gripper."""
+    """Scoops from a container at the scoop station with the spatula already in the gripper.
+
+    Run it on a `FastForwardLoop` (`drivers.clock.run_fast`) so robot time costs no wall time.
+    """
 
     def __init__(
         self,
@@ -47,7 +49,7 @@ class SimScoopRig:
         self.lab = lab
         self.material = material
         self.sim: SimLab = build_sim_lab(
-            lab, material, seed=seed, clock=ScaledClock(1e7), lux=lux, fill_height_mm=fill_height_mm
+            lab, material, seed=seed, lux=lux, fill_height_mm=fill_height_mm
         )
         self.sim.world.container_place = Place.STATION
         self.sim.world.tool_place = Place.GRIPPER

@@ -1,0 +1,506 @@
+"""The weighing controller: the model the statechart drives, one job at a time.
+
+`statecharts/weighing.py` says *when* each thing happens; this class says *what* happens: each
+`do_*` activity is one stage of the procedure (load container → grasp tool → scoop loop →
+transfer → dispense → unload), each `is_*` guard one decision of Algorithm 2. It talks to the
+world only through the drivers, and tracks what it holds from its own actions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import structlog
+from transitions.core import EventData
+
+from powderbot.controller import motions
+from powderbot.controller.config import LabConfig, PoseConfig
+from powderbot.controller.devices import Devices
+from powderbot.controller.events import EventBus
+from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
+from powderbot.controller.modes import Mode, dispense_dynamics
+from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Outcome, ScoopAttempt
+from powderbot.controller.scoop_loop import (
+    ScoopParams,
+    ScoopVerdict,
+    classify,
+    corrected,
+    initial_params,
+)
+from powderbot.drivers.errors import DeviceFault
+from powderbot.drivers.protocols import DynamicsFactor, ToolPose, Waypoint
+from powderbot.models.flip_actions import apply_incline
+from powderbot.statecharts.factory import build_machine
+
+log = structlog.get_logger("powderbot.controller")
+
+GRASP_CLEARANCE_M = 0.08  # approach and leave holders from this far above
+FIXED_SCOOP = ScoopParams(40.0, 15.0)  # the baselines' fixed trajectory, Section 3.4
+FINAL_STATES = ("idle", "held")
+
+
+class DispensePolicy(Protocol):
+    def reset(self) -> None: ...
+    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> Any: ...
+
+
+@dataclass
+class _JobState:
+    """Working memory of the job in progress (what Algorithm 2 keeps in its variables)."""
+
+    request: JobRequest
+    mode: Mode
+    result: JobResult
+    params: ScoopParams
+    last_fill: FillMeasurement | None = None
+    verdict: ScoopVerdict | None = None
+    exhausted: bool = False  # the next correction would take D outside its limits
+    pitch_deg: float = 0.0
+    w_current_mg: float = 0.0
+    dispense_dynamics: DynamicsFactor = field(default_factory=DynamicsFactor)
+    step_started_s: float = 0.0
+    pending_action: tuple[tuple[float, float], float, float, float] | None = None
+    aborted: bool = False
+    depleted: bool = False
+    fault: str = ""
+    state_entered_s: float = 0.0
+
+
+class WeighingController:
+    """Runs weighing jobs on a set of devices; `run_job` is the whole procedure for one job."""
+
+    def __init__(
+        self,
+        lab: LabConfig,
+        devices: Devices,
+        policy: DispensePolicy,
+        events: EventBus | None = None,
+    ) -> None:
+        self.lab = lab
+        self.devices = devices
+        self.policy = policy
+        self.events = events or EventBus()
+        self.clock = devices.clock
+        speedup = getattr(self.clock, "speedup", 1.0)
+        self.machine = build_machine(self, lab.watchdogs, time_scale=1.0 / speedup)
+        self.job: _JobState | None = None
+        self.holding_tool = False
+        self.container_at_station = False
+        self.gripper_ready = False
+        self.last_result: JobResult | None = None
+        self.held_reason = ""
+
+    # --- public API ---------------------------------------------------------------------------
+    async def power_on_if_needed(self) -> None:
+        if self.state == "off":
+            await self.fire("power_on")
+            await self.machine.wait_for("idle", "held")
+
+    async def run_job(self, request: JobRequest, mode: Mode | None = None) -> JobResult:
+        """Validate the job, run it to its end, and return the result (never raises on a fault)."""
+        self.validate(request)
+        await self.power_on_if_needed()
+        if self.state != "idle":
+            raise RuntimeError(f"controller is {self.state}, not idle: clear it before starting a job")
+        await self.fire("start", job=request, mode=mode or Mode.parse(request.mode))
+        await self.machine.wait_for(*FINAL_STATES)
+        assert self.last_result is not None
+        return self.last_result
+
+    def validate(self, request: JobRequest) -> None:
+        """Refuse a job before anything moves: target range, tolerance, mode."""
+        from powderbot.controller.errors import JobRejected
+
+        d = self.lab.dispense
+        if not (isinstance(request.target_mg, (int, float)) and math.isfinite(request.target_mg)):
+            raise JobRejected(f"target_mg must be a finite number, got {request.target_mg!r}")
+        if not d.target_min_mg <= request.target_mg <= d.target_max_mg:
+            raise JobRejected(
+                f"target {request.target_mg} mg is outside this lab's range "
+                f"[{d.target_min_mg}, {d.target_max_mg}] mg ({self.lab.source}, [dispense])"
+            )
+        if request.tolerance_mg is not None and not (0 < request.tolerance_mg <= request.target_mg):
+            raise JobRejected(f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}")
+        try:
+            Mode.parse(request.mode)
+        except ValueError as exc:
+            raise JobRejected(str(exc)) from None
+
+    async def abort(self) -> None:
+        """Stop the job now: cancels the running stage, retreats safely, records `aborted`."""
+        if self.state.startswith("execute"):
+            await self.fire("abort")
+
+    async def clear(self) -> None:
+        if self.state == "held":
+            await self.fire("clear")
+
+    async def fire(self, event: str, **kwargs: Any) -> None:
+        """Send an event to the statechart (the triggers transitions binds onto this model)."""
+        await getattr(self, event)(**kwargs)
+
+    # --- helpers -------------------------------------------------------------------------------
+    @property
+    def _job(self) -> _JobState:
+        if self.job is None:
+            raise RuntimeError("no job in progress")
+        return self.job
+
+    def _emit(self, kind: str, **data: Any) -> None:
+        self.events.emit(kind, **data)
+
+    def _transfer_dynamics(self) -> DynamicsFactor:
+        return DynamicsFactor(*self.lab.velocity.transfer)
+
+    async def _move(self, waypoints: list[Waypoint], what: str, dynamics: DynamicsFactor | None = None) -> None:
+        motions.check_safe_zone(waypoints, self.lab.safe_zone, what)
+        await self.devices.arm.move_path(waypoints, dynamics or self._transfer_dynamics())
+
+    async def _current_pose(self) -> ToolPose:
+        return (await self.devices.arm.state()).pose
+
+    async def _go_to(self, target: ToolPose, what: str) -> None:
+        start = await self._current_pose()
+        await self._move(motions.transfer_path(start, target, self.lab.locations.transit_z_m), what)
+
+    async def _pick(self, location: PoseConfig, what: str) -> None:
+        """Approach from above, descend, close on the object and insist it is held."""
+        above = motions.approach(location, GRASP_CLEARANCE_M)
+        await self._go_to(above, f"approach {what}")
+        await self._move([Waypoint(location.pose())], f"descend to {what}")
+        status = await self.devices.gripper.grip()
+        if not status.holding:
+            await self.devices.gripper.open()
+            raise DeviceFault(self.devices.gripper.name, f"closed on nothing at the {what}")
+        await self._move([Waypoint(above)], f"lift {what}")
+
+    async def _place(self, location: PoseConfig, what: str) -> None:
+        above = motions.approach(location, GRASP_CLEARANCE_M)
+        await self._go_to(above, f"approach {what}")
+        await self._move([Waypoint(location.pose())], f"lower onto {what}")
+        await self.devices.gripper.open()
+        await self._move([Waypoint(above)], f"leave {what}")
+
+    def _durations(self, stage: str) -> None:
+        job = self._job
+        now = self.clock.now()
+        job.result.durations_s[stage] = job.result.durations_s.get(stage, 0.0) + now - job.state_entered_s
+        job.state_entered_s = now
+
+    # --- machine-wide callbacks ----------------------------------------------------------------
+    async def record_transition(self, event: EventData) -> None:
+        state = self.state
+        if self.job is not None:
+            self.job.result.state_trace.append(state)
+        self._emit("transition", state=state, trigger=event.event.name if event.event else None)
+        if state in FINAL_STATES and self.job is not None:
+            self._finish_job()
+
+    def _finish_job(self) -> None:
+        job = self._job
+        result = job.result
+        result.total_s = self.clock.now() - result.started_at_s
+        if job.aborted:
+            result.outcome = Outcome.ABORTED
+        elif job.depleted:
+            result.outcome = Outcome.DEPLETED
+            result.reason = result.reason or "source container depleted"
+        elif job.fault:
+            result.outcome = Outcome.FAULT
+            result.reason = job.fault
+        elif result.error_mg is not None and abs(result.error_mg) <= result.tolerance_mg:
+            result.outcome = Outcome.OK
+        else:
+            result.outcome = Outcome.OUT_OF_TOLERANCE
+        self.last_result = result
+        self._emit(
+            "job_result",
+            outcome=result.outcome.value,
+            final_mg=result.final_mg,
+            error_mg=result.error_mg,
+            reason=result.reason,
+            scoop_attempts=len(result.scoop_attempts),
+            dispense_steps=len(result.dispense_steps),
+        )
+        self.job = None
+        self.events.job_id = None
+
+    # --- transition actions --------------------------------------------------------------------
+    async def connect_devices(self, event: EventData) -> None:
+        await self.devices.connect()
+        await self.devices.gripper.activate()
+        await self.devices.gripper.open()
+        self.gripper_ready = True
+
+    async def begin_job(self, event: EventData) -> None:
+        request: JobRequest = event.kwargs["job"]
+        mode: Mode = event.kwargs["mode"]
+        tolerance = request.tolerance_mg or self.lab.dispense.tolerance_mg
+        result = JobResult(request.id, request.material, request.target_mg, tolerance, mode.value)
+        result.started_at_s = self.clock.now()
+        params = initial_params(self.lab.scoop) if mode.adaptive else FIXED_SCOOP
+        self.job = _JobState(request, mode, result, params, state_entered_s=self.clock.now())
+        self.events.job_id = request.id
+        self._emit("job_started", material=request.material, target_mg=request.target_mg, mode=mode.value)
+
+    async def raise_aggression(self, event: EventData) -> None:
+        self._adjust()
+
+    async def lower_aggression(self, event: EventData) -> None:
+        self._adjust()
+
+    def _adjust(self) -> None:
+        job = self._job
+        assert job.verdict is not None
+        before = job.params
+        job.params = corrected(before, job.verdict, self.lab.scoop)
+        self._emit(
+            "scoop_correction",
+            verdict=job.verdict.value,
+            pitch_deg=job.params.pitch_deg,
+            depth_mm=job.params.depth_mm,
+            previous_pitch_deg=before.pitch_deg,
+            previous_depth_mm=before.depth_mm,
+        )
+
+    async def record_depleted(self, event: EventData) -> None:
+        job = self._job
+        job.depleted = True
+        job.result.reason = (
+            f"source container depleted: under-scoop at the most aggressive parameters "
+            f"(θ={job.params.pitch_deg}°, D={job.params.depth_mm} mm) after {len(job.result.scoop_attempts)} attempts"
+        )
+        self._emit("operator_alert", alert="source_depleted", message=job.result.reason)
+
+    async def record_abort(self, event: EventData) -> None:
+        if self.job is not None:
+            self.job.aborted = True
+            self.job.result.reason = "aborted by operator"
+        self._emit("abort_requested")
+
+    async def record_fault(self, event: EventData) -> None:
+        error = event.kwargs.get("error")
+        reason = f"{type(error).__name__}: {error}" if error is not None else "fault"
+        if self.job is not None and not self.job.fault:
+            self.job.fault = reason
+        self.held_reason = reason
+        self._emit("fault", reason=reason, origin=event.kwargs.get("origin"))
+
+    async def clear_fault(self, event: EventData) -> None:
+        self._emit("fault_cleared", reason=self.held_reason)
+        self.held_reason = ""
+
+    # --- guards --------------------------------------------------------------------------------
+    def is_scoop_accepted(self, event: EventData) -> bool:
+        job = self._job
+        if job.verdict is ScoopVerdict.ACCEPTED or not job.mode.adaptive:
+            return True
+        # Algorithm 2 leaves the loop when D leaves its limits; on the over side it goes on to dispense.
+        return job.verdict is ScoopVerdict.OVER and (job.exhausted or self._out_of_attempts())
+
+    def is_source_depleted(self, event: EventData) -> bool:
+        job = self._job
+        return job.verdict is ScoopVerdict.UNDER and (job.exhausted or self._out_of_attempts())
+
+    def is_under_scoop(self, event: EventData) -> bool:
+        return self._job.verdict is ScoopVerdict.UNDER
+
+    def is_over_scoop(self, event: EventData) -> bool:
+        return self._job.verdict is ScoopVerdict.OVER
+
+    def _out_of_attempts(self) -> bool:
+        return len(self._job.result.scoop_attempts) >= self.lab.scoop.max_attempts
+
+    def is_dispense_finished(self, event: EventData) -> bool:
+        job = self._job
+        d = self.lab.dispense
+        error = job.w_current_mg - job.request.target_mg
+        return (
+            abs(error) < d.error_threshold_mg
+            or error > d.error_threshold_mg  # overshoot: powder cannot be taken back
+            or len(job.result.dispense_steps) >= d.episode_length
+        )
+
+    def was_aborted(self, event: EventData) -> bool:
+        return self.job is not None and self.job.aborted
+
+    def was_depleted(self, event: EventData) -> bool:
+        return self.job is not None and self.job.depleted
+
+    # --- activities: the procedure -------------------------------------------------------------
+    async def do_load_container(self, event: EventData) -> None:
+        """Stage 1: take the source container from its holder to the scoop station by the camera."""
+        loc = self.lab.locations
+        if not self.container_at_station:
+            await self._pick(loc.container_holder, "container holder")
+            await self._place(loc.scoop_station, "scoop station")
+            self.container_at_station = True
+        self._durations("load_container")
+
+    async def do_grasp_tool(self, event: EventData) -> None:
+        """Stage 2: take the spatula from its holder."""
+        if not self.holding_tool:
+            await self._pick(self.lab.locations.tool_holder, "tool holder")
+            self.holding_tool = True
+        self._durations("grasp_tool")
+
+    async def do_scoop(self, event: EventData) -> None:
+        """Algorithm 2 line 4: SCOOP(θ, D) along eqn (1) from point A, then lift into view."""
+        job = self._job
+        cfg = self.lab.scoop
+        start = self.lab.locations.scoop_start.pose()
+        p = job.params
+        path = motions.scoop_path(start, p.pitch_deg, p.depth_mm, cfg.length_mm, cfg.waypoints)
+        station = self.lab.locations.scoop_station
+        motions.check_scoop_in_container(path, self.lab.container, (station.x_m, station.y_m))
+        approach = motions.scoop_approach(start, p.pitch_deg)
+        lift = motions.scoop_lift(path[-1].pose, cfg.lift_mm)
+        for waypoints in (approach, path, lift):
+            motions.check_safe_zone(waypoints, self.lab.safe_zone, "scoop")
+        job.step_started_s = self.clock.now()
+        await self._go_to(approach[0].pose, "scoop approach")
+        dynamics = self._transfer_dynamics()
+        for waypoints in (approach[1:], path, lift):
+            await self.devices.arm.move_path(waypoints, dynamics, self.lab.velocity.scoop_stiffness)
+
+    async def do_measure(self, event: EventData) -> None:
+        """Algorithm 2 line 5: MEASUREVOLUME() with the concurrent fill sampler (Algorithm 1)."""
+        job = self._job
+        sampler = FillSampler(
+            self.devices.camera,
+            self.clock,
+            self.lab.fill,
+            self.lab.camera,
+            on_sample=lambda s: self._emit(
+                "fill_sample", index=s.index, p_fill=s.p_fill, low_confidence=s.low_confidence
+            ),
+            t_empty=self.lab.scoop.t_empty,
+            t_clumps=self.lab.scoop.t_clumps,
+        )
+        measurement = await sampler.measure()
+        job.last_fill = measurement
+        job.verdict = classify(measurement.p_fill, self.lab.scoop)
+        job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
+        attempt = ScoopAttempt(
+            index=len(job.result.scoop_attempts) + 1,
+            pitch_deg=job.params.pitch_deg,
+            depth_mm=job.params.depth_mm,
+            length_mm=self.lab.scoop.length_mm,
+            p_fill=measurement.p_fill,
+            samples=[s.p_fill for s in measurement.samples],
+            verdict=job.verdict.value,
+            low_confidence=measurement.low_confidence,
+            duration_s=self.clock.now() - job.step_started_s,
+        )
+        job.result.scoop_attempts.append(attempt)
+        self._emit("scoop_attempt", **{k: v for k, v in attempt.__dict__.items() if k != "samples"})
+        if self.is_scoop_accepted(event):
+            self._durations("scoop_loop")
+
+    async def do_transfer(self, event: EventData) -> None:
+        """Stage 4: carry the loaded spatula, level, over the vial on the scale."""
+        job = self._job
+        await self._go_to(self.lab.locations.vial.pose().with_pitch(0.0), "transfer to vial")
+        name, job.dispense_dynamics = dispense_dynamics(job.mode, job.params.pitch_deg, self.lab.velocity)
+        job.result.dispense_velocity = name
+        self._durations("transfer")
+
+    async def do_prepare_dispense(self, event: EventData) -> None:
+        """Algorithm 2 lines 24–26: tare (w ← 0), move to θ_dispensing, reset the policy."""
+        job = self._job
+        d = self.lab.dispense
+        reading = await self.devices.scale.tare(d.settle_timeout_s)
+        job.w_current_mg = reading.mass_mg
+        self._emit("scale_reading", mass_mg=reading.mass_mg, stable=reading.stable, why="tare")
+        vial = self.lab.locations.vial.pose()
+        await self._move([Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics)
+        job.pitch_deg = d.pitch_start_deg
+        self.policy.reset()
+
+    async def do_dispense_step(self, event: EventData) -> None:
+        """Lines 28–29: the policy's incline, then its shake, at the job's dispensing velocity."""
+        job = self._job
+        d = self.lab.dispense
+        job.step_started_s = self.clock.now()
+        action = self.policy.act(job.w_current_mg, job.pitch_deg, job.request.target_mg)
+        new_pitch = apply_incline(job.pitch_deg, action.incline_deg, d.pitch_min_deg, d.pitch_max_deg)
+        if new_pitch != job.pitch_deg:
+            vial = self.lab.locations.vial.pose()
+            await self.devices.arm.move_path([Waypoint(vial.with_pitch(new_pitch))], job.dispense_dynamics)
+            job.pitch_deg = new_pitch
+        shake_mm = action.shake_mm if action.shake_mm >= d.shake_min_mm else 0.0
+        if shake_mm > 0.0:
+            await self.devices.arm.shake(shake_mm / 1000.0, job.dispense_dynamics)
+        job.pending_action = (tuple(action.raw), action.incline_deg, new_pitch, shake_mm)
+
+    async def do_settle(self, event: EventData) -> None:
+        """Line 29's weight: the settled reading after both actions of the step."""
+        job = self._job
+        reading = await self.devices.scale.read_stable(self.lab.dispense.settle_timeout_s)
+        job.w_current_mg = reading.mass_mg
+        assert job.pending_action is not None
+        raw, incline, pitch, shake = job.pending_action
+        step = DispenseStep(
+            index=len(job.result.dispense_steps) + 1,
+            raw_action=(float(raw[0]), float(raw[1])),
+            incline_deg=incline,
+            pitch_deg=pitch,
+            shake_mm=shake,
+            reading_mg=reading.mass_mg,
+            error_mg=reading.mass_mg - job.request.target_mg,
+            duration_s=self.clock.now() - job.step_started_s,
+        )
+        job.result.dispense_steps.append(step)
+        job.result.final_mg = reading.mass_mg
+        job.result.error_mg = step.error_mg
+        self._emit("dispense_step", **step.__dict__)
+        if self.is_dispense_finished(event):
+            self._durations("dispense")
+
+    async def do_unload(self, event: EventData) -> None:
+        """Stage 6: spatula and container back to their holders, robot home."""
+        await self._return_everything()
+        self._durations("unload")
+
+    async def _return_everything(self) -> None:
+        loc = self.lab.locations
+        if self.holding_tool:
+            await self._place(loc.tool_holder, "tool holder")
+            self.holding_tool = False
+        if self.container_at_station:
+            await self._pick(loc.scoop_station, "scoop station")
+            await self._place(loc.container_holder, "container holder")
+            self.container_at_station = False
+        await self._go_to(loc.home.pose(), "home")
+
+    async def do_report_complete(self, event: EventData) -> None:
+        job = self._job
+        self._emit("job_complete", final_mg=job.result.final_mg, error_mg=job.result.error_mg)
+
+    async def do_retreat(self, event: EventData) -> None:
+        """Safe retreat: stop, recover, lift clear, then put things back if the devices allow it."""
+        arm = self.devices.arm
+        await arm.stop()
+        await arm.recover()
+        pose = await self._current_pose()
+        lifted = pose.with_position(pose.x_m, pose.y_m, max(pose.z_m, self.lab.locations.transit_z_m))
+        await self._move([Waypoint(lifted.with_pitch(0.0))], "retreat lift")
+        self._emit("retreat", stage="lifted")
+        try:
+            await self._return_everything()
+        except Exception as exc:  # leave the robot where it is safe, and tell the operator why
+            self.held_reason = f"retreat could not return the tool/container: {exc}"
+            self._emit("retreat", stage="stopped", reason=self.held_reason)
+            if self.job is not None and not self.job.fault and not self.job.aborted:
+                self.job.fault = self.held_reason
+            return
+        self._emit("retreat", stage="home")
+
+    async def do_report_aborted(self, event: EventData) -> None:
+        self._emit("job_aborted")
+
+    async def do_alert_depleted(self, event: EventData) -> None:
+        self.held_reason = self._job.result.reason if self.job else "source container depleted"

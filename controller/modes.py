@@ -1,0 +1,38 @@
+"""The four methods of Tables 2 and 3, selectable per job."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+from powderbot.controller.config import VelocityConfig
+from powderbot.drivers.protocols import DynamicsFactor
+
+
+class Mode(Enum):
+    ADAPTIVE_DUAL = "adaptive-dual"  # adaptive scooping, slow dispensing below a 40° final pitch
+    ADAPTIVE_HIGH = "adaptive-high"  # adaptive scooping, fast dispensing
+    FIXED_HIGH = "fixed-high"  # θ = 40°, D = 15 mm, no correction; fast dispensing
+    FIXED_LOW = "fixed-low"  # θ = 40°, D = 15 mm, no correction; slow dispensing
+
+    @property
+    def adaptive(self) -> bool:
+        return self in (Mode.ADAPTIVE_DUAL, Mode.ADAPTIVE_HIGH)
+
+    @classmethod
+    def parse(cls, text: str) -> Mode:
+        try:
+            return cls(text)
+        except ValueError:
+            known = ", ".join(m.value for m in cls)
+            raise ValueError(f"unknown mode {text!r}; expected one of {known}") from None
+
+
+def dispense_dynamics(mode: Mode, final_pitch_deg: float, velocity: VelocityConfig) -> tuple[str, DynamicsFactor]:
+    """Section 3.4: dual velocity picks slow when the final scoop pitch is below the threshold."""
+    if mode is Mode.ADAPTIVE_DUAL:
+        name = "slow" if final_pitch_deg < velocity.dual_threshold_pitch_deg else "fast"
+    elif mode in (Mode.ADAPTIVE_HIGH, Mode.FIXED_HIGH):
+        name = "fast"
+    else:
+        name = "slow"
+    return name, VelocityConfig.factor(getattr(velocity, name))

@@ -1,0 +1,131 @@
+"""The job store: every job, its status, its events and its result in one SQLite file per lab.
+
+Written as things happen (WAL, synchronous=FULL), so a crash loses at most the event in flight.
+The daemon keeps its queue here too; `powderbot weigh` records its single job the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from powderbot.controller.results import JobRequest, JobResult
+
+STATUSES = ("queued", "running", "done", "failed", "aborted", "cancelled", "interrupted")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT UNIQUE NOT NULL,
+    request TEXT NOT NULL,
+    status TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL,
+    outcome TEXT,
+    result TEXT,
+    note TEXT
+);
+CREATE TABLE IF NOT EXISTS events (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id TEXT,
+    at REAL NOT NULL,
+    kind TEXT NOT NULL,
+    data TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_job ON events(job_id, seq);
+"""
+
+
+class JobStore:
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        if str(path) != ":memory:":
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        self._db.close()
+
+    # --- jobs ----------------------------------------------------------------------------------
+    def add(self, request: JobRequest, status: str = "queued") -> None:
+        self._db.execute(
+            "INSERT INTO jobs (id, request, status, created_at) VALUES (?, ?, ?, ?)",
+            (request.id, json.dumps(asdict(request)), status, time.time()),
+        )
+
+    def set_status(self, job_id: str, status: str, note: str | None = None) -> None:
+        if status not in STATUSES:
+            raise ValueError(f"unknown job status {status!r}")
+        now = time.time()
+        if status == "running":
+            self._db.execute(
+                "UPDATE jobs SET status=?, started_at=?, note=COALESCE(?, note) WHERE id=?",
+                (status, now, note, job_id),
+            )
+        else:
+            finished = now if status not in ("queued",) else None
+            self._db.execute(
+                "UPDATE jobs SET status=?, finished_at=COALESCE(?, finished_at), note=COALESCE(?, note) WHERE id=?",
+                (status, finished, note, job_id),
+            )
+
+    def record_result(self, result: JobResult, status: str) -> None:
+        self._db.execute(
+            "UPDATE jobs SET status=?, finished_at=?, outcome=?, result=? WHERE id=?",
+            (status, time.time(), result.outcome.value, json.dumps(result.to_dict()), result.job_id),
+        )
+
+    def get(self, job_id: str) -> dict[str, Any] | None:
+        row = self._db.execute("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone()
+        return None if row is None else _job_row(row)
+
+    def list(self, limit: int = 200) -> list[dict[str, Any]]:
+        rows = self._db.execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,)).fetchall()
+        return [_job_row(r) for r in reversed(rows)]
+
+    def with_status(self, status: str) -> list[dict[str, Any]]:
+        rows = self._db.execute("SELECT * FROM jobs WHERE status=? ORDER BY seq", (status,)).fetchall()
+        return [_job_row(r) for r in rows]
+
+    def next_queued(self) -> dict[str, Any] | None:
+        row = self._db.execute("SELECT * FROM jobs WHERE status='queued' ORDER BY seq LIMIT 1").fetchone()
+        return None if row is None else _job_row(row)
+
+    # --- events --------------------------------------------------------------------------------
+    def append_event(self, job_id: str | None, kind: str, data: dict[str, Any]) -> int:
+        cursor = self._db.execute(
+            "INSERT INTO events (job_id, at, kind, data) VALUES (?, ?, ?, ?)",
+            (job_id, time.time(), kind, json.dumps(data, default=str)),
+        )
+        return int(cursor.lastrowid or 0)
+
+    def events(self, job_id: str, after_seq: int = 0) -> list[dict[str, Any]]:
+        rows = self._db.execute(
+            "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq", (job_id, after_seq)
+        ).fetchall()
+        return [
+            {"seq": r["seq"], "at": r["at"], "kind": r["kind"], "data": json.loads(r["data"])} for r in rows
+        ]
+
+
+def _job_row(row: sqlite3.Row) -> dict[str, Any]:
+    return {
+        "id": row["id"],
+        "request": json.loads(row["request"]),
+        "status": row["status"],
+        "created_at": row["created_at"],
+        "started_at": row["started_at"],
+        "finished_at": row["finished_at"],
+        "outcome": row["outcome"],
+        "result": json.loads(row["result"]) if row["result"] else None,
+        "note": row["note"],
+    }

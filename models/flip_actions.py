@@ -1,0 +1,98 @@
+"""The FLIP observation, action and reward scaling: the ONE definition the env, exporter and runtime share.
+
+The numbers are the authors' (shared/reference/method-details.md). A policy trained with one scaling
+and run with another would silently dispense the wrong amounts, so the exporter writes
+`SCALING_METADATA` into the ONNX file and the runtime refuses a model whose copy differs.
+Numpy only: the controller imports this at runtime.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+OBS_DIM = 3
+ACT_DIM = 2
+MASS_OBS_SCALE = 0.5  # w / 2, masses in mg
+PITCH_OBS_SCALE = 5.0  # 5 · pitch in radians
+INCLINE_MAX_DEG = 3.0  # a₁ ∈ [−1, 1] → −3° … +3°
+SHAKE_SCALE_M = 1.0 / 65.0  # a₂ ∈ [−1, 1] → ((a₂+1)/2)/65 m
+SHAKE_MIN_MM = 0.9  # shorter shakes are not worth a motion: skipped
+PITCH_MIN_DEG = 0.0
+PITCH_MAX_DEG = 45.0
+EPISODE_LENGTH = 10
+ERROR_THRESHOLD_MG = 1.0
+REWARD_BONUS = 1.0
+REWARD_GROWTH = 1.1  # ρ of the paper's R·ρ^N
+SCALING_VERSION = "flip-scaling-1"
+
+# Written into the ONNX metadata and compared on load (strings, as ONNX metadata_props are).
+SCALING_METADATA: dict[str, str] = {
+    "flip.scaling_version": SCALING_VERSION,
+    "flip.observation": "[w_current_mg*0.5, pitch_rad*5.0, w_goal_mg*0.5]",
+    "flip.action": "incline_deg=-3+(a1+1)/2*6; shake_mm=(a2+1)/2/65*1000; a in [-1,1]",
+}
+
+
+@dataclass(frozen=True)
+class PhysicalAction:
+    """An action in robot units: a pitch change and a shake amplitude (0 means no shake)."""
+
+    incline_deg: float
+    shake_mm: float
+
+
+def observation(w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> np.ndarray:
+    """The policy input [w/2, 5·θ(rad), w_goal/2] as float32."""
+    return np.array(
+        [w_current_mg * MASS_OBS_SCALE, math.radians(pitch_deg) * PITCH_OBS_SCALE, w_goal_mg * MASS_OBS_SCALE],
+        dtype=np.float32,
+    )
+
+
+def incline_deg(a1: float) -> float:
+    """Δθ = −3° + (a₁+1)/2 · 6°, with a₁ clipped to [−1, 1]."""
+    a = min(1.0, max(-1.0, float(a1)))
+    return -INCLINE_MAX_DEG + (a + 1.0) / 2.0 * 2.0 * INCLINE_MAX_DEG
+
+
+def shake_mm(a2: float) -> float:
+    """((a₂+1)/2)/65 m in mm (0–15.4 mm); amplitudes under 0.9 mm are skipped and returned as 0."""
+    a = min(1.0, max(-1.0, float(a2)))
+    amplitude = (a + 1.0) / 2.0 * SHAKE_SCALE_M * 1000.0
+    return amplitude if amplitude >= SHAKE_MIN_MM else 0.0
+
+
+def to_physical(a1: float, a2: float) -> PhysicalAction:
+    return PhysicalAction(incline_deg(a1), shake_mm(a2))
+
+
+def apply_incline(
+    pitch_deg: float, incline: float, lo: float = PITCH_MIN_DEG, hi: float = PITCH_MAX_DEG
+) -> float:
+    """The new pitch; a step that would leave [lo, hi] is skipped (pitch unchanged), as the authors do."""
+    new = pitch_deg + incline
+    return new if lo <= new <= hi else pitch_deg
+
+
+def step_reward(w_mg: float, w_goal_mg: float, step: int) -> float:
+    """(−|w − w_goal| + 1 if within 1 mg) · 1.1^min(step, 10): later steps weigh more."""
+    error = abs(w_mg - w_goal_mg)
+    r = -error + (REWARD_BONUS if error < ERROR_THRESHOLD_MG else 0.0)
+    return r * REWARD_GROWTH ** min(step, EPISODE_LENGTH)
+
+
+def is_done(w_mg: float, w_goal_mg: float, step: int) -> bool:
+    """Stop within 1 mg, on overshoot (more than 1 mg over: powder cannot be taken back) or after 10 steps."""
+    error = w_mg - w_goal_mg
+    return abs(error) < ERROR_THRESHOLD_MG or error > ERROR_THRESHOLD_MG or step >= EPISODE_LENGTH
+
+
+def check_observation(obs: np.ndarray) -> None:
+    """Raise ValueError for a wrong shape or a non-finite value (a broken scale must not move the arm)."""
+    if obs.shape[-1] != OBS_DIM:
+        raise ValueError(f"observation must have {OBS_DIM} values, got shape {obs.shape}")
+    if not np.all(np.isfinite(obs)):
+        raise ValueError(f"observation contains NaN or inf: {obs.tolist()}")

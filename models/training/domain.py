@@ -1,0 +1,108 @@
+"""Domain randomisation for "Random FLIP": which powder, which spoon load, which speed profile.
+
+Powders are drawn across the whole flowability range (the seven built-ins and interpolations
+between them, derived with `material_from_spec` so they obey the same formulas as user powders).
+Spoon loads are what the scoop loop hands the dispenser: a total volume the camera would accept
+(`t_empty` ≤ fill ≤ `t_clumps`), with lumps drawn by the scoop model at a stroke that yields it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from powderbot.controller.config import ScoopConfig, VelocityConfig
+from powderbot.controller.materials import Material, MaterialSpec, builtin_library, material_from_spec
+from powderbot.drivers.sim import physics
+
+AOR_RANGE_DEG = (27.0, 52.0)
+DENSITY_RANGE = (0.55, 1.6)
+BUILTIN_SHARE = 0.5  # half the episodes use a built-in powder exactly
+SCOOP_START_ABOVE_SURFACE_MM = 3.0  # point A of eqn (1) sits 3 mm above the bed (physics.py)
+MAX_LUMP_REDRAWS = 20
+
+
+def volume_for_fill_percent(percent: float) -> float:
+    """Invert `physics.fill_fraction_percent` (fill = F_max · (V / V_sat)^(2/3))."""
+    if not 0.0 < percent < physics.FILL_MAX_PERCENT:
+        raise ValueError(f"fill {percent}% outside (0, {physics.FILL_MAX_PERCENT})%")
+    return physics.FILL_SATURATION_MM3 * (percent / physics.FILL_MAX_PERCENT) ** 1.5
+
+
+def accepted_volume_range(scoop: ScoopConfig | None = None) -> tuple[float, float]:
+    """Bulk volumes (mm³) the scoop loop accepts: fill between t_empty and t_clumps."""
+    cfg = scoop or ScoopConfig()
+    return volume_for_fill_percent(cfg.t_empty), volume_for_fill_percent(cfg.t_clumps)
+
+
+def random_material(rng: np.random.Generator, library: list[Material] | None = None) -> Material:
+    """A built-in powder, or a new one between them: AoR and density uniform, size log-interpolated."""
+    builtins = library or builtin_library().materials
+    if rng.random() < BUILTIN_SHARE:
+        return builtins[int(rng.integers(len(builtins)))]
+    aor = float(rng.uniform(*AOR_RANGE_DEG))
+    by_aor = sorted(builtins, key=lambda m: m.angle_of_repose_deg)
+    xs = [m.angle_of_repose_deg for m in by_aor]
+    log_sizes = [math.log(m.particle_size_um) for m in by_aor]
+    size = math.exp(float(np.interp(aor, xs, log_sizes)) + float(rng.normal(0.0, 0.3)))
+    spec = MaterialSpec(
+        name=f"random-{aor:.1f}",
+        angle_of_repose_deg=aor,
+        bulk_density_g_per_cm3=float(rng.uniform(*DENSITY_RANGE)),
+        particle_size_um=float(np.clip(size, 20.0, 1000.0)),
+        color="#808080",
+    )
+    return material_from_spec(spec)
+
+
+def random_velocity(rng: np.random.Generator, velocity: VelocityConfig | None = None) -> float:
+    """The dynamics factor of the slow or the fast profile, equally likely (not observed by the policy)."""
+    cfg = velocity or VelocityConfig()
+    return float(cfg.slow[0] if rng.random() < 0.5 else cfg.fast[0])
+
+
+@dataclass(frozen=True)
+class LoadDraw:
+    load: physics.SpoonLoad
+    scoop_pitch_deg: float
+    scoop_depth_mm: float
+
+
+def _pitch_for_volume(material: Material, volume: float, penetration_mm: float, lo: float, hi: float) -> float:
+    """Bisection on the (decreasing) mean scooped volume; clamps when the volume is out of reach."""
+
+    def mean_volume(pitch: float) -> float:
+        stroke = physics.StrokeGeometry(pitch, penetration_mm, physics.REFERENCE_CHORD_MM)
+        return physics.expected_scoop_volume_mm3(material, stroke) * physics.PACKING_MEAN
+
+    if mean_volume(lo) <= volume:
+        return lo
+    if mean_volume(hi) >= volume:
+        return hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mean_volume(mid) > volume else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def random_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig | None = None) -> LoadDraw:
+    """A spoon load in the scoop loop's accepted range, lumps included in its volume."""
+    cfg = scoop or ScoopConfig()
+    v_lo, v_hi = accepted_volume_range(cfg)
+    volume = float(rng.uniform(v_lo, v_hi))
+    depth = float(rng.uniform(cfg.depth_min_mm, cfg.depth_max_mm))
+    penetration = depth - SCOOP_START_ABOVE_SURFACE_MM
+    pitch = _pitch_for_volume(material, volume, penetration, cfg.pitch_min_deg, cfg.pitch_max_deg)
+    stroke = physics.StrokeGeometry(pitch, penetration, physics.REFERENCE_CHORD_MM)
+    rho = material.density_mg_per_mm3
+    lumps: list[float] = []
+    for _ in range(MAX_LUMP_REDRAWS):  # lumps larger than the accepted volume would have been rejected
+        lumps = physics.scoop(material, stroke, rng).lumps_mg
+        if sum(lumps) / rho < 0.8 * volume:
+            break
+    else:
+        lumps = []
+    powder = volume - sum(lumps) / rho
+    return LoadDraw(physics.SpoonLoad(powder, lumps), pitch, depth)
