@@ -24,6 +24,7 @@ EXIT_INTERRUPTED = 130
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
 COMMAND_MODULES = [
     "powderbot.controller.cli_sim",
+    "powderbot.controller.cli_weigh",
     "powderbot.controller.cli_emulate",
     "powderbot.controller.cli_fill",
     "powderbot.controller.cli_camera",

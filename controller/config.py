@@ -172,7 +172,7 @@ class DispenseConfig(_Strict):
     target_max_mg: float = Field(default=50.0, gt=0)
     tolerance_mg: float = Field(default=2.0, gt=0)  # a job is 'ok' within this
     settle_timeout_s: float = Field(default=15.0, gt=0)
-    policy_model: str = "builtin:flip_random.onnx"
+    policy_model: str = "builtin:flip_random.onnx"  # or a path, or "scripted:proportional"
 
 
 class VelocityConfig(_Strict):

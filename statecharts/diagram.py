@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 import graphviz
+
 from powderbot.statecharts.factory import build_machine
 from powderbot.statecharts.weighing import SEP, WEIGHING, Statechart, StateSpec, TransitionSpec
 

@@ -28,13 +28,14 @@ from functools import partial
 from typing import Any
 
 import structlog
-from powderbot.controller.config import WatchdogConfig
-from powderbot.statecharts.weighing import SEP, WEIGHING, Statechart, StateSpec, TransitionSpec, validate
 from transitions import MachineError
 from transitions.extensions.asyncio import AsyncEventData as EventData
 from transitions.extensions.asyncio import AsyncMachine, AsyncState, AsyncTimeout, HierarchicalAsyncMachine
 from transitions.extensions.factory import HierarchicalAsyncGraphMachine
 from transitions.extensions.states import add_state_features
+
+from powderbot.controller.config import WatchdogConfig
+from powderbot.statecharts.weighing import SEP, WEIGHING, Statechart, StateSpec, TransitionSpec, validate
 
 log = structlog.get_logger(__name__)
 

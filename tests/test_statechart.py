@@ -7,11 +7,12 @@ from typing import Any
 
 import pytest
 import structlog.testing
+from transitions import MachineError
+from transitions.core import EventData
+
 from powderbot.controller.config import WatchdogConfig
 from powderbot.statecharts.factory import NoTransitionTaken, WatchdogExpired, build_machine
 from powderbot.statecharts.weighing import WEIGHING, Statechart, StateSpec, TransitionSpec, validate
-from transitions import MachineError
-from transitions.core import EventData
 
 WAIT_S = 2.0  # generous bound on wall time for a whole simulated job; jobs take milliseconds
 
@@ -25,10 +26,12 @@ class RecordingModel:
         steps_to_finish: int = 1,
         hang_in: str | None = None,
         fail_in: str | None = None,
+        hang_on_call: int = 1,
     ) -> None:
         self.verdicts = list(verdicts or ["ok"])  # per measure: ok | under | over | depleted | none
         self.steps_to_finish = steps_to_finish
         self.hang_in = hang_in
+        self.hang_on_call = hang_on_call  # the n-th call of hang_in hangs; earlier ones return
         self.fail_in = fail_in
         self.calls: list[str] = []
         self.trace: list[str] = []
@@ -42,7 +45,7 @@ class RecordingModel:
         self.calls.append(name)
         if name == self.fail_in:
             raise RuntimeError(f"{name} broke")
-        if name == self.hang_in:
+        if name == self.hang_in and self.calls.count(name) == self.hang_on_call:
             try:
                 await asyncio.Event().wait()
             except asyncio.CancelledError:
@@ -294,19 +297,29 @@ async def test_watchdog_timeout_fires_fault() -> None:
 
 
 async def test_compound_watchdog_spans_nested_states() -> None:
-    model = RecordingModel(verdicts=["under", "over"], hang_in="do_measure")
-    machine = make(model, watchdogs=WatchdogConfig(scoop_loop_s=3.0), time_scale=1e-3)
+    model = RecordingModel(verdicts=["under", "over"], hang_in="do_measure", hang_on_call=3)
+    machine = make(model, watchdogs=WatchdogConfig(scoop_loop_s=10.0), time_scale=1e-3)
     assert await run_job(model, machine, "held") == "held"
     assert isinstance(model.fault_error, WatchdogExpired)
-    assert model.fault_error.state == "execute_scoopLoop"
+    assert model.fault_error.state == "execute_scoopLoop"  # not restarted by scoop <-> measure
+    assert model.calls.count("do_measure") == 3 and "cancelled:do_measure" in model.calls
+    assert model.trace[-3:] == ["execute_scoopLoop_measure", "retreat", "held"]
 
 
-async def test_watchdogs_do_not_fire_after_leaving_in_time() -> None:
+async def test_watchdog_timers_are_cancelled_when_states_are_left() -> None:
     model = RecordingModel()
-    machine = make(model, watchdogs=WatchdogConfig(load_container_s=2.0, retreat_s=2.0), time_scale=1e-3)
+    machine = make(model)
     await run_job(model, machine, "idle")
-    await asyncio.sleep(0.004)  # past the 2 ms limits
-    assert model.state == "idle" and model.fault_error is None
+    await asyncio.sleep(0)
+    timers = [
+        task
+        for name, spec in WEIGHING.walk()
+        if spec.watchdog
+        for task in machine.get_state(name).runner.values()
+    ]
+    assert len(timers) == 6  # every watched state of the job ran once; retreat never did
+    assert all(t.done() for t in timers)  # AsyncTimeout swallows its own cancellation
+    assert model.fault_error is None
 
 
 async def test_done_event_matching_no_guard_faults() -> None:

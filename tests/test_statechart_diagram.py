@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from powderbot.controller.cli import EXIT_USAGE, main
 from powderbot.statecharts.diagram import graphviz_graph, mermaid, path_edges, render
 from powderbot.statecharts.weighing import WEIGHING

@@ -24,6 +24,7 @@ CONTAINER_FLOOR_BGR = (60, 85, 125)  # amber glass seen from above
 BLADE_BGR = (150, 148, 146)
 SPOON_SHADE = 0.93  # the gripper shades the spatula a little relative to the container
 NOISE_BANK = 12
+EDGE_JITTER = 0.04  # relative sd of the visible powder area between frames
 
 
 def lighting(lux: float) -> tuple[float, np.ndarray, float]:
@@ -141,6 +142,12 @@ class SimCamera:
         area_px = percent / 100.0 * w * h
         if area_px < 1.0:
             return
+        # The spatula trembles a little on the arm and the heap's edge shimmers: each frame's blob
+        # differs by a few per cent in area and a pixel or two in place (why Algorithm 1 averages).
+        rng = self.world.camera_rng
+        area_px *= float(np.clip(rng.normal(1.0, EDGE_JITTER), 0.85, 1.15))
+        cx += int(rng.integers(-1, 2))
+        cy += int(rng.integers(-1, 2))
         b = math.sqrt(area_px / (math.pi * 1.6))
         a = 1.6 * b
         colour = self._tint(self.world.material.color_bgr, SPOON_SHADE)

@@ -1,0 +1,124 @@
+"""The FLIP dispensing policy at runtime: an ONNX actor behind physical units (onnxruntime only).
+
+The model is checked on load against `flip_actions` (shapes, names, scaling metadata) because a
+mismatched scaling would not crash, it would just pour the wrong amount. Single steps reuse one
+input buffer and a one-thread session: this sits in the dispense loop between scale readings.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from powderbot.controller.errors import PowderbotError
+from powderbot.models import flip_actions as fa
+
+SHIPPED_MODEL = "flip_random.onnx"
+INPUT_NAME = "obs"
+OUTPUT_NAME = "action"
+REQUIRED_METADATA = ("flip.model_version", "flip.reference_obs", "flip.reference_action")
+
+
+class PolicyError(PowderbotError):
+    """The policy cannot be used: bad file, mismatched model, or an observation it must not act on."""
+
+
+@dataclass(frozen=True)
+class PolicyAction:
+    incline_deg: float
+    shake_mm: float  # 0.0: no shake (amplitudes under 0.9 mm are skipped)
+    raw: tuple[float, float]  # (a1, a2) in [−1, 1] as the network gave them
+
+
+def shipped_model_path() -> Path:
+    return Path(str(resources.files("powderbot.models").joinpath(SHIPPED_MODEL)))
+
+
+def _check_signature(session: ort.InferenceSession, source: str) -> None:
+    problems = []
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
+        problems.append(f"inputs {[i.name for i in inputs]} (expected ['{INPUT_NAME}'])")
+    elif inputs[0].type != "tensor(float)" or len(inputs[0].shape) != 2 or inputs[0].shape[1] != fa.OBS_DIM:
+        problems.append(f"input {inputs[0].type} {inputs[0].shape} (expected tensor(float) [batch, {fa.OBS_DIM}])")
+    if len(outputs) != 1 or outputs[0].name != OUTPUT_NAME:
+        problems.append(f"outputs {[o.name for o in outputs]} (expected ['{OUTPUT_NAME}'])")
+    elif outputs[0].type != "tensor(float)" or len(outputs[0].shape) != 2 or outputs[0].shape[1] != fa.ACT_DIM:
+        problems.append(
+            f"output {outputs[0].type} {outputs[0].shape} (expected tensor(float) [batch, {fa.ACT_DIM}])"
+        )
+    meta = session.get_modelmeta().custom_metadata_map
+    for key, expected in fa.SCALING_METADATA.items():
+        if meta.get(key) != expected:
+            problems.append(f"metadata {key}={meta.get(key)!r} (this runtime uses {expected!r})")
+    problems += [f"metadata {key} missing" for key in REQUIRED_METADATA if key not in meta]
+    if problems:
+        raise PolicyError(f"{source}: not a usable FLIP policy: " + "; ".join(problems))
+
+
+class FlipPolicy:
+    """Stateless MLP actor: `reset()` exists for the loop's sake (and a future recurrent actor)."""
+
+    def __init__(self, session: ort.InferenceSession, source: str) -> None:
+        _check_signature(session, source)
+        self.session = session
+        self.source = source
+        self.metadata: dict[str, str] = dict(session.get_modelmeta().custom_metadata_map)
+        self._obs = np.zeros((1, fa.OBS_DIM), dtype=np.float32)
+
+    @classmethod
+    def load(cls, path: Path | None = None) -> FlipPolicy:
+        """The model at `path`, or the shipped `flip_random.onnx`."""
+        target = shipped_model_path() if path is None else Path(path)
+        if not target.is_file():
+            raise PolicyError(f"{target}: policy model not found")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            session = ort.InferenceSession(str(target), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises several unrelated types for a bad file
+            raise PolicyError(f"{target}: not a readable ONNX model ({type(exc).__name__}: {exc})") from None
+        return cls(session, str(target))
+
+    def reset(self) -> None:
+        """Start of a dispensing episode (no recurrent state in this actor)."""
+
+    def raw_actions(self, obs: np.ndarray) -> np.ndarray:
+        """Normalised actions for a batch of observations [n, 3] (already scaled)."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 2:
+            raise PolicyError(f"observations must be [batch, {fa.OBS_DIM}], got shape {obs.shape}")
+        try:
+            fa.check_observation(obs)
+        except ValueError as exc:
+            raise PolicyError(str(exc)) from None
+        return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs})[0]
+
+    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> PolicyAction:
+        """One step in physical units; NaN/inf inputs raise PolicyError, never give an action."""
+        buf = self._obs
+        buf[0, 0] = w_current_mg * fa.MASS_OBS_SCALE
+        buf[0, 1] = np.radians(pitch_deg) * fa.PITCH_OBS_SCALE
+        buf[0, 2] = w_goal_mg * fa.MASS_OBS_SCALE
+        if not np.isfinite(buf).all():
+            raise PolicyError(
+                f"non-finite observation: w={w_current_mg!r} mg, pitch={pitch_deg!r}°, goal={w_goal_mg!r} mg"
+            )
+        a = self.session.run([OUTPUT_NAME], {INPUT_NAME: buf})[0][0]
+        a1, a2 = float(a[0]), float(a[1])
+        if not (np.isfinite(a1) and np.isfinite(a2)):
+            raise PolicyError(f"{self.source}: model produced a non-finite action {a.tolist()}")
+        return PolicyAction(fa.incline_deg(a1), fa.shake_mm(a2), (a1, a2))
+
+    def reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """The exporter's fixed observations and the torch actions for them."""
+        obs = np.asarray(json.loads(self.metadata["flip.reference_obs"]), dtype=np.float32)
+        act = np.asarray(json.loads(self.metadata["flip.reference_action"]), dtype=np.float32)
+        return obs, act

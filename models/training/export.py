@@ -1,0 +1,95 @@
+"""Export a run's deterministic SAC actor to ONNX, with everything the runtime checks on load.
+
+The graph is obs float32 [batch, 3] → action float32 [batch, 2] with tanh inside, so the runtime
+never needs to know SAC's squashing. Reference actions computed here by torch go into the
+metadata, letting a torch-free test prove ONNX == torch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from powderbot.models import flip_actions as fa
+
+OPSET = 17
+MODEL_VERSION = "flip-random-1"
+
+
+def reference_observations() -> np.ndarray:
+    """A fixed spread of (w, θ, goal) states across the operating range, in observation units."""
+    states = [
+        (0.0, 10.0, 15.0),
+        (0.0, 10.0, 20.0),
+        (5.0, 19.0, 15.0),
+        (12.0, 28.0, 15.0),
+        (14.3, 31.0, 15.0),
+        (18.7, 40.0, 20.0),
+        (2.0, 0.0, 10.0),
+        (25.0, 45.0, 20.0),
+    ]
+    return np.stack([fa.observation(*s) for s in states]).astype(np.float32)
+
+
+def _actor_module(model_zip: Path):
+    import torch
+    from stable_baselines3 import SAC
+
+    sac = SAC.load(model_zip, device="cpu")
+    actor = sac.policy.actor
+
+    class DeterministicActor(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.latent = actor.latent_pi
+            self.mu = actor.mu
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return torch.tanh(self.mu(self.latent(obs)))
+
+    return DeterministicActor().eval(), sac
+
+
+def export_run(run_dir: Path, out: Path) -> None:
+    import onnx
+    import torch
+
+    module, sac = _actor_module(run_dir / "model.zip")
+    refs_obs = reference_observations()
+    with torch.no_grad():
+        refs_act = module(torch.from_numpy(refs_obs)).numpy()
+        # Same actor through SB3's own deterministic path: the export must not change behaviour.
+        sb3_act, _ = sac.predict(refs_obs, deterministic=True)
+    if not np.allclose(refs_act, sb3_act, atol=1e-5):
+        raise RuntimeError("exported actor disagrees with SB3's deterministic prediction")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        module,
+        (torch.from_numpy(refs_obs[:1]),),
+        str(out),
+        input_names=["obs"],
+        output_names=["action"],
+        dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    run_meta = json.loads((run_dir / "config.json").read_text())
+    proto = onnx.load(str(out))
+    meta = {
+        **fa.SCALING_METADATA,
+        "flip.model_version": MODEL_VERSION,
+        "flip.algorithm": run_meta.get("algorithm", "SAC"),
+        "flip.training_config": json.dumps(run_meta.get("config", {}), sort_keys=True),
+        "flip.training_command": run_meta.get("command", ""),
+        "flip.reference_obs": json.dumps(refs_obs.tolist()),
+        "flip.reference_action": json.dumps(refs_act.tolist()),
+    }
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    proto.doc_string = "Random FLIP dispensing policy (deterministic SAC actor, tanh inside)"
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(out))
