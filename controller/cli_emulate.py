@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 
-from powderbot.drivers.emulators.balance import PROTOCOLS, BalanceEmulator
+from powderbot.drivers.emulators.balance import PROTOCOLS, BalanceEmulator, BalanceProtocol
 
 _DRIVERS = {"sbi": "sartorius-sbi", "ohaus": "fisherbrand", "mtsics": "mt-sics"}
 
@@ -30,11 +30,14 @@ def _run_balance(args: argparse.Namespace) -> int:
     return 0
 
 
-async def _serve_balance(protocol: str, mass_mg: float, auto_print: bool) -> None:
-    emulator = BalanceEmulator(protocol, mass_mg=mass_mg)  # type: ignore[arg-type]
+async def _serve_balance(protocol: BalanceProtocol, mass_mg: float, auto_print: bool) -> None:
+    emulator = BalanceEmulator(protocol, mass_mg=mass_mg)
     emulator.auto_print = auto_print
     path = await emulator.start_pty()
-    print(f"{protocol} balance emulator on {path} (driver {_DRIVERS[protocol]!r}, 8N1); Ctrl-C to stop", flush=True)
+    print(
+        f"{protocol} balance emulator on {path} (driver {_DRIVERS[protocol]!r}, 8N1); Ctrl-C to stop",
+        flush=True,
+    )
     try:
         await asyncio.Event().wait()
     finally:

@@ -7,6 +7,7 @@ after which the driver still waits for a stable reading near zero like the other
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 
 from powderbot.drivers import mtsics
@@ -18,6 +19,7 @@ from powderbot.drivers.serial_lines import SerialLines, describe
 from powderbot.drivers.settings import MtSicsSettings
 
 _ERROR_LINES = (b"ES", b"ET", b"EL")
+_REPLY_HEAD = re.compile(rb"(?:[A-Z][A-Z0-9]{0,3}|@) ")
 
 
 def _reply_id(command: bytes) -> bytes:
@@ -58,7 +60,10 @@ class MettlerScale(SerialBalance):
         prefix = _reply_id(command) + b" "
 
         def accept(line: bytes) -> bool:
-            return line.startswith(prefix) or line.strip() in _ERROR_LINES
+            # skip only what is clearly another command's reply (a late SIR line, say); take
+            # garbage, so the caller sees it is garbled and asks again instead of timing out
+            other = _REPLY_HEAD.match(line) is not None and not line.startswith(prefix)
+            return not other or line.strip() in _ERROR_LINES
 
         return accept
 
@@ -90,5 +95,7 @@ class MettlerScale(SerialBalance):
         await self.lines.request_locked(mtsics.encode(SicsCommand.WEIGHT_REPEAT), reply=False)
 
     async def stop_stream(self) -> None:
-        await self.lines.request_locked(mtsics.encode(SicsCommand.WEIGHT_NOW), accept=self.reply_filter(b"SI"))
+        await self.lines.request_locked(
+            mtsics.encode(SicsCommand.WEIGHT_NOW), accept=self.reply_filter(b"SI")
+        )
         self.lines.discard_pending()

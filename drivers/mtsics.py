@@ -67,7 +67,9 @@ class SicsBusy:
 
 SicsReply = SicsWeight | SicsAck | SicsBusy
 
-_WEIGHT = re.compile(r"(?P<id>S|SI|SIR|T|TA|TI) +(?P<status>[SD]) +(?P<value>[-+]?(?:\d+\.?\d*|\.\d+)) +(?P<unit>\S+)")
+_WEIGHT = re.compile(
+    r"(?P<id>S|SI|SIR|T|TA|TI) +(?P<status>[SD]) +(?P<value>[-+]?(?:\d+\.?\d*|\.\d+)) +(?P<unit>\S+)"
+)
 _STATUS = re.compile(r"(?P<id>[A-Z][A-Z0-9]{0,3}|@) +(?P<status>[AIL+-])(?: +(?P<text>.*))?")
 _ERRORS = {
     "ES": (CommandRejected, "balance answered ES (syntax error: command not recognised)"),
@@ -97,7 +99,9 @@ def parse_reply(line: bytes, *, device: str = DEVICE) -> SicsReply:
     if weight:
         unit = weight.group("unit")
         if not is_mass_unit(unit):
-            raise ProtocolError(device, f"unit {unit!r} cannot be converted to mg; set the balance to g, mg or kg")
+            raise ProtocolError(
+                device, f"unit {unit!r} cannot be converted to mg; set the balance to g, mg or kg"
+            )
         mass_mg = to_mg(Decimal(weight.group("value")), unit)
         return SicsWeight(mass_mg, weight.group("status") == "S", unit, weight.group("id"))
     status = _STATUS.fullmatch(text)

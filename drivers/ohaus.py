@@ -94,7 +94,9 @@ def parse_line(line: bytes, *, device: str = DEVICE) -> OhausWeight:
         raise ProtocolError(device, f"not a weight line: {line!r}")
     value_text, unit = words
     if not is_mass_unit(unit):
-        raise ProtocolError(device, f"unit {unit!r} cannot be converted to mg; set the balance to g, mg or kg")
+        raise ProtocolError(
+            device, f"unit {unit!r} cannot be converted to mg; set the balance to g, mg or kg"
+        )
     return OhausWeight(to_mg(Decimal(value_text), unit), stable=stable, unit=unit, mode=mode)
 
 

@@ -49,7 +49,9 @@ class SartoriusScale(SerialBalance):
             log.info("balance_status", device=self.name, port=self.port, status=parsed.text)
             return None
         if parsed.unit and parsed.unit != self._unit:
-            log.warning("balance_unit_changed", device=self.name, port=self.port, was=self._unit, now=parsed.unit)
+            log.warning(
+                "balance_unit_changed", device=self.name, port=self.port, was=self._unit, now=parsed.unit
+            )
             self._unit = parsed.unit
         return Decoded(parsed.mass_mg, parsed.stable)
 

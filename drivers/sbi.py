@@ -128,7 +128,9 @@ def _weight(text: str, line: bytes, questioned: bool, default_unit: str, device:
     elif len(text) in _IDENTED_LENGTHS:
         ident, body = text[:IDENT_CHARS], text[IDENT_CHARS:]
     else:
-        raise ProtocolError(device, f"{len(line)}-byte line {line!r} is neither a 16- nor a 22-character line")
+        raise ProtocolError(
+            device, f"{len(line)}-byte line {line!r} is neither a 16- nor a 22-character line"
+        )
     if not _IDENT.fullmatch(ident):
         raise ProtocolError(device, f"bad ID field {ident!r} in line {line!r}")
     if "?" in ident:
@@ -138,14 +140,18 @@ def _weight(text: str, line: bytes, questioned: bool, default_unit: str, device:
         raise ProtocolError(device, f"malformed weight field in line {line!r}")
     sign, unit = match.group("sign"), match.group("unit") or ""
     if unit and not is_mass_unit(unit):
-        raise ProtocolError(device, f"unit {unit!r} cannot be converted to mg; set the balance to g, mg or kg")
+        raise ProtocolError(
+            device, f"unit {unit!r} cannot be converted to mg; set the balance to g, mg or kg"
+        )
     used_unit = unit or default_unit
     if not is_mass_unit(used_unit):
         raise ValueError(f"default_unit must be mg, g or kg, got {default_unit!r}")
     value = Decimal(match.group("value"))
     if sign == "-":
         value = -value
-    return SbiWeight(to_mg(value, used_unit), stable=bool(unit) and not questioned, unit=unit, ident=ident.strip())
+    return SbiWeight(
+        to_mg(value, used_unit), stable=bool(unit) and not questioned, unit=unit, ident=ident.strip()
+    )
 
 
 def format_weight(

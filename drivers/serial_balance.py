@@ -80,10 +80,10 @@ class SerialBalance(ABC):
         """Send a tare/zero command. SBI and Ohaus answer nothing; MT-SICS overrides to read its reply."""
         await self.lines.request(command, reply=False)
 
-    async def start_stream(self) -> None:
+    async def start_stream(self) -> None:  # noqa: B027 - optional hook; SBI has nothing to send
         """Make the balance print continuously (lock held). SBI: auto-print is a menu setting."""
 
-    async def stop_stream(self) -> None:
+    async def stop_stream(self) -> None:  # noqa: B027 - optional hook
         """Undo `start_stream` (lock held)."""
 
     # -- Scale --------------------------------------------------------------------------------
@@ -142,7 +142,9 @@ class SerialBalance(ABC):
             try:
                 while True:
                     line = await self.lines.readline(
-                        self.settings.stream_timeout_s, command="auto-print (is it on?)", accept=self.reply_filter(self.poll_command)
+                        self.settings.stream_timeout_s,
+                        command="auto-print (is it on?)",
+                        accept=self.reply_filter(self.poll_command),
                     )
                     decoded = self._decode_or_none(line)
                     if decoded is not None:
@@ -173,7 +175,9 @@ class SerialBalance(ABC):
         except DeviceError as exc:
             raise self.with_port(exc) from None
 
-    async def ask(self, command: bytes, parse: Callable[[bytes], _T], *, timeout_s: float | None = None) -> _T:
+    async def ask(
+        self, command: bytes, parse: Callable[[bytes], _T], *, timeout_s: float | None = None
+    ) -> _T:
         """Send `command`, parse its reply line; codec errors come back naming the port."""
         line = await self.lines.request(command, timeout_s=timeout_s, accept=self.reply_filter(command))
         assert line is not None
@@ -190,10 +194,19 @@ class SerialBalance(ABC):
         """A codec's error (which knows no port) re-made to name this device and its port."""
         return type(exc)(self.name, f"{self.port}: {exc.detail}")
 
-    async def _wait_for(self, done: Callable[[Decoded], bool], timeout_s: float, failure: str, after: str = "") -> ScaleReading:
+    async def _wait_for(
+        self,
+        done: Callable[[Decoded], bool],
+        timeout_s: float,
+        failure: str,
+        after: str = "",
+        *,
+        budget_s: float | None = None,
+    ) -> ScaleReading:
+        """Poll until `done`; `budget_s` (default `timeout_s`) is what is left of the caller's timeout."""
         last: Decoded | None = None
         try:
-            async with self.clock.timeout(timeout_s):
+            async with self.clock.timeout(timeout_s if budget_s is None else budget_s):
                 while True:
                     decoded = self._decode_or_none(await self._poll())
                     if decoded is not None:
@@ -202,7 +215,11 @@ class SerialBalance(ABC):
                             return self._reading(decoded)
                     await self.clock.sleep(self.settings.poll_interval_s)
         except TimeoutError:
-            seen = f"{last.mass_mg:g} mg, {'stable' if last.stable else 'unstable'}" if last else "nothing readable"
+            seen = (
+                f"{last.mass_mg:g} mg, {'stable' if last.stable else 'unstable'}"
+                if last
+                else "nothing readable"
+            )
             raise DeviceTimeout(
                 self.name, f"{self.port}: {failure} within {timeout_s:g} s{after} (last: {seen})"
             ) from None
@@ -215,10 +232,10 @@ class SerialBalance(ABC):
         remaining = max(0.0, timeout_s - (self.clock.now() - started))
         reading = await self._wait_for(
             lambda d: d.stable and abs(d.mass_mg) <= band_mg,
-            remaining,
-            f"no stable reading within {band_mg:g} mg of zero",
+            timeout_s,
+            f"no stable reading near zero (±{band_mg:g} mg)",
             f" after {describe(command)}",
+            budget_s=remaining,
         )
         log.info("balance_settled", device=self.name, command=describe(command), mass_mg=reading.mass_mg)
         return reading
-

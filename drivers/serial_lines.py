@@ -136,7 +136,9 @@ class SerialLines:
                     raw = await reader.readuntil(b"\n")
                 except asyncio.LimitOverrunError as exc:
                     dropped = await reader.readexactly(exc.consumed)
-                    log.warning("serial_line_too_long", device=self.device, port=self.port, dropped=dropped[:40])
+                    log.warning(
+                        "serial_line_too_long", device=self.device, port=self.port, dropped=dropped[:40]
+                    )
                     continue
                 line = clean_line(raw)
                 log.debug("serial_read", device=self.device, raw=raw)
@@ -207,7 +209,9 @@ class SerialLines:
                         return item
                     log.debug("serial_line_skipped", device=self.device, line=item, waiting_for=command)
         except TimeoutError:
-            raise DeviceTimeout(self.device, f"{self.port}: no reply to {command} within {timeout:g} s") from None
+            raise DeviceTimeout(
+                self.device, f"{self.port}: no reply to {command} within {timeout:g} s"
+            ) from None
 
     async def request(
         self,
@@ -254,7 +258,11 @@ class SerialLines:
                         self.device, f"{exc.detail}; gave up on {command} after {attempts} reconnect attempts"
                     ) from exc
                 log.warning(
-                    "serial_reconnect", device=self.device, port=self.port, attempt=attempt + 1, reason=exc.detail
+                    "serial_reconnect",
+                    device=self.device,
+                    port=self.port,
+                    attempt=attempt + 1,
+                    reason=exc.detail,
                 )
                 await self._clock.sleep(self.settings.reconnect_delay_s)
         raise AssertionError("unreachable")  # pragma: no cover

@@ -9,7 +9,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from powderbot.drivers import mtsics
-from powderbot.drivers.errors import CommandRejected, DeviceFault, ProtocolError, ScaleOverload, ScaleUnderload
+from powderbot.drivers.errors import (
+    CommandRejected,
+    DeviceFault,
+    ProtocolError,
+    ScaleOverload,
+    ScaleUnderload,
+)
 from powderbot.drivers.mass_units import MG_PER_UNIT
 from powderbot.drivers.mtsics import SicsAck, SicsBusy, SicsCommand, SicsWeight
 
@@ -64,7 +70,11 @@ def test_tare_out_of_range_is_a_fault() -> None:
 
 @pytest.mark.parametrize(
     ("line", "error", "word"),
-    [(b"ES\r\n", CommandRejected, "syntax"), (b"ET\r\n", ProtocolError, "transmission"), (b"EL\r\n", CommandRejected, "logical")],
+    [
+        (b"ES\r\n", CommandRejected, "syntax"),
+        (b"ET\r\n", ProtocolError, "transmission"),
+        (b"EL\r\n", CommandRejected, "logical"),
+    ],
 )
 def test_error_replies(line: bytes, error: type[Exception], word: str) -> None:
     with pytest.raises(error, match=word):
@@ -72,7 +82,16 @@ def test_error_replies(line: bytes, error: type[Exception], word: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "line", [b"S X 12.3 g\r\n", b"S S 12.3\r\n", b"S S 12.3 ct\r\n", b"hello\r\n", b"S + extra\r\n", b"\xff\r\n", b""]
+    "line",
+    [
+        b"S X 12.3 g\r\n",
+        b"S S 12.3\r\n",
+        b"S S 12.3 ct\r\n",
+        b"hello\r\n",
+        b"S + extra\r\n",
+        b"\xff\r\n",
+        b"",
+    ],
 )
 def test_malformed_replies_are_protocol_errors(line: bytes) -> None:
     with pytest.raises(ProtocolError):
@@ -80,7 +99,9 @@ def test_malformed_replies_are_protocol_errors(line: bytes) -> None:
 
 
 @given(
-    st.integers(0, 5).flatmap(lambda d: st.tuples(st.just(d), st.integers(-(10 ** (9 - d)) + 1, 10 ** (9 - d) - 1))),
+    st.integers(0, 5).flatmap(
+        lambda d: st.tuples(st.just(d), st.integers(-(10 ** (9 - d)) + 1, 10 ** (9 - d) - 1))
+    ),
     st.sampled_from(sorted(MG_PER_UNIT)),
     st.booleans(),
     st.sampled_from(["S", "T"]),
@@ -90,7 +111,9 @@ def test_round_trip_reads_back_exactly_what_was_sent(
 ) -> None:
     decimals, digits = scaled
     value = Decimal(digits).scaleb(-decimals)
-    line = mtsics.format_weight(value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, command=command)
+    line = mtsics.format_weight(
+        value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, command=command
+    )
     assert mtsics.parse_reply(line) == SicsWeight(float(value * MG_PER_UNIT[unit]), stable, unit, command)
 
 

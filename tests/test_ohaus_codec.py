@@ -10,7 +10,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from powderbot.drivers import ohaus
-from powderbot.drivers.errors import CommandRejected, DeviceFault, ProtocolError, ScaleOverload, ScaleUnderload
+from powderbot.drivers.errors import (
+    CommandRejected,
+    DeviceFault,
+    ProtocolError,
+    ScaleOverload,
+    ScaleUnderload,
+)
 from powderbot.drivers.mass_units import MG_PER_UNIT
 from powderbot.drivers.ohaus import OhausCommand, OhausWeight
 
@@ -76,7 +82,15 @@ def test_text_replies_are_stripped() -> None:
 
 @pytest.mark.parametrize(
     "line",
-    [b"12.345\r\n", b"g\r\n", b"12.3.4 g\r\n", b"12.3 ct\r\n", b"12.3 g x y\r\n", b"\x00 12.3 g\r\n", b"\xb512 g\r\n"],
+    [
+        b"12.345\r\n",
+        b"g\r\n",
+        b"12.3.4 g\r\n",
+        b"12.3 ct\r\n",
+        b"12.3 g x y\r\n",
+        b"\x00 12.3 g\r\n",
+        b"\xb512 g\r\n",
+    ],
 )
 def test_malformed_lines_are_protocol_errors(line: bytes) -> None:
     with pytest.raises(ProtocolError):
@@ -96,7 +110,9 @@ def test_round_trip_reads_back_exactly_what_was_printed(
 ) -> None:
     decimals, digits = scaled
     value = Decimal(digits).scaleb(-decimals)
-    line = ohaus.format_weight(value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, mode=mode)
+    line = ohaus.format_weight(
+        value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, mode=mode
+    )
     assert ohaus.parse_line(line) == OhausWeight(float(value * MG_PER_UNIT[unit]), stable, unit, mode)
 
 

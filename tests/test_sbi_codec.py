@@ -124,7 +124,12 @@ def test_round_trip_reads_back_exactly_what_was_printed(
 ) -> None:
     value, unit, decimals, stable, ident, question_mark = case
     line = sbi.format_weight(
-        value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, ident=ident, question_mark=question_mark
+        value * MG_PER_UNIT[unit],
+        unit=unit,
+        decimals=decimals,
+        stable=stable,
+        ident=ident,
+        question_mark=question_mark,
     )
     parsed = sbi.parse_line(line, default_unit=unit)
     assert isinstance(parsed, SbiWeight)
@@ -158,7 +163,9 @@ def test_a_line_cut_inside_its_digits_is_never_read_as_a_weight(
     case: tuple[Decimal, str, int, bool, str | None, bool], cut: int
 ) -> None:
     value, unit, decimals, stable, ident, _ = case
-    line = sbi.format_weight(value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, ident=ident)
+    line = sbi.format_weight(
+        value * MG_PER_UNIT[unit], unit=unit, decimals=decimals, stable=stable, ident=ident
+    )
     digits_start = len(line) - 2 - 3 - 1 - len(f"{abs(value):.{decimals}f}")
     truncated = line[digits_start + cut - 2 :] if cut - 2 > 0 else line
     try:

@@ -11,9 +11,9 @@ import asyncio
 import os
 import re
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from contextlib import suppress
-from typing import Literal
+from typing import Any, Literal
 
 import structlog
 
@@ -202,8 +202,8 @@ class BalanceEmulator:
         data, self._garbage = self._garbage + line, b""
         self._write(data)
 
-    def _spawn(self, coro: object) -> None:
-        task = asyncio.get_running_loop().create_task(coro)  # type: ignore[arg-type]
+    def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
@@ -299,7 +299,9 @@ class BalanceEmulator:
             self._printer = asyncio.get_running_loop().create_task(self._print_loop())
 
     async def _print_loop(self) -> None:
-        line_for = {"sbi": self._sbi_line, "ohaus": self._ohaus_line, "mtsics": self._sics_line}[self.protocol]
+        line_for = {"sbi": self._sbi_line, "ohaus": self._ohaus_line, "mtsics": self._sics_line}[
+            self.protocol
+        ]
         while True:
             await self.clock.sleep(self.print_interval_s)
             if self.auto_print:
@@ -324,11 +326,15 @@ class BalanceEmulator:
             return self.fault_line.encode("ascii") + ohaus.CRLF
         if self.overload or self.underload:
             return (b"-OL-" if self.overload else b"-UL-") + ohaus.CRLF  # assumed, see drivers/ohaus.py
-        return ohaus.format_weight(self.net_mg, unit=self.unit, decimals=self.decimals, stable=self.is_stable())
+        return ohaus.format_weight(
+            self.net_mg, unit=self.unit, decimals=self.decimals, stable=self.is_stable()
+        )
 
     def _sics_line(self) -> bytes:
         if self.fault_line is not None:
             return self.fault_line.encode("ascii") + mtsics.CRLF
         if self.overload or self.underload:
             return mtsics.format_reply("S", "+" if self.overload else "-")
-        return mtsics.format_weight(self.net_mg, unit=self.unit, decimals=self.decimals, stable=self.is_stable())
+        return mtsics.format_weight(
+            self.net_mg, unit=self.unit, decimals=self.decimals, stable=self.is_stable()
+        )

@@ -1,0 +1,341 @@
+"""The three balance drivers against the emulator, over a real pty (and TCP for reconnects)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import aclosing
+from typing import Any
+
+import pytest
+
+from powderbot.controller import cli_emulate
+from powderbot.drivers.clock import ScaledClock
+from powderbot.drivers.emulators.balance import BalanceEmulator, BalanceProtocol
+from powderbot.drivers.errors import (
+    CommandRejected,
+    DeviceFault,
+    DeviceNotConnected,
+    DeviceTimeout,
+    ScaleOverload,
+)
+from powderbot.drivers.fisherbrand import FisherbrandScale
+from powderbot.drivers.mettler import MettlerScale
+from powderbot.drivers.protocols import Scale
+from powderbot.drivers.sartorius import SartoriusScale
+from powderbot.drivers.serial_balance import ScaleInfo, SerialBalance
+from powderbot.drivers.serial_lines import LinkLost
+from powderbot.drivers.settings import FisherbrandSettings, MtSicsSettings, SartoriusSbiSettings
+
+SPEEDUP = 20.0  # robot seconds per wall second: a 2 s reply timeout is 100 ms
+DRIVERS: dict[BalanceProtocol, tuple[type[SerialBalance], Any, str]] = {
+    "sbi": (SartoriusScale, SartoriusSbiSettings, "sartorius-sbi"),
+    "ohaus": (FisherbrandScale, FisherbrandSettings, "fisherbrand"),
+    "mtsics": (MettlerScale, MtSicsSettings, "mt-sics"),
+}
+POLL = {"sbi": "P", "ohaus": "IP", "mtsics": "SI"}
+TARE = {"sbi": "U", "ohaus": "T", "mtsics": "T"}
+ZERO = {"sbi": "V", "ohaus": "Z", "mtsics": "Z"}
+ALL = pytest.mark.parametrize("protocol", list(DRIVERS))
+
+Rig = Callable[..., Awaitable[tuple[BalanceEmulator, SerialBalance]]]
+
+
+async def until(condition: Callable[[], bool], wall_s: float = 2.0) -> None:
+    """Wait (in 1 ms steps) for something the emulator or driver does in the background."""
+    async with asyncio.timeout(wall_s):
+        while not condition():  # noqa: ASYNC110 - the condition lives in another object's state
+            await asyncio.sleep(0.001)
+
+
+@pytest.fixture
+def clock() -> ScaledClock:
+    return ScaledClock(SPEEDUP)
+
+
+@pytest.fixture
+async def rig(clock: ScaledClock) -> AsyncIterator[Rig]:
+    """Factory: an emulator on a pty (or TCP) and a connected driver pointed at it."""
+    made: list[tuple[BalanceEmulator, SerialBalance]] = []
+
+    async def make(
+        protocol: BalanceProtocol,
+        *,
+        tcp: bool = False,
+        settings: dict[str, Any] | None = None,
+        **emulator: Any,
+    ) -> tuple[BalanceEmulator, SerialBalance]:
+        emu = BalanceEmulator(protocol, clock=clock, print_interval_s=0.05, settle_s=0.3, **emulator)
+        port = await (emu.start_tcp() if tcp else emu.start_pty())
+        driver_cls, settings_cls, driver = DRIVERS[protocol]
+        options = {"parity": "N", "poll_interval_s": 0.05, "reconnect_delay_s": 0.05, **(settings or {})}
+        scale = driver_cls(settings_cls(driver=driver, port=port, **options), clock)
+        made.append((emu, scale))
+        await scale.connect()
+        return emu, scale
+
+    yield make
+    for emu, scale in made:
+        await scale.close()
+        await emu.close()
+
+
+@ALL
+async def test_drivers_satisfy_the_scale_protocol(rig: Rig, protocol: BalanceProtocol) -> None:
+    _, scale = await rig(protocol)
+    assert isinstance(scale, Scale)
+
+
+@ALL
+async def test_read_returns_the_displayed_mass_and_stability(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=12_345.0)
+    reading = await scale.read()
+    assert (reading.mass_mg, reading.stable) == (12_345.0, True)
+    emu.stable = False
+    assert (await scale.read()).stable is False
+
+
+async def test_sbi_question_mark_lines_read_as_unstable(rig: Rig) -> None:
+    emu, scale = await rig("sbi", mass_mg=500.0, question_mark=True, sbi_ident=False)
+    emu.stable = False
+    reading = await scale.read()
+    assert (reading.mass_mg, reading.stable) == (500.0, False)
+
+
+@ALL
+async def test_read_stable_polls_until_the_balance_settles(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=250.0)
+    emu.stable = False
+    waiting = asyncio.create_task(scale.read_stable(timeout_s=10.0))
+    await until(lambda: emu.received.count(POLL[protocol]) >= 3)
+    assert not waiting.done()
+    emu.stable = True
+    reading = await waiting
+    assert (reading.mass_mg, reading.stable) == (250.0, True)
+
+
+@ALL
+async def test_read_stable_times_out_naming_device_port_and_last_reading(
+    rig: Rig, protocol: BalanceProtocol
+) -> None:
+    emu, scale = await rig(protocol, mass_mg=250.0)
+    emu.stable = False
+    with pytest.raises(
+        DeviceTimeout, match=r"no stable reading within 0.5 s \(last: 250 mg, unstable\)"
+    ) as info:
+        await scale.read_stable(timeout_s=0.5)
+    assert info.value.device == scale.name
+    assert scale.port in str(info.value)
+
+
+@ALL
+async def test_tare_waits_for_the_next_stable_reading_near_zero(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=20_000.0)
+    reading = await scale.tare(timeout_s=5.0)
+    assert (reading.mass_mg, reading.stable) == (0.0, True)
+    assert TARE[protocol] in emu.received
+    if protocol != "mtsics":  # no reply to the tare: the driver kept polling through the settling
+        polls_after = emu.received[emu.received.index(TARE[protocol]) :].count(POLL[protocol])
+        assert polls_after >= 2
+
+
+@ALL
+async def test_zero_waits_for_a_stable_zero(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=3.0)
+    reading = await scale.zero(timeout_s=5.0)
+    assert reading.stable and reading.mass_mg == 0.0
+    assert ZERO[protocol] in emu.received
+
+
+async def test_tare_times_out_when_the_reading_never_reaches_zero(rig: Rig) -> None:
+    emu, scale = await rig("sbi", mass_mg=20_000.0)
+    emu.received.clear()
+
+    async def drift() -> None:  # powder keeps landing on the pan: the net never settles at zero
+        await until(lambda: "U" in emu.received)
+        emu.mass_mg += 100.0
+
+    drifting = asyncio.create_task(drift())
+    with pytest.raises(
+        DeviceTimeout, match=r"near zero \(±2 mg\) within 1 s after ESC U \(last: 100 mg, stable\)"
+    ):
+        await scale.tare(timeout_s=1.0)
+    await drifting
+
+
+async def test_mtsics_tare_retries_while_the_balance_answers_busy(rig: Rig, clock: ScaledClock) -> None:
+    emu, scale = await rig("mtsics", mass_mg=5_000.0, stable_wait_s=0.2)
+    emu.stable = False
+    taring = asyncio.create_task(scale.tare(timeout_s=10.0))
+    await until(lambda: emu.received.count("T") >= 2)  # the first T came back `T I`
+    emu.stable = True
+    reading = await taring
+    assert (reading.mass_mg, reading.stable) == (0.0, True)
+
+
+@ALL
+async def test_stream_yields_auto_print_lines_and_stops_cleanly(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=42.0)
+    if protocol == "sbi":
+        emu.auto_print = True  # a balance menu setting for SBI; the others are told to print
+    readings = []
+    async with aclosing(scale.stream()) as stream:
+        async for reading in stream:
+            readings.append(reading)
+            if len(readings) == 3:
+                break
+    assert [r.mass_mg for r in readings] == [42.0] * 3
+    assert all(a.timestamp_s <= b.timestamp_s for a, b in zip(readings, readings[1:], strict=False))
+    if protocol == "ohaus":
+        await until(lambda: "0P" in emu.received)  # sent without a reply: the emulator may lag
+        assert emu.received[-2:] == ["CP", "0P"]
+    if protocol == "mtsics":
+        assert emu.received[-2:] == ["SIR", "SI"]
+    if protocol != "sbi":
+        assert not emu.auto_print
+    assert (await scale.read()).mass_mg == 42.0  # the line is free again
+
+
+async def test_stream_times_out_when_auto_print_is_off(rig: Rig) -> None:
+    _, scale = await rig("sbi", settings={"stream_timeout_s": 0.5})
+    with pytest.raises(DeviceTimeout, match="no reply to auto-print"):
+        async with aclosing(scale.stream()) as stream:
+            async for _ in stream:
+                pass
+
+
+@ALL
+async def test_overload_raises_scale_overload_naming_the_port(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol)
+    emu.overload = True
+    with pytest.raises(ScaleOverload, match="overload") as info:
+        await scale.read()
+    assert info.value.device == scale.name and scale.port in info.value.detail
+    with pytest.raises(ScaleOverload):
+        await scale.read_stable(timeout_s=1.0)
+
+
+@pytest.mark.parametrize(
+    ("protocol", "line", "error", "words"),
+    [
+        ("sbi", "Err 101", DeviceFault, "error 101"),
+        ("sbi", "Stat     ERR 101", DeviceFault, "error 101"),
+        ("sbi", "APP.ERR", DeviceFault, "APP.ERR"),
+        ("ohaus", "ES", CommandRejected, "ES"),
+        ("mtsics", "EL", CommandRejected, "logical error"),
+        ("mtsics", "ES", CommandRejected, "syntax error"),
+    ],
+)
+async def test_error_codes_raise_device_faults(
+    rig: Rig, protocol: BalanceProtocol, line: str, error: type[DeviceFault], words: str
+) -> None:
+    emu, scale = await rig(protocol)
+    emu.fault_line = line
+    with pytest.raises(error, match=words) as info:
+        await scale.read()
+    assert scale.port in info.value.detail
+
+
+@ALL
+async def test_noise_bytes_before_a_line_are_dropped(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=77.0)
+    emu.inject(b"\x00\xff\x13\x80")
+    assert (await scale.read()).mass_mg == 77.0
+    assert emu.received.count(POLL[protocol]) == 1
+
+
+@ALL
+async def test_a_garbled_reply_is_asked_again(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=77.0)
+    emu.inject(b"#@!x")
+    assert (await scale.read()).mass_mg == 77.0
+    assert emu.received.count(POLL[protocol]) == 2
+
+
+@ALL
+async def test_stale_lines_are_not_taken_for_the_reply(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, mass_mg=77.0)
+    emu.send_raw(b"garbage line\r\n" + b"S S     999.0000 g\r\n" + b"  999.000 g\r\n")
+    await asyncio.sleep(0.005)
+    assert (await scale.read()).mass_mg == 77.0
+
+
+@ALL
+async def test_a_silent_balance_times_out_naming_device_port_and_command(
+    rig: Rig, protocol: BalanceProtocol
+) -> None:
+    emu, scale = await rig(protocol, settings={"timeout_s": 0.5})
+    emu.silent = True
+    command = {"sbi": "ESC P", "ohaus": "IP", "mtsics": "SI"}[protocol]
+    with pytest.raises(DeviceTimeout) as info:
+        await scale.read()
+    assert str(info.value) == f"{scale.name}: {scale.port}: no reply to {command} within 0.5 s"
+    emu.silent = False
+    assert (await scale.read()).stable  # no reconnect was needed
+
+
+@ALL
+async def test_reconnects_after_the_link_drops(rig: Rig, protocol: BalanceProtocol) -> None:
+    emu, scale = await rig(protocol, tcp=True, mass_mg=10.0)
+    assert scale.port.startswith("socket://")
+    assert (await scale.read()).mass_mg == 10.0
+    await emu.drop_clients()
+    await until(lambda: not scale.lines.is_open)
+    emu.mass_mg = 11.0
+    assert (await scale.read()).mass_mg == 11.0
+    assert scale.lines.is_open
+
+
+async def test_gives_up_after_a_bounded_number_of_reconnects(rig: Rig) -> None:
+    emu, scale = await rig("sbi", tcp=True, settings={"reconnect_attempts": 2})
+    await emu.stop_tcp()
+    await until(lambda: not scale.lines.is_open)
+    with pytest.raises(LinkLost, match="gave up on ESC P after 2 reconnect attempts") as info:
+        await scale.read()
+    assert info.value.device == "sartorius-sbi" and scale.port in str(info.value)
+
+
+@ALL
+async def test_info_reports_model_serial_and_firmware(rig: Rig, protocol: BalanceProtocol) -> None:
+    _, scale = await rig(protocol, model="ENTRIS224I-1S", serial_number="0037454321", firmware="00-37-09")
+    model = None if protocol == "ohaus" else "ENTRIS224I-1S"  # the Ohaus-style protocol has no model query
+    assert await scale.info() == ScaleInfo(model=model, serial="0037454321", firmware="00-37-09")
+
+
+async def test_connect_warns_that_the_driver_is_unverified(
+    rig: Rig, capsys: pytest.CaptureFixture[str]
+) -> None:
+    await rig("ohaus")
+    assert "Fisherbrand FPRS22 protocol UNVERIFIED" in capsys.readouterr().out
+
+
+async def test_commands_before_connect_are_refused(clock: ScaledClock) -> None:
+    scale = SartoriusScale(SartoriusSbiSettings(driver="sartorius-sbi", port="/dev/null-balance"), clock)
+    with pytest.raises(DeviceNotConnected, match="not connected"):
+        await scale.read()
+
+
+async def test_a_missing_port_names_it(clock: ScaledClock) -> None:
+    scale = SartoriusScale(SartoriusSbiSettings(driver="sartorius-sbi", port="/dev/no-such-balance"), clock)
+    with pytest.raises(DeviceNotConnected, match="/dev/no-such-balance: cannot open"):
+        await scale.connect()
+
+
+async def test_a_pty_refuses_parity_with_a_hint(clock: ScaledClock) -> None:
+    emu = BalanceEmulator("sbi", clock=clock)
+    port = await emu.start_pty()
+    scale = SartoriusScale(SartoriusSbiSettings(driver="sartorius-sbi", port=port, parity="O"), clock)
+    try:
+        with pytest.raises(DeviceNotConnected, match="accepts only 8N1"):
+            await scale.connect()
+    finally:
+        await emu.close()
+
+
+def test_emulate_command_parses() -> None:
+    parser = argparse.ArgumentParser(prog="powderbot")
+    cli_emulate.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["emulate", "balance", "--protocol", "mtsics", "--mass-mg", "12.5"])
+    assert (args.device, args.protocol, args.mass_mg, args.auto_print) == ("balance", "mtsics", 12.5, False)
+    assert callable(args.func)
