@@ -139,8 +139,8 @@ class WeighingController:
             await self.fire("clear")
 
     async def fire(self, event: str, **kwargs: Any) -> None:
-        """Send an event to the statechart (the triggers transitions binds onto this model)."""
-        await getattr(self, event)(**kwargs)
+        """Send an event to the statechart (`trigger` is bound onto this model by transitions)."""
+        await self.trigger(event, **kwargs)  # type: ignore[attr-defined]
 
     # --- helpers -------------------------------------------------------------------------------
     @property

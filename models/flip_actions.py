@@ -47,7 +47,11 @@ class PhysicalAction:
 def observation(w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> np.ndarray:
     """The policy input [w/2, 5·θ(rad), w_goal/2] as float32."""
     return np.array(
-        [w_current_mg * MASS_OBS_SCALE, math.radians(pitch_deg) * PITCH_OBS_SCALE, w_goal_mg * MASS_OBS_SCALE],
+        [
+            w_current_mg * MASS_OBS_SCALE,
+            math.radians(pitch_deg) * PITCH_OBS_SCALE,
+            w_goal_mg * MASS_OBS_SCALE,
+        ],
         dtype=np.float32,
     )
 

@@ -38,17 +38,15 @@ LUMP_SIZE_SIGMA = 0.5  # log-normal spread of lump masses
 
 # Dispensing.
 BOWL_HOLD_EXTRA_DEG = 35.0  # the bowl keeps its layer until well past the angle of repose
-SHAKE_RELEASE_FULL = 0.15  # fraction of the load a full 15.4 mm shake releases near the AoR
+SHAKE_RELEASE_FULL = 0.30  # most of the load a full 15.4 mm shake can release, well past onset
 SHAKE_MAX_MM = 1000.0 / 65.0
-SHAKE_ONSET_BELOW_AOR_DEG = 14.0  # vibration lowers the effective slope ("angle of fall")
-SHAKE_ONSET_WIDTH_DEG = 4.0
+# A full 15.4 mm shake at the reference velocity peaks at about 0.5 g (ω ≈ 17.8 rad/s, a period
+# of about 0.35 s); ω scales with the velocity factor, so the fast profile shakes about 2.5× harder.
+SHAKE_OMEGA_REF_RAD_S = 17.8
+SHAKE_MARGIN_SCALE_DEG = 8.0  # how quickly release saturates past the onset tilt
 REFERENCE_VELOCITY = 0.25  # dynamics factor of the authors' default profile
 SPEED_OVERRUN_GAIN = 0.6  # extra release of free-flowing powder per unit of relative speed
 LUMP_FALL_TILT_MARGIN_DEG = 6.0
-
-
-def _softplus_clip(x: float) -> float:
-    return max(0.0, x)
 
 
 @dataclass(frozen=True)
@@ -175,6 +173,19 @@ def speed_overrun(material: Material, velocity: float) -> float:
     return SPEED_OVERRUN_GAIN * relative * (1.0 - material.cohesion)
 
 
+def shake_acceleration_g(amplitude_mm: float, velocity: float) -> float:
+    """Peak acceleration of the shake, in g: A·ω², with ω proportional to the velocity factor."""
+    omega = SHAKE_OMEGA_REF_RAD_S * velocity / REFERENCE_VELOCITY
+    return amplitude_mm / 1000.0 * omega**2 / 9.81
+
+
+def shake_onset_deg(material: Material, amplitude_mm: float, velocity: float) -> float:
+    """Tilt above which a shake moves the powder: a sliding layer yields when the pulse's
+    acceleration exceeds g·tan(φ − β) (powder-physics notes), i.e. β > φ − atan(a/g)."""
+    a_g = shake_acceleration_g(amplitude_mm, velocity)
+    return heap_angle_deg(material) - math.degrees(math.atan(a_g))
+
+
 @dataclass
 class DispenseModel:
     """The spoon over the vial: tilt it and shake it, powder falls. Synchronous and pure-Python fast.
@@ -205,15 +216,17 @@ class DispenseModel:
         return released
 
     def shake(self, amplitude_mm: float, velocity: float) -> float:
-        """A back-and-forth pulse: releases a share of the load that grows with amplitude and tilt."""
+        """A back-and-forth pulse along the tool axis; powder yields where the pulse's acceleration
+        beats the slope that still holds it (`shake_onset_deg`). A larger amplitude or a faster
+        motion shakes harder, so it mobilises powder at a lower tilt and releases more of it."""
         m = self.material
         if amplitude_mm <= 0.0:
             return 0.0
-        onset = m.angle_of_repose_deg - SHAKE_ONSET_BELOW_AOR_DEG
-        near = 1.0 / (1.0 + math.exp(-(self.tilt_deg - onset) / SHAKE_ONSET_WIDTH_DEG))
-        share = SHAKE_RELEASE_FULL * min(amplitude_mm / SHAKE_MAX_MM, 1.0) * near
-        share *= 1.0 + speed_overrun(m, velocity)
-        expected = self.load.powder_mm3 * m.density_mg_per_mm3 * min(share, 1.0)
+        amplitude_mm = min(amplitude_mm, SHAKE_MAX_MM)
+        margin = self.tilt_deg - shake_onset_deg(m, amplitude_mm, velocity)
+        mobilised = 1.0 - math.exp(-max(0.0, margin) / SHAKE_MARGIN_SCALE_DEG)
+        share = SHAKE_RELEASE_FULL * (amplitude_mm / SHAKE_MAX_MM) * mobilised
+        expected = self.load.powder_mm3 * m.density_mg_per_mm3 * share
         released = self._release_powder(expected)
         released += self._release_lumps(shaking=amplitude_mm / SHAKE_MAX_MM)
         return released

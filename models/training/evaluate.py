@@ -37,7 +37,9 @@ class EvalSummary:
         return asdict(self)
 
 
-def run_episode(episode: DispenseEpisode, controller: Controller, reset: Callable[[], None] | None = None) -> None:
+def run_episode(
+    episode: DispenseEpisode, controller: Controller, reset: Callable[[], None] | None = None
+) -> None:
     if reset is not None:
         reset()
     done = False
@@ -64,7 +66,12 @@ def evaluate(
         velocity = float(velocities[i % len(velocities)])
         load: physics.SpoonLoad = domain.random_load(material, setup_rng).load
         ep = DispenseEpisode(
-            material, load, target_mg, velocity, np.random.default_rng([seed, i, 1]), episode_length=episode_length
+            material,
+            load,
+            target_mg,
+            velocity,
+            np.random.default_rng([seed, i, 1]),
+            episode_length=episode_length,
         )
         run_episode(ep, controller, reset)
         errors.append(ep.error_mg)
