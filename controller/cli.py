@@ -25,6 +25,7 @@ EXIT_INTERRUPTED = 130
 COMMAND_MODULES = [
     "powderbot.controller.cli_sim",
     "powderbot.controller.cli_weigh",
+    "powderbot.controller.cli_doctor",
     "powderbot.controller.cli_emulate",
     "powderbot.controller.cli_fill",
     "powderbot.controller.cli_camera",
