@@ -31,6 +31,9 @@ COMMAND_MODULES = [
     "powderbot.controller.cli_camera",
     "powderbot.controller.cli_policy",
     "powderbot.controller.cli_statechart",
+    "powderbot.controller.cli_daemon",
+    "powderbot.controller.cli_replay",
+    "powderbot.controller.cli_experiments",
 ]
 
 

@@ -18,8 +18,11 @@ from powderbot.controller.materials import library_with
 from powderbot.controller.modes import Mode
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
+from powderbot.controller.session_record import start_recording
 from powderbot.controller.store import JobStore
 from powderbot.drivers.clock import LoopClock, run_fast
+from powderbot.drivers.replay.frames import FRAME_FORMATS
+from powderbot.drivers.replay.recorder import RecordingDevices
 
 OUTCOME_EXIT = {
     Outcome.OK: EXIT_OK,
@@ -49,6 +52,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
     p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="record every driver call, frames and a manifest into DIR (docs/replay.md)")
+    p.add_argument("--record-frames", default="rois", choices=FRAME_FORMATS,
+                   help="frames of --record: rois (npz, ROIs only; default), full (npz), db3 (RealSense)")
     p.set_defaults(func=run)
 
 
@@ -77,6 +84,9 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
     events = EventBus(store, log_events=False)
     policy = load_policy(lab.dispense.policy_model, _lab_dir(args.lab))
     devices = build_devices(lab, material, LoopClock(), seed=request.seed)
+    if args.record is not None:
+        devices = start_recording(devices, args.record, lab, material, request, lab.dispense.policy_model,
+                                  _lab_dir(args.lab), frames=args.record_frames)
     controller = WeighingController(lab, devices, policy, events)
     controller.validate(request)
     store.add(request, status="running")
@@ -87,6 +97,8 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
         if progress is not None:
             progress.cancel()
         await devices.close()
+    if isinstance(devices, RecordingDevices):
+        devices.record_result(result)
     store.record_result(result, "done" if result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE) else
                         ("aborted" if result.outcome is Outcome.ABORTED else "failed"))
     return result

@@ -217,6 +217,15 @@ class SimConfig(_Strict):
     container_mass_g: float | None = Field(default=None, gt=0)  # overrides fill_height_mm
 
 
+class DaemonConfig(_Strict):
+    """`powderbot daemon` defaults; its command line and POWDERBOT_TOKEN override them."""
+
+    host: str = "127.0.0.1"  # any non-loopback address requires a token
+    port: int = Field(default=8765, ge=0, le=65535)
+    token: str | None = Field(default=None, min_length=16)  # bearer token every request must carry
+    max_body_bytes: int = Field(default=65536, ge=1024, le=16 * 1024 * 1024)
+
+
 class LabConfig(_Strict):
     name: str = "lab"
     results_db: str = "powderbot-results.sqlite"
@@ -231,6 +240,7 @@ class LabConfig(_Strict):
     watchdogs: WatchdogConfig = WatchdogConfig()
     devices: Devices = Devices()
     sim: SimConfig = SimConfig()
+    daemon: DaemonConfig = DaemonConfig()
 
     source: str = Field(default="<memory>", exclude=True)
 

@@ -42,6 +42,27 @@ FIXED_SCOOP = ScoopParams(40.0, 15.0)  # the baselines' fixed trajectory, Sectio
 FINAL_STATES = ("idle", "held")
 
 
+def validate_request(lab: LabConfig, request: JobRequest) -> None:
+    """Refuse a job before anything moves: target range, tolerance, mode (JobRejected names the field)."""
+    from powderbot.controller.errors import JobRejected
+
+    d = lab.dispense
+    if not (isinstance(request.target_mg, (int, float)) and math.isfinite(request.target_mg)):
+        raise JobRejected(f"target_mg must be a finite number, got {request.target_mg!r}", "target_mg")
+    if not d.target_min_mg <= request.target_mg <= d.target_max_mg:
+        raise JobRejected(
+            f"target {request.target_mg} mg is outside this lab's range "
+            f"[{d.target_min_mg}, {d.target_max_mg}] mg ({lab.source}, [dispense])",
+            "target_mg",
+        )
+    if request.tolerance_mg is not None and not (0 < request.tolerance_mg <= request.target_mg):
+        raise JobRejected(f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}", "tolerance_mg")
+    try:
+        Mode.parse(request.mode)
+    except ValueError as exc:
+        raise JobRejected(str(exc), "mode") from None
+
+
 class DispensePolicy(Protocol):
     def reset(self) -> None: ...
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> Any: ...
@@ -112,22 +133,7 @@ class WeighingController:
 
     def validate(self, request: JobRequest) -> None:
         """Refuse a job before anything moves: target range, tolerance, mode."""
-        from powderbot.controller.errors import JobRejected
-
-        d = self.lab.dispense
-        if not (isinstance(request.target_mg, (int, float)) and math.isfinite(request.target_mg)):
-            raise JobRejected(f"target_mg must be a finite number, got {request.target_mg!r}")
-        if not d.target_min_mg <= request.target_mg <= d.target_max_mg:
-            raise JobRejected(
-                f"target {request.target_mg} mg is outside this lab's range "
-                f"[{d.target_min_mg}, {d.target_max_mg}] mg ({self.lab.source}, [dispense])"
-            )
-        if request.tolerance_mg is not None and not (0 < request.tolerance_mg <= request.target_mg):
-            raise JobRejected(f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}")
-        try:
-            Mode.parse(request.mode)
-        except ValueError as exc:
-            raise JobRejected(str(exc)) from None
+        validate_request(self.lab, request)
 
     async def abort(self) -> None:
         """Stop the job now: cancels the running stage, retreats safely, records `aborted`."""
@@ -292,6 +298,10 @@ class WeighingController:
     async def clear_fault(self, event: EventData) -> None:
         self._emit("fault_cleared", reason=self.held_reason)
         self.held_reason = ""
+
+    async def record_hold(self, event: EventData) -> None:
+        self.held_reason = event.kwargs.get("reason") or "operator hold"
+        self._emit("hold", reason=self.held_reason)
 
     # --- guards --------------------------------------------------------------------------------
     def is_scoop_accepted(self, event: EventData) -> bool:

@@ -16,7 +16,14 @@ class ConfigError(PowderbotError):
 
 
 class JobRejected(PowderbotError):
-    """A job was refused before anything moved (unknown material, impossible target)."""
+    """A job was refused before anything moved (unknown material, impossible target).
+
+    `field` names the request field at fault, so an API can point at it.
+    """
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 def format_validation_error(path: Path | str, exc: ValidationError, prefix: str = "") -> str:

@@ -71,6 +71,7 @@ class _FastForwardSelector(selectors.DefaultSelector):  # type: ignore[misc, val
         self._ff_loop = loop
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        self._ff_loop.note_turn()
         events = super().select(0)
         if events or (timeout is not None and timeout <= 0):
             return events
@@ -89,7 +90,18 @@ class FastForwardLoop(asyncio.SelectorEventLoop):
 
     def __init__(self) -> None:
         self._virtual_now = 0.0
+        self._last_turn_wall = time.perf_counter()
+        self.max_turn_wall_s = 0.0  # longest wall time one loop turn's callbacks took (the loop's lag)
         super().__init__(_FastForwardSelector(self))
+
+    def reset_lag(self) -> None:
+        self._last_turn_wall = time.perf_counter()
+        self.max_turn_wall_s = 0.0
+
+    def note_turn(self) -> None:
+        now = time.perf_counter()
+        self.max_turn_wall_s = max(self.max_turn_wall_s, now - self._last_turn_wall)
+        self._last_turn_wall = now
 
     def time(self) -> float:
         return self._virtual_now

@@ -244,9 +244,13 @@ class RealSenseCamera:
         self._info = {"colour": str(colour), **_camera_info(device)}
 
     def _stop(self) -> None:
-        pipeline, self._pipeline, self._playback = self._pipeline, None, None
-        if pipeline is not None:
-            pipeline.stop()
+        # Stop while the playback device is still referenced: releasing it first aborts the process
+        # ("pure virtual method called") once a frame has been read.
+        try:
+            if self._pipeline is not None:
+                self._pipeline.stop()
+        finally:
+            self._pipeline = self._playback = self._align = None
 
     def _next_frame(self, timeout_s: float) -> Frame:
         assert self._pipeline is not None

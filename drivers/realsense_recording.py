@@ -59,59 +59,56 @@ def write_recording(
     device = rs.software_device()
     device.register_info(rs.camera_info.name, "powderbot synthetic recording")
     device.register_info(rs.camera_info.serial_number, "synthetic")
-    colour_sensor = device.add_sensor("Color")
-    colour_profile = colour_sensor.add_video_stream(
+    # One sensor for both streams, as on a D405 (colour comes from the stereo module): a playback
+    # device dispatches each sensor on its own thread, and two sensors race each other's frames.
+    sensor = device.add_sensor("Stereo Module")
+    colour_profile = sensor.add_video_stream(
         _video_stream(rs.stream.color, rs.format.bgr8, 3, width, height, fps, uid=0, width_ref=width)
     ).as_video_stream_profile()
-    depth_sensor = depth_profile = None
+    profiles = [colour_profile]
+    depth_profile = None
     if depth_first is not None:
         d_h, d_w = depth_first.shape[:2]
-        depth_sensor = device.add_sensor("Depth")
-        depth_profile = depth_sensor.add_video_stream(
+        depth_profile = sensor.add_video_stream(
             _video_stream(rs.stream.depth, rs.format.z16, 2, d_w, d_h, fps, uid=1, width_ref=d_w), True
         ).as_video_stream_profile()
-        depth_sensor.add_read_only_option(rs.option.depth_units, depth_units_m)
+        sensor.add_read_only_option(rs.option.depth_units, depth_units_m)
         depth_profile.register_extrinsics_to(colour_profile, _identity_extrinsics())
         device.create_matcher(rs.matchers.default)
+        profiles.append(depth_profile)
 
     recorder = rs.recorder(str(path), device)
-    sensors = [(colour_sensor, colour_profile)]
-    if depth_sensor is not None:
-        sensors.append((depth_sensor, depth_profile))
-    queues = []
-    for sensor, profile in sensors:
-        sensor.open(profile)
-        queues.append(rs.frame_queue(1))  # nobody reads these; the recorder taps the sensor itself
-        sensor.start(queues[-1])
+    sensor.open(profiles)
+    queue = rs.frame_queue(1)  # nobody reads it; the recorder taps the sensor itself
+    sensor.start(queue)
     count = 0
     try:
         for index, colour in enumerate(colour_iter):
             timestamp_ms = index * 1000.0 / fps
             pixels = _checked(colour, (height, width, 3), np.uint8, f"{path}: frame {index}")
-            _submit(colour_sensor, colour_profile, pixels, 3, index, timestamp_ms)
+            _submit(sensor, colour_profile, pixels, 3, index, timestamp_ms)
             if depth_iter is not None and depth_first is not None:
                 depth_frame = next(depth_iter, None)
                 if depth_frame is None:
                     raise ValueError(f"{path}: depth ran out at frame {index}")
                 d = _checked(depth_frame, depth_first.shape, np.uint16, f"{path}: depth frame {index}")
-                _submit(depth_sensor, depth_profile, d, 2, index, timestamp_ms, depth_units_m)
+                _submit(sensor, depth_profile, d, 2, index, timestamp_ms, depth_units_m)
             count += 1
         if depth_iter is not None and next(depth_iter, None) is not None:
             raise ValueError(f"{path}: more depth frames than colour frames")
     except BaseException:
-        _close(sensors)
+        _close(sensor)
         del recorder
         path.unlink(missing_ok=True)  # never leave a truncated recording behind
         raise
-    _close(sensors)
+    _close(sensor)
     del recorder  # the file is flushed and closed when the recorder is destroyed
     return count
 
 
-def _close(sensors: list[tuple[rs.software_sensor, rs.video_stream_profile]]) -> None:
-    for sensor, _ in sensors:
-        sensor.stop()
-        sensor.close()
+def _close(sensor: rs.software_sensor) -> None:
+    sensor.stop()
+    sensor.close()
 
 
 def _submit(

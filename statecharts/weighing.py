@@ -228,7 +228,7 @@ WEIGHING = Statechart(
         ),
         _s("aborted", activity="do_report_aborted", done="reset", doc="Operator abort recorded."),
         _s("depleted", activity="do_alert_depleted", done="alerted", doc="Source container needs refill."),
-        _s("held", doc="Needs the operator: clear returns to idle."),
+        _s("held", doc="Needs the operator: clear (or resume) returns to idle."),
     ),
     transitions=(
         _t("power_on", "off", "idle", before=("connect_devices",)),
@@ -274,6 +274,8 @@ WEIGHING = Statechart(
         _t("alerted", "depleted", "held"),
         _t("reset", "aborted", "idle"),
         _t("clear", "held", "idle", before=("clear_fault",)),
+        _t("hold", "idle", "held", before=("record_hold",)),  # operator: take no jobs until resume
+        _t("resume", "held", "idle", before=("clear_fault",)),  # the operator's name for clear
         *(_t("fault", s, "held", before=("record_fault",)) for s in _NOT_EXECUTING),
     ),
     after_state_change=("record_transition",),

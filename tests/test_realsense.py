@@ -138,8 +138,9 @@ async def test_end_of_recording_is_typed_and_prompt(recording) -> None:
 class StalledPipeline:
     """A live pipeline whose camera went quiet: each wait blocks for its whole timeout."""
 
-    def __init__(self, real) -> None:
+    def __init__(self, real, playback) -> None:
         self.real = real
+        self.playback = playback  # released only after stop(), as the driver does
 
     def try_wait_for_frames(self, timeout_ms: int) -> tuple[bool, None]:
         time.sleep(timeout_ms / 1000)
@@ -162,7 +163,7 @@ async def test_stalled_camera_times_out_without_blocking_the_loop(recording) -> 
 
     try:
         await camera.frame()
-        camera._pipeline, camera._playback = StalledPipeline(camera._pipeline), None
+        camera._pipeline, camera._playback = StalledPipeline(camera._pipeline, camera._playback), None
         task = asyncio.create_task(ticker())
         with pytest.raises(DeviceTimeout, match="no colour frame within 0.3 s") as info:
             await camera.frame(timeout_s=0.3)

@@ -151,6 +151,10 @@ class RecordingModel:
         self.calls.append("clear_fault")
         self.fault_error = None
 
+    def record_hold(self, event: EventData) -> None:
+        self.calls.append("record_hold")
+        self.stop_reason = event.kwargs.get("reason", "hold")
+
     def record_transition(self, event: EventData) -> None:
         self.trace.append(self.state)
 
@@ -234,6 +238,18 @@ async def test_depleted_retreats_alerts_and_holds() -> None:
     assert model.calls[-3:] == ["record_depleted", "do_retreat", "do_alert_depleted"]
     await model.clear()  # type: ignore[attr-defined]
     assert model.state == "idle"
+
+
+async def test_operator_hold_from_idle_then_resume_returns_to_idle() -> None:
+    model = RecordingModel()
+    make(model)
+    await model.power_on()  # type: ignore[attr-defined]
+    await model.hold(reason="restock")  # type: ignore[attr-defined]
+    assert model.state == "held" and model.stop_reason == "restock"
+    assert await model.may_start() is False  # type: ignore[attr-defined]
+    await model.resume()  # type: ignore[attr-defined]
+    assert model.state == "idle"
+    assert model.calls[-2:] == ["record_hold", "clear_fault"]
 
 
 async def test_abort_cancels_long_dispense_step_and_reaches_aborted() -> None:

@@ -10,7 +10,7 @@ from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import DeviceNotConnected
 from powderbot.drivers.fr3_kinematics import READY_Q, Fr3Kinematics
 from powderbot.drivers.protocols import ArmState, Clock, DynamicsFactor, ToolPose, Waypoint
-from powderbot.drivers.safety import check_path
+from powderbot.drivers.safety import PathViolation, check_path, zone_violation
 from powderbot.drivers.sim.world import PowderWorld
 
 # Cartesian speed of the TCP at a velocity factor of 1 (FR3 allows 3 m/s; the authors' paths are
@@ -18,6 +18,7 @@ from powderbot.drivers.sim.world import PowderWorld
 MAX_SPEED_M_S = 0.5
 MAX_ROTATION_DEG_S = 90.0
 SETTLE_OVERHEAD_S = 0.15  # acceleration, deceleration and the controller's motion start-up
+REACH_CHECK_EVERY = 10
 
 
 class SimArm:
@@ -63,7 +64,13 @@ class SimArm:
         self._require()
         poses = [w.pose for w in waypoints]
         self.world.check_path(poses)
-        joints = check_path(waypoints, self.safe_zone, self.kinematics, self._q, device=self.name)
+        motions_zone_check(poses, self.safe_zone, self.name)
+        # Reach is solved on every REACH_CHECK_EVERY-th waypoint (and the last): dense paths such as
+        # the 100-point scoop are a fraction of a millimetre apart, and check_path itself subdivides
+        # any longer step, so this is as safe and keeps the event loop responsive.
+        checked = [i for i in range(len(waypoints)) if i % REACH_CHECK_EVERY == 0 or i == len(waypoints) - 1]
+        solved = check_path([waypoints[i] for i in checked], self.safe_zone, self.kinematics, self._q, device=self.name)
+        joints = _fill_joints(checked, solved, len(waypoints))
         self.stopped = False
         durations = _segment_durations(self.world.tcp, waypoints, dynamics.velocity)
         done = 0
@@ -120,7 +127,22 @@ def _segment_durations(start: ToolPose, waypoints: list[Waypoint], velocity: flo
     return durations
 
 
-def joint_array(state: ArmState) -> np.ndarray:
-    return np.asarray(state.joint_positions_rad)
+def motions_zone_check(poses: list[ToolPose], zone: SafeZone, device: str) -> None:
+    """Every waypoint inside the safe-zone box, before any reach computation."""
+    for i, pose in enumerate(poses):
+        reason = zone_violation(pose, zone)
+        if reason is not None:
+            raise PathViolation(device, i, pose, reason)
+
+
+def _fill_joints(checked: list[int], solved: list[np.ndarray], n: int) -> list[np.ndarray]:
+    """Joint vectors for every waypoint: each unchecked one takes the next checked solution."""
+    out: list[np.ndarray] = []
+    k = 0
+    for i in range(n):
+        while checked[k] < i:
+            k += 1
+        out.append(solved[k])
+    return out
 
 

@@ -23,7 +23,8 @@ BENCH_BGR = (92, 98, 104)
 CONTAINER_FLOOR_BGR = (60, 85, 125)  # amber glass seen from above
 BLADE_BGR = (150, 148, 146)
 SPOON_SHADE = 0.93  # the gripper shades the spatula a little relative to the container
-NOISE_BANK = 12
+NOISE_BANK = 6  # pre-drawn sensor-noise frames, picked at random per frame
+NOISE_TILE = (127, 163)
 EDGE_JITTER = 0.04  # relative sd of the visible powder area between frames
 
 
@@ -62,13 +63,10 @@ class SimCamera:
         self.stalled = False
         self.drop_next = 0
         self._base_cache: dict[tuple[float, bool], np.ndarray] = {}
-        shape = (camera.height_px, camera.width_px, 3)
-        noise_rng = np.random.default_rng(world.seed + 7919)
-        self._noise_unit = [noise_rng.normal(0.0, 1.0, shape).astype(np.float32) for _ in range(NOISE_BANK)]
         self._noise: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
 
     async def connect(self) -> None:
-        return None
+        self._noise_pair(0)  # draw the sensor-noise bank now, not in the middle of a job
 
     async def close(self) -> None:
         return None
@@ -115,9 +113,14 @@ class SimCamera:
     def _noise_pair(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.lux not in self._noise:
             _, _, sigma = lighting(self.lux)
+            h, w = self.camera.height_px, self.camera.width_px
+            noise_rng = np.random.default_rng(self.world.seed + 7919)
             pairs = []
-            for unit in self._noise_unit:
-                scaled = unit * sigma
+            for _ in range(NOISE_BANK):
+                # A tile of odd size repeated over the frame: cheap to draw, no visible seams in an ROI.
+                tile = noise_rng.standard_normal((NOISE_TILE[0], NOISE_TILE[1], 3), dtype=np.float32)
+                reps = (-(-h // NOISE_TILE[0]), -(-w // NOISE_TILE[1]), 1)
+                scaled = np.tile(tile, reps)[:h, :w] * sigma
                 pairs.append((np.clip(scaled, 0, 255).astype(np.uint8), np.clip(-scaled, 0, 255).astype(np.uint8)))
             self._noise[self.lux] = pairs
         return self._noise[self.lux][k]
