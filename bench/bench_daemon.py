@@ -23,8 +23,20 @@ import numpy as np
 
 
 def start_daemon(tmp: Path, speedup: float) -> tuple[subprocess.Popen[bytes], str]:
-    cmd = [sys.executable, "-m", "powderbot.controller.cli", "daemon", "--port", "0", "--db",
-           str(tmp / "bench.sqlite"), "--speedup", str(speedup), "--log-level", "WARNING"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "powderbot.controller.cli",
+        "daemon",
+        "--port",
+        "0",
+        "--db",
+        str(tmp / "bench.sqlite"),
+        "--speedup",
+        str(speedup),
+        "--log-level",
+        "WARNING",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp / "stderr.txt", "wb"))  # noqa: SIM115
     assert proc.stdout is not None
     line = proc.stdout.readline().decode()
@@ -33,8 +45,9 @@ def start_daemon(tmp: Path, speedup: float) -> tuple[subprocess.Popen[bytes], st
     return proc, line.rsplit(" on ", 1)[1].strip()
 
 
-async def client(session: aiohttp.ClientSession, url: str, period_s: float, until: asyncio.Event,
-                 latencies: list[float]) -> None:
+async def client(
+    session: aiohttp.ClientSession, url: str, period_s: float, until: asyncio.Event, latencies: list[float]
+) -> None:
     next_at = time.perf_counter()
     while not until.is_set():
         t0 = time.perf_counter()
@@ -51,13 +64,16 @@ async def run(args: argparse.Namespace, url: str) -> None:
             pass
         ids = []
         for i in range(args.jobs):
-            async with session.post(f"{url}/jobs", json={"material": ["NaCl", "sugar", "flour"][i % 3],
-                                                          "target_mg": 15.0}) as resp:
+            async with session.post(
+                f"{url}/jobs", json={"material": ["NaCl", "sugar", "flour"][i % 3], "target_mg": 15.0}
+            ) as resp:
                 ids.append((await resp.json())["id"])
         done = asyncio.Event()
         latencies: list[float] = []
         period = args.clients / args.rate
-        tasks = [asyncio.create_task(client(session, url, period, done, latencies)) for _ in range(args.clients)]
+        tasks = [
+            asyncio.create_task(client(session, url, period, done, latencies)) for _ in range(args.clients)
+        ]
         started = time.perf_counter()
         while True:  # until the last job ends; polled through the same API the load uses
             async with session.get(f"{url}/jobs/{ids[-1]}") as resp:
@@ -71,11 +87,17 @@ async def run(args: argparse.Namespace, url: str) -> None:
             lag = (await resp.json())["loop_lag_ms"]
     ms = np.array(latencies) * 1000.0
     p50, p99 = np.percentile(ms, [50, 99])
-    print(f"{args.jobs} jobs in {wall:.1f} s wall at speedup {args.speedup:g}; "
-          f"{ms.size} GET /state from {args.clients} clients at ≤ {args.rate:g}/s")
-    print(f"GET /state latency: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {ms.max():.2f} ms (target p99 ≤ 5 ms)")
-    print(f"event-loop lag: p50 {lag['p50']:.2f} ms, p99 {lag['p99']:.2f} ms, worst {lag['max']:.2f} ms "
-          f"({lag['samples']} samples)")
+    print(
+        f"{args.jobs} jobs in {wall:.1f} s wall at speedup {args.speedup:g}; "
+        f"{ms.size} GET /state from {args.clients} clients at ≤ {args.rate:g}/s"
+    )
+    print(
+        f"GET /state latency: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {ms.max():.2f} ms (target p99 ≤ 5 ms)"
+    )
+    print(
+        f"event-loop lag: p50 {lag['p50']:.2f} ms, p99 {lag['p99']:.2f} ms, worst {lag['max']:.2f} ms "
+        f"({lag['samples']} samples)"
+    )
 
 
 def main() -> None:

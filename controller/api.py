@@ -68,8 +68,13 @@ class ApiError(Exception):
         self.errors = errors or [{"field": field, "message": message}]
 
 
-def error_response(status: int, message: str, field: str | None = None, errors: list[dict] | None = None,
-                   headers: dict[str, str] | None = None) -> web.Response:
+def error_response(
+    status: int,
+    message: str,
+    field: str | None = None,
+    errors: list[dict] | None = None,
+    headers: dict[str, str] | None = None,
+) -> web.Response:
     body = {"error": message, "field": field, "errors": errors or [{"field": field, "message": message}]}
     return web.json_response(body, status=status, headers=headers)
 
@@ -103,7 +108,9 @@ def auth_middleware(token: str | None) -> Callable[..., Awaitable[web.StreamResp
         if expected is not None:
             given = request.headers.get("Authorization", "").encode()
             if not hmac.compare_digest(given, expected):
-                raise ApiError(401, "missing or wrong bearer token (Authorization: Bearer <token>)", "Authorization")
+                raise ApiError(
+                    401, "missing or wrong bearer token (Authorization: Bearer <token>)", "Authorization"
+                )
         return await handler(request)
 
     return check
@@ -274,7 +281,9 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
         while not closing.is_set():
             getter = asyncio.ensure_future(queue.get())
             stopper = asyncio.ensure_future(closing.wait())
-            done, _ = await asyncio.wait({getter, stopper}, timeout=SSE_HEARTBEAT_S, return_when="FIRST_COMPLETED")
+            done, _ = await asyncio.wait(
+                {getter, stopper}, timeout=SSE_HEARTBEAT_S, return_when="FIRST_COMPLETED"
+            )
             stopper.cancel()
             if getter not in done:
                 getter.cancel()
@@ -291,8 +300,12 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
 
 
 # --- the application -------------------------------------------------------------------------------
-def build_app(daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor) -> web.Application:
-    app = web.Application(middlewares=[errors_middleware, auth_middleware(token)], client_max_size=max_body_bytes)
+def build_app(
+    daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor
+) -> web.Application:
+    app = web.Application(
+        middlewares=[errors_middleware, auth_middleware(token)], client_max_size=max_body_bytes
+    )
     app[DAEMON] = daemon
     app[LAG] = lag
     app[CLOSING] = asyncio.Event()
@@ -325,14 +338,23 @@ def _ref(name: str) -> dict[str, str]:
 
 
 def _responses(ok: int, ok_schema: dict[str, Any] | None, description: str, *errors: int) -> dict[str, Any]:
-    reasons = {400: "malformed JSON", 401: "missing or wrong bearer token", 404: "no such job or route",
-               409: "not possible in the current state", 413: "request body too large",
-               422: "a field is invalid (the error names it)", 500: "internal error"}
+    reasons = {
+        400: "malformed JSON",
+        401: "missing or wrong bearer token",
+        404: "no such job or route",
+        409: "not possible in the current state",
+        413: "request body too large",
+        422: "a field is invalid (the error names it)",
+        500: "internal error",
+    }
     media = "image/svg+xml" if ok_schema is None else "application/json"
     schema = {"type": "string"} if ok_schema is None else ok_schema
     out: dict[str, Any] = {str(ok): {"description": description, "content": {media: {"schema": schema}}}}
     for code in (401, *errors):
-        out[str(code)] = {"description": reasons[code], "content": {"application/json": {"schema": _ref("Error")}}}
+        out[str(code)] = {
+            "description": reasons[code],
+            "content": {"application/json": {"schema": _ref("Error")}},
+        }
     return out
 
 
@@ -383,47 +405,106 @@ def openapi() -> dict[str, Any]:
     }
     paging = [
         {"name": "status", "in": "query", "required": False, "schema": {"enum": list(STATUSES)}},
-        {"name": "limit", "in": "query", "required": False,
-         "schema": {"type": "integer", "minimum": 1, "maximum": 1000}},
+        {
+            "name": "limit",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "integer", "minimum": 1, "maximum": 1000},
+        },
     ]
     event_paging = [
         {"name": "after", "in": "query", "required": False, "schema": {"type": "integer", "minimum": 0}},
-        {"name": "limit", "in": "query", "required": False,
-         "schema": {"type": "integer", "minimum": 1, "maximum": 100000}},
+        {
+            "name": "limit",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "integer", "minimum": 1, "maximum": 100000},
+        },
     ]
     paths = {
         "/jobs": {
-            "post": {"summary": "queue a weighing job", "requestBody": _body("JobSubmission", True),
-                     "responses": _responses(201, obj, "queued: {id, status}", 400, 413, 422)},
-            "get": {"summary": "jobs in submission order", "parameters": paging,
-                    "responses": _responses(200, obj, "{jobs: [...]}", 422)},
+            "post": {
+                "summary": "queue a weighing job",
+                "requestBody": _body("JobSubmission", True),
+                "responses": _responses(201, obj, "queued: {id, status}", 400, 413, 422),
+            },
+            "get": {
+                "summary": "jobs in submission order",
+                "parameters": paging,
+                "responses": _responses(200, obj, "{jobs: [...]}", 422),
+            },
         },
-        "/jobs/{id}": {"get": {"summary": "one job with its result", "parameters": [job_id],
-                               "responses": _responses(200, _ref("Job"), "the job", 404)}},
-        "/jobs/{id}/events": {"get": {"summary": "a job's stored events", "parameters": [job_id, *event_paging],
-                                      "responses": _responses(200, obj, "{job_id, events}", 404, 422)}},
-        "/jobs/{id}/cancel": {"post": {"summary": "cancel a queued job", "parameters": [job_id],
-                                       "responses": _responses(200, _ref("Job"), "cancelled", 404, 409)}},
-        "/abort": {"post": {"summary": "abort the running job (safe retreat)",
-                            "responses": _responses(202, obj, "{aborting: id}", 409)}},
-        "/hold": {"post": {"summary": "hold the cell (after the running job, if any)",
-                           "requestBody": _body("HoldRequest", False),
-                           "responses": _responses(200, _ref("State"), "state", 400, 409, 413, 422)}},
-        "/resume": {"post": {"summary": "leave held and carry on with the queue",
-                             "responses": _responses(200, _ref("State"), "state", 400, 413)}},
-        "/state": {"get": {"summary": "controller state, held reason, current job",
-                           "responses": _responses(200, _ref("State"), "state")}},
-        "/statechart.svg": {"get": {"summary": "the statechart with the current state highlighted",
-                                    "responses": _responses(200, None, "SVG")}},
-        "/events": {"get": {"summary": "server-sent events: transitions, fill samples, scale readings, jobs",
-                            "parameters": [{"name": "job", "in": "query", "required": False,
-                                            "schema": {"type": "string"}}],
-                            "responses": {"200": {"description": "text/event-stream",
-                                                  "content": {"text/event-stream": {"schema": {"type": "string"}}}},
-                                          "401": {"description": "missing or wrong bearer token"}}}},
+        "/jobs/{id}": {
+            "get": {
+                "summary": "one job with its result",
+                "parameters": [job_id],
+                "responses": _responses(200, _ref("Job"), "the job", 404),
+            }
+        },
+        "/jobs/{id}/events": {
+            "get": {
+                "summary": "a job's stored events",
+                "parameters": [job_id, *event_paging],
+                "responses": _responses(200, obj, "{job_id, events}", 404, 422),
+            }
+        },
+        "/jobs/{id}/cancel": {
+            "post": {
+                "summary": "cancel a queued job",
+                "parameters": [job_id],
+                "responses": _responses(200, _ref("Job"), "cancelled", 404, 409),
+            }
+        },
+        "/abort": {
+            "post": {
+                "summary": "abort the running job (safe retreat)",
+                "responses": _responses(202, obj, "{aborting: id}", 409),
+            }
+        },
+        "/hold": {
+            "post": {
+                "summary": "hold the cell (after the running job, if any)",
+                "requestBody": _body("HoldRequest", False),
+                "responses": _responses(200, _ref("State"), "state", 400, 409, 413, 422),
+            }
+        },
+        "/resume": {
+            "post": {
+                "summary": "leave held and carry on with the queue",
+                "responses": _responses(200, _ref("State"), "state", 400, 413),
+            }
+        },
+        "/state": {
+            "get": {
+                "summary": "controller state, held reason, current job",
+                "responses": _responses(200, _ref("State"), "state"),
+            }
+        },
+        "/statechart.svg": {
+            "get": {
+                "summary": "the statechart with the current state highlighted",
+                "responses": _responses(200, None, "SVG"),
+            }
+        },
+        "/events": {
+            "get": {
+                "summary": "server-sent events: transitions, fill samples, scale readings, jobs",
+                "parameters": [
+                    {"name": "job", "in": "query", "required": False, "schema": {"type": "string"}}
+                ],
+                "responses": {
+                    "200": {
+                        "description": "text/event-stream",
+                        "content": {"text/event-stream": {"schema": {"type": "string"}}},
+                    },
+                    "401": {"description": "missing or wrong bearer token"},
+                },
+            }
+        },
         "/metrics": {"get": {"summary": "event loop lag", "responses": _responses(200, obj, "metrics")}},
-        "/metrics/reset": {"post": {"summary": "restart the lag window",
-                                    "responses": _responses(200, obj, "metrics")}},
+        "/metrics/reset": {
+            "post": {"summary": "restart the lag window", "responses": _responses(200, obj, "metrics")}
+        },
         "/openapi.json": {"get": {"summary": "this document", "responses": _responses(200, obj, "OpenAPI")}},
     }
     return {

@@ -26,8 +26,13 @@ from powderbot.controller.modes import Mode
 
 DEFAULT_URL = "http://127.0.0.1:8765"
 FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
-STATUS_EXIT = {"done": EXIT_OK, "failed": EXIT_DEVICE, "interrupted": EXIT_DEVICE,
-               "aborted": EXIT_ABORTED, "cancelled": EXIT_ABORTED}
+STATUS_EXIT = {
+    "done": EXIT_OK,
+    "failed": EXIT_DEVICE,
+    "interrupted": EXIT_DEVICE,
+    "aborted": EXIT_ABORTED,
+    "cancelled": EXIT_ABORTED,
+}
 
 
 class DaemonUnavailable(PowderbotError):
@@ -54,9 +59,15 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--db", type=Path, default=None, help="job store (default: the lab file's results_db)")
     p.add_argument("--log-file", type=Path, default=None, help="also write JSON-line logs here")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    p.add_argument("--token", default=None, help="bearer token (default: $POWDERBOT_TOKEN, then [daemon] token)")
-    p.add_argument("--speedup", type=float, default=None,
-                   help="simulated robot time per wall second (default: [sim] speedup; real devices: 1)")
+    p.add_argument(
+        "--token", default=None, help="bearer token (default: $POWDERBOT_TOKEN, then [daemon] token)"
+    )
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        help="simulated robot time per wall second (default: [sim] speedup; real devices: 1)",
+    )
     p.set_defaults(func=_run_daemon)
 
 
@@ -111,7 +122,9 @@ class Client:
             payload = _error_payload(exc)
             if exc.code == 409:
                 return exc.code, payload
-            raise DaemonUnavailable(f"{method} {path}: {exc.code} {payload.get('error', exc.reason)}") from None
+            raise DaemonUnavailable(
+                f"{method} {path}: {exc.code} {payload.get('error', exc.reason)}"
+            ) from None
         except (urllib.error.URLError, OSError) as exc:
             reason = getattr(exc, "reason", exc)
             raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {reason}") from None
@@ -121,9 +134,13 @@ class Client:
         try:
             resp = urllib.request.urlopen(self._request("GET", path, None), timeout=60.0)  # > the heartbeat
         except urllib.error.HTTPError as exc:
-            raise DaemonUnavailable(f"GET {path}: {exc.code} {_error_payload(exc).get('error', exc.reason)}") from None
+            raise DaemonUnavailable(
+                f"GET {path}: {exc.code} {_error_payload(exc).get('error', exc.reason)}"
+            ) from None
         except (urllib.error.URLError, OSError) as exc:
-            raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}") from None
+            raise DaemonUnavailable(
+                f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}"
+            ) from None
         with resp:
             kind, data = "message", []
             for raw in resp:
@@ -146,9 +163,14 @@ def _error_payload(exc: urllib.error.HTTPError) -> dict[str, Any]:
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--url", default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
-                   help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})")
-    p.add_argument("--token", default=os.environ.get("POWDERBOT_TOKEN"), help="bearer token (default $POWDERBOT_TOKEN)")
+    p.add_argument(
+        "--url",
+        default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
+        help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})",
+    )
+    p.add_argument(
+        "--token", default=os.environ.get("POWDERBOT_TOKEN"), help="bearer token (default $POWDERBOT_TOKEN)"
+    )
     p.add_argument("--json", action="store_true", help="print the daemon's JSON answer")
 
 
@@ -160,7 +182,9 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode])
     p.add_argument("--label", default="", help="free text kept with the job")
     p.add_argument("--seed", type=int, default=None, help="simulated lab seed")
-    p.add_argument("--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)")
+    p.add_argument(
+        "--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)"
+    )
     _client_args(p)
     p.set_defaults(func=_submit)
 
@@ -227,8 +251,10 @@ def _jobs(args: argparse.Namespace) -> int:
     for job in data["jobs"]:
         req = job["request"]
         final = "—" if job.get("final_mg") is None else f"{job['final_mg']:.1f}"
-        lines.append(f"{job['id']:<13} {job['status']:<12} {req['material']:<10} {req['target_mg']:>8g} "
-                     f"{final:>8}  {req.get('label', '')}")
+        lines.append(
+            f"{job['id']:<13} {job['status']:<12} {req['material']:<10} {req['target_mg']:>8g} "
+            f"{final:>8}  {req.get('label', '')}"
+        )
     _print(args, data, "\n".join(lines))
     return EXIT_OK
 
@@ -264,7 +290,9 @@ def _watch(args: argparse.Namespace) -> int:
     query = f"?job={args.job}" if args.job else ""
     for kind, data in client.stream(f"/events{query}"):
         if kind == "state":  # connected: a job may have ended before we subscribed
-            print(f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else ""))
+            print(
+                f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else "")
+            )
             if args.job and (job := client.call("GET", f"/jobs/{args.job}")[1])["status"] in FINISHED:
                 return _finished(job)
             continue
@@ -292,13 +320,17 @@ def watch_line(kind: str, event: dict[str, Any]) -> str | None:
     if kind == "transition" and d.get("state"):
         return f"[{job}] · {d['state']}"
     if kind == "scoop_attempt":
-        return (f"[{job}]   scoop {d['index']}: θ={d['pitch_deg']:.0f}° D={d['depth_mm']:.0f} mm "
-                f"P_fill={d['p_fill']:.1f}% → {d['verdict']}")
+        return (
+            f"[{job}]   scoop {d['index']}: θ={d['pitch_deg']:.0f}° D={d['depth_mm']:.0f} mm "
+            f"P_fill={d['p_fill']:.1f}% → {d['verdict']}"
+        )
     if kind == "dispense_step":
         target = d["reading_mg"] - d["error_mg"]
         filled = 0 if target <= 0 else max(0, min(20, round(20 * d["reading_mg"] / target)))
-        return (f"[{job}]   dispense {d['index']}: [{'#' * filled}{'.' * (20 - filled)}] "
-                f"{d['reading_mg']:.1f}/{target:g} mg (error {d['error_mg']:+.1f})")
+        return (
+            f"[{job}]   dispense {d['index']}: [{'#' * filled}{'.' * (20 - filled)}] "
+            f"{d['reading_mg']:.1f}/{target:g} mg (error {d['error_mg']:+.1f})"
+        )
     if kind in ("fault", "operator_alert", "hold"):
         return f"[{job}] ! {kind}: {d.get('reason') or d.get('message')}"
     return None

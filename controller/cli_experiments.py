@@ -66,6 +66,9 @@ def _common(p: argparse.ArgumentParser, workers: int, out: str) -> None:
 
 
 def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[LabConfig, list[Material]]:
+    from powderbot.controller.experiments.runner import quiet_logging
+
+    quiet_logging()
     lab = load_lab(args.lab)
     if simulated_only and not lab.is_simulated:
         raise ConfigError(

@@ -56,7 +56,9 @@ def validate_request(lab: LabConfig, request: JobRequest) -> None:
             "target_mg",
         )
     if request.tolerance_mg is not None and not (0 < request.tolerance_mg <= request.target_mg):
-        raise JobRejected(f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}", "tolerance_mg")
+        raise JobRejected(
+            f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}", "tolerance_mg"
+        )
     try:
         Mode.parse(request.mode)
     except ValueError as exc:

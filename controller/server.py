@@ -72,8 +72,13 @@ async def serve(options: ServeOptions) -> int:
     # WAL + NORMAL: every event survives a killed daemon (what recovery needs) without an fsync
     # per event, which costs ~5 ms of event-loop time each on an ordinary disk.
     store = JobStore(options.db, synchronous="NORMAL")
-    daemon = Daemon(lab, store, options.library, load_policy(lab.dispense.policy_model, options.lab_dir),
-                    ScaledClock(options.speedup))
+    daemon = Daemon(
+        lab,
+        store,
+        options.library,
+        load_policy(lab.dispense.policy_model, options.lab_dir),
+        ScaledClock(options.speedup),
+    )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -87,8 +92,15 @@ async def serve(options: ServeOptions) -> int:
         await site.start()
         host, port = runner.addresses[0][:2]
         url = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
-        log.info("daemon_listening", url=url, db=str(options.db), lab=lab.source, speedup=options.speedup,
-                 state=daemon.cell.state, auth=options.token is not None)
+        log.info(
+            "daemon_listening",
+            url=url,
+            db=str(options.db),
+            lab=lab.source,
+            speedup=options.speedup,
+            state=daemon.cell.state,
+            auth=options.token is not None,
+        )
         print(f"powderbot daemon listening on {url}", flush=True)  # the one stdout line: readiness
         await stop.wait()
         log.info("daemon_stopping", state=daemon.cell.state, current_job=daemon.current_job)

@@ -48,8 +48,20 @@ class DaemonProcess:
 
     def start(self) -> DaemonProcess:
         self.starts += 1
-        cmd = [sys.executable, "-m", "powderbot.controller.cli", "daemon", "--port", "0", "--db", str(self.db),
-               "--speedup", str(self.speedup), "--log-file", str(self.tmp / "daemon.jsonl")]
+        cmd = [
+            sys.executable,
+            "-m",
+            "powderbot.controller.cli",
+            "daemon",
+            "--port",
+            "0",
+            "--db",
+            str(self.db),
+            "--speedup",
+            str(self.speedup),
+            "--log-file",
+            str(self.tmp / "daemon.jsonl"),
+        ]
         if self.token:
             cmd += ["--token", self.token]
         stderr = open(self.tmp / f"stderr-{self.starts}.txt", "wb")  # noqa: SIM115 - the child owns it
@@ -117,7 +129,9 @@ class EventStream:
 
 
 async def open_stream(http: aiohttp.ClientSession, d: DaemonProcess) -> EventStream:
-    response = await http.get(f"{d.url}/events", headers=d.headers(), timeout=aiohttp.ClientTimeout(total=None))
+    response = await http.get(
+        f"{d.url}/events", headers=d.headers(), timeout=aiohttp.ClientTimeout(total=None)
+    )
     assert response.status == 200
     stream = EventStream(response)
     kind, _ = await stream.next()
@@ -156,12 +170,22 @@ async def test_three_jobs_submitted_at_once_complete_in_order_with_results_persi
     daemon: DaemonProcess, http: aiohttp.ClientSession
 ) -> None:
     stream = await open_stream(http, daemon)
-    ids = await asyncio.gather(*(submit(http, daemon, material=m, label=f"n{i}")
-                                 for i, m in enumerate(["NaCl", "sugar", "semolina"])))
+    ids = await asyncio.gather(
+        *(
+            submit(http, daemon, material=m, label=f"n{i}")
+            for i, m in enumerate(["NaCl", "sugar", "semolina"])
+        )
+    )
     submitted = [j["id"] for j in (await get(http, daemon, "/jobs"))["jobs"] if j["id"] in ids]
     started: list[str] = []
-    await stream.until(lambda k, p: (k == "job_status" and p["data"]["status"] == "running"
-                                     and started.append(p["job_id"]) is None and len(started) == 3))
+    await stream.until(
+        lambda k, p: (
+            k == "job_status"
+            and p["data"]["status"] == "running"
+            and started.append(p["job_id"]) is None
+            and len(started) == 3
+        )
+    )
     await stream.until(finished(submitted[-1]))
     assert started == submitted
     store = JobStore(daemon.db)
@@ -201,7 +225,11 @@ async def test_abort_during_dispensing_ends_aborted_with_robot_retreated(
     job = await get(http, daemon, f"/jobs/{job_id}")
     assert job["status"] == "aborted" and job["outcome"] == "aborted"
     trace = job["result"]["state_trace"]
-    assert any(s.startswith("execute_dispense") for s in trace) and trace[-3:] == ["retreat", "aborted", "idle"]
+    assert any(s.startswith("execute_dispense") for s in trace) and trace[-3:] == [
+        "retreat",
+        "aborted",
+        "idle",
+    ]
     events = (await get(http, daemon, f"/jobs/{job_id}/events"))["events"]
     assert [e["data"]["stage"] for e in events if e["kind"] == "retreat"] == ["lifted", "home"]
     last_motion = [e for e in events if e["kind"] == "arm_motion"][-1]["data"]
@@ -211,7 +239,9 @@ async def test_abort_during_dispensing_ends_aborted_with_robot_retreated(
     assert status == 409  # nothing left to abort
 
 
-async def test_sse_stream_delivers_the_transitions_in_order(daemon: DaemonProcess, http: aiohttp.ClientSession) -> None:
+async def test_sse_stream_delivers_the_transitions_in_order(
+    daemon: DaemonProcess, http: aiohttp.ClientSession
+) -> None:
     stream = await open_stream(http, daemon)
     job_id = await submit(http, daemon, material="sugar")
     events = await stream.until(finished(job_id))
@@ -222,9 +252,14 @@ async def test_sse_stream_delivers_the_transitions_in_order(daemon: DaemonProces
         assert WEIGHING.edges_between(before, after), f"{before} -> {after} is not in the statechart"
     seqs = [p["seq"] for _, p in events if p.get("seq")]
     assert seqs == sorted(seqs)
-    assert {"scoop_attempt", "dispense_step", "fill_sample", "scale_reading", "arm_motion"} <= {k for k, _ in events}
-    stored = [e["data"]["state"] for e in (await get(http, daemon, f"/jobs/{job_id}/events"))["events"]
-              if e["kind"] == "transition"]
+    assert {"scoop_attempt", "dispense_step", "fill_sample", "scale_reading", "arm_motion"} <= {
+        k for k, _ in events
+    }
+    stored = [
+        e["data"]["state"]
+        for e in (await get(http, daemon, f"/jobs/{job_id}/events"))["events"]
+        if e["kind"] == "transition"
+    ]
     assert stored == states
 
 
@@ -240,7 +275,9 @@ async def test_hold_stops_the_queue_until_resume(daemon: DaemonProcess, http: ai
     assert (await get(http, daemon, f"/jobs/{job_id}"))["status"] == "done"
 
 
-async def test_statechart_svg_highlights_the_current_state(daemon: DaemonProcess, http: aiohttp.ClientSession) -> None:
+async def test_statechart_svg_highlights_the_current_state(
+    daemon: DaemonProcess, http: aiohttp.ClientSession
+) -> None:
     async with http.get(f"{daemon.url}/statechart.svg") as resp:
         assert resp.status == 200 and resp.content_type == "image/svg+xml"
         assert "<svg" in await resp.text()
@@ -268,7 +305,9 @@ async def test_statechart_svg_highlights_the_current_state(daemon: DaemonProcess
 async def test_bad_job_requests_get_a_specific_4xx_and_the_daemon_keeps_serving(
     daemon: DaemonProcess, http: aiohttp.ClientSession, body: bytes, status: int, field: str | None
 ) -> None:
-    async with http.post(f"{daemon.url}/jobs", data=body, headers={"Content-Type": "application/json"}) as resp:
+    async with http.post(
+        f"{daemon.url}/jobs", data=body, headers={"Content-Type": "application/json"}
+    ) as resp:
         assert resp.status == status
         error = await resp.json()
     assert error["field"] == field and error["error"] and "Traceback" not in error["error"]
@@ -278,7 +317,12 @@ async def test_bad_job_requests_get_a_specific_4xx_and_the_daemon_keeps_serving(
 async def test_unknown_job_and_route_are_404_and_bad_query_is_422(
     daemon: DaemonProcess, http: aiohttp.ClientSession
 ) -> None:
-    for path, status in [("/jobs/nope", 404), ("/nope", 404), ("/jobs?limit=0", 422), ("/jobs?status=lost", 422)]:
+    for path, status in [
+        ("/jobs/nope", 404),
+        ("/nope", 404),
+        ("/jobs?limit=0", 422),
+        ("/jobs?status=lost", 422),
+    ]:
         async with http.get(f"{daemon.url}{path}") as resp:
             assert resp.status == status, path
             assert (await resp.json())["error"]
@@ -327,7 +371,7 @@ def test_fuzzing_the_api_from_its_openapi_schema_gives_no_5xx(token_daemon: Daem
         @given(case=operation.as_strategy())
         def call(case: schemathesis.Case) -> None:
             response = case.call(base_url=token_daemon.url, session=session, headers=token_daemon.headers())
-            statuses.setdefault(operation.label, set()).add(response.status_code)
+            statuses.setdefault(case.operation.label, set()).add(response.status_code)
             assert response.status_code < 500, f"{case.method} {case.formatted_path}: {response.text}"
 
         call()
@@ -340,7 +384,9 @@ async def test_sigterm_mid_job_aborts_safely_and_exits_0(tmp_path: Path, http: a
     d = DaemonProcess(tmp_path, speedup=50.0).start()
     stream = await open_stream(http, d)
     job_id = await submit(http, d)
-    await stream.until(lambda k, p: k == "transition" and str(p["data"].get("state", "")).startswith("execute"))
+    await stream.until(
+        lambda k, p: k == "transition" and str(p["data"].get("state", "")).startswith("execute")
+    )
     assert await asyncio.to_thread(d.terminate) == 0
     store = JobStore(d.db)
     try:

@@ -48,8 +48,7 @@ def run_tasks(
     """`[fn(t) for t in tasks]`, over `workers` processes (each running its own event loops)."""
     bar = tqdm(total=len(tasks), desc=desc, disable=not progress, unit="task", dynamic_ncols=True)
     try:
-        if workers <= 1:
-            quiet_logging()
+        if workers <= 1:  # in this process: its logging is the caller's business
             results = []
             for task in tasks:
                 results.append(fn(task))
