@@ -22,7 +22,9 @@ from powderbot.drivers.clock import FastForwardLoop, LoopClock, run_fast
 async def one_weighing(material: str, seed: int) -> tuple[float, float, float, str]:
     lab = load_lab()
     devices = build_devices(lab, builtin_library().get(material), LoopClock(), seed=seed)
-    controller = WeighingController(lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False))
+    controller = WeighingController(
+        lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False)
+    )
     loop = asyncio.get_running_loop()
     assert isinstance(loop, FastForwardLoop)
     await controller.power_on_if_needed()  # connect devices (setup, not part of the weighing)
@@ -38,14 +40,18 @@ async def one_weighing(material: str, seed: int) -> tuple[float, float, float, s
 def main() -> None:
     print("whole weighing, 15 mg, simulated time (wall s / worst loop lag ms / robot s / outcome)")
     wall, lag, _, _ = run_fast(one_weighing("sugar", 99))
-    print(f"  (first job in the process, one-time imports and warm-up: {wall:.3f} s, lag {lag * 1000:.1f} ms)")
+    print(
+        f"  (first job in the process, one-time imports and warm-up: {wall:.3f} s, lag {lag * 1000:.1f} ms)"
+    )
     walls = []
     for material in ("SiO2", "sugar", "NaCl", "semolina", "NaHCO3", "pectin", "flour"):
         wall, lag, robot, outcome = run_fast(one_weighing(material, 1))
         walls.append(wall)
         print(f"  {material:9s} {wall:6.3f} s   lag {lag * 1000:6.2f} ms   robot {robot:6.1f} s   {outcome}")
-    print(f"  worst wall time {max(walls):.3f} s (target ≤ 0.5 s); robot/wall speed-up "
-          f"≈ {robot / wall:.0f}× for the last job")
+    print(
+        f"  worst wall time {max(walls):.3f} s (target ≤ 0.5 s); robot/wall speed-up "
+        f"≈ {robot / wall:.0f}× for the last job"
+    )
 
 
 if __name__ == "__main__":

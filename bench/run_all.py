@@ -7,7 +7,14 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-ORDER = ["bench_sim.py", "bench_fill.py", "bench_policy.py", "bench_weighing.py", "bench_replay.py", "bench_daemon.py"]
+ORDER = [
+    "bench_sim.py",
+    "bench_fill.py",
+    "bench_policy.py",
+    "bench_weighing.py",
+    "bench_replay.py",
+    "bench_daemon.py",
+]
 
 
 def main() -> int:

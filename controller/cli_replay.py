@@ -18,10 +18,10 @@ from powderbot.controller.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.session_replay import ReplayReport, ResultMismatch, replay
 from powderbot.drivers.replay.replay import ReplayDivergence
-from powderbot.drivers.replay.session import Session, SessionError
-from powderbot.statecharts.diagram import FORMATS, render
+from powderbot.drivers.replay.session import Session
+from powderbot.statecharts.diagram import FORMATS, Format, render
 
-_SUFFIX_FORMAT = {
+_SUFFIX_FORMAT: dict[str, Format] = {
     ".svg": "svg",
     ".png": "png",
     ".dot": "dot",
@@ -65,8 +65,6 @@ def run(args: argparse.Namespace) -> int:
         lab = load_lab(args.lab) if args.lab is not None else None
         policy = load_policy(args.policy) if args.policy is not None else None
         report = replay(session, lab=lab, policy=policy)
-    except SessionError as exc:
-        raise ConfigError(str(exc)) from None
     except (ReplayDivergence, ResultMismatch) as exc:
         if args.json:
             detail = (
@@ -91,7 +89,7 @@ def _draw(out: Path, report: ReplayReport) -> None:
         raise ConfigError(f"--diagram {out}: unknown suffix; use one of {', '.join(sorted(_SUFFIX_FORMAT))}")
     path = ["off", "idle", *report.result.state_trace]
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(render(fmt, path=path, active=path[-1]))  # type: ignore[arg-type]
+    out.write_bytes(render(fmt, path=path, active=path[-1]))
 
 
 def _print(report: ReplayReport) -> None:

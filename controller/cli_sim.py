@@ -33,9 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _common(pour)
     pour.add_argument("--pitch-deg", type=float, default=40.0, help="scoop pitch θ (default 40)")
     pour.add_argument("--depth-mm", type=float, default=15.0)
-    pour.add_argument("--start-pitch-deg", type=float, default=10.0, help="dispensing start pitch (default 10)")
     pour.add_argument(
-        "--actions", required=True,
+        "--start-pitch-deg", type=float, default=10.0, help="dispensing start pitch (default 10)"
+    )
+    pour.add_argument(
+        "--actions",
+        required=True,
         help="semicolon-separated incline_deg,shake_mm pairs, e.g. '3,2;3,5;0,8'",
     )
     pour.add_argument("--velocity", type=float, default=0.25, help="dynamics factor velocity (default 0.25)")
@@ -123,17 +126,30 @@ def _run_pour(args: argparse.Namespace) -> int:
         pitch = float(np.clip(pitch + incline, lab.dispense.pitch_min_deg, lab.dispense.pitch_max_deg))
         out = model.tilt_to(pitch, args.velocity) + model.shake(shake, args.velocity)
         poured += out
-        steps.append({"pitch_deg": pitch, "shake_mm": shake, "released_mg": round(out, 3),
-                      "poured_mg": round(poured, 3)})
-    result = {"material": material.name, "scooped_mg": round(trial.mass_mg, 3), "steps": steps,
-              "poured_mg": round(poured, 3), "masses_mg": [s["poured_mg"] for s in steps]}
+        steps.append(
+            {
+                "pitch_deg": pitch,
+                "shake_mm": shake,
+                "released_mg": round(out, 3),
+                "poured_mg": round(poured, 3),
+            }
+        )
+    result = {
+        "material": material.name,
+        "scooped_mg": round(trial.mass_mg, 3),
+        "steps": steps,
+        "poured_mg": round(poured, 3),
+        "masses_mg": [s["poured_mg"] for s in steps],
+    }
     if args.json:
         print(json.dumps(result))
     else:
         print(f"{material.name}: scooped {trial.mass_mg:.2f} mg at θ={args.pitch_deg}°")
         for i, s in enumerate(steps, 1):
-            print(f"  step {i}: pitch {s['pitch_deg']:5.1f}°  shake {s['shake_mm']:4.1f} mm  "
-                  f"-> {s['released_mg']:6.2f} mg (total {s['poured_mg']:.2f} mg)")
+            print(
+                f"  step {i}: pitch {s['pitch_deg']:5.1f}°  shake {s['shake_mm']:4.1f} mm  "
+                f"-> {s['released_mg']:6.2f} mg (total {s['poured_mg']:.2f} mg)"
+            )
     return 0
 
 

@@ -45,17 +45,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tolerance-mg", type=float, default=None, help="accepted |error| (default: lab file)")
     p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
-    p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode],
-                   help="method of Tables 2–3 (default adaptive-dual)")
+    p.add_argument(
+        "--mode",
+        default="adaptive-dual",
+        choices=[m.value for m in Mode],
+        help="method of Tables 2–3 (default adaptive-dual)",
+    )
     p.add_argument("--seed", type=int, default=None, help="simulated lab seed (default: lab file)")
     p.add_argument("--realtime", action="store_true", help="run the simulated lab in real time")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
     p.add_argument("--quiet", action="store_true", help="no live progress")
-    p.add_argument("--record", type=Path, default=None, metavar="DIR",
-                   help="record every driver call, frames and a manifest into DIR (docs/replay.md)")
-    p.add_argument("--record-frames", default="rois", choices=FRAME_FORMATS,
-                   help="frames of --record: rois (npz, ROIs only; default), full (npz), db3 (RealSense)")
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every driver call, frames and a manifest into DIR (docs/replay.md)",
+    )
+    p.add_argument(
+        "--record-frames",
+        default="rois",
+        choices=FRAME_FORMATS,
+        help="frames of --record: rois (npz, ROIs only; default), full (npz), db3 (RealSense)",
+    )
     p.set_defaults(func=run)
 
 
@@ -64,8 +77,11 @@ def run(args: argparse.Namespace) -> int:
     lab = load_lab(args.lab)
     material = library_with(args.materials).get(args.material)
     request = JobRequest(
-        material=material.name, target_mg=args.target_mg, tolerance_mg=args.tolerance_mg,
-        mode=args.mode, seed=args.seed,
+        material=material.name,
+        target_mg=args.target_mg,
+        tolerance_mg=args.tolerance_mg,
+        mode=args.mode,
+        seed=args.seed,
     )
     simulated_time = lab.is_simulated and not args.realtime
     store = JobStore(args.db or Path(lab.results_db))
@@ -85,8 +101,16 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
     policy = load_policy(lab.dispense.policy_model, _lab_dir(args.lab))
     devices = build_devices(lab, material, LoopClock(), seed=request.seed)
     if args.record is not None:
-        devices = start_recording(devices, args.record, lab, material, request, lab.dispense.policy_model,
-                                  _lab_dir(args.lab), frames=args.record_frames)
+        devices = start_recording(
+            devices,
+            args.record,
+            lab,
+            material,
+            request,
+            lab.dispense.policy_model,
+            _lab_dir(args.lab),
+            frames=args.record_frames,
+        )
     controller = WeighingController(lab, devices, policy, events)
     controller.validate(request)
     store.add(request, status="running")
@@ -99,8 +123,12 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
         await devices.close()
     if isinstance(devices, RecordingDevices):
         devices.record_result(result)
-    store.record_result(result, "done" if result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE) else
-                        ("aborted" if result.outcome is Outcome.ABORTED else "failed"))
+    store.record_result(
+        result,
+        "done"
+        if result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE)
+        else ("aborted" if result.outcome is Outcome.ABORTED else "failed"),
+    )
     return result
 
 
@@ -122,14 +150,23 @@ async def _show_progress(events: EventBus) -> None:
 
 def _progress_line(event: Event) -> str | None:
     d = event.data
-    if event.kind == "transition" and d.get("state") and "scoopLoop" not in d["state"] and "dispense_" not in d["state"]:
+    if (
+        event.kind == "transition"
+        and d.get("state")
+        and "scoopLoop" not in d["state"]
+        and "dispense_" not in d["state"]
+    ):
         return f"· {d['state']}"
     if event.kind == "scoop_attempt":
-        return (f"  scoop {d['index']}: θ={d['pitch_deg']:.0f}° D={d['depth_mm']:.0f} mm "
-                f"P_fill={d['p_fill']:.1f}% → {d['verdict']}")
+        return (
+            f"  scoop {d['index']}: θ={d['pitch_deg']:.0f}° D={d['depth_mm']:.0f} mm "
+            f"P_fill={d['p_fill']:.1f}% → {d['verdict']}"
+        )
     if event.kind == "dispense_step":
-        return (f"  dispense {d['index']}: pitch {d['pitch_deg']:.1f}° shake {d['shake_mm']:.1f} mm "
-                f"→ {d['reading_mg']:.1f} mg (error {d['error_mg']:+.1f})")
+        return (
+            f"  dispense {d['index']}: pitch {d['pitch_deg']:.1f}° shake {d['shake_mm']:.1f} mm "
+            f"→ {d['reading_mg']:.1f} mg (error {d['error_mg']:+.1f})"
+        )
     if event.kind in ("fault", "operator_alert"):
         return f"! {event.kind}: {d.get('reason') or d.get('message')}"
     return None
@@ -141,5 +178,7 @@ def _print_result(result: JobResult) -> None:
     print(f"{result.material}: target {result.target_mg:g} mg → {final}{error}: {result.outcome.value}")
     if result.reason:
         print(f"  reason: {result.reason}")
-    print(f"  scoop attempts {len(result.scoop_attempts)}, dispense steps {len(result.dispense_steps)} "
-          f"({result.dispense_velocity or '—'} velocity), robot time {result.total_s:.0f} s, job {result.job_id}")
+    print(
+        f"  scoop attempts {len(result.scoop_attempts)}, dispense steps {len(result.dispense_steps)} "
+        f"({result.dispense_velocity or '—'} velocity), robot time {result.total_s:.0f} s, job {result.job_id}"
+    )

@@ -125,7 +125,9 @@ class FillConfig(_Strict):
     reduce: Literal["mean", "vote"] = "mean"  # the paper's mean, or the authors' majority vote
     frame_timeout_s: float = Field(default=2.0, gt=0)
     max_frame_retries: int = Field(default=3, ge=0)
-    max_reference_spread: float = Field(default=12.0, gt=0)  # container ROI LAB std above this: low confidence
+    max_reference_spread: float = Field(
+        default=12.0, gt=0
+    )  # container ROI LAB std above this: low confidence
 
 
 class ScoopConfig(_Strict):

@@ -8,7 +8,6 @@ world only through the drivers, and tracks what it holds from its own actions.
 
 from __future__ import annotations
 
-import asyncio
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -137,12 +136,13 @@ class WeighingController:
         """Refuse a job before anything moves: target range, tolerance, mode."""
         validate_request(self.lab, request)
 
-    async def abort(self) -> None:
+    async def abort_job(self) -> None:
         """Stop the job now: cancels the running stage, retreats safely, records `aborted`."""
         if self.state.startswith("execute"):
             await self.fire("abort")
 
-    async def clear(self) -> None:
+    async def clear_hold(self) -> None:
+        """Operator acknowledgement: leave `held` for `idle`."""
         if self.state == "held":
             await self.fire("clear")
 
@@ -163,7 +163,9 @@ class WeighingController:
     def _transfer_dynamics(self) -> DynamicsFactor:
         return DynamicsFactor(*self.lab.velocity.transfer)
 
-    async def _move(self, waypoints: list[Waypoint], what: str, dynamics: DynamicsFactor | None = None) -> None:
+    async def _move(
+        self, waypoints: list[Waypoint], what: str, dynamics: DynamicsFactor | None = None
+    ) -> None:
         motions.check_safe_zone(waypoints, self.lab.safe_zone, what)
         await self.devices.arm.move_path(waypoints, dynamics or self._transfer_dynamics())
 
@@ -428,7 +430,9 @@ class WeighingController:
         job.w_current_mg = reading.mass_mg
         self._emit("scale_reading", mass_mg=reading.mass_mg, stable=reading.stable, why="tare")
         vial = self.lab.locations.vial.pose()
-        await self._move([Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics)
+        await self._move(
+            [Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics
+        )
         job.pitch_deg = d.pitch_start_deg
         self.policy.reset()
 

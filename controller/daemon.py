@@ -260,7 +260,7 @@ class Daemon:
             await asyncio.wait_for(controller.machine.wait_for("execute", "held"), START_WAIT_WALL_S)
         if not controller.state.startswith("execute"):
             raise Conflict(f"job {job_id} is already ending ({controller.state})")
-        await controller.abort()
+        await controller.abort_job()
         return job_id
 
     def _emit_for(self, job_id: str, kind: str, **data: Any) -> None:

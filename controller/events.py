@@ -33,7 +33,9 @@ class Event:
 class EventBus:
     """Fan-out of controller events. Subscribers get bounded queues; a slow one loses old events."""
 
-    def __init__(self, store: JobStore | None = None, *, log_events: bool = True, queue_size: int = 1000) -> None:
+    def __init__(
+        self, store: JobStore | None = None, *, log_events: bool = True, queue_size: int = 1000
+    ) -> None:
         self.store = store
         self.log_events = log_events
         self.queue_size = queue_size

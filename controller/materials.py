@@ -121,23 +121,65 @@ def material_from_spec(spec: MaterialSpec) -> Material:
 # Table 1 of the paper (angle of repose); density, size and colour are typical public values
 # (shared/reference/powder-physics.md), not the paper's measurements.
 _BUILTIN: list[dict[str, object]] = [
-    dict(name="SiO2", aliases=["sand", "silica"], angle_of_repose_deg=27.69,
-         bulk_density_g_per_cm3=1.60, particle_size_um=300, color="#d8c9a3"),
-    dict(name="sugar", aliases=["sucrose"], angle_of_repose_deg=30.93,
-         bulk_density_g_per_cm3=0.84, particle_size_um=550, color="#f4f1ea"),
-    dict(name="NaCl", aliases=["salt"], angle_of_repose_deg=35.8,
-         bulk_density_g_per_cm3=1.30, particle_size_um=350, color="#eef0f2"),
-    dict(name="semolina", aliases=[], angle_of_repose_deg=40.91,
-         bulk_density_g_per_cm3=0.68, particle_size_um=290, color="#e8c872"),
+    dict(
+        name="SiO2",
+        aliases=["sand", "silica"],
+        angle_of_repose_deg=27.69,
+        bulk_density_g_per_cm3=1.60,
+        particle_size_um=300,
+        color="#d8c9a3",
+    ),
+    dict(
+        name="sugar",
+        aliases=["sucrose"],
+        angle_of_repose_deg=30.93,
+        bulk_density_g_per_cm3=0.84,
+        particle_size_um=550,
+        color="#f4f1ea",
+    ),
+    dict(
+        name="NaCl",
+        aliases=["salt"],
+        angle_of_repose_deg=35.8,
+        bulk_density_g_per_cm3=1.30,
+        particle_size_um=350,
+        color="#eef0f2",
+    ),
+    dict(
+        name="semolina",
+        aliases=[],
+        angle_of_repose_deg=40.91,
+        bulk_density_g_per_cm3=0.68,
+        particle_size_um=290,
+        color="#e8c872",
+    ),
     # Section 3.2: the only powder whose scooped mass fell with stroke length (13.8 mg over
     # L = 21→29 mm); the shedding rate reproduces that measurement.
-    dict(name="NaHCO3", aliases=["bicarbonate", "baking_soda", "sodium_bicarbonate"],
-         angle_of_repose_deg=43.14, bulk_density_g_per_cm3=0.78, particle_size_um=100, color="#f7f7f5",
-         stroke_shedding_per_mm=0.04),
-    dict(name="pectin", aliases=[], angle_of_repose_deg=46.35,
-         bulk_density_g_per_cm3=0.60, particle_size_um=180, color="#d9c48e"),
-    dict(name="flour", aliases=["wheat_flour"], angle_of_repose_deg=51.21,
-         bulk_density_g_per_cm3=0.585, particle_size_um=45, color="#f2efe6"),
+    dict(
+        name="NaHCO3",
+        aliases=["bicarbonate", "baking_soda", "sodium_bicarbonate"],
+        angle_of_repose_deg=43.14,
+        bulk_density_g_per_cm3=0.78,
+        particle_size_um=100,
+        color="#f7f7f5",
+        stroke_shedding_per_mm=0.04,
+    ),
+    dict(
+        name="pectin",
+        aliases=[],
+        angle_of_repose_deg=46.35,
+        bulk_density_g_per_cm3=0.60,
+        particle_size_um=180,
+        color="#d9c48e",
+    ),
+    dict(
+        name="flour",
+        aliases=["wheat_flour"],
+        angle_of_repose_deg=51.21,
+        bulk_density_g_per_cm3=0.585,
+        particle_size_um=45,
+        color="#f2efe6",
+    ),
 ]
 
 

@@ -27,7 +27,9 @@ class Mode(Enum):
             raise ValueError(f"unknown mode {text!r}; expected one of {known}") from None
 
 
-def dispense_dynamics(mode: Mode, final_pitch_deg: float, velocity: VelocityConfig) -> tuple[str, DynamicsFactor]:
+def dispense_dynamics(
+    mode: Mode, final_pitch_deg: float, velocity: VelocityConfig
+) -> tuple[str, DynamicsFactor]:
     """Section 3.4: dual velocity picks slow when the final scoop pitch is below the threshold."""
     if mode is Mode.ADAPTIVE_DUAL:
         name = "slow" if final_pitch_deg < velocity.dual_threshold_pitch_deg else "fast"

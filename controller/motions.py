@@ -46,7 +46,9 @@ def scoop_path(
 
 def scoop_approach(start: ToolPose, pitch_deg: float, clearance_mm: float = 30.0) -> list[Waypoint]:
     """Above point A at the scoop pitch, then down onto A."""
-    above = ToolPose(start.x_m, start.y_m, start.z_m + clearance_mm / 1000.0, start.roll_deg, pitch_deg, start.yaw_deg)
+    above = ToolPose(
+        start.x_m, start.y_m, start.z_m + clearance_mm / 1000.0, start.roll_deg, pitch_deg, start.yaw_deg
+    )
     return [Waypoint(above), Waypoint(above.with_position(start.x_m, start.y_m, start.z_m))]
 
 
@@ -57,8 +59,14 @@ def scoop_lift(end: ToolPose, lift_mm: float, steps: int = 5) -> list[Waypoint]:
         f = i / steps
         path.append(
             Waypoint(
-                ToolPose(end.x_m, end.y_m, end.z_m + f * lift_mm / 1000.0, end.roll_deg,
-                         end.pitch_deg * (1.0 - f), end.yaw_deg),
+                ToolPose(
+                    end.x_m,
+                    end.y_m,
+                    end.z_m + f * lift_mm / 1000.0,
+                    end.roll_deg,
+                    end.pitch_deg * (1.0 - f),
+                    end.yaw_deg,
+                ),
                 0.5,
             )
         )
@@ -96,7 +104,9 @@ def check_safe_zone(waypoints: list[Waypoint], zone: SafeZone, what: str) -> Non
 
 
 def check_scoop_in_container(
-    waypoints: list[Waypoint], geometry: ContainerGeometry, axis_xy_m: tuple[float, float],
+    waypoints: list[Waypoint],
+    geometry: ContainerGeometry,
+    axis_xy_m: tuple[float, float],
     blade_half_length_m: float = 0.006,
 ) -> None:
     """Refuse a scoop whose blade would leave the container below its rim or touch the floor."""

@@ -76,7 +76,7 @@ def redacted(data: Any, found: list[str] | None = None, path: str = "") -> Any:
     """`data` with secrets (the daemon's bearer token, any password) set to None: sessions get
     shared. The dotted paths of what was removed are appended to `found`."""
     if isinstance(data, dict):
-        out = {}
+        out: dict[str, Any] = {}
         for k, v in data.items():
             where = f"{path}.{k}" if path else k
             if v is not None and k.lower() in SECRET_KEYS:

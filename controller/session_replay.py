@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from powderbot.controller.config import LabConfig
 from powderbot.controller.controller import DispensePolicy, WeighingController
@@ -25,6 +26,7 @@ from powderbot.drivers.replay.compare import Difference, first_difference
 from powderbot.drivers.replay.replay import Player, describe_call, replay_devices, summarize
 from powderbot.drivers.replay.session import POLICY, Session, SessionError
 
+T = TypeVar("T")
 TIMELINE_EVENTS = ("transition", "scoop_attempt", "dispense_step", "fault", "operator_alert", "retreat")
 _CLEANUP_S = 60.0  # simulated seconds the stopped controller's tasks get to unwind
 
@@ -132,17 +134,13 @@ async def replay_session(
     before = asyncio.all_tasks()
     collector = asyncio.create_task(_collect(events, clock, timeline))
     controller = WeighingController(lab, devices, policy, events)
-    job = asyncio.create_task(controller.run_job(request))
-    failed = asyncio.create_task(player.failed.wait())
-    await asyncio.wait({job, failed}, return_when=asyncio.FIRST_COMPLETED)
-    assert collector is not None  # kept referenced until `_stop_new_tasks` cancels it
     try:
-        if player.divergence is None:
-            result = await job
-            await devices.close()
+        result = await _unless_diverged(player, controller.run_job(request))
+        await _unless_diverged(player, devices.close())
         player.check_finished()
     finally:
-        await _stop_new_tasks(before)
+        await _stop_new_tasks(before)  # also the collector, referenced until here
+    assert collector.done()
     timeline.extend(_call_entries(player))
     timeline.sort(key=lambda e: e.t_s)
     if check_result and session.result is not None:
@@ -155,6 +153,17 @@ async def replay_session(
 def replay(source: Session | Path | str, **kwargs: Any) -> ReplayReport:
     """`replay_session` on a fresh FastForwardLoop (for the CLI and benchmarks)."""
     return run_fast(replay_session(source, **kwargs))
+
+
+async def _unless_diverged(player: Player, work: Coroutine[Any, Any, T]) -> T:
+    """Await `work` unless the player diverges first (a diverged call never returns): then raise."""
+    task = asyncio.ensure_future(work)
+    failed = asyncio.ensure_future(player.failed.wait())
+    await asyncio.wait({task, failed}, return_when=asyncio.FIRST_COMPLETED)
+    failed.cancel()
+    if player.divergence is not None:
+        raise player.divergence
+    return task.result()
 
 
 async def _collect(events: EventBus, clock: LoopClock, out: list[TimelineEntry]) -> None:

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from powderbot.drivers.protocols import ToolPose
 
 # (a_{i-1}, d_i, alpha_{i-1}) per joint; hardware.md, "Kinematics (modified DH, same as Panda)".

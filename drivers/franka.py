@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 import structlog
+
 from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import (
     DeviceError,

@@ -12,6 +12,9 @@ from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
 import structlog
+from pymodbus.client import AsyncModbusSerialClient
+from pymodbus.exceptions import ModbusException
+
 from powderbot.drivers.errors import (
     DeviceFault,
     DeviceNotConnected,
@@ -31,8 +34,6 @@ from powderbot.drivers.robotiq_codec import (
     pack_command,
 )
 from powderbot.drivers.settings import RobotiqRtuSettings
-from pymodbus.client import AsyncModbusSerialClient
-from pymodbus.exceptions import ModbusException
 
 log = structlog.get_logger(__name__)
 

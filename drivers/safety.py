@@ -10,6 +10,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+
 from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import SafetyViolation
 from powderbot.drivers.fr3_kinematics import (

@@ -27,13 +27,25 @@ def _with(replacement: tuple[str, str]) -> str:
 
 
 def test_roi_outside_the_frame_is_rejected_naming_the_roi() -> None:
-    text = _with(("spoon_roi = { x = 175, y = 220, w = 90, h = 55 }", "spoon_roi = { x = 600, y = 220, w = 90, h = 55 }"))
-    with pytest.raises(ConfigError, match=r"my_lab.toml: field 'camera'.*spoon_roi .* outside the 640×480 frame"):
+    text = _with(
+        (
+            "spoon_roi = { x = 175, y = 220, w = 90, h = 55 }",
+            "spoon_roi = { x = 600, y = 220, w = 90, h = 55 }",
+        )
+    )
+    with pytest.raises(
+        ConfigError, match=r"my_lab.toml: field 'camera'.*spoon_roi .* outside the 640×480 frame"
+    ):
         parse_lab(text, "my_lab.toml")
 
 
 def test_zero_size_roi_is_rejected() -> None:
-    text = _with(("container_roi = { x = 340, y = 320, w = 50, h = 35 }", "container_roi = { x = 340, y = 320, w = 0, h = 35 }"))
+    text = _with(
+        (
+            "container_roi = { x = 340, y = 320, w = 50, h = 35 }",
+            "container_roi = { x = 340, y = 320, w = 0, h = 35 }",
+        )
+    )
     with pytest.raises(ConfigError, match=r"field 'camera.container_roi.w'"):
         parse_lab(text, "lab.toml")
 

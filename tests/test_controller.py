@@ -35,7 +35,12 @@ def policy(lab: LabConfig):  # noqa: ANN201
 
 
 def make_controller(
-    lab: LabConfig, policy, material: str, *, seed: int = 0, fill_height_mm: float | None = None,  # noqa: ANN001
+    lab: LabConfig,
+    policy,
+    material: str,
+    *,
+    seed: int = 0,
+    fill_height_mm: float | None = None,  # noqa: ANN001
     store: JobStore | None = None,
 ) -> tuple[WeighingController, Devices]:
     devices = build_devices(
@@ -105,7 +110,7 @@ async def test_abort_during_dispensing_retreats_and_records_aborted(lab: LabConf
     controller, devices = make_controller(lab, policy, "semolina", seed=4)
     job = asyncio.create_task(controller.run_job(JobRequest("semolina", 15.0)))
     await controller.machine.wait_for("execute_dispense_step")
-    await controller.abort()
+    await controller.abort_job()
     result = await job
     assert result.outcome is Outcome.ABORTED
     assert "retreat" in result.state_trace and result.state_trace[-2:] == ["aborted", "idle"]
@@ -116,7 +121,9 @@ async def test_abort_during_dispensing_retreats_and_records_aborted(lab: LabConf
     assert world.tcp.position() == pytest.approx((home.x_m, home.y_m, home.z_m), abs=1e-6)
 
 
-async def test_scale_that_stops_answering_mid_dispense_ends_in_fault(lab: LabConfig, policy, tmp_path) -> None:  # noqa: ANN001
+async def test_scale_that_stops_answering_mid_dispense_ends_in_fault(
+    lab: LabConfig, policy, tmp_path
+) -> None:  # noqa: ANN001
     store = JobStore(tmp_path / "results.sqlite")
     controller, devices = make_controller(lab, policy, "NaCl", seed=1, store=store)
     request = JobRequest("NaCl", 15.0)
@@ -138,7 +145,9 @@ async def test_scale_that_stops_answering_mid_dispense_ends_in_fault(lab: LabCon
 
 @pytest.mark.parametrize("target_mg", [0.5, 500.0, float("nan")])
 async def test_target_outside_the_configured_range_is_refused_before_anything_moves(
-    lab: LabConfig, policy, target_mg: float  # noqa: ANN001
+    lab: LabConfig,
+    policy,
+    target_mg: float,  # noqa: ANN001
 ) -> None:
     controller, devices = make_controller(lab, policy, "sugar")
     with pytest.raises(JobRejected, match="target"):

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+
 from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import SafetyViolation
 from powderbot.drivers.fr3_kinematics import (

@@ -9,6 +9,7 @@ from collections.abc import AsyncIterator, Iterator
 import pytest
 from franky_sim import SimulationServer
 from franky_sim.mujoco_simulator import MujocoSimulator
+
 from powderbot.controller.config import SafeZone
 from powderbot.drivers import franka as franka_module
 from powderbot.drivers.errors import DeviceFault, SafetyViolation

@@ -7,7 +7,12 @@ from pathlib import Path
 import pytest
 
 from powderbot.controller.errors import ConfigError
-from powderbot.controller.materials import builtin_library, derived_cohesion, library_with, load_materials_file
+from powderbot.controller.materials import (
+    builtin_library,
+    derived_cohesion,
+    library_with,
+    load_materials_file,
+)
 
 
 def test_seven_powders_with_table_1_angles_of_repose() -> None:
@@ -17,8 +22,16 @@ def test_seven_powders_with_table_1_angles_of_repose() -> None:
     assert lib.get("SiO2").angle_of_repose_deg == 27.69
 
 
-@pytest.mark.parametrize(("alias", "name"), [("sand", "SiO2"), ("SALT", "NaCl"), ("bicarbonate", "NaHCO3"),
-                                             ("wheat_flour", "flour"), ("Sugar", "sugar")])
+@pytest.mark.parametrize(
+    ("alias", "name"),
+    [
+        ("sand", "SiO2"),
+        ("SALT", "NaCl"),
+        ("bicarbonate", "NaHCO3"),
+        ("wheat_flour", "flour"),
+        ("Sugar", "sugar"),
+    ],
+)
 def test_lookup_is_case_insensitive_with_aliases(alias: str, name: str) -> None:
     assert builtin_library().get(alias).name == name
 
@@ -52,10 +65,16 @@ def test_user_file_adds_a_powder_and_may_override_derived_parameters(tmp_path: P
     ("body", "message"),
     [
         ("[[material]]\nname = 'x'\n", "field 'material\\[0\\].angle_of_repose_deg'"),
-        ("[[material]]\nname='x'\nangle_of_repose_deg=40\nbulk_density_g_per_cm3=0.5\nparticle_size_um=10\n"
-         "color='white'\n", "sRGB hex colour"),
-        ("[[material]]\nname='x'\nangle_of_repose_deg=400\nbulk_density_g_per_cm3=0.5\nparticle_size_um=10\n"
-         "color='#ffffff'\n", "angle_of_repose_deg"),
+        (
+            "[[material]]\nname='x'\nangle_of_repose_deg=40\nbulk_density_g_per_cm3=0.5\nparticle_size_um=10\n"
+            "color='white'\n",
+            "sRGB hex colour",
+        ),
+        (
+            "[[material]]\nname='x'\nangle_of_repose_deg=400\nbulk_density_g_per_cm3=0.5\nparticle_size_um=10\n"
+            "color='#ffffff'\n",
+            "angle_of_repose_deg",
+        ),
         ("title = 'no materials'\n", "expected one or more \\[\\[material\\]\\] tables"),
         ("[[material]\n", "not valid TOML"),
     ],

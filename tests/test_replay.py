@@ -162,6 +162,18 @@ async def test_calls_left_over_when_the_controller_finishes_are_a_divergence(tmp
         await replay_session(folder)
 
 
+async def test_controller_closing_before_a_recorded_command_is_a_divergence(tmp_path: Path) -> None:
+    folder = copy_session("sugar_ok", tmp_path)
+    calls = [json.loads(line) for line in (folder / "calls.jsonl").read_text().splitlines()]
+    first_close = next(i for i, c in enumerate(calls) if c["method"] == "close")
+    calls.insert(first_close, {**calls[first_close], "device": "arm", "method": "stop", "reply": None})
+    for seq, call in enumerate(calls, 1):
+        call["seq"] = seq
+    (folder / "calls.jsonl").write_text("".join(json.dumps(c) + "\n" for c in calls))
+    with pytest.raises(ReplayDivergence, match=r"expected arm\.stop, the controller called camera\.close"):
+        await replay_session(folder)
+
+
 async def test_a_different_recorded_result_is_a_result_mismatch(tmp_path: Path) -> None:
     folder = copy_session("sugar_ok", tmp_path)
     result = json.loads((folder / "result.json").read_text())
@@ -362,7 +374,7 @@ def test_tolerances_follow_the_unit_in_the_field_name() -> None:
     assert diff is not None and diff.path == "x_m" and diff.tolerance == "1e-06 m"
     diff = first_difference(pose(0.5, 40.0), pose(0.5, 40.001))
     assert diff is not None and diff.path == "pitch_deg" and diff.tolerance == "0.0001 deg"
-    assert first_difference([1, 2], [1, 2, 3]).path == "(list) length"  # type: ignore[union-attr]
+    assert first_difference([1, 2], [1, 2, 3]).path == "(list) length"
 
 
 # --- command line -------------------------------------------------------------------------------

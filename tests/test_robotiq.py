@@ -8,6 +8,8 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
+from pymodbus.framer.rtu import FramerRTU
+
 from powderbot.drivers.emulators.robotiq import RobotiqEmulator
 from powderbot.drivers.errors import DeviceFault, DeviceTimeout
 from powderbot.drivers.protocols import Gripper, GripperObject
@@ -21,7 +23,6 @@ from powderbot.drivers.robotiq_codec import (
     pack_command,
 )
 from powderbot.drivers.settings import RobotiqRtuSettings
-from pymodbus.framer.rtu import FramerRTU
 
 # (frame from hardware.md, registers the FC16 request carries)
 WRITE_FRAMES = [

@@ -87,7 +87,9 @@ async def test_tilting_over_the_vial_fills_it_and_the_scale_settles() -> None:
 
 def test_camera_shows_more_powder_for_a_fuller_spoon() -> None:
     assert physics.fill_fraction_percent(0.0) == 0.0
-    assert physics.fill_fraction_percent(30.0) < physics.fill_fraction_percent(60.0) <= physics.FILL_MAX_PERCENT
+    assert (
+        physics.fill_fraction_percent(30.0) < physics.fill_fraction_percent(60.0) <= physics.FILL_MAX_PERCENT
+    )
 
 
 def test_sim_scoop_cli_prints_json_masses(capsys: pytest.CaptureFixture[str]) -> None:

@@ -34,7 +34,7 @@ class AllResults:
 def _checks(results: AllResults) -> list[list[str]]:
     """The paper's qualitative claims, each answered by the simulated numbers."""
     overview = {o["mode"]: o["mae_mg"] for o in method_overview(results.jobs)}
-    order = sorted(overview, key=overview.get)
+    order = sorted(overview, key=lambda mode: overview[mode])
     cohesive = [r for r in results.jobs if r["powder"] in ("pectin", "flour")]
 
     def mae(mode: str, rows: Sequence[dict]) -> float:

@@ -11,6 +11,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusSerialServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
 from powderbot.drivers.robotiq_codec import (
     INPUT_ADDRESS,
     OUTPUT_ADDRESS,
@@ -25,9 +29,6 @@ from powderbot.drivers.robotiq_codec import (
     classify_fault,
     encode_status,
 )
-from pymodbus.constants import ExcCodes
-from pymodbus.server import ModbusSerialServer
-from pymodbus.simulator import DataType, SimData, SimDevice
 
 OBJ_MOVING, OBJ_CONTACT_OPENING, OBJ_CONTACT_CLOSING, OBJ_AT_TARGET = 0, 1, 2, 3
 

@@ -108,7 +108,7 @@ class FrameWriter:
             arrays["depth_regions"] = np.asarray(self._depth_regions, np.int64).reshape(-1, 4)
             for i in range(len(self._depth_regions)):
                 arrays[f"depth_{i}"] = np.stack([(d or blank)[i] for d in self._depth])
-        np.savez_compressed(folder / NPZ_FILE, **arrays)
+        np.savez_compressed(folder / NPZ_FILE, **arrays)  # type: ignore[arg-type]
         return entry
 
     def _write_db3(self, path: Path) -> None:
@@ -170,9 +170,9 @@ def _paste(
     """Whole frames rebuilt from the stored crops; pixels outside every region are zero."""
     boxes = [_region(r) for r in regions]
     crops = [data[f"{prefix}_{i}"] for i in range(len(boxes))]
-    frames = []
+    frames: list[np.ndarray] = []
     for k in range(len(crops[0]) if crops else 0):
-        image = np.zeros(shape, dtype)
+        image: np.ndarray = np.zeros(shape, dtype)
         for (x, y, w, h), crop in zip(boxes, crops, strict=True):
             image[y : y + h, x : x + w] = crop[k]
         frames.append(image)

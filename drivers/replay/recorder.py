@@ -187,6 +187,7 @@ def _version(distribution: str) -> str | None:
 def _lab_rois(lab: Mapping[str, Any]) -> list[Region]:
     try:
         camera = lab["camera"]
-        return [tuple(int(camera[name][k]) for k in "xywh") for name in ("spoon_roi", "container_roi")]  # type: ignore[misc]
+        rois = [camera[name] for name in ("spoon_roi", "container_roi")]
+        return [(int(r["x"]), int(r["y"]), int(r["w"]), int(r["h"])) for r in rois]
     except (KeyError, TypeError):
         raise ValueError("frames='rois' needs regions, or the lab's camera.spoon_roi/container_roi") from None

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from powderbot.controller.errors import PowderbotError
 from powderbot.drivers.replay.frames import FrameReader, FrameStoreError
 
 FORMAT = "powderbot-session"
@@ -30,8 +31,9 @@ DEVICES = ("arm", "gripper", "scale", "camera")
 _CALL_KEYS = ("seq", "device", "method", "args", "t_start", "t_end")
 
 
-class SessionError(ValueError):
-    """A session folder that cannot be replayed: missing, corrupt or incompatible files."""
+class SessionError(PowderbotError, ValueError):
+    """A session folder that cannot be recorded into or replayed: missing, corrupt or incompatible
+    files (a `PowderbotError`, so the CLI reports it as a usage error, exit 2)."""
 
 
 @dataclass(frozen=True)

@@ -69,7 +69,9 @@ class SimArm:
         # the 100-point scoop are a fraction of a millimetre apart, and check_path itself subdivides
         # any longer step, so this is as safe and keeps the event loop responsive.
         checked = [i for i in range(len(waypoints)) if i % REACH_CHECK_EVERY == 0 or i == len(waypoints) - 1]
-        solved = check_path([waypoints[i] for i in checked], self.safe_zone, self.kinematics, self._q, device=self.name)
+        solved = check_path(
+            [waypoints[i] for i in checked], self.safe_zone, self.kinematics, self._q, device=self.name
+        )
         joints = _fill_joints(checked, solved, len(waypoints))
         self.stopped = False
         durations = _segment_durations(self.world.tcp, waypoints, dynamics.velocity)
@@ -144,5 +146,3 @@ def _fill_joints(checked: list[int], solved: list[np.ndarray], n: int) -> list[n
             k += 1
         out.append(solved[k])
     return out
-
-

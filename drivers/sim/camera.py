@@ -121,7 +121,9 @@ class SimCamera:
                 tile = noise_rng.standard_normal((NOISE_TILE[0], NOISE_TILE[1], 3), dtype=np.float32)
                 reps = (-(-h // NOISE_TILE[0]), -(-w // NOISE_TILE[1]), 1)
                 scaled = np.tile(tile, reps)[:h, :w] * sigma
-                pairs.append((np.clip(scaled, 0, 255).astype(np.uint8), np.clip(-scaled, 0, 255).astype(np.uint8)))
+                pairs.append(
+                    (np.clip(scaled, 0, 255).astype(np.uint8), np.clip(-scaled, 0, 255).astype(np.uint8))
+                )
             self._noise[self.lux] = pairs
         return self._noise[self.lux][k]
 

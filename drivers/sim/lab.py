@@ -48,7 +48,9 @@ def build_sim_lab(
         container_mass_g=container_mass_g,
     )
     clock = clock or LoopClock()
-    scale_settings = lab.devices.scale if isinstance(lab.devices.scale, SimScaleSettings) else SimScaleSettings()
+    scale_settings = (
+        lab.devices.scale if isinstance(lab.devices.scale, SimScaleSettings) else SimScaleSettings()
+    )
     camera_settings = (
         lab.devices.camera if isinstance(lab.devices.camera, SimCameraSettings) else SimCameraSettings()
     )

@@ -122,7 +122,9 @@ def expected_lump_count(material: Material, stroke: StrokeGeometry) -> float:
     """Lumps caught per scoop: cohesive powders at shallow pitch and depth catch the most."""
     if stroke.penetration_mm <= 0.0 or material.lump_rate <= 0.0:
         return 0.0
-    pitch_term = max(0.0, 1.0 - math.sin(math.radians(stroke.pitch_deg))) / (1.0 - math.sin(math.radians(40.0)))
+    pitch_term = max(0.0, 1.0 - math.sin(math.radians(stroke.pitch_deg))) / (
+        1.0 - math.sin(math.radians(40.0))
+    )
     depth_term = stroke.penetration_mm / REFERENCE_PENETRATION_MM
     return material.lump_rate * pitch_term**2 * depth_term
 
@@ -233,7 +235,9 @@ class DispenseModel:
 
     def _release_powder(self, expected_mg: float) -> float:
         available = self.load.powder_mm3 * self.material.density_mg_per_mm3
-        out = min(available, quantised_release(min(expected_mg, available), self.material.flow_unit_mg, self.rng))
+        out = min(
+            available, quantised_release(min(expected_mg, available), self.material.flow_unit_mg, self.rng)
+        )
         self.load.powder_mm3 = max(0.0, self.load.powder_mm3 - out / self.material.density_mg_per_mm3)
         return out
 

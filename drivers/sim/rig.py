@@ -48,9 +48,7 @@ class SimScoopRig:
     ) -> None:
         self.lab = lab
         self.material = material
-        self.sim: SimLab = build_sim_lab(
-            lab, material, seed=seed, lux=lux, fill_height_mm=fill_height_mm
-        )
+        self.sim: SimLab = build_sim_lab(lab, material, seed=seed, lux=lux, fill_height_mm=fill_height_mm)
         self.sim.world.container_place = Place.STATION
         self.sim.world.tool_place = Place.GRIPPER
         self._connected = False
@@ -75,11 +73,20 @@ class SimScoopRig:
         frame = self.sim.camera.render()
         cam, fill = self.lab.camera, self.lab.fill
         estimate = estimate_fill(
-            frame, cam.spoon_roi, cam.container_roi, fill.tau_colour, max_reference_spread=fill.max_reference_spread
+            frame,
+            cam.spoon_roi,
+            cam.container_roi,
+            fill.tau_colour,
+            max_reference_spread=fill.max_reference_spread,
         )
         return ScoopTrial(
-            pitch_deg, depth_mm, length_mm, world.spoon.mass_mg(self.material), len(world.spoon.lumps_mg),
-            estimate.p_fill, frame if keep_frame else None,
+            pitch_deg,
+            depth_mm,
+            length_mm,
+            world.spoon.mass_mg(self.material),
+            len(world.spoon.lumps_mg),
+            estimate.p_fill,
+            frame if keep_frame else None,
         )
 
     def _axis(self) -> tuple[float, float]:

@@ -57,7 +57,9 @@ class SimScale:
             value = true_mg + rng.normal(0.0, self.settings.noise_mg)
             return ScaleReading(self._quantise(value), True, self.clock.now())
         since = self.clock.now() - self.world.pan_changed_at_s
-        transient = 20.0 * self.settings.noise_mg * math.exp(-3.0 * since / max(self.settings.settle_time_s, 1e-6))
+        transient = (
+            20.0 * self.settings.noise_mg * math.exp(-3.0 * since / max(self.settings.settle_time_s, 1e-6))
+        )
         value = true_mg + rng.normal(0.0, self.settings.noise_mg + transient)
         return ScaleReading(self._quantise(value), False, self.clock.now())
 

@@ -223,7 +223,10 @@ class PowderWorld:
             self.tool_place = Place.GRIPPER
             self.dispenser.tilt_deg = self.tcp.pitch_deg
             return True
-        for place, location in ((Place.HOLDER, locations.container_holder), (Place.STATION, locations.scoop_station)):
+        for place, location in (
+            (Place.HOLDER, locations.container_holder),
+            (Place.STATION, locations.scoop_station),
+        ):
             if self.container_place is place and self._near(self.tcp, location):
                 self.container_place = Place.GRIPPER
                 return True
