@@ -187,7 +187,7 @@ async def list_jobs(request: web.Request) -> web.Response:
         raise ApiError(422, f"status must be one of {', '.join(STATUSES)}, got {status!r}", "status")
     limit = int_query(request, "limit", 200, 1, 1000)
     store = request.app[DAEMON].store
-    jobs = store.with_status(status)[-limit:] if status else store.list(limit)
+    jobs = store.with_status(status)[-limit:] if status else store.recent(limit)
     return web.json_response({"jobs": [_summary(j) for j in jobs]})
 
 

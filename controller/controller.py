@@ -94,6 +94,8 @@ class _JobState:
 class WeighingController:
     """Runs weighing jobs on a set of devices; `run_job` is the whole procedure for one job."""
 
+    state: str  # set by the statechart machine (nested names joined by "_")
+
     def __init__(
         self,
         lab: LabConfig,

@@ -60,13 +60,13 @@ def build_devices(
 def _real_arm(lab: LabConfig, clock: Clock) -> Arm:
     from powderbot.drivers.franka import FrankaArm
 
-    return FrankaArm(lab.devices.arm, lab.safe_zone)  # type: ignore[arg-type]
+    return FrankaArm(lab.devices.arm, lab.safe_zone)
 
 
 def _real_gripper(lab: LabConfig, clock: Clock) -> Gripper:
     from powderbot.drivers.robotiq import RobotiqGripper
 
-    return RobotiqGripper(lab.devices.gripper)  # type: ignore[arg-type]
+    return RobotiqGripper(lab.devices.gripper)
 
 
 def _real_scale(lab: LabConfig, clock: Clock) -> Scale:
@@ -81,10 +81,10 @@ def _real_scale(lab: LabConfig, clock: Clock) -> Scale:
         return FisherbrandScale(settings, clock)
     from powderbot.drivers.mettler import MettlerScale
 
-    return MettlerScale(settings, clock)  # type: ignore[arg-type]
+    return MettlerScale(settings, clock)
 
 
 def _real_camera(lab: LabConfig, clock: Clock) -> Camera:
     from powderbot.drivers.realsense import RealSenseCamera
 
-    return RealSenseCamera(lab.devices.camera)  # type: ignore[arg-type]
+    return RealSenseCamera(lab.devices.camera)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -209,8 +209,6 @@ class MaterialLibrary:
     def names(self) -> list[str]:
         return [m.name for m in self.materials]
 
-    def with_overrides(self, name: str, **changes: float) -> Material:
-        return replace(self.get(name), **changes)
 
 
 def builtin_library() -> MaterialLibrary:

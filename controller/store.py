@@ -13,6 +13,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+JobRow = dict[str, Any]
+
 from powderbot.controller.results import JobRequest, JobResult
 
 STATUSES = ("queued", "running", "done", "failed", "aborted", "cancelled", "interrupted")
@@ -87,19 +89,19 @@ class JobStore:
             (status, time.time(), result.outcome.value, json.dumps(result.to_dict()), result.job_id),
         )
 
-    def get(self, job_id: str) -> dict[str, Any] | None:
+    def get(self, job_id: str) -> JobRow | None:
         row = self._db.execute("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone()
         return None if row is None else _job_row(row)
 
-    def list(self, limit: int = 200) -> list[dict[str, Any]]:
+    def recent(self, limit: int = 200) -> list[JobRow]:
         rows = self._db.execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,)).fetchall()
         return [_job_row(r) for r in reversed(rows)]
 
-    def with_status(self, status: str) -> list[dict[str, Any]]:
+    def with_status(self, status: str) -> list[JobRow]:
         rows = self._db.execute("SELECT * FROM jobs WHERE status=? ORDER BY seq", (status,)).fetchall()
         return [_job_row(r) for r in rows]
 
-    def next_queued(self) -> dict[str, Any] | None:
+    def next_queued(self) -> JobRow | None:
         row = self._db.execute("SELECT * FROM jobs WHERE status='queued' ORDER BY seq LIMIT 1").fetchone()
         return None if row is None else _job_row(row)
 
@@ -111,7 +113,7 @@ class JobStore:
         )
         return int(cursor.lastrowid or 0)
 
-    def events(self, job_id: str, after_seq: int = 0) -> list[dict[str, Any]]:
+    def events(self, job_id: str, after_seq: int = 0) -> list[JobRow]:
         rows = self._db.execute(
             "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq", (job_id, after_seq)
         ).fetchall()

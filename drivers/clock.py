@@ -63,7 +63,7 @@ class ScaledClock:
         return asyncio.timeout(max(0.0, seconds) / self.speedup)
 
 
-class _FastForwardSelector(selectors.DefaultSelector):  # type: ignore[misc, valid-type]
+class _FastForwardSelector(selectors.DefaultSelector):
     """Polls for I/O without blocking; when the loop would sleep until a timer, jumps there instead."""
 
     def __init__(self, loop: FastForwardLoop) -> None:
