@@ -71,9 +71,7 @@ async def run(args: argparse.Namespace, url: str) -> None:
         done = asyncio.Event()
         latencies: list[float] = []
         period = args.clients / args.rate
-        tasks = [
-            asyncio.create_task(client(session, url, period, done, latencies)) for _ in range(args.clients)
-        ]
+        tasks = [asyncio.create_task(client(session, url, period, done, latencies)) for _ in range(args.clients)]
         started = time.perf_counter()
         while True:  # until the last job ends; polled through the same API the load uses
             async with session.get(f"{url}/jobs/{ids[-1]}") as resp:
@@ -91,9 +89,7 @@ async def run(args: argparse.Namespace, url: str) -> None:
         f"{args.jobs} jobs in {wall:.1f} s wall at speedup {args.speedup:g}; "
         f"{ms.size} GET /state from {args.clients} clients at ≤ {args.rate:g}/s"
     )
-    print(
-        f"GET /state latency: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {ms.max():.2f} ms (target p99 ≤ 5 ms)"
-    )
+    print(f"GET /state latency: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {ms.max():.2f} ms (target p99 ≤ 5 ms)")
     print(
         f"event-loop lag: p50 {lag['p50']:.2f} ms, p99 {lag['p99']:.2f} ms, worst {lag['max']:.2f} ms "
         f"({lag['samples']} samples)"

@@ -108,9 +108,7 @@ def auth_middleware(token: str | None) -> Callable[..., Awaitable[web.StreamResp
         if expected is not None:
             given = request.headers.get("Authorization", "").encode()
             if not hmac.compare_digest(given, expected):
-                raise ApiError(
-                    401, "missing or wrong bearer token (Authorization: Bearer <token>)", "Authorization"
-                )
+                raise ApiError(401, "missing or wrong bearer token (Authorization: Bearer <token>)", "Authorization")
         return await handler(request)
 
     return check
@@ -140,9 +138,7 @@ def validated(model: type[M], body: dict[str, Any]) -> M:
     try:
         return model.model_validate(body)
     except ValidationError as exc:
-        errors = [
-            {"field": ".".join(str(p) for p in e["loc"]) or None, "message": e["msg"]} for e in exc.errors()
-        ]
+        errors = [{"field": ".".join(str(p) for p in e["loc"]) or None, "message": e["msg"]} for e in exc.errors()]
         first = errors[0]
         raise ApiError(422, f"{first['field']}: {first['message']}", first["field"], errors) from None
 
@@ -281,9 +277,7 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
         while not closing.is_set():
             getter = asyncio.ensure_future(queue.get())
             stopper = asyncio.ensure_future(closing.wait())
-            done, _ = await asyncio.wait(
-                {getter, stopper}, timeout=SSE_HEARTBEAT_S, return_when="FIRST_COMPLETED"
-            )
+            done, _ = await asyncio.wait({getter, stopper}, timeout=SSE_HEARTBEAT_S, return_when="FIRST_COMPLETED")
             stopper.cancel()
             if getter not in done:
                 getter.cancel()
@@ -300,12 +294,8 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
 
 
 # --- the application -------------------------------------------------------------------------------
-def build_app(
-    daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor
-) -> web.Application:
-    app = web.Application(
-        middlewares=[errors_middleware, auth_middleware(token)], client_max_size=max_body_bytes
-    )
+def build_app(daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor) -> web.Application:
+    app = web.Application(middlewares=[errors_middleware, auth_middleware(token)], client_max_size=max_body_bytes)
     app[DAEMON] = daemon
     app[LAG] = lag
     app[CLOSING] = asyncio.Event()
@@ -489,9 +479,7 @@ def openapi() -> dict[str, Any]:
         "/events": {
             "get": {
                 "summary": "server-sent events: transitions, fill samples, scale readings, jobs",
-                "parameters": [
-                    {"name": "job", "in": "query", "required": False, "schema": {"type": "string"}}
-                ],
+                "parameters": [{"name": "job", "in": "query", "required": False, "schema": {"type": "string"}}],
                 "responses": {
                     "200": {
                         "description": "text/event-stream",
@@ -502,9 +490,7 @@ def openapi() -> dict[str, Any]:
             }
         },
         "/metrics": {"get": {"summary": "event loop lag", "responses": _responses(200, obj, "metrics")}},
-        "/metrics/reset": {
-            "post": {"summary": "restart the lag window", "responses": _responses(200, obj, "metrics")}
-        },
+        "/metrics/reset": {"post": {"summary": "restart the lag window", "responses": _responses(200, obj, "metrics")}},
         "/openapi.json": {"get": {"summary": "this document", "responses": _responses(200, obj, "OpenAPI")}},
     }
     return {

@@ -59,9 +59,7 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--db", type=Path, default=None, help="job store (default: the lab file's results_db)")
     p.add_argument("--log-file", type=Path, default=None, help="also write JSON-line logs here")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    p.add_argument(
-        "--token", default=None, help="bearer token (default: $POWDERBOT_TOKEN, then [daemon] token)"
-    )
+    p.add_argument("--token", default=None, help="bearer token (default: $POWDERBOT_TOKEN, then [daemon] token)")
     p.add_argument(
         "--speedup",
         type=float,
@@ -122,9 +120,7 @@ class Client:
             payload = _error_payload(exc)
             if exc.code == 409:
                 return exc.code, payload
-            raise DaemonUnavailable(
-                f"{method} {path}: {exc.code} {payload.get('error', exc.reason)}"
-            ) from None
+            raise DaemonUnavailable(f"{method} {path}: {exc.code} {payload.get('error', exc.reason)}") from None
         except (urllib.error.URLError, OSError) as exc:
             reason = getattr(exc, "reason", exc)
             raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {reason}") from None
@@ -134,13 +130,9 @@ class Client:
         try:
             resp = urllib.request.urlopen(self._request("GET", path, None), timeout=60.0)  # > the heartbeat
         except urllib.error.HTTPError as exc:
-            raise DaemonUnavailable(
-                f"GET {path}: {exc.code} {_error_payload(exc).get('error', exc.reason)}"
-            ) from None
+            raise DaemonUnavailable(f"GET {path}: {exc.code} {_error_payload(exc).get('error', exc.reason)}") from None
         except (urllib.error.URLError, OSError) as exc:
-            raise DaemonUnavailable(
-                f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}"
-            ) from None
+            raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}") from None
         with resp:
             kind, data = "message", []
             for raw in resp:
@@ -168,9 +160,7 @@ def _client_args(p: argparse.ArgumentParser) -> None:
         default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
         help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})",
     )
-    p.add_argument(
-        "--token", default=os.environ.get("POWDERBOT_TOKEN"), help="bearer token (default $POWDERBOT_TOKEN)"
-    )
+    p.add_argument("--token", default=os.environ.get("POWDERBOT_TOKEN"), help="bearer token (default $POWDERBOT_TOKEN)")
     p.add_argument("--json", action="store_true", help="print the daemon's JSON answer")
 
 
@@ -182,9 +172,7 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode])
     p.add_argument("--label", default="", help="free text kept with the job")
     p.add_argument("--seed", type=int, default=None, help="simulated lab seed")
-    p.add_argument(
-        "--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)"
-    )
+    p.add_argument("--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)")
     _client_args(p)
     p.set_defaults(func=_submit)
 
@@ -290,9 +278,7 @@ def _watch(args: argparse.Namespace) -> int:
     query = f"?job={args.job}" if args.job else ""
     for kind, data in client.stream(f"/events{query}"):
         if kind == "state":  # connected: a job may have ended before we subscribed
-            print(
-                f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else "")
-            )
+            print(f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else ""))
             if args.job and (job := client.call("GET", f"/jobs/{args.job}")[1])["status"] in FINISHED:
                 return _finished(job)
             continue

@@ -28,21 +28,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _common(fill, default_workers(), "out/calibrate")
     fill.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: all)")
     fill.add_argument("--trials", type=int, default=5, help="trials per pitch (default 5)")
-    fill.add_argument(
-        "--resolution", type=float, default=1.0, help="t_empty search step, %% fill (default 1)"
-    )
+    fill.add_argument("--resolution", type=float, default=1.0, help="t_empty search step, %% fill (default 1)")
     fill.set_defaults(func=_run_calibrate_fill)
-    light = cal_sub.add_parser(
-        "lighting", help="scoop detection at 40/130/700 lux, confusion matrices (Fig. 5)"
-    )
+    light = cal_sub.add_parser("lighting", help="scoop detection at 40/130/700 lux, confusion matrices (Fig. 5)")
     _common(light, default_workers(), "out/calibrate")
     light.add_argument("--t-empty", type=float, default=None, help="threshold, %% fill (default: lab file)")
     light.set_defaults(func=_run_calibrate_lighting)
 
     exp = subparsers.add_parser("experiment", help="reproduce the paper's experiments on the simulated lab")
-    exp.add_argument(
-        "which", choices=EXPERIMENTS, help="which experiment ('all': every one, plus docs/results.md)"
-    )
+    exp.add_argument("which", choices=EXPERIMENTS, help="which experiment ('all': every one, plus docs/results.md)")
     _common(exp, default_workers(), "out/experiments")
     exp.add_argument("--runs", type=int, default=10, help="end-to-end runs per cell (default 10)")
     exp.add_argument("--trials", type=int, default=5, help="grid/calibration trials per level (default 5)")
@@ -71,9 +65,7 @@ def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[La
     quiet_logging()
     lab = load_lab(args.lab)
     if simulated_only and not lab.is_simulated:
-        raise ConfigError(
-            f"{lab.source}: this experiment runs on the simulated lab only (all [devices] 'sim')"
-        )
+        raise ConfigError(f"{lab.source}: this experiment runs on the simulated lab only (all [devices] 'sim')")
     library = library_with(args.materials)
     names = getattr(args, "powders", None)
     materials = [library.get(n) for n in names] if names else list(library.materials)
@@ -101,9 +93,7 @@ def _run_calibrate_fill(args: argparse.Namespace) -> int:
             _calibrate_on_hardware(lab, materials, args), args.out, resolution=args.resolution
         )
     _print_paths(result.paths)
-    print(
-        f"t_empty = {result.choice.t_empty:g} % (guaranteed >= 20 mg: {', '.join(result.choice.guaranteed)})"
-    )
+    print(f"t_empty = {result.choice.t_empty:g} % (guaranteed >= 20 mg: {', '.join(result.choice.guaranteed)})")
     return 0
 
 

@@ -148,9 +148,7 @@ class Daemon:
     def cancel(self, job_id: str) -> dict[str, Any]:
         job = self.job(job_id)
         if job["status"] != "queued":
-            raise Conflict(
-                f"job {job_id} is {job['status']}: only queued jobs can be cancelled (abort a running one)"
-            )
+            raise Conflict(f"job {job_id} is {job['status']}: only queued jobs can be cancelled (abort a running one)")
         self.store.set_status(job_id, "cancelled", note="cancelled by operator")
         self._emit_for(job_id, "job_status", status="cancelled")
         return self.job(job_id)
@@ -215,9 +213,7 @@ class Daemon:
                 job = self.store.next_queued()
                 if job is None:
                     break
-                self._job_task = asyncio.get_running_loop().create_task(
-                    self._run_job(job), name=f"job-{job['id']}"
-                )
+                self._job_task = asyncio.get_running_loop().create_task(self._run_job(job), name=f"job-{job['id']}")
                 await asyncio.wait({self._job_task})
 
     async def _run_job(self, job: dict[str, Any]) -> None:
@@ -230,9 +226,7 @@ class Daemon:
         try:
             material = self.library.get(request.material)
             # Building a simulated world draws its camera-noise bank (~0.3 s of CPU): off the loop.
-            devices = await asyncio.to_thread(
-                build_devices, self.lab, material, self.clock, seed=request.seed
-            )
+            devices = await asyncio.to_thread(build_devices, self.lab, material, self.clock, seed=request.seed)
             devices.arm = AuditedArm(devices.arm, self.events)
             self.controller = WeighingController(self.lab, devices, self.policy, self.events)
             self.cell = self.controller

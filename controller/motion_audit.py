@@ -46,9 +46,7 @@ class AuditedArm:
         return await self._arm.move_path(waypoints, dynamics, stiffness)
 
     async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
-        self._events.emit(
-            "arm_motion", motion="shake", amplitude_mm=round(amplitude_m * 1000.0, 3), cycles=cycles
-        )
+        self._events.emit("arm_motion", motion="shake", amplitude_mm=round(amplitude_m * 1000.0, 3), cycles=cycles)
         return await self._arm.shake(amplitude_m, dynamics, cycles)
 
     async def stop(self) -> None:

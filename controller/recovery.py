@@ -17,9 +17,7 @@ def _pick(cls: type, data: dict[str, Any], **extra: Any) -> Any:
     return cls(**{k: v for k, v in data.items() if k in names}, **extra)
 
 
-def interrupted_result(
-    job: dict[str, Any], events: list[dict[str, Any]], default_tolerance_mg: float
-) -> JobResult:
+def interrupted_result(job: dict[str, Any], events: list[dict[str, Any]], default_tolerance_mg: float) -> JobResult:
     """A FAULT result whose reason says where the job was when the daemon stopped."""
     request = job["request"]
     result = JobResult(

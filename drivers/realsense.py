@@ -27,6 +27,7 @@ from powderbot.drivers.settings import RealSenseSettings
 log = structlog.get_logger(__name__)
 
 _PLAYBACK_POLL_S = 0.05  # how often a playback wait checks whether the file has ended
+_DRAIN_LIMIT_S = 60.0  # longest close() spends reading a recording to its end (see _stop)
 
 
 class EndOfRecording(DeviceError):
@@ -100,9 +101,7 @@ class RealSenseCamera:
             raise ValueError("realsense settings need exactly one of `serial` or `playback_file`")
         self.name = name
         self.settings = settings
-        self.device_label = (
-            f"realsense {settings.serial}" if settings.serial else f"realsense {settings.playback_file}"
-        )
+        self.device_label = f"realsense {settings.serial}" if settings.serial else f"realsense {settings.playback_file}"
         self._executor: ThreadPoolExecutor | None = None
         self._pipeline: rs.pipeline | None = None
         self._playback: rs.playback | None = None
@@ -210,9 +209,7 @@ class RealSenseCamera:
         devices = {d.get_info(rs.camera_info.serial_number): d for d in rs.context().query_devices()}
         if serial not in devices:
             found = ", ".join(sorted(devices)) or "none"
-            raise DeviceNotConnected(
-                self.device_label, f"no RealSense with serial {serial} (connected: {found})"
-            )
+            raise DeviceNotConnected(self.device_label, f"no RealSense with serial {serial} (connected: {found})")
         device = devices[serial]
         available = stream_specs(device)
         s = self.settings
@@ -244,9 +241,14 @@ class RealSenseCamera:
         self._info = {"colour": str(colour), **_camera_info(device)}
 
     def _stop(self) -> None:
-        # Stop while the playback device is still referenced: releasing it first aborts the process
-        # ("pure virtual method called") once a frame has been read.
+        # librealsense 2.59 crashes (segfault, double free, "pure virtual method called") when a
+        # non-real-time playback is stopped mid-file, or after its device handle was released:
+        # read the file to its end first, and release the handles only after stop().
         try:
+            if self._playback is not None and self._pipeline is not None:
+                deadline = time.monotonic() + _DRAIN_LIMIT_S
+                while self._playback.current_status() != rs.playback_status.stopped and time.monotonic() < deadline:
+                    self._pipeline.try_wait_for_frames(int(_PLAYBACK_POLL_S * 1000))
             if self._pipeline is not None:
                 self._pipeline.stop()
         finally:

@@ -129,9 +129,7 @@ class EventStream:
 
 
 async def open_stream(http: aiohttp.ClientSession, d: DaemonProcess) -> EventStream:
-    response = await http.get(
-        f"{d.url}/events", headers=d.headers(), timeout=aiohttp.ClientTimeout(total=None)
-    )
+    response = await http.get(f"{d.url}/events", headers=d.headers(), timeout=aiohttp.ClientTimeout(total=None))
     assert response.status == 200
     stream = EventStream(response)
     kind, _ = await stream.next()
@@ -171,10 +169,7 @@ async def test_three_jobs_submitted_at_once_complete_in_order_with_results_persi
 ) -> None:
     stream = await open_stream(http, daemon)
     ids = await asyncio.gather(
-        *(
-            submit(http, daemon, material=m, label=f"n{i}")
-            for i, m in enumerate(["NaCl", "sugar", "semolina"])
-        )
+        *(submit(http, daemon, material=m, label=f"n{i}") for i, m in enumerate(["NaCl", "sugar", "semolina"]))
     )
     submitted = [j["id"] for j in (await get(http, daemon, "/jobs"))["jobs"] if j["id"] in ids]
     started: list[str] = []
@@ -239,9 +234,7 @@ async def test_abort_during_dispensing_ends_aborted_with_robot_retreated(
     assert status == 409  # nothing left to abort
 
 
-async def test_sse_stream_delivers_the_transitions_in_order(
-    daemon: DaemonProcess, http: aiohttp.ClientSession
-) -> None:
+async def test_sse_stream_delivers_the_transitions_in_order(daemon: DaemonProcess, http: aiohttp.ClientSession) -> None:
     stream = await open_stream(http, daemon)
     job_id = await submit(http, daemon, material="sugar")
     events = await stream.until(finished(job_id))
@@ -252,9 +245,7 @@ async def test_sse_stream_delivers_the_transitions_in_order(
         assert WEIGHING.edges_between(before, after), f"{before} -> {after} is not in the statechart"
     seqs = [p["seq"] for _, p in events if p.get("seq")]
     assert seqs == sorted(seqs)
-    assert {"scoop_attempt", "dispense_step", "fill_sample", "scale_reading", "arm_motion"} <= {
-        k for k, _ in events
-    }
+    assert {"scoop_attempt", "dispense_step", "fill_sample", "scale_reading", "arm_motion"} <= {k for k, _ in events}
     stored = [
         e["data"]["state"]
         for e in (await get(http, daemon, f"/jobs/{job_id}/events"))["events"]
@@ -275,9 +266,7 @@ async def test_hold_stops_the_queue_until_resume(daemon: DaemonProcess, http: ai
     assert (await get(http, daemon, f"/jobs/{job_id}"))["status"] == "done"
 
 
-async def test_statechart_svg_highlights_the_current_state(
-    daemon: DaemonProcess, http: aiohttp.ClientSession
-) -> None:
+async def test_statechart_svg_highlights_the_current_state(daemon: DaemonProcess, http: aiohttp.ClientSession) -> None:
     async with http.get(f"{daemon.url}/statechart.svg") as resp:
         assert resp.status == 200 and resp.content_type == "image/svg+xml"
         assert "<svg" in await resp.text()
@@ -305,9 +294,7 @@ async def test_statechart_svg_highlights_the_current_state(
 async def test_bad_job_requests_get_a_specific_4xx_and_the_daemon_keeps_serving(
     daemon: DaemonProcess, http: aiohttp.ClientSession, body: bytes, status: int, field: str | None
 ) -> None:
-    async with http.post(
-        f"{daemon.url}/jobs", data=body, headers={"Content-Type": "application/json"}
-    ) as resp:
+    async with http.post(f"{daemon.url}/jobs", data=body, headers={"Content-Type": "application/json"}) as resp:
         assert resp.status == status
         error = await resp.json()
     assert error["field"] == field and error["error"] and "Traceback" not in error["error"]
@@ -384,9 +371,7 @@ async def test_sigterm_mid_job_aborts_safely_and_exits_0(tmp_path: Path, http: a
     d = DaemonProcess(tmp_path, speedup=50.0).start()
     stream = await open_stream(http, d)
     job_id = await submit(http, d)
-    await stream.until(
-        lambda k, p: k == "transition" and str(p["data"].get("state", "")).startswith("execute")
-    )
+    await stream.until(lambda k, p: k == "transition" and str(p["data"].get("state", "")).startswith("execute"))
     assert await asyncio.to_thread(d.terminate) == 0
     store = JobStore(d.db)
     try:

@@ -59,9 +59,7 @@ def sweep_means(lab: LabConfig, powder: str, parameter: str) -> list[float]:
     means = []
     for value in SWEEPS[parameter]:
         point = dict(CENTRE, **{parameter: value})
-        masses = [
-            m for m, _, _ in scoops(lab, material, point["pitch_deg"], point["depth_mm"], point["length_mm"])
-        ]
+        masses = [m for m, _, _ in scoops(lab, material, point["pitch_deg"], point["depth_mm"], point["length_mm"])]
         means.append(float(np.mean(masses)))
     return means
 
@@ -95,9 +93,7 @@ def test_cohesive_powders_overload_or_clump_more_than_free_flowing(lab: LabConfi
     t_clumps = lab.scoop.t_clumps
 
     def troubled(powder: str) -> float:
-        centre = scoops(
-            lab, LIBRARY.get(powder), CENTRE["pitch_deg"], CENTRE["depth_mm"], CENTRE["length_mm"]
-        )
+        centre = scoops(lab, LIBRARY.get(powder), CENTRE["pitch_deg"], CENTRE["depth_mm"], CENTRE["length_mm"])
         return float(np.mean([fill > t_clumps or lumps > 0 for _, fill, lumps in centre]))
 
     worst_free = max(troubled(p) for p in FREE_FLOWING)

@@ -74,9 +74,7 @@ def _run_pitch(task: _PitchTask) -> list[dict]:
     source = SimRigSource(SimScoopRig(task.lab, task.material, task.seed))
     scoop = task.lab.scoop
     rows = run_fast(
-        collect_trials(
-            source, task.material.name, [task.pitch_deg], task.trials, scoop.depth_init_mm, scoop.length_mm
-        )
+        collect_trials(source, task.material.name, [task.pitch_deg], task.trials, scoop.depth_init_mm, scoop.length_mm)
     )
     return [dict(r, seed=task.seed) for r in rows]
 
@@ -96,9 +94,7 @@ def run_fill_calibration(
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
     tasks = [
-        _PitchTask(lab, m, p, trials, task_seed(seed, "fill", m.name, int(p)))
-        for m in materials
-        for p in PITCHES_DEG
+        _PitchTask(lab, m, p, trials, task_seed(seed, "fill", m.name, int(p))) for m in materials for p in PITCHES_DEG
     ]
     rows = [
         r
@@ -143,9 +139,7 @@ def write_threshold_toml(choice: ThresholdChoice, path: Path) -> Path:
     return path
 
 
-def plot_calibration(
-    samples: dict[str, list[tuple[float, float]]], choice: ThresholdChoice, path: Path
-) -> Path:
+def plot_calibration(samples: dict[str, list[tuple[float, float]]], choice: ThresholdChoice, path: Path) -> Path:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 5.5))
     for powder, pairs in samples.items():

@@ -52,9 +52,7 @@ def _policy(spec: str):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
 async def _weigh(task: JobTask) -> tuple[JobResult, float | None]:
     devices = build_devices(task.lab, task.material, LoopClock(), seed=task.seed)
     controller = WeighingController(task.lab, devices, _policy(task.policy), EventBus(None, log_events=False))
-    request = JobRequest(
-        material=task.material.name, target_mg=task.target_mg, mode=task.mode, seed=task.seed
-    )
+    request = JobRequest(material=task.material.name, target_mg=task.target_mg, mode=task.mode, seed=task.seed)
     try:
         result = await controller.run_job(request)
     finally:
@@ -266,9 +264,7 @@ def tables_markdown(rows: Sequence[dict]) -> str:
     return text
 
 
-def _summary_md(
-    rows: Sequence[dict], cells: Sequence[dict], path: Path, seed: int, spec: str, runs: int
-) -> Path:
+def _summary_md(rows: Sequence[dict], cells: Sequence[dict], path: Path, seed: int, spec: str, runs: int) -> Path:
     attempts = markdown_table(
         ["target", "method", *dict.fromkeys(c["powder"] for c in cells)],
         [
@@ -276,8 +272,7 @@ def _summary_md(
                 f"{t:g} mg",
                 m,
                 *(
-                    f"{c['scoop_attempts']:.1f} / {c['robot_time_s']:.0f} s / "
-                    f"{c['mean_signed_error_mg']:+.1f}"
+                    f"{c['scoop_attempts']:.1f} / {c['robot_time_s']:.0f} s / {c['mean_signed_error_mg']:+.1f}"
                     for c in cells
                     if c["target_mg"] == t and c["mode"] == m
                 ),

@@ -65,9 +65,7 @@ def lab_for_length(lab: LabConfig, length_mm: float) -> LabConfig:
     container = lab.container
     if container.inner_radius_mm < need:
         container = container.model_copy(update={"inner_radius_mm": need})
-    return lab.model_copy(
-        update={"locations": loc.model_copy(update={"scoop_start": start}), "container": container}
-    )
+    return lab.model_copy(update={"locations": loc.model_copy(update={"scoop_start": start}), "container": container})
 
 
 def _run_level(task: GridTask) -> list[dict]:
@@ -143,9 +141,7 @@ def level_means(rows: Sequence[dict], parameter: str) -> dict[str, list[tuple[fl
 def plot_grid(rows: Sequence[dict], path: Path) -> Path:
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), sharey=True)
-    for ax, (parameter, tag) in zip(
-        axes, (("pitch_deg", "a"), ("depth_mm", "b"), ("length_mm", "c")), strict=True
-    ):
+    for ax, (parameter, tag) in zip(axes, (("pitch_deg", "a"), ("depth_mm", "b"), ("length_mm", "c")), strict=True):
         for powder, points in level_means(rows, parameter).items():
             x, mean, sd = (np.array(v) for v in zip(*points, strict=True))
             ax.errorbar(x, mean, yerr=sd, marker="o", capsize=3, label=powder)

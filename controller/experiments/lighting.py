@@ -105,14 +105,9 @@ def lighting_tasks(
     by_name = {m.name: m for m in materials}
     failed = [by_name[n] for n in FAILED_SCOOP_POWDERS if n in by_name] or list(materials[:3])
     levels = tuple(float(x) for x in lux_levels)
-    tasks = [
-        LightingTask(lab, m, levels, "positive", per_class, task_seed(seed, "light+", m.name))
-        for m in materials
-    ]
+    tasks = [LightingTask(lab, m, levels, "positive", per_class, task_seed(seed, "light+", m.name)) for m in materials]
     tasks.append(LightingTask(lab, failed[0], levels, "empty", per_class, task_seed(seed, "light0")))
-    tasks += [
-        LightingTask(lab, m, levels, "failed", per_class, task_seed(seed, "light-", m.name)) for m in failed
-    ]
+    tasks += [LightingTask(lab, m, levels, "failed", per_class, task_seed(seed, "light-", m.name)) for m in failed]
     return tasks
 
 
@@ -140,9 +135,7 @@ def accuracies(rows: Sequence[dict], t_empty: float) -> dict:
         "per_lux": {f"{lux:g}": confusion([r for r in rows if r["lux"] == lux], t_empty) for lux in levels},
         "overall": confusion(rows, t_empty),
         "negatives_by_kind": {
-            kind: confusion([r for r in rows if r["kind"] in ("positive", kind)], t_empty)[
-                "negative_accuracy"
-            ]
+            kind: confusion([r for r in rows if r["kind"] in ("positive", kind)], t_empty)["negative_accuracy"]
             for kind in ("empty", "failed")
         },
     }
@@ -165,9 +158,7 @@ def run_lighting(
     t = lab.scoop.t_empty if t_empty is None else t_empty
     tasks = lighting_tasks(lab, materials, seed, lux_levels, per_class)
     rows = [
-        r
-        for chunk in run_tasks(_run_task, tasks, workers=workers, desc="lighting", progress=progress)
-        for r in chunk
+        r for chunk in run_tasks(_run_task, tasks, workers=workers, desc="lighting", progress=progress) for r in chunk
     ]
     result = {
         "seed": seed,

@@ -85,7 +85,7 @@ def write_results(results: AllResults, path: Path) -> Path:
         if source.exists():
             shutil.copyfile(source, figure_dir / name)
             links[name] = os.path.relpath(figure_dir / name, path.parent)
-    grid = results.grid_md.read_text().split("\n", 1)[1]  # without its title
+    grid = results.grid_md.read_text().split("\n", 1)[1].replace("\n## ", "\n### ")  # under our heading
     calibration = (results.out_dir / "fill_calibration.md").read_text().split("\n", 1)[1]
     walls = markdown_table(["step", "wall time (s)"], [[k, f"{v:.0f}"] for k, v in results.wall_s.items()])
     text = f"""# Simulated reproduction of the paper's experiments

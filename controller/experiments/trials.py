@@ -62,9 +62,7 @@ class SimRigSource:
         scooped = await self.rig.scoop(pitch_deg, depth_mm, length_mm)
         sim = self.rig.sim
         measurement = await fill_sampler(self.rig.lab, sim.camera, sim.clock).measure()
-        return ScoopMeasurement(
-            pitch_deg, depth_mm, length_mm, measurement.p_fill, scooped.mass_mg, scooped.lumps
-        )
+        return ScoopMeasurement(pitch_deg, depth_mm, length_mm, measurement.p_fill, scooped.mass_mg, scooped.lumps)
 
 
 class DeviceScoopSource:
@@ -119,9 +117,7 @@ class DeviceScoopSource:
         cfg, loc = self.lab.scoop, self.lab.locations
         start = loc.scoop_start.pose()
         path = motions.scoop_path(start, pitch_deg, depth_mm, length_mm, cfg.waypoints)
-        motions.check_scoop_in_container(
-            path, self.lab.container, (loc.scoop_station.x_m, loc.scoop_station.y_m)
-        )
+        motions.check_scoop_in_container(path, self.lab.container, (loc.scoop_station.x_m, loc.scoop_station.y_m))
         approach = motions.scoop_approach(start, pitch_deg)
         lift = motions.scoop_lift(path[-1].pose, cfg.lift_mm)
         for waypoints in (approach, path, lift):

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
+from functools import partial
 
 import numpy as np
 
 from powderbot.controller.config import SafeZone
+from powderbot.drivers.clock import FastForwardLoop
 from powderbot.drivers.errors import DeviceNotConnected
 from powderbot.drivers.fr3_kinematics import READY_Q, Fr3Kinematics
 from powderbot.drivers.protocols import ArmState, Clock, DynamicsFactor, ToolPose, Waypoint
@@ -69,9 +72,7 @@ class SimArm:
         # the 100-point scoop are a fraction of a millimetre apart, and check_path itself subdivides
         # any longer step, so this is as safe and keeps the event loop responsive.
         checked = [i for i in range(len(waypoints)) if i % REACH_CHECK_EVERY == 0 or i == len(waypoints) - 1]
-        solved = check_path(
-            [waypoints[i] for i in checked], self.safe_zone, self.kinematics, self._q, device=self.name
-        )
+        solved = await self._solve([waypoints[i] for i in checked])
         joints = _fill_joints(checked, solved, len(waypoints))
         self.stopped = False
         durations = _segment_durations(self.world.tcp, waypoints, dynamics.velocity)
@@ -88,13 +89,24 @@ class SimArm:
                 self.path_log.append(poses[:done])
         return await self.state()
 
+    async def _solve(self, waypoints: list[Waypoint]) -> list[np.ndarray]:
+        """Reach and joint limits of `waypoints` from the current joints (raises PathViolation).
+
+        On simulated time the loop must stay single-threaded (a thread's work would take no robot
+        time); on a real-time loop (the daemon) the IK runs in a worker so the API stays responsive.
+        """
+        solve = partial(check_path, waypoints, self.safe_zone, self.kinematics, self._q, device=self.name)
+        if isinstance(asyncio.get_running_loop(), FastForwardLoop):
+            return solve()
+        return await asyncio.to_thread(solve)
+
     async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
         self._require()
         tcp = self.world.tcp
         yaw = math.radians(tcp.yaw_deg)
         dx, dy = amplitude_m * math.cos(yaw), amplitude_m * math.sin(yaw)
         out = tcp.with_position(tcp.x_m + dx, tcp.y_m + dy, tcp.z_m)
-        check_path([Waypoint(out), Waypoint(tcp)], self.safe_zone, self.kinematics, self._q, device=self.name)
+        await self._solve([Waypoint(out), Waypoint(tcp)])
         speed = MAX_SPEED_M_S * dynamics.velocity
         await self.clock.sleep(cycles * (2 * amplitude_m / speed + 2 * SETTLE_OVERHEAD_S))
         for _ in range(cycles):
