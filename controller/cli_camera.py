@@ -44,9 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     record.add_argument("--fps", type=int, default=30, help="frame rate stored in the recording")
     record.add_argument("--lab", type=Path, metavar="FILE", help="lab file (default: the simulated lab)")
-    record.add_argument(
-        "--material", default=DEFAULT_MATERIAL, metavar="M", help="powder in the simulated container"
-    )
+    record.add_argument("--material", default=DEFAULT_MATERIAL, metavar="M", help="powder in the simulated container")
     record.add_argument("--lux", type=float, metavar="L", help="simulated illuminance (default: the lab's)")
     record.set_defaults(func=run_record)
 
@@ -68,9 +66,7 @@ def run_record(args: argparse.Namespace) -> int:
 
     out: Path = args.out
     if out.suffix != ".db3":
-        raise ConfigError(
-            f"{out}: RealSense recordings must end in .db3 (librealsense ≥ 2.58 writes no .bag)"
-        )
+        raise ConfigError(f"{out}: RealSense recordings must end in .db3 (librealsense ≥ 2.58 writes no .bag)")
     if args.frames is not None and args.frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {args.frames}")
     if args.fps < 1:

@@ -84,7 +84,7 @@ class SafeZone(_Strict):
 class ContainerGeometry(_Strict):
     """The source container at the scoop station: a cylinder whose axis passes through its centre."""
 
-    inner_radius_mm: float = Field(default=20.0, gt=0)
+    inner_radius_mm: float = Field(default=23.0, gt=0)
     depth_mm: float = Field(default=40.0, gt=0)
     bottom_z_m: float = 0.05  # inside floor at the scoop station
 
@@ -215,7 +215,7 @@ class SimConfig(_Strict):
 
     seed: int = 0
     speedup: float = Field(default=200.0, gt=0)
-    fill_height_mm: float = Field(default=18.0, ge=0)  # powder surface above the container floor
+    fill_height_mm: float = Field(default=17.0, ge=0)  # powder surface above the container floor
     container_mass_g: float | None = Field(default=None, gt=0)  # overrides fill_height_mm
 
 

@@ -5,6 +5,9 @@ loop only awaits. Playback runs as fast as the reader (not in real time) and nev
 so a recording replays the same frames in the same order every time. The live D405 path follows
 the librealsense documentation but was never run against a camera here (a warning says so at
 connect); playback is tested against recordings written by `realsense_recording`.
+
+Always `close()` a camera: closing a playback reads the rest of the file first, because
+librealsense 2.59 crashes the process when a non-real-time playback is stopped mid-file.
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyrealsense2 as rs
 import pytest
 
 from powderbot.controller import cli_camera
@@ -147,6 +148,8 @@ class StalledPipeline:
         return False, None
 
     def stop(self) -> None:
+        while self.playback.current_status() != rs.playback_status.stopped:  # as the driver's close()
+            self.real.try_wait_for_frames(50)
         self.real.stop()
 
 

@@ -31,7 +31,7 @@ from powderbot.drivers.sim.rig import SimScoopRig
 PER_CLASS = 15  # Section 3.3
 FAILED_SCOOP_POWDERS = ("flour", "SiO2", "pectin")  # "flour, sand or pectin": their colours span the set
 FAILED_PITCHES_DEG = (45.0, 50.0, 55.0, 60.0)  # steep strokes shed the most
-LOW_FILL_HEIGHTS_MM = (6.5, 7.5, 8.5, 9.5)  # powder surface 0.5–3.5 mm above the stroke's lowest point
+LOW_FILL_ABOVE_STROKE_MM = (0.3, 0.8, 1.5, 2.5)  # powder surface this far above the stroke's lowest point
 MAX_DRAWS = 40  # per wanted scoop, before giving up on a class that the sim cannot produce
 
 
@@ -70,7 +70,8 @@ async def _collect(task: LightingTask) -> list[dict]:
             elif task.kind == "empty":
                 fill, pitch = 0.0, lab.scoop.pitch_init_deg
             else:
-                fill, pitch = float(rng.choice(LOW_FILL_HEIGHTS_MM)), float(rng.choice(FAILED_PITCHES_DEG))
+                fill = _stroke_bottom_mm(lab) + float(rng.choice(LOW_FILL_ABOVE_STROKE_MM))
+                pitch = float(rng.choice(FAILED_PITCHES_DEG))
             if fill not in rigs:
                 rig = SimScoopRig(lab, task.material, task.seed + len(rigs), fill_height_mm=fill)
                 rigs[fill] = SimRigSource(rig)
@@ -93,6 +94,12 @@ async def _collect(task: LightingTask) -> list[dict]:
                 }
             )
     return rows
+
+
+def _stroke_bottom_mm(lab: LabConfig) -> float:
+    """Height above the container floor of the central stroke's lowest point (point A minus D)."""
+    a_z_m = lab.locations.scoop_start.z_m
+    return (a_z_m - lab.scoop.depth_init_mm / 1000.0 - lab.container.bottom_z_m) * 1000.0
 
 
 def lighting_tasks(

@@ -20,7 +20,7 @@ from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.world import PowderWorld
 
 BENCH_BGR = (92, 98, 104)
-CONTAINER_FLOOR_BGR = (60, 85, 125)  # amber glass seen from above
+CONTAINER_FLOOR_BGR = (228, 230, 232)  # the white plastic floor of an empty container
 BLADE_BGR = (150, 148, 146)
 SPOON_SHADE = 0.93  # the gripper shades the spatula a little relative to the container
 NOISE_BANK = 6  # pre-drawn sensor-noise frames, picked at random per frame
