@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from powderbot.controller.errors import PowderbotError
+from powderbot.controller.logs import configure_logging
 from powderbot.drivers.errors import DeviceError
 
 EXIT_OK = 0
@@ -61,6 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return EXIT_USAGE
+    configure_logging(json=False, level="WARNING")  # commands that want more reconfigure it
     try:
         return func(args)
     except PowderbotError as exc:
