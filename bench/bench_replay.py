@@ -48,8 +48,7 @@ def main() -> None:
         load_s, replay_s, calls, robot_s = time_session(folder, args.runs)
         total = (load_s + replay_s) * 1000
         print(
-            f"{folder.name:<22} {calls:>5} {robot_s:>8.1f} {load_s * 1000:>8.1f} {replay_s * 1000:>10.1f} "
-            f"{total:>9.1f}"
+            f"{folder.name:<22} {calls:>5} {robot_s:>8.1f} {load_s * 1000:>8.1f} {replay_s * 1000:>10.1f} {total:>9.1f}"
         )
 
 

@@ -39,9 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--target-mg", type=float, required=True)
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument(
-        "--velocity", choices=sorted(_VELOCITIES), default=None, help="default: both, alternating"
-    )
+    ev.add_argument("--velocity", choices=sorted(_VELOCITIES), default=None, help="default: both, alternating")
     ev.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped model)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_run_eval)
@@ -51,9 +49,7 @@ def _run_train(args: argparse.Namespace) -> int:
     try:
         from powderbot.models.training.train import TrainConfig, train
     except ImportError as exc:
-        raise ConfigError(
-            f"training needs the 'train' extra (pip install 'powderbot[train]'): {exc}"
-        ) from None
+        raise ConfigError(f"training needs the 'train' extra (pip install 'powderbot[train]'): {exc}") from None
     command = "powderbot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     run_dir = train(TrainConfig(seed=args.seed, total_timesteps=args.timesteps), args.runs_dir, command)
     print(f"run directory: {run_dir}")
@@ -88,9 +84,7 @@ def _run_eval(args: argparse.Namespace) -> int:
 
     common = dict(episodes=args.episodes, seed=args.seed, velocities=velocities)
     result = {
-        "policy": evaluate(
-            policy_controller, material, args.target_mg, reset=policy.reset, **common
-        ).as_dict(),
+        "policy": evaluate(policy_controller, material, args.target_mg, reset=policy.reset, **common).as_dict(),
         "baseline": evaluate(ProportionalBaseline().act, material, args.target_mg, **common).as_dict(),
     }
     if args.json:

@@ -45,8 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=Path,
         default=None,
         metavar="OUT",
-        help="draw the statechart with the session's path (format by suffix: "
-        f"{', '.join(sorted(_SUFFIX_FORMAT))})",
+        help=f"draw the statechart with the session's path (format by suffix: {', '.join(sorted(_SUFFIX_FORMAT))})",
     )
     p.add_argument(
         "--lab",
@@ -67,9 +66,7 @@ def run(args: argparse.Namespace) -> int:
         report = replay(session, lab=lab, policy=policy)
     except (ReplayDivergence, ResultMismatch) as exc:
         if args.json:
-            detail = (
-                exc.to_dict() if isinstance(exc, ReplayDivergence) else {"result": exc.difference.describe()}
-            )
+            detail = exc.to_dict() if isinstance(exc, ReplayDivergence) else {"result": exc.difference.describe()}
             print(json.dumps({"session": str(args.session), "identical": False, "divergence": detail}))
         else:
             print(str(exc), file=sys.stderr)

@@ -190,9 +190,7 @@ def _event_text(kind: str, data: dict[str, Any]) -> str:
 def _call_entries(player: Player) -> list[TimelineEntry]:
     entries = []
     for record, t_start, _ in player.played:
-        outcome = (
-            f"raises {record.error['type']}" if record.error is not None else f"→ {summarize(record.reply)}"
-        )
+        outcome = f"raises {record.error['type']}" if record.error is not None else f"→ {summarize(record.reply)}"
         text = f"#{record.seq} {describe_call(record.device, record.method, record.args, 110)} {outcome}"
         entries.append(TimelineEntry(t_start, "call", text))
     return entries

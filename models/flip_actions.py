@@ -73,9 +73,7 @@ def to_physical(a1: float, a2: float) -> PhysicalAction:
     return PhysicalAction(incline_deg(a1), shake_mm(a2))
 
 
-def apply_incline(
-    pitch_deg: float, incline: float, lo: float = PITCH_MIN_DEG, hi: float = PITCH_MAX_DEG
-) -> float:
+def apply_incline(pitch_deg: float, incline: float, lo: float = PITCH_MIN_DEG, hi: float = PITCH_MAX_DEG) -> float:
     """The new pitch; a step that would leave [lo, hi] is skipped (pitch unchanged), as the authors do."""
     new = pitch_deg + incline
     return new if lo <= new <= hi else pitch_deg

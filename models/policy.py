@@ -45,17 +45,11 @@ def _check_signature(session: ort.InferenceSession, source: str) -> None:
     if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
         problems.append(f"inputs {[i.name for i in inputs]} (expected ['{INPUT_NAME}'])")
     elif inputs[0].type != "tensor(float)" or len(inputs[0].shape) != 2 or inputs[0].shape[1] != fa.OBS_DIM:
-        problems.append(
-            f"input {inputs[0].type} {inputs[0].shape} (expected tensor(float) [batch, {fa.OBS_DIM}])"
-        )
+        problems.append(f"input {inputs[0].type} {inputs[0].shape} (expected tensor(float) [batch, {fa.OBS_DIM}])")
     if len(outputs) != 1 or outputs[0].name != OUTPUT_NAME:
         problems.append(f"outputs {[o.name for o in outputs]} (expected ['{OUTPUT_NAME}'])")
-    elif (
-        outputs[0].type != "tensor(float)" or len(outputs[0].shape) != 2 or outputs[0].shape[1] != fa.ACT_DIM
-    ):
-        problems.append(
-            f"output {outputs[0].type} {outputs[0].shape} (expected tensor(float) [batch, {fa.ACT_DIM}])"
-        )
+    elif outputs[0].type != "tensor(float)" or len(outputs[0].shape) != 2 or outputs[0].shape[1] != fa.ACT_DIM:
+        problems.append(f"output {outputs[0].type} {outputs[0].shape} (expected tensor(float) [batch, {fa.ACT_DIM}])")
     meta = session.get_modelmeta().custom_metadata_map
     for key, expected in fa.SCALING_METADATA.items():
         if meta.get(key) != expected:

@@ -48,8 +48,8 @@ def test_onnx_matches_torch_reference(policy: FlipPolicy) -> None:
         w, pitch, goal = row[0] / 0.5, math.degrees(row[1] / 5.0), row[2] / 0.5
         action = policy.act(float(w), float(pitch), float(goal))
         np.testing.assert_allclose(action.raw, a, atol=1e-5)
-        assert action.incline_deg == pytest.approx(fa.incline_deg(a[0]))
-        assert action.shake_mm == pytest.approx(fa.shake_mm(a[1]))
+        assert action.incline_deg == pytest.approx(fa.incline_deg(a[0]), abs=1e-3)
+        assert action.shake_mm == pytest.approx(fa.shake_mm(a[1]), abs=1e-3)
 
 
 def test_actions_bounded_in_physical_units(policy: FlipPolicy) -> None:

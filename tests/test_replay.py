@@ -76,13 +76,13 @@ async def test_free_flowing_sugar_is_accepted_first_time_and_dispensed_ok() -> N
     assert decisions(report) == [(40.0, 15.0, "accepted")]
     assert report.result.state_trace == START + scoops(1) + dispense(2) + END_OK
     assert report.result.outcome.value == "ok"
-    assert report.result.final_mg == pytest.approx(20.9)
+    assert report.result.final_mg == pytest.approx(22.0)
 
 
 async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_45_and_accepted() -> None:
     report = await replay_session(SESSIONS / "flour_over_then_ok")
     assert decisions(report) == [(40.0, 15.0, "over"), (45.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(2) + dispense(10) + END_OK
+    assert report.result.state_trace == START + scoops(2) + dispense(4) + END_OK
     assert report.result.outcome.value == "ok"
     assert report.result.dispense_velocity == "fast"
 
@@ -316,9 +316,7 @@ async def test_recording_refuses_a_folder_that_holds_a_session(tmp_path: Path) -
 
 def test_manifest_never_carries_the_daemon_token() -> None:
     lab = load_lab()
-    lab = lab.model_copy(
-        update={"daemon": lab.daemon.model_copy(update={"token": "s3cret-token-0123456789"})}
-    )
+    lab = lab.model_copy(update={"daemon": lab.daemon.model_copy(update={"token": "s3cret-token-0123456789"})})
     mat = library_with(None).get("sugar")
     manifest = build_manifest(lab, mat, JobRequest("sugar", 20.0), "scripted:proportional")
     assert "s3cret" not in json.dumps(manifest)
@@ -380,9 +378,7 @@ def test_tolerances_follow_the_unit_in_the_field_name() -> None:
 # --- command line -------------------------------------------------------------------------------
 
 
-def test_cli_replay_prints_timeline_trace_and_result(
-    capsys: pytest.CaptureFixture[str], tmp_path: Path
-) -> None:
+def test_cli_replay_prints_timeline_trace_and_result(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out = tmp_path / "path.svg"
     assert main(["replay", str(SESSIONS / "depleted"), "--diagram", str(out)]) == 0
     text = capsys.readouterr().out

@@ -164,9 +164,7 @@ class FrameReader:
             raise FrameStoreError(f"{path}: not a readable frame store ({exc})") from None
 
 
-def _paste(
-    data: Any, prefix: str, regions: np.ndarray, shape: tuple[int, ...], dtype: type
-) -> list[np.ndarray]:
+def _paste(data: Any, prefix: str, regions: np.ndarray, shape: tuple[int, ...], dtype: type) -> list[np.ndarray]:
     """Whole frames rebuilt from the stored crops; pixels outside every region are zero."""
     boxes = [_region(r) for r in regions]
     crops = [data[f"{prefix}_{i}"] for i in range(len(boxes))]

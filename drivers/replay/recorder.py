@@ -111,11 +111,7 @@ class RecordingDevices(Devices):
 
     def finish(self) -> None:
         """Write the frame store and mark the manifest complete (idempotent)."""
-        if (
-            self.session is not None
-            and self.frame_writer is not None
-            and "frames" not in self.session.manifest
-        ):
+        if self.session is not None and self.frame_writer is not None and "frames" not in self.session.manifest:
             self.session.finish(self.frame_writer.write(self.session.folder))
 
     def record_result(self, result: Any) -> None:

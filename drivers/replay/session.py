@@ -203,9 +203,7 @@ def _parse_call(path: Path, line_no: int, line: str) -> CallRecord:
     error = data.get("error")
     if error is not None and not (isinstance(error, dict) and "type" in error):
         raise SessionError(f"{where}: error must be an object with a 'type'")
-    return CallRecord(
-        seq, data["device"], str(data["method"]), dict(data["args"]), data.get("reply"), error, *times
-    )
+    return CallRecord(seq, data["device"], str(data["method"]), dict(data["args"]), data.get("reply"), error, *times)
 
 
 def _check_frame_refs(folder: Path, calls: list[CallRecord], count: int) -> None:

@@ -70,9 +70,7 @@ class LoadDraw:
     scoop_depth_mm: float
 
 
-def _pitch_for_volume(
-    material: Material, volume: float, penetration_mm: float, lo: float, hi: float
-) -> float:
+def _pitch_for_volume(material: Material, volume: float, penetration_mm: float, lo: float, hi: float) -> float:
     """Bisection on the (decreasing) mean scooped volume; clamps when the volume is out of reach."""
 
     def mean_volume(pitch: float) -> float:

@@ -37,9 +37,7 @@ class EvalSummary:
         return asdict(self)
 
 
-def run_episode(
-    episode: DispenseEpisode, controller: Controller, reset: Callable[[], None] | None = None
-) -> None:
+def run_episode(episode: DispenseEpisode, controller: Controller, reset: Callable[[], None] | None = None) -> None:
     if reset is not None:
         reset()
     done = False

@@ -64,9 +64,7 @@ def _progress_callback(total: int, log: list[dict[str, float]]):
             self.ret += float(self.locals["rewards"][0])
             if self.locals["dones"][0]:
                 info = self.locals["infos"][0]
-                log.append(
-                    {"step": self.num_timesteps, "return": self.ret, "abs_error_mg": abs(info["error_mg"])}
-                )
+                log.append({"step": self.num_timesteps, "return": self.ret, "abs_error_mg": abs(info["error_mg"])})
                 self.ret = 0.0
                 if len(log) % 200 == 0:
                     recent = np.mean([r["abs_error_mg"] for r in log[-200:]])
@@ -140,9 +138,7 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
     )
     log: list[dict[str, float]] = []
     started = time.monotonic()
-    model.learn(
-        total_timesteps=config.total_timesteps, callback=_progress_callback(config.total_timesteps, log)
-    )
+    model.learn(total_timesteps=config.total_timesteps, callback=_progress_callback(config.total_timesteps, log))
     meta["wall_time_s"] = round(time.monotonic() - started, 1)
     meta["episodes"] = len(log)
     (run_dir / "config.json").write_text(json.dumps(meta, indent=2))

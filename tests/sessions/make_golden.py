@@ -63,9 +63,7 @@ async def record(scenario: Scenario, out: Path, policy_spec: str | None = None) 
     spec = policy_spec or lab.dispense.policy_model
     material = library_with(None).get(scenario.material)
     request = JobRequest(material.name, scenario.target_mg, seed=scenario.seed, id=f"golden-{scenario.name}")
-    sim_devices = build_devices(
-        lab, material, LoopClock(), seed=scenario.seed, fill_height_mm=scenario.fill_height_mm
-    )
+    sim_devices = build_devices(lab, material, LoopClock(), seed=scenario.seed, fill_height_mm=scenario.fill_height_mm)
     devices = start_recording(
         sim_devices,
         out,
@@ -106,16 +104,10 @@ async def _stall_after(controller: WeighingController, devices: Devices, steps: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "names", nargs="*", help=f"scenarios (default all: {', '.join(s.name for s in SCENARIOS)})"
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("names", nargs="*", help=f"scenarios (default all: {', '.join(s.name for s in SCENARIOS)})")
     parser.add_argument("--policy", default=None, help="policy spec (default: the lab file's)")
-    parser.add_argument(
-        "--out", type=Path, default=HERE, help="folder of the sessions (default tests/sessions)"
-    )
+    parser.add_argument("--out", type=Path, default=HERE, help="folder of the sessions (default tests/sessions)")
     args = parser.parse_args(argv)
     configure_logging(json=False, level="ERROR")
     chosen = [s for s in SCENARIOS if not args.names or s.name in args.names]
