@@ -8,6 +8,7 @@ floor once it is empty. Lighting of 40, 130 and 700 lux changes brightness, colo
 from __future__ import annotations
 
 import math
+from collections.abc import AsyncIterator
 
 import cv2
 import numpy as np
@@ -87,6 +88,11 @@ class SimCamera:
                 raise DeviceTimeout(self.name, f"no frame within {timeout_s:.2f} s (frames dropped)")
         self.index += 1
         return Frame(self.index, self.clock.now(), self.render())
+
+    async def stream(self) -> AsyncIterator[Frame]:
+        """Frames at the camera's rate for as long as the caller keeps iterating."""
+        while True:
+            yield await self.frame()
 
     # --- rendering ------------------------------------------------------------------------------
     def _tint(self, bgr: tuple[int, int, int] | np.ndarray, shade: float = 1.0) -> tuple[float, ...]:

@@ -157,15 +157,18 @@ def quantised_release(mass_mg: float, unit_mg: float, rng: np.random.Generator) 
 
 
 def dispense_capacity_mm3(material: Material, tilt_deg: float) -> float:
-    """Bulk volume the spoon retains at a tip-down tilt: bowl layer plus the heap above it.
+    """Bulk volume the spoon retains at a tip-down tilt β: the heap above the blade plus its bowl layer.
 
-    Both fall to zero as tan(tilt) approaches the tan of their holding angle.
+    The heap is the largest triangle standing on the tilted blade with both flanks at the heap
+    angle φ to the horizontal; its area relative to the level heap is 1 − sin²β / sin²φ (the base
+    angles become φ + β and φ − β), so a small tilt sheds little and nothing stays once β reaches φ.
+    The bowl layer drains as tan β approaches tan of the bowl's holding angle.
     """
-    t = math.tan(math.radians(max(0.0, min(tilt_deg, 89.0))))
+    beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
+    phi = math.radians(heap_angle_deg(material))
+    heap = heap_volume_mm3(heap_angle_deg(material)) * max(0.0, 1.0 - (math.sin(beta) / math.sin(phi)) ** 2)
     bowl_angle = math.radians(min(material.angle_of_repose_deg + BOWL_HOLD_EXTRA_DEG, 89.0))
-    bowl = bowl_volume_mm3() * max(0.0, 1.0 - t / math.tan(bowl_angle))
-    heap_angle = math.radians(heap_angle_deg(material))
-    heap = heap_volume_mm3(heap_angle_deg(material)) * max(0.0, 1.0 - t / math.tan(heap_angle)) ** 1.5
+    bowl = bowl_volume_mm3() * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
     return bowl + heap
 
 
