@@ -66,6 +66,13 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="simulated robot time per wall second (default: [sim] speedup; real devices: 1)",
     )
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every job as a replayable session in DIR/<job id>/ (see docs/replay.md)",
+    )
     p.set_defaults(func=_run_daemon)
 
 
@@ -88,6 +95,7 @@ def _run_daemon(args: argparse.Namespace) -> int:
         port=lab.daemon.port if args.port is None else args.port,
         token=args.token or os.environ.get("POWDERBOT_TOKEN") or lab.daemon.token,
         speedup=speedup,
+        record_dir=args.record,
     )
     return asyncio.run(serve(options))
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any, Protocol
 
 import structlog
@@ -28,9 +29,11 @@ from powderbot.controller.materials import MaterialLibrary
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.recovery import interrupted_result
 from powderbot.controller.results import JobRequest, Outcome
+from powderbot.controller.session_record import start_recording
 from powderbot.controller.standby import StandbyCell
 from powderbot.controller.store import JobStore
 from powderbot.drivers.protocols import Clock
+from powderbot.drivers.replay.recorder import RecordingDevices
 
 log = structlog.get_logger("powderbot.daemon")
 
@@ -72,8 +75,13 @@ class Daemon:
         library: MaterialLibrary,
         policy: DispensePolicy,
         clock: Clock,
+        *,
+        record_dir: Path | None = None,
+        lab_dir: Path | None = None,
     ) -> None:
         self.lab = lab
+        self.record_dir = record_dir
+        self.lab_dir = lab_dir
         self.store = store
         self.library = library
         self.policy = policy
@@ -222,15 +230,29 @@ class Daemon:
         self.store.set_status(request.id, "running")
         self._emit_for(request.id, "job_status", status="running")
         status, note = "failed", None
-        devices = None
+        devices = recording = None
         try:
             material = self.library.get(request.material)
             # Building a simulated world draws its camera-noise bank (~0.3 s of CPU): off the loop.
             devices = await asyncio.to_thread(build_devices, self.lab, material, self.clock, seed=request.seed)
+            if self.record_dir is not None:
+                devices = start_recording(
+                    devices,
+                    self.record_dir / request.id,
+                    self.lab,
+                    material,
+                    request,
+                    self.lab.dispense.policy_model,
+                    self.lab_dir,
+                    embed_policy=True,
+                )
+            recording = devices
             devices.arm = AuditedArm(devices.arm, self.events)
             self.controller = WeighingController(self.lab, devices, self.policy, self.events)
             self.cell = self.controller
             result = await self.controller.run_job(request)
+            if isinstance(recording, RecordingDevices):
+                recording.record_result(result)
             status = OUTCOME_STATUS[result.outcome]
             self.store.record_result(result, status)
             if self._shutdown_abort and result.outcome is Outcome.ABORTED:

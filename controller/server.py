@@ -40,6 +40,7 @@ class ServeOptions:
     port: int
     token: str | None
     speedup: float
+    record_dir: Path | None = None  # record every job as a replayable session under this folder
 
 
 def is_loopback(host: str) -> bool:
@@ -78,6 +79,8 @@ async def serve(options: ServeOptions) -> int:
         options.library,
         load_policy(lab.dispense.policy_model, options.lab_dir),
         ScaledClock(options.speedup),
+        record_dir=options.record_dir,
+        lab_dir=options.lab_dir,
     )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

@@ -144,7 +144,11 @@ async def replay_session(
     timeline.extend(_call_entries(player))
     timeline.sort(key=lambda e: e.t_s)
     if check_result and session.result is not None:
-        difference = first_difference(session.result, codec.encode(result.to_dict()))
+        expected, actual = session.result, codec.encode(result.to_dict())
+        if not session.manifest.get("clock", {}).get("simulated_time", True):
+            # Recorded in real time: durations held computation and I/O waits; decisions must match.
+            expected, actual = _without_timings(expected), _without_timings(actual)
+        difference = first_difference(expected, actual)
         if difference is not None:
             raise ResultMismatch(difference)
     return ReplayReport(session, result, timeline, len(player.played), time.perf_counter() - started)
@@ -164,6 +168,15 @@ async def _unless_diverged(player: Player, work: Coroutine[Any, Any, T]) -> T:
     if player.divergence is not None:
         raise player.divergence
     return task.result()
+
+
+def _without_timings(tree: Any) -> Any:
+    """The result without its durations and timestamps (keys ending in `_s`)."""
+    if isinstance(tree, dict):
+        return {k: _without_timings(v) for k, v in tree.items() if not k.endswith("_s")}
+    if isinstance(tree, list):
+        return [_without_timings(v) for v in tree]
+    return tree
 
 
 async def _collect(events: EventBus, clock: LoopClock, out: list[TimelineEntry]) -> None:

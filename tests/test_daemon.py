@@ -38,6 +38,7 @@ class DaemonProcess:
     tmp: Path
     speedup: float = 100.0
     token: str | None = None
+    record: Path | None = None
     proc: subprocess.Popen[bytes] | None = None
     url: str = ""
     starts: int = field(default=0)
@@ -64,6 +65,8 @@ class DaemonProcess:
         ]
         if self.token:
             cmd += ["--token", self.token]
+        if self.record:
+            cmd += ["--record", str(self.record)]
         stderr = open(self.tmp / f"stderr-{self.starts}.txt", "wb")  # noqa: SIM115 - the child owns it
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr)
         assert self.proc.stdout is not None
@@ -419,3 +422,24 @@ async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue
         store.close()
     assert not [s for s in motions if restart_seq < s < resumed_at]  # no motion while held
     assert d.terminate() == 0
+
+
+async def test_record_option_writes_a_session_that_replays(tmp_path: Path, http: aiohttp.ClientSession) -> None:
+    from powderbot.controller.session_replay import replay
+
+    d = DaemonProcess(tmp_path, record=tmp_path / "sessions").start()
+    try:
+        stream = await open_stream(http, d)
+        job_id = await submit(http, d, material="sugar", target_mg=15.0, seed=3)
+        await stream.until(finished(job_id))
+    finally:
+        assert await asyncio.to_thread(d.terminate) == 0
+    session = tmp_path / "sessions" / job_id
+    assert (session / "manifest.json").exists() and (session / "calls.jsonl").exists()
+    replayed = await asyncio.to_thread(replay, session)
+    stored = JobStore(d.db)
+    try:
+        job = stored.get(job_id)
+    finally:
+        stored.close()
+    assert job is not None and replayed.result.outcome.value == job["outcome"]

@@ -10,6 +10,7 @@ connects the devices), run one job, `record_result`, then `close()` the bundle.
 
 from __future__ import annotations
 
+import asyncio
 import platform
 import sys
 from collections.abc import Mapping, Sequence
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from powderbot.controller.devices import Devices
+from powderbot.drivers.clock import FastForwardLoop
 from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.frames import FrameFormat, FrameWriter, Region
@@ -169,8 +171,20 @@ def environment(devices: Devices) -> dict[str, Any]:
             | ({"readability_mg": device.readability_mg} if role == "scale" else {})
             for role, device in zip(("arm", "gripper", "scale", "camera"), devices.all(), strict=True)
         },
-        "clock": {"type": type(devices.clock).__name__, "speedup": getattr(devices.clock, "speedup", 1.0)},
+        "clock": {
+            "type": type(devices.clock).__name__,
+            "speedup": getattr(devices.clock, "speedup", 1.0),
+            "simulated_time": _on_simulated_time(),
+        },
     }
+
+
+def _on_simulated_time() -> bool:
+    """Recorded on a FastForwardLoop: call times are exact robot times, and replay must match them."""
+    try:
+        return isinstance(asyncio.get_running_loop(), FastForwardLoop)
+    except RuntimeError:
+        return False
 
 
 def _version(distribution: str) -> str | None:

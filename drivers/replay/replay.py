@@ -118,7 +118,6 @@ class Player:
         self.divergence: ReplayDivergence | None = None
         self.failed = asyncio.Event()
         self.played: list[tuple[CallRecord, float, float]] = []  # record, replay t_start, t_end
-        self._offset: float | None = None  # replay clock minus recorded clock, fixed at the first call
 
     @property
     def remaining(self) -> list[CallRecord]:
@@ -186,13 +185,16 @@ class Player:
             raise self.divergence  # type: ignore[misc]
 
     async def _answer(self, record: CallRecord) -> Any:
-        now = self.clock.now()
-        if self._offset is None:
-            self._offset = now - record.t_start
-        await self.clock.sleep(record.t_start + self._offset - now)
+        """Take as long as the recorded call took, then answer as it did.
+
+        Only the call's own duration is replayed, not the gap before it: the gap is the
+        controller's own time (its sleeps, which it repeats by itself), and in a session recorded
+        in real time it also holds computation that simulated time does not charge for.
+        """
         start = self.clock.now()
+        duration = max(0.0, record.t_end - record.t_start)
         if record.error is not None and record.error.get("type") == "CancelledError":
-            await self.clock.sleep(record.t_end + self._offset - start + _CANCEL_GRACE_S)
+            await self.clock.sleep(duration + _CANCEL_GRACE_S)
             self._diverge(
                 "the recorded call was cancelled; the replayed one was not",
                 record.seq,
@@ -202,7 +204,7 @@ class Player:
                 codec.encode(record.args),
             )
             await _forever()
-        await self.clock.sleep(record.t_end + self._offset - self.clock.now())
+        await self.clock.sleep(duration)
         self.played.append((record, start, self.clock.now()))
         if record.error is not None:
             raise codec.decode_error(record.error)
