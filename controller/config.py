@@ -160,14 +160,11 @@ class ScoopConfig(_Strict):
 
 
 class DispenseConfig(_Strict):
-    """Algorithm 2 lines 24–34 and the FLIP action scaling."""
+    """Algorithm 2 lines 24–34. The action scaling belongs to the trained model (models/flip_actions.py)."""
 
     pitch_start_deg: float = Field(default=10.0, ge=0.0, le=45.0)  # θ_dispensing
     pitch_min_deg: float = 0.0
     pitch_max_deg: float = 45.0
-    incline_step_max_deg: float = Field(default=3.0, gt=0)
-    shake_max_mm: float = Field(default=1000.0 / 65.0, gt=0)  # (a+1)/2 / 65 m
-    shake_min_mm: float = Field(default=0.9, ge=0)  # shorter shakes are skipped
     episode_length: int = Field(default=10, ge=1)  # ε_length
     error_threshold_mg: float = Field(default=1.0, gt=0)  # E_threshold
     target_min_mg: float = Field(default=5.0, gt=0)

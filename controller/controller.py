@@ -15,11 +15,11 @@ from typing import Any, Protocol
 import structlog
 from transitions.core import EventData
 
-from powderbot.controller import motions
-from powderbot.controller.config import LabConfig, PoseConfig
+from powderbot.controller.config import LabConfig
 from powderbot.controller.devices import Devices
 from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
+from powderbot.controller.manipulation import Manipulator
 from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Outcome, ScoopAttempt
 from powderbot.controller.scoop_loop import (
@@ -28,15 +28,15 @@ from powderbot.controller.scoop_loop import (
     classify,
     corrected,
     initial_params,
+    is_most_aggressive,
 )
 from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.protocols import DynamicsFactor, ToolPose, Waypoint
-from powderbot.models.flip_actions import apply_incline
+from powderbot.models.flip_actions import apply_incline, is_done
 from powderbot.statecharts.factory import build_machine
 
 log = structlog.get_logger("powderbot.controller")
 
-GRASP_CLEARANCE_M = 0.08  # approach and leave holders from this far above
 FIXED_SCOOP = ScoopParams(40.0, 15.0)  # the baselines' fixed trajectory, Section 3.4
 FINAL_STATES = ("idle", "held")
 
@@ -62,6 +62,13 @@ def validate_request(lab: LabConfig, request: JobRequest) -> None:
         Mode.parse(request.mode)
     except ValueError as exc:
         raise JobRejected(str(exc), "mode") from None
+
+
+class RetreatIncomplete(DeviceFault):
+    """The safe retreat could not put the tool and container back: the cell needs the operator."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("controller", message)
 
 
 class DispensePolicy(Protocol):
@@ -108,6 +115,7 @@ class WeighingController:
         self.policy = policy
         self.events = events or EventBus()
         self.clock = devices.clock
+        self.hands = Manipulator(lab, devices.arm, devices.gripper)
         speedup = getattr(self.clock, "speedup", 1.0)
         self.machine = build_machine(self, lab.watchdogs, time_scale=1.0 / speedup)
         self.job: _JobState | None = None
@@ -162,39 +170,11 @@ class WeighingController:
     def _emit(self, kind: str, **data: Any) -> None:
         self.events.emit(kind, **data)
 
-    def _transfer_dynamics(self) -> DynamicsFactor:
-        return DynamicsFactor(*self.lab.velocity.transfer)
-
-    async def _move(
-        self, waypoints: list[Waypoint], what: str, dynamics: DynamicsFactor | None = None
-    ) -> None:
-        motions.check_safe_zone(waypoints, self.lab.safe_zone, what)
-        await self.devices.arm.move_path(waypoints, dynamics or self._transfer_dynamics())
-
-    async def _current_pose(self) -> ToolPose:
-        return (await self.devices.arm.state()).pose
+    async def _move(self, waypoints: list[Waypoint], what: str, dynamics: DynamicsFactor | None = None) -> None:
+        await self.hands.move(waypoints, what, dynamics)
 
     async def _go_to(self, target: ToolPose, what: str) -> None:
-        start = await self._current_pose()
-        await self._move(motions.transfer_path(start, target, self.lab.locations.transit_z_m), what)
-
-    async def _pick(self, location: PoseConfig, what: str) -> None:
-        """Approach from above, descend, close on the object and insist it is held."""
-        above = motions.approach(location, GRASP_CLEARANCE_M)
-        await self._go_to(above, f"approach {what}")
-        await self._move([Waypoint(location.pose())], f"descend to {what}")
-        status = await self.devices.gripper.grip()
-        if not status.holding:
-            await self.devices.gripper.open()
-            raise DeviceFault(self.devices.gripper.name, f"closed on nothing at the {what}")
-        await self._move([Waypoint(above)], f"lift {what}")
-
-    async def _place(self, location: PoseConfig, what: str) -> None:
-        above = motions.approach(location, GRASP_CLEARANCE_M)
-        await self._go_to(above, f"approach {what}")
-        await self._move([Waypoint(location.pose())], f"lower onto {what}")
-        await self.devices.gripper.open()
-        await self._move([Waypoint(above)], f"leave {what}")
+        await self.hands.go_to(target, what)
 
     def _durations(self, stage: str) -> None:
         job = self._job
@@ -215,14 +195,14 @@ class WeighingController:
         job = self._job
         result = job.result
         result.total_s = self.clock.now() - result.started_at_s
-        if job.aborted:
+        if job.fault:  # first: a fault, or an abort or depletion whose retreat failed
+            result.outcome = Outcome.FAULT
+            result.reason = job.fault
+        elif job.aborted:
             result.outcome = Outcome.ABORTED
         elif job.depleted:
             result.outcome = Outcome.DEPLETED
             result.reason = result.reason or "source container depleted"
-        elif job.fault:
-            result.outcome = Outcome.FAULT
-            result.reason = job.fault
         elif result.error_mg is not None and abs(result.error_mg) <= result.tolerance_mg:
             result.outcome = Outcome.OK
         else:
@@ -281,10 +261,13 @@ class WeighingController:
     async def record_depleted(self, event: EventData) -> None:
         job = self._job
         job.depleted = True
-        job.result.reason = (
-            f"source container depleted: under-scoop at the most aggressive parameters "
-            f"(θ={job.params.pitch_deg}°, D={job.params.depth_mm} mm) after {len(job.result.scoop_attempts)} attempts"
-        )
+        n = len(job.result.scoop_attempts)
+        where = f"θ={job.params.pitch_deg}°, D={job.params.depth_mm} mm"
+        if is_most_aggressive(job.params, self.lab.scoop):
+            why = f"under-scoop at the most aggressive parameters ({where}) after {n} attempts"
+        else:
+            why = f"still under-scooping after {n} attempts (the limit, [scoop] max_attempts; last {where})"
+        job.result.reason = f"source container depleted: {why}"
         self._emit("operator_alert", alert="source_depleted", message=job.result.reason)
 
     async def record_abort(self, event: EventData) -> None:
@@ -296,7 +279,10 @@ class WeighingController:
     async def record_fault(self, event: EventData) -> None:
         error = event.kwargs.get("error")
         reason = f"{type(error).__name__}: {error}" if error is not None else "fault"
-        if self.job is not None and not self.job.fault:
+        if self.job is not None and isinstance(error, RetreatIncomplete):
+            before = "aborted by operator; " if self.job.aborted else (f"{self.job.fault}; " if self.job.fault else "")
+            self.job.fault = before + reason
+        elif self.job is not None and not self.job.fault:
             self.job.fault = reason
         self.held_reason = reason
         self._emit("fault", reason=reason, origin=event.kwargs.get("origin"))
@@ -333,12 +319,8 @@ class WeighingController:
     def is_dispense_finished(self, event: EventData) -> bool:
         job = self._job
         d = self.lab.dispense
-        error = job.w_current_mg - job.request.target_mg
-        return (
-            abs(error) < d.error_threshold_mg
-            or error > d.error_threshold_mg  # overshoot: powder cannot be taken back
-            or len(job.result.dispense_steps) >= d.episode_length
-        )
+        steps = len(job.result.dispense_steps)
+        return is_done(job.w_current_mg, job.request.target_mg, steps, d.error_threshold_mg, d.episode_length)
 
     def was_aborted(self, event: EventData) -> bool:
         return self.job is not None and self.job.aborted
@@ -351,36 +333,23 @@ class WeighingController:
         """Stage 1: take the source container from its holder to the scoop station by the camera."""
         loc = self.lab.locations
         if not self.container_at_station:
-            await self._pick(loc.container_holder, "container holder")
-            await self._place(loc.scoop_station, "scoop station")
+            await self.hands.pick(loc.container_holder, "container holder")
+            await self.hands.place(loc.scoop_station, "scoop station")
             self.container_at_station = True
         self._durations("load_container")
 
     async def do_grasp_tool(self, event: EventData) -> None:
         """Stage 2: take the spatula from its holder."""
         if not self.holding_tool:
-            await self._pick(self.lab.locations.tool_holder, "tool holder")
+            await self.hands.pick(self.lab.locations.tool_holder, "tool holder")
             self.holding_tool = True
         self._durations("grasp_tool")
 
     async def do_scoop(self, event: EventData) -> None:
         """Algorithm 2 line 4: SCOOP(θ, D) along eqn (1) from point A, then lift into view."""
         job = self._job
-        cfg = self.lab.scoop
-        start = self.lab.locations.scoop_start.pose()
-        p = job.params
-        path = motions.scoop_path(start, p.pitch_deg, p.depth_mm, cfg.length_mm, cfg.waypoints)
-        station = self.lab.locations.scoop_station
-        motions.check_scoop_in_container(path, self.lab.container, (station.x_m, station.y_m))
-        approach = motions.scoop_approach(start, p.pitch_deg)
-        lift = motions.scoop_lift(path[-1].pose, cfg.lift_mm)
-        for waypoints in (approach, path, lift):
-            motions.check_safe_zone(waypoints, self.lab.safe_zone, "scoop")
         job.step_started_s = self.clock.now()
-        await self._go_to(approach[0].pose, "scoop approach")
-        dynamics = self._transfer_dynamics()
-        for waypoints in (approach[1:], path, lift):
-            await self.devices.arm.move_path(waypoints, dynamics, self.lab.velocity.scoop_stiffness)
+        await self.hands.scoop(job.params.pitch_deg, job.params.depth_mm, self.lab.scoop.length_mm)
 
     async def do_measure(self, event: EventData) -> None:
         """Algorithm 2 line 5: MEASUREVOLUME() with the concurrent fill sampler (Algorithm 1)."""
@@ -449,7 +418,7 @@ class WeighingController:
             vial = self.lab.locations.vial.pose()
             await self.devices.arm.move_path([Waypoint(vial.with_pitch(new_pitch))], job.dispense_dynamics)
             job.pitch_deg = new_pitch
-        shake_mm = action.shake_mm if action.shake_mm >= d.shake_min_mm else 0.0
+        shake_mm = action.shake_mm  # already 0 when shorter than the policy's minimum shake
         if shake_mm > 0.0:
             await self.devices.arm.shake(shake_mm / 1000.0, job.dispense_dynamics)
         job.pending_action = (tuple(action.raw), action.incline_deg, new_pitch, shake_mm)
@@ -486,11 +455,11 @@ class WeighingController:
     async def _return_everything(self) -> None:
         loc = self.lab.locations
         if self.holding_tool:
-            await self._place(loc.tool_holder, "tool holder")
+            await self.hands.place(loc.tool_holder, "tool holder")
             self.holding_tool = False
         if self.container_at_station:
-            await self._pick(loc.scoop_station, "scoop station")
-            await self._place(loc.container_holder, "container holder")
+            await self.hands.pick(loc.scoop_station, "scoop station")
+            await self.hands.place(loc.container_holder, "container holder")
             self.container_at_station = False
         await self._go_to(loc.home.pose(), "home")
 
@@ -503,18 +472,17 @@ class WeighingController:
         arm = self.devices.arm
         await arm.stop()
         await arm.recover()
-        pose = await self._current_pose()
+        pose = await self.hands.pose()
         lifted = pose.with_position(pose.x_m, pose.y_m, max(pose.z_m, self.lab.locations.transit_z_m))
         await self._move([Waypoint(lifted.with_pitch(0.0))], "retreat lift")
         self._emit("retreat", stage="lifted")
         try:
             await self._return_everything()
-        except Exception as exc:  # leave the robot where it is safe, and tell the operator why
-            self.held_reason = f"retreat could not return the tool/container: {exc}"
-            self._emit("retreat", stage="stopped", reason=self.held_reason)
-            if self.job is not None and not self.job.fault and not self.job.aborted:
-                self.job.fault = self.held_reason
-            return
+        except Exception as exc:
+            # The tool or container may still be in the gripper: never go on to `idle` (and the next
+            # job) from here. Raising takes the statechart's fault edge from retreat to `held`.
+            self._emit("retreat", stage="stopped", reason=str(exc))
+            raise RetreatIncomplete(f"retreat could not return the tool and container: {exc}") from exc
         self._emit("retreat", stage="home")
 
     async def do_report_aborted(self, event: EventData) -> None:

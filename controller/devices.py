@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import structlog
+
 from powderbot.controller.config import LabConfig
 from powderbot.controller.materials import Material
 from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
 from powderbot.drivers.sim.lab import SimLab, build_sim_lab
+
+log = structlog.get_logger("powderbot.devices")
 
 
 @dataclass
@@ -30,8 +34,8 @@ class Devices:
         for device in reversed(self.all()):
             try:
                 await device.close()
-            except Exception:  # closing is best effort: one stuck port must not keep the others open
-                pass
+            except Exception as exc:  # best effort: one stuck port must not keep the others open
+                log.warning("device_close_failed", device=device.name, error=f"{type(exc).__name__}: {exc}")
 
 
 def build_devices(

@@ -1,8 +1,9 @@
 """Algorithm 1 as an asyncio task: sample P_fill every Δt_update and reduce N samples to one value.
 
-The sampler owns no thread and no hidden task: `measure()` is a plain coroutine, so cancelling it
-at any await (a clock sleep or a camera read) leaves nothing running. The estimate itself takes a
-fraction of a millisecond, so it runs on the event loop.
+`measure()` is a plain coroutine (the controller awaits it after each scoop); `start()` runs the same
+coroutine as a background task for callers that want to do other work meanwhile. Neither creates
+threads or inner tasks, so cancelling at any await (a clock sleep or a camera read) leaves nothing
+running. The estimate itself takes a fraction of a millisecond, so it runs on the event loop.
 """
 
 from __future__ import annotations

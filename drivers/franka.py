@@ -207,14 +207,38 @@ class FrankaArm:
 
         log.info("arm_path_start", device=self.name, waypoints=len(waypoints), stiffness=stiffness)
         try:
-            await self._call(start_motion, "start path", self.settings.connect_timeout_s)
-            await self._join(robot)
+            await self._run_motion(robot, start_motion, "start path")
         finally:
             if stiffness is not None:
                 await self._restore_stiffness(robot)
         end = await self.state()
         self._check_arrival(end.pose, waypoints[-1].pose)
         return end
+
+    async def _run_motion(self, robot: Any, start_motion: Callable[[], None], what: str) -> None:
+        """Start a motion on the worker thread and join it; if this ends early, stop the robot first.
+
+        Cancelling the awaiting task (abort, fault, watchdog) or any error while the motion may be
+        running must not leave the arm moving: the stop is queued on the worker thread (behind a
+        `start_motion` or join slice still running there, so it lands after the motion started),
+        shielded from a second cancellation, and the original exception is re-raised.
+        """
+        try:
+            await self._call(start_motion, what, self.settings.connect_timeout_s)
+            await self._join(robot)
+        except BaseException as exc:
+            await self._stop_after(robot, exc)
+            raise
+
+    async def _stop_after(self, robot: Any, exc: BaseException) -> None:
+        stop = asyncio.ensure_future(self._call(robot.stop, "stop after interrupted motion", self.settings.connect_timeout_s))
+        stop.add_done_callback(lambda f: f.cancelled() or f.exception())  # retrieved even if we stop waiting
+        try:
+            await asyncio.shield(stop)
+        except DeviceError as err:
+            log.warning("arm_stop_after_motion_failed", device=self.name, error=str(err), cause=repr(exc))
+        else:
+            log.info("arm_stopped_after_motion", device=self.name, cause=type(exc).__name__)
 
     async def _join(self, robot: Any) -> None:
         """Join the running motion in slices until done or `motion_timeout_s`, then stop it."""
@@ -304,6 +328,5 @@ class FrankaArm:
             rdf = franky.RelativeDynamicsFactor(dynamics.velocity, dynamics.acceleration, dynamics.jerk)
             robot.move(franky.JointMotion(np.array(q), relative_dynamics_factor=rdf), asynchronous=True)
 
-        await self._call(start_motion, "start joint motion", self.settings.connect_timeout_s)
-        await self._join(robot)
+        await self._run_motion(robot, start_motion, "start joint motion")
         return await self.state()

@@ -86,10 +86,19 @@ def step_reward(w_mg: float, w_goal_mg: float, step: int) -> float:
     return r * REWARD_GROWTH ** min(step, EPISODE_LENGTH)
 
 
-def is_done(w_mg: float, w_goal_mg: float, step: int) -> bool:
-    """Stop within 1 mg, on overshoot (more than 1 mg over: powder cannot be taken back) or after 10 steps."""
+def is_done(
+    w_mg: float,
+    w_goal_mg: float,
+    step: int,
+    threshold_mg: float = ERROR_THRESHOLD_MG,
+    episode_length: int = EPISODE_LENGTH,
+) -> bool:
+    """Stop within 1 mg, on overshoot (more than 1 mg over: powder cannot be taken back) or after 10 steps.
+
+    The one stopping rule of training and of the controller's dispense loop (Algorithm 2, lines 27–33).
+    """
     error = w_mg - w_goal_mg
-    return abs(error) < ERROR_THRESHOLD_MG or error > ERROR_THRESHOLD_MG or step >= EPISODE_LENGTH
+    return abs(error) < threshold_mg or error > threshold_mg or step >= episode_length
 
 
 def check_observation(obs: np.ndarray) -> None:

@@ -102,9 +102,7 @@ class FlipPolicy:
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> PolicyAction:
         """One step in physical units; NaN/inf inputs raise PolicyError, never give an action."""
         buf = self._obs
-        buf[0, 0] = w_current_mg * fa.MASS_OBS_SCALE
-        buf[0, 1] = np.radians(pitch_deg) * fa.PITCH_OBS_SCALE
-        buf[0, 2] = w_goal_mg * fa.MASS_OBS_SCALE
+        buf[0, :] = fa.observation(w_current_mg, pitch_deg, w_goal_mg)
         if not np.isfinite(buf).all():
             raise PolicyError(
                 f"non-finite observation: w={w_current_mg!r} mg, pitch={pitch_deg!r}°, goal={w_goal_mg!r} mg"

@@ -168,3 +168,29 @@ async def test_dual_velocity_is_slow_below_40_degrees(lab: LabConfig, policy) ->
     result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=5.0)  # ends at θ = 20°
     assert result.scoop_attempts[-1].pitch_deg < 40.0
     assert result.dispense_velocity == "slow"
+
+
+async def test_abort_whose_retreat_cannot_put_the_tool_back_holds_for_the_operator(
+    lab: LabConfig, policy  # noqa: ANN001
+) -> None:
+    from powderbot.drivers.errors import DeviceFault
+
+    controller, devices = make_controller(lab, policy, "semolina", seed=4)
+    job = asyncio.create_task(controller.run_job(JobRequest("semolina", 15.0)))
+    await controller.machine.wait_for("execute_dispense_step")
+
+    async def jammed_open(speed: int = 255, force: int = 128):  # noqa: ANN202
+        raise DeviceFault("sim gripper", "fingers jammed")
+
+    devices.gripper.open = jammed_open  # type: ignore[method-assign]
+    await controller.abort_job()
+    result = await job
+    assert result.outcome is Outcome.FAULT
+    assert "aborted by operator" in result.reason and "fingers jammed" in result.reason
+    assert controller.state == "held"  # never on to idle and the next job with the tool in hand
+    assert controller.holding_tool
+
+
+async def test_depleted_reason_says_why(lab: LabConfig, policy) -> None:  # noqa: ANN001
+    result = await weigh(lab, policy, "sugar", fill_height_mm=2.0)
+    assert "most aggressive parameters (θ=20.0°, D=18.0 mm)" in result.reason

@@ -113,3 +113,19 @@ async def test_stop_mid_motion_fails_the_awaiting_path(arm: FrankaArm) -> None:
     await arm.recover()
     await arm.move_path([Waypoint(ABOVE)], FAST)
     assert_near((await arm.state()).pose, ABOVE)
+
+
+async def test_cancelled_motion_stops_the_arm(arm: FrankaArm) -> None:
+    slow = DynamicsFactor(0.1, 0.1, 0.1)
+    motion = asyncio.create_task(arm.move_path([Waypoint(ToolPose(0.5, 0.25, 0.35))], slow))
+    await asyncio.sleep(0.3)  # under way: an abort, fault or watchdog cancels the awaiting task here
+    motion.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await motion
+    stopped_at = (await arm.state()).pose
+    assert 0.0 < stopped_at.y_m < 0.2, stopped_at  # it had moved, and not to the end
+    await asyncio.sleep(0.5)
+    assert_near((await arm.state()).pose, stopped_at, tol_m=0.003)
+    await arm.recover()
+    await arm.move_path([Waypoint(ABOVE)], FAST)
+    assert_near((await arm.state()).pose, ABOVE)

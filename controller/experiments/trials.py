@@ -14,15 +14,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-from powderbot.controller import motions
-from powderbot.controller.config import LabConfig, PoseConfig
+from powderbot.controller.config import LabConfig
 from powderbot.controller.devices import Devices
 from powderbot.controller.fill_sampler import FillSampler
-from powderbot.drivers.errors import DeviceFault
-from powderbot.drivers.protocols import DynamicsFactor, ToolPose, Waypoint
+from powderbot.controller.manipulation import Manipulator
+from powderbot.drivers.protocols import DynamicsFactor, Waypoint
 from powderbot.drivers.sim.rig import SimScoopRig
 
-GRASP_CLEARANCE_M = 0.08  # as the controller: approach and leave holders from this far above
 DUMP_SHAKE_MM = 10.0  # within the FR3's reach at the dump pitch over the vial
 DUMP_MAX_SHAKES = 60
 DUMP_DONE_MG = 0.3  # three shakes running that add less than this: the blade is empty
@@ -86,7 +84,7 @@ class DeviceScoopSource:
         # 5° short of the steepest dispensing pitch: the FR3 still reaches the shakes there.
         self.dump_pitch_deg = lab.dispense.pitch_max_deg - 5.0 if dump_pitch_deg is None else dump_pitch_deg
         self.max_shakes = max_shakes
-        self._dynamics = DynamicsFactor(*lab.velocity.transfer)
+        self.hands = Manipulator(lab, devices.arm, devices.gripper)
         self._shake_dynamics = DynamicsFactor(*lab.velocity.fast)  # harder pulses free cohesive powder
 
     async def prepare(self) -> None:
@@ -95,44 +93,30 @@ class DeviceScoopSource:
         await d.gripper.activate()
         await d.gripper.open()
         loc = self.lab.locations
-        await self._pick(loc.container_holder, "container holder")
-        await self._place(loc.scoop_station, "scoop station")
-        await self._pick(loc.tool_holder, "tool holder")
+        await self.hands.pick(loc.container_holder, "container holder")
+        await self.hands.place(loc.scoop_station, "scoop station")
+        await self.hands.pick(loc.tool_holder, "tool holder")
 
     async def finish(self) -> None:
         loc = self.lab.locations
-        await self._place(loc.tool_holder, "tool holder")
-        await self._pick(loc.scoop_station, "scoop station")
-        await self._place(loc.container_holder, "container holder")
-        await self._go_to(loc.home.pose(), "home")
+        await self.hands.place(loc.tool_holder, "tool holder")
+        await self.hands.pick(loc.scoop_station, "scoop station")
+        await self.hands.place(loc.container_holder, "container holder")
+        await self.hands.go_to(loc.home.pose(), "home")
 
     async def trial(self, pitch_deg: float, depth_mm: float, length_mm: float) -> ScoopMeasurement:
-        await self._scoop(pitch_deg, depth_mm, length_mm)
+        await self.hands.scoop(pitch_deg, depth_mm, length_mm, "calibration scoop")
         fill = await fill_sampler(self.lab, self.devices.camera, self.devices.clock).measure()
         mass = await self._weigh_load()
         return ScoopMeasurement(pitch_deg, depth_mm, length_mm, fill.p_fill, mass)
-
-    async def _scoop(self, pitch_deg: float, depth_mm: float, length_mm: float) -> None:
-        """The controller's SCOOP(θ, D) (eqn 1), with the stroke length as a parameter."""
-        cfg, loc = self.lab.scoop, self.lab.locations
-        start = loc.scoop_start.pose()
-        path = motions.scoop_path(start, pitch_deg, depth_mm, length_mm, cfg.waypoints)
-        motions.check_scoop_in_container(path, self.lab.container, (loc.scoop_station.x_m, loc.scoop_station.y_m))
-        approach = motions.scoop_approach(start, pitch_deg)
-        lift = motions.scoop_lift(path[-1].pose, cfg.lift_mm)
-        for waypoints in (approach, path, lift):
-            motions.check_safe_zone(waypoints, self.lab.safe_zone, "calibration scoop")
-        await self._go_to(approach[0].pose, "scoop approach")
-        for waypoints in (approach[1:], path, lift):
-            await self.devices.arm.move_path(waypoints, self._dynamics, self.lab.velocity.scoop_stiffness)
 
     async def _weigh_load(self) -> float:
         """Over the tared vial: tip the blade out and shake until the stable reading stops rising."""
         d, settle = self.devices, self.lab.dispense.settle_timeout_s
         vial = self.lab.locations.vial.pose()
-        await self._go_to(vial.with_pitch(0.0), "calibration: to vial")
+        await self.hands.go_to(vial.with_pitch(0.0), "calibration: to vial")
         await d.scale.tare(settle)
-        await self._move([Waypoint(vial.with_pitch(self.dump_pitch_deg))], "calibration: tip out")
+        await self.hands.move([Waypoint(vial.with_pitch(self.dump_pitch_deg))], "calibration: tip out")
         mass, quiet = (await d.scale.read_stable(settle)).mass_mg, 0
         for _ in range(self.max_shakes):
             await d.arm.shake(DUMP_SHAKE_MM / 1000.0, self._shake_dynamics)
@@ -141,29 +125,5 @@ class DeviceScoopSource:
             mass = reading
             if quiet >= 3:
                 break
-        await self._move([Waypoint(vial.with_pitch(0.0))], "calibration: level")
+        await self.hands.move([Waypoint(vial.with_pitch(0.0))], "calibration: level")
         return mass
-
-    async def _move(self, waypoints: list[Waypoint], what: str) -> None:
-        motions.check_safe_zone(waypoints, self.lab.safe_zone, what)
-        await self.devices.arm.move_path(waypoints, self._dynamics)
-
-    async def _go_to(self, target: ToolPose, what: str) -> None:
-        start = (await self.devices.arm.state()).pose
-        await self._move(motions.transfer_path(start, target, self.lab.locations.transit_z_m), what)
-
-    async def _pick(self, location: PoseConfig, what: str) -> None:
-        above = motions.approach(location, GRASP_CLEARANCE_M)
-        await self._go_to(above, f"approach {what}")
-        await self._move([Waypoint(location.pose())], f"descend to {what}")
-        if not (await self.devices.gripper.grip()).holding:
-            await self.devices.gripper.open()
-            raise DeviceFault(self.devices.gripper.name, f"closed on nothing at the {what}")
-        await self._move([Waypoint(above)], f"lift {what}")
-
-    async def _place(self, location: PoseConfig, what: str) -> None:
-        above = motions.approach(location, GRASP_CLEARANCE_M)
-        await self._go_to(above, f"approach {what}")
-        await self._move([Waypoint(location.pose())], f"lower onto {what}")
-        await self.devices.gripper.open()
-        await self._move([Waypoint(above)], f"leave {what}")

@@ -36,7 +36,6 @@ class SimArm:
         self.kinematics = Fr3Kinematics()
         self._connected = False
         self._q = READY_Q.copy()
-        self.stopped = False
         self.path_log: list[list[ToolPose]] = []
 
     async def connect(self) -> None:
@@ -74,7 +73,6 @@ class SimArm:
         checked = [i for i in range(len(waypoints)) if i % REACH_CHECK_EVERY == 0 or i == len(waypoints) - 1]
         solved = await self._solve([waypoints[i] for i in checked])
         joints = _fill_joints(checked, solved, len(waypoints))
-        self.stopped = False
         durations = _segment_durations(self.world.tcp, waypoints, dynamics.velocity)
         done = 0
         try:
@@ -114,10 +112,10 @@ class SimArm:
         return await self.state()
 
     async def stop(self) -> None:
-        self.stopped = True
+        """Nothing to do: cancelling `move_path` already stops the arm where it got to."""
 
     async def recover(self) -> None:
-        self.stopped = False
+        """Nothing to recover: the simulated arm never faults on its own."""
 
 
 def _segment_durations(start: ToolPose, waypoints: list[Waypoint], velocity: float) -> list[float]:

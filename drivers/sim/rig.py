@@ -11,10 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from powderbot.controller import motions
 from powderbot.controller.config import LabConfig
+from powderbot.controller.manipulation import Manipulator
 from powderbot.controller.materials import Material
-from powderbot.drivers.protocols import DynamicsFactor
 from powderbot.drivers.sim.lab import SimLab, build_sim_lab
 from powderbot.drivers.sim.world import Place
 from powderbot.models.fill import estimate_fill
@@ -51,6 +50,7 @@ class SimScoopRig:
         self.sim: SimLab = build_sim_lab(lab, material, seed=seed, lux=lux, fill_height_mm=fill_height_mm)
         self.sim.world.container_place = Place.STATION
         self.sim.world.tool_place = Place.GRIPPER
+        self.hands = Manipulator(lab, self.sim.arm, self.sim.gripper)
         self._connected = False
 
     async def scoop(
@@ -59,16 +59,7 @@ class SimScoopRig:
         if not self._connected:
             await self.sim.arm.connect()
             self._connected = True
-        start = self.lab.locations.scoop_start.pose()
-        dynamics = DynamicsFactor(*self.lab.velocity.transfer)
-        path = motions.scoop_path(start, pitch_deg, depth_mm, length_mm, self.lab.scoop.waypoints)
-        motions.check_scoop_in_container(path, self.lab.container, self._axis())
-        for segment in (
-            motions.scoop_approach(start, pitch_deg),
-            path,
-            motions.scoop_lift(path[-1].pose, self.lab.scoop.lift_mm),
-        ):
-            await self.sim.arm.move_path(segment, dynamics)
+        await self.hands.scoop(pitch_deg, depth_mm, length_mm, "rig scoop")
         world = self.sim.world
         frame = self.sim.camera.render()
         cam, fill = self.lab.camera, self.lab.fill
@@ -88,7 +79,3 @@ class SimScoopRig:
             estimate.p_fill,
             frame if keep_frame else None,
         )
-
-    def _axis(self) -> tuple[float, float]:
-        station = self.lab.locations.scoop_station
-        return station.x_m, station.y_m
