@@ -202,7 +202,7 @@ async def job_events(request: web.Request) -> web.Response:
     job = _job_or_404(request)
     after = int_query(request, "after", 0, 0, 2**62)
     limit = int_query(request, "limit", 10000, 1, 100000)
-    events = request.app[DAEMON].store.events(job["id"], after_seq=after)[:limit]
+    events = request.app[DAEMON].store.events(job["id"], after_seq=after, limit=limit)
     return web.json_response({"job_id": job["id"], "events": events})
 
 

@@ -142,7 +142,8 @@ class Client:
         except (urllib.error.URLError, OSError) as exc:
             raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}") from None
         with resp:
-            kind, data = "message", []
+            kind = "message"
+            data: list[str] = []
             for raw in resp:
                 line = raw.decode().rstrip("\r\n")
                 if not line:

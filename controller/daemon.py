@@ -22,13 +22,13 @@ import structlog
 
 from powderbot.controller.config import LabConfig
 from powderbot.controller.controller import DispensePolicy, WeighingController, validate_request
-from powderbot.controller.devices import build_devices
+from powderbot.controller.devices import Devices, build_devices
 from powderbot.controller.errors import ConfigError, JobRejected, PowderbotError
 from powderbot.controller.events import EventBus
 from powderbot.controller.materials import MaterialLibrary
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.recovery import interrupted_result
-from powderbot.controller.results import JobRequest, Outcome
+from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.session_record import start_recording
 from powderbot.controller.standby import StandbyCell
 from powderbot.controller.store import JobStore
@@ -91,6 +91,8 @@ class Daemon:
         self.controller: WeighingController | None = None  # the running job's controller
         self.current_job: str | None = None
         self.hold_pending: str | None = None  # operator asked to hold while a job ran
+        self.abort_requested = False  # an abort came while the current job was still starting
+        self._starting = False  # the current job is claimed but its controller not yet running
         self._wake = asyncio.Event()
         self._stopping = False
         self._shutdown_abort = False
@@ -120,6 +122,8 @@ class Daemon:
                 await self._abort_current()
             except Conflict:
                 pass  # already ending on its own (retreat, unload): let it finish
+            except TimeoutError:
+                log.warning("shutdown_abort_timed_out", job_id=self.current_job)  # let it end on its own
             await asyncio.wait({self._job_task})
         if self._runner is not None:
             self._runner.cancel()
@@ -221,20 +225,34 @@ class Daemon:
                 job = self.store.next_queued()
                 if job is None:
                     break
+                # Claimed here, synchronously and only if still queued: a cancel that lands before
+                # this wins, and from here on an abort finds the job (see _abort_current).
+                if not self.store.claim(job["id"]):
+                    continue
+                self.current_job, self.abort_requested, self._starting = job["id"], False, True
+                self._emit_for(job["id"], "job_status", status="running")
                 self._job_task = asyncio.get_running_loop().create_task(self._run_job(job), name=f"job-{job['id']}")
                 await asyncio.wait({self._job_task})
 
     async def _run_job(self, job: dict[str, Any]) -> None:
+        """Run a job `_run_queue` has claimed (the store already says `running`)."""
         request = JobRequest(**job["request"])
-        self.current_job = request.id
-        self.store.set_status(request.id, "running")
-        self._emit_for(request.id, "job_status", status="running")
         status, note = "failed", None
         devices = recording = None
         try:
             material = self.library.get(request.material)
-            # Building a simulated world draws its camera-noise bank (~0.3 s of CPU): off the loop.
-            devices = await asyncio.to_thread(build_devices, self.lab, material, self.clock, seed=request.seed)
+
+            def build() -> Devices:
+                built = build_devices(self.lab, material, self.clock, seed=request.seed)
+                if built.sim is not None:  # the camera-noise bank (~0.3 s of CPU), not in power_on
+                    built.sim.camera.prepare()
+                return built
+
+            # Building the devices (a simulated world, its camera-noise bank) is CPU work: off the loop.
+            devices = await asyncio.to_thread(build)
+            if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
+                status, note = self._aborted_before_start(request)
+                return
             if self.record_dir is not None:
                 devices = start_recording(
                     devices,
@@ -248,6 +266,8 @@ class Daemon:
                 )
             recording = devices
             devices.arm = AuditedArm(devices.arm, self.events)
+            # No await from here into run_job: an abort from now on reaches the controller.
+            self._starting = False
             self.controller = WeighingController(self.lab, devices, self.policy, self.events)
             self.cell = self.controller
             result = await self.controller.run_job(request)
@@ -261,18 +281,38 @@ class Daemon:
             note = f"{type(exc).__name__}: {exc}"
             log.exception("job_failed_to_run", job_id=request.id)
         finally:
+            self._starting = False
             if devices is not None:
                 await devices.close()
             self.store.set_status(request.id, status, note=note)
             self._emit_for(request.id, "job_status", status=status, note=note)
             self.controller = None
             self.current_job = None
+            self.abort_requested = False
+
+    def _aborted_before_start(self, request: JobRequest) -> tuple[str, str]:
+        """Record a job aborted while its devices were being built: nothing moved."""
+        note = "aborted by daemon shutdown" if self._shutdown_abort else "aborted by operator"
+        note += " before the job started (nothing moved)"
+        tolerance = request.tolerance_mg if request.tolerance_mg is not None else self.lab.dispense.tolerance_mg
+        result = JobResult(
+            request.id, request.material, request.target_mg, tolerance, request.mode, Outcome.ABORTED, note
+        )
+        self.store.record_result(result, "aborted")
+        log.info("job_aborted_before_start", job_id=request.id)
+        return "aborted", note
 
     async def _abort_current(self) -> str:
         controller, job_id = self.controller, self.current_job
-        if controller is None or job_id is None:
+        if job_id is None:
             raise Conflict("no job is running")
-        if controller.state in ("off", "idle"):  # just started: wait for it to reach execute
+        if controller is None:
+            if not self._starting:
+                raise Conflict(f"job {job_id} is already ending")
+            self.abort_requested = True  # still building its devices: it ends before anything moves
+            return job_id
+        if controller.job is None and controller.last_result is None:
+            # run_job has not started the job yet (power-on): wait for it to reach execute
             await asyncio.wait_for(controller.machine.wait_for("execute", "held"), START_WAIT_WALL_S)
         if not controller.state.startswith("execute"):
             raise Conflict(f"job {job_id} is already ending ({controller.state})")

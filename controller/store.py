@@ -1,7 +1,10 @@
 """The job store: every job, its status, its events and its result in one SQLite file per lab.
 
-Written as things happen (WAL, synchronous=FULL), so a crash loses at most the event in flight.
-The daemon keeps its queue here too; `powderbot weigh` records its single job the same way.
+Written as things happen, in WAL mode, so a crash loses at most the event in flight. The default
+is synchronous=FULL (an fsync per commit: survives a power cut too); the daemon opens it with
+synchronous=NORMAL, which still survives a killed process (what crash recovery needs) without an
+fsync per event, each of which would cost the event loop ~5 ms on an ordinary disk. The daemon
+keeps its queue here too; `powderbot weigh` records its single job the same way.
 """
 
 from __future__ import annotations
@@ -13,9 +16,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-JobRow = dict[str, Any]
-
 from powderbot.controller.results import JobRequest, JobResult
+
+JobRow = dict[str, Any]
 
 STATUSES = ("queued", "running", "done", "failed", "aborted", "cancelled", "interrupted")
 
@@ -83,6 +86,13 @@ class JobStore:
                 (status, finished, note, job_id),
             )
 
+    def claim(self, job_id: str) -> bool:
+        """Queued → running, atomically: False if the job is no longer queued (cancelled meanwhile)."""
+        cursor = self._db.execute(
+            "UPDATE jobs SET status='running', started_at=? WHERE id=? AND status='queued'", (time.time(), job_id)
+        )
+        return cursor.rowcount == 1
+
     def record_result(self, result: JobResult, status: str) -> None:
         self._db.execute(
             "UPDATE jobs SET status=?, finished_at=?, outcome=?, result=? WHERE id=?",
@@ -113,13 +123,13 @@ class JobStore:
         )
         return int(cursor.lastrowid or 0)
 
-    def events(self, job_id: str, after_seq: int = 0) -> list[JobRow]:
+    def events(self, job_id: str, after_seq: int = 0, limit: int | None = None) -> list[JobRow]:
+        """The job's events after `after_seq`, oldest first; at most `limit` of them (None: all)."""
         rows = self._db.execute(
-            "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq", (job_id, after_seq)
+            "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq LIMIT ?",
+            (job_id, after_seq, -1 if limit is None else limit),
         ).fetchall()
-        return [
-            {"seq": r["seq"], "at": r["at"], "kind": r["kind"], "data": json.loads(r["data"])} for r in rows
-        ]
+        return [{"seq": r["seq"], "at": r["at"], "kind": r["kind"], "data": json.loads(r["data"])} for r in rows]
 
 
 def _job_row(row: sqlite3.Row) -> dict[str, Any]:

@@ -12,6 +12,7 @@ Frames: franky reports and commands O_T_EE, the end-effector frame configured on
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -145,6 +146,10 @@ class FrankaArm:
         self._robot = None
         self._executor.shutdown(wait=False)
         self._executor = None
+        # franky gives the FCI connection back only when its Robot is freed, and a failed call's
+        # traceback (frame -> closure -> robot) is a reference cycle: collect it now, or the next
+        # connect (the daemon builds the arm afresh per job) times out while the old Robot lives.
+        gc.collect()
 
     # -- state ---------------------------------------------------------------------------------
 
@@ -227,18 +232,27 @@ class FrankaArm:
             await self._call(start_motion, what, self.settings.connect_timeout_s)
             await self._join(robot)
         except BaseException as exc:
-            await self._stop_after(robot, exc)
+            await self._stop_after(robot, type(exc).__name__)
             raise
 
-    async def _stop_after(self, robot: Any, exc: BaseException) -> None:
-        stop = asyncio.ensure_future(self._call(robot.stop, "stop after interrupted motion", self.settings.connect_timeout_s))
+    async def _stop_after(self, robot: Any, cause: str) -> None:
+        def stop_and_join() -> None:
+            robot.stop()
+            try:  # collect the stopped motion's error ("preempted") so the next motion does not get it
+                robot.join_motion(self.settings.connect_timeout_s)
+            except Exception as err:
+                log.debug("arm_stopped_motion_error", device=self.name, error=str(err))
+
+        stop = asyncio.ensure_future(
+            self._call(stop_and_join, "stop after interrupted motion", 2 * self.settings.connect_timeout_s)
+        )
         stop.add_done_callback(lambda f: f.cancelled() or f.exception())  # retrieved even if we stop waiting
         try:
             await asyncio.shield(stop)
         except DeviceError as err:
-            log.warning("arm_stop_after_motion_failed", device=self.name, error=str(err), cause=repr(exc))
+            log.warning("arm_stop_after_motion_failed", device=self.name, error=str(err), cause=cause)
         else:
-            log.info("arm_stopped_after_motion", device=self.name, cause=type(exc).__name__)
+            log.info("arm_stopped_after_motion", device=self.name, cause=cause)
 
     async def _join(self, robot: Any) -> None:
         """Join the running motion in slices until done or `motion_timeout_s`, then stop it."""
@@ -249,9 +263,7 @@ class FrankaArm:
                 return
             if time.monotonic() > deadline:
                 await self._call(robot.stop, "stop after timeout", self.settings.connect_timeout_s)
-                raise DeviceTimeout(
-                    self._label, f"motion did not finish within {self.settings.motion_timeout_s} s"
-                )
+                raise DeviceTimeout(self._label, f"motion did not finish within {self.settings.motion_timeout_s} s")
 
     async def _restore_stiffness(self, robot: Any) -> None:
         try:

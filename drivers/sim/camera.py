@@ -52,9 +52,7 @@ class SimCamera:
 
     name = "sim camera"
 
-    def __init__(
-        self, world: PowderWorld, clock: Clock, camera: CameraConfig, settings: SimCameraSettings
-    ) -> None:
+    def __init__(self, world: PowderWorld, clock: Clock, camera: CameraConfig, settings: SimCameraSettings) -> None:
         self.world = world
         self.clock = clock
         self.camera = camera
@@ -66,8 +64,15 @@ class SimCamera:
         self._base_cache: dict[tuple[float, bool], np.ndarray] = {}
         self._noise: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
 
+    def prepare(self) -> None:
+        """Draw the sensor-noise bank (~0.3 s of CPU) now, not in the middle of a job; idempotent.
+
+        Synchronous so a caller on a real-time loop can run it in a worker thread (the daemon does).
+        """
+        self._noise_pair(0)
+
     async def connect(self) -> None:
-        self._noise_pair(0)  # draw the sensor-noise bank now, not in the middle of a job
+        self.prepare()
 
     async def close(self) -> None:
         return None
@@ -127,9 +132,7 @@ class SimCamera:
                 tile = noise_rng.standard_normal((NOISE_TILE[0], NOISE_TILE[1], 3), dtype=np.float32)
                 reps = (-(-h // NOISE_TILE[0]), -(-w // NOISE_TILE[1]), 1)
                 scaled = np.tile(tile, reps)[:h, :w] * sigma
-                pairs.append(
-                    (np.clip(scaled, 0, 255).astype(np.uint8), np.clip(-scaled, 0, 255).astype(np.uint8))
-                )
+                pairs.append((np.clip(scaled, 0, 255).astype(np.uint8), np.clip(-scaled, 0, 255).astype(np.uint8)))
             self._noise[self.lux] = pairs
         return self._noise[self.lux][k]
 
