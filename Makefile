@@ -14,6 +14,8 @@ demo: venv
 	@echo "statechart diagram: out/statechart.svg"
 
 test: venv
+	$(BIN)/ruff check .
+	$(BIN)/mypy controller drivers models statecharts
 	$(BIN)/python -m pytest -q
 
 bench: venv

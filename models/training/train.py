@@ -14,7 +14,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -45,8 +45,8 @@ class _ScaledReward(gym.RewardWrapper):
         super().__init__(env)
         self.scale = scale
 
-    def reward(self, reward: float) -> float:
-        return reward * self.scale
+    def reward(self, reward: SupportsFloat) -> float:
+        return float(reward) * self.scale
 
 
 def _progress_callback(total: int, log: list[dict[str, float]]):
