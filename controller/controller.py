@@ -121,7 +121,6 @@ class WeighingController:
         self.job: _JobState | None = None
         self.holding_tool = False
         self.container_at_station = False
-        self.gripper_ready = False
         self.last_result: JobResult | None = None
         self.held_reason = ""
 
@@ -137,9 +136,13 @@ class WeighingController:
         await self.power_on_if_needed()
         if self.state != "idle":
             raise RuntimeError(f"controller is {self.state}, not idle: clear it before starting a job")
+        self.last_result = None
         await self.fire("start", job=request, mode=mode or Mode.parse(request.mode))
+        if self.job is None and self.last_result is None:  # begin_job failed: the job never started
+            raise RuntimeError(f"job {request.id} did not start (controller is {self.state})")
         await self.machine.wait_for(*FINAL_STATES)
-        assert self.last_result is not None
+        if self.last_result is None:
+            raise RuntimeError(f"job {request.id} ended in {self.state} without a result")
         return self.last_result
 
     def validate(self, request: JobRequest) -> None:
@@ -225,7 +228,6 @@ class WeighingController:
         await self.devices.connect()
         await self.devices.gripper.activate()
         await self.devices.gripper.open()
-        self.gripper_ready = True
 
     async def begin_job(self, event: EventData) -> None:
         request: JobRequest = event.kwargs["job"]
