@@ -59,8 +59,8 @@ async def weigh(lab: LabConfig, policy, material: str, target_mg: float = 15.0, 
 POLICY_SHORTFALL = {
     # Sand reads above t_empty at θ = 40° in the sim, so dual velocity stays fast, and the policy's
     # first step (a hard shake that cohesive powders need) overshoots free-flowing sand.
-    "SiO2": "fast dispensing of sand overshoots on the first step (policy overshoot rate 68 % at 15 mg)",
-    "NaHCO3": "this seeded job overshoots (policy overshoot rate 36 % at 15 mg)",
+    "SiO2": "fast dispensing of sand overshoots on the first step (policy overshoot rate 64 % at 15 mg)",
+    "NaHCO3": "this seeded job overshoots (policy overshoot rate 16 % at 15 mg)",
 }
 
 

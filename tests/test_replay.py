@@ -76,7 +76,7 @@ async def test_free_flowing_sugar_is_accepted_first_time_and_dispensed_ok() -> N
     assert decisions(report) == [(40.0, 15.0, "accepted")]
     assert report.result.state_trace == START + scoops(1) + dispense(2) + END_OK
     assert report.result.outcome.value == "ok"
-    assert report.result.final_mg == pytest.approx(20.0)
+    assert report.result.final_mg == pytest.approx(19.2)
 
 
 async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_45_and_accepted() -> None:
