@@ -31,7 +31,7 @@ from powderbot.controller.scoop_loop import (
     is_most_aggressive,
 )
 from powderbot.drivers.errors import DeviceFault
-from powderbot.drivers.protocols import DynamicsFactor, ToolPose, Waypoint
+from powderbot.drivers.protocols import DynamicsFactor, Waypoint
 from powderbot.models.flip_actions import apply_incline, is_done
 from powderbot.statecharts.factory import build_machine
 
@@ -55,9 +55,7 @@ def validate_request(lab: LabConfig, request: JobRequest) -> None:
             "target_mg",
         )
     if request.tolerance_mg is not None and not (0 < request.tolerance_mg <= request.target_mg):
-        raise JobRejected(
-            f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}", "tolerance_mg"
-        )
+        raise JobRejected(f"tolerance_mg must be in (0, target_mg], got {request.tolerance_mg}", "tolerance_mg")
     try:
         Mode.parse(request.mode)
     except ValueError as exc:
@@ -172,12 +170,6 @@ class WeighingController:
 
     def _emit(self, kind: str, **data: Any) -> None:
         self.events.emit(kind, **data)
-
-    async def _move(self, waypoints: list[Waypoint], what: str, dynamics: DynamicsFactor | None = None) -> None:
-        await self.hands.move(waypoints, what, dynamics)
-
-    async def _go_to(self, target: ToolPose, what: str) -> None:
-        await self.hands.go_to(target, what)
 
     def _durations(self, stage: str) -> None:
         job = self._job
@@ -390,7 +382,7 @@ class WeighingController:
     async def do_transfer(self, event: EventData) -> None:
         """Stage 4: carry the loaded spatula, level, over the vial on the scale."""
         job = self._job
-        await self._go_to(self.lab.locations.vial.pose().with_pitch(0.0), "transfer to vial")
+        await self.hands.go_to(self.lab.locations.vial.pose().with_pitch(0.0), "transfer to vial")
         name, job.dispense_dynamics = dispense_dynamics(job.mode, job.params.pitch_deg, self.lab.velocity)
         job.result.dispense_velocity = name
         self._durations("transfer")
@@ -403,9 +395,7 @@ class WeighingController:
         job.w_current_mg = reading.mass_mg
         self._emit("scale_reading", mass_mg=reading.mass_mg, stable=reading.stable, why="tare")
         vial = self.lab.locations.vial.pose()
-        await self._move(
-            [Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics
-        )
+        await self.hands.move([Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics)
         job.pitch_deg = d.pitch_start_deg
         self.policy.reset()
 
@@ -463,7 +453,7 @@ class WeighingController:
             await self.hands.pick(loc.scoop_station, "scoop station")
             await self.hands.place(loc.container_holder, "container holder")
             self.container_at_station = False
-        await self._go_to(loc.home.pose(), "home")
+        await self.hands.go_to(loc.home.pose(), "home")
 
     async def do_report_complete(self, event: EventData) -> None:
         job = self._job
@@ -476,7 +466,7 @@ class WeighingController:
         await arm.recover()
         pose = await self.hands.pose()
         lifted = pose.with_position(pose.x_m, pose.y_m, max(pose.z_m, self.lab.locations.transit_z_m))
-        await self._move([Waypoint(lifted.with_pitch(0.0))], "retreat lift")
+        await self.hands.move([Waypoint(lifted.with_pitch(0.0))], "retreat lift")
         self._emit("retreat", stage="lifted")
         try:
             await self._return_everything()

@@ -5,10 +5,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from powderbot.controller.errors import ConfigError
 from powderbot.models import flip_actions
 from powderbot.models.baseline_policy import ProportionalBaseline
+
+if TYPE_CHECKING:
+    from powderbot.models.policy import FlipPolicy
 
 BUILTIN_PREFIX = "builtin:"
 SCRIPTED = "scripted:proportional"
@@ -36,7 +40,7 @@ class ScriptedPolicy:
         return ScriptedAction(physical.incline_deg, physical.shake_mm, (a1, a2))
 
 
-def load_policy(spec: str, lab_dir: Path | None = None):  # noqa: ANN201 - FlipPolicy or ScriptedPolicy
+def load_policy(spec: str, lab_dir: Path | None = None) -> FlipPolicy | ScriptedPolicy:
     """`builtin:NAME` (shipped in powderbot.models), a path to an .onnx file, or `scripted:proportional`."""
     if spec == SCRIPTED:
         return ScriptedPolicy()

@@ -122,9 +122,7 @@ def expected_lump_count(material: Material, stroke: StrokeGeometry) -> float:
     """Lumps caught per scoop: cohesive powders at shallow pitch and depth catch the most."""
     if stroke.penetration_mm <= 0.0 or material.lump_rate <= 0.0:
         return 0.0
-    pitch_term = max(0.0, 1.0 - math.sin(math.radians(stroke.pitch_deg))) / (
-        1.0 - math.sin(math.radians(40.0))
-    )
+    pitch_term = max(0.0, 1.0 - math.sin(math.radians(stroke.pitch_deg))) / (1.0 - math.sin(math.radians(40.0)))
     depth_term = stroke.penetration_mm / REFERENCE_PENETRATION_MM
     return material.lump_rate * pitch_term**2 * depth_term
 
@@ -238,9 +236,7 @@ class DispenseModel:
 
     def _release_powder(self, expected_mg: float) -> float:
         available = self.load.powder_mm3 * self.material.density_mg_per_mm3
-        out = min(
-            available, quantised_release(min(expected_mg, available), self.material.flow_unit_mg, self.rng)
-        )
+        out = min(available, quantised_release(min(expected_mg, available), self.material.flow_unit_mg, self.rng))
         self.load.powder_mm3 = max(0.0, self.load.powder_mm3 - out / self.material.density_mg_per_mm3)
         return out
 
@@ -260,6 +256,10 @@ class DispenseModel:
         return fell
 
 
+FILL_MAX_PERCENT = 45.0  # the blade's share of the spoon ROI, full heap
+FILL_SATURATION_MM3 = 150.0  # bulk volume that covers the whole blade
+
+
 def fill_fraction_percent(volume_mm3: float) -> float:
     """Share of the spoon ROI the camera sees covered by `volume_mm3` of powder.
 
@@ -270,7 +270,3 @@ def fill_fraction_percent(volume_mm3: float) -> float:
     if volume_mm3 <= 0.0:
         return 0.0
     return min(FILL_MAX_PERCENT, FILL_MAX_PERCENT * (volume_mm3 / FILL_SATURATION_MM3) ** (2.0 / 3.0))
-
-
-FILL_MAX_PERCENT = 45.0
-FILL_SATURATION_MM3 = 150.0

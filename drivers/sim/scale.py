@@ -10,7 +10,6 @@ from powderbot.drivers.settings import SimScaleSettings
 from powderbot.drivers.sim.world import PowderWorld
 
 POLL_S = 0.1
-EMPTY_VIAL_MG = 0.0  # the vial's own mass is tared away before a job
 
 
 class SimScale:
@@ -57,9 +56,7 @@ class SimScale:
             value = true_mg + rng.normal(0.0, self.settings.noise_mg)
             return ScaleReading(self._quantise(value), True, self.clock.now())
         since = self.clock.now() - self.world.pan_changed_at_s
-        transient = (
-            20.0 * self.settings.noise_mg * math.exp(-3.0 * since / max(self.settings.settle_time_s, 1e-6))
-        )
+        transient = 20.0 * self.settings.noise_mg * math.exp(-3.0 * since / max(self.settings.settle_time_s, 1e-6))
         value = true_mg + rng.normal(0.0, self.settings.noise_mg + transient)
         return ScaleReading(self._quantise(value), False, self.clock.now())
 
