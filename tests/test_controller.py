@@ -54,29 +54,17 @@ async def weigh(lab: LabConfig, policy, material: str, target_mg: float = 15.0, 
     return await controller.run_job(JobRequest(material, target_mg))
 
 
-# Known shortfalls of the shipped policy in the simulated lab (docs/policy.md, docs/results.md). Strict:
-# a better policy turns them into XPASS, and then the mark must go.
-POLICY_SHORTFALL = {
-    # Sand reads above t_empty at θ = 40° in the sim, so dual velocity stays fast, and the policy's
-    # first step (a hard shake that cohesive powders need) overshoots free-flowing sand.
-    "SiO2": "fast dispensing of sand overshoots on the first step (policy overshoot rate 64 % at 15 mg)",
-    "NaHCO3": "this seeded job overshoots (policy overshoot rate 16 % at 15 mg)",
-}
+FREE_FLOWING = {"SiO2", "sugar", "NaCl"}
 
 
-@pytest.mark.parametrize(
-    "material",
-    [
-        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=POLICY_SHORTFALL[m]))
-        if m in POLICY_SHORTFALL
-        else m
-        for m in POWDERS
-    ],
-)
+@pytest.mark.parametrize("material", POWDERS)
 async def test_full_job_ends_ok_within_2mg_at_15mg(lab: LabConfig, policy, material: str) -> None:  # noqa: ANN001
     result = await weigh(lab, policy, material, 15.0, seed=3)
     assert result.outcome is Outcome.OK, result.summary()
     assert result.error_mg is not None and abs(result.error_mg) <= 2.0
+    # Section 3.4: free-flowing powders keep no heap at 40°, so the loop lowers θ below the dual
+    # threshold and they dispense slowly; the others finish at 40° or steeper and dispense fast.
+    assert result.dispense_velocity == ("slow" if material in FREE_FLOWING else "fast"), result.summary()
 
 
 async def test_state_trace_follows_the_statechart(lab: LabConfig, policy) -> None:  # noqa: ANN001

@@ -96,14 +96,28 @@ def swept_volume_mm3(stroke: StrokeGeometry) -> float:
 def holding_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
     """What the blade can carry out of the bed at this pitch and depth.
 
-    The bowl layer tilts away with cos θ; the heap above it is limited by the heap angle and is
-    shed as the pitch steepens (1 − sin θ); a deeper stroke loads a taller heap.
+    The bowl layer tilts away with cos θ; the heap above it obeys the same geometric law as in
+    dispensing (`heap_retained_fraction`), so a free-flowing powder keeps no heap once the pitch
+    passes its heap angle — why sand and salt end the scoop loop at a low pitch (Section 3.4); a
+    deeper stroke loads a taller heap.
     """
     theta = math.radians(stroke.pitch_deg)
     depth_factor = (max(stroke.penetration_mm, 0.0) / REFERENCE_PENETRATION_MM) ** PENETRATION_EXPONENT
     bowl = bowl_volume_mm3() * max(0.0, math.cos(theta))
-    heap = heap_volume_mm3(heap_angle_deg(material)) * max(0.0, 1.0 - math.sin(theta)) * depth_factor
-    return bowl + heap
+    heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, stroke.pitch_deg)
+    return bowl + heap * depth_factor
+
+
+def heap_retained_fraction(material: Material, tilt_deg: float) -> float:
+    """Share of the level heap that stands on a blade tilted by β: 1 − sin²β / sin²φ.
+
+    The largest triangle with both flanks at the heap angle φ to the horizontal on a blade tilted
+    by β has base angles φ + β and φ − β; its area relative to the level heap is 1 − sin²β / sin²φ,
+    so a small tilt sheds little and nothing stays once β reaches φ.
+    """
+    beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
+    phi = math.radians(heap_angle_deg(material))
+    return max(0.0, 1.0 - (math.sin(beta) / math.sin(phi)) ** 2)
 
 
 def expected_scoop_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
@@ -157,14 +171,11 @@ def quantised_release(mass_mg: float, unit_mg: float, rng: np.random.Generator) 
 def dispense_capacity_mm3(material: Material, tilt_deg: float) -> float:
     """Bulk volume the spoon retains at a tip-down tilt β: the heap above the blade plus its bowl layer.
 
-    The heap is the largest triangle standing on the tilted blade with both flanks at the heap
-    angle φ to the horizontal; its area relative to the level heap is 1 − sin²β / sin²φ (the base
-    angles become φ + β and φ − β), so a small tilt sheds little and nothing stays once β reaches φ.
-    The bowl layer drains as tan β approaches tan of the bowl's holding angle.
+    The heap follows `heap_retained_fraction`; the bowl layer drains as tan β approaches tan of the
+    bowl's holding angle.
     """
     beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
-    phi = math.radians(heap_angle_deg(material))
-    heap = heap_volume_mm3(heap_angle_deg(material)) * max(0.0, 1.0 - (math.sin(beta) / math.sin(phi)) ** 2)
+    heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, tilt_deg)
     bowl_angle = math.radians(min(material.angle_of_repose_deg + BOWL_HOLD_EXTRA_DEG, 89.0))
     bowl = bowl_volume_mm3() * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
     return bowl + heap
