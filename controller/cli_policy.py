@@ -15,8 +15,6 @@ from pathlib import Path
 from powderbot.controller.errors import ConfigError
 from powderbot.controller.materials import library_with
 
-_VELOCITIES = {"slow": 0.25, "fast": 0.4}
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     policy = subparsers.add_parser("policy", help="train, export and evaluate the FLIP dispensing policy")
@@ -26,6 +24,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--timesteps", type=int, default=60_000, help="environment steps (default 60000)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--runs-dir", type=Path, default=Path("runs"), help="parent of the run folder")
+    train.add_argument(
+        "--loads",
+        choices=("range", "scoop-loop"),
+        default="range",
+        help="spoon loads: uniform over the accepted fill range (default) or what the scoop loop accepts",
+    )
+    train.add_argument(
+        "--dual-share",
+        type=float,
+        default=0.0,
+        help="share of episodes dispensed at the speed dual velocity would pick (default 0: random speed)",
+    )
     train.set_defaults(func=_run_train)
 
     export = sub.add_parser("export", help="write a run's deterministic actor as ONNX")
@@ -39,7 +49,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--target-mg", type=float, required=True)
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--velocity", choices=sorted(_VELOCITIES), default=None, help="default: both, alternating")
+    ev.add_argument(
+        "--speed",
+        choices=("dual", "slow", "fast", "both"),
+        default="dual",
+        help="dispensing speed profile: dual (default) picks slow or fast from the scoop loop's final pitch "
+        "as a weighing does; slow or fast fixes one; both alternates them",
+    )
     ev.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped model)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_run_eval)
@@ -51,7 +67,12 @@ def _run_train(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise ConfigError(f"training needs the 'train' extra (pip install 'powderbot[train]'): {exc}") from None
     command = "powderbot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    run_dir = train(TrainConfig(seed=args.seed, total_timesteps=args.timesteps), args.runs_dir, command)
+    if args.timesteps < 1 or not 0.0 <= args.dual_share <= 1.0:
+        raise ConfigError("--timesteps must be ≥ 1 and --dual-share within [0, 1]")
+    config = TrainConfig(
+        seed=args.seed, total_timesteps=args.timesteps, load_source=args.loads, dual_speed_share=args.dual_share
+    )
+    run_dir = train(config, args.runs_dir, command)
     print(f"run directory: {run_dir}")
     return 0
 
@@ -76,13 +97,12 @@ def _run_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1 or args.target_mg <= 0:
         raise ConfigError("--episodes must be ≥ 1 and --target-mg > 0")
     material = library_with(args.materials).get(args.material)
-    velocities = (_VELOCITIES[args.velocity],) if args.velocity else tuple(_VELOCITIES.values())
     policy = FlipPolicy.load(args.model)
 
     def policy_controller(w: float, pitch: float, goal: float) -> tuple[float, float]:
         return policy.act(w, pitch, goal).raw
 
-    common = dict(episodes=args.episodes, seed=args.seed, velocities=velocities)
+    common = dict(episodes=args.episodes, seed=args.seed, speed=args.speed)
     result = {
         "policy": evaluate(policy_controller, material, args.target_mg, reset=policy.reset, **common).as_dict(),
         "baseline": evaluate(ProportionalBaseline().act, material, args.target_mg, **common).as_dict(),
@@ -90,7 +110,10 @@ def _run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(f"{material.name}, target {args.target_mg:g} mg, {args.episodes} episodes, seed {args.seed}")
+    print(
+        f"{material.name}, target {args.target_mg:g} mg, {args.episodes} episodes, seed {args.seed}, "
+        f"speed {args.speed} (slow in {100 * result['policy']['slow_share']:.0f} % of episodes)"
+    )
     for name, s in result.items():
         print(
             f"  {name:8s} MAE {s['mean_abs_error_mg']:.2f} mg  std {s['std_mg']:.2f} mg  "

@@ -2,8 +2,10 @@
 
 Powders are drawn across the whole flowability range (the seven built-ins and interpolations
 between them, derived with `material_from_spec` so they obey the same formulas as user powders).
-Spoon loads are what the scoop loop hands the dispenser: a total volume the camera would accept
-(`t_empty` ≤ fill ≤ `t_clumps`), with lumps drawn by the scoop model at a stroke that yields it.
+Spoon loads are what the scoop loop hands the dispenser: for training, a total volume the camera
+would accept (`t_empty` ≤ fill ≤ `t_clumps`) with lumps drawn by the scoop model at a stroke that
+yields it; for evaluation, the load Algorithm 2's loop itself accepts (`scoop_loop_load`), whose
+final pitch also decides the controller's dual-velocity profile.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from powderbot.controller import scoop_loop
 from powderbot.controller.config import ScoopConfig, VelocityConfig
 from powderbot.controller.materials import Material, MaterialSpec, builtin_library, material_from_spec
 from powderbot.drivers.sim import physics
@@ -106,3 +109,26 @@ def random_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig
         lumps = []
     powder = volume - sum(lumps) / rho
     return LoadDraw(physics.SpoonLoad(powder, lumps), pitch, depth)
+
+
+def scoop_loop_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig | None = None) -> LoadDraw:
+    """The load Algorithm 2's scoop loop (lines 1–23) accepts, scooping with `physics.scoop`.
+
+    A full container at the reference stroke length, judged on the true fill without camera noise:
+    the scoop-loop half of a weighing without the arm, so the dispense policy can be evaluated on
+    the loads and final pitches the controller would hand it.
+    """
+    cfg = scoop or ScoopConfig()
+    params = scoop_loop.initial_params(cfg)
+    for _ in range(cfg.max_attempts):
+        stroke = physics.StrokeGeometry(
+            params.pitch_deg, params.depth_mm - SCOOP_START_ABOVE_SURFACE_MM, physics.REFERENCE_CHORD_MM
+        )
+        load = physics.scoop(material, stroke, rng)
+        verdict = scoop_loop.classify(physics.fill_fraction_percent(load.volume_mm3(material)), cfg)
+        if verdict is scoop_loop.ScoopVerdict.ACCEPTED:
+            return LoadDraw(load, params.pitch_deg, params.depth_mm)
+        params = scoop_loop.corrected(params, verdict, cfg)
+        if not params.within(cfg):
+            break
+    raise RuntimeError(f"the scoop loop found no accepted load of {material.name} within {cfg.max_attempts} scoops")

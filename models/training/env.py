@@ -1,7 +1,7 @@
 """Gymnasium env for Random FLIP: the authors' observation and actions over `DispenseModel`.
 
-Each reset draws a powder across the flowability range, a speed profile the policy does not see,
-a spoon load from the scoop loop's accepted range and a goal uniform in [10, 20] mg.
+Each reset draws a powder across the flowability range, a spoon load the scoop loop would hand
+over, a speed profile the policy does not see and a goal uniform in [10, 20] mg.
 """
 
 from __future__ import annotations
@@ -11,12 +11,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from powderbot.controller.config import VelocityConfig
 from powderbot.controller.materials import Material
+from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode
 
 GOAL_RANGE_MG = (10.0, 20.0)
+LOAD_SOURCES = ("range", "scoop-loop")
 
 
 class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -30,7 +33,15 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         velocities: tuple[float, ...] | None = None,
         goal_range_mg: tuple[float, float] = GOAL_RANGE_MG,
         episode_length: int = fa.EPISODE_LENGTH,
+        load_source: str = "range",
+        dual_speed_share: float = 0.0,
     ) -> None:
+        if load_source not in LOAD_SOURCES:
+            raise ValueError(f"unknown load source {load_source!r}; expected one of {', '.join(LOAD_SOURCES)}")
+        if not 0.0 <= dual_speed_share <= 1.0:
+            raise ValueError(f"dual_speed_share must lie in [0, 1], got {dual_speed_share}")
+        self.load_source = load_source
+        self.dual_speed_share = dual_speed_share
         self.materials = materials
         self.velocities = velocities
         self.goal_range_mg = goal_range_mg
@@ -42,7 +53,13 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self.episode = new_episode(
-            self.np_random, self.materials, self.velocities, self.goal_range_mg, self.episode_length
+            self.np_random,
+            self.materials,
+            self.velocities,
+            self.goal_range_mg,
+            self.episode_length,
+            self.load_source,
+            self.dual_speed_share,
         )
         return self.episode.observation(), self._info()
 
@@ -64,13 +81,22 @@ def new_episode(
     velocities: tuple[float, ...] | None = None,
     goal_range_mg: tuple[float, float] = GOAL_RANGE_MG,
     episode_length: int = fa.EPISODE_LENGTH,
+    load_source: str = "range",
+    dual_speed_share: float = 0.0,
 ) -> DispenseEpisode:
-    """Draw one episode's domain: powder, speed, load and goal, all from `rng`."""
-    if materials:
-        material = materials[int(rng.integers(len(materials)))]
+    """Draw one episode's domain: powder, load, speed and goal, all from `rng`.
+
+    Loads are uniform over the accepted fill range (`range`) or what Algorithm 2's loop accepts
+    (`scoop-loop`). With probability `dual_speed_share` the speed is the one the dual-velocity rule
+    picks from the load's scoop pitch (the pairing a weighing uses), otherwise slow or fast at random.
+    """
+    material = materials[int(rng.integers(len(materials)))] if materials else domain.random_material(rng)
+    draw = domain.scoop_loop_load(material, rng) if load_source == "scoop-loop" else domain.random_load(material, rng)
+    if velocities:
+        velocity = float(rng.choice(velocities))
+    elif rng.random() < dual_speed_share:
+        velocity = dispense_dynamics(Mode.ADAPTIVE_DUAL, draw.scoop_pitch_deg, VelocityConfig())[1].velocity
     else:
-        material = domain.random_material(rng)
-    velocity = float(rng.choice(velocities)) if velocities else domain.random_velocity(rng)
-    load = domain.random_load(material, rng).load
+        velocity = domain.random_velocity(rng)
     goal = float(rng.uniform(*goal_range_mg))
-    return DispenseEpisode(material, load, goal, velocity, rng, episode_length=episode_length)
+    return DispenseEpisode(material, draw.load, goal, velocity, rng, episode_length=episode_length)

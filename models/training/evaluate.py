@@ -1,6 +1,9 @@
 """Run a controller (ONNX policy or scripted baseline) through seeded episodes and summarise the errors.
 
-Uses `DispenseEpisode`, the same stepping code as the training env; numpy only.
+Uses `DispenseEpisode`, the same stepping code as the training env; numpy only. Every episode
+starts from the load the scoop loop accepts (`domain.scoop_loop_load`). The speed profile is the
+one the controller's dual-velocity rule picks from that scoop's final pitch (`"dual"`, what a
+weighing runs), or fixed slow or fast, or both alternating, to show what each profile alone does.
 """
 
 from __future__ import annotations
@@ -10,14 +13,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from powderbot.controller.config import VelocityConfig
 from powderbot.controller.materials import Material
-from powderbot.drivers.sim import physics
+from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode
 
 # (w_current_mg, pitch_deg, w_goal_mg) -> (a1, a2)
 Controller = Callable[[float, float, float], tuple[float, float]]
+SPEEDS = ("dual", "slow", "fast", "both")
 
 
 @dataclass(frozen=True)
@@ -32,6 +37,8 @@ class EvalSummary:
     overshoot_rate: float
     success_rate: float  # within the 2 mg tolerance of a job
     mean_load_mg: float
+    speed: str
+    slow_share: float  # share of episodes dispensed at the slow profile
 
     def as_dict(self) -> dict[str, float | int | str]:
         return asdict(self)
@@ -46,26 +53,37 @@ def run_episode(episode: DispenseEpisode, controller: Controller, reset: Callabl
         done = episode.step(a1, a2).done
 
 
+def episode_velocity(speed: str, index: int, final_scoop_pitch_deg: float, velocity: VelocityConfig) -> float:
+    """The dynamics factor of episode `index` under `speed` (one of `SPEEDS`)."""
+    if speed == "dual":
+        return dispense_dynamics(Mode.ADAPTIVE_DUAL, final_scoop_pitch_deg, velocity)[1].velocity
+    if speed == "both":
+        speed = ("slow", "fast")[index % 2]
+    if speed not in ("slow", "fast"):
+        raise ValueError(f"unknown speed {speed!r}; expected one of {', '.join(SPEEDS)}")
+    return VelocityConfig.factor(getattr(velocity, speed)).velocity
+
+
 def evaluate(
     controller: Controller,
     material: Material,
     target_mg: float,
     episodes: int,
     seed: int = 0,
-    velocities: tuple[float, ...] = (0.25, 0.4),
+    speed: str = "dual",
     reset: Callable[[], None] | None = None,
     episode_length: int = fa.EPISODE_LENGTH,
     tolerance_mg: float = 2.0,
 ) -> EvalSummary:
     """Same seed → same loads, speeds and noise for every controller (common random numbers)."""
-    errors, steps, loads = [], [], []
+    velocity_cfg = VelocityConfig()
+    errors, steps, loads, velocities = [], [], [], []
     for i in range(episodes):
-        setup_rng = np.random.default_rng([seed, i, 0])
-        velocity = float(velocities[i % len(velocities)])
-        load: physics.SpoonLoad = domain.random_load(material, setup_rng).load
+        draw = domain.scoop_loop_load(material, np.random.default_rng([seed, i, 0]))
+        velocity = episode_velocity(speed, i, draw.scoop_pitch_deg, velocity_cfg)
         ep = DispenseEpisode(
             material,
-            load,
+            draw.load.copy(),
             target_mg,
             velocity,
             np.random.default_rng([seed, i, 1]),
@@ -74,9 +92,11 @@ def evaluate(
         run_episode(ep, controller, reset)
         errors.append(ep.error_mg)
         steps.append(ep.steps)
-        loads.append(load.mass_mg(material))
+        loads.append(draw.load.mass_mg(material))
+        velocities.append(velocity)
     err = np.asarray(errors)
     abs_err = np.abs(err)
+    slow = VelocityConfig.factor(velocity_cfg.slow).velocity
     return EvalSummary(
         material=material.name,
         target_mg=target_mg,
@@ -88,4 +108,6 @@ def evaluate(
         overshoot_rate=float(np.mean(err > fa.ERROR_THRESHOLD_MG)),
         success_rate=float(np.mean(abs_err <= tolerance_mg)),
         mean_load_mg=float(np.mean(loads)),
+        speed=speed,
+        slow_share=float(np.mean(np.isclose(velocities, slow))),
     )

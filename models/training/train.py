@@ -38,6 +38,8 @@ class TrainConfig:
     reward_scale: float = 0.1  # returns reach −300; SAC's entropy target prefers O(1–10) rewards
     episode_length: int = fa.EPISODE_LENGTH
     torch_threads: int = 1
+    load_source: str = "range"  # "range": uniform over the accepted fill; "scoop-loop": Algorithm 2's loads
+    dual_speed_share: float = 0.0  # share of episodes at the dual-velocity pairing, the rest random
 
 
 class _ScaledReward(gym.RewardWrapper):
@@ -120,7 +122,14 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
         "scaling": fa.SCALING_METADATA,
     }
     (run_dir / "config.json").write_text(json.dumps(meta, indent=2))
-    env = _ScaledReward(FlipDispenseEnv(episode_length=config.episode_length), config.reward_scale)
+    env = _ScaledReward(
+        FlipDispenseEnv(
+            episode_length=config.episode_length,
+            load_source=config.load_source,
+            dual_speed_share=config.dual_speed_share,
+        ),
+        config.reward_scale,
+    )
     env.reset(seed=config.seed)
     model = SAC(
         "MlpPolicy",
