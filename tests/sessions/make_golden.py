@@ -1,7 +1,7 @@
 """Regenerate the golden sessions in tests/sessions/ from the simulated lab.
 
-    /work/venv/bin/python tests/sessions/make_golden.py            # all of them
-    /work/venv/bin/python tests/sessions/make_golden.py flour_over_then_ok --policy scripted:proportional
+    python tests/sessions/make_golden.py            # all of them
+    python tests/sessions/make_golden.py flour_over_then_ok --policy scripted:proportional
 
 Each scenario is a fixed material, target, seed and lab tweak, recorded with the lab's policy
 (default: the shipped ONNX model, embedded in the session so a retrained model does not stale it).
