@@ -1,0 +1,53 @@
+"""Where evaluation episodes come from: the scoop loop's accepted loads and the dual-velocity pairing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from powderbot.controller.config import ScoopConfig, VelocityConfig
+from powderbot.controller.materials import builtin_library
+from powderbot.drivers.sim import physics
+from powderbot.models.training import domain
+from powderbot.models.training.evaluate import episode_velocity
+
+LIBRARY = builtin_library()
+
+
+def _draws(name: str, n: int = 40) -> list[domain.LoadDraw]:
+    rng = np.random.default_rng(4)
+    return [domain.scoop_loop_load(LIBRARY.get(name), rng) for _ in range(n)]
+
+
+@pytest.mark.parametrize("name", ["SiO2", "sugar", "NaCl", "semolina", "NaHCO3", "pectin", "flour"])
+def test_scoop_loop_loads_lie_in_the_accepted_fill_range(name: str) -> None:
+    cfg = ScoopConfig()
+    material = LIBRARY.get(name)
+    for draw in _draws(name):
+        fill = physics.fill_fraction_percent(draw.load.volume_mm3(material))
+        assert cfg.t_empty <= fill <= cfg.t_clumps
+        assert cfg.pitch_min_deg <= draw.scoop_pitch_deg <= cfg.pitch_max_deg
+
+
+def test_free_flowing_powders_end_the_loop_below_40_degrees_and_cohesive_ones_at_or_above() -> None:
+    sand = [d.scoop_pitch_deg for d in _draws("SiO2")]
+    flour = [d.scoop_pitch_deg for d in _draws("flour")]
+    assert np.mean(np.array(sand) < 40.0) > 0.8
+    assert min(flour) >= 40.0
+
+
+def test_a_loop_that_can_never_accept_says_so() -> None:
+    impossible = ScoopConfig(t_empty=40.0, t_clumps=44.0)
+    with pytest.raises(RuntimeError, match="SiO2"):
+        domain.scoop_loop_load(LIBRARY.get("SiO2"), np.random.default_rng(0), impossible)
+
+
+def test_episode_velocity_follows_the_dual_rule_or_the_fixed_profile() -> None:
+    cfg = VelocityConfig()
+    slow, fast = cfg.slow[0], cfg.fast[0]
+    assert episode_velocity("dual", 0, 35.0, cfg) == slow
+    assert episode_velocity("dual", 0, 40.0, cfg) == fast
+    assert [episode_velocity("both", i, 25.0, cfg) for i in range(3)] == [slow, fast, slow]
+    assert episode_velocity("fast", 1, 25.0, cfg) == fast
+    with pytest.raises(ValueError, match="unknown speed"):
+        episode_velocity("medium", 0, 25.0, cfg)
