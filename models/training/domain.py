@@ -18,6 +18,7 @@ import numpy as np
 from powderbot.controller import scoop_loop
 from powderbot.controller.config import ScoopConfig, VelocityConfig
 from powderbot.controller.materials import Material, MaterialSpec, builtin_library, material_from_spec
+from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.drivers.sim import physics
 
 AOR_RANGE_DEG = (27.0, 52.0)
@@ -64,6 +65,11 @@ def random_velocity(rng: np.random.Generator, velocity: VelocityConfig | None = 
     """The dynamics factor of the slow or the fast profile, equally likely (not observed by the policy)."""
     cfg = velocity or VelocityConfig()
     return float(cfg.slow[0] if rng.random() < 0.5 else cfg.fast[0])
+
+
+def dual_velocity(final_scoop_pitch_deg: float, velocity: VelocityConfig | None = None) -> float:
+    """The dynamics factor the controller's dual-velocity rule picks after a scoop at this pitch."""
+    return dispense_dynamics(Mode.ADAPTIVE_DUAL, final_scoop_pitch_deg, velocity or VelocityConfig())[1].velocity
 
 
 @dataclass(frozen=True)

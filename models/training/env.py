@@ -11,9 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from powderbot.controller.config import VelocityConfig
 from powderbot.controller.materials import Material
-from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode
@@ -95,7 +93,7 @@ def new_episode(
     if velocities:
         velocity = float(rng.choice(velocities))
     elif rng.random() < dual_speed_share:
-        velocity = dispense_dynamics(Mode.ADAPTIVE_DUAL, draw.scoop_pitch_deg, VelocityConfig())[1].velocity
+        velocity = domain.dual_velocity(draw.scoop_pitch_deg)
     else:
         velocity = domain.random_velocity(rng)
     goal = float(rng.uniform(*goal_range_mg))

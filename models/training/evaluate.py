@@ -15,7 +15,6 @@ import numpy as np
 
 from powderbot.controller.config import VelocityConfig
 from powderbot.controller.materials import Material
-from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode
@@ -56,7 +55,7 @@ def run_episode(episode: DispenseEpisode, controller: Controller, reset: Callabl
 def episode_velocity(speed: str, index: int, final_scoop_pitch_deg: float, velocity: VelocityConfig) -> float:
     """The dynamics factor of episode `index` under `speed` (one of `SPEEDS`)."""
     if speed == "dual":
-        return dispense_dynamics(Mode.ADAPTIVE_DUAL, final_scoop_pitch_deg, velocity)[1].velocity
+        return domain.dual_velocity(final_scoop_pitch_deg, velocity)
     if speed == "both":
         speed = ("slow", "fast")[index % 2]
     if speed not in ("slow", "fast"):
