@@ -51,3 +51,22 @@ def test_episode_velocity_follows_the_dual_rule_or_the_fixed_profile() -> None:
     assert episode_velocity("fast", 1, 25.0, cfg) == fast
     with pytest.raises(ValueError, match="unknown speed"):
         episode_velocity("medium", 0, 25.0, cfg)
+
+
+def test_training_episodes_at_full_dual_share_use_the_dual_pairing() -> None:
+    cfg = VelocityConfig()
+    sand, flour = LIBRARY.get("SiO2"), LIBRARY.get("flour")
+    for material, expected in ((sand, cfg.slow[0]), (flour, cfg.fast[0])):
+        rng = np.random.default_rng(9)
+        speeds = [
+            domain.new_episode(rng, [material], load_source="scoop-loop", dual_speed_share=1.0).velocity
+            for _ in range(20)
+        ]
+        assert np.mean(np.isclose(speeds, expected)) > 0.8, (material.name, speeds)
+
+
+def test_training_episodes_without_dual_share_draw_both_speeds_and_goals_in_range() -> None:
+    rng = np.random.default_rng(2)
+    episodes = [domain.new_episode(rng) for _ in range(200)]
+    assert {round(e.velocity, 2) for e in episodes} == {0.25, 0.4}
+    assert all(domain.GOAL_RANGE_MG[0] <= e.goal_mg <= domain.GOAL_RANGE_MG[1] for e in episodes)

@@ -20,12 +20,16 @@ from powderbot.controller.config import ScoopConfig, VelocityConfig
 from powderbot.controller.materials import Material, MaterialSpec, builtin_library, material_from_spec
 from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.drivers.sim import physics
+from powderbot.models import flip_actions as fa
+from powderbot.models.training.episode import DispenseEpisode
 
 AOR_RANGE_DEG = (27.0, 52.0)
 DENSITY_RANGE = (0.55, 1.6)
 BUILTIN_SHARE = 0.5  # half the episodes use a built-in powder exactly
 SCOOP_START_ABOVE_SURFACE_MM = 3.0  # point A of eqn (1) sits 3 mm above the bed (physics.py)
 MAX_LUMP_REDRAWS = 20
+GOAL_RANGE_MG = (10.0, 20.0)
+LOAD_SOURCES = ("range", "scoop-loop")
 
 
 def volume_for_fill_percent(percent: float) -> float:
@@ -138,3 +142,30 @@ def scoop_loop_load(material: Material, rng: np.random.Generator, scoop: ScoopCo
         if not params.within(cfg):
             break
     raise RuntimeError(f"the scoop loop found no accepted load of {material.name} within {cfg.max_attempts} scoops")
+
+
+def new_episode(
+    rng: np.random.Generator,
+    materials: list[Material] | None = None,
+    velocities: tuple[float, ...] | None = None,
+    goal_range_mg: tuple[float, float] = GOAL_RANGE_MG,
+    episode_length: int = fa.EPISODE_LENGTH,
+    load_source: str = "range",
+    dual_speed_share: float = 0.0,
+) -> DispenseEpisode:
+    """Draw one episode's domain: powder, load, speed and goal, all from `rng`.
+
+    Loads are uniform over the accepted fill range (`range`) or what Algorithm 2's loop accepts
+    (`scoop-loop`). With probability `dual_speed_share` the speed is the one the dual-velocity rule
+    picks from the load's scoop pitch (the pairing a weighing uses), otherwise slow or fast at random.
+    """
+    material = materials[int(rng.integers(len(materials)))] if materials else random_material(rng)
+    draw = scoop_loop_load(material, rng) if load_source == "scoop-loop" else random_load(material, rng)
+    if velocities:
+        velocity = float(rng.choice(velocities))
+    elif rng.random() < dual_speed_share:
+        velocity = dual_velocity(draw.scoop_pitch_deg)
+    else:
+        velocity = random_velocity(rng)
+    goal = float(rng.uniform(*goal_range_mg))
+    return DispenseEpisode(material, draw.load, goal, velocity, rng, episode_length=episode_length)

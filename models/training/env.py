@@ -16,9 +16,6 @@ from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode
 
-GOAL_RANGE_MG = (10.0, 20.0)
-LOAD_SOURCES = ("range", "scoop-loop")
-
 
 class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
     """`materials`/`velocities`/`goal_range_mg` narrow the randomisation (eval); defaults are training's."""
@@ -29,13 +26,13 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         self,
         materials: list[Material] | None = None,
         velocities: tuple[float, ...] | None = None,
-        goal_range_mg: tuple[float, float] = GOAL_RANGE_MG,
+        goal_range_mg: tuple[float, float] = domain.GOAL_RANGE_MG,
         episode_length: int = fa.EPISODE_LENGTH,
         load_source: str = "range",
         dual_speed_share: float = 0.0,
     ) -> None:
-        if load_source not in LOAD_SOURCES:
-            raise ValueError(f"unknown load source {load_source!r}; expected one of {', '.join(LOAD_SOURCES)}")
+        if load_source not in domain.LOAD_SOURCES:
+            raise ValueError(f"unknown load source {load_source!r}; expected one of {', '.join(domain.LOAD_SOURCES)}")
         if not 0.0 <= dual_speed_share <= 1.0:
             raise ValueError(f"dual_speed_share must lie in [0, 1], got {dual_speed_share}")
         self.load_source = load_source
@@ -50,7 +47,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self.episode = new_episode(
+        self.episode = domain.new_episode(
             self.np_random,
             self.materials,
             self.velocities,
@@ -71,30 +68,3 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         ep = self.episode
         assert ep is not None
         return {"material": ep.material.name, "error_mg": ep.error_mg, "velocity": ep.velocity}
-
-
-def new_episode(
-    rng: np.random.Generator,
-    materials: list[Material] | None = None,
-    velocities: tuple[float, ...] | None = None,
-    goal_range_mg: tuple[float, float] = GOAL_RANGE_MG,
-    episode_length: int = fa.EPISODE_LENGTH,
-    load_source: str = "range",
-    dual_speed_share: float = 0.0,
-) -> DispenseEpisode:
-    """Draw one episode's domain: powder, load, speed and goal, all from `rng`.
-
-    Loads are uniform over the accepted fill range (`range`) or what Algorithm 2's loop accepts
-    (`scoop-loop`). With probability `dual_speed_share` the speed is the one the dual-velocity rule
-    picks from the load's scoop pitch (the pairing a weighing uses), otherwise slow or fast at random.
-    """
-    material = materials[int(rng.integers(len(materials)))] if materials else domain.random_material(rng)
-    draw = domain.scoop_loop_load(material, rng) if load_source == "scoop-loop" else domain.random_load(material, rng)
-    if velocities:
-        velocity = float(rng.choice(velocities))
-    elif rng.random() < dual_speed_share:
-        velocity = domain.dual_velocity(draw.scoop_pitch_deg)
-    else:
-        velocity = domain.random_velocity(rng)
-    goal = float(rng.uniform(*goal_range_mg))
-    return DispenseEpisode(material, draw.load, goal, velocity, rng, episode_length=episode_length)
