@@ -1,7 +1,8 @@
 """One whole simulated weighing on simulated time: wall time (target ≤ 0.5 s) and the event loop's
 worst lag during it (target ≤ 5 ms), per powder.
 
-Run: python bench/bench_weighing.py
+Run: python bench/bench_weighing.py  (logging at WARNING: the per-sample info lines would measure the
+terminal, not the controller)
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from powderbot.controller.config import load_lab
 from powderbot.controller.controller import WeighingController
 from powderbot.controller.devices import build_devices
 from powderbot.controller.events import EventBus
+from powderbot.controller.logs import configure_logging
 from powderbot.controller.materials import builtin_library
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest
@@ -38,6 +40,7 @@ async def one_weighing(material: str, seed: int) -> tuple[float, float, float, s
 
 
 def main() -> None:
+    configure_logging(json=False, level="WARNING")
     print("whole weighing, 15 mg, simulated time (wall s / worst loop lag ms / robot s / outcome)")
     wall, lag, _, _ = run_fast(one_weighing("sugar", 99))
     print(
