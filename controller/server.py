@@ -26,6 +26,7 @@ from powderbot.controller.materials import MaterialLibrary
 from powderbot.controller.policies import load_policy
 from powderbot.controller.store import JobStore
 from powderbot.drivers.clock import ScaledClock
+from powderbot.models import fill
 
 log = structlog.get_logger("powderbot.server")
 
@@ -68,6 +69,7 @@ async def serve(options: ServeOptions) -> int:
     lab = options.lab
     check_exposure(options.host, options.token)
     logging.getLogger("transitions").setLevel(logging.ERROR)  # per-job "skip binding" notices
+    fill.warm_up()  # OpenCV's one-time setup, before any request can wait behind it
     lag = LoopLagMonitor()
     lag.start()
     # WAL + NORMAL: every event survives a killed daemon (what recovery needs) without an fsync

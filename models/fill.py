@@ -68,6 +68,17 @@ def estimate_fill(
     )
 
 
+def warm_up() -> None:
+    """Pay OpenCV's one-time setup (about 40 ms on the first colour conversion) now.
+
+    A daemon calls this before it serves requests. Otherwise the first job's first measurement
+    would stall the event loop, and every HTTP request with it.
+    """
+    frame = np.zeros((16, 16, 3), np.uint8)
+    frame[:8] = (40, 120, 200)
+    estimate_fill(frame, (0, 0, 16, 16), (0, 0, 16, 8))
+
+
 def estimate_fill_naive(
     frame_bgr: np.ndarray,
     spoon_roi: RoiLike,
