@@ -24,13 +24,14 @@ from powderbot.controller.events import Event
 from powderbot.controller.loop_lag import LoopLagMonitor
 from powderbot.controller.modes import Mode
 from powderbot.controller.results import JobRequest
-from powderbot.controller.store import STATUSES
+from powderbot.controller.store import STATUSES, JobStore
 from powderbot.statecharts.diagram import render
 
 log = structlog.get_logger("powderbot.api")
 
 ModeName = Literal[tuple(m.value for m in Mode)]  # type: ignore[valid-type]
 SSE_HEARTBEAT_S = 15.0
+REPLAY_BATCH = 500  # stored events per query when a client resumes with Last-Event-ID
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 M = TypeVar("M", bound=BaseModel)
 
@@ -264,15 +265,37 @@ def _sse(kind: str, data: dict[str, Any], seq: int | None = None) -> bytes:
     return f"{head}event: {kind}\ndata: {json.dumps(data, default=str)}\n\n".encode()
 
 
+def last_event_id(request: web.Request) -> int | None:
+    """The `Last-Event-ID` header a reconnecting EventSource sends (or `?after=`), validated."""
+    text = request.headers.get("Last-Event-ID", request.query.get("after"))
+    if text is None or text == "":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise ApiError(422, f"Last-Event-ID must be an event seq (an integer), got {text!r}", "Last-Event-ID") from None
+    if value < 0:
+        raise ApiError(422, f"Last-Event-ID must be ≥ 0, got {value}", "Last-Event-ID")
+    return value
+
+
 async def event_stream(request: web.Request) -> web.StreamResponse:
-    """Server-sent events: one `state` snapshot, then every EventBus event (optionally one job's)."""
+    """Server-sent events: one `state` snapshot, then every EventBus event (optionally one job's).
+
+    A client that reconnects with `Last-Event-ID` (or `?after=`) first gets the stored events it
+    missed, oldest first, then the snapshot and the live stream, with no event sent twice.
+    """
     only_job = request.query.get("job")
+    after = last_event_id(request)
     daemon = request.app[DAEMON]
     closing = request.app[CLOSING]
     response = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache"})
-    queue: asyncio.Queue[Event] = daemon.events.subscribe()
+    queue: asyncio.Queue[Event] = daemon.events.subscribe()  # before the replay: nothing falls between
+    sent_up_to = 0
     try:
         await response.prepare(request)
+        if after is not None:
+            sent_up_to = await _replay_stored(response, daemon.store, after, only_job)
         await response.write(_sse("state", daemon.snapshot()))
         while not closing.is_set():
             getter = asyncio.ensure_future(queue.get())
@@ -284,13 +307,25 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
                 await response.write(b": keepalive\n\n")
                 continue
             event = getter.result()
-            if only_job is None or event.job_id == only_job:
+            if event.seq > sent_up_to and (only_job is None or event.job_id == only_job):
                 await response.write(_sse(event.kind, event.to_dict(), event.seq))
     except (ConnectionResetError, ConnectionError):
         pass  # the client went away
     finally:
         daemon.events.unsubscribe(queue)
     return response
+
+
+async def _replay_stored(response: web.StreamResponse, store: JobStore, after: int, job_id: str | None) -> int:
+    """Write the stored events after `after` in batches; returns the last seq written."""
+    last = after
+    while True:
+        batch = store.events_after(last, job_id, limit=REPLAY_BATCH)
+        for row in batch:
+            await response.write(_sse(row["kind"], row, row["seq"]))
+        if len(batch) < REPLAY_BATCH:
+            return batch[-1]["seq"] if batch else last
+        last = batch[-1]["seq"]
 
 
 # --- the application -------------------------------------------------------------------------------
@@ -479,7 +514,11 @@ def openapi() -> dict[str, Any]:
         "/events": {
             "get": {
                 "summary": "server-sent events: transitions, fill samples, scale readings, jobs",
-                "parameters": [{"name": "job", "in": "query", "required": False, "schema": {"type": "string"}}],
+                "parameters": [
+                    {"name": "job", "in": "query", "required": False, "schema": {"type": "string"}},
+                    {"name": "after", "in": "query", "required": False, "schema": {"type": "integer", "minimum": 0}},
+                    {"name": "Last-Event-ID", "in": "header", "required": False, "schema": {"type": "integer"}},
+                ],
                 "responses": {
                     "200": {
                         "description": "text/event-stream",

@@ -132,6 +132,19 @@ class JobStore:
         return [{"seq": r["seq"], "at": r["at"], "kind": r["kind"], "data": json.loads(r["data"])} for r in rows]
 
 
+    def events_after(self, after_seq: int, job_id: str | None = None, limit: int = 1000) -> list[JobRow]:
+        """Stored events after `after_seq` (one job's when `job_id` is given), oldest first, in the
+        shape the SSE stream sends: {seq, at, kind, job_id, data}."""
+        params: tuple[object, ...] = (after_seq, limit)
+        query = "SELECT * FROM events WHERE seq>? ORDER BY seq LIMIT ?"
+        if job_id is not None:
+            query, params = "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq LIMIT ?", (job_id, *params)
+        return [
+            {"seq": r["seq"], "at": r["at"], "kind": r["kind"], "job_id": r["job_id"], "data": json.loads(r["data"])}
+            for r in self._db.execute(query, params).fetchall()
+        ]
+
+
 def _job_row(row: sqlite3.Row) -> dict[str, Any]:
     return {
         "id": row["id"],

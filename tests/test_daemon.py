@@ -257,6 +257,40 @@ async def test_sse_stream_delivers_the_transitions_in_order(daemon: DaemonProces
     assert stored == states
 
 
+async def test_sse_resumes_after_last_event_id_with_nothing_missed_or_repeated(
+    daemon: DaemonProcess, http: aiohttp.ClientSession
+) -> None:
+    stream = await open_stream(http, daemon)
+    first = await submit(http, daemon, material="sugar")
+    await stream.until(finished(first))
+    await stream.response.release()
+    stored = (await get(http, daemon, f"/jobs/{first}/events"))["events"]
+    resume_after = stored[len(stored) // 2]["seq"]  # the client saw half the job, then dropped
+
+    headers = {**daemon.headers(), "Last-Event-ID": str(resume_after)}
+    response = await http.get(
+        f"{daemon.url}/events", params={"job": first}, headers=headers, timeout=aiohttp.ClientTimeout(total=None)
+    )
+    assert response.status == 200
+    resumed = EventStream(response)
+    replayed = await resumed.until(lambda kind, _: kind == "state")
+    assert [p["seq"] for _, p in replayed[:-1]] == [e["seq"] for e in stored if e["seq"] > resume_after]
+    assert [k for k, _ in replayed[:-1]] == [e["kind"] for e in stored if e["seq"] > resume_after]
+    await response.release()
+
+    # Resuming from the stream's tip while another job runs: live events follow, none twice.
+    headers = {**daemon.headers(), "Last-Event-ID": str(stored[-1]["seq"])}
+    response = await http.get(f"{daemon.url}/events", headers=headers, timeout=aiohttp.ClientTimeout(total=None))
+    live = EventStream(response)
+    second = await submit(http, daemon, material="sugar")
+    seqs = [p["seq"] for k, p in await live.until(finished(second)) if k != "state"]
+    assert seqs and seqs == sorted(set(seqs)) and seqs[0] > stored[-1]["seq"]
+    await response.release()
+
+    async with http.get(f"{daemon.url}/events", headers={**daemon.headers(), "Last-Event-ID": "soon"}) as bad:
+        assert bad.status == 422 and (await bad.json())["field"] == "Last-Event-ID"
+
+
 async def test_hold_stops_the_queue_until_resume(daemon: DaemonProcess, http: aiohttp.ClientSession) -> None:
     stream = await open_stream(http, daemon)
     status, state = await post(http, daemon, "/hold", json={"reason": "restocking"})
