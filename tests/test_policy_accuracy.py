@@ -13,6 +13,7 @@ from functools import cache
 import numpy as np
 import pytest
 
+from powderbot.controller.config import VelocityConfig
 from powderbot.controller.materials import builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.models.baseline_policy import ProportionalBaseline
@@ -23,7 +24,7 @@ from powderbot.models.training.evaluate import EvalSummary, evaluate
 EPISODES = 50  # the same episodes as the table in docs/policy.md
 SEED = 0
 TARGETS = (15.0, 20.0)
-SLOW = 0.25  # dynamics factor of the slow profile (controller/config.py VelocityConfig)
+SLOW = VelocityConfig().slow[0]  # the slow profile's velocity factor
 POWDERS = [m.name for m in builtin_library().materials]
 # Where even the most aggressive sequence (+3° and a full shake every step from θ = 10°) at the slow
 # profile falls so far short that no policy can average ≤ 2 mg: why dual velocity dispenses cohesive
