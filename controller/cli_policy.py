@@ -36,6 +36,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=0.0,
         help="share of episodes dispensed at the speed dual velocity would pick (default 0: random speed)",
     )
+    train.add_argument(
+        "--memory",
+        action="store_true",
+        help="give the actor the previous observation and action as well (one step of history)",
+    )
     train.set_defaults(func=_run_train)
 
     export = sub.add_parser("export", help="write a run's deterministic actor as ONNX")
@@ -70,7 +75,11 @@ def _run_train(args: argparse.Namespace) -> int:
     if args.timesteps < 1 or not 0.0 <= args.dual_share <= 1.0:
         raise ConfigError("--timesteps must be ≥ 1 and --dual-share within [0, 1]")
     config = TrainConfig(
-        seed=args.seed, total_timesteps=args.timesteps, load_source=args.loads, dual_speed_share=args.dual_share
+        seed=args.seed,
+        total_timesteps=args.timesteps,
+        load_source=args.loads,
+        dual_speed_share=args.dual_share,
+        memory=args.memory,
     )
     run_dir = train(config, args.runs_dir, command)
     print(f"run directory: {run_dir}")

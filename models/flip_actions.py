@@ -15,6 +15,11 @@ import numpy as np
 
 OBS_DIM = 3
 ACT_DIM = 2
+# An actor with memory sees [o_t, o_{t−1}, a_{t−1}]: the authors' LSTM branch reads [state, last
+# action]; one step of history is the part of it that says how the powder answered the last action.
+MEMORY_KIND = "prev_obs_action"
+MEMORY_INPUT_DIM = 2 * OBS_DIM + ACT_DIM
+NO_ACTION = (0.0, -1.0)  # a₁ = 0: no incline, a₂ = −1: no shake; "before the first step"
 MASS_OBS_SCALE = 0.5  # w / 2, masses in mg
 PITCH_OBS_SCALE = 5.0  # 5 · pitch in radians
 INCLINE_MAX_DEG = 3.0  # a₁ ∈ [−1, 1] → −3° … +3°
@@ -101,9 +106,16 @@ def is_done(
     return abs(error) < threshold_mg or error > threshold_mg or step >= episode_length
 
 
-def check_observation(obs: np.ndarray) -> None:
+def memory_input(obs: np.ndarray, prev_obs: np.ndarray | None, prev_action: tuple[float, float] | None) -> np.ndarray:
+    """[o_t, o_{t−1}, a_{t−1}] as float32; at the first step o_{t−1} = o_t and a_{t−1} = `NO_ACTION`."""
+    prev = obs if prev_obs is None else prev_obs
+    action = NO_ACTION if prev_action is None else prev_action
+    return np.concatenate([obs, prev, np.asarray(action, dtype=np.float32)]).astype(np.float32)
+
+
+def check_observation(obs: np.ndarray, dim: int = OBS_DIM) -> None:
     """Raise ValueError for a wrong shape or a non-finite value (a broken scale must not move the arm)."""
-    if obs.shape[-1] != OBS_DIM:
-        raise ValueError(f"observation must have {OBS_DIM} values, got shape {obs.shape}")
+    if obs.shape[-1] != dim:
+        raise ValueError(f"observation must have {dim} values, got shape {obs.shape}")
     if not np.all(np.isfinite(obs)):
         raise ValueError(f"observation contains NaN or inf: {obs.tolist()}")

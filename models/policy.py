@@ -39,18 +39,31 @@ def shipped_model_path() -> Path:
     return Path(str(resources.files("powderbot.models").joinpath(SHIPPED_MODEL)))
 
 
+def input_dim_for(memory: str) -> int:
+    """Width of the network input for a `flip.memory` kind ("none" or `fa.MEMORY_KIND`)."""
+    if memory == "none":
+        return fa.OBS_DIM
+    if memory == fa.MEMORY_KIND:
+        return fa.MEMORY_INPUT_DIM
+    raise ValueError(f"unknown memory kind {memory!r} (this runtime knows 'none' and {fa.MEMORY_KIND!r})")
+
+
 def _check_signature(session: ort.InferenceSession, source: str) -> None:
     problems = []
     inputs, outputs = session.get_inputs(), session.get_outputs()
+    meta = session.get_modelmeta().custom_metadata_map
+    try:
+        dim = input_dim_for(meta.get("flip.memory", "none"))
+    except ValueError as exc:
+        raise PolicyError(f"{source}: not a usable FLIP policy: metadata flip.memory: {exc}") from None
     if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
         problems.append(f"inputs {[i.name for i in inputs]} (expected ['{INPUT_NAME}'])")
-    elif inputs[0].type != "tensor(float)" or len(inputs[0].shape) != 2 or inputs[0].shape[1] != fa.OBS_DIM:
-        problems.append(f"input {inputs[0].type} {inputs[0].shape} (expected tensor(float) [batch, {fa.OBS_DIM}])")
+    elif inputs[0].type != "tensor(float)" or len(inputs[0].shape) != 2 or inputs[0].shape[1] != dim:
+        problems.append(f"input {inputs[0].type} {inputs[0].shape} (expected tensor(float) [batch, {dim}])")
     if len(outputs) != 1 or outputs[0].name != OUTPUT_NAME:
         problems.append(f"outputs {[o.name for o in outputs]} (expected ['{OUTPUT_NAME}'])")
     elif outputs[0].type != "tensor(float)" or len(outputs[0].shape) != 2 or outputs[0].shape[1] != fa.ACT_DIM:
         problems.append(f"output {outputs[0].type} {outputs[0].shape} (expected tensor(float) [batch, {fa.ACT_DIM}])")
-    meta = session.get_modelmeta().custom_metadata_map
     for key, expected in fa.SCALING_METADATA.items():
         if meta.get(key) != expected:
             problems.append(f"metadata {key}={meta.get(key)!r} (this runtime uses {expected!r})")
@@ -60,14 +73,22 @@ def _check_signature(session: ort.InferenceSession, source: str) -> None:
 
 
 class FlipPolicy:
-    """Stateless MLP actor: `reset()` exists for the loop's sake (and a future recurrent actor)."""
+    """An MLP actor, stateless or with one step of memory ([o_t, o_{t−1}, a_{t−1}], `flip.memory`).
+
+    With memory, `act` remembers its last observation and action until `reset()`, which the
+    controller calls at the start of every dispensing episode.
+    """
 
     def __init__(self, session: ort.InferenceSession, source: str) -> None:
         _check_signature(session, source)
         self.session = session
         self.source = source
         self.metadata: dict[str, str] = dict(session.get_modelmeta().custom_metadata_map)
-        self._obs = np.zeros((1, fa.OBS_DIM), dtype=np.float32)
+        self.memory = self.metadata.get("flip.memory", "none")
+        self.input_dim = input_dim_for(self.memory)
+        self._obs = np.zeros((1, self.input_dim), dtype=np.float32)
+        self._prev_obs: np.ndarray | None = None
+        self._prev_action: tuple[float, float] | None = None
 
     @classmethod
     def load(cls, path: Path | None = None) -> FlipPolicy:
@@ -86,35 +107,39 @@ class FlipPolicy:
         return cls(session, str(target))
 
     def reset(self) -> None:
-        """Start of a dispensing episode (no recurrent state in this actor)."""
+        """Start of a dispensing episode: forget the previous observation and action."""
+        self._prev_obs = None
+        self._prev_action = None
 
-    def raw_actions(self, obs: np.ndarray) -> np.ndarray:
-        """Normalised actions for a batch of observations [n, 3] (already scaled)."""
-        obs = np.asarray(obs, dtype=np.float32)
-        if obs.ndim != 2:
-            raise PolicyError(f"observations must be [batch, {fa.OBS_DIM}], got shape {obs.shape}")
+    def raw_actions(self, inputs: np.ndarray) -> np.ndarray:
+        """Normalised actions for a batch of network inputs [n, input_dim] (already scaled)."""
+        inputs = np.asarray(inputs, dtype=np.float32)
+        if inputs.ndim != 2:
+            raise PolicyError(f"inputs must be [batch, {self.input_dim}], got shape {inputs.shape}")
         try:
-            fa.check_observation(obs)
+            fa.check_observation(inputs, self.input_dim)
         except ValueError as exc:
             raise PolicyError(str(exc)) from None
-        return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs})[0]
+        return self.session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
 
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> PolicyAction:
         """One step in physical units; NaN/inf inputs raise PolicyError, never give an action."""
-        buf = self._obs
-        buf[0, :] = fa.observation(w_current_mg, pitch_deg, w_goal_mg)
-        if not np.isfinite(buf).all():
+        obs = fa.observation(w_current_mg, pitch_deg, w_goal_mg)
+        if not np.isfinite(obs).all():
             raise PolicyError(
                 f"non-finite observation: w={w_current_mg!r} mg, pitch={pitch_deg!r}°, goal={w_goal_mg!r} mg"
             )
+        buf = self._obs
+        buf[0, :] = fa.memory_input(obs, self._prev_obs, self._prev_action) if self.memory != "none" else obs
         a = self.session.run([OUTPUT_NAME], {INPUT_NAME: buf})[0][0]
         a1, a2 = float(a[0]), float(a[1])
         if not (np.isfinite(a1) and np.isfinite(a2)):
             raise PolicyError(f"{self.source}: model produced a non-finite action {a.tolist()}")
+        self._prev_obs, self._prev_action = obs, (a1, a2)
         return PolicyAction(fa.incline_deg(a1), fa.shake_mm(a2), (a1, a2))
 
     def reference(self) -> tuple[np.ndarray, np.ndarray]:
-        """The exporter's fixed observations and the torch actions for them."""
+        """The exporter's fixed network inputs and the torch actions for them."""
         obs = np.asarray(json.loads(self.metadata["flip.reference_obs"]), dtype=np.float32)
         act = np.asarray(json.loads(self.metadata["flip.reference_action"]), dtype=np.float32)
         return obs, act

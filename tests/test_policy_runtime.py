@@ -154,3 +154,50 @@ def test_flip_action_scaling() -> None:
     assert fa.step_reward(10.0, 15.0, 12) == pytest.approx(-5.0 * 1.1**10)
     assert fa.is_done(14.5, 15.0, 1) and fa.is_done(16.5, 15.0, 1) and not fa.is_done(10.0, 15.0, 9)
     assert fa.is_done(10.0, 15.0, 10)
+
+
+def _memory_model(tmp_path: Path, memory: str = fa.MEMORY_KIND, width: int = fa.MEMORY_INPUT_DIM) -> Path:
+    """A hand-built actor with memory: a₁ = tanh(prev a₁ + 0.5), a₂ = tanh(prev w/2)."""
+    onnx = pytest.importorskip("onnx")
+    h = onnx.helper
+    weights = np.zeros((width, 2), dtype=np.float32)
+    if width == fa.MEMORY_INPUT_DIM:
+        weights[6, 0] = 1.0  # previous a₁
+        weights[3, 1] = 1.0  # previous w/2
+    bias = np.array([0.5, 0.0], dtype=np.float32)
+    graph = h.make_graph(
+        [
+            h.make_node("MatMul", ["obs", "W"], ["z"]),
+            h.make_node("Add", ["z", "b"], ["zb"]),
+            h.make_node("Tanh", ["zb"], ["action"]),
+        ],
+        "memory",
+        [h.make_tensor_value_info("obs", onnx.TensorProto.FLOAT, ["batch", width])],
+        [h.make_tensor_value_info("action", onnx.TensorProto.FLOAT, ["batch", 2])],
+        [onnx.numpy_helper.from_array(weights, "W"), onnx.numpy_helper.from_array(bias, "b")],
+    )
+    model = h.make_model(graph, opset_imports=[h.make_opsetid("", 17)])
+    meta = {**fa.SCALING_METADATA, "flip.memory": memory, "flip.model_version": "test"}
+    meta |= {"flip.reference_obs": "[]", "flip.reference_action": "[]"}
+    for key, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    return _save(model, tmp_path / "memory.onnx")
+
+
+def test_actor_with_memory_sees_its_last_observation_and_action_until_reset(tmp_path: Path) -> None:
+    policy = FlipPolicy.load(_memory_model(tmp_path))
+    assert (policy.memory, policy.input_dim) == (fa.MEMORY_KIND, 8)
+    first = policy.act(4.0, 10.0, 15.0)  # no history: a_{t−1} = no action, o_{t−1} = o_t
+    assert first.raw == pytest.approx((math.tanh(0.5), math.tanh(2.0)), abs=1e-6)
+    second = policy.act(0.0, 10.0, 15.0)  # remembers a₁ and w = 4 mg from the first step
+    assert second.raw == pytest.approx((math.tanh(first.raw[0] + 0.5), math.tanh(2.0)), abs=1e-6)
+    policy.reset()
+    assert policy.act(0.0, 10.0, 15.0).raw == pytest.approx((math.tanh(0.5), 0.0), abs=1e-6)
+
+
+def test_unknown_memory_kind_and_wrong_memory_width_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(PolicyError, match="flip.memory: unknown memory kind 'lstm'"):
+        FlipPolicy.load(_memory_model(tmp_path, memory="lstm"))
+    with pytest.raises(PolicyError, match=r"expected tensor\(float\) \[batch, 8\]"):
+        FlipPolicy.load(_memory_model(tmp_path, width=fa.OBS_DIM))

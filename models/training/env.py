@@ -30,6 +30,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         episode_length: int = fa.EPISODE_LENGTH,
         load_source: str = "range",
         dual_speed_share: float = 0.0,
+        memory: bool = False,
     ) -> None:
         if load_source not in domain.LOAD_SOURCES:
             raise ValueError(f"unknown load source {load_source!r}; expected one of {', '.join(domain.LOAD_SOURCES)}")
@@ -41,9 +42,12 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.velocities = velocities
         self.goal_range_mg = goal_range_mg
         self.episode_length = episode_length
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(fa.OBS_DIM,), dtype=np.float32)
+        self.memory = memory  # observations become [o_t, o_{t−1}, a_{t−1}] (flip_actions.memory_input)
+        dim = fa.MEMORY_INPUT_DIM if memory else fa.OBS_DIM
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(fa.ACT_DIM,), dtype=np.float32)
         self.episode: DispenseEpisode | None = None
+        self._prev_obs: np.ndarray | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -56,13 +60,19 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
             self.load_source,
             self.dual_speed_share,
         )
-        return self.episode.observation(), self._info()
+        obs = self.episode.observation()
+        self._prev_obs = obs
+        return (fa.memory_input(obs, None, None) if self.memory else obs), self._info()
 
     def step(self, action: np.ndarray):
         assert self.episode is not None, "call reset() first"
         result = self.episode.step(float(action[0]), float(action[1]))
+        obs = result.observation
+        if self.memory:
+            obs = fa.memory_input(obs, self._prev_obs, (float(action[0]), float(action[1])))
+        self._prev_obs = result.observation
         truncated = False
-        return result.observation, result.reward, result.done, truncated, self._info()
+        return obs, result.reward, result.done, truncated, self._info()
 
     def _info(self) -> dict[str, Any]:
         ep = self.episode

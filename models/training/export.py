@@ -1,8 +1,9 @@
 """Export a run's deterministic SAC actor to ONNX, with everything the runtime checks on load.
 
-The graph is obs float32 [batch, 3] → action float32 [batch, 2] with tanh inside, so the runtime
-never needs to know SAC's squashing. Reference actions computed here by torch go into the
-metadata, letting a torch-free test prove ONNX == torch.
+The graph is obs float32 [batch, 3] (or [batch, 8] for an actor with memory: `flip.memory`) →
+action float32 [batch, 2] with tanh inside, so the runtime never needs to know SAC's squashing.
+Reference actions computed here by torch go into the metadata, letting a torch-free test prove
+ONNX == torch.
 """
 
 from __future__ import annotations
@@ -16,6 +17,21 @@ from powderbot.models import flip_actions as fa
 
 OPSET = 17
 MODEL_VERSION = "flip-random-1"
+
+
+def reference_inputs(memory: bool) -> np.ndarray:
+    """Reference network inputs: the states below, as first steps for an actor with memory
+    (o_{t−1} = o_t, a_{t−1} = no action), plus, for it, a few later steps with a real history."""
+    obs = reference_observations()
+    if not memory:
+        return obs
+    first = [fa.memory_input(o, None, None) for o in obs]
+    later = [
+        fa.memory_input(obs[3], obs[2], (0.6, 0.4)),
+        fa.memory_input(obs[4], obs[3], (-0.2, -0.5)),
+        fa.memory_input(obs[2], obs[2], (1.0, 1.0)),
+    ]
+    return np.stack(first + later).astype(np.float32)
 
 
 def reference_observations() -> np.ndarray:
@@ -57,7 +73,13 @@ def export_run(run_dir: Path, out: Path) -> None:
     import torch
 
     module, sac = _actor_module(run_dir / "model.zip")
-    refs_obs = reference_observations()
+    input_dim = int(sac.observation_space.shape[0])
+    if input_dim not in (fa.OBS_DIM, fa.MEMORY_INPUT_DIM):
+        raise RuntimeError(
+            f"{run_dir}: actor input has {input_dim} values, expected {fa.OBS_DIM} or {fa.MEMORY_INPUT_DIM}"
+        )
+    memory = input_dim == fa.MEMORY_INPUT_DIM
+    refs_obs = reference_inputs(memory)
     with torch.no_grad():
         refs_act = module(torch.from_numpy(refs_obs)).numpy()
         # Same actor through SB3's own deterministic path: the export must not change behaviour.
@@ -80,6 +102,7 @@ def export_run(run_dir: Path, out: Path) -> None:
     meta = {
         **fa.SCALING_METADATA,
         "flip.model_version": MODEL_VERSION,
+        "flip.memory": fa.MEMORY_KIND if memory else "none",
         "flip.algorithm": run_meta.get("algorithm", "SAC"),
         "flip.training_config": json.dumps(run_meta.get("config", {}), sort_keys=True),
         "flip.training_command": run_meta.get("command", ""),

@@ -40,6 +40,7 @@ class TrainConfig:
     torch_threads: int = 1
     load_source: str = "range"  # "range": uniform over the accepted fill; "scoop-loop": Algorithm 2's loads
     dual_speed_share: float = 0.0  # share of episodes at the dual-velocity pairing, the rest random
+    memory: bool = False  # actor input [o_t, o_{t−1}, a_{t−1}] instead of o_t alone
 
 
 class _ScaledReward(gym.RewardWrapper):
@@ -107,14 +108,27 @@ def _plot_curve(log: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
+def _new_run_dir(runs_dir: Path, seed: int) -> Path:
+    """runs/flip-<time>-s<seed>, with a suffix when two runs start in the same second."""
+    stem = f"flip-{datetime.now().strftime('%Y%m%d-%H%M%S')}-s{seed}"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 100):
+        run_dir = runs_dir / (stem if n == 1 else f"{stem}-{n}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"{runs_dir}: could not create a new run folder for {stem}")
+
+
 def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | None = None) -> Path:
     """Train and return the run directory."""
     import torch
     from stable_baselines3 import SAC
 
     torch.set_num_threads(config.torch_threads)
-    run_dir = runs_dir / f"flip-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-    run_dir.mkdir(parents=True, exist_ok=False)
+    run_dir = _new_run_dir(runs_dir, config.seed)
     meta: dict[str, Any] = {
         "config": asdict(config),
         "algorithm": "SAC",
@@ -127,6 +141,7 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
             episode_length=config.episode_length,
             load_source=config.load_source,
             dual_speed_share=config.dual_speed_share,
+            memory=config.memory,
         ),
         config.reward_scale,
     )
