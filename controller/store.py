@@ -125,12 +125,8 @@ class JobStore:
 
     def events(self, job_id: str, after_seq: int = 0, limit: int | None = None) -> list[JobRow]:
         """The job's events after `after_seq`, oldest first; at most `limit` of them (None: all)."""
-        rows = self._db.execute(
-            "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq LIMIT ?",
-            (job_id, after_seq, -1 if limit is None else limit),
-        ).fetchall()
-        return [{"seq": r["seq"], "at": r["at"], "kind": r["kind"], "data": json.loads(r["data"])} for r in rows]
-
+        rows = self.events_after(after_seq, job_id, limit=-1 if limit is None else limit)  # -1: no limit
+        return [{k: v for k, v in row.items() if k != "job_id"} for row in rows]
 
     def events_after(self, after_seq: int, job_id: str | None = None, limit: int = 1000) -> list[JobRow]:
         """Stored events after `after_seq` (one job's when `job_id` is given), oldest first, in the
