@@ -291,6 +291,32 @@ async def test_sse_resumes_after_last_event_id_with_nothing_missed_or_repeated(
         assert bad.status == 422 and (await bad.json())["field"] == "Last-Event-ID"
 
 
+def _cli(d: DaemonProcess, *args: str) -> subprocess.CompletedProcess[str]:
+    """Run a client command against the daemon as a user would."""
+    cmd = [sys.executable, "-m", "powderbot.controller.cli", *args, "--url", d.url]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S)
+
+
+async def test_client_commands_submit_and_wait_list_and_explain_errors(
+    daemon: DaemonProcess, http: aiohttp.ClientSession
+) -> None:
+    submit_args = ("submit", "--material", "sugar", "--target-mg", "15", "--seed", "1", "--wait")
+    waited = await asyncio.to_thread(_cli, daemon, *submit_args)
+    assert waited.returncode == 0, waited.stderr
+    job_id = waited.stdout.splitlines()[0].strip()
+    assert "scoop 1:" in waited.stdout and "dispense 1:" in waited.stdout
+    assert f"job {job_id}: done; sugar 15 mg" in waited.stdout and "outcome ok" in waited.stdout
+    assert (await get(http, daemon, f"/jobs/{job_id}"))["outcome"] == "ok"
+
+    listed = await asyncio.to_thread(_cli, daemon, "jobs")
+    assert listed.returncode == 0 and job_id in listed.stdout and "done" in listed.stdout
+
+    bad = await asyncio.to_thread(_cli, daemon, "submit", "--material", "unobtainium", "--target-mg", "15")
+    assert bad.returncode == 2 and "unknown material 'unobtainium'" in bad.stderr
+    missing = await asyncio.to_thread(_cli, daemon, "job", "nope")
+    assert missing.returncode == 2 and "no job 'nope'" in missing.stderr
+
+
 async def test_hold_stops_the_queue_until_resume(daemon: DaemonProcess, http: aiohttp.ClientSession) -> None:
     stream = await open_stream(http, daemon)
     status, state = await post(http, daemon, "/hold", json={"reason": "restocking"})
