@@ -309,6 +309,13 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
             event = getter.result()
             if event.seq > sent_up_to and (only_job is None or event.job_id == only_job):
                 await response.write(_sse(event.kind, event.to_dict(), event.seq))
+        while not queue.empty():  # what the shutdown itself emitted (the aborted job's status)
+            event = queue.get_nowait()
+            if event.seq > sent_up_to and (only_job is None or event.job_id == only_job):
+                await response.write(_sse(event.kind, event.to_dict(), event.seq))
+        # Said only on an orderly close: a stream that ends without it broke off, and a client
+        # should reconnect with Last-Event-ID.
+        await response.write(_sse("closing", {"reason": "daemon shutting down"}))
     except (ConnectionResetError, ConnectionError):
         pass  # the client went away
     finally:

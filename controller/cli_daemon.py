@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import http.client
 import json
 import os
 import sys
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -133,27 +135,42 @@ class Client:
             reason = getattr(exc, "reason", exc)
             raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {reason}") from None
 
-    def stream(self, path: str) -> Iterator[tuple[str, dict[str, Any]]]:
-        """Server-sent events as (kind, data) pairs, until the daemon closes the stream."""
+    def stream(self, path: str, last_event_id: int | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
+        """Server-sent events as (kind, data) pairs, until the daemon closes the stream.
+
+        `last_event_id` resumes after that event (the daemon replays what was missed). A stream
+        that breaks off, rather than being closed by the daemon, raises DaemonUnavailable.
+        """
+        request = self._request("GET", path, None)
+        if last_event_id is not None:
+            request.add_header("Last-Event-ID", str(last_event_id))
         try:
-            resp = urllib.request.urlopen(self._request("GET", path, None), timeout=60.0)  # > the heartbeat
+            resp = urllib.request.urlopen(request, timeout=60.0)  # > the heartbeat
         except urllib.error.HTTPError as exc:
             raise DaemonUnavailable(f"GET {path}: {exc.code} {_error_payload(exc).get('error', exc.reason)}") from None
         except (urllib.error.URLError, OSError) as exc:
             raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}") from None
         with resp:
-            kind = "message"
-            data: list[str] = []
-            for raw in resp:
-                line = raw.decode().rstrip("\r\n")
-                if not line:
-                    if data:
-                        yield kind, json.loads("\n".join(data))
-                    kind, data = "message", []
-                elif line.startswith("event:"):
-                    kind = line[6:].strip()
-                elif line.startswith("data:"):
-                    data.append(line[5:].strip())
+            try:
+                yield from _sse_events(resp)
+            except (http.client.HTTPException, OSError) as exc:
+                raise DaemonUnavailable(f"the event stream from {self.url} broke off: {exc!r}") from None
+
+
+def _sse_events(resp: Any) -> Iterator[tuple[str, dict[str, Any]]]:
+    """Parse `event:`/`data:` blocks of a text/event-stream response."""
+    kind = "message"
+    data: list[str] = []
+    for raw in resp:
+        line = raw.decode().rstrip("\r\n")
+        if not line:
+            if data:
+                yield kind, json.loads("\n".join(data))
+            kind, data = "message", []
+        elif line.startswith("event:"):
+            kind = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].strip())
 
 
 def _error_payload(exc: urllib.error.HTTPError) -> dict[str, Any]:
@@ -282,22 +299,51 @@ def _post(args: argparse.Namespace, path: str, body: dict[str, Any] | None = Non
     return EXIT_OK
 
 
+WATCH_RECONNECT_S = 30.0  # how long `watch` keeps trying to get back to a daemon that went away
+
+
 def _watch(args: argparse.Namespace) -> int:
+    """Follow the event stream; if it breaks off, reconnect and resume after the last event seen."""
     client = _client(args)
     query = f"?job={args.job}" if args.job else ""
-    for kind, data in client.stream(f"/events{query}"):
-        if kind == "state":  # connected: a job may have ended before we subscribed
-            print(f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else ""))
-            if args.job and (job := client.call("GET", f"/jobs/{args.job}")[1])["status"] in FINISHED:
-                return _finished(job)
-            continue
-        if args.json:
-            print(json.dumps(data), flush=True)
-        elif (line := watch_line(kind, data)) is not None:
-            print(line, flush=True)
-        if args.job and kind == "job_status" and data["data"]["status"] in FINISHED:
-            return _finished(client.call("GET", f"/jobs/{args.job}")[1])
-    return EXIT_OK
+    last_seq: int | None = None
+    connected, gave_up_at = False, 0.0
+    while True:
+        try:
+            for kind, data in client.stream(f"/events{query}", last_event_id=last_seq):
+                connected, gave_up_at = True, 0.0
+                if kind == "closing":  # an orderly shutdown of the daemon
+                    print(f"daemon {data.get('reason', 'closed the stream')}", file=sys.stderr)
+                    return EXIT_OK
+                if isinstance(data.get("seq"), int):
+                    last_seq = data["seq"]
+                if (status := _watch_event(client, args, kind, data)) is not None:
+                    return status
+            raise DaemonUnavailable("the event stream ended without the daemon closing it")
+        except DaemonUnavailable as exc:
+            if not connected:
+                raise
+            gave_up_at = gave_up_at or time.monotonic() + WATCH_RECONNECT_S
+            if time.monotonic() > gave_up_at:
+                raise
+            print(f"lost the daemon ({exc}); reconnecting …", file=sys.stderr, flush=True)
+            time.sleep(1.0)
+
+
+def _watch_event(client: Client, args: argparse.Namespace, kind: str, data: dict[str, Any]) -> int | None:
+    """Show one event; the exit status once the followed job has finished, else None."""
+    if kind == "state":  # connected: a job may have ended before we subscribed
+        print(f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else ""))
+        if args.job and (job := client.call("GET", f"/jobs/{args.job}")[1])["status"] in FINISHED:
+            return _finished(job)
+        return None
+    if args.json:
+        print(json.dumps(data), flush=True)
+    elif (line := watch_line(kind, data)) is not None:
+        print(line, flush=True)
+    if args.job and kind == "job_status" and data["data"]["status"] in FINISHED:
+        return _finished(client.call("GET", f"/jobs/{args.job}")[1])
+    return None
 
 
 def _finished(job: dict[str, Any]) -> int:

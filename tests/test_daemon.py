@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
+import socket
 import subprocess
 import sys
 from collections.abc import AsyncIterator, Iterator
@@ -38,6 +39,7 @@ class DaemonProcess:
     tmp: Path
     speedup: float = 100.0
     token: str | None = None
+    port: int = 0  # 0: any free port; fixed when a client must find the daemon again after a restart
     record: Path | None = None
     proc: subprocess.Popen[bytes] | None = None
     url: str = ""
@@ -55,7 +57,7 @@ class DaemonProcess:
             "powderbot.controller.cli",
             "daemon",
             "--port",
-            "0",
+            str(self.port),
             "--db",
             str(self.db),
             "--speedup",
@@ -444,6 +446,41 @@ async def test_sigterm_mid_job_aborts_safely_and_exits_0(tmp_path: Path, http: a
         store.close()
     assert job is not None and job["status"] == "aborted" and job["note"] == "aborted by daemon shutdown"
     assert "retreat" in kinds and "job_result" in kinds
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+async def test_watch_reconnects_after_a_kill_9_and_reports_the_interrupted_job(
+    tmp_path: Path, http: aiohttp.ClientSession
+) -> None:
+    d = DaemonProcess(tmp_path, speedup=20.0, port=_free_port()).start()
+    stream = await open_stream(http, d)
+    victim = await submit(http, d, material="flour", target_mg=30.0)
+    watch = await asyncio.create_subprocess_exec(
+        *[sys.executable, "-m", "powderbot.controller.cli", "watch", "--job", victim, "--url", d.url],
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    await stream.until(in_dispense)
+    d.kill()
+    stream.response.close()
+    d.start()  # same port: the watcher finds it again and resumes after the last event it saw
+    try:
+        async with asyncio.timeout(WAIT_S):
+            out_bytes, err_bytes = await watch.communicate()
+    finally:
+        if watch.returncode is None:
+            watch.kill()
+        assert d.terminate() == 0
+    out, err = out_bytes.decode(), err_bytes.decode()
+    assert "reconnecting" in err, (watch.returncode, out[-2000:], err[-2000:])
+    assert f"[{victim}] · execute_dispense_prepare" in out  # seen before the crash
+    assert f"[{victim}] interrupted" in out and f"job {victim}: interrupted" in out
+    assert watch.returncode == 3  # EXIT_DEVICE: interrupted by a fault
 
 
 async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue_runs_after_resume(
