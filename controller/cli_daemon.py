@@ -313,7 +313,7 @@ def _watch(args: argparse.Namespace) -> int:
             for kind, data in client.stream(f"/events{query}", last_event_id=last_seq):
                 connected, gave_up_at = True, 0.0
                 if kind == "closing":  # an orderly shutdown of the daemon
-                    print(f"daemon {data.get('reason', 'closed the stream')}", file=sys.stderr)
+                    print(data.get("reason", "the daemon closed the stream"), file=sys.stderr)
                     return EXIT_OK
                 if isinstance(data.get("seq"), int):
                     last_seq = data["seq"]
