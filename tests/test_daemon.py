@@ -483,6 +483,25 @@ async def test_watch_reconnects_after_a_kill_9_and_reports_the_interrupted_job(
     assert watch.returncode == 3  # EXIT_DEVICE: interrupted by a fault
 
 
+async def test_watch_ends_with_0_when_the_daemon_shuts_down_in_order(tmp_path: Path) -> None:
+    d = DaemonProcess(tmp_path).start()
+    watch = await asyncio.create_subprocess_exec(
+        *[sys.executable, "-m", "powderbot.controller.cli", "watch", "--url", d.url],
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        async with asyncio.timeout(WAIT_S):
+            assert watch.stdout is not None
+            assert (await watch.stdout.readline()).decode().startswith("daemon idle")  # connected
+            assert d.terminate() == 0
+            _, err = await watch.communicate()
+    finally:
+        if watch.returncode is None:
+            watch.kill()
+    assert watch.returncode == 0 and "daemon shutting down" in err.decode()
+
+
 async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue_runs_after_resume(
     tmp_path: Path, http: aiohttp.ClientSession
 ) -> None:
