@@ -292,6 +292,10 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
     response = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache"})
     queue: asyncio.Queue[Event] = daemon.events.subscribe()  # before the replay: nothing falls between
     sent_up_to = 0
+
+    def wanted(event: Event) -> bool:
+        return event.seq > sent_up_to and (only_job is None or event.job_id == only_job)
+
     try:
         await response.prepare(request)
         if after is not None:
@@ -307,11 +311,11 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
                 await response.write(b": keepalive\n\n")
                 continue
             event = getter.result()
-            if event.seq > sent_up_to and (only_job is None or event.job_id == only_job):
+            if wanted(event):
                 await response.write(_sse(event.kind, event.to_dict(), event.seq))
         while not queue.empty():  # what the shutdown itself emitted (the aborted job's status)
             event = queue.get_nowait()
-            if event.seq > sent_up_to and (only_job is None or event.job_id == only_job):
+            if wanted(event):
                 await response.write(_sse(event.kind, event.to_dict(), event.seq))
         # Said only on an orderly close: a stream that ends without it broke off, and a client
         # should reconnect with Last-Event-ID.

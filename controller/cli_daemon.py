@@ -138,8 +138,9 @@ class Client:
     def stream(self, path: str, last_event_id: int | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
         """Server-sent events as (kind, data) pairs, until the daemon closes the stream.
 
-        `last_event_id` resumes after that event (the daemon replays what was missed). A stream
-        that breaks off, rather than being closed by the daemon, raises DaemonUnavailable.
+        `last_event_id` resumes after that event (the daemon replays what was missed). The daemon
+        ends an orderly stream with a `closing` event; one that ends without it broke off (a
+        killed daemon's stream just stops) and raises DaemonUnavailable.
         """
         request = self._request("GET", path, None)
         if last_event_id is not None:
@@ -151,10 +152,14 @@ class Client:
         except (urllib.error.URLError, OSError) as exc:
             raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}") from None
         with resp:
+            kind = ""
             try:
-                yield from _sse_events(resp)
+                for kind, data in _sse_events(resp):
+                    yield kind, data
             except (http.client.HTTPException, OSError) as exc:
                 raise DaemonUnavailable(f"the event stream from {self.url} broke off: {exc!r}") from None
+            if kind != "closing":
+                raise DaemonUnavailable(f"the event stream from {self.url} ended without the daemon closing it")
 
 
 def _sse_events(resp: Any) -> Iterator[tuple[str, dict[str, Any]]]:
@@ -307,11 +312,11 @@ def _watch(args: argparse.Namespace) -> int:
     client = _client(args)
     query = f"?job={args.job}" if args.job else ""
     last_seq: int | None = None
-    connected, gave_up_at = False, 0.0
+    connected, deadline = False, 0.0  # deadline: when to stop reconnecting (0: connected now)
     while True:
         try:
             for kind, data in client.stream(f"/events{query}", last_event_id=last_seq):
-                connected, gave_up_at = True, 0.0
+                connected, deadline = True, 0.0
                 if kind == "closing":  # an orderly shutdown of the daemon
                     print(data.get("reason", "the daemon closed the stream"), file=sys.stderr)
                     return EXIT_OK
@@ -319,12 +324,11 @@ def _watch(args: argparse.Namespace) -> int:
                     last_seq = data["seq"]
                 if (status := _watch_event(client, args, kind, data)) is not None:
                     return status
-            raise DaemonUnavailable("the event stream ended without the daemon closing it")
         except DaemonUnavailable as exc:
             if not connected:
                 raise
-            gave_up_at = gave_up_at or time.monotonic() + WATCH_RECONNECT_S
-            if time.monotonic() > gave_up_at:
+            deadline = deadline or time.monotonic() + WATCH_RECONNECT_S
+            if time.monotonic() > deadline:
                 raise
             print(f"lost the daemon ({exc}); reconnecting …", file=sys.stderr, flush=True)
             time.sleep(1.0)
