@@ -26,7 +26,7 @@ def start_daemon(tmp: Path, speedup: float) -> tuple[subprocess.Popen[bytes], st
     cmd = [
         sys.executable,
         "-m",
-        "powderbot.controller.cli",
+        "powderbot.controller.cli.main",
         "daemon",
         "--port",
         "0",

@@ -12,8 +12,8 @@ import statistics
 import time
 from pathlib import Path
 
-from powderbot.controller.logs import configure_logging
-from powderbot.controller.session_replay import replay
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.controller.sessions.replay import replay
 from powderbot.drivers.replay.session import Session
 
 SESSIONS = Path(__file__).resolve().parents[1] / "tests" / "sessions"

@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from powderbot.controller.config import load_lab
-from powderbot.controller.materials import builtin_library
+from powderbot.controller.lab.config import load_lab
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.lab import build_sim_lab
 from powderbot.drivers.sim.world import Place

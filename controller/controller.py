@@ -15,10 +15,8 @@ from typing import Any, Protocol
 import structlog
 from transitions.core import EventData
 
-from powderbot.controller.config import LabConfig
-from powderbot.controller.devices import Devices
-from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
+from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.manipulation import Manipulator
 from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Outcome, ScoopAttempt
@@ -30,6 +28,8 @@ from powderbot.controller.scoop_loop import (
     initial_params,
     is_most_aggressive,
 )
+from powderbot.controller.service.events import EventBus
+from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.protocols import DynamicsFactor, Waypoint
 from powderbot.models.flip_actions import apply_incline, is_done
@@ -43,7 +43,7 @@ FINAL_STATES = ("idle", "held")
 
 def validate_request(lab: LabConfig, request: JobRequest) -> None:
     """Refuse a job before anything moves: target range, tolerance, mode (JobRejected names the field)."""
-    from powderbot.controller.errors import JobRejected
+    from powderbot.controller.results import JobRejected
 
     d = lab.dispense
     if not (isinstance(request.target_mg, (int, float)) and math.isfinite(request.target_mg)):
@@ -115,7 +115,7 @@ class WeighingController:
         self.clock = devices.clock
         self.hands = Manipulator(lab, devices.arm, devices.gripper)
         speedup = getattr(self.clock, "speedup", 1.0)
-        self.machine = build_machine(self, lab.watchdogs, time_scale=1.0 / speedup)
+        self.machine = build_machine(self, lab.watchdogs.model_dump(), time_scale=1.0 / speedup)
         self.job: _JobState | None = None
         self.holding_tool = False
         self.container_at_station = False

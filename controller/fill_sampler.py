@@ -16,10 +16,10 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from powderbot.controller.config import CameraConfig, FillConfig
-from powderbot.controller.errors import ConfigError
-from powderbot.controller.logs import get_logger
-from powderbot.drivers.errors import DeviceTimeout
+from powderbot.controller.lab.config import FillConfig
+from powderbot.controller.lab.logs import get_logger
+from powderbot.drivers.errors import ConfigError, DeviceTimeout
+from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Camera, Clock, Frame
 from powderbot.models.fill import FillEstimate, estimate_fill
 

@@ -8,8 +8,9 @@ so a safety check added here protects all of them. Every path is checked against
 from __future__ import annotations
 
 from powderbot.controller import motions
-from powderbot.controller.config import LabConfig, PoseConfig
+from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.errors import DeviceFault
+from powderbot.drivers.lab.geometry import PoseConfig
 from powderbot.drivers.protocols import Arm, DynamicsFactor, Gripper, ToolPose, Waypoint
 
 GRASP_CLEARANCE_M = 0.08  # approach and leave holders from this far above

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from enum import Enum
 
-from powderbot.controller.config import VelocityConfig
+from powderbot.controller.lab.config import VelocityConfig
 from powderbot.drivers.protocols import DynamicsFactor
 
 

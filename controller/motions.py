@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from powderbot.controller.config import ContainerGeometry, PoseConfig, SafeZone
 from powderbot.drivers.errors import SafetyViolation
+from powderbot.drivers.lab.geometry import ContainerGeometry, PoseConfig, SafeZone
 from powderbot.drivers.protocols import ToolPose, Waypoint
 
 MIN_SPEED_SCALE = 0.1  # the sin profile starts and ends at this fraction, never at a standstill

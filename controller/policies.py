@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from powderbot.controller.errors import ConfigError
+from powderbot.drivers.errors import ConfigError
 from powderbot.models import flip_actions
 from powderbot.models.baseline_policy import ProportionalBaseline
 

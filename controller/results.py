@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
 
+from powderbot.drivers.errors import PowderbotError
+
 
 class Outcome(Enum):
     OK = "ok"
@@ -99,3 +101,14 @@ class JobResult:
             "durations_s": self.durations_s,
             "total_s": self.total_s,
         }
+
+
+class JobRejected(PowderbotError):
+    """A job was refused before anything moved (unknown material, impossible target).
+
+    `field` names the request field at fault, so an API can point at it.
+    """
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum
 
-from powderbot.controller.config import ScoopConfig
+from powderbot.controller.lab.config import ScoopConfig
 
 
 class ScoopVerdict(Enum):

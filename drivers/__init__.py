@@ -1,7 +1,10 @@
-"""I/O only: the typed protocols the controller talks to, and one module per real device.
+"""I/O only: the typed protocols the controller talks to, and one room per kind of device.
 
-Nothing here decides anything. `drivers.sim` is the simulated lab, `drivers.replay` records and
-replays sessions. Codecs are pure functions (bytes in, typed values out) so they can be tested with
-vectors from the manuals. Drivers may import `powderbot.controller.config` and
-`powderbot.controller.materials` (plain data), nothing else of the controller.
+Nothing here decides anything. Rooms: `balances/`, `robotiq/`, `franka/`, `realsense/` (each
+device's codec, driver and emulator side by side), `sim/` (the simulated lab), `replay/` (session
+recording and replay), `lab/` (the lab's physical layout and powders as plain records). Codecs are
+pure functions (bytes in, typed values out), tested with vectors from the manuals.
+
+drivers/ imports nothing from `powderbot.models`, `powderbot.statecharts` or `powderbot.controller`
+(tests/test_layering.py enforces it).
 """

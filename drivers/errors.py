@@ -1,6 +1,20 @@
-"""The small error hierarchy every driver raises: each error names the device and what happened."""
+"""Every error type below the controller: device errors, each naming the device and what happened,
+and the errors a user can act on (a wrong lab or materials file).
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import ValidationError
+
+
+class PowderbotError(Exception):
+    """Base class for errors a user can act on."""
+
+
+class ConfigError(PowderbotError):
+    """A lab or materials file, or a command-line value, is wrong; the message says where and why."""
 
 
 class DeviceError(Exception):
@@ -42,3 +56,14 @@ class ScaleUnderload(DeviceFault):
 
 class CommandRejected(DeviceFault):
     """The device understood the framing but refused the command (Ohaus/MT-SICS `ES`, `EL`)."""
+
+
+def format_validation_error(path: Path | str, exc: ValidationError, prefix: str = "") -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        field = f"{prefix}.{loc}" if prefix and loc else (prefix or loc)
+        got = err.get("input")
+        got_text = "" if isinstance(got, dict) else f" (got {got!r})"
+        lines.append(f"{path}: field '{field}': {err['msg']}{got_text}")
+    return "\n".join(lines)

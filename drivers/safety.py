@@ -11,14 +11,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import SafetyViolation
-from powderbot.drivers.fr3_kinematics import (
+from powderbot.drivers.franka.kinematics import (
     Fr3Kinematics,
     matrix_to_pose,
     pose_to_matrix,
     rotation_error,
 )
+from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ToolPose, Waypoint
 
 

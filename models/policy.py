@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from powderbot.controller.errors import PowderbotError
+from powderbot.drivers.errors import PowderbotError
 from powderbot.models import flip_actions as fa
 
 SHIPPED_MODEL = "flip_random.onnx"

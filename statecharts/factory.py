@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
-from collections.abc import Awaitable, Callable, Coroutine, Iterable
+from collections.abc import Awaitable, Callable, Coroutine, Iterable, Mapping
 from functools import partial
 from typing import Any
 
@@ -34,7 +34,6 @@ from transitions.extensions.asyncio import AsyncMachine, AsyncState, AsyncTimeou
 from transitions.extensions.factory import HierarchicalAsyncGraphMachine
 from transitions.extensions.states import add_state_features
 
-from powderbot.controller.config import WatchdogConfig
 from powderbot.statecharts.weighing import SEP, WEIGHING, Statechart, StateSpec, TransitionSpec, validate
 
 log = structlog.get_logger(__name__)
@@ -43,7 +42,7 @@ ORIGIN = "origin"  # trigger kwarg: the state whose activity or watchdog fired t
 
 
 class WatchdogExpired(Exception):
-    """A state outlived its WatchdogConfig limit; carried as `fault(error=...)`."""
+    """A state outlived its watchdog limit (robot seconds); carried as `fault(error=...)`."""
 
     def __init__(self, state: str, limit_s: float) -> None:
         super().__init__(f"watchdog: {state} took longer than {limit_s:g} s (robot time)")
@@ -119,7 +118,7 @@ class _Behaviour:
         model: object,
         *,
         chart: Statechart,
-        watchdogs: WatchdogConfig,
+        watchdogs: Mapping[str, float] | None,
         time_scale: float,
         cancel_grace_s: float,
         **extra: Any,
@@ -142,7 +141,7 @@ class _Behaviour:
         )
 
     def _state_config(
-        self, full: str, spec: StateSpec, watchdogs: WatchdogConfig, time_scale: float
+        self, full: str, spec: StateSpec, watchdogs: Mapping[str, float] | None, time_scale: float
     ) -> dict[str, Any]:
         config: dict[str, Any] = {"name": spec.name}
         if spec.on_enter:
@@ -152,8 +151,10 @@ class _Behaviour:
         if spec.activity:
             config["activity"] = spec.activity
             config["done"] = spec.done
-        if spec.watchdog:
-            limit_s = float(getattr(watchdogs, spec.watchdog))
+        if spec.watchdog and watchdogs is not None:
+            if spec.watchdog not in watchdogs:
+                raise KeyError(f"no watchdog limit '{spec.watchdog}' for state {full}")
+            limit_s = float(watchdogs[spec.watchdog])
             config["timeout"] = limit_s * time_scale
             config["on_timeout"] = partial(self._watchdog_expired, full, limit_s)
         if spec.children:
@@ -273,7 +274,7 @@ def _transition_config(t: TransitionSpec) -> dict[str, Any]:
 
 def build_machine(
     model: object,
-    watchdogs: WatchdogConfig | None = None,
+    watchdogs: Mapping[str, float] | None = None,
     *,
     graph: bool = False,
     time_scale: float = 1.0,
@@ -282,6 +283,8 @@ def build_machine(
 ) -> PowderbotMachine | PowderbotGraphMachine:
     """The machine for `model`, starting (not entering) in the chart's initial state.
 
+    `watchdogs` maps each state's watchdog key to its limit in robot seconds (the lab file's
+    `[watchdogs]`); None runs without watchdogs, for diagrams and chart tests.
     `time_scale` is wall seconds per robot second (1/speedup of the ScaledClock), so watchdog
     limits and `cancel_grace_s` stay in robot time. `graph=True` adds `model.get_graph()`.
     """
@@ -290,7 +293,7 @@ def build_machine(
     validate(chart)
     options: dict[str, Any] = {
         "chart": chart,
-        "watchdogs": watchdogs or WatchdogConfig(),
+        "watchdogs": watchdogs,
         "time_scale": time_scale,
         "cancel_grace_s": cancel_grace_s,
     }

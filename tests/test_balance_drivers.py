@@ -10,9 +10,14 @@ from typing import Any
 
 import pytest
 
-from powderbot.controller import cli_emulate
+from powderbot.controller.cli import emulate as cli_emulate
+from powderbot.drivers.balances.emulator import BalanceEmulator, BalanceProtocol
+from powderbot.drivers.balances.fisherbrand import FisherbrandScale
+from powderbot.drivers.balances.mettler import MettlerScale
+from powderbot.drivers.balances.sartorius import SartoriusScale
+from powderbot.drivers.balances.serial_balance import ScaleInfo, SerialBalance
+from powderbot.drivers.balances.serial_lines import LinkLost
 from powderbot.drivers.clock import ScaledClock
-from powderbot.drivers.emulators.balance import BalanceEmulator, BalanceProtocol
 from powderbot.drivers.errors import (
     CommandRejected,
     DeviceFault,
@@ -20,12 +25,7 @@ from powderbot.drivers.errors import (
     DeviceTimeout,
     ScaleOverload,
 )
-from powderbot.drivers.fisherbrand import FisherbrandScale
-from powderbot.drivers.mettler import MettlerScale
 from powderbot.drivers.protocols import Scale
-from powderbot.drivers.sartorius import SartoriusScale
-from powderbot.drivers.serial_balance import ScaleInfo, SerialBalance
-from powderbot.drivers.serial_lines import LinkLost
 from powderbot.drivers.settings import FisherbrandSettings, MtSicsSettings, SartoriusSbiSettings
 
 SPEEDUP = 20.0  # robot seconds per wall second: a 2 s reply timeout is 100 ms

@@ -9,7 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from powderbot.controller.cli import COMMAND_MODULES, EXIT_USAGE, main
+from powderbot.controller.cli import fill
+from powderbot.controller.cli.exit_codes import EXIT_USAGE
+from powderbot.controller.cli.main import COMMANDS, main
 
 POWDER_BGR = (123, 153, 197)
 BACKGROUND_BGR = (40, 30, 20)
@@ -27,7 +29,7 @@ def frame_png(tmp_path: Path) -> Path:
 
 
 def test_fill_is_registered():
-    assert "powderbot.controller.cli_fill" in COMMAND_MODULES
+    assert fill in COMMANDS
 
 
 def test_prints_p_fill_with_the_lab_rois(frame_png, capsys):

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from powderbot.controller.config import default_lab_text, load_lab, parse_lab
-from powderbot.controller.errors import ConfigError
+from powderbot.controller.lab.config import default_lab_text, load_lab, parse_lab
+from powderbot.drivers.errors import ConfigError
 
 
 def test_shipped_simulated_lab_loads_with_the_papers_defaults() -> None:

@@ -6,16 +6,16 @@ import asyncio
 
 import pytest
 
-from powderbot.controller.config import LabConfig, load_lab
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.devices import Devices, build_devices
-from powderbot.controller.errors import JobRejected
-from powderbot.controller.events import EventBus
-from powderbot.controller.materials import builtin_library
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
-from powderbot.controller.results import JobRequest, JobResult, Outcome
-from powderbot.controller.store import JobStore
+from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
+from powderbot.controller.service.events import EventBus
+from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
+from powderbot.drivers.devices import Devices
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim.world import Place
 from powderbot.statecharts.weighing import WEIGHING
 

@@ -22,9 +22,9 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 
-from powderbot.controller.errors import ConfigError
-from powderbot.controller.server import check_exposure
-from powderbot.controller.store import JobStore
+from powderbot.controller.service.server import check_exposure
+from powderbot.controller.service.store import JobStore
+from powderbot.drivers.errors import ConfigError
 from powderbot.statecharts.weighing import WEIGHING
 
 FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
@@ -54,7 +54,7 @@ class DaemonProcess:
         cmd = [
             sys.executable,
             "-m",
-            "powderbot.controller.cli",
+            "powderbot.controller.cli.main",
             "daemon",
             "--port",
             str(self.port),
@@ -295,7 +295,7 @@ async def test_sse_resumes_after_last_event_id_with_nothing_missed_or_repeated(
 
 def _cli(d: DaemonProcess, *args: str) -> subprocess.CompletedProcess[str]:
     """Run a client command against the daemon as a user would."""
-    cmd = [sys.executable, "-m", "powderbot.controller.cli", *args, "--url", d.url]
+    cmd = [sys.executable, "-m", "powderbot.controller.cli.main", *args, "--url", d.url]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S)
 
 
@@ -461,7 +461,7 @@ async def test_watch_reconnects_after_a_kill_9_and_reports_the_interrupted_job(
     stream = await open_stream(http, d)
     victim = await submit(http, d, material="flour", target_mg=30.0)
     watch = await asyncio.create_subprocess_exec(
-        *[sys.executable, "-m", "powderbot.controller.cli", "watch", "--job", victim, "--url", d.url],
+        *[sys.executable, "-m", "powderbot.controller.cli.main", "watch", "--job", victim, "--url", d.url],
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
     )
@@ -486,7 +486,7 @@ async def test_watch_reconnects_after_a_kill_9_and_reports_the_interrupted_job(
 async def test_watch_ends_with_0_when_the_daemon_shuts_down_in_order(tmp_path: Path) -> None:
     d = DaemonProcess(tmp_path).start()
     watch = await asyncio.create_subprocess_exec(
-        *[sys.executable, "-m", "powderbot.controller.cli", "watch", "--url", d.url],
+        *[sys.executable, "-m", "powderbot.controller.cli.main", "watch", "--url", d.url],
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
     )
@@ -541,7 +541,7 @@ async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue
 
 
 async def test_record_option_writes_a_session_that_replays(tmp_path: Path, http: aiohttp.ClientSession) -> None:
-    from powderbot.controller.session_replay import replay
+    from powderbot.controller.sessions.replay import replay
 
     d = DaemonProcess(tmp_path, record=tmp_path / "sessions").start()
     try:

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.cli_doctor import _check
-from powderbot.controller.config import default_lab_text, parse_lab
-from powderbot.drivers.emulators.balance import BalanceEmulator
-from powderbot.drivers.realsense_recording import write_recording
+from powderbot.controller.cli.doctor import _check
+from powderbot.controller.lab.config import default_lab_text, parse_lab
+from powderbot.drivers.balances.emulator import BalanceEmulator
+from powderbot.drivers.realsense.recording import write_recording
 
 
 def _lab_with(scale_port: str, recording: Path):  # noqa: ANN202

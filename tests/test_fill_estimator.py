@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from powderbot.controller.config import Roi
+from powderbot.drivers.lab.geometry import Roi
 from powderbot.models.fill import estimate_fill, estimate_fill_naive
 
 W, H = 640, 480

@@ -6,10 +6,10 @@ import asyncio
 
 import pytest
 
-from powderbot.controller.config import load_lab
 from powderbot.controller.fill_sampler import FillSampler
-from powderbot.controller.materials import builtin_library
+from powderbot.controller.lab.config import load_lab
 from powderbot.drivers.errors import DeviceTimeout
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim.lab import build_sim_lab
 from powderbot.drivers.sim.world import Place
 

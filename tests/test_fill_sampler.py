@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from structlog.testing import capture_logs
 
-from powderbot.controller.config import CameraConfig, FillConfig
-from powderbot.controller.errors import ConfigError
 from powderbot.controller.fill_sampler import FillSample, FillSampler, vote
+from powderbot.controller.lab.config import FillConfig
 from powderbot.drivers.clock import ScaledClock
-from powderbot.drivers.errors import DeviceTimeout
+from powderbot.drivers.errors import ConfigError, DeviceTimeout
+from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Camera, Frame
 
 CAMERA = CameraConfig()  # 640×480, the authors' ROIs

@@ -8,9 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from powderbot.controller.config import SafeZone
 from powderbot.drivers.errors import SafetyViolation
-from powderbot.drivers.fr3_kinematics import (
+from powderbot.drivers.franka.kinematics import (
     READY_Q,
     Fr3Kinematics,
     matrix_to_pose,
@@ -18,6 +17,7 @@ from powderbot.drivers.fr3_kinematics import (
     rotation_from_rpy,
     tool_transform,
 )
+from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ToolPose, Waypoint
 from powderbot.drivers.safety import PathViolation, check_path
 

@@ -10,10 +10,10 @@ import pytest
 from franky_sim import SimulationServer
 from franky_sim.mujoco_simulator import MujocoSimulator
 
-from powderbot.controller.config import SafeZone
-from powderbot.drivers import franka as franka_module
 from powderbot.drivers.errors import DeviceFault, SafetyViolation
-from powderbot.drivers.franka import FrankaArm
+from powderbot.drivers.franka import arm as franka_module
+from powderbot.drivers.franka.arm import FrankaArm
+from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import Arm, DynamicsFactor, ToolPose, Waypoint
 from powderbot.drivers.settings import FrankyArmSettings
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from powderbot.controller.errors import ConfigError
-from powderbot.controller.materials import (
+from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.lab.materials import (
     builtin_library,
     derived_cohesion,
     library_with,

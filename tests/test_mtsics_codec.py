@@ -8,7 +8,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from powderbot.drivers import mtsics
+from powderbot.drivers.balances import mtsics_codec as mtsics
+from powderbot.drivers.balances.mass_units import MG_PER_UNIT
+from powderbot.drivers.balances.mtsics_codec import SicsAck, SicsBusy, SicsCommand, SicsWeight
 from powderbot.drivers.errors import (
     CommandRejected,
     DeviceFault,
@@ -16,8 +18,6 @@ from powderbot.drivers.errors import (
     ScaleOverload,
     ScaleUnderload,
 )
-from powderbot.drivers.mass_units import MG_PER_UNIT
-from powderbot.drivers.mtsics import SicsAck, SicsBusy, SicsCommand, SicsWeight
 
 
 @pytest.mark.parametrize(

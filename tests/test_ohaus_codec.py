@@ -9,7 +9,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from powderbot.drivers import ohaus
+from powderbot.drivers.balances import ohaus_codec as ohaus
+from powderbot.drivers.balances.mass_units import MG_PER_UNIT
+from powderbot.drivers.balances.ohaus_codec import OhausCommand, OhausWeight
 from powderbot.drivers.errors import (
     CommandRejected,
     DeviceFault,
@@ -17,8 +19,6 @@ from powderbot.drivers.errors import (
     ScaleOverload,
     ScaleUnderload,
 )
-from powderbot.drivers.mass_units import MG_PER_UNIT
-from powderbot.drivers.ohaus import OhausCommand, OhausWeight
 
 
 @pytest.mark.parametrize(

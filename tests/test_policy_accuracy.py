@@ -13,8 +13,8 @@ from functools import cache
 import numpy as np
 import pytest
 
-from powderbot.controller.config import VelocityConfig
-from powderbot.controller.materials import builtin_library
+from powderbot.controller.lab.config import VelocityConfig
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.models.baseline_policy import ProportionalBaseline
 from powderbot.models.policy import FlipPolicy

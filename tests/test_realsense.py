@@ -14,18 +14,17 @@ import numpy as np
 import pyrealsense2 as rs
 import pytest
 
-from powderbot.controller import cli_camera
-from powderbot.controller.errors import ConfigError
-from powderbot.drivers.errors import DeviceError, DeviceNotConnected, DeviceTimeout
+from powderbot.controller.cli import camera as cli_camera
+from powderbot.drivers.errors import ConfigError, DeviceError, DeviceNotConnected, DeviceTimeout
 from powderbot.drivers.protocols import Camera
-from powderbot.drivers.realsense import (
+from powderbot.drivers.realsense.camera import (
     EndOfRecording,
     RealSenseCamera,
     StreamSpec,
     pick_depth_profile,
     pick_profile,
 )
-from powderbot.drivers.realsense_recording import write_recording
+from powderbot.drivers.realsense.recording import write_recording
 from powderbot.drivers.settings import RealSenseSettings
 
 W, H = 64, 48

@@ -11,15 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from powderbot.controller.cli import main
-from powderbot.controller.config import LabConfig, load_lab
+from powderbot.controller.cli.main import main
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.devices import build_devices
-from powderbot.controller.materials import library_with
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import ScriptedPolicy
 from powderbot.controller.results import JobRequest
-from powderbot.controller.session_record import build_manifest, start_recording
-from powderbot.controller.session_replay import (
+from powderbot.controller.sessions.record import build_manifest, start_recording
+from powderbot.controller.sessions.replay import (
     ResultMismatch,
     replay,
     replay_session,
@@ -27,6 +26,7 @@ from powderbot.controller.session_replay import (
 )
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.errors import DeviceError, DeviceTimeout
+from powderbot.drivers.lab.materials import library_with
 from powderbot.drivers.protocols import ArmState, Frame, GripperObject, GripperStatus, ToolPose, Waypoint
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import first_difference

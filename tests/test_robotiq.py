@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from pymodbus.framer.rtu import FramerRTU
 
-from powderbot.drivers.emulators.robotiq import RobotiqEmulator
 from powderbot.drivers.errors import DeviceFault, DeviceTimeout
 from powderbot.drivers.protocols import Gripper, GripperObject
-from powderbot.drivers.robotiq import RobotiqGripper
-from powderbot.drivers.robotiq_codec import (
+from powderbot.drivers.robotiq.emulator import RobotiqEmulator
+from powderbot.drivers.robotiq.gripper import RobotiqGripper
+from powderbot.drivers.robotiq.modbus_codec import (
     CLEAR,
     FaultSeverity,
     classify_fault,

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from powderbot.drivers import sbi
+from powderbot.drivers.balances import sbi_codec as sbi
+from powderbot.drivers.balances.mass_units import MG_PER_UNIT
+from powderbot.drivers.balances.sbi_codec import SbiCommand, SbiStatus, SbiWeight
 from powderbot.drivers.errors import DeviceFault, ProtocolError, ScaleOverload, ScaleUnderload
-from powderbot.drivers.mass_units import MG_PER_UNIT
-from powderbot.drivers.sbi import SbiCommand, SbiStatus, SbiWeight
 
 
 @pytest.mark.parametrize(

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from powderbot.controller import motions
-from powderbot.controller.config import LabConfig, load_lab
 from powderbot.controller.experiments.grid import CENTRE, SWEEPS, lab_for_length
-from powderbot.controller.materials import Material, library_with
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.drivers.lab.materials import Material, library_with
 from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.world import Place, PowderWorld
 

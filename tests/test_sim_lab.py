@@ -7,10 +7,10 @@ import json
 import pytest
 
 from powderbot.controller import motions
-from powderbot.controller.cli import main
-from powderbot.controller.config import load_lab
-from powderbot.controller.materials import builtin_library
+from powderbot.controller.cli.main import main
+from powderbot.controller.lab.config import load_lab
 from powderbot.drivers.errors import SafetyViolation
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.protocols import DynamicsFactor, Waypoint
 from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.lab import build_sim_lab

@@ -10,7 +10,7 @@ import structlog.testing
 from transitions import MachineError
 from transitions.core import EventData
 
-from powderbot.controller.config import WatchdogConfig
+from powderbot.controller.lab.config import WatchdogConfig
 from powderbot.statecharts.factory import NoTransitionTaken, WatchdogExpired, build_machine
 from powderbot.statecharts.weighing import WEIGHING, Statechart, StateSpec, TransitionSpec, validate
 
@@ -162,7 +162,7 @@ class RecordingModel:
 
 
 def make(model: RecordingModel, **kwargs: Any) -> Any:
-    return build_machine(model, kwargs.pop("watchdogs", WatchdogConfig()), **kwargs)
+    return build_machine(model, kwargs.pop("watchdogs", WatchdogConfig()).model_dump(), **kwargs)
 
 
 async def run_job(model: RecordingModel, machine: Any, *until: str) -> str:

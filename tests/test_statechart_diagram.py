@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from powderbot.controller.cli import EXIT_USAGE, main
+from powderbot.controller.cli.exit_codes import EXIT_USAGE
+from powderbot.controller.cli.main import main
 from powderbot.statecharts.diagram import graphviz_graph, mermaid, path_edges, render
 from powderbot.statecharts.weighing import WEIGHING
 

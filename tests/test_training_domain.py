@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from powderbot.controller.config import ScoopConfig, VelocityConfig
-from powderbot.controller.materials import builtin_library
+from powderbot.controller.lab.config import ScoopConfig, VelocityConfig
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.models.training import domain
 from powderbot.models.training.evaluate import episode_velocity

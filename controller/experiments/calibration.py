@@ -12,15 +12,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from powderbot.controller.config import LabConfig
 from powderbot.controller.experiments.plots import DPI, pyplot
+from powderbot.controller.experiments.rig import SimScoopRig
 from powderbot.controller.experiments.runner import run_tasks, task_seed
 from powderbot.controller.experiments.tables import markdown_table, write_csv
 from powderbot.controller.experiments.threshold import MIN_MASS_MG, ThresholdChoice, choose_t_empty
 from powderbot.controller.experiments.trials import ScoopTrialSource, SimRigSource
-from powderbot.controller.materials import Material
+from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.clock import run_fast
-from powderbot.drivers.sim.rig import SimScoopRig
+from powderbot.drivers.lab.materials import Material
 
 PITCHES_DEG = tuple(float(p) for p in range(20, 61, 5))  # Section 3.3
 TRIALS = 5

@@ -13,18 +13,18 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.config import LabConfig
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.devices import build_devices
-from powderbot.controller.events import EventBus
 from powderbot.controller.experiments import paper
 from powderbot.controller.experiments.plots import DPI, pyplot
 from powderbot.controller.experiments.runner import run_tasks, task_seed
 from powderbot.controller.experiments.tables import markdown_table, mean_sd, pm, write_csv
-from powderbot.controller.materials import Material
+from powderbot.controller.lab.config import LabConfig
+from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
+from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import LoopClock, run_fast
+from powderbot.drivers.lab.materials import Material
 
 TARGETS_MG = (15.0, 20.0)  # Tables 2 and 3
 RUNS = 10

@@ -13,16 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.config import LabConfig
 from powderbot.controller.experiments.plots import DPI, pyplot
+from powderbot.controller.experiments.rig import SimScoopRig
 from powderbot.controller.experiments.runner import run_tasks, task_seed
 from powderbot.controller.experiments.tables import markdown_table, mean_sd, write_csv
 from powderbot.controller.experiments.threshold import MIN_MASS_MG
 from powderbot.controller.experiments.trials import SimRigSource
-from powderbot.controller.materials import Material
+from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.clock import run_fast
+from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.sim.physics import BLADE_LENGTH_MM
-from powderbot.drivers.sim.rig import SimScoopRig
 
 CENTRE = {"pitch_deg": 40.0, "depth_mm": 15.0, "length_mm": 25.0}  # Section 3.2
 SWEEPS: dict[str, tuple[float, ...]] = {

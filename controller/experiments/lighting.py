@@ -16,17 +16,17 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.config import LabConfig
 from powderbot.controller.experiments import paper
 from powderbot.controller.experiments.calibration import PITCHES_DEG
 from powderbot.controller.experiments.plots import DPI, pyplot
+from powderbot.controller.experiments.rig import SimScoopRig
 from powderbot.controller.experiments.runner import run_tasks, task_seed
 from powderbot.controller.experiments.tables import markdown_table, write_csv
 from powderbot.controller.experiments.threshold import MIN_MASS_MG
 from powderbot.controller.experiments.trials import SimRigSource
-from powderbot.controller.materials import Material
+from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.clock import run_fast
-from powderbot.drivers.sim.rig import SimScoopRig
+from powderbot.drivers.lab.materials import Material
 
 PER_CLASS = 15  # Section 3.3
 FAILED_SCOOP_POWDERS = ("flour", "SiO2", "pectin")  # "flour, sand or pectin": their colours span the set

@@ -16,7 +16,7 @@ from typing import TypeVar
 import numpy as np
 from tqdm import tqdm
 
-from powderbot.controller.logs import configure_logging
+from powderbot.controller.lab.logs import configure_logging
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -14,12 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-from powderbot.controller.config import LabConfig
-from powderbot.controller.devices import Devices
+from powderbot.controller.experiments.rig import SimScoopRig
 from powderbot.controller.fill_sampler import FillSampler
+from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.manipulation import Manipulator
+from powderbot.drivers.devices import Devices
 from powderbot.drivers.protocols import DynamicsFactor, Waypoint
-from powderbot.drivers.sim.rig import SimScoopRig
 
 DUMP_SHAKE_MM = 10.0  # within the FR3's reach at the dump pitch over the vial
 DUMP_MAX_SHAKES = 60

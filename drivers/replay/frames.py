@@ -112,7 +112,7 @@ class FrameWriter:
         return entry
 
     def _write_db3(self, path: Path) -> None:
-        from powderbot.drivers.realsense_recording import write_recording
+        from powderbot.drivers.realsense.recording import write_recording
 
         depth = None
         if any(d is not None for d in self._depth):

@@ -20,8 +20,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from powderbot.controller.devices import Devices
 from powderbot.drivers.clock import FastForwardLoop
+from powderbot.drivers.devices import Devices
 from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.frames import FrameFormat, FrameWriter, Region

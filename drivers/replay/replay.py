@@ -16,7 +16,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
-from powderbot.controller.devices import Devices
+from powderbot.drivers.devices import Devices
 from powderbot.drivers.protocols import Clock
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import Difference, first_difference

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from powderbot.controller.errors import PowderbotError
+from powderbot.drivers.errors import PowderbotError
 from powderbot.drivers.replay.frames import FrameReader, FrameStoreError
 
 FORMAT = "powderbot-session"

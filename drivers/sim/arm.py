@@ -8,10 +8,10 @@ from functools import partial
 
 import numpy as np
 
-from powderbot.controller.config import SafeZone
 from powderbot.drivers.clock import FastForwardLoop
 from powderbot.drivers.errors import DeviceNotConnected
-from powderbot.drivers.fr3_kinematics import READY_Q, Fr3Kinematics
+from powderbot.drivers.franka.kinematics import READY_Q, Fr3Kinematics
+from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ArmState, Clock, DynamicsFactor, ToolPose, Waypoint
 from powderbot.drivers.safety import PathViolation, check_path, zone_violation
 from powderbot.drivers.sim.world import PowderWorld

@@ -13,8 +13,8 @@ from collections.abc import AsyncIterator
 import cv2
 import numpy as np
 
-from powderbot.controller.config import CameraConfig
 from powderbot.drivers.errors import DeviceTimeout
+from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.settings import SimCameraSettings
 from powderbot.drivers.sim import physics

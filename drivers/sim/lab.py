@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from powderbot.controller.config import LabConfig
-from powderbot.controller.materials import Material
 from powderbot.drivers.clock import LoopClock
+from powderbot.drivers.lab.geometry import LabLayout
+from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import Clock
 from powderbot.drivers.settings import SimCameraSettings, SimScaleSettings
 from powderbot.drivers.sim.arm import SimArm
@@ -27,7 +27,7 @@ class SimLab:
 
 
 def build_sim_lab(
-    lab: LabConfig,
+    lab: LabLayout,
     material: Material,
     *,
     seed: int | None = None,

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from powderbot.controller.materials import Material
+from powderbot.drivers.lab.materials import Material
 
 # The spatula's blade (mm): a small scoop like the authors' printed spatula.
 BLADE_LENGTH_MM = 12.0

@@ -15,9 +15,9 @@ from enum import Enum
 
 import numpy as np
 
-from powderbot.controller.config import LabConfig, PoseConfig
-from powderbot.controller.materials import Material
 from powderbot.drivers.errors import DeviceFault, SafetyViolation
+from powderbot.drivers.lab.geometry import LabLayout, PoseConfig
+from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import ToolPose
 from powderbot.drivers.sim import physics
 
@@ -46,7 +46,7 @@ class PowderWorld:
 
     def __init__(
         self,
-        lab: LabConfig,
+        lab: LabLayout,
         material: Material,
         seed: int = 0,
         *,

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from powderbot.controller import scoop_loop
-from powderbot.controller.config import ScoopConfig, VelocityConfig
-from powderbot.controller.materials import Material, MaterialSpec, builtin_library, material_from_spec
+from powderbot.controller.lab.config import ScoopConfig, VelocityConfig
 from powderbot.controller.modes import Mode, dispense_dynamics
+from powderbot.drivers.lab.materials import Material, MaterialSpec, builtin_library, material_from_spec
 from powderbot.drivers.sim import physics
 from powderbot.models import flip_actions as fa
 from powderbot.models.training.episode import DispenseEpisode

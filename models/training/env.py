@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from powderbot.controller.materials import Material
+from powderbot.drivers.lab.materials import Material
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode

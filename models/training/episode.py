@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from powderbot.controller.config import DispenseConfig
-from powderbot.controller.materials import Material
+from powderbot.controller.lab.config import DispenseConfig
+from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.settings import SimScaleSettings
 from powderbot.drivers.sim import physics
 from powderbot.models import flip_actions as fa

@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from powderbot.controller.config import VelocityConfig
-from powderbot.controller.materials import Material
+from powderbot.controller.lab.config import VelocityConfig
+from powderbot.drivers.lab.materials import Material
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.materials import Material, builtin_library
+from powderbot.drivers.lab.materials import Material, builtin_library
 from powderbot.models.baseline_policy import ProportionalBaseline
 from powderbot.models.policy import FlipPolicy
 from powderbot.models.training.evaluate import EvalSummary, evaluate

@@ -18,15 +18,16 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from powderbot.controller.config import LabConfig, load_lab
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.devices import Devices, build_devices
-from powderbot.controller.logs import configure_logging
-from powderbot.controller.materials import library_with
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
-from powderbot.controller.session_record import start_recording
+from powderbot.controller.sessions.record import start_recording
 from powderbot.drivers.clock import LoopClock, run_fast
+from powderbot.drivers.devices import Devices
+from powderbot.drivers.lab.materials import library_with
 
 HERE = Path(__file__).resolve().parent
 

@@ -1,0 +1,290 @@
+"""`powderbot daemon` and its clients: submit, jobs, job, cancel, abort, hold, resume, watch.
+
+The clients speak plain HTTP/JSON to a running daemon (standard library only), with `--url`
+(default $POWDERBOT_URL or http://127.0.0.1:8765) and `--token` (default $POWDERBOT_TOKEN).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
+from powderbot.controller.lab.config import load_lab
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.controller.modes import Mode
+from powderbot.controller.service.client import DEFAULT_URL, Client, DaemonUnavailable
+from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.lab.materials import library_with
+
+FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
+STATUS_EXIT = {
+    "done": EXIT_OK,
+    "failed": EXIT_DEVICE,
+    "interrupted": EXIT_DEVICE,
+    "aborted": EXIT_ABORTED,
+    "cancelled": EXIT_ABORTED,
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    _register_daemon(subparsers)
+    _register_clients(subparsers)
+
+
+# --- the daemon --------------------------------------------------------------------------------
+def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "daemon",
+        help="run the controller and its HTTP API (simulated lab by default)",
+        description="Take weighing jobs over HTTP and run them one at a time, in order. Loopback only "
+        "unless a token is configured. SIGTERM/SIGINT abort the running job safely and exit 0.",
+    )
+    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
+    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    p.add_argument("--host", default=None, help="address to bind (default: [daemon] host, 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default: [daemon] port, 8765; 0 picks one)")
+    p.add_argument("--db", type=Path, default=None, help="job store (default: the lab file's results_db)")
+    p.add_argument("--log-file", type=Path, default=None, help="also write JSON-line logs here")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--token", default=None, help="bearer token (default: $POWDERBOT_TOKEN, then [daemon] token)")
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        help="simulated robot time per wall second (default: [sim] speedup; real devices: 1)",
+    )
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every job as a replayable session in DIR/<job id>/ (see docs/replay.md)",
+    )
+    p.set_defaults(func=_run_daemon)
+
+
+def _run_daemon(args: argparse.Namespace) -> int:
+    from powderbot.controller.service.server import ServeOptions, serve
+
+    configure_logging(json=True, level=args.log_level, file=args.log_file)
+    lab = load_lab(args.lab)
+    if args.speedup is not None and not lab.is_simulated and args.speedup != 1.0:
+        raise ConfigError("--speedup applies to a fully simulated lab only: real devices run in real time")
+    if args.speedup is not None and args.speedup <= 0:
+        raise ConfigError(f"--speedup must be positive, got {args.speedup}")
+    speedup = (args.speedup or lab.sim.speedup) if lab.is_simulated else 1.0
+    options = ServeOptions(
+        lab=lab,
+        lab_dir=None if args.lab is None else args.lab.resolve().parent,
+        library=library_with(args.materials),
+        db=args.db or Path(lab.results_db),
+        host=args.host or lab.daemon.host,
+        port=lab.daemon.port if args.port is None else args.port,
+        token=args.token or os.environ.get("POWDERBOT_TOKEN") or lab.daemon.token,
+        speedup=speedup,
+        record_dir=args.record,
+    )
+    return asyncio.run(serve(options))
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--url",
+        default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
+        help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})",
+    )
+    p.add_argument("--token", default=os.environ.get("POWDERBOT_TOKEN"), help="bearer token (default $POWDERBOT_TOKEN)")
+    p.add_argument("--json", action="store_true", help="print the daemon's JSON answer")
+
+
+def _register_clients(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("submit", help="queue a weighing job on a running daemon")
+    p.add_argument("--material", required=True, help="powder name or alias")
+    p.add_argument("--target-mg", type=float, required=True, help="mass to dispense, mg")
+    p.add_argument("--tolerance-mg", type=float, default=None, help="accepted |error| (default: lab file)")
+    p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode])
+    p.add_argument("--label", default="", help="free text kept with the job")
+    p.add_argument("--seed", type=int, default=None, help="simulated lab seed")
+    p.add_argument("--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)")
+    _client_args(p)
+    p.set_defaults(func=_submit)
+
+    p = subparsers.add_parser("jobs", help="list the daemon's jobs")
+    p.add_argument("--status", default=None, help="only jobs with this status")
+    _client_args(p)
+    p.set_defaults(func=_jobs)
+
+    p = subparsers.add_parser("job", help="show one job and its result")
+    p.add_argument("id")
+    _client_args(p)
+    p.set_defaults(func=_job)
+
+    p = subparsers.add_parser("cancel", help="cancel a queued job")
+    p.add_argument("id")
+    _client_args(p)
+    p.set_defaults(func=lambda a: _post(a, f"/jobs/{a.id}/cancel"))
+
+    p = subparsers.add_parser("abort", help="abort the running job (the arm retreats)")
+    _client_args(p)
+    p.set_defaults(func=lambda a: _post(a, "/abort"))
+
+    p = subparsers.add_parser("hold", help="hold the cell: no job starts until resume")
+    p.add_argument("--reason", default="", help="why (shown in the daemon's state)")
+    _client_args(p)
+    p.set_defaults(func=lambda a: _post(a, "/hold", {"reason": a.reason}))
+
+    p = subparsers.add_parser("resume", help="leave held and carry on with the queue")
+    _client_args(p)
+    p.set_defaults(func=lambda a: _post(a, "/resume"))
+
+    p = subparsers.add_parser("watch", help="follow the daemon's events with a progress display")
+    p.add_argument("--job", default=None, help="follow one job and exit when it ends")
+    _client_args(p)
+    p.set_defaults(func=_watch)
+
+
+def _client(args: argparse.Namespace) -> Client:
+    return Client(args.url, args.token)
+
+
+def _print(args: argparse.Namespace, data: dict[str, Any], text: str) -> None:
+    print(json.dumps(data) if args.json else text)
+
+
+def _submit(args: argparse.Namespace) -> int:
+    body = {"material": args.material, "target_mg": args.target_mg, "mode": args.mode, "label": args.label}
+    if args.tolerance_mg is not None:
+        body["tolerance_mg"] = args.tolerance_mg
+    if args.seed is not None:
+        body["seed"] = args.seed
+    _, job = _client(args).call("POST", "/jobs", body)
+    _print(args, job, job["id"])
+    if args.wait:
+        args.job = job["id"]
+        return _watch(args)
+    return EXIT_OK
+
+
+def _jobs(args: argparse.Namespace) -> int:
+    query = f"?status={args.status}" if args.status else ""
+    _, data = _client(args).call("GET", f"/jobs{query}")
+    lines = [f"{'id':<13} {'status':<12} {'material':<10} {'target':>8} {'final':>8}  label"]
+    for job in data["jobs"]:
+        req = job["request"]
+        final = "—" if job.get("final_mg") is None else f"{job['final_mg']:.1f}"
+        lines.append(
+            f"{job['id']:<13} {job['status']:<12} {req['material']:<10} {req['target_mg']:>8g} "
+            f"{final:>8}  {req.get('label', '')}"
+        )
+    _print(args, data, "\n".join(lines))
+    return EXIT_OK
+
+
+def _job(args: argparse.Namespace) -> int:
+    _, job = _client(args).call("GET", f"/jobs/{args.id}")
+    _print(args, job, _job_text(job))
+    return EXIT_OK
+
+
+def _job_text(job: dict[str, Any]) -> str:
+    req, result = job["request"], job.get("result") or {}
+    final = "—" if result.get("final_mg") is None else f"{result['final_mg']:.1f} mg"
+    error = "" if result.get("error_mg") is None else f" (error {result['error_mg']:+.2f} mg)"
+    text = f"job {job['id']}: {job['status']}; {req['material']} {req['target_mg']:g} mg → {final}{error}"
+    if job.get("outcome"):
+        text += f", outcome {job['outcome']}"
+    reason = job.get("note") or result.get("reason")
+    return text + (f"\n  {reason}" if reason else "")
+
+
+def _post(args: argparse.Namespace, path: str, body: dict[str, Any] | None = None) -> int:
+    status, data = _client(args).call("POST", path, body)
+    if status == 409:
+        print(f"powderbot: refused: {data.get('error')}", file=sys.stderr)
+        return EXIT_FAILED
+    _print(args, data, json.dumps(data, indent=2))
+    return EXIT_OK
+
+
+WATCH_RECONNECT_S = 30.0  # how long `watch` keeps trying to get back to a daemon that went away
+
+
+def _watch(args: argparse.Namespace) -> int:
+    """Follow the event stream; if it breaks off, reconnect and resume after the last event seen."""
+    client = _client(args)
+    query = f"?job={args.job}" if args.job else ""
+    last_seq: int | None = None
+    connected, deadline = False, 0.0  # deadline: when to stop reconnecting (0: connected now)
+    while True:
+        try:
+            for kind, data in client.stream(f"/events{query}", last_event_id=last_seq):
+                connected, deadline = True, 0.0
+                if kind == "closing":  # an orderly shutdown of the daemon
+                    print(data.get("reason", "the daemon closed the stream"), file=sys.stderr)
+                    return EXIT_OK
+                if isinstance(data.get("seq"), int):
+                    last_seq = data["seq"]
+                if (status := _watch_event(client, args, kind, data)) is not None:
+                    return status
+        except DaemonUnavailable as exc:
+            if not connected:
+                raise
+            deadline = deadline or time.monotonic() + WATCH_RECONNECT_S
+            if time.monotonic() > deadline:
+                raise
+            print(f"lost the daemon ({exc}); reconnecting …", file=sys.stderr, flush=True)
+            time.sleep(1.0)
+
+
+def _watch_event(client: Client, args: argparse.Namespace, kind: str, data: dict[str, Any]) -> int | None:
+    """Show one event; the exit status once the followed job has finished, else None."""
+    if kind == "state":  # connected: a job may have ended before we subscribed
+        print(f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else ""))
+        if args.job and (job := client.call("GET", f"/jobs/{args.job}")[1])["status"] in FINISHED:
+            return _finished(job)
+        return None
+    if args.json:
+        print(json.dumps(data), flush=True)
+    elif (line := watch_line(kind, data)) is not None:
+        print(line, flush=True)
+    if args.job and kind == "job_status" and data["data"]["status"] in FINISHED:
+        return _finished(client.call("GET", f"/jobs/{args.job}")[1])
+    return None
+
+
+def _finished(job: dict[str, Any]) -> int:
+    print(_job_text(job))
+    if job["status"] == "done" and job.get("outcome") != "ok":
+        return EXIT_FAILED
+    return STATUS_EXIT.get(job["status"], EXIT_FAILED)
+
+
+def watch_line(kind: str, event: dict[str, Any]) -> str | None:
+    """One display line per job status, stage, scoop attempt and dispense step (None: not shown)."""
+    d, job = event.get("data", {}), event.get("job_id") or "-"
+    if kind == "job_status":
+        return f"[{job}] {d['status']}" + (f": {d['note']}" if d.get("note") else "")
+    if kind == "transition" and d.get("state"):
+        return f"[{job}] · {d['state']}"
+    if kind == "scoop_attempt":
+        return (
+            f"[{job}]   scoop {d['index']}: θ={d['pitch_deg']:.0f}° D={d['depth_mm']:.0f} mm "
+            f"P_fill={d['p_fill']:.1f}% → {d['verdict']}"
+        )
+    if kind == "dispense_step":
+        target = d["reading_mg"] - d["error_mg"]
+        filled = 0 if target <= 0 else max(0, min(20, round(20 * d["reading_mg"] / target)))
+        return (
+            f"[{job}]   dispense {d['index']}: [{'#' * filled}{'.' * (20 - filled)}] "
+            f"{d['reading_mg']:.1f}/{target:g} mg (error {d['error_mg']:+.1f})"
+        )
+    if kind in ("fault", "operator_alert", "hold"):
+        return f"[{job}] ! {kind}: {d.get('reason') or d.get('message')}"
+    return None

@@ -1,0 +1,100 @@
+"""`powderbot doctor`: connect to every configured device without moving anything, and report."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import inspect
+import json
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_OK
+from powderbot.controller.lab.config import load_lab
+from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.drivers.clock import ScaledClock
+from powderbot.drivers.lab.materials import builtin_library
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "doctor",
+        help="check every configured device (no motion)",
+        description="Connect to the arm, gripper, scale and camera of a lab file and print what each "
+        "reports (model, serial, firmware, status). Nothing moves: the gripper is not activated.",
+    )
+    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(json=False, level="WARNING")
+    lab = load_lab(args.lab)
+    report = asyncio.run(_check(lab))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for role, entry in report.items():
+            mark = "ok  " if entry["ok"] else "FAIL"
+            detail = entry.get("error") or ", ".join(f"{k}={v}" for k, v in entry["info"].items())
+            print(f"{mark} {role:8s} {entry['driver']:14s} {detail}")
+    return EXIT_OK if all(e["ok"] for e in report.values()) else EXIT_DEVICE
+
+
+async def _check(lab) -> dict[str, dict[str, Any]]:  # noqa: ANN001
+    devices = build_devices(lab, builtin_library().materials[0], ScaledClock(1.0))
+    settings = lab.devices
+    report: dict[str, dict[str, Any]] = {}
+    for role, device, driver in (
+        ("arm", devices.arm, settings.arm.driver),
+        ("gripper", devices.gripper, settings.gripper.driver),
+        ("scale", devices.scale, settings.scale.driver),
+        ("camera", devices.camera, settings.camera.driver),
+    ):
+        entry: dict[str, Any] = {"driver": driver, "name": device.name, "ok": False, "info": {}}
+        try:
+            await device.connect()
+            entry["info"] = await _describe(role, device)
+            entry["ok"] = True
+        except Exception as exc:  # report every device, whatever fails
+            entry["error"] = f"{type(exc).__name__}: {exc}"
+        finally:
+            try:
+                await device.close()
+            except Exception as exc:  # noqa: BLE001 - a report, not a recovery
+                entry.setdefault("close_error", str(exc))
+        report[role] = entry
+    return report
+
+
+async def _describe(role: str, device: Any) -> dict[str, Any]:
+    """What each kind of device can say about itself without moving."""
+    info: dict[str, Any] = {}
+    if hasattr(device, "info"):
+        value = device.info()
+        value = await value if inspect.isawaitable(value) else value
+        info.update(_plain(value))
+    if role == "arm":
+        state = await device.state()
+        info.update(pose=_plain(state.pose), has_errors=state.has_errors)
+    elif role == "gripper":
+        status = await device.status()
+        info.update(activated=status.activated, object=status.object_status.name, fault=status.fault_code)
+    elif role == "scale":
+        reading = await device.read()
+        info.update(reading_mg=reading.mass_mg, stable=reading.stable)
+    elif role == "camera":
+        frame = await device.frame()
+        info.update(frame_shape="x".join(map(str, frame.color_bgr.shape)))
+    return info
+
+
+def _plain(value: Any) -> dict[str, Any]:
+    if is_dataclass(value) and not isinstance(value, type):
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(value).items()}
+    if isinstance(value, dict):
+        return dict(value)
+    return {"info": str(value)}

@@ -1,0 +1,251 @@
+"""`powderbot calibrate …` and `powderbot experiment …`: the paper's experiments on the simulated lab.
+
+`calibrate fill` also runs on a real lab (one powder at a time, through the device drivers);
+everything else is a simulation study and refuses a lab file with real devices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+import time
+from pathlib import Path
+
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.lab.materials import Material, library_with
+
+EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "all")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from powderbot.controller.experiments.runner import default_workers
+
+    cal = subparsers.add_parser("calibrate", help="calibrate the fill thresholds (Section 3.3)")
+    cal_sub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT", required=True)
+    fill = cal_sub.add_parser("fill", help="P_fill vs scooped mass over θ = 20…60°, choose t_empty (Fig. 4)")
+    _common(fill, default_workers(), "out/calibrate")
+    fill.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: all)")
+    fill.add_argument("--trials", type=int, default=5, help="trials per pitch (default 5)")
+    fill.add_argument("--resolution", type=float, default=1.0, help="t_empty search step, %% fill (default 1)")
+    fill.set_defaults(func=_run_calibrate_fill)
+    light = cal_sub.add_parser("lighting", help="scoop detection at 40/130/700 lux, confusion matrices (Fig. 5)")
+    _common(light, default_workers(), "out/calibrate")
+    light.add_argument("--t-empty", type=float, default=None, help="threshold, %% fill (default: lab file)")
+    light.set_defaults(func=_run_calibrate_lighting)
+
+    exp = subparsers.add_parser("experiment", help="reproduce the paper's experiments on the simulated lab")
+    exp.add_argument("which", choices=EXPERIMENTS, help="which experiment ('all': every one, plus docs/results.md)")
+    _common(exp, default_workers(), "out/experiments")
+    exp.add_argument("--runs", type=int, default=10, help="end-to-end runs per cell (default 10)")
+    exp.add_argument("--trials", type=int, default=5, help="grid/calibration trials per level (default 5)")
+    exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
+    exp.add_argument(
+        "--results",
+        type=Path,
+        default=Path("docs/results.md"),
+        help="report written by 'all' (default docs/results.md)",
+    )
+    exp.set_defaults(func=_run_experiment)
+
+
+def _common(p: argparse.ArgumentParser, workers: int, out: str) -> None:
+    p.add_argument("--out", type=Path, default=Path(out), help=f"output folder (default {out})")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=workers, help=f"worker processes (default {workers})")
+    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
+    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[LabConfig, list[Material]]:
+    from powderbot.controller.experiments.runner import quiet_logging
+
+    quiet_logging()
+    lab = load_lab(args.lab)
+    if simulated_only and not lab.is_simulated:
+        raise ConfigError(f"{lab.source}: this experiment runs on the simulated lab only (all [devices] 'sim')")
+    library = library_with(args.materials)
+    names = getattr(args, "powders", None)
+    materials = [library.get(n) for n in names] if names else list(library.materials)
+    args.out.mkdir(parents=True, exist_ok=True)
+    return lab, materials
+
+
+def _run_calibrate_fill(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments import calibration
+
+    lab, materials = _setup(args, simulated_only=False)
+    if lab.is_simulated:
+        result = calibration.run_fill_calibration(
+            lab,
+            materials,
+            args.out,
+            trials=args.trials,
+            seed=args.seed,
+            workers=args.workers,
+            progress=not args.quiet,
+            resolution=args.resolution,
+        )
+    else:
+        result = calibration.write_calibration(
+            _calibrate_on_hardware(lab, materials, args), args.out, resolution=args.resolution
+        )
+    _print_paths(result.paths)
+    print(f"t_empty = {result.choice.t_empty:g} % (guaranteed >= 20 mg: {', '.join(result.choice.guaranteed)})")
+    return 0
+
+
+def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argparse.Namespace) -> list[dict]:
+    """The same trials on the robot: the operator puts each powder's container in its holder."""
+    from powderbot.controller.experiments.calibration import PITCHES_DEG, collect_trials
+    from powderbot.controller.experiments.trials import DeviceScoopSource
+    from powderbot.controller.lab.devices import build_devices
+    from powderbot.drivers.clock import real_clock
+
+    rows: list[dict] = []
+    for material in materials:
+        input(f"Put the {material.name} container in its holder and the spatula in its holder; press Enter ")
+
+        async def one(material: Material = material) -> list[dict]:
+            devices = build_devices(lab, material, real_clock())
+            source = DeviceScoopSource(lab, devices)
+            try:
+                await source.prepare()
+                found = await collect_trials(
+                    source,
+                    material.name,
+                    PITCHES_DEG,
+                    args.trials,
+                    lab.scoop.depth_init_mm,
+                    lab.scoop.length_mm,
+                )
+                await source.finish()
+                return found
+            finally:
+                await devices.close()
+
+        rows += asyncio.run(one())
+    return rows
+
+
+def _run_calibrate_lighting(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments import lighting
+
+    lab, materials = _setup(args)
+    result, paths = lighting.run_lighting(
+        lab,
+        materials,
+        args.out,
+        t_empty=args.t_empty,
+        seed=args.seed,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    _print_paths(paths)
+    print(lighting.lighting_markdown(result))
+    return 0
+
+
+def _run_experiment(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments import calibration, end_to_end, grid, lighting, report
+
+    lab, materials = _setup(args)
+    progress, common = not args.quiet, {"seed": args.seed, "workers": args.workers}
+    wall: dict[str, float] = {}
+    started = time.perf_counter()
+
+    def timed(name: str, fn, *a, **kw):  # noqa: ANN001, ANN202 - a thin stopwatch
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        wall[name] = time.perf_counter() - t0
+        return out
+
+    which = args.which
+    grid_paths = cal = light = jobs = None
+    if which in ("grid-search", "all"):
+        grid_paths = timed(
+            "grid-search",
+            grid.run_grid_search,
+            lab,
+            materials,
+            args.out / "grid",
+            args.trials,
+            args.seed,
+            workers=args.workers,
+            progress=progress,
+        )
+        _print_paths(grid_paths)
+    if which in ("fill-calibration", "all"):
+        cal = timed(
+            "fill-calibration",
+            calibration.run_fill_calibration,
+            lab,
+            materials,
+            args.out / "calibration",
+            trials=args.trials,
+            progress=progress,
+            **common,
+        )
+        _print_paths(cal.paths)
+    if which in ("lighting", "all"):
+        t_empty = cal.choice.t_empty if cal is not None else None
+        light, paths = timed(
+            "lighting",
+            lighting.run_lighting,
+            lab,
+            materials,
+            args.out / "lighting",
+            t_empty=t_empty,
+            progress=progress,
+            **common,
+        )
+        _print_paths(paths)
+    if which in ("end-to-end", "all"):
+        jobs, paths = timed(
+            "end-to-end",
+            end_to_end.run_end_to_end,
+            lab,
+            materials,
+            args.out / "end_to_end",
+            runs=args.runs,
+            policy=args.policy,
+            progress=progress,
+            **common,
+        )
+        _print_paths(paths)
+    wall["total"] = time.perf_counter() - started
+    if which == "all":
+        assert grid_paths is not None and cal is not None and light is not None and jobs is not None
+        _gather_figures(args.out)
+        results = report.AllResults(
+            out_dir=args.out,
+            seed=args.seed,
+            workers=args.workers,
+            runs=args.runs,
+            policy=args.policy or lab.dispense.policy_model,
+            grid_md=grid_paths[2],
+            calibration=cal,
+            lighting=light,
+            jobs=jobs,
+            wall_s=wall,
+        )
+        print(report.write_results(results, args.results))
+    print("wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()), file=sys.stderr)
+    return 0
+
+
+def _gather_figures(out: Path) -> None:
+    """Put every experiment's figure and summary at the top of the output folder for the report."""
+    import shutil
+
+    for sub in ("grid", "calibration", "lighting", "end_to_end"):
+        for f in (out / sub).glob("*"):
+            if f.suffix in (".png", ".md"):
+                shutil.copyfile(f, out / f.name)
+
+
+def _print_paths(paths: list[Path]) -> None:
+    for p in paths:
+        print(p)

@@ -1,0 +1,75 @@
+"""The `powderbot` command line: one sub-command module per feature, imported and registered here.
+
+Exit codes: 0 success; 1 the job ran but missed its tolerance (or a check failed);
+2 bad usage or configuration; 3 a device fault; 4 aborted or depleted; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from powderbot.controller.cli import (
+    camera,
+    daemon,
+    doctor,
+    emulate,
+    experiments,
+    fill,
+    policy,
+    replay,
+    sim,
+    statechart,
+    weigh,
+)
+from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_USAGE
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.drivers.errors import DeviceError, PowderbotError
+
+# Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
+COMMANDS = [sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments]
+
+
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="powderbot",
+        description=(
+            "Weigh out milligrams of powder with a robot arm: adaptive scooping under visual "
+            "feedback, then a learned (FLIP) dispensing policy. Without hardware every command runs "
+            "against the simulated lab."
+        ),
+        epilog="Exit codes: 0 ok, 1 out of tolerance/failed check, 2 usage or config error, "
+        "3 device fault, 4 aborted or depleted, 130 interrupted.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in COMMANDS:
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return EXIT_USAGE
+    configure_logging(json=False, level="WARNING")  # commands that want more reconfigure it
+    try:
+        return func(args)
+    except PowderbotError as exc:
+        print(f"powderbot: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except DeviceError as exc:
+        print(f"powderbot: device error: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except KeyboardInterrupt:
+        print("powderbot: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""`powderbot weigh`: run one weighing job, on the simulated lab unless the lab file says otherwise."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+
+from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
+from powderbot.controller.controller import WeighingController
+from powderbot.controller.lab.config import load_lab
+from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.controller.modes import Mode
+from powderbot.controller.policies import load_policy
+from powderbot.controller.results import JobRequest, JobResult, Outcome
+from powderbot.controller.service.events import Event, EventBus
+from powderbot.controller.service.store import JobStore
+from powderbot.controller.sessions.record import start_recording
+from powderbot.drivers.clock import LoopClock, run_fast
+from powderbot.drivers.lab.materials import library_with
+from powderbot.drivers.replay.frames import FRAME_FORMATS
+from powderbot.drivers.replay.recorder import RecordingDevices
+
+OUTCOME_EXIT = {
+    Outcome.OK: EXIT_OK,
+    Outcome.OUT_OF_TOLERANCE: EXIT_FAILED,
+    Outcome.FAULT: EXIT_DEVICE,
+    Outcome.ABORTED: EXIT_ABORTED,
+    Outcome.DEPLETED: EXIT_ABORTED,
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "weigh",
+        help="weigh out one dose (simulated lab by default)",
+        description="Run one weighing job: load container, grasp tool, adaptive scoop loop, transfer, "
+        "FLIP dispensing, unload. Exit 0 only when the dose is within tolerance.",
+    )
+    p.add_argument("--material", required=True, help="powder name or alias (flour, NaCl, sand, …)")
+    p.add_argument("--target-mg", type=float, required=True, help="mass to dispense, mg")
+    p.add_argument("--tolerance-mg", type=float, default=None, help="accepted |error| (default: lab file)")
+    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
+    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    p.add_argument(
+        "--mode",
+        default="adaptive-dual",
+        choices=[m.value for m in Mode],
+        help="method of Tables 2–3 (default adaptive-dual)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="simulated lab seed (default: lab file)")
+    p.add_argument("--realtime", action="store_true", help="run the simulated lab in real time")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
+    p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every driver call, frames and a manifest into DIR (docs/replay.md)",
+    )
+    p.add_argument(
+        "--record-frames",
+        default="rois",
+        choices=FRAME_FORMATS,
+        help="frames of --record: rois (npz, ROIs only; default), full (npz), db3 (RealSense)",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(json=False, level="WARNING")
+    lab = load_lab(args.lab)
+    material = library_with(args.materials).get(args.material)
+    request = JobRequest(
+        material=material.name,
+        target_mg=args.target_mg,
+        tolerance_mg=args.tolerance_mg,
+        mode=args.mode,
+        seed=args.seed,
+    )
+    simulated_time = lab.is_simulated and not args.realtime
+    store = JobStore(args.db or Path(lab.results_db))
+    try:
+        result = (run_fast if simulated_time else asyncio.run)(_weigh(lab, material, request, store, args))
+    finally:
+        store.close()
+    if args.json:
+        print(json.dumps(result.summary()))
+    else:
+        _print_result(result)
+    return OUTCOME_EXIT[result.outcome]
+
+
+async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argparse.Namespace) -> JobResult:  # noqa: ANN001
+    events = EventBus(store, log_events=False)
+    policy = load_policy(lab.dispense.policy_model, _lab_dir(args.lab))
+    devices = build_devices(lab, material, LoopClock(), seed=request.seed)
+    if args.record is not None:
+        devices = start_recording(
+            devices,
+            args.record,
+            lab,
+            material,
+            request,
+            lab.dispense.policy_model,
+            _lab_dir(args.lab),
+            frames=args.record_frames,
+        )
+    controller = WeighingController(lab, devices, policy, events)
+    controller.validate(request)
+    store.add(request, status="running")
+    progress = None if args.quiet else asyncio.create_task(_show_progress(events))
+    try:
+        result = await controller.run_job(request)
+    finally:
+        if progress is not None:
+            progress.cancel()
+        await devices.close()
+    if isinstance(devices, RecordingDevices):
+        devices.record_result(result)
+    store.record_result(
+        result,
+        "done"
+        if result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE)
+        else ("aborted" if result.outcome is Outcome.ABORTED else "failed"),
+    )
+    return result
+
+
+def _lab_dir(path: Path | None) -> Path | None:
+    return None if path is None else path.resolve().parent
+
+
+async def _show_progress(events: EventBus) -> None:
+    """One line per stage, scoop attempt and dispense step, on stderr."""
+    queue = events.subscribe()
+    try:
+        while True:
+            line = _progress_line(await queue.get())
+            if line:
+                print(line, file=sys.stderr, flush=True)
+    finally:
+        events.unsubscribe(queue)
+
+
+def _progress_line(event: Event) -> str | None:
+    d = event.data
+    if (
+        event.kind == "transition"
+        and d.get("state")
+        and "scoopLoop" not in d["state"]
+        and "dispense_" not in d["state"]
+    ):
+        return f"· {d['state']}"
+    if event.kind == "scoop_attempt":
+        return (
+            f"  scoop {d['index']}: θ={d['pitch_deg']:.0f}° D={d['depth_mm']:.0f} mm "
+            f"P_fill={d['p_fill']:.1f}% → {d['verdict']}"
+        )
+    if event.kind == "dispense_step":
+        return (
+            f"  dispense {d['index']}: pitch {d['pitch_deg']:.1f}° shake {d['shake_mm']:.1f} mm "
+            f"→ {d['reading_mg']:.1f} mg (error {d['error_mg']:+.1f})"
+        )
+    if event.kind in ("fault", "operator_alert"):
+        return f"! {event.kind}: {d.get('reason') or d.get('message')}"
+    return None
+
+
+def _print_result(result: JobResult) -> None:
+    final = "—" if result.final_mg is None else f"{result.final_mg:.1f} mg"
+    error = "" if result.error_mg is None else f" (error {result.error_mg:+.2f} mg)"
+    print(f"{result.material}: target {result.target_mg:g} mg → {final}{error}: {result.outcome.value}")
+    if result.reason:
+        print(f"  reason: {result.reason}")
+    print(
+        f"  scoop attempts {len(result.scoop_attempts)}, dispense steps {len(result.dispense_steps)} "
+        f"({result.dispense_velocity or '—'} velocity), robot time {result.total_s:.0f} s, job {result.job_id}"
+    )

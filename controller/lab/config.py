@@ -1,0 +1,162 @@
+"""The lab file: one validated TOML per lab (coordinates, safe zone, ROIs, thresholds, devices).
+
+Defaults are the paper's and the authors' code's (shared/reference/method-details.md); the
+simulated lab's file ships as `controller/lab/data/sim_lab.toml`. Errors name the file and the field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, ValidationError, model_validator
+
+from powderbot.drivers.errors import ConfigError, format_validation_error
+from powderbot.drivers.lab.geometry import LabLayout, Strict
+from powderbot.drivers.protocols import DynamicsFactor
+
+
+class FillConfig(Strict):
+    """Algorithm 1."""
+
+    tau_colour: float = Field(default=30.0, gt=0)  # Euclidean distance in OpenCV 8-bit LAB
+    update_interval_s: float = Field(default=2.0, gt=0)  # Δt_update
+    samples: int = Field(default=5, ge=1, le=100)  # N
+    reduce: Literal["mean", "vote"] = "mean"  # the paper's mean, or the authors' majority vote
+    frame_timeout_s: float = Field(default=2.0, gt=0)
+    max_frame_retries: int = Field(default=3, ge=0)
+    max_reference_spread: float = Field(
+        default=12.0, gt=0
+    )  # container ROI LAB std above this: low confidence
+
+
+class ScoopConfig(Strict):
+    """Algorithm 2 lines 1–23 and eqn (1)."""
+
+    pitch_init_deg: float = 40.0
+    depth_init_mm: float = 15.0
+    length_mm: float = Field(default=25.0, gt=0)
+    pitch_step_deg: float = Field(default=5.0, gt=0)  # Δθ
+    depth_step_mm: float = Field(default=1.0, gt=0)  # ΔD
+    pitch_min_deg: float = 20.0
+    pitch_max_deg: float = 60.0
+    depth_min_mm: float = 12.0
+    depth_max_mm: float = 18.0
+    t_empty: float = 16.0  # % fill, Section 3.3
+    t_clumps: float = 28.0  # % fill, Section 3.4
+    waypoints: int = Field(default=100, ge=3)  # authors' code
+    max_attempts: int = Field(default=20, ge=1)
+    lift_mm: float = Field(default=40.0, gt=0)  # lift after the stroke, before measuring
+
+    @model_validator(mode="after")
+    def _limits(self) -> ScoopConfig:
+        if not self.pitch_min_deg <= self.pitch_init_deg <= self.pitch_max_deg:
+            raise ValueError("pitch_init_deg must lie within [pitch_min_deg, pitch_max_deg]")
+        if not self.depth_min_mm <= self.depth_init_mm <= self.depth_max_mm:
+            raise ValueError("depth_init_mm must lie within [depth_min_mm, depth_max_mm]")
+        if self.t_empty >= self.t_clumps:
+            raise ValueError(f"t_empty ({self.t_empty}) must be below t_clumps ({self.t_clumps})")
+        return self
+
+
+class DispenseConfig(Strict):
+    """Algorithm 2 lines 24–34. The action scaling belongs to the trained model (models/flip_actions.py)."""
+
+    pitch_start_deg: float = Field(default=10.0, ge=0.0, le=45.0)  # θ_dispensing
+    pitch_min_deg: float = 0.0
+    pitch_max_deg: float = 45.0
+    episode_length: int = Field(default=10, ge=1)  # ε_length
+    error_threshold_mg: float = Field(default=1.0, gt=0)  # E_threshold
+    target_min_mg: float = Field(default=5.0, gt=0)
+    target_max_mg: float = Field(default=50.0, gt=0)
+    tolerance_mg: float = Field(default=2.0, gt=0)  # a job is 'ok' within this
+    settle_timeout_s: float = Field(default=15.0, gt=0)
+    policy_model: str = "builtin:flip_random.onnx"  # or a path, or "scripted:proportional"
+
+
+class VelocityConfig(Strict):
+    """Dynamics factors (velocity, acceleration, jerk) of the authors' code."""
+
+    slow: tuple[float, float, float] = (0.25, 0.15, 0.15)
+    fast: tuple[float, float, float] = (0.4, 0.22, 0.35)
+    transfer: tuple[float, float, float] = (0.25, 0.13, 0.05)
+    dual_threshold_pitch_deg: float = 40.0  # slow when the final scoop pitch is below this
+    scoop_stiffness: tuple[float, float, float, float, float, float] = (600, 600, 600, 40, 40, 40)
+
+    @staticmethod
+    def factor(values: tuple[float, float, float]) -> DynamicsFactor:
+        return DynamicsFactor(*values)
+
+
+class WatchdogConfig(Strict):
+    """Longest robot time each state may take before it is treated as a fault."""
+
+    load_container_s: float = 120.0
+    grasp_tool_s: float = 120.0
+    scoop_loop_s: float = 900.0
+    transfer_s: float = 120.0
+    dispense_s: float = 600.0
+    unload_s: float = 180.0
+    retreat_s: float = 120.0
+
+
+
+
+
+
+class DaemonConfig(Strict):
+    """`powderbot daemon` defaults; its command line and POWDERBOT_TOKEN override them."""
+
+    host: str = "127.0.0.1"  # any non-loopback address requires a token
+    port: int = Field(default=8765, ge=0, le=65535)
+    token: str | None = Field(default=None, min_length=16)  # bearer token every request must carry
+    max_body_bytes: int = Field(default=65536, ge=1024, le=16 * 1024 * 1024)
+
+
+class LabConfig(LabLayout):
+    """The whole lab file: the physical layout, plus Algorithms 1–2's parameters and the daemon's."""
+
+    name: str = "lab"
+    results_db: str = "powderbot-results.sqlite"
+    fill: FillConfig = FillConfig()
+    scoop: ScoopConfig = ScoopConfig()
+    dispense: DispenseConfig = DispenseConfig()
+    velocity: VelocityConfig = VelocityConfig()
+    watchdogs: WatchdogConfig = WatchdogConfig()
+    daemon: DaemonConfig = DaemonConfig()
+
+    source: str = Field(default="<memory>", exclude=True)
+
+
+DEFAULT_LAB = "sim_lab.toml"
+
+
+def default_lab_text() -> str:
+    return resources.files("powderbot.controller.lab").joinpath("data", DEFAULT_LAB).read_text()
+
+
+def parse_lab(text: str, source: str) -> LabConfig:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    try:
+        lab = LabConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(source, exc)) from None
+    lab.source = source
+    return lab
+
+
+def load_lab(path: Path | str | None = None) -> LabConfig:
+    """The lab file at `path`, or the shipped simulated lab."""
+    if path is None:
+        return parse_lab(default_lab_text(), f"<builtin {DEFAULT_LAB}>")
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: lab file not found") from None
+    return parse_lab(text, str(p))

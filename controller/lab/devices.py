@@ -1,0 +1,69 @@
+"""Build the lab's devices from its file: the simulated lab, real drivers, or a mix of both."""
+
+from __future__ import annotations
+
+import structlog
+
+from powderbot.controller.lab.config import LabConfig
+from powderbot.drivers.devices import Devices
+from powderbot.drivers.lab.materials import Material
+from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
+from powderbot.drivers.sim.lab import build_sim_lab
+
+log = structlog.get_logger("powderbot.devices")
+
+
+def build_devices(
+    lab: LabConfig,
+    material: Material,
+    clock: Clock,
+    *,
+    seed: int | None = None,
+    fill_height_mm: float | None = None,
+    lux: float | None = None,
+) -> Devices:
+    """Devices per `[devices]`; any `sim` device shares one simulated world of `material`.
+
+    The caller picks the clock: `LoopClock` on a `FastForwardLoop` for a simulated lab in tests
+    and the CLI, a real-time clock whenever a real device is configured.
+    """
+    sim = build_sim_lab(lab, material, seed=seed, clock=clock, fill_height_mm=fill_height_mm, lux=lux)
+    d = lab.devices
+    arm: Arm = sim.arm if d.arm.driver == "sim" else _real_arm(lab, clock)
+    gripper: Gripper = sim.gripper if d.gripper.driver == "sim" else _real_gripper(lab, clock)
+    scale: Scale = sim.scale if d.scale.driver == "sim" else _real_scale(lab, clock)
+    camera: Camera = sim.camera if d.camera.driver == "sim" else _real_camera(lab, clock)
+    return Devices(arm, gripper, scale, camera, clock, sim)
+
+
+def _real_arm(lab: LabConfig, clock: Clock) -> Arm:
+    from powderbot.drivers.franka.arm import FrankaArm
+
+    return FrankaArm(lab.devices.arm, lab.safe_zone)
+
+
+def _real_gripper(lab: LabConfig, clock: Clock) -> Gripper:
+    from powderbot.drivers.robotiq.gripper import RobotiqGripper
+
+    return RobotiqGripper(lab.devices.gripper)
+
+
+def _real_scale(lab: LabConfig, clock: Clock) -> Scale:
+    settings = lab.devices.scale
+    if settings.driver == "sartorius-sbi":
+        from powderbot.drivers.balances.sartorius import SartoriusScale
+
+        return SartoriusScale(settings, clock)
+    if settings.driver == "fisherbrand":
+        from powderbot.drivers.balances.fisherbrand import FisherbrandScale
+
+        return FisherbrandScale(settings, clock)
+    from powderbot.drivers.balances.mettler import MettlerScale
+
+    return MettlerScale(settings, clock)
+
+
+def _real_camera(lab: LabConfig, clock: Clock) -> Camera:
+    from powderbot.drivers.realsense.camera import RealSenseCamera
+
+    return RealSenseCamera(lab.devices.camera)

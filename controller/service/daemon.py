@@ -1,0 +1,329 @@
+"""The daemon's job runner: a persistent queue, one job at a time, hold/resume and crash recovery.
+
+Jobs run in submission order. The queue and every job's events live in the `JobStore` as they
+happen, so a daemon killed mid-job finds the job `running` on its next start: it records it as
+`interrupted` (with what its events say), starts the cell `held`, and moves nothing until an
+operator resumes; the queued jobs behind it are untouched and run after the resume.
+
+Each job gets a fresh `WeighingController` over devices built for its material (a new simulated
+world per job). The cell's statechart state outlives the job: the last job's controller stays the
+"cell" (idle or held) until the next job starts, and before the first job a `StandbyCell` runs the
+same chart. A job starts only from `idle`, so `held` always stops the queue.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Protocol
+
+import structlog
+
+from powderbot.controller.controller import DispensePolicy, WeighingController, validate_request
+from powderbot.controller.lab.config import LabConfig
+from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.motion_audit import AuditedArm
+from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
+from powderbot.controller.service.events import EventBus
+from powderbot.controller.service.recovery import interrupted_result
+from powderbot.controller.service.standby import StandbyCell
+from powderbot.controller.service.store import JobStore
+from powderbot.controller.sessions.record import start_recording
+from powderbot.drivers.devices import Devices
+from powderbot.drivers.errors import ConfigError, PowderbotError
+from powderbot.drivers.lab.materials import MaterialLibrary
+from powderbot.drivers.protocols import Clock
+from powderbot.drivers.replay.recorder import RecordingDevices
+
+log = structlog.get_logger("powderbot.daemon")
+
+OUTCOME_STATUS = {
+    Outcome.OK: "done",
+    Outcome.OUT_OF_TOLERANCE: "done",
+    Outcome.ABORTED: "aborted",
+    Outcome.DEPLETED: "failed",
+    Outcome.FAULT: "failed",
+}
+START_WAIT_WALL_S = 10.0  # how long abort waits for a just-started job to reach execute
+
+
+class JobNotFound(PowderbotError):
+    """No job with that id in the store."""
+
+
+class Conflict(PowderbotError):
+    """The request is valid but not in the daemon's current state (cancel a running job, …)."""
+
+
+class Cell(Protocol):
+    """What the daemon needs of whichever model carries the cell's statechart."""
+
+    held_reason: str
+
+    @property
+    def state(self) -> str: ...
+    async def fire(self, event: str, **kwargs: Any) -> None: ...
+
+
+class Daemon:
+    """Owns the queue and the cell; the HTTP API calls only the public methods here."""
+
+    def __init__(
+        self,
+        lab: LabConfig,
+        store: JobStore,
+        library: MaterialLibrary,
+        policy: DispensePolicy,
+        clock: Clock,
+        *,
+        record_dir: Path | None = None,
+        lab_dir: Path | None = None,
+    ) -> None:
+        self.lab = lab
+        self.record_dir = record_dir
+        self.lab_dir = lab_dir
+        self.store = store
+        self.library = library
+        self.policy = policy
+        self.clock = clock
+        self.events = EventBus(store, log_events=True)
+        self.cell: Cell = StandbyCell(lab, self.events)
+        self.controller: WeighingController | None = None  # the running job's controller
+        self.current_job: str | None = None
+        self.hold_pending: str | None = None  # operator asked to hold while a job ran
+        self.abort_requested = False  # an abort came while the current job was still starting
+        self._starting = False  # the current job is claimed but its controller not yet running
+        self._wake = asyncio.Event()
+        self._stopping = False
+        self._shutdown_abort = False
+        self._runner: asyncio.Task[None] | None = None
+        self._job_task: asyncio.Task[None] | None = None
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    async def start(self) -> None:
+        """Recover from a crash (if any), bring the cell up, and start taking jobs."""
+        interrupted = self._recover()
+        await self.cell.fire("power_on")
+        if interrupted:
+            ids = ", ".join(interrupted)
+            await self.cell.fire(
+                "hold", reason=f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
+            )
+        self._runner = asyncio.get_running_loop().create_task(self._run_queue(), name="job-runner")
+        self._wake.set()
+
+    async def stop(self) -> None:
+        """Shutdown: abort the running job (safe retreat), wait for its result to be stored, stop."""
+        self._stopping = True
+        self._wake.set()
+        if self._job_task is not None and not self._job_task.done():
+            self._shutdown_abort = True
+            try:
+                await self._abort_current()
+            except Conflict:
+                pass  # already ending on its own (retreat, unload): let it finish
+            except TimeoutError:
+                log.warning("shutdown_abort_timed_out", job_id=self.current_job)  # let it end on its own
+            await asyncio.wait({self._job_task})
+        if self._runner is not None:
+            self._runner.cancel()
+            await asyncio.gather(self._runner, return_exceptions=True)
+
+    def _recover(self) -> list[str]:
+        """Mark jobs left `running` by a dead daemon as `interrupted`, with what their events say."""
+        ids = []
+        for job in self.store.with_status("running"):
+            result = interrupted_result(job, self.store.events(job["id"]), self.lab.dispense.tolerance_mg)
+            self.store.record_result(result, "interrupted")
+            self.store.set_status(job["id"], "interrupted", note=result.reason)
+            self._emit_for(job["id"], "job_status", status="interrupted", reason=result.reason)
+            log.warning("job_interrupted", job_id=job["id"], reason=result.reason)
+            ids.append(job["id"])
+        return ids
+
+    # --- operator requests ---------------------------------------------------------------------
+    def submit(self, request: JobRequest) -> dict[str, Any]:
+        """Queue a job after the checks the controller would make; JobRejected names the field."""
+        try:
+            material = self.library.get(request.material)
+        except ConfigError as exc:
+            raise JobRejected(str(exc), "material") from None
+        request = JobRequest(**{**asdict(request), "material": material.name})
+        validate_request(self.lab, request)
+        self.store.add(request)
+        self._emit_for(
+            request.id, "job_status", status="queued", material=request.material, target_mg=request.target_mg
+        )
+        self._wake.set()
+        return self.store.get(request.id) or {}
+
+    def cancel(self, job_id: str) -> dict[str, Any]:
+        job = self.job(job_id)
+        if job["status"] != "queued":
+            raise Conflict(f"job {job_id} is {job['status']}: only queued jobs can be cancelled (abort a running one)")
+        self.store.set_status(job_id, "cancelled", note="cancelled by operator")
+        self._emit_for(job_id, "job_status", status="cancelled")
+        return self.job(job_id)
+
+    async def abort(self) -> str:
+        """Abort the running job: its activity is cancelled and the arm retreats (result `aborted`)."""
+        return await self._abort_current()
+
+    async def hold(self, reason: str = "") -> dict[str, Any]:
+        """Idle → held now; while a job runs, hold once it ends (a hold never interrupts motion)."""
+        reason = reason or "operator hold"
+        if self.cell.state == "held":
+            return self.snapshot()
+        if self.current_job is not None:
+            self.hold_pending = reason
+        elif self.cell.state == "idle":
+            await self.cell.fire("hold", reason=reason)
+        else:
+            raise Conflict(f"the cell is {self.cell.state}; hold applies to an idle cell or a running queue")
+        return self.snapshot()
+
+    async def resume(self) -> dict[str, Any]:
+        """Held → idle and carry on with the queue; cancels a pending hold. Idempotent."""
+        self.hold_pending = None
+        if self.cell.state == "held":
+            await self.cell.fire("resume")
+        self._wake.set()
+        return self.snapshot()
+
+    # --- views ---------------------------------------------------------------------------------
+    def job(self, job_id: str) -> dict[str, Any]:
+        job = self.store.get(job_id)
+        if job is None:
+            raise JobNotFound(f"no job {job_id!r}")
+        return job
+
+    def snapshot(self) -> dict[str, Any]:
+        state = self.cell.state
+        return {
+            "state": state,
+            "held": state == "held",
+            "held_reason": self.cell.held_reason if state == "held" else "",
+            "hold_pending": self.hold_pending is not None,
+            "current_job": self.current_job,
+            "queued": len(self.store.with_status("queued")),
+            "lab": self.lab.name,
+            "simulated": self.lab.is_simulated,
+            "speedup": getattr(self.clock, "speedup", 1.0),
+        }
+
+    # --- the runner ----------------------------------------------------------------------------
+    async def _run_queue(self) -> None:
+        while not self._stopping:
+            await self._wake.wait()
+            self._wake.clear()
+            while not self._stopping:
+                if self.hold_pending is not None and self.cell.state == "idle":
+                    reason, self.hold_pending = self.hold_pending, None
+                    await self.cell.fire("hold", reason=reason)
+                if self.cell.state != "idle":
+                    break
+                job = self.store.next_queued()
+                if job is None:
+                    break
+                # Claimed here, synchronously and only if still queued: a cancel that lands before
+                # this wins, and from here on an abort finds the job (see _abort_current).
+                if not self.store.claim(job["id"]):
+                    continue
+                self.current_job, self.abort_requested, self._starting = job["id"], False, True
+                self._emit_for(job["id"], "job_status", status="running")
+                self._job_task = asyncio.get_running_loop().create_task(self._run_job(job), name=f"job-{job['id']}")
+                await asyncio.wait({self._job_task})
+
+    async def _run_job(self, job: dict[str, Any]) -> None:
+        """Run a job `_run_queue` has claimed (the store already says `running`)."""
+        request = JobRequest(**job["request"])
+        status, note = "failed", None
+        devices = recording = None
+        try:
+            material = self.library.get(request.material)
+
+            def build() -> Devices:
+                built = build_devices(self.lab, material, self.clock, seed=request.seed)
+                if built.sim is not None:  # the camera-noise bank (~0.3 s of CPU), not in power_on
+                    built.sim.camera.prepare()
+                return built
+
+            # Building the devices (a simulated world, its camera-noise bank) is CPU work: off the loop.
+            devices = await asyncio.to_thread(build)
+            if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
+                status, note = self._aborted_before_start(request)
+                return
+            if self.record_dir is not None:
+                devices = start_recording(
+                    devices,
+                    self.record_dir / request.id,
+                    self.lab,
+                    material,
+                    request,
+                    self.lab.dispense.policy_model,
+                    self.lab_dir,
+                    embed_policy=True,
+                )
+            recording = devices
+            devices.arm = AuditedArm(devices.arm, self.events)
+            # No await from here into run_job: an abort from now on reaches the controller.
+            self._starting = False
+            self.controller = WeighingController(self.lab, devices, self.policy, self.events)
+            self.cell = self.controller
+            result = await self.controller.run_job(request)
+            if isinstance(recording, RecordingDevices):
+                recording.record_result(result)
+            status = OUTCOME_STATUS[result.outcome]
+            self.store.record_result(result, status)
+            if self._shutdown_abort and result.outcome is Outcome.ABORTED:
+                note = "aborted by daemon shutdown"
+        except Exception as exc:  # the job could not run (devices would not connect, …): record why
+            note = f"{type(exc).__name__}: {exc}"
+            log.exception("job_failed_to_run", job_id=request.id)
+        finally:
+            self._starting = False
+            if devices is not None:
+                await devices.close()
+            self.store.set_status(request.id, status, note=note)
+            self._emit_for(request.id, "job_status", status=status, note=note)
+            self.controller = None
+            self.current_job = None
+            self.abort_requested = False
+
+    def _aborted_before_start(self, request: JobRequest) -> tuple[str, str]:
+        """Record a job aborted while its devices were being built: nothing moved."""
+        note = "aborted by daemon shutdown" if self._shutdown_abort else "aborted by operator"
+        note += " before the job started (nothing moved)"
+        tolerance = request.tolerance_mg if request.tolerance_mg is not None else self.lab.dispense.tolerance_mg
+        result = JobResult(
+            request.id, request.material, request.target_mg, tolerance, request.mode, Outcome.ABORTED, note
+        )
+        self.store.record_result(result, "aborted")
+        log.info("job_aborted_before_start", job_id=request.id)
+        return "aborted", note
+
+    async def _abort_current(self) -> str:
+        controller, job_id = self.controller, self.current_job
+        if job_id is None:
+            raise Conflict("no job is running")
+        if controller is None:
+            if not self._starting:
+                raise Conflict(f"job {job_id} is already ending")
+            self.abort_requested = True  # still building its devices: it ends before anything moves
+            return job_id
+        if controller.job is None and controller.last_result is None:
+            # run_job has not started the job yet (power-on): wait for it to reach execute
+            await asyncio.wait_for(controller.machine.wait_for("execute", "held"), START_WAIT_WALL_S)
+        if not controller.state.startswith("execute"):
+            raise Conflict(f"job {job_id} is already ending ({controller.state})")
+        await controller.abort_job()
+        return job_id
+
+    def _emit_for(self, job_id: str, kind: str, **data: Any) -> None:
+        """Emit an event for `job_id` whatever job the controller is on (emit is synchronous)."""
+        saved, self.events.job_id = self.events.job_id, job_id
+        try:
+            self.events.emit(kind, **data)
+        finally:
+            self.events.job_id = saved

@@ -1,0 +1,146 @@
+"""The lab's physical layout as validated records: poses, safe zone, container, camera, devices.
+
+These are the parts of the lab file that drivers and the simulated lab need; the controller's
+`LabConfig` extends `LabLayout` with the procedure's parameters. Errors name the field.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from powderbot.drivers.protocols import ToolPose
+from powderbot.drivers.settings import (
+    ArmSettings,
+    CameraSettings,
+    GripperSettings,
+    ScaleSettings,
+    SimArmSettings,
+    SimCameraSettings,
+    SimGripperSettings,
+    SimScaleSettings,
+)
+
+
+class Strict(BaseModel):
+    """A record that rejects unknown keys, so a typo in the lab file is an error, not a default."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class PoseConfig(Strict):
+    x_m: float
+    y_m: float
+    z_m: float
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+    def pose(self) -> ToolPose:
+        return ToolPose(self.x_m, self.y_m, self.z_m, self.roll_deg, self.pitch_deg, self.yaw_deg)
+
+
+class Locations(Strict):
+    """Registered coordinates (robot base frame, metres) of what the robot visits."""
+
+    home: PoseConfig
+    container_holder: PoseConfig  # where the source container waits
+    scoop_station: PoseConfig  # the holder by the camera where the container is scooped from
+    tool_holder: PoseConfig
+    vial: PoseConfig  # the TCP pose above the vial on the scale where dispensing starts
+    scoop_start: PoseConfig  # point A of eqn (1)
+    transit_z_m: float = Field(gt=0.0)  # transfers travel at this height between locations
+
+
+class SafeZone(Strict):
+    """An axis-aligned box the TCP must stay inside; the paper's 'safezone'."""
+
+    x_min_m: float
+    x_max_m: float
+    y_min_m: float
+    y_max_m: float
+    z_min_m: float
+    z_max_m: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SafeZone:
+        for axis in "xyz":
+            lo, hi = getattr(self, f"{axis}_min_m"), getattr(self, f"{axis}_max_m")
+            if lo >= hi:
+                raise ValueError(f"{axis}_min_m ({lo}) must be below {axis}_max_m ({hi})")
+        return self
+
+    def contains(self, x_m: float, y_m: float, z_m: float) -> bool:
+        return (
+            self.x_min_m <= x_m <= self.x_max_m
+            and self.y_min_m <= y_m <= self.y_max_m
+            and self.z_min_m <= z_m <= self.z_max_m
+        )
+
+
+class ContainerGeometry(Strict):
+    """The source container at the scoop station: a cylinder whose axis passes through its centre."""
+
+    inner_radius_mm: float = Field(default=23.0, gt=0)
+    depth_mm: float = Field(default=40.0, gt=0)
+    bottom_z_m: float = 0.05  # inside floor at the scoop station
+
+
+class Roi(Strict):
+    x: int = Field(ge=0)
+    y: int = Field(ge=0)
+    w: int = Field(gt=0)
+    h: int = Field(gt=0)
+
+    def as_tuple(self) -> tuple[int, int, int, int]:
+        return (self.x, self.y, self.w, self.h)
+
+
+class CameraConfig(Strict):
+    width_px: int = Field(default=640, gt=0)
+    height_px: int = Field(default=480, gt=0)
+    spoon_roi: Roi = Roi(x=175, y=220, w=90, h=55)  # authors' code, 640×480
+    container_roi: Roi = Roi(x=340, y=320, w=50, h=35)
+
+    @model_validator(mode="after")
+    def _rois_inside(self) -> CameraConfig:
+        for name in ("spoon_roi", "container_roi"):
+            roi: Roi = getattr(self, name)
+            if roi.x + roi.w > self.width_px or roi.y + roi.h > self.height_px:
+                raise ValueError(
+                    f"{name} {list(roi.as_tuple())} extends outside the {self.width_px}×{self.height_px} frame"
+                )
+        return self
+
+
+class DevicesConfig(Strict):
+    """Which driver each device uses, with its settings (`driver = "sim"` is the simulated lab)."""
+
+    arm: ArmSettings = SimArmSettings()
+    gripper: GripperSettings = SimGripperSettings()
+    scale: ScaleSettings = SimScaleSettings()
+    camera: CameraSettings = SimCameraSettings()
+
+
+class SimConfig(Strict):
+    """Only the simulated lab reads this."""
+
+    seed: int = 0
+    speedup: float = Field(default=200.0, gt=0)
+    fill_height_mm: float = Field(default=17.0, ge=0)  # powder surface above the container floor
+    container_mass_g: float | None = Field(default=None, gt=0)  # overrides fill_height_mm
+
+
+class LabLayout(Strict):
+    """Where everything is and which devices are there: what a driver may know of the lab."""
+
+    locations: Locations
+    safe_zone: SafeZone
+    container: ContainerGeometry = ContainerGeometry()
+    camera: CameraConfig = CameraConfig()
+    devices: DevicesConfig = DevicesConfig()
+    sim: SimConfig = SimConfig()
+
+    @property
+    def is_simulated(self) -> bool:
+        d = self.devices
+        return all(s.driver == "sim" for s in (d.arm, d.gripper, d.scale, d.camera))
