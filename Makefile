@@ -5,6 +5,11 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 SYSTEM_PACKAGES := libusb-1.0-0 graphviz socat
+ROOMS := controller drivers models statecharts
+# The strict editable install links each module file into build/, so mypy and editors resolve
+# `powderbot.*`; re-link whenever a module is added, moved or removed.
+MODULES := $(sort $(shell find $(ROOMS) -name '*.py' -not -path '*/__pycache__/*' 2>/dev/null))
+LAYOUT_STAMP := $(VENV)/.layout-$(word 1,$(shell echo '$(MODULES)' | md5sum))
 
 .PHONY: demo test bench system venv clean
 
@@ -15,7 +20,7 @@ demo: venv
 
 test: venv
 	$(BIN)/ruff check .
-	$(BIN)/mypy controller drivers models statecharts
+	$(BIN)/mypy $(addprefix -p powderbot.,$(ROOMS))
 	$(BIN)/python -m pytest -q
 
 bench: venv
@@ -30,13 +35,18 @@ system:
 	  else sudo apt-get update -qq && sudo apt-get install -y -qq $$missing; fi; \
 	fi
 
-venv: system $(VENV)/.installed
+venv: system $(VENV)/.installed $(LAYOUT_STAMP)
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test]' --config-settings editable_mode=strict
+	touch $@
+
+$(LAYOUT_STAMP): $(VENV)/.installed
+	rm -f $(VENV)/.layout-*
+	$(BIN)/pip install -q --no-deps -e . --config-settings editable_mode=strict
 	touch $@
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out build

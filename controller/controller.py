@@ -361,7 +361,7 @@ class WeighingController:
         )
         measurement = await sampler.measure()
         job.last_fill = measurement
-        job.verdict = classify(measurement.p_fill, self.lab.scoop)
+        job.verdict = classify(measurement.p_fill, self.lab.scoop.t_empty, self.lab.scoop.t_clumps)
         job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
         attempt = ScoopAttempt(
             index=len(job.result.scoop_attempts) + 1,

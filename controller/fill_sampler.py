@@ -18,12 +18,11 @@ from typing import Literal
 
 from powderbot.controller.lab.config import FillConfig
 from powderbot.controller.lab.logs import get_logger
+from powderbot.controller.scoop_loop import ScoopVerdict, classify
 from powderbot.drivers.errors import ConfigError, DeviceTimeout
 from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Camera, Clock, Frame
 from powderbot.models.fill import FillEstimate, estimate_fill
-
-FillClass = Literal["empty", "ok", "clumps"]
 
 _FRAME_GUARD = 1.25  # our own timeout, relative to frame_timeout_s, for drivers that never give up
 
@@ -51,27 +50,18 @@ class FillMeasurement:
     reduce: Literal["mean", "vote"]
     low_confidence_samples: int
     low_confidence: bool  # more than half of the samples had an unreliable container reference
-    fill_class: FillClass | None  # the class of p_fill when thresholds are known, else None
+    fill_class: ScoopVerdict | None  # the class of p_fill when thresholds are known, else None
 
 
 SampleCallback = Callable[[FillSample], Awaitable[None] | None]
 
 
-def classify(p_fill: float, t_empty: float, t_clumps: float) -> FillClass:
-    """Algorithm 2's reading of P_fill: under-scoop below t_empty, over-scoop above t_clumps."""
-    if p_fill < t_empty:
-        return "empty"
-    if p_fill > t_clumps:
-        return "clumps"
-    return "ok"
-
-
-def vote(values: list[float], t_empty: float, t_clumps: float) -> tuple[float, FillClass]:
+def vote(values: list[float], t_empty: float, t_clumps: float) -> tuple[float, ScoopVerdict]:
     """The authors' majority vote, made to return a number: the median of the winning class.
 
-    Each sample is classified as empty / ok / clumps; the class with strictly the most samples wins
-    and its median is returned. With no strict winner (say 2-2-1 of five) the evidence conflicts, and
-    the median of all samples is returned instead, with its own class.
+    Each sample is classified (under / accepted / over, `scoop_loop.classify`); the class with
+    strictly the most samples wins and its median is returned. With no strict winner (say 2-2-1 of
+    five) the evidence conflicts, and the median of all samples is returned instead, with its own class.
     """
     classes = [classify(v, t_empty, t_clumps) for v in values]
     counts = {c: classes.count(c) for c in set(classes)}
@@ -224,7 +214,7 @@ class FillSampler:
 
     def _reduce(self, samples: tuple[FillSample, ...]) -> FillMeasurement:
         values = [s.p_fill for s in samples]
-        fill_class: FillClass | None = None
+        fill_class: ScoopVerdict | None = None
         if self.config.reduce == "vote":
             assert self.t_empty is not None and self.t_clumps is not None  # checked in __init__
             p_fill, fill_class = vote(values, self.t_empty, self.t_clumps)
@@ -246,7 +236,7 @@ class FillSampler:
             camera=self.camera.name,
             p_fill=round(p_fill, 3),
             reduce=measurement.reduce,
-            fill_class=fill_class,
+            fill_class=fill_class.value if fill_class else None,
             low_confidence_samples=low,
             low_confidence=measurement.low_confidence,
         )

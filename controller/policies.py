@@ -3,7 +3,6 @@ scripted proportional baseline (for comparisons only)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -18,13 +17,6 @@ BUILTIN_PREFIX = "builtin:"
 SCRIPTED = "scripted:proportional"
 
 
-@dataclass(frozen=True)
-class ScriptedAction:
-    incline_deg: float
-    shake_mm: float
-    raw: tuple[float, float]
-
-
 class ScriptedPolicy:
     """The proportional baseline behind the same `reset`/`act` interface as the ONNX policy."""
 
@@ -34,30 +26,32 @@ class ScriptedPolicy:
     def reset(self) -> None:
         return None
 
-    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> ScriptedAction:
-        a1, a2 = self._baseline.act(w_current_mg, pitch_deg, w_goal_mg)
-        physical = flip_actions.to_physical(a1, a2)
-        return ScriptedAction(physical.incline_deg, physical.shake_mm, (a1, a2))
+    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> flip_actions.DispenseAction:
+        return flip_actions.to_physical(*self._baseline.act(w_current_mg, pitch_deg, w_goal_mg))
+
+
+def policy_file(spec: str, lab_dir: Path | None = None) -> Path | None:
+    """The ONNX file a policy spec names, or None for the scripted baseline.
+
+    `builtin:NAME` is shipped in powderbot.models; a relative path is relative to the lab file.
+    """
+    if spec == SCRIPTED:
+        return None
+    if spec.startswith(BUILTIN_PREFIX):
+        from powderbot.models.policy import shipped_model_path  # onnxruntime loads only when needed
+
+        return shipped_model_path(spec.removeprefix(BUILTIN_PREFIX))
+    path = Path(spec)
+    return lab_dir / path if not path.is_absolute() and lab_dir is not None else path
 
 
 def load_policy(spec: str, lab_dir: Path | None = None) -> FlipPolicy | ScriptedPolicy:
-    """`builtin:NAME` (shipped in powderbot.models), a path to an .onnx file, or `scripted:proportional`."""
-    if spec == SCRIPTED:
+    """`builtin:NAME`, a path to an .onnx file, or `scripted:proportional` (see `policy_file`)."""
+    path = policy_file(spec, lab_dir)
+    if path is None:
         return ScriptedPolicy()
-    from powderbot.models.policy import FlipPolicy
-
-    if spec.startswith(BUILTIN_PREFIX):
-        name = spec.removeprefix(BUILTIN_PREFIX)
-        return FlipPolicy.load(None if name == "flip_random.onnx" else _builtin_path(name))
-    path = Path(spec)
-    if not path.is_absolute() and lab_dir is not None:
-        path = lab_dir / path
     if not path.exists():
         raise ConfigError(f"[dispense] policy_model: no such file {path}")
+    from powderbot.models.policy import FlipPolicy
+
     return FlipPolicy.load(path)
-
-
-def _builtin_path(name: str) -> Path:
-    from importlib import resources
-
-    return Path(str(resources.files("powderbot.models").joinpath(name)))

@@ -17,6 +17,20 @@ class Outcome(Enum):
     ABORTED = "aborted"
     FAULT = "fault"
 
+    @property
+    def job_status(self) -> str:
+        """The job store's status for a job that ended with this outcome."""
+        return JOB_STATUS[self]
+
+
+JOB_STATUS = {
+    Outcome.OK: "done",
+    Outcome.OUT_OF_TOLERANCE: "done",  # the job ran to its end; the result says it missed
+    Outcome.ABORTED: "aborted",
+    Outcome.DEPLETED: "failed",
+    Outcome.FAULT: "failed",
+}
+
 
 @dataclass(frozen=True)
 class JobRequest:

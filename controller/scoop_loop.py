@@ -32,10 +32,11 @@ def initial_params(config: ScoopConfig) -> ScoopParams:
     return ScoopParams(config.pitch_init_deg, config.depth_init_mm)
 
 
-def classify(p_fill: float, config: ScoopConfig) -> ScoopVerdict:
-    if p_fill < config.t_empty:
+def classify(p_fill: float, t_empty: float, t_clumps: float) -> ScoopVerdict:
+    """Algorithm 2's reading of P_fill (%): under-scoop below t_empty, over-scoop above t_clumps."""
+    if p_fill < t_empty:
         return ScoopVerdict.UNDER
-    if p_fill > config.t_clumps:
+    if p_fill > t_clumps:
         return ScoopVerdict.OVER
     return ScoopVerdict.ACCEPTED
 

@@ -14,6 +14,7 @@ import numpy as np
 from powderbot.drivers.errors import SafetyViolation
 from powderbot.drivers.franka.kinematics import (
     Fr3Kinematics,
+    JointVector,
     matrix_to_pose,
     pose_to_matrix,
     rotation_error,
@@ -91,7 +92,7 @@ def check_path(
     waypoints: Sequence[Waypoint | ToolPose],
     safe_zone: SafeZone,
     kinematics: Fr3Kinematics,
-    seed_q: Sequence[float],
+    seed_q: JointVector,
     *,
     device: str = "arm",
     max_step_m: float = 0.05,

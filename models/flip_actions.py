@@ -42,11 +42,12 @@ SCALING_METADATA: dict[str, str] = {
 
 
 @dataclass(frozen=True)
-class PhysicalAction:
-    """An action in robot units: a pitch change and a shake amplitude (0 means no shake)."""
+class DispenseAction:
+    """One dispensing step in robot units, from the ONNX policy or the scripted baseline alike."""
 
-    incline_deg: float
-    shake_mm: float
+    incline_deg: float  # pitch change
+    shake_mm: float  # 0.0: no shake (amplitudes under 0.9 mm are skipped)
+    raw: tuple[float, float]  # (a1, a2) in [−1, 1] as the policy gave them
 
 
 def observation(w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> np.ndarray:
@@ -74,8 +75,9 @@ def shake_mm(a2: float) -> float:
     return amplitude if amplitude >= SHAKE_MIN_MM else 0.0
 
 
-def to_physical(a1: float, a2: float) -> PhysicalAction:
-    return PhysicalAction(incline_deg(a1), shake_mm(a2))
+def to_physical(a1: float, a2: float) -> DispenseAction:
+    """The action (a1, a2) of the network's output space in robot units."""
+    return DispenseAction(incline_deg(a1), shake_mm(a2), (a1, a2))
 
 
 def apply_incline(pitch_deg: float, incline: float, lo: float = PITCH_MIN_DEG, hi: float = PITCH_MAX_DEG) -> float:

@@ -8,7 +8,6 @@ input buffer and a one-thread session: this sits in the dispense loop between sc
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -28,15 +27,9 @@ class PolicyError(PowderbotError):
     """The policy cannot be used: bad file, mismatched model, or an observation it must not act on."""
 
 
-@dataclass(frozen=True)
-class PolicyAction:
-    incline_deg: float
-    shake_mm: float  # 0.0: no shake (amplitudes under 0.9 mm are skipped)
-    raw: tuple[float, float]  # (a1, a2) in [−1, 1] as the network gave them
-
-
-def shipped_model_path() -> Path:
-    return Path(str(resources.files("powderbot.models").joinpath(SHIPPED_MODEL)))
+def shipped_model_path(name: str = SHIPPED_MODEL) -> Path:
+    """A model file shipped inside `powderbot.models` (default: the lab's default policy)."""
+    return Path(str(resources.files("powderbot.models").joinpath(name)))
 
 
 def input_dim_for(memory: str) -> int:
@@ -122,7 +115,7 @@ class FlipPolicy:
             raise PolicyError(str(exc)) from None
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
 
-    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> PolicyAction:
+    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> fa.DispenseAction:
         """One step in physical units; NaN/inf inputs raise PolicyError, never give an action."""
         obs = fa.observation(w_current_mg, pitch_deg, w_goal_mg)
         if not np.isfinite(obs).all():
@@ -136,7 +129,7 @@ class FlipPolicy:
         if not (np.isfinite(a1) and np.isfinite(a2)):
             raise PolicyError(f"{self.source}: model produced a non-finite action {a.tolist()}")
         self._prev_obs, self._prev_action = obs, (a1, a2)
-        return PolicyAction(fa.incline_deg(a1), fa.shake_mm(a2), (a1, a2))
+        return fa.to_physical(a1, a2)
 
     def reference(self) -> tuple[np.ndarray, np.ndarray]:
         """The exporter's fixed network inputs and the torch actions for them."""

@@ -122,7 +122,7 @@ def graphviz_graph(
     if active:
         machine.set_state(active, model)
     model.get_graph(force_new=True)  # a fresh graph with the current state styled 'active'
-    graph = machine.model_graphs[id(model)]
+    graph: Any = machine.model_graphs[id(model)]  # transitions' graphviz graph
     for state in path:
         if state != getattr(model, machine.model_attribute):
             graph.custom_styles["node"][state] = "previous"

@@ -11,6 +11,7 @@ from structlog.testing import capture_logs
 
 from powderbot.controller.fill_sampler import FillSample, FillSampler, vote
 from powderbot.controller.lab.config import FillConfig
+from powderbot.controller.scoop_loop import ScoopVerdict
 from powderbot.drivers.clock import ScaledClock
 from powderbot.drivers.errors import ConfigError, DeviceTimeout
 from powderbot.drivers.lab.geometry import CameraConfig
@@ -133,12 +134,12 @@ async def test_vote_returns_the_median_of_the_winning_class():
     sampler = FillSampler(camera, clock, config(reduce="vote"), CAMERA, t_empty=16.0, t_clumps=28.0)
     result = await sampler.measure()
     assert result.p_fill == pytest.approx(22.0, abs=0.02)
-    assert (result.fill_class, result.reduce) == ("ok", "vote")
+    assert (result.fill_class, result.reduce) == (ScoopVerdict.ACCEPTED, "vote")
 
 
 def test_vote_without_a_majority_falls_back_to_the_overall_median():
-    assert vote([10.0, 12.0, 20.0, 30.0, 35.0], 16.0, 28.0) == (20.0, "ok")
-    assert vote([10.0, 12.0, 14.0, 30.0, 35.0], 16.0, 28.0) == (12.0, "empty")
+    assert vote([10.0, 12.0, 20.0, 30.0, 35.0], 16.0, 28.0) == (20.0, ScoopVerdict.ACCEPTED)
+    assert vote([10.0, 12.0, 14.0, 30.0, 35.0], 16.0, 28.0) == (12.0, ScoopVerdict.UNDER)
 
 
 def test_vote_needs_thresholds():
@@ -151,7 +152,7 @@ async def test_mean_is_classified_when_thresholds_are_given():
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(10.0)])
     result = await FillSampler(camera, clock, config(), CAMERA, t_empty=16.0, t_clumps=28.0).measure()
-    assert result.fill_class == "empty"
+    assert result.fill_class is ScoopVerdict.UNDER
 
 
 async def test_a_dropped_frame_is_logged_and_retried():

@@ -1,20 +1,27 @@
-"""Principle 1 of the design notes: drivers are the only door to the world.
+"""The layering of the rooms (ADR 0009): imports run only downward, and drivers are the only door.
 
-The controller's decision-making modules and the runtime models must not reach into the simulated
-lab's hidden state. Only the places that *build* a simulated lab, or that run simulator
-experiments and training, may import `powderbot.drivers.sim`.
+    controller  →  statecharts  →  models  →  drivers        (an arrow: "may import")
+
+drivers/ imports no other first-party room; the runtime models import only drivers; statecharts
+import only drivers and models; `models/training/` is the one stated exception (it trains over the
+controller's own scoop loop and modes). And the controller's decision-making modules and the
+runtime models must not reach into the simulated lab's hidden state: only the places that *build*
+a simulated lab, or that run simulator experiments and training, may import `powderbot.drivers.sim`.
 """
 
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+ROOMS = ("controller", "statecharts", "models", "drivers")  # top to bottom
+MAY_IMPORT_UPWARD_UNDER = ("models/training/",)
 MAY_IMPORT_SIM = {
-    "controller/devices.py",  # builds the simulated devices from the lab file
-    "controller/cli_sim.py",  # `powderbot sim …`, a simulator exploration tool
-    "controller/cli_camera.py",  # `record-frames --source sim`
+    "controller/lab/devices.py",  # builds the simulated devices from the lab file
+    "controller/cli/sim.py",  # `powderbot sim …`, a simulator exploration tool
+    "controller/cli/camera.py",  # `record-frames --source sim`
 }
 MAY_IMPORT_SIM_UNDER = ("controller/experiments/", "models/training/")
 
@@ -33,6 +40,34 @@ def _python_files(*folders: str) -> list[Path]:
     return [p for folder in folders for p in sorted((ROOT / folder).rglob("*.py"))]
 
 
+def upward_imports(rel: str, imported: set[str]) -> list[str]:
+    """The first-party modules `rel` imports from a room above its own."""
+    room = rel.split("/")[0]
+    above = ROOMS[: ROOMS.index(room)]
+    return sorted(name for name in imported if any(name.startswith(f"powderbot.{r}") for r in above))
+
+
+def test_imports_run_only_downward() -> None:
+    offenders = {}
+    for path in _python_files(*ROOMS[1:]):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith(MAY_IMPORT_UPWARD_UNDER):
+            continue
+        if bad := upward_imports(rel, _imports(path)):
+            offenders[rel] = bad
+    assert offenders == {}
+
+
+def test_the_rule_catches_an_upward_import() -> None:
+    assert upward_imports("drivers/sim/world.py", {"powderbot.controller.lab.config"}) == [
+        "powderbot.controller.lab.config"
+    ]
+    assert upward_imports("models/policy.py", {"powderbot.statecharts.factory", "powderbot.drivers.errors"}) == [
+        "powderbot.statecharts.factory"
+    ]
+    assert upward_imports("controller/controller.py", {"powderbot.statecharts.factory"}) == []
+
+
 def test_controller_and_models_do_not_read_the_simulated_world() -> None:
     offenders = []
     for path in _python_files("controller", "models", "statecharts"):
@@ -47,7 +82,19 @@ def test_controller_and_models_do_not_read_the_simulated_world() -> None:
 def test_runtime_models_do_not_import_torch() -> None:
     offenders = [
         p.relative_to(ROOT).as_posix()
-        for p in _python_files("models", "controller", "drivers", "statecharts")
+        for p in _python_files(*ROOMS)
         if "models/training/" not in p.as_posix() and any(n.split(".")[0] == "torch" for n in _imports(p))
     ]
     assert offenders == []
+
+
+def test_every_package_folder_is_packaged() -> None:
+    """A subpackage missing from pyproject's list would vanish from the wheel and the type check."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {
+        "powderbot." + init.parent.relative_to(ROOT).as_posix().replace("/", ".")
+        for room in ROOMS
+        for init in (ROOT / room).rglob("__init__.py")
+    }
+    assert found == listed
+    assert all((ROOT / room / "py.typed").exists() for room in ROOMS)

@@ -395,7 +395,7 @@ def test_cli_replay_json_and_divergence_exit_code(capsys: pytest.CaptureFixture[
     assert data["state_trace"][-2:] == ["retreat", "held"]
     lab_file = tmp_path / "lab.toml"
     lab_file.write_text(
-        (Path(__file__).parents[1] / "controller" / "data" / "sim_lab.toml")
+        (Path(__file__).parents[1] / "controller" / "lab" / "data" / "sim_lab.toml")
         .read_text()
         .replace("pitch_step_deg = 5.0", "pitch_step_deg = 10.0")
     )

@@ -17,12 +17,12 @@ from powderbot.controller.modes import Mode
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.service.events import Event, EventBus
+from powderbot.controller.service.job_run import record_outcome
 from powderbot.controller.service.store import JobStore
 from powderbot.controller.sessions.record import start_recording
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import library_with
 from powderbot.drivers.replay.frames import FRAME_FORMATS
-from powderbot.drivers.replay.recorder import RecordingDevices
 
 OUTCOME_EXIT = {
     Outcome.OK: EXIT_OK,
@@ -121,14 +121,7 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
         if progress is not None:
             progress.cancel()
         await devices.close()
-    if isinstance(devices, RecordingDevices):
-        devices.record_result(result)
-    store.record_result(
-        result,
-        "done"
-        if result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE)
-        else ("aborted" if result.outcome is Outcome.ABORTED else "failed"),
-    )
+    record_outcome(result, devices, store)
     return result
 
 

@@ -13,6 +13,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -167,7 +168,7 @@ def run_lighting(
     rows = [
         r for chunk in run_tasks(_run_task, tasks, workers=workers, desc="lighting", progress=progress) for r in chunk
     ]
-    result = {
+    result: dict[str, Any] = {
         "seed": seed,
         "chosen": accuracies(rows, t),
         "at_paper_t_empty": accuracies(rows, paper.T_EMPTY),

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import structlog
 
 from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
+from powderbot.drivers.settings import FrankyArmSettings, MtSicsSettings, RealSenseSettings, RobotiqRtuSettings
 from powderbot.drivers.sim.lab import build_sim_lab
 
 log = structlog.get_logger("powderbot.devices")
+S = TypeVar("S")
 
 
 def build_devices(
@@ -39,13 +43,13 @@ def build_devices(
 def _real_arm(lab: LabConfig, clock: Clock) -> Arm:
     from powderbot.drivers.franka.arm import FrankaArm
 
-    return FrankaArm(lab.devices.arm, lab.safe_zone)
+    return FrankaArm(_settings(lab.devices.arm, FrankyArmSettings), lab.safe_zone)
 
 
 def _real_gripper(lab: LabConfig, clock: Clock) -> Gripper:
     from powderbot.drivers.robotiq.gripper import RobotiqGripper
 
-    return RobotiqGripper(lab.devices.gripper)
+    return RobotiqGripper(_settings(lab.devices.gripper, RobotiqRtuSettings))
 
 
 def _real_scale(lab: LabConfig, clock: Clock) -> Scale:
@@ -60,10 +64,17 @@ def _real_scale(lab: LabConfig, clock: Clock) -> Scale:
         return FisherbrandScale(settings, clock)
     from powderbot.drivers.balances.mettler import MettlerScale
 
-    return MettlerScale(settings, clock)
+    return MettlerScale(_settings(settings, MtSicsSettings), clock)
 
 
 def _real_camera(lab: LabConfig, clock: Clock) -> Camera:
     from powderbot.drivers.realsense.camera import RealSenseCamera
 
-    return RealSenseCamera(lab.devices.camera)
+    return RealSenseCamera(_settings(lab.devices.camera, RealSenseSettings))
+
+
+def _settings(settings: object, kind: type[S]) -> S:
+    """The device's settings as the driver's own type (the lab file's `driver` key chose it)."""
+    if not isinstance(settings, kind):
+        raise TypeError(f"expected {kind.__name__} for this driver, got {type(settings).__name__}")
+    return settings

@@ -26,6 +26,7 @@ from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.service.events import EventBus
+from powderbot.controller.service.job_run import record_outcome
 from powderbot.controller.service.recovery import interrupted_result
 from powderbot.controller.service.standby import StandbyCell
 from powderbot.controller.service.store import JobStore
@@ -34,17 +35,10 @@ from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import ConfigError, PowderbotError
 from powderbot.drivers.lab.materials import MaterialLibrary
 from powderbot.drivers.protocols import Clock
-from powderbot.drivers.replay.recorder import RecordingDevices
 
 log = structlog.get_logger("powderbot.daemon")
 
-OUTCOME_STATUS = {
-    Outcome.OK: "done",
-    Outcome.OUT_OF_TOLERANCE: "done",
-    Outcome.ABORTED: "aborted",
-    Outcome.DEPLETED: "failed",
-    Outcome.FAULT: "failed",
-}
+
 START_WAIT_WALL_S = 10.0  # how long abort waits for a just-started job to reach execute
 
 
@@ -239,7 +233,7 @@ class Daemon:
         """Run a job `_run_queue` has claimed (the store already says `running`)."""
         request = JobRequest(**job["request"])
         status, note = "failed", None
-        devices = recording = None
+        devices = None
         try:
             material = self.library.get(request.material)
 
@@ -265,17 +259,13 @@ class Daemon:
                     self.lab_dir,
                     embed_policy=True,
                 )
-            recording = devices
             devices.arm = AuditedArm(devices.arm, self.events)
             # No await from here into run_job: an abort from now on reaches the controller.
             self._starting = False
             self.controller = WeighingController(self.lab, devices, self.policy, self.events)
             self.cell = self.controller
             result = await self.controller.run_job(request)
-            if isinstance(recording, RecordingDevices):
-                recording.record_result(result)
-            status = OUTCOME_STATUS[result.outcome]
-            self.store.record_result(result, status)
+            status = record_outcome(result, devices, self.store)
             if self._shutdown_abort and result.outcome is Outcome.ABORTED:
                 note = "aborted by daemon shutdown"
         except Exception as exc:  # the job could not run (devices would not connect, …): record why

@@ -21,10 +21,12 @@ from powderbot.statecharts.factory import build_machine
 class StandbyCell:
     """Off → idle, held ⇄ idle; the same events and held reason a controller reports."""
 
+    state: str  # set by the machine
+
     def __init__(self, lab: LabConfig, events: EventBus) -> None:
         self.events = events
         self.held_reason = ""
-        self.machine = build_machine(self, lab.watchdogs)
+        self.machine = build_machine(self, lab.watchdogs.model_dump())
 
     async def fire(self, event: str, **kwargs: Any) -> None:
         await self.trigger(event, **kwargs)  # type: ignore[attr-defined]  # added by transitions
@@ -34,7 +36,7 @@ class StandbyCell:
         """No devices between jobs: each job connects its own."""
 
     async def record_transition(self, event: EventData) -> None:
-        self.events.emit("transition", state=self.state, trigger=event.event.name if event.event else None)  # type: ignore[attr-defined]
+        self.events.emit("transition", state=self.state, trigger=event.event.name if event.event else None)
 
     async def record_hold(self, event: EventData) -> None:
         self.held_reason = event.kwargs.get("reason") or "operator hold"

@@ -10,12 +10,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import shutil
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from powderbot.controller.lab.config import LabConfig
-from powderbot.controller.policies import BUILTIN_PREFIX, SCRIPTED
+from powderbot.controller.policies import policy_file
 from powderbot.controller.results import JobRequest
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import Material
@@ -24,17 +23,6 @@ from powderbot.drivers.replay.recorder import RecordingDevices, wrap_for_recordi
 from powderbot.drivers.replay.session import POLICY
 
 SECRET_KEYS = frozenset({"token", "password", "secret", "api_key"})
-
-
-def policy_file(spec: str, lab_dir: Path | None = None) -> Path | None:
-    """The ONNX file a policy spec loads (as `load_policy` resolves it), or None for a scripted one."""
-    if spec == SCRIPTED:
-        return None
-    if spec.startswith(BUILTIN_PREFIX):
-        name = spec.removeprefix(BUILTIN_PREFIX)
-        return Path(str(resources.files("powderbot.models").joinpath(name)))
-    path = Path(spec)
-    return lab_dir / path if not path.is_absolute() and lab_dir is not None else path
 
 
 def sha256_of(path: Path) -> str:

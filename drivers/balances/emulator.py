@@ -327,7 +327,7 @@ class BalanceEmulator:
         if self.fault_line is not None:
             return self.fault_line.encode("ascii") + ohaus.CRLF
         if self.overload or self.underload:
-            return (b"-OL-" if self.overload else b"-UL-") + ohaus.CRLF  # assumed, see drivers/ohaus.py
+            return (b"-OL-" if self.overload else b"-UL-") + ohaus.CRLF  # assumed, see drivers/balances/ohaus_codec.py
         return ohaus.format_weight(
             self.net_mg, unit=self.unit, decimals=self.decimals, stable=self.is_stable()
         )

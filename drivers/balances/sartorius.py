@@ -41,7 +41,7 @@ class SartoriusScale(SerialBalance):
         lines: SerialLines | None = None,
     ) -> None:
         super().__init__(settings, clock, name=name, lines=lines)
-        self._unit = settings.display_unit  # for unstable lines, which carry no unit
+        self._unit: str = settings.display_unit  # for unstable lines, which carry no unit
 
     def decode(self, line: bytes) -> Decoded | None:
         parsed = sbi.parse_line(line, default_unit=self._unit, device=self.name)

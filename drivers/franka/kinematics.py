@@ -25,6 +25,8 @@ import numpy as np
 
 from powderbot.drivers.protocols import ToolPose
 
+JointVector = Sequence[float] | np.ndarray  # seven joint positions (rad)
+
 # (a_{i-1}, d_i, alpha_{i-1}) per joint; hardware.md, "Kinematics (modified DH, same as Panda)".
 DH_PARAMS: tuple[tuple[float, float, float], ...] = (
     (0.0, 0.333, 0.0),
@@ -188,13 +190,13 @@ class Fr3Kinematics:
             origins[i] = t[:3, 3]
         return axes, origins, t @ self._flange_tcp
 
-    def _check_q(self, q: Sequence[float]) -> np.ndarray:
+    def _check_q(self, q: JointVector) -> np.ndarray:
         qa = np.asarray(q, dtype=float)
         if qa.shape != (7,):
             raise ValueError(f"expected 7 joint positions, got shape {qa.shape}")
         return qa
 
-    def forward(self, q: Sequence[float]) -> np.ndarray:
+    def forward(self, q: JointVector) -> np.ndarray:
         """TCP transform (4×4, base frame) at joint positions `q` (rad)."""
         return self._frames(self._check_q(q))[2]
 
@@ -227,7 +229,7 @@ class Fr3Kinematics:
     def solve(
         self,
         target: ToolPose | np.ndarray,
-        seed_q: Sequence[float],
+        seed_q: JointVector,
         *,
         max_iterations: int = 150,
         position_tol_m: float = 1e-5,
@@ -277,8 +279,8 @@ class Fr3Kinematics:
     def inverse(
         self,
         target: ToolPose | np.ndarray,
-        seed_q: Sequence[float],
-        fallback_seeds: Sequence[Sequence[float]] = (),
+        seed_q: JointVector,
+        fallback_seeds: Sequence[JointVector] = (),
     ) -> np.ndarray | None:
         """Joint positions (rad, within limits) reaching `target`, or None if no seed leads to one.
 

@@ -168,7 +168,7 @@ def environment(devices: Devices) -> dict[str, Any]:
         "libraries": {name: _version(name) for name in LIBRARIES},
         "devices": {
             role: {"name": device.name, "driver": f"{type(device).__module__}.{type(device).__qualname__}"}
-            | ({"readability_mg": device.readability_mg} if role == "scale" else {})
+            | ({"readability_mg": devices.scale.readability_mg} if role == "scale" else {})
             for role, device in zip(("arm", "gripper", "scale", "camera"), devices.all(), strict=True)
         },
         "clock": {

@@ -6,15 +6,16 @@ filled in, positional and keyword calls alike (`open()` and `open(255, 128)` are
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from powderbot.drivers.protocols import ArmState, DynamicsFactor, Frame, GripperStatus, ScaleReading, Waypoint
 
 
 class _Calls:
     name: str
-    _call: Callable[[str, dict[str, Any]], Awaitable[Any]]  # the recording or replay base's
+    if TYPE_CHECKING:  # provided by the recording or replay base class
+
+        async def _call(self, method: str, args: dict[str, Any]) -> Any: ...
 
     async def connect(self) -> None:
         await self._call("connect", {})

@@ -135,7 +135,8 @@ def scoop_loop_load(material: Material, rng: np.random.Generator, scoop: ScoopCo
             params.pitch_deg, params.depth_mm - SCOOP_START_ABOVE_SURFACE_MM, physics.REFERENCE_CHORD_MM
         )
         load = physics.scoop(material, stroke, rng)
-        verdict = scoop_loop.classify(physics.fill_fraction_percent(load.volume_mm3(material)), cfg)
+        p_fill = physics.fill_fraction_percent(load.volume_mm3(material))
+        verdict = scoop_loop.classify(p_fill, cfg.t_empty, cfg.t_clumps)
         if verdict is scoop_loop.ScoopVerdict.ACCEPTED:
             return LoadDraw(load, params.pitch_deg, params.depth_mm)
         params = scoop_loop.corrected(params, verdict, cfg)
