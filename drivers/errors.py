@@ -5,8 +5,10 @@ and the errors a user can act on (a wrong lab or materials file).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from pydantic import ValidationError
+if TYPE_CHECKING:  # the CLI imports these errors at start-up; pydantic loads only with a lab file
+    from pydantic import ValidationError
 
 
 class PowderbotError(Exception):
