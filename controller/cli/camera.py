@@ -7,16 +7,17 @@ A recording from the simulated camera or from a folder of PNGs plays back throug
 from __future__ import annotations
 
 import argparse
-import asyncio
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from powderbot.controller.lab.config import load_lab
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.lab.materials import library_with
-from powderbot.drivers.protocols import Camera
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    import numpy as np
+
+    from powderbot.drivers.protocols import Camera
+
 
 DEFAULT_SIM_FRAMES = 30
 DEFAULT_MATERIAL = "SiO2"
@@ -87,6 +88,8 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def run_play(args: argparse.Namespace) -> int:
+    import asyncio
+
     import cv2
 
     from powderbot.drivers.realsense.camera import EndOfRecording, RealSenseCamera
@@ -121,6 +124,9 @@ def run_play(args: argparse.Namespace) -> int:
 
 def _sim_frames(args: argparse.Namespace, n: int) -> Iterator[np.ndarray]:
     """`n` BGR frames from the simulated camera of the lab file (`--lab`, `--material`, `--lux`)."""
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.lab.materials import library_with
+
     try:
         from powderbot.drivers.sim.lab import build_sim_lab
     except ImportError as exc:
@@ -135,6 +141,8 @@ def _sim_frames(args: argparse.Namespace, n: int) -> Iterator[np.ndarray]:
 
 def _camera_frames(camera: Camera, n: int) -> Iterator[np.ndarray]:
     """Pull `n` frames lazily from an async camera, one event loop for the whole run."""
+    import asyncio
+
     with asyncio.Runner() as runner:
         runner.run(camera.connect())
         try:

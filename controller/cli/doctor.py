@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import inspect
 import json
 from dataclasses import asdict, is_dataclass
@@ -11,11 +10,6 @@ from pathlib import Path
 from typing import Any
 
 from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_OK
-from powderbot.controller.lab.config import load_lab
-from powderbot.controller.lab.devices import build_devices
-from powderbot.controller.lab.logs import configure_logging
-from powderbot.drivers.clock import ScaledClock
-from powderbot.drivers.lab.materials import builtin_library
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +25,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.lab.logs import configure_logging
+
     configure_logging(json=False, level="WARNING")
     lab = load_lab(args.lab)
     report = asyncio.run(_check(lab))
@@ -45,6 +44,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _check(lab) -> dict[str, dict[str, Any]]:  # noqa: ANN001
+    from powderbot.controller.lab.devices import build_devices
+    from powderbot.drivers.clock import ScaledClock
+    from powderbot.drivers.lab.materials import builtin_library
+
     devices = build_devices(lab, builtin_library().materials[0], ScaledClock(1.0))
     settings = lab.devices
     report: dict[str, dict[str, Any]] = {}

@@ -7,14 +7,17 @@ everything else is a simulation study and refuses a lab file with real devices.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.lab.materials import Material, library_with
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.controller.lab.config import LabConfig
+    from powderbot.drivers.lab.materials import Material
+
 
 EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "all")
 
@@ -61,6 +64,8 @@ def _common(p: argparse.ArgumentParser, workers: int, out: str) -> None:
 
 def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[LabConfig, list[Material]]:
     from powderbot.controller.experiments.runner import quiet_logging
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.lab.materials import library_with
 
     quiet_logging()
     lab = load_lab(args.lab)
@@ -99,6 +104,8 @@ def _run_calibrate_fill(args: argparse.Namespace) -> int:
 
 def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argparse.Namespace) -> list[dict]:
     """The same trials on the robot: the operator puts each powder's container in its holder."""
+    import asyncio
+
     from powderbot.controller.experiments.calibration import PITCHES_DEG, collect_trials
     from powderbot.controller.experiments.trials import DeviceScoopSource
     from powderbot.controller.lab.devices import build_devices

@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cv2
-import numpy as np
-
-from powderbot.controller.lab.config import load_lab
 from powderbot.drivers.errors import ConfigError
-from powderbot.models.fill import FillEstimate, RoiTuple, estimate_fill
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    import numpy as np
+
+    from powderbot.models.fill import FillEstimate, RoiTuple
+
 
 _SPOON_BGR = (0, 200, 0)
 _CONTAINER_BGR = (255, 128, 0)
@@ -50,6 +51,8 @@ def parse_roi(text: str, option: str) -> RoiTuple:
 
 def read_image(path: Path) -> np.ndarray:
     """The image as H×W×3 BGR, or a ConfigError saying why it could not be read."""
+    import cv2
+
     if not path.is_file():
         raise ConfigError(f"{path}: image not found")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -59,13 +62,16 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.models.fill import estimate_fill
+
     lab = load_lab(args.lab)
     image = read_image(args.image)
     spoon = parse_roi(args.spoon_roi, "--spoon-roi") if args.spoon_roi else lab.camera.spoon_roi.as_tuple()
     container = (
-        parse_roi(args.container_roi, "--container-roi")
-        if args.container_roi
-        else lab.camera.container_roi.as_tuple()
+        parse_roi(args.container_roi, "--container-roi") if args.container_roi else lab.camera.container_roi.as_tuple()
     )
     tau = lab.fill.tau_colour if args.tau is None else args.tau
     try:
@@ -88,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
 
 def render_overlay(image: np.ndarray, estimate: FillEstimate) -> np.ndarray:
     """A copy of `image` with both ROIs outlined, M_binary tinted and the chosen component filled."""
+    import cv2
+
     if estimate.mask is None or estimate.component is None:
         raise ValueError("render_overlay needs an estimate made with with_masks=True")
     out = image.copy()

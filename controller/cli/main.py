@@ -24,7 +24,6 @@ from powderbot.controller.cli import (
     weigh,
 )
 from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_USAGE
-from powderbot.controller.lab.logs import configure_logging
 from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
@@ -57,6 +56,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return EXIT_USAGE
+    from powderbot.controller.lab.logs import configure_logging  # structlog: not needed for --help
+
     configure_logging(json=False, level="WARNING")  # commands that want more reconfigure it
     try:
         return func(args)

@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.lab.materials import library_with
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -99,6 +98,7 @@ def _run_export(args: argparse.Namespace) -> int:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
+    from powderbot.drivers.lab.materials import library_with
     from powderbot.models.baseline_policy import ProportionalBaseline
     from powderbot.models.policy import FlipPolicy
     from powderbot.models.training.evaluate import evaluate

@@ -10,16 +10,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
-from powderbot.controller.lab.config import load_lab
-from powderbot.controller.lab.logs import configure_logging
-from powderbot.controller.policies import load_policy
-from powderbot.controller.sessions.replay import ReplayReport, ResultMismatch, replay
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.replay.replay import ReplayDivergence
-from powderbot.drivers.replay.session import Session
 from powderbot.statecharts.diagram import FORMATS, Format, render
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.controller.sessions.replay import ReplayReport
+
 
 _SUFFIX_FORMAT: dict[str, Format] = {
     ".svg": "svg",
@@ -58,6 +57,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.lab.logs import configure_logging
+    from powderbot.controller.policies import load_policy
+    from powderbot.controller.sessions.replay import ResultMismatch, replay
+    from powderbot.drivers.replay.replay import ReplayDivergence
+    from powderbot.drivers.replay.session import Session
+
     configure_logging(json=False, level="ERROR")
     try:
         session = Session.load(args.session)

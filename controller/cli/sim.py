@@ -6,12 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
-from powderbot.controller.lab.config import load_lab
-from powderbot.drivers.clock import run_fast
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.lab.materials import library_with
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,9 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _common(pour)
     pour.add_argument("--pitch-deg", type=float, default=40.0, help="scoop pitch θ (default 40)")
     pour.add_argument("--depth-mm", type=float, default=15.0)
-    pour.add_argument(
-        "--start-pitch-deg", type=float, default=10.0, help="dispensing start pitch (default 10)"
-    )
+    pour.add_argument("--start-pitch-deg", type=float, default=10.0, help="dispensing start pitch (default 10)")
     pour.add_argument(
         "--actions",
         required=True,
@@ -62,7 +55,12 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _run_scoop(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from powderbot.controller.experiments.rig import SimScoopRig
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.clock import run_fast
+    from powderbot.drivers.lab.materials import library_with
 
     if args.trials < 1:
         raise ConfigError(f"--trials must be at least 1, got {args.trials}")
@@ -111,7 +109,12 @@ def _parse_actions(text: str) -> list[tuple[float, float]]:
 
 
 def _run_pour(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from powderbot.controller.experiments.rig import SimScoopRig
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.clock import run_fast
+    from powderbot.drivers.lab.materials import library_with
     from powderbot.drivers.sim.physics import DispenseModel
 
     lab = load_lab(args.lab)
@@ -155,6 +158,8 @@ def _run_pour(args: argparse.Namespace) -> int:
 
 def _run_grid(args: argparse.Namespace) -> int:
     from powderbot.controller.experiments.grid import run_grid_search
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.lab.materials import library_with
 
     lab = load_lab(args.lab)
     library = library_with(args.materials)

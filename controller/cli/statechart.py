@@ -18,9 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="draw the weighing statechart (mermaid, dot, svg, png)",
         description="Render the statechart the controller runs; text formats go to stdout without --out.",
     )
-    parser.add_argument(
-        "--format", choices=FORMATS, default="mermaid", help="output format (default mermaid)"
-    )
+    parser.add_argument("--format", choices=FORMATS, default="mermaid", help="output format (default mermaid)")
     parser.add_argument("--out", type=Path, default=None, help="write to FILE instead of stdout")
     parser.add_argument("--active", default=None, metavar="STATE", help="highlight STATE (full nested name)")
     parser.add_argument(
