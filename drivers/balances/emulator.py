@@ -13,6 +13,7 @@ import re
 import tty
 from collections.abc import Callable, Coroutine
 from contextlib import suppress
+from decimal import Decimal, InvalidOperation
 from typing import Any, Literal
 
 import structlog
@@ -20,6 +21,7 @@ import structlog
 from powderbot.drivers.balances import mtsics_codec as mtsics
 from powderbot.drivers.balances import ohaus_codec as ohaus
 from powderbot.drivers.balances import sbi_codec as sbi
+from powderbot.drivers.balances.mass_units import is_mass_unit, to_mg
 from powderbot.drivers.clock import real_clock
 from powderbot.drivers.protocols import Clock
 
@@ -29,6 +31,64 @@ BalanceProtocol = Literal["sbi", "ohaus", "mtsics"]
 PROTOCOLS: tuple[BalanceProtocol, ...] = ("sbi", "ohaus", "mtsics")
 _DECIMALS = {"sbi": 3, "ohaus": 3, "mtsics": 4}
 _INTERVAL_PRINT = re.compile(r"(\d+)P")
+_SBI_SINGLE = b"PTUVKLMNORQSZ"  # format-1 commands: one letter after ESC, CR LF optional (manual)
+_SBI_FORMAT2 = re.compile(rb"[xf]\d_")  # format-2 commands such as `x1_`, `f3_`
+# M21 unit codes (MT-SICS reference, host unit): the mass units the codec converts
+SICS_UNIT_CODES = {"0": "g", "1": "kg", "3": "mg"}
+_SICS_UNIT_SHIFT = {"g": 0, "kg": 3, "mg": -3}  # decimals relative to grams
+# (level, command) in the order I0 lists them
+SICS_COMMANDS: tuple[tuple[int, str], ...] = (
+    (0, "I0"), (0, "I1"), (0, "I2"), (0, "I3"), (0, "I4"), (0, "S"), (0, "SI"), (0, "SIR"), (0, "Z"),
+    (0, "@"), (1, "D"), (1, "DW"), (1, "K"), (1, "SR"), (1, "T"), (1, "TA"), (1, "TAC"), (1, "TI"),
+    (1, "ZI"), (2, "M21"),
+)
+
+
+def _split_lines(buffer: bytes) -> tuple[list[str], bytes]:
+    """Commands ended by CR and/or LF (MT-SICS, Ohaus-style); returns them and the unfinished rest."""
+    commands: list[str] = []
+    while (match := re.search(rb"[\r\n]", buffer)) is not None:
+        raw, buffer = buffer[: match.start()], buffer[match.end() :]
+        command = raw.lstrip(b"\x1b").strip().decode("ascii", "replace")
+        if command:
+            commands.append(command)
+    return commands, buffer
+
+
+def _split_sbi(buffer: bytes) -> tuple[list[str], bytes]:
+    """SBI commands: `ESC <letter>` or `ESC x1_` complete without CR LF; without ESC a CR/LF ends one."""
+    commands: list[str] = []
+    while buffer:
+        if buffer[:1] in (b"\r", b"\n", b" "):
+            buffer = buffer[1:]
+        elif buffer[:1] == b"\x1b":
+            body = buffer[1:]
+            if not body:
+                break
+            if body[:1] in (b"x", b"f"):
+                if len(body) < 3:
+                    break
+                if _SBI_FORMAT2.fullmatch(body[:3]):
+                    commands.append(body[:3].decode("ascii"))
+                    buffer = body[3:]
+                    continue
+            if body[0] in _SBI_SINGLE:
+                commands.append(body[:1].decode("ascii"))
+                buffer = body[1:]
+                continue
+            line, sep, rest = body.partition(b"\r") if b"\r" in body else body.partition(b"\n")
+            if not sep:
+                break
+            commands.append(line.strip().decode("ascii", "replace"))
+            buffer = rest
+        else:
+            match = re.search(rb"[\r\n\x1b]", buffer)
+            if match is None:
+                break
+            raw, buffer = buffer[: match.start()], buffer[match.start() :]
+            if raw.strip():
+                commands.append(raw.strip().decode("ascii", "replace"))
+    return commands, buffer
 
 
 class BalanceEmulator:
@@ -55,6 +115,8 @@ class BalanceEmulator:
         model: str = "EMULATED-BALANCE",
         serial_number: str = "0012345678",
         firmware: str = "01-02-03",
+        capacity_g: float = 220.0,
+        zero_range_pct: float = 2.0,
     ) -> None:
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
@@ -77,7 +139,16 @@ class BalanceEmulator:
         self.fault_line: str | None = None
         self.silent = False
         self.tare_mg = 0.0
+        self.zero_mg = 0.0  # MT-SICS: the load `Z` last zeroed, from the power-on zero
+        self.capacity_g = capacity_g  # MT-SICS: beyond it weights read `S +`, `I2` reports it
+        self.zero_range_pct = zero_range_pct  # MT-SICS: Z/ZI within ± this % of capacity of power-on zero
+        self.display_text: str | None = None  # MT-SICS `D "text"`; None shows the weight (`DW`)
+        self.key_mode = 1  # MT-SICS `K`
         self.received: list[str] = []
+        self._sr: tuple[float | None, float | None] | None = None  # (last stable sent, preset) while SR runs
+        self._sics_queue: asyncio.Queue[str] = asyncio.Queue()
+        self._sics_worker: asyncio.Task[None] | None = None
+        self._sics_current: asyncio.Task[None] | None = None
 
         self._settled_at = 0.0
         self._garbage = b""
@@ -93,8 +164,17 @@ class BalanceEmulator:
     # -- state ----------------------------------------------------------------------------------
 
     @property
+    def gross_mg(self) -> float:
+        """The load relative to the last zero (MT-SICS `Z`; SBI and Ohaus fold zero into tare)."""
+        return self.mass_mg - self.zero_mg
+
+    @property
     def net_mg(self) -> float:
-        return self.mass_mg - self.tare_mg
+        return self.gross_mg - self.tare_mg
+
+    def is_overloaded(self) -> bool:
+        """Set by a test, or the load beyond capacity (MT-SICS only knows its capacity)."""
+        return self.overload or (self.protocol == "mtsics" and self.gross_mg > self.capacity_g * 1000.0)
 
     def is_stable(self) -> bool:
         return self.stable and self.clock.now() >= self._settled_at
@@ -150,7 +230,8 @@ class BalanceEmulator:
 
     async def close(self) -> None:
         await self.stop_tcp()
-        for task in list(self._tasks) + ([self._printer] if self._printer else []):
+        workers = [t for t in (self._printer, self._sics_worker) if t is not None]
+        for task in list(self._tasks) + workers:
             task.cancel()
             with suppress(asyncio.CancelledError):
                 await task
@@ -213,14 +294,13 @@ class BalanceEmulator:
 
     def _feed(self, data: bytes) -> None:
         self._inbuf += data
-        while (match := re.search(rb"[\r\n]", self._inbuf)) is not None:
-            raw, self._inbuf = self._inbuf[: match.start()], self._inbuf[match.end() :]
-            command = raw.lstrip(b"\x1b").strip().decode("ascii", "replace")
-            if command:
-                self.received.append(command)
-                log.debug("emulator_command", protocol=self.protocol, command=command)
-                if not self.silent:
-                    getattr(self, f"_on_{self.protocol}")(command)
+        split = _split_sbi if self.protocol == "sbi" else _split_lines
+        commands, self._inbuf = split(self._inbuf)
+        for command in commands:
+            self.received.append(command)
+            log.debug("emulator_command", protocol=self.protocol, command=command)
+            if not self.silent:
+                getattr(self, f"_on_{self.protocol}")(command)
 
     def _on_sbi(self, command: str) -> None:
         if command == "P":
@@ -238,7 +318,7 @@ class BalanceEmulator:
         if command in ("IP", "P"):
             self._emit(self._ohaus_line())
         elif command == "SP":
-            self._spawn(self._when_stable(lambda: self._emit(self._ohaus_line()), None))
+            self._spawn(self._print_when_stable())
         elif command == "CP":
             self.auto_print = True
         elif command == "0P" or _INTERVAL_PRINT.fullmatch(command):
@@ -252,47 +332,216 @@ class BalanceEmulator:
         else:
             self._emit(b"ES" + ohaus.CRLF)
 
+    async def _print_when_stable(self) -> None:
+        """Ohaus `SP`: print once the reading is stable (it waits as long as it takes)."""
+        while not self.is_stable():
+            await self.clock.sleep(min(0.02, self.print_interval_s))
+        self._emit(self._ohaus_line())
+
+    # -- MT-SICS: one command at a time, in the order received ------------------------------------
+
     def _on_mtsics(self, command: str) -> None:
-        if command not in ("SIR",):
-            self.auto_print = False  # any command ends SIR
-        if command == "SI":
-            self._emit(self._sics_line())
-        elif command == "SIR":
-            self.auto_print = True
-        elif command == "S":
-            self._spawn(self._when_stable(lambda: self._emit(self._sics_line()), "S"))
-        elif command == "T":
-            self._spawn(self._when_stable(self._sics_tare, "T"))
-        elif command == "Z":
-            self._spawn(self._when_stable(self._sics_zero, "Z"))
-        elif command in ("I2", "I3", "I4"):
-            text = {"I2": self.model, "I4": self.serial_number}.get(command, self.firmware)
-            self._emit(mtsics.format_reply(command, "A", text))
-        elif command == "@":
+        """`@` acts at once (cancels what is pending); everything else is answered strictly in order."""
+        if command == "@":
+            self._sics_cancel()
+            self.auto_print, self._sr = False, None
+            self.tare_mg = 0.0
             self._emit(mtsics.format_reply("I4", "A", self.serial_number))
+            return
+        if self._sics_worker is None or self._sics_worker.done():
+            self._sics_worker = asyncio.get_running_loop().create_task(self._sics_serve())
+        self._sics_queue.put_nowait(command)
+
+    def _sics_cancel(self) -> None:
+        while not self._sics_queue.empty():
+            self._sics_queue.get_nowait()
+        if self._sics_current is not None:
+            self._sics_current.cancel()
+
+    async def _sics_serve(self) -> None:
+        while True:
+            command = await self._sics_queue.get()
+            self._sics_current = asyncio.get_running_loop().create_task(self._sics_execute(command))
+            try:
+                await self._sics_current
+            except asyncio.CancelledError:
+                task = asyncio.current_task()
+                if task is not None and task.cancelling():
+                    self._sics_current.cancel()
+                    raise
+            finally:
+                self._sics_current = None
+
+    async def _sics_execute(self, command: str) -> None:
+        ident, _, rest = command.partition(" ")
+        args = rest.split()
+        if ident not in ("SIR", "SR"):
+            self.auto_print, self._sr = False, None  # another command ends SIR and SR
+        reply = mtsics.format_reply
+        if ident == "SI" and not args:
+            self._emit(self._sics_line())
+        elif ident == "SIR" and not args:
+            self.auto_print = True
+        elif ident == "S" and not args:
+            if await self._sics_wait_stable("S"):
+                self._emit(self._sics_line())
+        elif ident == "SR":
+            self._sics_start_sr(args)
+        elif ident in ("Z", "ZI") and not args:
+            await self._sics_zero(ident)
+        elif ident in ("T", "TI") and not args:
+            await self._sics_tare(ident)
+        elif ident == "TA":
+            self._sics_tare_preset(args)
+        elif ident == "TAC" and not args:
+            self.tare_mg = 0.0
+            self._emit(reply("TAC", "A"))
+        elif ident == "I0" and not args:
+            for index, (level, name) in enumerate(SICS_COMMANDS):
+                last = index == len(SICS_COMMANDS) - 1
+                self._emit(f'I0 {"A" if last else "B"} {level} "{name}"'.encode("ascii") + mtsics.CRLF)
+        elif ident == "I1" and not args:
+            self._emit(b'I1 A "012" "1.00" "1.00" "1.00" ""' + mtsics.CRLF)
+        elif ident == "I2" and not args:
+            capacity = f"{self.capacity_g:.{max(0, self._sics_decimals('g'))}f}"
+            self._emit(reply("I2", "A", f"{self.model} {capacity} g"))
+        elif ident in ("I3", "I4") and not args:
+            self._emit(reply(ident, "A", self.firmware if ident == "I3" else self.serial_number))
+        elif ident == "D":
+            text = rest.strip()
+            ok = len(text) >= 2 and text[0] == text[-1] == '"'
+            if ok:
+                self.display_text = text[1:-1]
+            self._emit(reply("D", "A" if ok else "L"))
+        elif ident == "DW" and not args:
+            self.display_text = None
+            self._emit(reply("DW", "A"))
+        elif ident == "K":
+            ok = len(args) == 1 and args[0] in ("1", "2", "3", "4")
+            if ok:
+                self.key_mode = int(args[0])
+            self._emit(reply("K", "A" if ok else "L"))
+        elif ident == "M21":
+            self._sics_unit(args)
+        elif ident in {name for _, name in SICS_COMMANDS}:
+            self._emit(reply(ident, "L"))  # a known command with parameters it does not take
         else:
             self._emit(b"ES" + mtsics.CRLF)
 
-    def _sics_tare(self) -> None:
-        tare = self.mass_mg
-        self._tare()
-        self._settled_at = self.clock.now()  # MT-SICS answers once the tare is done and stable
-        self._emit(mtsics.format_weight(tare, unit=self.unit, decimals=self.decimals, command="T"))
-
-    def _sics_zero(self) -> None:
-        self._tare()
-        self._settled_at = self.clock.now()
-        self._emit(mtsics.format_reply("Z", "A"))
-
-    async def _when_stable(self, action: Callable[[], None], busy_id: str | None) -> None:
-        """Run `action` once stable; MT-SICS commands answer `<ID> I` after `stable_wait_s`."""
+    async def _sics_wait_stable(self, ident: str) -> bool:
+        """Wait up to `stable_wait_s` for stability; on overload or timeout answer for `ident`, False."""
         started = self.clock.now()
-        while not self.is_stable():
-            if busy_id is not None and self.clock.now() - started > self.stable_wait_s:
-                self._emit(mtsics.format_reply(busy_id, "I"))
-                return
+        while True:
+            if self.fault_line is None and (self.is_overloaded() or self.underload):
+                self._emit(mtsics.format_reply(ident, "+" if self.is_overloaded() else "-"))
+                return False
+            if self.is_stable():
+                return True
+            if self.clock.now() - started > self.stable_wait_s:
+                self._emit(mtsics.format_reply(ident, "I"))
+                return False
             await self.clock.sleep(min(0.02, self.print_interval_s))
-        action()
+
+    def _sics_weight(self, mass_mg: float, *, command: str = "S", stable: bool = True) -> bytes:
+        return mtsics.format_weight(
+            mass_mg, unit=self.unit, decimals=self._sics_decimals(self.unit), stable=stable, command=command
+        )
+
+    def _sics_decimals(self, unit: str) -> int:
+        return max(0, self.decimals + _SICS_UNIT_SHIFT.get(unit, 0))
+
+    async def _sics_zero(self, ident: str) -> None:
+        """Z waits for stability, ZI does not; both refuse beyond the zero range (`+`/`-`)."""
+        if ident == "Z":
+            if not await self._sics_wait_stable("Z"):
+                return
+        elif self.is_overloaded() or self.underload:
+            self._emit(mtsics.format_reply(ident, "+" if self.is_overloaded() else "-"))
+            return
+        limit_mg = self.capacity_g * 1000.0 * self.zero_range_pct / 100.0
+        if abs(self.mass_mg) > limit_mg:  # measured from the power-on zero, as on the balance
+            self._emit(mtsics.format_reply(ident, "+" if self.mass_mg > 0 else "-"))
+            return
+        stable = self.is_stable()
+        self.zero_mg, self.tare_mg = self.mass_mg, 0.0
+        if ident == "Z":
+            self._emit(mtsics.format_reply("Z", "A"))
+        else:
+            self._emit(mtsics.format_reply("ZI", "S" if stable else "D"))
+
+    async def _sics_tare(self, ident: str) -> None:
+        """T waits for stability, TI does not; a gross load below zero is `-`, overload `+`."""
+        if ident == "T":
+            if not await self._sics_wait_stable("T"):
+                return
+        elif self.is_overloaded() or self.underload:
+            self._emit(mtsics.format_reply(ident, "+" if self.is_overloaded() else "-"))
+            return
+        if self.gross_mg < 0:
+            self._emit(mtsics.format_reply(ident, "-"))
+            return
+        stable = self.is_stable()
+        self.tare_mg = self.gross_mg
+        self._emit(self._sics_weight(self.tare_mg, command=ident, stable=stable))
+
+    def _sics_tare_preset(self, args: list[str]) -> None:
+        if not args:
+            self._emit(self._sics_weight(self.tare_mg, command="TA").replace(b"TA S", b"TA A", 1))
+            return
+        try:
+            value, unit = Decimal(args[0]), args[1] if len(args) > 1 else self.unit
+            preset_mg = to_mg(value, unit) if is_mass_unit(unit) else -1.0
+        except (InvalidOperation, ValueError):
+            preset_mg = -1.0
+        if len(args) > 2 or not 0 <= preset_mg <= self.capacity_g * 1000.0:
+            self._emit(mtsics.format_reply("TA", "L"))
+            return
+        self.tare_mg = preset_mg
+        self._emit(self._sics_weight(preset_mg, command="TA").replace(b"TA S", b"TA A", 1))
+
+    def _sics_unit(self, args: list[str]) -> None:
+        """M21 <type> <unit>: type 0 is the host unit (what weight replies carry); M21 alone queries it."""
+        if not args:
+            code = next(c for c, u in SICS_UNIT_CODES.items() if u == self.unit)
+            self._emit(f"M21 A 0 {code}".encode("ascii") + mtsics.CRLF)
+            return
+        if len(args) != 2 or args[0] not in ("0", "1") or args[1] not in SICS_UNIT_CODES:
+            self._emit(mtsics.format_reply("M21", "L"))
+            return
+        if args[0] == "0":
+            self.unit = SICS_UNIT_CODES[args[1]]
+        self._emit(mtsics.format_reply("M21", "A"))
+
+    def _sics_start_sr(self, args: list[str]) -> None:
+        """SR [preset [unit]]: a stable weight now, then again after each change beyond the preset."""
+        preset_mg: float | None = None
+        if args:
+            try:
+                unit = args[1] if len(args) > 1 else self.unit
+                preset_mg = to_mg(Decimal(args[0]), unit) if is_mass_unit(unit) else None
+            except (InvalidOperation, ValueError):
+                preset_mg = None
+            if preset_mg is None or preset_mg <= 0 or len(args) > 2:
+                self._emit(mtsics.format_reply("SR", "L"))
+                return
+        self._sr = (None, preset_mg)
+
+    def _sr_tick(self) -> None:
+        """One SR step of the print loop: stable value after a change, dynamic values during it."""
+        assert self._sr is not None
+        last, preset = self._sr
+        if self.is_overloaded() or self.underload:
+            self._emit(mtsics.format_reply("S", "+" if self.is_overloaded() else "-"))
+            return
+        digit_mg = 10.0 ** -self._sics_decimals("g") * 1000.0
+        threshold = preset if preset is not None else max(0.125 * abs(last or 0.0), 30 * digit_mg)
+        changed = last is None or abs(self.net_mg - last) >= threshold
+        if self.is_stable():
+            if changed:
+                self._emit(self._sics_line())
+                self._sr = (self.net_mg, preset)
+        elif changed:
+            self._emit(self._sics_line())
 
     # -- lines ----------------------------------------------------------------------------------
 
@@ -308,6 +557,8 @@ class BalanceEmulator:
             await self.clock.sleep(self.print_interval_s)
             if self.auto_print:
                 self._emit(line_for())
+            elif self._sr is not None:
+                self._sr_tick()
 
     def _sbi_line(self) -> bytes:
         if self.fault_line is not None:
@@ -335,8 +586,6 @@ class BalanceEmulator:
     def _sics_line(self) -> bytes:
         if self.fault_line is not None:
             return self.fault_line.encode("ascii") + mtsics.CRLF
-        if self.overload or self.underload:
-            return mtsics.format_reply("S", "+" if self.overload else "-")
-        return mtsics.format_weight(
-            self.net_mg, unit=self.unit, decimals=self.decimals, stable=self.is_stable()
-        )
+        if self.is_overloaded() or self.underload:
+            return mtsics.format_reply("S", "+" if self.is_overloaded() else "-")
+        return self._sics_weight(self.net_mg, stable=self.is_stable())

@@ -22,10 +22,16 @@ _ERROR_LINES = (b"ES", b"ET", b"EL")
 _REPLY_HEAD = re.compile(rb"(?:[A-Z][A-Z0-9]{0,3}|@) ")
 
 
-def _reply_id(command: bytes) -> bytes:
-    """The ID a reply to `command` starts with: weight commands all answer with `S`."""
-    ident = command.strip()
-    return b"S" if ident in (b"S", b"SI", b"SIR") else ident
+# IDs that may answer a command: the reference answers every weight command with `S`; other
+# implementations echo the command (`SI S …`), which is harmless and accepted.
+_REPLY_IDS = {b"S": (b"S",), b"SI": (b"S", b"SI"), b"SIR": (b"S", b"SIR")}
+BUSY_RETRY_MAX_S = 2.0  # the longest pause between two tries of a command that answered `I`
+
+
+def _reply_ids(command: bytes) -> tuple[bytes, ...]:
+    """The IDs a reply to `command` may start with."""
+    ident = command.strip().split(b" ")[0]
+    return _REPLY_IDS.get(ident, (ident,))
 
 
 class MettlerScale(SerialBalance):
@@ -57,36 +63,47 @@ class MettlerScale(SerialBalance):
         return None  # `S I`: busy, ask again
 
     def reply_filter(self, command: bytes) -> Callable[[bytes], bool] | None:
-        prefix = _reply_id(command) + b" "
+        prefixes = tuple(ident + b" " for ident in _reply_ids(command))
 
         def accept(line: bytes) -> bool:
             # skip only what is clearly another command's reply (a late SIR line, say); take
             # garbage, so the caller sees it is garbled and asks again instead of timing out
-            other = _REPLY_HEAD.match(line) is not None and not line.startswith(prefix)
+            other = _REPLY_HEAD.match(line) is not None and not line.startswith(prefixes)
             return not other or line.strip() in _ERROR_LINES
 
         return accept
 
     async def issue(self, command: bytes, timeout_s: float) -> None:
-        """Tare/zero reply once done; `I` (busy, e.g. never stable) is asked again until the deadline."""
+        """Tare/zero reply once done. `I` (busy: not stable, another command running) is asked again
+        with a growing pause, up to `BUSY_RETRY_MAX_S`, until `timeout_s` has passed; then
+        DeviceTimeout says what the balance answered, how often and for how long.
+        """
         started = self.clock.now()
+        pause = self.settings.poll_interval_s
+        tries = 0
         while True:
             remaining = timeout_s - (self.clock.now() - started)
-            if remaining <= 0:
-                raise DeviceTimeout(
-                    self.name, f"{self.port}: {describe(command)} stayed busy (I) for {timeout_s:g} s"
-                )
-            reply = await self.ask(command, self.parse, timeout_s=remaining)
+            reply = await self.ask(command, self.parse, timeout_s=max(remaining, self.settings.timeout_s))
+            tries += 1
             if not isinstance(reply, SicsBusy):
                 return
-            await self.clock.sleep(self.settings.poll_interval_s)
+            elapsed = self.clock.now() - started
+            if elapsed + pause > timeout_s:
+                raise DeviceTimeout(
+                    self.name,
+                    f"{self.port}: {describe(command)} answered '{reply.command} I' (busy: not executable "
+                    f"now) {tries} times over {elapsed:.1f} s; gave up after {timeout_s:g} s",
+                )
+            await self.clock.sleep(pause)
+            pause = min(2 * pause, BUSY_RETRY_MAX_S)
 
     async def query_info(self) -> ScaleInfo:
         def text(line: bytes) -> str | None:
             reply = self.parse(line)
             return reply.text if isinstance(reply, mtsics.SicsAck) else None
 
-        model = await self.ask(mtsics.encode(SicsCommand.MODEL), text)
+        kind = await self.ask(mtsics.encode(SicsCommand.MODEL), text)
+        model = mtsics.split_balance_type(kind)[0] if kind is not None else None
         serial = await self.ask(mtsics.encode(SicsCommand.SERIAL), text)
         firmware = await self.ask(mtsics.encode(SicsCommand.SOFTWARE), text)
         return ScaleInfo(model=model, serial=serial, firmware=firmware)

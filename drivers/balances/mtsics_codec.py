@@ -124,6 +124,17 @@ def parse_reply(line: bytes, *, device: str = DEVICE) -> SicsReply:
     raise DeviceFault(device, f"{ident} failed: {side} limit of its range exceeded ({text})")
 
 
+_TYPE = re.compile(r"(?P<model>.*?)\s+(?P<capacity>\d+(?:\.\d*)?)\s*(?P<unit>mg|g|kg)")
+
+
+def split_balance_type(text: str) -> tuple[str, float | None]:
+    """`I2`'s text `<type> <capacity> <unit>` as (type, capacity in mg); (text, None) without a capacity."""
+    match = _TYPE.fullmatch(text.strip())
+    if match is None or not match.group("model"):
+        return text.strip(), None
+    return match.group("model"), to_mg(Decimal(match.group("capacity")), match.group("unit"))
+
+
 def format_weight(
     mass_mg: float | Decimal, *, unit: str = "g", decimals: int = 4, stable: bool = True, command: str = "S"
 ) -> bytes:

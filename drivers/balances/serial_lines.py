@@ -16,7 +16,7 @@ import serial
 import serial_asyncio
 import structlog
 
-from powderbot.drivers.errors import DeviceNotConnected, DeviceTimeout
+from powderbot.drivers.errors import DeviceNotConnected, DeviceTimeout, ProtocolError
 from powderbot.drivers.protocols import Clock
 from powderbot.drivers.settings import SerialSettings
 
@@ -193,11 +193,13 @@ class SerialLines:
     ) -> bytes:
         """The next line (the next one `accept` takes, others are dropped) within `timeout_s`.
 
-        Raises DeviceTimeout naming device, port and `command`, or LinkLost.
+        Raises DeviceTimeout naming device, port and `command` when nothing came, ProtocolError
+        naming what did come when only lines `accept` refused arrived, or LinkLost.
         """
         self._check_open()
         assert self._queue is not None
         timeout = self.settings.timeout_s if timeout_s is None else timeout_s
+        skipped: list[bytes] = []
         try:
             async with self._clock.timeout(timeout):
                 while True:
@@ -207,8 +209,17 @@ class SerialLines:
                         raise item
                     if accept is None or accept(item):
                         return item
+                    skipped.append(item)
                     log.debug("serial_line_skipped", device=self.device, line=item, waiting_for=command)
         except TimeoutError:
+            if skipped:
+                shown = skipped[-1].decode("ascii", "backslashreplace")
+                more = f" (and {len(skipped) - 1} other lines)" if len(skipped) > 1 else ""
+                raise ProtocolError(
+                    self.device,
+                    f"{self.port}: unexpected reply {shown!r} to {command}{more}, "
+                    f"no valid reply within {timeout:g} s",
+                ) from None
             raise DeviceTimeout(
                 self.device, f"{self.port}: no reply to {command} within {timeout:g} s"
             ) from None
