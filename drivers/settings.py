@@ -6,9 +6,9 @@ strict (unknown keys are errors) so that a typo in a lab file is caught when it 
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _Strict(BaseModel):
@@ -47,11 +47,78 @@ class RobotiqRtuSettings(_Strict):
     motion_timeout_s: float = Field(default=5.0, gt=0)
 
 
+# The simulated balances, per model. hardware.md gives protocols but no performance figures, so
+# every number below except readability (the lab file's, issue 15) is an explicit assumption:
+# "vendor sheet" means recalled from the maker's published specification, unchecked here; the rest
+# are engineering guesses for a balance on the robot's bench with its draft shield open (the arm
+# pours from above), stated so that a lab can measure and override them in `[devices.scale]`.
+SIM_SCALE_MODELS: dict[str, dict[str, float]] = {
+    # Sartorius Entris II analytical (BCE224i class).
+    "entris-ii": {
+        "readability_mg": 0.1,  # issue 15 / the lab file: 0.1 mg
+        "repeatability_mg": 0.1,  # vendor sheet: repeatability ≤ ±0.1 mg, used as the σ between loadings
+        "settle_time_s": 2.0,  # vendor sheet: typical stabilisation time ≈ 2 s
+        "noise_mg": 0.03,  # assumption: draft jitter with the shield open, under one digit
+        "noise_tau_s": 0.3,  # assumption: air currents correlate over a few tenths of a second
+        "drift_mg": 0.05,  # assumption: zero drift of about half a digit (σ) over minutes
+        "drift_tau_s": 300.0,  # assumption: thermal drift wanders over ~5 minutes
+        "vibration_mg": 0.3,  # assumption: σ right after a reference-speed move ending over the pan
+        "shake_vibration_mg": 1.0,  # assumption: σ right after a full 15.4 mm shake at reference speed
+        "vibration_tau_s": 0.4,  # assumption: bench and pan ringing dies out within about a second
+        "vibration_range_m": 0.15,  # assumption: coupling halves 0.15 m from the pan
+        "stability_window_s": 1.0,  # assumption: the balance judges stability over its last second
+        "stability_range_mg": 0.2,  # assumption: stable when the window's spread is within 2 digits
+        "sample_interval_s": 0.1,  # assumption: 10 internal readings a second
+    },
+    # Fisherbrand FPRS22-class precision balance, the 1 mg balance of the authors' result files.
+    "fisherbrand": {
+        "readability_mg": 1.0,  # issue 15: the Fisherbrand reads to 1 mg
+        "repeatability_mg": 1.0,  # assumption: ±1 digit, typical of 1 mg precision balances
+        "settle_time_s": 1.5,  # assumption: precision balances settle faster than analytical ones
+        "noise_mg": 0.3,  # assumption: larger pan, no draft shield
+        "noise_tau_s": 0.3,  # assumption, as the Entris
+        "drift_mg": 0.3,  # assumption: a third of a digit
+        "drift_tau_s": 300.0,  # assumption, as the Entris
+        "vibration_mg": 1.0,  # assumption: the larger pan picks up more of the bench's motion
+        "shake_vibration_mg": 3.0,  # assumption
+        "vibration_tau_s": 0.4,  # assumption, as the Entris
+        "vibration_range_m": 0.15,  # assumption, as the Entris
+        "stability_window_s": 1.0,  # assumption
+        "stability_range_mg": 2.0,  # assumption: 2 digits
+        "sample_interval_s": 0.1,  # assumption
+    },
+}
+_ENTRIS = SIM_SCALE_MODELS["entris-ii"]
+
+
 class SimScaleSettings(_Strict):
+    """A simulated balance: `model` picks the preset, any other key overrides it (see SIM_SCALE_MODELS)."""
+
     driver: Literal["sim"] = "sim"
-    readability_mg: float = Field(default=0.1, gt=0)
-    noise_mg: float = Field(default=0.05, ge=0)
-    settle_time_s: float = Field(default=1.5, ge=0)
+    model: Literal["entris-ii", "fisherbrand"] = "entris-ii"
+    readability_mg: float = Field(default=_ENTRIS["readability_mg"], gt=0)
+    repeatability_mg: float = Field(default=_ENTRIS["repeatability_mg"], ge=0)  # σ of the settled value
+    settle_time_s: float = Field(default=_ENTRIS["settle_time_s"], ge=0)  # a step within 0.5 % after this
+    noise_mg: float = Field(default=_ENTRIS["noise_mg"], ge=0)  # draft noise σ
+    noise_tau_s: float = Field(default=_ENTRIS["noise_tau_s"], gt=0)
+    drift_mg: float = Field(default=_ENTRIS["drift_mg"], ge=0)  # stationary σ of the zero drift
+    drift_tau_s: float = Field(default=_ENTRIS["drift_tau_s"], gt=0)
+    vibration_mg: float = Field(default=_ENTRIS["vibration_mg"], ge=0)
+    shake_vibration_mg: float = Field(default=_ENTRIS["shake_vibration_mg"], ge=0)
+    vibration_tau_s: float = Field(default=_ENTRIS["vibration_tau_s"], gt=0)
+    vibration_range_m: float = Field(default=_ENTRIS["vibration_range_m"], gt=0)
+    stability_window_s: float = Field(default=_ENTRIS["stability_window_s"], gt=0)
+    stability_range_mg: float = Field(default=_ENTRIS["stability_range_mg"], gt=0)
+    sample_interval_s: float = Field(default=_ENTRIS["sample_interval_s"], gt=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _model_preset(cls, data: Any) -> Any:
+        """Keys the lab file leaves out come from the named model, not from the Entris defaults."""
+        if isinstance(data, dict):
+            preset = SIM_SCALE_MODELS.get(str(data.get("model", "entris-ii")), {})
+            return {**preset, **data}
+        return data
 
 
 class SerialSettings(_Strict):
@@ -123,3 +190,29 @@ ScaleSettings = Annotated[
     Field(discriminator="driver"),
 ]
 CameraSettings = Annotated[SimCameraSettings | RealSenseSettings, Field(discriminator="driver")]
+
+
+class SimMicrophoneSettings(_Strict):
+    """The simulated contact microphone (drivers/sim/microphone.py)."""
+
+    driver: Literal["sim"] = "sim"
+    sample_rate_hz: int = Field(default=32000, ge=8000, le=192000)
+    gain_db: float = Field(default=0.0, ge=-40.0, le=60.0)
+    seed: int = 0
+
+
+class SoundDeviceMicrophoneSettings(_Strict):
+    """A contact microphone on an audio interface, read through sounddevice (PortAudio)."""
+
+    driver: Literal["sounddevice"]
+    device: str | int | None = None  # PortAudio device name or index; None: the system default input
+    sample_rate_hz: int = Field(default=32000, ge=8000, le=192000)
+    gain_db: float = Field(default=0.0, ge=-40.0, le=60.0)  # digital gain applied to every sample
+    channel: int = Field(default=0, ge=0)  # which input channel carries the contact microphone
+    block_size: int = Field(default=512, ge=16)  # frames per PortAudio callback
+    buffer_s: float = Field(default=10.0, gt=0)  # audio kept when the controller reads late
+
+
+MicrophoneSettings = Annotated[
+    SimMicrophoneSettings | SoundDeviceMicrophoneSettings, Field(discriminator="driver")
+]

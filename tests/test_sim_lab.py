@@ -78,6 +78,7 @@ async def test_tilting_over_the_vial_fills_it_and_the_scale_settles() -> None:
     tare = await sim.scale.tare()
     assert tare.mass_mg == pytest.approx(0.0, abs=0.3)
     await sim.arm.move_path([Waypoint(vial.with_pitch(45.0))], DYN)
+    await sim.clock.sleep(0.3)  # the load cell takes a few samples to register the step
     unstable = await sim.scale.read()
     settled = await sim.scale.read_stable()
     assert not unstable.stable and settled.stable

@@ -32,6 +32,17 @@ class Place(Enum):
     LOST = "lost"
 
 
+@dataclass(frozen=True)
+class ArmMotion:
+    """The arm's latest motion as the bench felt it: what the balance's vibration decays from."""
+
+    kind: str  # "move" or "shake"
+    ended_at_s: float
+    velocity: float  # dynamics velocity factor
+    amplitude_m: float  # shake amplitude (0 for a move)
+    tcp: ToolPose  # where the arm stopped
+
+
 @dataclass
 class WorldEvent:
     """What the world noticed, for logs and tests (never read by the controller)."""
@@ -77,6 +88,9 @@ class PowderWorld:
         self.vial_mg = 0.0
         self.spilled_mg = 0.0
         self.pan_changed_at_s = -1e9
+        # Every load change on the pan (time, mass added): a balance's response follows each step.
+        self.pan_steps: list[tuple[float, float]] = []
+        self.last_motion: ArmMotion | None = None
         self.events: list[WorldEvent] = []
 
     # --- geometry -------------------------------------------------------------------------------
@@ -131,6 +145,7 @@ class PowderWorld:
         """
         if not poses:
             return
+        self.last_motion = ArmMotion("move", now_s, velocity, 0.0, poses[-1])
         if self.tool_place is not Place.GRIPPER:
             self.tcp = poses[-1]
             return
@@ -152,6 +167,7 @@ class PowderWorld:
         self.tcp = poses[-1]
 
     def on_shake(self, amplitude_m: float, velocity: float, now_s: float) -> None:
+        self.last_motion = ArmMotion("shake", now_s, velocity, amplitude_m, self.tcp)
         if self.tool_place is not Place.GRIPPER:
             return
         released = self.dispenser.shake(amplitude_m * 1000.0, velocity)
@@ -204,6 +220,7 @@ class PowderWorld:
         if math.hypot(pose.x_m - vial.x_m, pose.y_m - vial.y_m) <= VIAL_RADIUS_M:
             self.vial_mg += released_mg
             self.pan_changed_at_s = now_s
+            self.pan_steps.append((now_s, released_mg))
             where = "vial"
         elif self.container_place is Place.STATION and math.hypot(pose.x_m - cx, pose.y_m - cy) <= (
             self.lab.container.inner_radius_mm / 1000.0
