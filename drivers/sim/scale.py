@@ -17,7 +17,7 @@ The balance samples its load cell every `sample_interval_s`. Each sample is
   move (∝ velocity), and weaker the further the arm stopped from the pan. The world learns of a
   motion only when it ends, so only the last sample interval of a motion carries its vibration.
 
-The reading shown is the latest sample minus the tare, rounded to the readability; it is stable when
+A read also samples the cell at its own instant. The reading shown is that sample minus the tare, rounded to the readability; it is stable when
 the samples of the last `stability_window_s` span at most `stability_range_mg`. Tare, like a real
 balance, waits for stability before it takes the tare value. Fault injection for tests:
 `stalled = True` makes the balance stop answering (every call times out).
@@ -62,8 +62,7 @@ class SimScale:
         self._drift_mg = 0.0
         self._draft_mg = 0.0
         self._sample_t: float | None = None  # time of the latest internal sample
-        window = max(1, round(settings.stability_window_s / settings.sample_interval_s))
-        self._samples: deque[tuple[float, float]] = deque(maxlen=window + 1)
+        self._samples: deque[tuple[float, float]] = deque()  # (time, value) of the last window
 
     async def connect(self) -> None:
         return None
@@ -79,7 +78,10 @@ class SimScale:
             at_s, added_mg = steps[self._steps_seen]
             self._steps_seen += 1
             error = float(self._rng.normal(0.0, self.settings.repeatability_mg))
-            self._steps.append((at_s, added_mg + error - self._repeat_err_mg))
+            # Powder falls while the spatula still tilts or shakes: the step began a sample before
+            # the world reported it at the motion's end.
+            began_s = at_s - self.settings.sample_interval_s
+            self._steps.append((began_s, added_mg + error - self._repeat_err_mg))
             self._repeat_err_mg = error
 
     def _response_mg(self, t_s: float) -> float:
@@ -126,21 +128,29 @@ class SimScale:
         return x * decay + sigma * math.sqrt(max(0.0, 1.0 - decay * decay)) * z
 
     def _sample_to(self, now_s: float) -> None:
-        """Generate the internal samples up to `now_s` (only the last window's after a long gap)."""
+        """Generate the internal samples up to `now_s`, plus one at `now_s` (a read sees the present).
+
+        After a long gap only the last window's samples are drawn; the drift and draft processes
+        are advanced exactly over the gap.
+        """
         s = self.settings
         dt = s.sample_interval_s
         self._take_steps()
         last = self._sample_t
-        first_k = math.floor(now_s / dt) - (self._samples.maxlen or 1) + 1
-        k = first_k if last is None else max(math.floor(last / dt + 1e-9) + 1, first_k)
+        if last is not None and now_s <= last + 1e-9:
+            return
+        first_k = math.floor((now_s - s.stability_window_s) / dt)
         if last is None:
-            last = k * dt - dt
+            last = first_k * dt - dt
             self._drift_mg = float(self._rng.normal(0.0, s.drift_mg))
             self._draft_mg = float(self._rng.normal(0.0, s.noise_mg))
-        while k * dt <= now_s + 1e-9:
-            t = k * dt
-            gap = t - last
+        k = max(math.floor(last / dt + 1e-9) + 1, first_k)
+        times = [k_ * dt for k_ in range(k, math.floor(now_s / dt + 1e-9) + 1) if k_ * dt > last + 1e-9]
+        if not times or times[-1] < now_s - 1e-9:
+            times.append(now_s)
+        for t in times:
             z = self._rng.standard_normal(3)
+            gap = t - last
             self._drift_mg = self._ou_step(self._drift_mg, s.drift_mg, s.drift_tau_s, gap, float(z[0]))
             self._draft_mg = self._ou_step(self._draft_mg, s.noise_mg, s.noise_tau_s, gap, float(z[1]))
             value = (
@@ -151,13 +161,15 @@ class SimScale:
             )
             self._samples.append((t, value))
             last = t
-            k += 1
         self._sample_t = last
+        while len(self._samples) > 1 and self._samples[1][0] <= now_s - s.stability_window_s + 1e-9:
+            self._samples.popleft()
 
     def _stable(self) -> bool:
-        values = [v for _, v in self._samples]
-        if len(values) < (self._samples.maxlen or 1):
+        """Stable when the samples span at most the stability range over a whole window."""
+        if not self._samples or self._samples[0][0] > self.clock.now() - self.settings.stability_window_s + 1e-9:
             return False
+        values = [v for _, v in self._samples]
         return max(values) - min(values) <= self.settings.stability_range_mg
 
     def _quantise(self, mass_mg: float) -> float:
