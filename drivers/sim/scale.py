@@ -17,10 +17,11 @@ The balance samples its load cell every `sample_interval_s`. Each sample is
   move (∝ velocity), and weaker the further the arm stopped from the pan. The world learns of a
   motion only when it ends, so only the last sample interval of a motion carries its vibration.
 
-A read also samples the cell at its own instant. The reading shown is that sample minus the tare, rounded to the readability; it is stable when
-the samples of the last `stability_window_s` span at most `stability_range_mg`. Tare, like a real
-balance, waits for stability before it takes the tare value. Fault injection for tests:
-`stalled = True` makes the balance stop answering (every call times out).
+A read also samples the cell at its own instant. The reading shown is that sample minus the
+tare, rounded to the readability; it is stable when the samples of the last `stability_window_s`
+span at most `stability_range_mg`. Tare, like a real balance, waits for stability before it takes
+the tare value. Fault injection for tests: `stalled = True` makes the balance stop answering
+(every call times out).
 """
 
 from __future__ import annotations
