@@ -1,0 +1,105 @@
+"""`powderbot sim dem sweep|calibrate`: the command-line face of the DEM pipeline.
+
+`register_dem_commands(subparsers)` adds a `dem` command to an argparse subparsers object (the
+main CLI wires it under `sim`); `main()` serves `launch.py` before that wiring exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+DEFAULT_DATA = Path("drivers/sim/dem_data")
+PITCHES_DEG = (20.0, 30.0, 40.0, 50.0, 60.0)  # Section 3.2 grid (10° step)
+DEPTHS_MM = (13.0, 14.0, 15.0, 16.0, 17.0)
+LENGTHS_MM = (21.0, 23.0, 25.0, 27.0, 29.0)
+CENTRE = (40.0, 15.0, 25.0)
+
+
+def fig3_settings() -> list[tuple[float, float, float]]:
+    """The one-factor grid of Section 3.2: pitch first, then depth, then length; centre once."""
+    out: list[tuple[float, float, float]] = []
+    for s in ([(p, CENTRE[1], CENTRE[2]) for p in PITCHES_DEG] + [(CENTRE[0], d, CENTRE[2]) for d in DEPTHS_MM]
+              + [(CENTRE[0], CENTRE[1], L) for L in LENGTHS_MM]):
+        if s not in out:
+            out.append(s)
+    return out
+
+
+def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None = None) -> list:
+    """Jobs ordered so that partial data is useful: seed by seed, setting by setting, all powders."""
+    from powderbot.controller.experiments.dem import calibrate, jobs, sweep
+
+    cal = calibrate.load_calibration(data_dir)
+    names = [n for n in cal if powders is None or n in powders]
+    geom = jobs.lab_geometry()
+    out = []
+    for seed in seeds:
+        for pitch, depth, length in fig3_settings():
+            for name in names:
+                spec = jobs.ScoopSpec(name, pitch, depth, length, seed)
+                p = cal[name]
+
+                def build(spec: jobs.ScoopSpec = spec, p=p):  # noqa: ANN202
+                    files, meta = jobs.build_scoop(spec, p, geom)
+                    return files, lambda d, meta=meta: jobs.reduce_scoop(d, meta)
+
+                settings = {"pitch_deg": pitch, "depth_mm": depth, "length_mm": length, "v_max_m_s": jobs.V_MAX_M_S,
+                            "episode_actions": [a.__dict__ for a in jobs.episode_actions(spec.key())]}
+                out.append(sweep.Job(spec.key(), "scoop", name, seed, p, settings, build))
+    return out
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments.dem import calibrate
+
+    result = calibrate.calibrate(Path(args.data), workers=args.workers, timeout_s=args.timeout)
+    for name, e in result.items():
+        print(f"{name:10s} target {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}° "
+              f"(sd {e.get('achieved_angle_sd_deg', float('nan'))}); bulk {e['target_bulk_density_g_cm3']} -> "
+              f"{e.get('achieved_bulk_density_g_cm3')} g/cm³; mu_r {e['rolling_friction']}, CED {e['cohesion_j_m3']}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments.dem import sweep
+
+    data = Path(args.data)
+    seeds = tuple(range(args.seeds))
+    job_list = scoop_jobs(data, seeds, args.powder or None)
+    committer = None
+    if args.commit_every > 0:
+        repo = Path(args.repo).resolve()
+        committer = sweep.GitCommitter(repo, [str(data)], args.commit_every,
+                                       "DEM sweep: scoop/tilt-shake records as they arrive (issue 14)")
+    sweep.run_sweep(job_list, data / "scoop.jsonl", workers=args.workers, timeout_s=args.timeout,
+                    on_record=(lambda rec: committer.maybe()) if committer else None)
+    if committer:
+        committer.maybe(force=True)
+    return 0
+
+
+def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add `dem calibrate` and `dem sweep` (resumable; skips runs already in the data files)."""
+    dem = subparsers.add_parser("dem", help="offline LIGGGHTS DEM: calibration and scoop/tilt-shake sweep")
+    sub = dem.add_subparsers(dest="dem_command", required=True)
+    for name, fn, helptext in (("calibrate", _cmd_calibrate, "heap-test calibration per powder"),
+                               ("sweep", _cmd_sweep, "Fig. 3 one-factor scoop grid + tilt/shake episodes")):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
+        p.add_argument("--workers", type=int, default=2, help="concurrent liggghts ranks (at most 2)")
+        p.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
+        p.set_defaults(func=fn)
+        if name == "sweep":
+            p.add_argument("--seeds", type=int, default=2, help="bed packings per setting")
+            p.add_argument("--powder", action="append", help="only these powders (repeatable)")
+            p.add_argument("--commit-every", type=float, default=0.0,
+                           help="git-commit the data folder every N seconds (0 = never)")
+            p.add_argument("--repo", default=".", help="repository to commit in")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="powderbot-dem")
+    register_dem_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["dem", *(argv if argv is not None else __import__("sys").argv[1:])])
+    return int(args.func(args))
