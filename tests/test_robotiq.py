@@ -6,6 +6,7 @@ import shutil
 import subprocess
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pymodbus.framer.rtu import FramerRTU
@@ -206,3 +207,75 @@ async def test_silent_gripper_times_out_naming_the_port(
     await emulator.stop()
     with pytest.raises(DeviceTimeout, match=r"robotiq on .*driver"):
         await gripper.status()
+
+
+# -- the emulator as the manual describes the gripper --------------------------------------------
+
+
+@pytest.fixture
+async def own_pty() -> AsyncIterator[tuple[RobotiqEmulator, str]]:
+    emu = RobotiqEmulator(activation_s=0.05, full_stroke_s=0.05)
+    try:
+        yield emu, await emu.start()
+    finally:
+        await emu.stop()
+
+
+def _client(port: str) -> Any:
+    from pymodbus.client import AsyncModbusSerialClient
+
+    return AsyncModbusSerialClient(port=port, baudrate=115200, timeout=0.3, retries=0)
+
+
+async def test_a_major_fault_stays_visible_until_a_new_rising_edge_of_ract(
+    gripper: RobotiqGripper, emulator: RobotiqEmulator
+) -> None:
+    await gripper.activate()
+    emulator.inject_fault(0x0E)
+    emulator._command(pack_command(activate=True, go_to=True, position=255))  # a go-to does not mask it
+    assert emulator.status().g_flt == 0x0E
+    emulator._command(list(CLEAR))  # rACT = 0 alone does not clear a major fault
+    assert emulator.status().g_flt == 0x0E
+    emulator._command(pack_command(activate=True, speed=0, force=0))
+    assert emulator.status().g_flt == 0
+
+
+async def test_idle_current_is_zero(gripper: RobotiqGripper, emulator: RobotiqEmulator) -> None:
+    await gripper.activate()
+    assert emulator.status().current_ma == 0
+
+
+async def test_other_device_ids_get_silence_and_the_map_is_eight_registers_each_way(
+    own_pty: tuple[RobotiqEmulator, str],
+) -> None:
+    emu, port = own_pty
+    client = _client(port)
+    await client.connect()
+    try:
+        replies = await client.read_input_registers(0x07D0, count=8, device_id=9)
+        assert not replies.isError() and len(replies.registers) == 8 and replies.registers[3:] == [0] * 5
+        beyond = await client.read_input_registers(0x07D0, count=9, device_id=9)
+        assert beyond.isError() and beyond.exception_code == 0x02
+        echo = await client.write_registers(0x03E8, [0x0100, 0, 0, 0, 0, 0, 0, 0], device_id=9)
+        assert not echo.isError()
+        read_back = await client.read_holding_registers(0x03E8, count=3, device_id=9)
+        assert read_back.registers == [0x0100, 0, 0]
+        bad_write = await client.write_register(0x07D0, 1, device_id=9)
+        assert bad_write.isError() and bad_write.exception_code == 0x02
+        with pytest.raises(Exception):  # noqa: B017 - pymodbus raises its own timeout type
+            await client.read_input_registers(0x07D0, count=3, device_id=10)
+        assert (10, 0x04) in emu.requests
+    finally:
+        client.close()
+
+
+def test_emulate_gripper_command_parses() -> None:
+    import argparse
+
+    from powderbot.controller.cli import emulate as cli_emulate
+
+    parser = argparse.ArgumentParser(prog="powderbot")
+    cli_emulate.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["emulate", "gripper", "--device-id", "3"])
+    assert (args.device, args.device_id, args.object_position) == ("gripper", 3, None)
+    assert callable(args.func)

@@ -1,4 +1,4 @@
-"""`powderbot emulate balance`: a fake balance on a pty, to try a driver or a lab file without hardware."""
+"""`powderbot emulate balance|gripper`: a fake device on a pty, to try a driver or a lab file without hardware."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import asyncio
 
 from powderbot.drivers.balances.emulator import PROTOCOLS, BalanceEmulator, BalanceProtocol
+from powderbot.drivers.robotiq.emulator import RobotiqEmulator
 
 _DRIVERS = {"sbi": "sartorius-sbi", "ohaus": "fisherbrand", "mtsics": "mt-sics"}
 
@@ -23,6 +24,16 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     balance.add_argument("--mass-mg", type=float, default=0.0, help="load on the pan (default 0)")
     balance.add_argument("--auto-print", action="store_true", help="print weights continuously")
     balance.set_defaults(func=_run_balance)
+    gripper = devices.add_parser(
+        "gripper",
+        help="a Robotiq 2F-85 speaking Modbus RTU on a pty",
+        description="Prints the pty path; point the gripper's `port` at it (driver 'robotiq-rtu').",
+    )
+    gripper.add_argument("--device-id", type=int, default=9, help="Modbus device id (default 9)")
+    gripper.add_argument(
+        "--object-position", type=int, default=None, help="gPO at which closing fingers meet an object"
+    )
+    gripper.set_defaults(func=_run_gripper)
 
 
 def _run_balance(args: argparse.Namespace) -> int:
@@ -42,3 +53,22 @@ async def _serve_balance(protocol: BalanceProtocol, mass_mg: float, auto_print: 
         await asyncio.Event().wait()
     finally:
         await emulator.close()
+
+
+def _run_gripper(args: argparse.Namespace) -> int:
+    asyncio.run(_serve_gripper(args.device_id, args.object_position))
+    return 0
+
+
+async def _serve_gripper(device_id: int, object_position: int | None) -> None:
+    emulator = RobotiqEmulator(device_id=device_id, object_position=object_position)
+    path = await emulator.start()
+    print(
+        f"Robotiq 2F-85 emulator on {path} (driver 'robotiq-rtu', device id {device_id}, Modbus RTU); "
+        "Ctrl-C to stop",
+        flush=True,
+    )
+    try:
+        await asyncio.Event().wait()
+    finally:
+        await emulator.stop()
