@@ -1,0 +1,153 @@
+"""Submit a weighing job to the daemon and follow it to its end: what every integration shares.
+
+Synchronous (the standard-library client): the SiLA server runs each command in a worker thread,
+and the PyLabRobot backend calls it through `asyncio.to_thread`.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from powderbot.controller.service.client import Client, DaemonUnavailable
+from powderbot.drivers.errors import PowderbotError
+
+FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
+RECONNECT_S = 30.0  # how long to keep trying to get back to a daemon whose stream broke off
+# The client reports a refused submission as "POST /jobs: 422 <the daemon's message>"; the daemon's
+# message starts with the field at fault (pydantic: "target_mg: ...", the lab's checks:
+# "unknown material ...", "target 5000 mg is outside ...", "tolerance_mg must be ...").
+_REFUSAL = re.compile(r"^POST /jobs: 422 (?P<message>.*)$", re.S)
+_FIELD_PREFIXES = (
+    ("unknown material", "material"),
+    ("material", "material"),
+    ("target", "target_mg"),
+    ("tolerance", "tolerance_mg"),
+)
+
+
+class JobRefused(PowderbotError):
+    """The daemon refused the job before anything moved; `field` names the request field at fault."""
+
+    def __init__(self, message: str, field: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where a job stands: its stage, the latest balance reading and, while dispensing, reading/target."""
+
+    stage: str
+    mass_mg: float | None
+    fraction: float | None
+
+
+@dataclass(frozen=True)
+class JobEnd:
+    """How a job ended, as the daemon stored it."""
+
+    job_id: str
+    status: str
+    outcome: str | None
+    target_mg: float
+    final_mg: float | None
+    error_mg: float | None
+    reason: str
+
+    @classmethod
+    def from_job(cls, job: dict[str, Any]) -> JobEnd:
+        result = job.get("result") or {}
+        return cls(
+            job_id=job["id"],
+            status=job["status"],
+            outcome=job.get("outcome") or result.get("outcome"),
+            target_mg=float(job["request"]["target_mg"]),
+            final_mg=result.get("final_mg"),
+            error_mg=result.get("error_mg"),
+            reason=job.get("note") or result.get("reason") or "",
+        )
+
+
+def submit(client: Client, material: str, target_mg: float, tolerance_mg: float | None = None, label: str = "") -> str:
+    """Queue a job and return its id; a refusal (422) becomes JobRefused naming the field."""
+    body: dict[str, Any] = {"material": material, "target_mg": float(target_mg), "label": label}
+    if tolerance_mg is not None:
+        body["tolerance_mg"] = float(tolerance_mg)
+    try:
+        _, job = client.call("POST", "/jobs", body)
+    except DaemonUnavailable as exc:
+        if (match := _REFUSAL.match(str(exc))) is None:
+            raise
+        message = match["message"]
+        field = next((f for prefix, f in _FIELD_PREFIXES if message.lower().startswith(prefix)), "other")
+        raise JobRefused(message, field) from None
+    return str(job["id"])
+
+
+def follow(
+    client: Client,
+    job_id: str,
+    on_progress: Callable[[Progress], None] | None = None,
+    reconnect_s: float = RECONNECT_S,
+) -> JobEnd:
+    """Follow a job on the daemon's event stream until it ends; returns the stored end.
+
+    A stream that breaks off is resumed after the last event seen (for up to `reconnect_s`), so a
+    brief network loss or daemon restart does not lose the job. A daemon that shuts down before the
+    job finished raises DaemonUnavailable.
+    """
+    tracker = _Tracker(on_progress)
+    last_seq: int | None = None
+    connected, deadline = False, 0.0
+    while True:
+        try:
+            for kind, event in client.stream(f"/events?job={job_id}", last_event_id=last_seq):
+                connected, deadline = True, 0.0
+                if kind == "closing":
+                    raise DaemonUnavailable(f"the daemon shut down before job {job_id} finished ({event})")
+                if isinstance(event.get("seq"), int):
+                    last_seq = event["seq"]
+                finished_now = kind == "job_status" and event.get("data", {}).get("status") in FINISHED
+                if kind == "state" or finished_now:  # on (re)connect the job may have ended unseen
+                    job = client.call("GET", f"/jobs/{job_id}")[1]
+                    if job["status"] in FINISHED:
+                        return JobEnd.from_job(job)
+                    continue
+                tracker.update(kind, event.get("data", {}))
+        except DaemonUnavailable as exc:
+            if not connected or "shut down" in str(exc):
+                raise
+            deadline = deadline or time.monotonic() + reconnect_s
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+class _Tracker:
+    """Turns the job's events into Progress updates: stage from transitions, mass from readings."""
+
+    def __init__(self, on_progress: Callable[[Progress], None] | None) -> None:
+        self.on_progress = on_progress
+        self.stage = "queued"
+        self.mass_mg: float | None = None
+        self.fraction: float | None = None
+
+    def update(self, kind: str, data: dict[str, Any]) -> None:
+        if kind == "job_status":
+            self.stage = str(data.get("status", self.stage))
+        elif kind == "transition" and data.get("state"):
+            self.stage = str(data["state"])
+        elif kind == "scale_reading" and data.get("mass_mg") is not None:
+            self.mass_mg = float(data["mass_mg"])
+        elif kind == "dispense_step":
+            self.mass_mg = float(data["reading_mg"])
+            target = self.mass_mg - float(data["error_mg"])
+            self.fraction = None if target <= 0 else max(0.0, min(1.0, self.mass_mg / target))
+        else:
+            return
+        if self.on_progress is not None:
+            self.on_progress(Progress(self.stage, self.mass_mg, self.fraction))
