@@ -24,14 +24,24 @@ def build_devices(
     *,
     seed: int | None = None,
     fill_height_mm: float | None = None,
+    container_mass_g: float | None = None,
     lux: float | None = None,
 ) -> Devices:
     """Devices per `[devices]`; any `sim` device shares one simulated world of `material`.
 
+    `container_mass_g` starts the simulated container there (a `SimStock`'s, across jobs).
     The caller picks the clock: `LoopClock` on a `FastForwardLoop` for a simulated lab in tests
     and the CLI, a real-time clock whenever a real device is configured.
     """
-    sim = build_sim_lab(lab, material, seed=seed, clock=clock, fill_height_mm=fill_height_mm, lux=lux)
+    sim = build_sim_lab(
+        lab,
+        material,
+        seed=seed,
+        clock=clock,
+        fill_height_mm=fill_height_mm,
+        container_mass_g=container_mass_g,
+        lux=lux,
+    )
     d = lab.devices
     arm: Arm = sim.arm if d.arm.driver == "sim" else _real_arm(lab, clock)
     gripper: Gripper = sim.gripper if d.gripper.driver == "sim" else _real_gripper(lab, clock)

@@ -25,6 +25,19 @@ GRASP_TOLERANCE_M = 0.015  # how close the TCP must be to a holder to grasp or r
 VIAL_RADIUS_M = 0.012  # powder tilted out within this radius of the vial axis lands in the vial
 
 
+def container_area_mm2(lab: LabLayout) -> float:
+    """The source container's floor area (a flat bed over a cylinder)."""
+    return math.pi * lab.container.inner_radius_mm**2
+
+
+def full_container_mass_g(lab: LabLayout, material: Material, fill_height_mm: float | None = None) -> float:
+    """What a freshly filled container of `material` holds: `[sim] container_mass_g`, else the fill height's."""
+    if fill_height_mm is None and lab.sim.container_mass_g is not None:
+        return lab.sim.container_mass_g
+    height = lab.sim.fill_height_mm if fill_height_mm is None else fill_height_mm
+    return height * container_area_mm2(lab) * material.density_mg_per_mm3 / 1000.0
+
+
 class Place(Enum):
     HOLDER = "holder"
     STATION = "station"
@@ -71,13 +84,9 @@ class PowderWorld:
         self.scoop_rng, self.dispense_rng, self.scale_rng, self.camera_rng = (
             np.random.default_rng(s) for s in streams
         )
-        geometry = lab.container
-        self.container_area_mm2 = math.pi * geometry.inner_radius_mm**2
+        self.container_area_mm2 = container_area_mm2(lab)
         if container_mass_g is None:
-            container_mass_g = lab.sim.container_mass_g
-        if container_mass_g is None:
-            height = lab.sim.fill_height_mm if fill_height_mm is None else fill_height_mm
-            container_mass_g = height * self.container_area_mm2 * material.density_mg_per_mm3 / 1000.0
+            container_mass_g = full_container_mass_g(lab, material, fill_height_mm)
         self.container_mass_mg = container_mass_g * 1000.0
         self.container_place = Place.HOLDER
         self.tool_place = Place.HOLDER
