@@ -23,6 +23,7 @@ from powderbot.drivers.errors import (
     DeviceFault,
     DeviceNotConnected,
     DeviceTimeout,
+    ProtocolError,
     ScaleOverload,
 )
 from powderbot.drivers.protocols import Scale
@@ -339,3 +340,98 @@ def test_emulate_command_parses() -> None:
     args = parser.parse_args(["emulate", "balance", "--protocol", "mtsics", "--mass-mg", "12.5"])
     assert (args.device, args.protocol, args.mass_mg, args.auto_print) == ("balance", "mtsics", 12.5, False)
     assert callable(args.func)
+
+
+# -- the emulators as the manuals describe the balances ---------------------------------------------
+
+
+async def test_a_wrong_reply_is_named_not_reported_as_no_reply(rig: Rig) -> None:
+    emu, scale = await rig("mtsics")
+    emu.silent = True
+    reading = asyncio.create_task(scale.read())
+    await until(lambda: "SI" in emu.received)
+    emu.send_raw(b"T S     1.0000 g\r\n")
+    with pytest.raises(ProtocolError, match=r"unexpected reply 'T S     1.0000 g' to SI"):
+        await reading
+
+
+async def test_mtsics_busy_zero_is_reported_after_a_bounded_time(rig: Rig, clock: ScaledClock) -> None:
+    emu, scale = await rig("mtsics", mass_mg=5_000.0, stable_wait_s=0.1)
+    emu.stable = False
+    with pytest.raises(DeviceTimeout, match=r"Z answered 'Z I' \(busy: not executable now\) \d times"):
+        await scale.zero(timeout_s=3.0)
+    assert emu.received.count("Z") <= 8
+
+
+async def _sics(emu: BalanceEmulator, scale: SerialBalance, *commands: str, replies: int) -> list[bytes]:
+    """Send raw MT-SICS commands in one write; collect `replies` lines in arrival order."""
+    await scale.lines.send("".join(c + "\r\n" for c in commands).encode())
+    return [await scale.lines.readline(2.0) for _ in range(replies)]
+
+
+async def test_mtsics_replies_come_in_command_order(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=1_000.0)
+    emu.stable = False  # T and Z wait for stability; the SI behind them must still come last
+    asyncio.get_running_loop().call_later(0.05, lambda: setattr(emu, "stable", True))
+    lines = await _sics(emu, scale, "T", "Z", "SI", replies=3)
+    assert lines == [b"T S     1.0000 g", b"Z A", b"S S     0.0000 g"]  # 1 g is within 2 % of 220 g
+
+
+async def test_mtsics_level_0_and_1_commands(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=2_000.0, model="WXS205SDU", capacity_g=220.0)
+    lines = await _sics(emu, scale, "I1", "I2", "I4", "ZI", "TI", "TA", "TAC", "D \"hi\"", "DW", "K 3", replies=10)
+    assert lines[0].startswith(b'I1 A "012"')
+    assert lines[1] == b'I2 A "WXS205SDU 220.0000 g"'
+    assert lines[3] == b"ZI S"
+    assert lines[4] == b"TI S     0.0000 g"
+    assert lines[5] == b"TA A     0.0000 g" and lines[6] == b"TAC A"
+    assert lines[7:] == [b"D A", b"DW A", b"K A"]
+    i0 = await _sics(emu, scale, "I0", replies=20)
+    assert i0[0] == b'I0 B 0 "I0"' and i0[-1] == b'I0 A 2 "M21"'
+    assert await _sics(emu, scale, "XYZ", "K 9", replies=2) == [b"ES", b"K L"]
+
+
+async def test_mtsics_overload_and_zero_range(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=10_000.0, capacity_g=220.0)
+    assert await _sics(emu, scale, "Z", "ZI", replies=2) == [b"Z +", b"ZI +"]  # 10 g > 2 % of 220 g
+    emu.mass_mg = -10_000.0
+    assert await _sics(emu, scale, "Z", "T", replies=2) == [b"Z -", b"T -"]
+    emu.mass_mg = 230_000.0
+    assert await _sics(emu, scale, "T", "SI", "S", replies=3) == [b"T +", b"S +", b"S +"]
+
+
+async def test_mtsics_at_cancels_a_pending_s(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=1_000.0, stable_wait_s=100.0, serial_number="B1")
+    emu.stable = False
+    await scale.lines.send(b"S\r\nSI\r\n")
+    await until(lambda: emu.received[-1:] == ["SI"])
+    await scale.lines.send(b"@\r\n")
+    assert await scale.lines.readline(2.0) == b'I4 A "B1"'
+    emu.stable = True
+    await scale.lines.send(b"SI\r\n")
+    assert (await scale.lines.readline(2.0)).startswith(b"S S")  # the cancelled S and SI never answered
+
+
+async def test_mtsics_m21_sets_the_unit_the_driver_reads(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=1_234.5)
+    assert await _sics(emu, scale, "M21 0 3", "M21", replies=2) == [b"M21 A", b"M21 A 0 3"]
+    assert (await scale.read()).mass_mg == pytest.approx(1_234.5)
+    assert emu.unit == "mg"
+    assert await _sics(emu, scale, "M21 0 7", replies=1) == [b"M21 L"]
+
+
+async def test_mtsics_sr_sends_a_stable_weight_and_again_after_a_change(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=1_000.0)
+    await scale.lines.send(b"SR 10 mg\r\n")
+    assert await scale.lines.readline(2.0) == b"S S     1.0000 g"
+    emu.mass_mg = 1_050.0
+    assert await scale.lines.readline(2.0) == b"S S     1.0500 g"
+
+
+@pytest.mark.parametrize("wire", [b"\x1bP", b"\x1bP\r\n", b"\x1bP\r", b"P\r\n"])
+async def test_sbi_commands_with_or_without_cr_lf(rig: Rig, wire: bytes) -> None:
+    emu, scale = await rig("sbi", mass_mg=123_560.0)
+    await scale.lines.send(wire + b"\x1bx2_")
+    assert (await scale.lines.readline(2.0)).rstrip() == b"N     +  123.560 g"
+    assert await scale.lines.readline(2.0) == b"0012345678"
+    assert emu.received == ["P", "x2_"]

@@ -128,3 +128,19 @@ def test_arbitrary_bytes_raise_only_protocol_errors_or_faults(data: bytes) -> No
         mtsics.parse_reply(data)
     except (ProtocolError, DeviceFault):
         pass
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("WXS205SDU 220.0000 g", ("WXS205SDU", 220_000.0)),
+        ("XPR205 DR 81 g", ("XPR205 DR", 81_000.0)),
+        ("B246813579", ("B246813579", None)),  # mt-sics-emulator's I2 (its serial number)
+    ],
+)
+def test_i2_type_splits_model_and_capacity(text: str, expected: tuple[str, float | None]) -> None:
+    assert mtsics.split_balance_type(text) == expected
+
+
+def test_an_echoed_si_id_is_read_as_a_weight() -> None:
+    assert mtsics.parse_reply(b"SI S     12.3400 g\r\n") == SicsWeight(12340.0, True, "g", "SI")
