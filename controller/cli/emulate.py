@@ -6,7 +6,6 @@ import argparse
 import asyncio
 
 from powderbot.drivers.balances.emulator import PROTOCOLS, BalanceEmulator, BalanceProtocol
-from powderbot.drivers.robotiq.emulator import RobotiqEmulator
 
 _DRIVERS = {"sbi": "sartorius-sbi", "ohaus": "fisherbrand", "mtsics": "mt-sics"}
 
@@ -61,6 +60,8 @@ def _run_gripper(args: argparse.Namespace) -> int:
 
 
 async def _serve_gripper(device_id: int, object_position: int | None) -> None:
+    from powderbot.drivers.robotiq.emulator import RobotiqEmulator  # imported when run, not for --help
+
     emulator = RobotiqEmulator(device_id=device_id, object_position=object_position)
     path = await emulator.start()
     print(
