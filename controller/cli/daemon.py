@@ -1,4 +1,4 @@
-"""`powderbot daemon` and its clients: submit, jobs, job, cancel, abort, hold, resume, watch.
+"""`powderbot daemon` and its clients: submit, jobs, job, cancel, abort, hold, resume, refill, watch.
 
 The clients speak plain HTTP/JSON to a running daemon (standard library only), with `--url`
 (default $POWDERBOT_URL or http://127.0.0.1:8765) and `--token` (default $POWDERBOT_TOKEN).
@@ -144,6 +144,12 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     _client_args(p)
     p.set_defaults(func=lambda a: _post(a, "/resume"))
 
+    p = subparsers.add_parser("refill", help="tell the daemon a source container was refilled (simulated lab)")
+    p.add_argument("--material", required=True, help="powder name or alias")
+    p.add_argument("--mass-g", type=float, default=None, help="grams now in it (default: the lab file's fill)")
+    _client_args(p)
+    p.set_defaults(func=_refill)
+
     p = subparsers.add_parser("watch", help="follow the daemon's events with a progress display")
     p.add_argument("--job", default=None, help="follow one job and exit when it ends")
     _client_args(p)
@@ -210,6 +216,20 @@ def _post(args: argparse.Namespace, path: str, body: dict[str, Any] | None = Non
         print(f"powderbot: refused: {data.get('error')}", file=sys.stderr)
         return EXIT_FAILED
     _print(args, data, json.dumps(data, indent=2))
+    return EXIT_OK
+
+
+def _refill(args: argparse.Namespace) -> int:
+    """POST /refill; the cell stays held after a depletion until `powderbot resume`."""
+    body: dict[str, Any] = {"material": args.material}
+    if args.mass_g is not None:
+        body["mass_g"] = args.mass_g
+    status, data = _client(args).call("POST", "/refill", body)
+    if status == 409:
+        print(f"powderbot: refused: {data.get('error')}", file=sys.stderr)
+        return EXIT_FAILED
+    text = f"{data['material']}: {data['before_g']:.3f} g → {data['container_mass_g']:.3f} g"
+    _print(args, data, text)
     return EXIT_OK
 
 

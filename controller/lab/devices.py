@@ -11,7 +11,9 @@ from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
 from powderbot.drivers.settings import FrankyArmSettings, MtSicsSettings, RealSenseSettings, RobotiqRtuSettings
-from powderbot.drivers.sim.lab import build_sim_lab
+from powderbot.drivers.sim.lab import SimStock, build_sim_lab
+
+__all__ = ["SimStock", "build_devices"]  # SimStock: the daemon's simulated lab across jobs
 
 log = structlog.get_logger("powderbot.devices")
 S = TypeVar("S")

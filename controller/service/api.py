@@ -59,6 +59,17 @@ class HoldRequest(BaseModel):
     reason: str = Field(default="", max_length=500)
 
 
+class RefillRequest(BaseModel):
+    """Body of POST /refill: the operator refilled a simulated lab's source container."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    material: str = Field(min_length=1, max_length=100, description="powder name or alias")
+    mass_g: float | None = Field(
+        default=None, gt=0, le=1000, allow_inf_nan=False, description="grams now in it (default: the lab's fill)"
+    )
+
+
 class ApiError(Exception):
     def __init__(self, status: int, message: str, field: str | None = None, errors: list[dict] | None = None):
         super().__init__(message)
@@ -235,6 +246,16 @@ async def resume(request: web.Request) -> web.Response:
     return web.json_response(await request.app[DAEMON].resume())
 
 
+async def refill(request: web.Request) -> web.Response:
+    spec = validated(RefillRequest, await json_body(request))
+    try:
+        return web.json_response(request.app[DAEMON].refill(spec.material, spec.mass_g))
+    except JobRejected as exc:
+        raise ApiError(422, str(exc), exc.field) from None
+    except Conflict as exc:
+        raise ApiError(409, str(exc)) from None
+
+
 async def get_state(request: web.Request) -> web.Response:
     return web.json_response(request.app[DAEMON].snapshot())
 
@@ -355,6 +376,7 @@ def build_app(daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: Lo
     app.router.add_post("/abort", abort)
     app.router.add_post("/hold", hold)
     app.router.add_post("/resume", resume)
+    app.router.add_post("/refill", refill)
     app.router.add_get("/state", get_state)
     app.router.add_get("/statechart.svg", statechart_svg)
     app.router.add_get("/events", event_stream)
@@ -404,6 +426,7 @@ def openapi() -> dict[str, Any]:
     schemas = {
         "JobSubmission": JobSubmission.model_json_schema(),
         "HoldRequest": HoldRequest.model_json_schema(),
+        "RefillRequest": RefillRequest.model_json_schema(),
         "Error": {
             "type": "object",
             "required": ["error", "field", "errors"],
@@ -423,6 +446,11 @@ def openapi() -> dict[str, Any]:
                 "outcome": {"type": ["string", "null"]},
                 "note": {"type": ["string", "null"]},
                 "result": {"type": ["object", "null"]},
+                "sim": {
+                    "type": ["object", "null"],
+                    "description": "the simulated world the job ran in, to replay it: seed and starting container",
+                    "properties": {"seed": {"type": "integer"}, "container_mass_g": {"type": "number"}},
+                },
             },
         },
         "State": {
@@ -435,6 +463,11 @@ def openapi() -> dict[str, Any]:
                 "hold_pending": {"type": "boolean"},
                 "current_job": {"type": ["string", "null"]},
                 "queued": {"type": "integer"},
+                "containers_g": {
+                    "type": "object",
+                    "additionalProperties": {"type": "number"},
+                    "description": "grams in each simulated source container a job has used",
+                },
             },
         },
     }
@@ -507,6 +540,29 @@ def openapi() -> dict[str, Any]:
             "post": {
                 "summary": "leave held and carry on with the queue",
                 "responses": _responses(200, _ref("State"), "state", 400, 413),
+            }
+        },
+        "/refill": {
+            "post": {
+                "summary": "the operator refilled a simulated source container (the depletion alert asks for it)",
+                "requestBody": _body("RefillRequest", True),
+                "responses": _responses(
+                    200,
+                    {
+                        "type": "object",
+                        "required": ["material", "before_g", "container_mass_g"],
+                        "properties": {
+                            "material": {"type": "string"},
+                            "before_g": {"type": "number"},
+                            "container_mass_g": {"type": "number"},
+                        },
+                    },
+                    "{material, before_g, container_mass_g}",
+                    400,
+                    409,
+                    413,
+                    422,
+                ),
             }
         },
         "/state": {

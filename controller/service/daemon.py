@@ -5,10 +5,14 @@ happen, so a daemon killed mid-job finds the job `running` on its next start: it
 `interrupted` (with what its events say), starts the cell `held`, and moves nothing until an
 operator resumes; the queued jobs behind it are untouched and run after the resume.
 
-Each job gets a fresh `WeighingController` over devices built for its material (a new simulated
-world per job). The cell's statechart state outlives the job: the last job's controller stays the
-"cell" (idle or held) until the next job starts, and before the first job a `StandbyCell` runs the
-same chart. A job starts only from `idle`, so `held` always stops the queue.
+Each job gets a fresh `WeighingController` over devices built for its material. On a simulated
+arm the lab persists across jobs (`SimStock`): each job gets a new world and an empty vial, but
+its container starts where the last job of that material left it, and a job without a seed draws
+the next one from the lab's seed stream; the store records each job's seed and starting container
+(`sim`) so that it can be replayed. A depleted container stays depleted until an operator refills
+it (`refill`), which the depletion alert asks for. The cell's statechart state outlives the job:
+the last job's controller stays the "cell" (idle or held) until the next job starts, and before
+the first job a `StandbyCell` runs the same chart. A job starts only from `idle`, so `held` always stops the queue.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import structlog
 
 from powderbot.controller.controller import DispensePolicy, WeighingController, validate_request
 from powderbot.controller.lab.config import LabConfig
-from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.service.events import EventBus
@@ -93,6 +97,11 @@ class Daemon:
         self._shutdown_abort = False
         self._runner: asyncio.Task[None] | None = None
         self._job_task: asyncio.Task[None] | None = None
+        # The simulated lab across jobs; its seed stream continues after the jobs already stored.
+        self.stock: SimStock | None = (
+            SimStock(lab, jobs_seeded=store.count()) if lab.devices.arm.driver == "sim" else None
+        )
+        self._job_material: str | None = None  # the running job's material (refill must wait for it)
 
     # --- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -185,6 +194,30 @@ class Daemon:
         self._wake.set()
         return self.snapshot()
 
+    def refill(self, material_name: str, mass_g: float | None = None) -> dict[str, Any]:
+        """The operator refilled a source container: the simulated lab's container holds `mass_g`
+        (default: the lab file's fill) from the next job on. Never while a job uses that container."""
+        try:
+            material = self.library.get(material_name)
+        except ConfigError as exc:
+            raise JobRejected(str(exc), "material") from None
+        if self.stock is None:
+            raise Conflict("this lab's arm is real: refill the container by hand, then resume")
+        if self.current_job is not None and self._job_material == material.name:
+            raise Conflict(f"job {self.current_job} is using the {material.name} container: refill after it ends")
+        before_g = self.stock.container_mass_g(material)
+        try:
+            after_g = self.stock.refill(material, mass_g)
+        except ValueError as exc:
+            raise JobRejected(str(exc), "mass_g") from None
+        self._emit_for(None, "refill", material=material.name, before_g=before_g, container_mass_g=after_g)
+        log.info("container_refilled", material=material.name, before_g=before_g, container_mass_g=after_g)
+        return {"material": material.name, "before_g": before_g, "container_mass_g": after_g}
+
+    def containers(self) -> dict[str, float]:
+        """Grams in each simulated container a job has used (empty for a real lab)."""
+        return self.stock.snapshot() if self.stock is not None else {}
+
     # --- views ---------------------------------------------------------------------------------
     def job(self, job_id: str) -> dict[str, Any]:
         job = self.store.get(job_id)
@@ -204,6 +237,7 @@ class Daemon:
             "lab": self.lab.name,
             "simulated": self.lab.is_simulated,
             "speedup": getattr(self.clock, "speedup", 1.0),
+            "containers_g": self.containers(),
         }
 
     # --- the runner ----------------------------------------------------------------------------
@@ -234,17 +268,26 @@ class Daemon:
         request = JobRequest(**job["request"])
         status, note = "failed", None
         devices = None
+        world = None
         try:
             material = self.library.get(request.material)
+            self._job_material = material.name
+            seed, container_g = request.seed, None
+            if self.stock is not None:
+                seed = self.stock.next_seed() if seed is None else seed
+                container_g = self.stock.container_mass_g(material)
+                self.store.record_sim(request.id, {"seed": seed, "container_mass_g": container_g})
+                self._emit_for(request.id, "sim_world", seed=seed, container_mass_g=container_g)
 
             def build() -> Devices:
-                built = build_devices(self.lab, material, self.clock, seed=request.seed)
+                built = build_devices(self.lab, material, self.clock, seed=seed, container_mass_g=container_g)
                 if built.sim is not None:  # the camera-noise bank (~0.3 s of CPU), not in power_on
                     built.sim.camera.prepare()
                 return built
 
             # Building the devices (a simulated world, its camera-noise bank) is CPU work: off the loop.
             devices = await asyncio.to_thread(build)
+            world = devices.sim.world if devices.sim is not None and self.stock is not None else None
             if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
                 status, note = self._aborted_before_start(request)
                 return
@@ -265,14 +308,22 @@ class Daemon:
             self.controller = WeighingController(self.lab, devices, self.policy, self.events)
             self.cell = self.controller
             result = await self.controller.run_job(request)
+            if world is not None and self.stock is not None:
+                self.stock.keep(world)  # what was taken out stays out, whatever the outcome
+                world = None
             status = record_outcome(result, devices, self.store)
+            if result.outcome is Outcome.DEPLETED:
+                self._alert_refill(request.id, material.name)
             if self._shutdown_abort and result.outcome is Outcome.ABORTED:
                 note = "aborted by daemon shutdown"
         except Exception as exc:  # the job could not run (devices would not connect, …): record why
             note = f"{type(exc).__name__}: {exc}"
             log.exception("job_failed_to_run", job_id=request.id)
         finally:
+            if world is not None and self.stock is not None:  # the job failed after powder moved
+                self.stock.keep(world)
             self._starting = False
+            self._job_material = None
             if devices is not None:
                 await devices.close()
             self.store.set_status(request.id, status, note=note)
@@ -280,6 +331,21 @@ class Daemon:
             self.controller = None
             self.current_job = None
             self.abort_requested = False
+
+    def _alert_refill(self, job_id: str, material: str) -> None:
+        """The depletion alert asks for the operator's refill (then resume: the cell is held)."""
+        how = (
+            f"POST /refill {{\"material\": \"{material}\"}} or `powderbot refill --material {material}`"
+            if self.stock is not None
+            else "refill it by hand"
+        )
+        self._emit_for(
+            job_id,
+            "operator_alert",
+            alert="refill_needed",
+            material=material,
+            message=f"the {material} container is depleted: {how}, then resume",
+        )
 
     def _aborted_before_start(self, request: JobRequest) -> tuple[str, str]:
         """Record a job aborted while its devices were being built: nothing moved."""
@@ -310,7 +376,7 @@ class Daemon:
         await controller.abort_job()
         return job_id
 
-    def _emit_for(self, job_id: str, kind: str, **data: Any) -> None:
+    def _emit_for(self, job_id: str | None, kind: str, **data: Any) -> None:
         """Emit an event for `job_id` whatever job the controller is on (emit is synchronous)."""
         saved, self.events.job_id = self.events.job_id, job_id
         try:

@@ -59,6 +59,9 @@ class JobStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(f"PRAGMA synchronous={synchronous}")
         self._db.executescript(_SCHEMA)
+        columns = {row["name"] for row in self._db.execute("PRAGMA table_info(jobs)")}
+        if "sim" not in columns:  # a store from before the simulated lab's record (seed, container)
+            self._db.execute("ALTER TABLE jobs ADD COLUMN sim TEXT")
 
     def close(self) -> None:
         self._db.close()
@@ -92,6 +95,14 @@ class JobStore:
             "UPDATE jobs SET status='running', started_at=? WHERE id=? AND status='queued'", (time.time(), job_id)
         )
         return cursor.rowcount == 1
+
+    def record_sim(self, job_id: str, sim: dict[str, Any]) -> None:
+        """The simulated world a job ran in (its seed, the container it started with): to replay it."""
+        self._db.execute("UPDATE jobs SET sim=? WHERE id=?", (json.dumps(sim), job_id))
+
+    def count(self) -> int:
+        """Jobs ever stored (a restarted daemon's seed stream continues after them)."""
+        return int(self._db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0])
 
     def record_result(self, result: JobResult, status: str) -> None:
         self._db.execute(
@@ -152,4 +163,5 @@ def _job_row(row: sqlite3.Row) -> dict[str, Any]:
         "outcome": row["outcome"],
         "result": json.loads(row["result"]) if row["result"] else None,
         "note": row["note"],
+        "sim": json.loads(row["sim"]) if row["sim"] else None,
     }
