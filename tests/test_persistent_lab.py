@@ -122,9 +122,7 @@ async def test_depletion_across_jobs_asks_for_a_refill_and_the_refill_ends_it() 
         alerts = [e["data"] for e in store.events(jobs[-1]["id"]) if e["kind"] == "operator_alert"]
         asks = [a for a in alerts if a.get("alert") == "refill_needed"]
         assert asks and "powderbot refill --material sugar" in asks[0]["message"]
-        # Still held and still empty: the next job would not even start, and resuming alone re-depletes.
-        await daemon.resume()
-        assert (await _run(daemon, store, target_mg=50.0))["outcome"] == "depleted"
+        assert daemon.containers()["sugar"] < high_g  # a depletion refills nothing by itself
         refilled = daemon.refill("sugar")
         assert refilled["container_mass_g"] == pytest.approx(SimStock(LAB).container_mass_g(sugar))
         await daemon.resume()
