@@ -46,7 +46,9 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     tmp = tmp_path_factory.mktemp("sila")
     with daemon(tmp) as url:
         port, ca = free_port(), tmp / "ca.pem"
-        with powderbot_process(sila_args(url, port, "--ca-file", str(ca)), tmp / "sila.txt", "sila listening"):
+        with powderbot_process(
+            sila_args(url, port, "--ca-file", str(ca), "--seed", "1"), tmp / "sila.txt", "sila listening"
+        ):
             client = SilaClient("127.0.0.1", port, root_certs=ca.read_bytes())
             try:
                 yield Cell(url, client)

@@ -39,6 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--materials", type=Path, default=None, help="the daemon's --materials file, if it has one")
     p.add_argument("--name", default="powderbot", help="SiLA server name")
     p.add_argument("--uuid", default=None, help="SiLA server UUID (default: a new one each start)")
+    p.add_argument("--seed", type=int, default=None, help="simulated lab seed for every job (reproducible runs)")
     p.add_argument("--cert", type=Path, default=None, help="PEM certificate chain (with --key)")
     p.add_argument("--key", type=Path, default=None, help="PEM private key (with --cert)")
     p.add_argument(
@@ -62,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
         client.call("GET", "/state")
     except DaemonUnavailable as exc:  # not fatal: the daemon may start later; each call says so
         print(f"powderbot sila: warning: {exc}", file=sys.stderr)
-    server = build_server(client, library_with(args.materials).names(), name=args.name, uuid=args.uuid)
+    server = build_server(client, library_with(args.materials).names(), name=args.name, uuid=args.uuid, seed=args.seed)
     discovery = not args.no_discovery
     if args.insecure:
         server.start_insecure(args.host, args.port, enable_discovery=discovery)

@@ -72,11 +72,23 @@ class JobEnd:
         )
 
 
-def submit(client: Client, material: str, target_mg: float, tolerance_mg: float | None = None, label: str = "") -> str:
-    """Queue a job and return its id; a refusal (422) becomes JobRefused naming the field."""
+def submit(
+    client: Client,
+    material: str,
+    target_mg: float,
+    tolerance_mg: float | None = None,
+    label: str = "",
+    seed: int | None = None,
+) -> str:
+    """Queue a job and return its id; a refusal (422) becomes JobRefused naming the field.
+
+    `seed` fixes the simulated lab's world for the job (reproducible runs); real devices ignore it.
+    """
     body: dict[str, Any] = {"material": material, "target_mg": float(target_mg), "label": label}
     if tolerance_mg is not None:
         body["tolerance_mg"] = float(tolerance_mg)
+    if seed is not None:
+        body["seed"] = seed
     try:
         _, job = client.call("POST", "/jobs", body)
     except DaemonUnavailable as exc:

@@ -59,10 +59,11 @@ class RequestRefused(_FeatureError):
 class PowderDosingImpl(FeatureImplementationBase):
     """PowderDosing forwarded to the daemon; the materials list is the daemon's library."""
 
-    def __init__(self, parent_server: SilaServer, client: Client, materials: list[str]) -> None:
+    def __init__(self, parent_server: SilaServer, client: Client, materials: list[str], seed: int | None) -> None:
         super().__init__(parent_server=parent_server)
         self.client = client
         self.materials = list(materials)
+        self.seed = seed  # the simulated lab's seed for every job (reproducible runs), or None
 
     # --- properties -------------------------------------------------------------------------
     def get_CellState(self, *, metadata: MetadataDict) -> dict[str, Any]:
@@ -101,7 +102,12 @@ class PowderDosingImpl(FeatureImplementationBase):
         """Queue the job, relay its progress as intermediate responses, return how it ended."""
         try:
             job_id = submit(
-                self.client, Material, TargetMass, Tolerance or None, label=f"sila:{instance.execution_uuid}"
+                self.client,
+                Material,
+                TargetMass,
+                Tolerance or None,
+                label=f"sila:{instance.execution_uuid}",
+                seed=self.seed,
             )
         except JobRefused as exc:
             if exc.field == "material":
@@ -145,7 +151,7 @@ class PowderDosingImpl(FeatureImplementationBase):
 
 
 def build_server(
-    client: Client, materials: list[str], *, name: str = "powderbot", uuid: str | None = None
+    client: Client, materials: list[str], *, name: str = "powderbot", uuid: str | None = None, seed: int | None = None
 ) -> SilaServer:
     """A SiLA server with the PowderDosing feature over `client`'s daemon (not started)."""
     from importlib.metadata import version
@@ -158,5 +164,5 @@ def build_server(
         server_vendor_url="https://github.com/powderbot/powderbot",
         server_uuid=uuid,
     )
-    server.set_feature_implementation(PowderDosingFeature, PowderDosingImpl(server, client, materials))
+    server.set_feature_implementation(PowderDosingFeature, PowderDosingImpl(server, client, materials, seed))
     return server
