@@ -1,4 +1,4 @@
-"""Simulated lab speed: one 10-step dispense episode (target ≤ 5 ms) and one rendered frame (≤ 2 ms).
+"""Simulated lab speed: one 10-step dispense episode (target ≤ 5 ms) and one rendered frame (≤ 10 ms).
 
 Run: python bench/bench_sim.py
 """
@@ -45,11 +45,26 @@ def main() -> None:
         print(f"  dispense episode (10 steps, {name:5s}): {ms:.3f} ms   (target ≤ 5 ms)")
     sim = build_sim_lab(lab, library.get("flour"))
     sim.world.tool_place, sim.world.container_place = Place.GRIPPER, Place.STATION
-    sim.world.tcp = lab.locations.scoop_start.pose().with_position(0.5, 0.0, 0.11)
+    sim.world.tcp = lab.locations.scoop_start.pose().with_position(0.5125, 0.0, 0.11)
     sim.world.spoon.powder_mm3 = 50.0
     assert sim.world.spoon_visible()
-    empty_ms = _median_ms(sim.camera.render, 500)
-    print(f"  render 640×480 frame: {empty_ms:.3f} ms   (target ≤ 2 ms)")
+    sim.camera.render()  # ray-casts the static scene once (cached, shared between cameras)
+    steady_ms = _median_ms(sim.camera.render_with_depth, 300)
+    print(f"  render 640×480 frame + depth, same scoop: {steady_ms:.3f} ms   (target ≤ 10 ms)")
+    volumes = iter(np.linspace(20.0, 90.0, 10000))
+
+    def new_scoop() -> None:
+        sim.world.spoon.powder_mm3 = float(next(volumes))
+        sim.camera.render_with_depth()
+
+    scoop_ms = _median_ms(new_scoop, 100)
+    print(f"  first frame of a new scoop (heap re-shaded): {scoop_ms:.3f} ms")
+    t0 = time.perf_counter()
+    from powderbot.drivers.sim import render
+
+    cam = sim.camera
+    render.cast_static_scene(cam.pinhole, (500.0, 0.0), 23.0, 50.0, 40.0, 16.9, np.array([0.8, 0.8, 0.7]))
+    print(f"  static scene ray-cast (once per bed height): {(time.perf_counter() - t0) * 1000:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -159,12 +159,18 @@ class Scale(Protocol):
 
 @dataclass(frozen=True)
 class Frame:
-    """A colour frame (H×W×3 uint8, BGR) with optional depth aligned to it (H×W uint16)."""
+    """A colour frame (H×W×3 uint8, BGR) with optional depth aligned to it.
+
+    `depth` is the RealSense z16 image as the device sends it (H×W uint16, in the device's depth
+    units); `depth_mm` is depth already in millimetres (H×W float32, 0 where there is none), which
+    the simulated camera gives, so a consumer needs no device units. Stores may drop either.
+    """
 
     index: int
     timestamp_s: float
     color_bgr: np.ndarray
     depth: np.ndarray | None = field(default=None, compare=False)
+    depth_mm: np.ndarray | None = field(default=None, compare=False)
 
 
 @runtime_checkable

@@ -168,9 +168,29 @@ class MtSicsSettings(BalanceSettings):
 
 
 class SimCameraSettings(_Strict):
+    """The simulated D405: where it stands, its pinhole intrinsics and its exposure limits.
+
+    Pose: not measured on the authors' bench (the paper gives none). The camera sits 70 mm from the
+    lifted blade, the D405's minimum depth distance at 640×480 (datasheet: about 7 cm), so the spoon
+    is as large in the frame as this camera allows; it looks from the -y side, 30° below horizontal,
+    so the line of sight past the blade clears the container's far rim (the spoon is seen against
+    the bench, not the powder bed) while the far part of the bed stays visible below it.
+    Intrinsics: from the datasheet field of view (87° × 58° at 1280×720), for the 4:3 640×480
+    profile that the sensor crops from 960×720 and scales by 2/3: fx ≈ 674·2/3, fy ≈ 650·2/3.
+    A real unit reports its own (`rs.video_stream_profile.get_intrinsics()`).
+    """
+
     driver: Literal["sim"] = "sim"
     lux: float = Field(default=130.0, gt=0)
     fps: float = Field(default=30.0, gt=0)
+    position_m: tuple[float, float, float] = (0.5125, -0.0606, 0.145)
+    look_at_m: tuple[float, float, float] = (0.5125, 0.0, 0.110)  # the lifted blade (L = 25 mm)
+    fx_px: float = Field(default=450.0, gt=0)
+    fy_px: float = Field(default=433.0, gt=0)
+    cx_px: float = 320.0
+    cy_px: float = 240.0
+    exposure_max_ms: float = Field(default=33.0, gt=0)  # one frame period at 30 fps
+    gain_max: float = Field(default=15.5, ge=1.0)  # D405 colour gain 16–248 (×1–×15.5)
 
 
 class RealSenseSettings(_Strict):

@@ -21,7 +21,8 @@ def _loaded_spoon(volume_mm3: float):  # noqa: ANN202
     sim = build_sim_lab(LAB, builtin_library().get("semolina"))
     world = sim.world
     world.tool_place, world.container_place = Place.GRIPPER, Place.STATION
-    world.tcp = LAB.locations.scoop_start.pose().with_position(0.5, 0.0, 0.11)
+    # Where the scoop leaves the blade for the camera: the stroke's end (L = 25 mm), lifted 40 mm.
+    world.tcp = LAB.locations.scoop_start.pose().with_position(0.5125, 0.0, 0.11)
     world.spoon.powder_mm3 = volume_mm3
     return sim
 

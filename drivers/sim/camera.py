@@ -1,8 +1,11 @@
-"""Simulated fixed camera: renders 640×480 BGR frames of the spatula and the container.
+"""Simulated fixed D405: renders 640×480 BGR frames and aligned depth (mm) of the scoop station.
 
-The powder's colour fills an area of the spoon ROI that grows with the scooped volume
-(`physics.fill_fraction_percent`); the container ROI shows the powder bed, or the container's
-floor once it is empty. Lighting of 40, 130 and 700 lux changes brightness, colour cast and noise.
+The scene is rendered, not drawn from the fill estimator's formula (`drivers/sim/render.py`): the
+load on the blade is a heap at the powder's angle of repose holding the world's spoon volume, with
+its lumps; the blade and handle are steel with highlights; the container shows its bed at the
+world's surface height, or its floor once empty. All of it is projected through a pinhole model
+of the D405 at the pose in `SimCameraSettings`. Illuminance switches ceiling fixtures (shading and
+shadows change), auto-exposure and white balance follow it, and sensor noise grows with gain.
 """
 
 from __future__ import annotations
@@ -17,31 +20,12 @@ from powderbot.drivers.errors import DeviceTimeout
 from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.settings import SimCameraSettings
-from powderbot.drivers.sim import physics
+from powderbot.drivers.sim import physics, render
 from powderbot.drivers.sim.world import PowderWorld
 
-BENCH_BGR = (92, 98, 104)
-CONTAINER_FLOOR_BGR = (228, 230, 232)  # the white plastic floor of an empty container
-BLADE_BGR = (150, 148, 146)
-SPOON_SHADE = 0.93  # the gripper shades the spatula a little relative to the container
-NOISE_BANK = 6  # pre-drawn sensor-noise frames, picked at random per frame
-NOISE_TILE = (127, 163)
-EDGE_JITTER = 0.04  # relative sd of the visible powder area between frames
-
-
-def lighting(lux: float) -> tuple[float, np.ndarray, float]:
-    """Brightness gain, BGR colour cast and sensor noise (8-bit σ) at an illuminance.
-
-    Auto-exposure compensates most of the light level; what is left is a warm cast and more
-    noise in dim light, a cool cast and slight over-exposure in bright light.
-    """
-    u = float(np.clip(math.log(lux / 130.0) / math.log(700.0 / 130.0), -1.5, 1.5))
-    gain = (lux / 130.0) ** 0.08
-    warm = np.array([0.92, 1.0, 1.07])  # at 40 lux (u ≈ -0.7)
-    cool = np.array([1.05, 1.0, 0.95])  # at 700 lux (u = 1)
-    cast = 1.0 + (cool - 1.0) * u if u >= 0 else 1.0 + (warm - 1.0) * (-u / 0.7)
-    sigma = 1.5 + 2.5 * math.sqrt(130.0 / lux)
-    return gain, cast, sigma
+TREMBLE_MM = 0.05  # sd of the blade's position between frames: the arm at standstill, servoing
+CACHE_LIMIT = 64  # entries per cache; beyond it the oldest go (a long run meets many bed heights)
+_SHARED_SCENES: dict[tuple, render.StaticScene] = {}  # ray-cast scenes (~0.3 s each), across cameras
 
 
 class SimCamera:
@@ -61,8 +45,25 @@ class SimCamera:
         self.index = 0
         self.stalled = False
         self.drop_next = 0
-        self._base_cache: dict[tuple[float, bool], np.ndarray] = {}
+        st = settings
+        self.pinhole = render.Pinhole.look_at(
+            np.array(st.position_m) * 1000.0,
+            np.array(st.look_at_m) * 1000.0,
+            st.fx_px,
+            st.fy_px,
+            st.cx_px,
+            st.cy_px,
+            camera.width_px,
+            camera.height_px,
+        )
+        self._scenes: dict[float, render.StaticScene] = {}
+        self._exposures: dict[tuple[float, float], tuple[render.Exposure, np.ndarray]] = {}
+        self._bases: dict[tuple, np.ndarray] = {}
+        self._clouds: dict[tuple, tuple[render.SpoonCloud, np.ndarray]] = {}
         self._noise: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._depth_noise: list[np.ndarray] = []
+        self._sigma_key: float | None = None
+        self._sigma = np.zeros(0, np.float32)
 
     def prepare(self) -> None:
         """Draw the sensor-noise bank (~0.3 s of CPU) now, not in the middle of a job; idempotent.
@@ -92,7 +93,8 @@ class SimCamera:
             if waited >= timeout_s:
                 raise DeviceTimeout(self.name, f"no frame within {timeout_s:.2f} s (frames dropped)")
         self.index += 1
-        return Frame(self.index, self.clock.now(), self.render())
+        colour, depth = self.render_with_depth()
+        return Frame(self.index, self.clock.now(), colour, depth_mm=depth)
 
     async def stream(self) -> AsyncIterator[Frame]:
         """Frames at the camera's rate for as long as the caller keeps iterating."""
@@ -100,75 +102,233 @@ class SimCamera:
             yield await self.frame()
 
     # --- rendering ------------------------------------------------------------------------------
-    def _tint(self, bgr: tuple[int, int, int] | np.ndarray, shade: float = 1.0) -> tuple[float, ...]:
-        gain, cast, _ = lighting(self.lux)
-        return tuple(float(v) for v in np.clip(np.asarray(bgr, float) * cast * gain * shade, 0, 255))
+    def _bed_key_mm(self) -> float:
+        """Bed height rounded to 0.1 mm: the static scene is re-cast only when the bed visibly moves."""
+        return round(self.world.surface_height_mm(), 1)
 
-    def _base(self) -> np.ndarray:
-        """Bench and container, cached per lighting and whether the container still shows powder."""
-        has_powder = self.world.surface_height_mm() > 0.3
-        key = (self.lux, has_powder)
-        if key not in self._base_cache:
-            cam = self.camera
-            frame = np.empty((cam.height_px, cam.width_px, 3), np.uint8)
-            frame[:] = np.array(self._tint(BENCH_BGR), np.uint8)
-            x, y, w, h = cam.container_roi.as_tuple()
-            centre = (x + w // 2, y + h // 2)
-            radius = int(max(w, h) * 0.9)
-            cv2.circle(frame, centre, radius + 6, self._tint((200, 200, 200)), -1)  # rim
-            inside = self.world.material.color_bgr if has_powder else CONTAINER_FLOOR_BGR
-            cv2.circle(frame, centre, radius, self._tint(inside), -1)
-            self._base_cache[key] = frame
-        return self._base_cache[key]
+    def _scene(self, bed_mm: float) -> render.StaticScene:
+        if bed_mm not in self._scenes:
+            lab = self.world.lab
+            st = self.settings
+            centre = (lab.locations.scoop_station.x_m * 1000.0, lab.locations.scoop_station.y_m * 1000.0)
+            # Shared between cameras of the same lab: experiments build one sim lab per trial.
+            key = (
+                st.position_m,
+                st.look_at_m,
+                st.fx_px,
+                st.fy_px,
+                st.cx_px,
+                st.cy_px,
+                self.camera.width_px,
+                self.camera.height_px,
+                centre,
+                lab.container.inner_radius_mm,
+                lab.container.bottom_z_m,
+                lab.container.depth_mm,
+                bed_mm,
+                self.world.material.color_rgb,
+            )
+            if key not in _SHARED_SCENES:
+                _trim(_SHARED_SCENES, 8)
+                _SHARED_SCENES[key] = render.cast_static_scene(
+                    self.pinhole,
+                    centre,
+                    lab.container.inner_radius_mm,
+                    lab.container.bottom_z_m * 1000.0,
+                    lab.container.depth_mm,
+                    bed_mm,
+                    render.srgb_to_linear(self.world.material.color_rgb).astype(np.float32),
+                )
+            _trim(self._scenes, 4)
+            self._scenes[bed_mm] = _SHARED_SCENES[key]
+        return self._scenes[bed_mm]
+
+    def _exposure(self, bed_mm: float) -> tuple[render.Exposure, np.ndarray]:
+        """Auto-exposure and white balance metered on the static scene, and its 8-bit frame."""
+        key = (self.lux, bed_mm)
+        if key not in self._exposures:
+            scene, light = self._scene(bed_mm), render.lighting_at(self.lux)
+            n = len(light.directions)
+            radiance = scene.albedo * render.irradiance(scene.normals, light, scene.visibility[..., :n])
+            mean_rgb = radiance.reshape(-1, 3).mean(axis=0)
+            exposure_ms, gain = render.auto_exposure(mean_rgb, self.settings.exposure_max_ms, self.settings.gain_max)
+            scale = render.sensor_fraction_per_lux(exposure_ms, gain)
+            grey_world = mean_rgb[1] / mean_rgb
+            wb = 1.0 + render.AWB_STRENGTH * (grey_world - 1.0)
+            exp = render.Exposure(exposure_ms, gain, scale, wb, render.noise_sigma_8bit(gain))
+            _trim(self._exposures, CACHE_LIMIT)
+            self._exposures[key] = (exp, render.encode_srgb8(radiance * (scale * wb)))
+        return self._exposures[key]
+
+    def exposure(self) -> render.Exposure:
+        """What auto-exposure chose for the scene as it is now (tests and the docs read it)."""
+        return self._exposure(self._bed_key_mm())[0]
+
+    def _spoon_outline_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """Blade rectangle (with the heap's height) and handle, in world mm, for shadow casting."""
+        tcp = self.world.tcp
+        length, width = physics.BLADE_LENGTH_MM, physics.BLADE_WIDTH_MM
+        top = 2.0
+        blade = np.array([[sx * length / 2, sy * width / 2, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, top)])
+        rise = math.radians(render.HANDLE_RISE_DEG)
+        r = render.HANDLE_RADIUS_MM
+        ends = [(-length / 2 - s * math.cos(rise), r + s * math.sin(rise)) for s in (0.0, render.HANDLE_LENGTH_MM)]
+        handle = np.array([[x, sy * r, z] for x, z in ends for sy in (-1, 1)])
+        centre = np.array(tcp.position()) * 1000.0
+        return (
+            render.blade_to_world(blade, centre, tcp.pitch_deg, tcp.yaw_deg),
+            render.blade_to_world(handle, centre, tcp.pitch_deg, tcp.yaw_deg),
+        )
+
+    def _base(self, bed_mm: float, spoon: bool) -> np.ndarray:
+        """The static frame with the spatula's shadows on bed and bench, cached per pose to 0.5 mm."""
+        tcp = self.world.tcp
+        pose = (
+            round(tcp.x_m * 2000),
+            round(tcp.y_m * 2000),
+            round(tcp.z_m * 2000),
+            round(tcp.pitch_deg),
+            round(tcp.yaw_deg),
+        )
+        key = (self.lux, bed_mm, spoon, pose if spoon else None)
+        if key in self._bases:
+            return self._bases[key]
+        exp, static8 = self._exposure(bed_mm)
+        frame = static8.copy()
+        if spoon:
+            scene, light = self._scene(bed_mm), render.lighting_at(self.lux)
+            h, w = frame.shape[:2]
+            lab = self.world.lab
+            planes = ((2, lab.container.bottom_z_m * 1000.0 + max(bed_mm, 0.0)), (0, lab.container.bottom_z_m * 1000.0))
+            lit = scene.visibility[..., : len(light.directions)].copy()
+            touched = np.zeros((h, w), bool)
+            surface_z = scene.points_mm[..., 2]
+            for i, direction in enumerate(light.directions):
+                mask = np.zeros((h, w), np.uint8)
+                for outline in self._spoon_outline_mm():
+                    for _, z_plane in planes:
+                        cv2.fillPoly(mask, [render.shadow_polygon_px(self.pinhole, outline, direction, z_plane)], 1)
+                on_plane = (
+                    mask.astype(bool) & (scene.normals[..., 2] > 0.99) & (surface_z < self.world.tcp.z_m * 1000.0)
+                )
+                lit[on_plane, i] = 0.0
+                touched |= on_plane
+            if touched.any():
+                radiance = scene.albedo[touched] * render.irradiance(scene.normals[touched], light, lit[touched])
+                frame[touched] = render.encode_srgb8(radiance * (exp.scale * exp.wb_rgb))
+        _trim(self._bases, CACHE_LIMIT)
+        self._bases[key] = frame
+        return frame
+
+    def _spoon_colours(self) -> tuple[render.SpoonCloud, np.ndarray]:
+        """The load's surface points and their shaded 8-bit colours, cached per load, light and pitch."""
+        spoon, material, tcp = self.world.spoon, self.world.material, self.world.tcp
+        lumps = tuple(round(m, 4) for m in spoon.lumps_mg)
+        key = (
+            round(spoon.volume_mm3(material), 3),
+            lumps,
+            self.lux,
+            self._bed_key_mm(),
+            round(tcp.pitch_deg, 1),
+            round(tcp.yaw_deg, 1),
+        )
+        if key in self._clouds:
+            return self._clouds[key]
+        cloud = render.spoon_cloud(
+            spoon.volume_mm3(material),
+            list(spoon.lumps_mg),
+            material.density_mg_per_mm3,
+            physics.heap_angle_deg(material),
+            render.srgb_to_linear(material.color_rgb),
+            physics.BLADE_LENGTH_MM,
+            physics.BLADE_WIDTH_MM,
+            physics.BOWL_DEPTH_MM,
+            seed=hash(lumps) & 0xFFFFFFFF,
+        )
+        exp, _ = self._exposure(self._bed_key_mm())
+        light = render.lighting_at(self.lux)
+        centre = np.array(tcp.position()) * 1000.0
+        world_pts = render.blade_to_world(cloud.points_mm, centre, tcp.pitch_deg, tcp.yaw_deg)
+        normals = render.blade_to_world(cloud.normals, np.zeros(3), tcp.pitch_deg, tcp.yaw_deg)
+        view = self.pinhole.position_mm - world_pts
+        view /= np.linalg.norm(view, axis=1, keepdims=True)
+        radiance = cloud.albedo * render.irradiance(normals, light)
+        radiance[cloud.metal] += render.specular(normals[cloud.metal], view[cloud.metal], light)
+        colours = render.encode_srgb8(radiance * (exp.scale * exp.wb_rgb))
+        _trim(self._clouds, CACHE_LIMIT)
+        self._clouds[key] = (cloud, colours)
+        return cloud, colours
 
     def _noise_pair(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.lux not in self._noise:
-            _, _, sigma = lighting(self.lux)
+            sigma = self.exposure().noise_sigma_8bit
             h, w = self.camera.height_px, self.camera.width_px
             noise_rng = np.random.default_rng(self.world.seed + 7919)
             pairs = []
-            for _ in range(NOISE_BANK):
+            for _ in range(render.NOISE_BANK):
                 # A tile of odd size repeated over the frame: cheap to draw, no visible seams in an ROI.
-                tile = noise_rng.standard_normal((NOISE_TILE[0], NOISE_TILE[1], 3), dtype=np.float32)
-                reps = (-(-h // NOISE_TILE[0]), -(-w // NOISE_TILE[1]), 1)
+                tile = noise_rng.standard_normal((render.NOISE_TILE[0], render.NOISE_TILE[1], 3), dtype=np.float32)
+                reps = (-(-h // render.NOISE_TILE[0]), -(-w // render.NOISE_TILE[1]), 1)
                 scaled = np.tile(tile, reps)[:h, :w] * sigma
                 pairs.append((np.clip(scaled, 0, 255).astype(np.uint8), np.clip(-scaled, 0, 255).astype(np.uint8)))
+            _trim(self._noise, 4)
             self._noise[self.lux] = pairs
+            if not self._depth_noise:
+                for _ in range(render.NOISE_BANK):
+                    tile = noise_rng.standard_normal(render.NOISE_TILE, dtype=np.float32)
+                    reps2 = (-(-h // render.NOISE_TILE[0]), -(-w // render.NOISE_TILE[1]))
+                    self._depth_noise.append(np.tile(tile, reps2)[:h, :w].copy())
         return self._noise[self.lux][k]
 
     def render(self) -> np.ndarray:
         """One BGR frame of the scene as it is now."""
-        frame = self._base().copy()
-        if self.world.spoon_visible():
-            self._draw_spoon(frame)
-        k = int(self.world.camera_rng.integers(NOISE_BANK))
+        return self.render_with_depth()[0]
+
+    def render_with_depth(self) -> tuple[np.ndarray, np.ndarray]:
+        """One BGR frame and its aligned depth (float32 mm along the optical axis, 0 = no depth)."""
+        bed_mm = self._bed_key_mm()
+        scene = self._scene(bed_mm)
+        visible = self.world.spoon_visible()
+        frame = self._base(bed_mm, visible).copy()
+        depth = scene.depth_mm.copy()
+        if visible:
+            self._draw_spoon(frame, depth)
+        rng = self.world.camera_rng
+        k = int(rng.integers(render.NOISE_BANK))
         plus, minus = self._noise_pair(k)
         cv2.add(frame, plus, dst=frame)
         cv2.subtract(frame, minus, dst=frame)
-        return frame
+        # Stereo depth error grows as Z²: σ_Z = Z²·σ_d / (f·B), from the static scene's depth (cached).
+        depth += self._depth_sigma(bed_mm) * self._depth_noise[k]
+        depth[depth < render.DEPTH_MIN_MM] = 0.0
+        return frame, depth
 
-    def _draw_spoon(self, frame: np.ndarray) -> None:
-        x, y, w, h = self.camera.spoon_roi.as_tuple()
-        cx, cy = x + w // 2, y + h // 2
-        bw, bh = int(w * 0.46), int(h * 0.44)
-        cv2.ellipse(frame, (cx, cy), (bw, bh), 0, 0, 360, self._tint(BLADE_BGR, SPOON_SHADE), -1)
-        percent = physics.fill_fraction_percent(self.world.spoon_volume_mm3())
-        area_px = percent / 100.0 * w * h
-        if area_px < 1.0:
-            return
-        # The spatula trembles a little on the arm and the heap's edge shimmers: each frame's blob
-        # differs by a few per cent in area and a pixel or two in place (why Algorithm 1 averages).
-        rng = self.world.camera_rng
-        area_px *= float(np.clip(rng.normal(1.0, EDGE_JITTER), 0.85, 1.15))
-        cx += int(rng.integers(-1, 2))
-        cy += int(rng.integers(-1, 2))
-        b = math.sqrt(area_px / (math.pi * 1.6))
-        a = 1.6 * b
-        colour = self._tint(self.world.material.color_bgr, SPOON_SHADE)
-        cv2.ellipse(frame, (cx, cy), (max(1, round(a)), max(1, round(b))), 0, 0, 360, colour, -1)
-        lumps = self.world.spoon.lumps_mg
-        for i, lump in enumerate(lumps[:6]):
-            r = max(2, int(2.0 * lump ** (1 / 3)))
-            angle = 2 * math.pi * i / max(len(lumps), 1)
-            centre = (int(cx + 0.5 * a * math.cos(angle)), int(cy + 0.5 * b * math.sin(angle)))
-            cv2.circle(frame, centre, r, self._tint(self.world.material.color_bgr, SPOON_SHADE * 0.9), -1)
+    def _depth_sigma(self, bed_mm: float) -> np.ndarray:
+        if self._sigma_key != bed_mm:
+            z = self._scene(bed_mm).depth_mm
+            self._sigma = (
+                z * z * np.float32(render.DISPARITY_NOISE_PX / (self.pinhole.fx_px * render.STEREO_BASELINE_MM))
+            )
+            self._sigma_key = bed_mm
+        return self._sigma
+
+    def _draw_spoon(self, frame: np.ndarray, depth: np.ndarray) -> None:
+        cloud, colours = self._spoon_colours()
+        tcp = self.world.tcp
+        # The blade trembles a little on the arm: each frame's edges land on slightly different pixels.
+        jitter = self.world.camera_rng.normal(0.0, TREMBLE_MM, 3)
+        centre = np.array(tcp.position()) * 1000.0 + jitter
+        pts = render.blade_to_world(cloud.points_mm, centre, tcp.pitch_deg, tcp.yaw_deg)
+        u, v, z = self.pinhole.project(pts)
+        pix, win = render.splat(u, v, z, self.camera.width_px, self.camera.height_px)
+        flat_depth = depth.reshape(-1)
+        front = z[win] < flat_depth[pix]
+        pix, win = pix[front], win[front]
+        frame.reshape(-1, 3)[pix] = colours[win]
+        flat_depth[pix] = z[win]
+
+
+def _trim(cache: dict, limit: int) -> None:
+    """Drop the oldest entries so a cache holds fewer than `limit`."""
+    while len(cache) >= limit:
+        cache.pop(next(iter(cache)))
