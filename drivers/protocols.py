@@ -197,3 +197,38 @@ class Clock(Protocol):
     def timeout(self, seconds: float) -> AbstractAsyncContextManager[object]:
         """An async context manager that raises TimeoutError after `seconds` of robot time."""
         ...
+
+
+@dataclass(frozen=True)
+class AudioBlock:
+    """Consecutive mono samples of a microphone, in full-scale units (±1), and when they began.
+
+    `start_s` is on the same clock as the other devices' timestamps, so audio lines up with
+    scale readings and arm motions in a recorded session.
+    """
+
+    start_s: float
+    sample_rate_hz: int
+    samples: np.ndarray = field(compare=False)  # float32, shape (n,)
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.samples) / self.sample_rate_hz
+
+
+@runtime_checkable
+class Microphone(Protocol):
+    """A contact microphone that streams audio; `read` returns the next samples in order, none lost.
+
+    The controller reads it at its own pace (about 20 Hz); the driver buffers in between and
+    raises DeviceTimeout if no audio arrives in time (a disconnected interface).
+    """
+
+    name: str
+    sample_rate_hz: int
+
+    async def connect(self) -> None: ...
+    async def close(self) -> None: ...
+    async def read(self, duration_s: float, timeout_s: float = 1.0) -> AudioBlock:
+        """The next `duration_s` of audio after the previous read (waits until it has been recorded)."""
+        ...

@@ -1,0 +1,1 @@
+"""Audio estimate of poured mass at runtime: spectrogram features and the ONNX estimators (numpy + onnxruntime)."""

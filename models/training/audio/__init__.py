@@ -1,0 +1,1 @@
+"""Training and evaluation of the audio mass estimators (torch, extra `train`)."""
