@@ -52,6 +52,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="method of Tables 2–3 (default adaptive-dual)",
     )
     p.add_argument("--seed", type=int, default=None, help="simulated lab seed (default: lab file)")
+    p.add_argument(
+        "--container-mass-g",
+        type=float,
+        default=None,
+        help="simulated container's starting grams (default: full); with --seed, replays a daemon job's `sim`",
+    )
     p.add_argument("--realtime", action="store_true", help="run the simulated lab in real time")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
@@ -99,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
 async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argparse.Namespace) -> JobResult:  # noqa: ANN001
     events = EventBus(store, log_events=False)
     policy = load_policy(lab.dispense.policy_model, _lab_dir(args.lab))
-    devices = build_devices(lab, material, LoopClock(), seed=request.seed)
+    devices = build_devices(lab, material, LoopClock(), seed=request.seed, container_mass_g=args.container_mass_g)
     if args.record is not None:
         devices = start_recording(
             devices,
