@@ -26,8 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--materials", type=Path, default=None, help="TOML with extra [[material]] tables")
     ds.add_argument("--out", type=Path, default=DEFAULT_DATA)
-    ds.add_argument("--heldout-out", type=Path, default=DEFAULT_HELDOUT,
-                    help="clips of the held-out TOML powders (models/training/audio/heldout_powders.toml)")
+    ds.add_argument(
+        "--heldout-out",
+        type=Path,
+        default=DEFAULT_HELDOUT,
+        help="clips of the held-out TOML powders (models/training/audio/heldout_powders.toml)",
+    )
     ds.set_defaults(func=_run_dataset)
 
     tr = sub.add_parser("train", help="train estimators on 70%% of each powder and export them for the runtime")
@@ -43,8 +47,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ev.add_argument("--heldout", type=Path, default=DEFAULT_HELDOUT)
     ev.add_argument("--model", action="append", default=None)
-    ev.add_argument("--protocol", action="append", choices=("lolo", "lomo", "curve"), default=None,
-                    help="side protocols besides the all-powder one (default: all three)")
+    ev.add_argument(
+        "--protocol",
+        action="append",
+        choices=("lolo", "lomo", "curve"),
+        default=None,
+        help="side protocols besides the all-powder one (default: all three)",
+    )
     ev.add_argument("--lomo", action="append", default=None, help="powders to hold out (default: every powder)")
     ev.add_argument("--epochs", type=int, default=40, help="epochs of the main models")
     ev.add_argument("--side-epochs", type=int, default=15, help="epochs in the cross-validation protocols")
@@ -76,8 +85,9 @@ def _run_dataset(args: argparse.Namespace) -> int:
     library = library_with(args.materials)
     dataset.generate([library.get(n) for n in library.names()], args.clips_per_powder, args.seed, args.out)
     heldout_toml = Path(dataset.__file__).with_name("heldout_powders.toml")
-    dataset.generate(load_materials_file(heldout_toml), max(50, args.clips_per_powder // 2), args.seed + 1,
-                     args.heldout_out)
+    dataset.generate(
+        load_materials_file(heldout_toml), max(50, args.clips_per_powder // 2), args.seed + 1, args.heldout_out
+    )
     print(f"wrote {args.out} and {args.heldout_out}")
     return 0
 
@@ -91,7 +101,14 @@ def _run_train(args: argparse.Namespace) -> int:
     tr, va, te = split(ds, args.seed)
     out: dict[str, dict[str, object]] = {}
     for name in args.model or MODELS:
-        f = fit(name, ds.x[tr], ds.mass_mg[tr], ds.x[va], ds.mass_mg[va], TrainConfig(max_epochs=args.epochs, seed=args.seed))
+        f = fit(
+            name,
+            ds.x[tr],
+            ds.mass_mg[tr],
+            ds.x[va],
+            ds.mass_mg[va],
+            TrainConfig(max_epochs=args.epochs, seed=args.seed),
+        )
         path = export(f, args.out_dir, ds.material_names)
         sel = ds.mass_mg[te] > EMPTY_MG
         err = rmse(f.final(ds.x[te][sel]), ds.mass_mg[te][sel])
@@ -110,12 +127,17 @@ def _run_eval(args: argparse.Namespace) -> int:
     ds = AudioDataset.load(args.data)
     heldout = AudioDataset.load(args.heldout) if args.heldout.exists() else None
     report, fitted = evaluate.run_all(
-        ds, heldout, TrainConfig(max_epochs=args.epochs, seed=args.seed), _log,
-        models=tuple(args.model or MODELS), quick_cfg=TrainConfig(max_epochs=args.side_epochs, patience=4, seed=args.seed),
-        lomo=args.lomo, protocols=("all", *(args.protocol or ("lolo", "lomo", "curve"))),
+        ds,
+        heldout,
+        TrainConfig(max_epochs=args.epochs, seed=args.seed),
+        _log,
+        models=tuple(args.model or MODELS),
+        quick_cfg=TrainConfig(max_epochs=args.side_epochs, patience=4, seed=args.seed),
+        lomo=args.lomo,
+        protocols=("all", *(args.protocol or ("lolo", "lomo", "curve"))),
     )
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    for name, f in fitted.items():  # the all-powder models, ready for the runtime
+    for f in fitted.values():  # the all-powder models, ready for the runtime
         export(f, args.out_dir / "models", ds.material_names)
     text = json.dumps(asdict(report), indent=2)
     (args.out_dir / "report.json").write_text(text)
@@ -146,8 +168,12 @@ def _run_pour(args: argparse.Namespace) -> int:
     summary: dict[str, dict[str, float]] = {}
     for m in materials:
         errs = np.array([t.error_mg for t in trials if t.material == m.name])
-        summary[m.name] = {"mean_error_mg": float(errs.mean()), "sd_error_mg": float(errs.std()),
-                           "rmse_mg": float(np.sqrt(np.mean(errs**2))), "trials": float(len(errs))}
+        summary[m.name] = {
+            "mean_error_mg": float(errs.mean()),
+            "sd_error_mg": float(errs.std()),
+            "rmse_mg": float(np.sqrt(np.mean(errs**2))),
+            "trials": float(len(errs)),
+        }
     if args.figure is not None:
         from powderbot.models.training.audio import figures
 
@@ -156,6 +182,8 @@ def _run_pour(args: argparse.Namespace) -> int:
         print(json.dumps({"per_powder": summary, "trials": [asdict(t) for t in trials]}, indent=2))
     else:
         for name, s in summary.items():
-            print(f"{name}: error {s['mean_error_mg']:+.2f} ± {s['sd_error_mg']:.2f} mg (RMSE {s['rmse_mg']:.2f}, "
-                  f"{int(s['trials'])} pours)")
+            print(
+                f"{name}: error {s['mean_error_mg']:+.2f} ± {s['sd_error_mg']:.2f} mg (RMSE {s['rmse_mg']:.2f}, "
+                f"{int(s['trials'])} pours)"
+            )
     return 0

@@ -9,6 +9,7 @@ order, so no sample is lost or repeated between the controller's reads.
 from __future__ import annotations
 
 import asyncio
+import importlib
 import threading
 from collections import deque
 from typing import Any
@@ -46,9 +47,10 @@ class SoundDeviceMicrophone:
 
     async def connect(self) -> None:
         try:
-            import sounddevice as sd  # lazy: PortAudio is only needed with a real microphone
+            # lazy: PortAudio is only needed with a real microphone (extra `audio`)
+            sd: Any = importlib.import_module("sounddevice")
         except (ImportError, OSError) as exc:
-            raise DeviceFault(self.name, f"sounddevice/PortAudio not available ({exc}); pip install '.[audio]'") from exc
+            raise DeviceFault(self.name, f"sounddevice/PortAudio unavailable ({exc}); pip install '.[audio]'") from exc
         channels = self.settings.channel + 1
         try:
             self._stream = sd.InputStream(

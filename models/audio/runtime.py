@@ -20,7 +20,7 @@ from powderbot.drivers.errors import PowderbotError
 from powderbot.models.audio import features as F
 
 HIDDEN_STATE = 64  # width of the recurrent state in the exported step models
-SHIPPED_MODEL = "sumgru_small.onnx"  # under 1 MB, trained by `powderbot audio train`
+SHIPPED_MODEL = "audio_sumgru.onnx"  # in powderbot.models (package data), under 1 MB, from `powderbot audio train`
 
 
 class AudioModelError(PowderbotError):
@@ -29,7 +29,7 @@ class AudioModelError(PowderbotError):
 
 def shipped_model_path(name: str = SHIPPED_MODEL) -> Path:
     """A small trained SumGRU shipped with the package (for tests and the simulated lab)."""
-    return Path(str(resources.files("powderbot.models.audio").joinpath(name)))
+    return Path(str(resources.files("powderbot.models").joinpath(name)))
 
 
 def _session(path: Path) -> ort.InferenceSession:

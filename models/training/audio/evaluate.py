@@ -65,8 +65,9 @@ class Report:
     notes: list[str] = field(default_factory=list)
 
 
-def all_materials(ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, report: Report,
-                  log: Callable[[str], None]) -> dict[str, Fitted]:
+def all_materials(
+    ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, report: Report, log: Callable[[str], None]
+) -> dict[str, Fitted]:
     tr, va, te = split(ds, cfg.seed)
     fitted: dict[str, Fitted] = {}
     y = ds.mass_mg[te]
@@ -88,18 +89,27 @@ def all_materials(ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, r
             for i, powder in enumerate(ds.material_names)
         }
         report.by_level[name] = {
-            f"{lo:g}-{hi:g} mg" if hi < 1e8 else f">{lo:g} mg": rmse(pred[(y > lo) & (y <= hi)], y[(y > lo) & (y <= hi)])
+            f"{lo:g}-{hi:g} mg" if hi < 1e8 else f">{lo:g} mg": rmse(
+                pred[(y > lo) & (y <= hi)], y[(y > lo) & (y <= hi)]
+            )
             for lo, hi in MASS_LEVELS_MG
         }
         kinds = ds.kind[te]
-        report.by_kind[name] = {k: rmse(pred[nonempty & (kinds == k)], y[nonempty & (kinds == k)])
-                                for k in ("pour", "step")}
+        report.by_kind[name] = {
+            k: rmse(pred[nonempty & (kinds == k)], y[nonempty & (kinds == k)]) for k in ("pour", "step")
+        }
         log(f"all materials: {name}: RMSE {report.rmse_mg[name]:.2f} mg ({report.train_seconds[name]:.0f} s)")
     return fitted
 
 
-def leave_one_level_out(ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, report: Report,
-                        log: Callable[[str], None], folds: int = 5) -> None:
+def leave_one_level_out(
+    ds: AudioDataset,
+    models: tuple[str, ...],
+    cfg: TrainConfig,
+    report: Report,
+    log: Callable[[str], None],
+    folds: int = 5,
+) -> None:
     """Fold k holds each powder's non-empty clips between its (20k)th and (20k+20)th mass percentile."""
     fold = np.full(len(ds.mass_mg), -1)
     for m in np.unique(ds.material):
@@ -118,8 +128,14 @@ def leave_one_level_out(ds: AudioDataset, models: tuple[str, ...], cfg: TrainCon
     report.leave_one_level_out = {n: float(np.mean(v)) for n, v in errs.items()}
 
 
-def leave_one_material_out(ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, report: Report,
-                           log: Callable[[str], None], held_out: list[str]) -> None:
+def leave_one_material_out(
+    ds: AudioDataset,
+    models: tuple[str, ...],
+    cfg: TrainConfig,
+    report: Report,
+    log: Callable[[str], None],
+    held_out: list[str],
+) -> None:
     rng = np.random.default_rng(cfg.seed)
     for powder in held_out:
         m = ds.material_names.index(powder)
@@ -130,19 +146,29 @@ def leave_one_material_out(ds: AudioDataset, models: tuple[str, ...], cfg: Train
         for name in models:
             f = _fit(name, ds, tr, va, cfg)
             report.leave_one_material_out[powder][name] = rmse(f.final(ds.x[te]), ds.mass_mg[te])
-        log(f"leave-one-material-out {powder}: " + ", ".join(
-            f"{n} {v:.1f}" for n, v in report.leave_one_material_out[powder].items()))
+        log(
+            f"leave-one-material-out {powder}: "
+            + ", ".join(f"{n} {v:.1f}" for n, v in report.leave_one_material_out[powder].items())
+        )
 
 
 def heldout_powders(fitted: dict[str, Fitted], heldout: AudioDataset, report: Report) -> None:
     """TOML powders no model was trained on, on the all-powder models."""
     for i, powder in enumerate(heldout.material_names):
         sel = (heldout.material == i) & (heldout.mass_mg > EMPTY_MG)
-        report.heldout_powders[powder] = {n: rmse(f.final(heldout.x[sel]), heldout.mass_mg[sel]) for n, f in fitted.items()}
+        report.heldout_powders[powder] = {
+            n: rmse(f.final(heldout.x[sel]), heldout.mass_mg[sel]) for n, f in fitted.items()
+        }
 
 
-def learning_curve(ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, report: Report,
-                   log: Callable[[str], None], sizes: tuple[int, ...]) -> None:
+def learning_curve(
+    ds: AudioDataset,
+    models: tuple[str, ...],
+    cfg: TrainConfig,
+    report: Report,
+    log: Callable[[str], None],
+    sizes: tuple[int, ...],
+) -> None:
     tr, va, te = split(ds, cfg.seed)
     sel = ds.mass_mg[te] > EMPTY_MG
     rng = np.random.default_rng(cfg.seed + 1)
@@ -154,7 +180,10 @@ def learning_curve(ds: AudioDataset, models: tuple[str, ...], cfg: TrainConfig, 
         for name in models:
             f = _fit(name, ds, order[:size], va, cfg)
             report.learning_curve[str(size)][name] = rmse(f.final(ds.x[te][sel]), ds.mass_mg[te][sel])
-        log(f"learning curve n={size}: " + ", ".join(f"{n} {v:.1f}" for n, v in report.learning_curve[str(size)].items()))
+        log(
+            f"learning curve n={size}: "
+            + ", ".join(f"{n} {v:.1f}" for n, v in report.learning_curve[str(size)].items())
+        )
 
 
 def real_time(fitted: dict[str, Fitted], ds: AudioDataset, report: Report, seed: int) -> np.ndarray:
@@ -177,10 +206,18 @@ def real_time(fitted: dict[str, Fitted], ds: AudioDataset, report: Report, seed:
     return pours
 
 
-def run_all(ds: AudioDataset, heldout: AudioDataset | None, cfg: TrainConfig, log: Callable[[str], None], *,
-            models: tuple[str, ...] = MODELS, quick_cfg: TrainConfig | None = None,
-            lomo: list[str] | None = None, sizes: tuple[int, ...] = (125, 500, 1000), protocols: tuple[str, ...] = (
-                "all", "lolo", "lomo", "curve")) -> tuple[Report, dict[str, Fitted]]:
+def run_all(
+    ds: AudioDataset,
+    heldout: AudioDataset | None,
+    cfg: TrainConfig,
+    log: Callable[[str], None],
+    *,
+    models: tuple[str, ...] = MODELS,
+    quick_cfg: TrainConfig | None = None,
+    lomo: list[str] | None = None,
+    sizes: tuple[int, ...] = (125, 500, 1000),
+    protocols: tuple[str, ...] = ("all", "lolo", "lomo", "curve"),
+) -> tuple[Report, dict[str, Fitted]]:
     report = Report()
     fitted = all_materials(ds, models, cfg, report, log)
     real_time(fitted, ds, report, cfg.seed)

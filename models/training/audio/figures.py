@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from powderbot.models.training.audio.evaluate import Report
 from powderbot.models.training.audio.train import Fitted
 
 
-def _plt():  # type: ignore[no-untyped-def]
+def _plt() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -104,7 +105,7 @@ def real_time(fitted: dict[str, Fitted], ds: AudioDataset, pours: np.ndarray, ou
     return out
 
 
-def pour_to_mass(trials: list, out: Path) -> Path:  # type: ignore[type-arg]
+def pour_to_mass(trials: list[Any], out: Path) -> Path:
     """Fig. 3.11: commanded against poured mass, per powder."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.5, 4))

@@ -10,6 +10,8 @@ form (`ridge.py`), not torch.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -104,9 +106,10 @@ class StepModel(nn.Module):
         super().__init__()
         self.net, self.name = net, name
 
-    def forward(self, frame: torch.Tensor, h: torch.Tensor, c: torch.Tensor, total: torch.Tensor):  # type: ignore[no-untyped-def]
+    def forward(self, frame: torch.Tensor, h: torch.Tensor, c: torch.Tensor,
+                total: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         x = frame[:, None, :]
-        net = self.net
+        net: Any = self.net
         if self.name == "sumfc":
             step = net.net(x)[:, 0, 0] * (MASS_SCALE_MG / 10.0)
             total = total + step

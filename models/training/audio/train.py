@@ -89,7 +89,7 @@ def fit_net(name: str, x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndar
     rng = np.random.default_rng(cfg.seed)
     fitted = Fitted(name, net=net)
     best_err, best_state, since = float("inf"), copy.deepcopy(net.state_dict()), 0
-    for epoch in range(cfg.max_epochs):
+    for _ in range(cfg.max_epochs):
         net.train()
         order = rng.permutation(len(x))
         for i in range(0, len(order), cfg.batch_size):
