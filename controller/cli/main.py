@@ -19,6 +19,7 @@ from powderbot.controller.cli import (
     fill,
     policy,
     replay,
+    scoopmodel,
     sila,
     sim,
     statechart,
@@ -28,7 +29,7 @@ from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, E
 from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
-COMMANDS = [sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila]
+COMMANDS = [sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, scoopmodel]
 
 
 

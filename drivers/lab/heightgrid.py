@@ -81,3 +81,53 @@ class CameraPose:
         level = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
         tilt = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(t), -np.sin(t)], [0.0, np.sin(t), np.cos(t)]])
         return CameraPose(tilt @ level, np.array([x_mm, y_mm, height_mm], dtype=float))
+
+
+_NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
+
+
+def _shifted(a: np.ndarray, dy: int, dx: int, fill: float | bool) -> np.ndarray:
+    """out[i, j] = a[i + dy, j + dx], `fill` beyond the edge."""
+    out = np.full_like(a, fill)
+    n0, n1 = a.shape
+    out[max(0, -dy) : n0 - max(0, dy), max(0, -dx) : n1 - max(0, dx)] = a[
+        max(0, dy) : n0 - max(0, -dy), max(0, dx) : n1 - max(0, -dx)
+    ]
+    return out
+
+
+def fill_outside(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Copy each masked-out cell from its nearest inside neighbour (by repeated dilation)."""
+    out = np.where(mask, values, np.nan).astype(float)
+    known = mask.copy()
+    for _ in range(values.shape[0]):
+        if known.all():
+            break
+        acc = np.zeros_like(out)
+        cnt = np.zeros_like(out)
+        for dy, dx in _NEIGHBOURS:
+            v = _shifted(np.where(known, out, 0.0), dy, dx, 0.0)
+            k = _shifted(known, dy, dx, False)
+            acc += np.where(k, v, 0.0)
+            cnt += k
+        grow = ~known & (cnt > 0)
+        out[grow] = acc[grow] / cnt[grow]
+        known = known | grow
+    return np.where(known, out, 0.0)
+
+
+def bilinear(field: np.ndarray, grid: ContainerGrid, x_mm: np.ndarray | float, y_mm: np.ndarray | float) -> np.ndarray:
+    """Bilinear interpolation of a grid field at container-frame points (clamped at the grid's edge)."""
+    iy, ix = grid.index_of(x_mm, y_mm)
+    n = grid.n
+    iy = np.clip(iy, 0.0, n - 1.0)
+    ix = np.clip(ix, 0.0, n - 1.0)
+    y0 = np.clip(np.floor(iy).astype(int), 0, n - 2)
+    x0 = np.clip(np.floor(ix).astype(int), 0, n - 2)
+    fy, fx = iy - y0, ix - x0
+    return (
+        field[y0, x0] * (1 - fy) * (1 - fx)
+        + field[y0, x0 + 1] * (1 - fy) * fx
+        + field[y0 + 1, x0] * fy * (1 - fx)
+        + field[y0 + 1, x0 + 1] * fy * fx
+    )

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from powderbot.drivers.lab.heightgrid import CameraPose, ContainerGrid, PinholeIntrinsics
+from powderbot.drivers.lab.heightgrid import CameraPose, ContainerGrid, PinholeIntrinsics, bilinear, fill_outside
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.sim import physics
 
@@ -300,43 +300,6 @@ def _resample(pts: np.ndarray, step_mm: float) -> np.ndarray:
         return pts[:1]
     u = np.linspace(0.0, s[-1], max(2, int(math.ceil(s[-1] / step_mm)) + 1))
     return np.stack([np.interp(u, s, pts[:, k]) for k in range(3)], axis=1)
-
-
-def fill_outside(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Copy each masked-out cell from its nearest inside neighbour (by repeated dilation)."""
-    out = np.where(mask, values, np.nan).astype(float)
-    known = mask.copy()
-    for _ in range(values.shape[0]):
-        if known.all():
-            break
-        acc = np.zeros_like(out)
-        cnt = np.zeros_like(out)
-        for dy, dx, _ in _DIRECTIONS:
-            v = _shift(np.where(known, out, 0.0), dy, dx, 0.0)
-            k = _shift(known, dy, dx, False)
-            acc += np.where(k, v, 0.0)
-            cnt += k
-        grow = ~known & (cnt > 0)
-        out[grow] = acc[grow] / cnt[grow]
-        known = known | grow
-    return np.where(known, out, 0.0)
-
-
-def bilinear(field: np.ndarray, grid: ContainerGrid, x_mm: np.ndarray | float, y_mm: np.ndarray | float) -> np.ndarray:
-    """Bilinear interpolation of a grid field at container-frame points (clamped at the grid's edge)."""
-    iy, ix = grid.index_of(x_mm, y_mm)
-    n = grid.n
-    iy = np.clip(iy, 0.0, n - 1.0)
-    ix = np.clip(ix, 0.0, n - 1.0)
-    y0 = np.clip(np.floor(iy).astype(int), 0, n - 2)
-    x0 = np.clip(np.floor(ix).astype(int), 0, n - 2)
-    fy, fx = iy - y0, ix - x0
-    return (
-        field[y0, x0] * (1 - fy) * (1 - fx)
-        + field[y0, x0 + 1] * (1 - fy) * fx
-        + field[y0 + 1, x0] * fy * (1 - fx)
-        + field[y0 + 1, x0 + 1] * fy * fx
-    )
 
 
 # --- depth rendering -----------------------------------------------------------------------------

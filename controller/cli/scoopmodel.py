@@ -1,0 +1,119 @@
+"""`powderbot scoopmodel data|train|eval`: the height-map scoop model of issue 16 (thesis Chapter 2).
+
+`data` samples random strokes on the simulated bed; `train` (extra `train`: torch) fits the
+two-branch net and exports ONNX; `eval` runs the ONNX model (onnxruntime only) against the
+geometric baseline and plans scoops with CEM. Heavy imports happen inside the run functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_DATA = Path("out/scoopmodel/data.npz")
+DEFAULT_MODEL = Path("out/scoopmodel/scoopmodel.onnx")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    sm = subparsers.add_parser("scoopmodel", help="the height-map scoop model: data, train, eval (issue 16)")
+    sub = sm.add_subparsers(dest="scoopmodel_command", metavar="SCOOPMODEL_COMMAND", required=True)
+
+    data = sub.add_parser("data", help="random strokes on simulated beds in many states (progress bar)")
+    data.add_argument("--per-material", type=int, default=600, help="samples per powder (default 600)")
+    data.add_argument("--seed", type=int, default=16)
+    data.add_argument("--out", type=Path, default=DEFAULT_DATA)
+    _common(data)
+    data.set_defaults(func=_run_data)
+
+    train = sub.add_parser("train", help="train the CNN + dense net with torch and export ONNX")
+    train.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    train.add_argument("--out", type=Path, default=DEFAULT_MODEL)
+    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--learning-curve", type=Path, default=None, help="also train on subsets; write JSON here")
+    _common(train)
+    train.set_defaults(func=_run_train)
+
+    ev = sub.add_parser("eval", help="RMSE vs the geometric baseline and planned-scoop error per powder")
+    ev.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ev.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    ev.add_argument("--trials", type=int, default=60, help="planned scoops per powder and predictor (default 60)")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--learning-curve", type=Path, default=None, help="JSON written by train --learning-curve")
+    ev.add_argument("--figures", type=Path, default=None, help="write scoopmodel_*.png here")
+    _common(ev)
+    ev.set_defaults(func=_run_eval)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--lab", type=Path, default=None, help="lab file for the [scoop] ranges (default: the sim lab)")
+    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    p.add_argument("--only", nargs="*", default=None, help="powders to use (default: all in the library)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _setup(args: argparse.Namespace):  # noqa: ANN202
+    from powderbot.controller.experiments.grid import SWEEPS
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.lab.materials import library_with
+    from powderbot.models.scoopmodel.planner import ActionRanges
+
+    lab = load_lab(args.lab)
+    s = lab.scoop
+    lengths = SWEEPS["length_mm"]
+    ranges = ActionRanges(
+        pitch_deg=(s.pitch_min_deg, s.pitch_max_deg),
+        depth_mm=(s.depth_min_mm, s.depth_max_mm),
+        length_mm=(min(lengths), max(lengths)),
+    )
+    library = library_with(args.materials)
+    names = args.only or [m.name for m in library.materials]
+    return ranges, {library.get(n).name: library.get(n) for n in names}
+
+
+def _print(result: object, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(json.dumps(result, indent=1)[:4000])
+
+
+def _run_data(args: argparse.Namespace) -> int:
+    from powderbot.models.training.scoopmodel.pipeline import make_data
+
+    ranges, materials = _setup(args)
+    _print(make_data(list(materials.values()), args.per_material, args.seed, ranges, args.out), args.json)
+    return 0
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print("powderbot: error: scoopmodel train needs the `train` extra (pip install '.[train]')", file=sys.stderr)
+        return 2
+    from powderbot.models.training.scoopmodel.pipeline import learning_curve, train_and_export
+    from powderbot.models.training.scoopmodel.train import TrainConfig
+
+    _, materials = _setup(args)
+    config = TrainConfig(epochs=args.epochs, seed=args.seed)
+    report = train_and_export(args.data, args.out, materials, config)
+    if args.learning_curve is not None:
+        curve = learning_curve(args.data, args.out.parent, materials, config)
+        args.learning_curve.parent.mkdir(parents=True, exist_ok=True)
+        args.learning_curve.write_text(json.dumps(curve, indent=2))
+        report["learning_curve"] = curve
+    _print(report, args.json)
+    return 0
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from powderbot.models.training.scoopmodel.pipeline import evaluate_all
+
+    ranges, materials = _setup(args)
+    curve = json.loads(args.learning_curve.read_text()) if args.learning_curve else None
+    report = evaluate_all(args.data, args.model, materials, args.trials, args.seed, ranges, args.figures, curve)
+    _print(report, args.json)
+    return 0
