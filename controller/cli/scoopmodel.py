@@ -89,9 +89,9 @@ def _run_data(args: argparse.Namespace) -> int:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    try:
-        import torch  # noqa: F401
-    except ImportError:
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
         print("powderbot: error: scoopmodel train needs the `train` extra (pip install '.[train]')", file=sys.stderr)
         return 2
     from powderbot.models.training.scoopmodel.pipeline import learning_curve, train_and_export
