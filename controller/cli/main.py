@@ -11,6 +11,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from powderbot.controller.cli import (
+    audio,
     camera,
     daemon,
     doctor,
@@ -29,7 +30,9 @@ from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, E
 from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
-COMMANDS = [sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, scoopmodel]
+COMMANDS = [
+    sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, audio, scoopmodel
+]
 
 
 
