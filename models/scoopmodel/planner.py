@@ -108,7 +108,7 @@ def plan_scoop(
     evaluated = 0
     it = 0
     for it in range(1, iterations + 1):
-        if it == 1:
+        if best is None:  # uniform until something feasible turns up
             cand = rng.uniform(lo, hi, size=(samples * 3, 6))
         else:
             cand = np.clip(rng.normal(mean, sd, size=(samples, 6)), lo, hi)

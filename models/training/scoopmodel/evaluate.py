@@ -82,7 +82,11 @@ def planned_scoop_errors(
     for k in range(trials):
         bed = initial_bed(grid, material, BED_STATES[k % len(BED_STATES)], rng, ranges, constraints)
         goal = float(rng.uniform(*goal_range_mg))
-        plan = plan_scoop(predictor, bed.height_mm, bed.mask, goal, constraints, rng, ranges=ranges)
+        try:
+            plan = plan_scoop(predictor, bed.height_mm, bed.mask, goal, constraints, rng, ranges=ranges)
+        except ValueError:  # no feasible stroke at all on this bed: what should raise the depletion alert
+            unreachable += 1
+            continue
         unreachable += not plan.reachable
         a = plan.action
         result = bed.scoop(eqn1_path_mm(a.x_mm, a.y_mm, a.z_mm, a.depth_mm, a.length_mm), a.pitch_deg, material, rng)
