@@ -106,8 +106,9 @@ def plan_scoop(
     mean, sd = (lo + hi) / 2.0, (hi - lo) / 2.0
     best: tuple[float, np.ndarray, float] | None = None
     evaluated = 0
-    it = 0
+    rounds = 0
     for it in range(1, iterations + 1):
+        rounds = it
         if best is None:  # uniform until something feasible turns up
             cand = rng.uniform(lo, hi, size=(samples * 3, 6))
         else:
@@ -131,7 +132,7 @@ def plan_scoop(
     if best is None:
         raise ValueError("no feasible scoop: the container, ranges and constraints leave no room for a stroke")
     error, action, predicted = best
-    return ScoopPlan(ScoopAction.from_array(action), predicted, error, error <= tolerance_mg, it, evaluated)
+    return ScoopPlan(ScoopAction.from_array(action), predicted, error, error <= tolerance_mg, rounds, evaluated)
 
 
 def _to_actions(cand: np.ndarray, height_mm: np.ndarray, valid: np.ndarray, grid: ContainerGrid) -> np.ndarray:
