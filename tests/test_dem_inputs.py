@@ -156,7 +156,8 @@ def test_spatula_is_watertight_with_the_measured_dimensions():
     bowl = np.array([p for t in tris for p in t if p[0] > -d.outer_length_mm / 2 + 1e-9])
     assert bowl[:, 0].max() == pytest.approx(d.outer_length_mm / 2)
     assert bowl[:, 1].max() - bowl[:, 1].min() == pytest.approx(d.outer_width_mm)
-    assert bowl[:, 2].min() == pytest.approx(-d.outer_depth_mm)
+    assert bowl[:, 2].min() == pytest.approx(0.0)  # the TCP is the bowl's lowest point
+    assert max(p[2] for t in mesh._rim(d) for p in t) == 0.0  # rim built at 0, then raised by outer_depth
     assert d.cavity_volume_mm3() == pytest.approx(66.0, rel=0.05)  # dem.md: about 66 mm³
 
 
@@ -191,10 +192,9 @@ def test_heap_angle_of_a_synthetic_cone():
 
 
 def test_scooped_counts_only_what_is_inside_the_bowl():
-    tcp = (0.01, 0.0, 0.06)
-    atoms = _atoms([0.01, 0.012, 0.01, 0.01 - 0.02], [0.0, 0.001, 0.0035, 0.0], [0.0595, 0.062, 0.0595, 0.0605])
-    atoms["z"] = np.append(atoms["z"][:3], 0.0605)
-    below = _atoms([0.01], [0.0], [0.06 - 0.0040])  # stuck under the bowl
+    tcp = (0.01, 0.0, 0.06)  # bowl bottom; the rim is 3 mm higher
+    atoms = _atoms([0.01, 0.012, 0.01, 0.01 - 0.02], [0.0, 0.001, 0.0035, 0.0], [0.0625, 0.065, 0.0625, 0.0635])
+    below = _atoms([0.01], [0.0], [0.06 - 0.0009])  # stuck under the bowl
     assert jobs.in_bowl(atoms, tcp).tolist() == [True, True, False, False]
     assert not jobs.in_bowl(below, tcp).any()
 
@@ -297,3 +297,14 @@ def test_smoke_small_heap_runs_in_liggghts(tmp_path: Path):
     assert 100 < out["n_particles"] < 1000
     assert 0.3 < out["packing_fraction"] < 0.7
     assert runner.liggghts_version().startswith("LIGGGHTS")
+
+
+def test_scoop_csv_export(tmp_path: Path):
+    rec = {"key": "scoop|SiO2|p40|d15|l25|s0", "powder": "SiO2", "seed": 0, "ok": True, "wall_s": 40.0,
+           "input_sha256": "0" * 64, "settings": {"pitch_deg": 40.0, "depth_mm": 15.0, "length_mm": 25.0},
+           "result": {"scooped_mg": 50.0, "scooped_spheres": 9, "carried_mg": 50.0, "n_particles": 2800,
+                      "bed_bulk_density_g_cm3": 1.6, "actions": [{"released_mg": 5.0}, {"released_mg": 2.5}]}}
+    (tmp_path / "scoop.jsonl").write_text(json.dumps(rec) + "\n")
+    rows = (cli.export_csv(tmp_path)).read_text().splitlines()
+    assert rows[0].startswith("powder,seed,pitch_deg")
+    assert rows[1].startswith("SiO2,0,40.0,15.0,25.0,True,50.0,9,50.0,7.5")

@@ -22,7 +22,7 @@ MU_S = 0.8
 MU_S_SENS = (0.5, 1.0)  # sensitivity in sliding friction, at MU_R_GRID[1]
 MU_R_GRID = (0.1, 0.3, 0.6, 1.0)
 MU_R_COHESIVE = 0.3  # rolling friction kept for the cohesive powders
-CED_GRID = (6000.0, 12000.0, 24000.0, 48000.0)  # J/m³ at REF_DENSITY
+CED_GRID = (12000.0, 24000.0, 48000.0, 96000.0, 192000.0)  # J/m³ at REF_DENSITY
 # With E ∝ ρ_p and cohesion ∝ ρ_p every force scales with the particle density, so angle and packing
 # do not depend on it: one grid at a reference density serves every powder, and the cohesion is
 # carried as energy density per kg/m³ of particle density.
@@ -88,11 +88,11 @@ def stage2_jobs() -> list[sweep.Job]:
 def choose(recs: list[dict]) -> dict[str, dict[str, object]]:
     """Chosen (μ_s, μ_r, cohesion per density) per powder from the grids, with local sensitivities.
 
-    Rule: rolling friction alone where the cohesionless curve reaches the angle (to within 1°),
-    otherwise μ_r = MU_R_COHESIVE and the cohesion that reaches it.
+    Rule: rolling friction alone where the cohesionless curve reaches the angle, otherwise
+    μ_r = MU_R_COHESIVE and the cohesion that reaches it.
     """
     mur, ang, _ = cohesionless_curve(recs)
-    reach = max(ang) - 1.0
+    reach = max(ang)
     sens_mus = [r for r in _ok(recs, stage="grid", rolling_friction=MU_R_GRID[1]) if r["dem"]["cohesion_j_m3"] == 0]
     by_mus = sorted((r["dem"]["friction"], r["result"]["angle_deg"]) for r in sens_mus)
     dth_dmus = (by_mus[-1][1] - by_mus[0][1]) / (by_mus[-1][0] - by_mus[0][0]) if len(by_mus) > 1 else float("nan")
@@ -186,15 +186,24 @@ def summarise(chosen: dict[str, dict[str, object]], recs: list[dict]) -> dict[st
     return chosen
 
 
+def _current(path: Path, job_list: list[sweep.Job]) -> list[dict]:
+    """Records of exactly these jobs (same key and input hash): stale runs never enter a choice."""
+    want = {(j.key, j.sha256()) for j in job_list}
+    return [r for r in sweep.read_records(path) if (r.get("key"), r.get("input_sha256")) in want]
+
+
 def calibrate(data_dir: Path, workers: int = 2, timeout_s: float = 300.0, progress: bool = True) -> dict:
     """Run (or resume) the grids, the bed packing and the verification; write calibration.json."""
     heap = data_dir / "heap.jsonl"
-    sweep.run_sweep(stage1_jobs() + stage2_jobs(), heap, workers=workers, timeout_s=timeout_s, progress=progress)
-    chosen = choose(sweep.read_records(heap))
-    sweep.run_sweep(bed_jobs(chosen), heap, workers=workers, timeout_s=timeout_s, progress=progress)
-    chosen = with_density(chosen, sweep.read_records(heap))
-    sweep.run_sweep(verify_jobs(chosen), heap, workers=workers, timeout_s=timeout_s, progress=progress)
-    result = summarise(chosen, sweep.read_records(heap))
+    grid = stage1_jobs() + stage2_jobs()
+    sweep.run_sweep(grid, heap, workers=workers, timeout_s=timeout_s, progress=progress)
+    chosen = choose(_current(heap, grid))
+    beds = bed_jobs(chosen)
+    sweep.run_sweep(beds, heap, workers=workers, timeout_s=timeout_s, progress=progress)
+    chosen = with_density(chosen, _current(heap, beds))
+    ver = verify_jobs(chosen)
+    sweep.run_sweep(ver, heap, workers=workers, timeout_s=timeout_s, progress=progress)
+    result = summarise(chosen, _current(heap, ver))
     (data_dir / "calibration.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result
 

@@ -50,6 +50,28 @@ def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None
     return out
 
 
+def export_csv(data_dir: Path) -> Path:
+    """scoop.csv: one row per scoop run (the JSONL keeps the episodes and the full DEM parameters)."""
+    import csv
+
+    from powderbot.controller.experiments.dem import sweep
+
+    out = data_dir / "scoop.csv"
+    cols = ["powder", "seed", "pitch_deg", "depth_mm", "length_mm", "ok", "scooped_mg", "scooped_spheres",
+            "carried_mg", "released_total_mg", "bed_bulk_density_g_cm3", "n_particles", "wall_s", "input_sha256"]
+    with out.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for r in sweep.read_records(data_dir / "scoop.jsonl"):
+            res, s = r.get("result", {}), r["settings"]
+            released = sum(a["released_mg"] for a in res.get("actions", [])) if res.get("actions") else ""
+            w.writerow([r["powder"], r["seed"], s["pitch_deg"], s["depth_mm"], s["length_mm"], r["ok"],
+                        res.get("scooped_mg", ""), res.get("scooped_spheres", ""), res.get("carried_mg", ""),
+                        round(released, 3) if released != "" else "", res.get("bed_bulk_density_g_cm3", ""),
+                        res.get("n_particles", ""), r["wall_s"], r["input_sha256"]])
+    return out
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from powderbot.controller.experiments.dem import calibrate
 
@@ -73,7 +95,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         committer = sweep.GitCommitter(repo, [str(data)], args.commit_every,
                                        "DEM sweep: scoop/tilt-shake records as they arrive (issue 14)")
     sweep.run_sweep(job_list, data / "scoop.jsonl", workers=args.workers, timeout_s=args.timeout,
-                    on_record=(lambda rec: committer.maybe()) if committer else None)
+                    on_record=(lambda rec: (export_csv(data), committer.maybe())) if committer else None)
+    export_csv(data)
     if committer:
         committer.maybe(force=True)
     return 0
@@ -98,7 +121,23 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:  # ty
             p.add_argument("--repo", default=".", help="repository to commit in")
 
 
+def _stop_on_signal() -> None:
+    """SIGTERM/SIGINT: kill our own LIGGGHTS ranks before exiting (worker threads cannot)."""
+    import os
+    import signal
+
+    from powderbot.controller.experiments.dem import runner
+
+    def handler(signum: int, frame: object) -> None:
+        runner.stop_all()
+        os._exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _stop_on_signal()
     parser = argparse.ArgumentParser(prog="powderbot-dem")
     register_dem_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["dem", *(argv if argv is not None else __import__("sys").argv[1:])])

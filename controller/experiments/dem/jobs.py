@@ -107,7 +107,7 @@ def in_bowl(atoms: dict[str, np.ndarray], tcp: tuple[float, float, float]) -> np
     d = mesh.SpatulaDims()
     a, b = d.outer_length_mm / 2000.0, d.outer_width_mm / 2000.0
     fx = ((atoms["x"] - tcp[0]) / a) ** 2 + ((atoms["y"] - tcp[1]) / b) ** 2
-    dz = atoms["z"] - tcp[2]
+    dz = atoms["z"] - tcp[2] - d.outer_depth_mm / 1000.0  # height above the rim (the TCP is the bowl's bottom)
     return (fx <= 1.0) & (dz > -d.cavity_depth_mm / 1000.0) & (dz < 0.015)
 
 
@@ -168,6 +168,8 @@ def reduce_heap(workdir: Path, setup: templates.HeapSetup = HEAP) -> dict[str, o
     heap = runner.last_frame(workdir / "heap.dump")
     phi = runner.packing_fraction(filled, setup.tube_radius_m, 0.6 * setup.fill_height_m)
     height_mm = float((heap["z"] + heap["radius"]).max()) * 1e3
+    if height_mm > 1.1 * setup.fill_height_m * 1e3:
+        raise ValueError(f"column lifted with the tube (top at {height_mm:.1f} mm): no heap formed")
     return {"angle_deg": round(runner.heap_angle_deg(heap), 3), "packing_fraction": round(phi, 4),
             "n_particles": int(len(filled["x"])), "heap_height_mm": round(height_mm, 2)}
 

@@ -1,7 +1,9 @@
 """Parametric spatula and heap-test tube as ASCII STL, from measured dimensions (shared/reference/dem.md).
 
-The spatula is built in the tool frame: origin at the tool centre point (TCP) = centre of the bowl's
-rim, +x towards the tip, +z out of the bowl's opening. It is one closed shell (a thin elliptical bowl
+The spatula is built in the tool frame: origin at the tool centre point (TCP) = the lowest point of
+the bowl (where it meets the powder first, so eqn (1)'s depth is the bowl's depth below point A and
+D = 17 mm still clears the floor), +x towards the tip, +z out of the bowl's opening; the rim is at
+z = outer_depth_mm. It is one closed shell (a thin elliptical bowl
 with a flat rim, wall 0.3 mm) plus a closed flat handle behind it, so each body is watertight. Poses
 follow `ToolPose`: positive pitch tilts the tip down (a right-handed rotation about +y).
 """
@@ -102,7 +104,8 @@ def spatula_triangles(dims: SpatulaDims = SpatulaDims()) -> list[Triangle]:
         np.array([x_back - dims.handle_length_mm, -dims.handle_width_mm / 2, 0.0]),
         np.array([x_back + 0.5, dims.handle_width_mm / 2, dims.handle_thickness_mm]),
     )
-    return _rim(dims) + inner + outer + handle
+    lift = np.array([0.0, 0.0, dims.outer_depth_mm])
+    return [tuple(p + lift for p in t) for t in _rim(dims) + inner + outer + handle]  # type: ignore[misc]
 
 
 def pose_matrix(pitch_deg: float) -> np.ndarray:

@@ -20,6 +20,13 @@ from pathlib import Path
 import numpy as np
 
 LIGGGHTS = "liggghts"
+_LIVE: set[subprocess.Popen[bytes]] = set()  # running ranks, so a stopped sweep leaves no orphans
+
+
+def stop_all() -> None:
+    """Kill the LIGGGHTS processes this process started (e.g. on SIGTERM)."""
+    for proc in list(_LIVE):
+        proc.kill()
 
 
 @dataclass
@@ -83,10 +90,16 @@ def run_liggghts(job: JobFiles, workdir: Path, timeout_s: float, nice: int = 10,
     if nice and shutil.which("nice"):
         cmd = ["nice", "-n", str(nice), *cmd]
     t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=workdir, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _LIVE.add(proc)
     try:
-        proc = subprocess.run(cmd, cwd=workdir, env=_env(), timeout=timeout_s, capture_output=True)
+        proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
         return RunResult(False, time.monotonic() - t0, workdir, f"timeout after {timeout_s:.0f} s")
+    finally:
+        _LIVE.discard(proc)
     wall = time.monotonic() - t0
     screen = (workdir / "screen.txt").read_text(errors="replace") if (workdir / "screen.txt").exists() else ""
     err = re.search(r"^ERROR.*$", screen, re.M)
@@ -135,28 +148,32 @@ def last_frame(path: Path) -> dict[str, np.ndarray]:
 
 
 def heap_angle_deg(atoms: dict[str, np.ndarray], bin_m: float = 0.0015, sectors: int = 8) -> float:
-    """Slope of the heap's free surface. The surface height per radial bin is the median over
-    azimuthal sectors of the highest sphere top (robust to a single lump); the slope is fitted where
-    the surface lies between 20 % and 80 % of the heap height (excludes the rounded top and the toe)."""
+    """Angle of the heap's outer flank, the median over azimuthal sectors.
+
+    Per sector the surface is the highest sphere top per radial bin; its slope is fitted outside the
+    sector's peak where the surface lies between 20 % and 80 % of the peak height (excludes the
+    rounded top and the toe). Sectors make it robust to lopsided or cratered cohesive heaps.
+    """
     r = np.hypot(atoms["x"], atoms["y"])
     phi = np.arctan2(atoms["y"], atoms["x"])
     sec = np.minimum(((phi + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
     top = atoms["z"] + atoms["radius"]
-    edges = np.arange(0.0, r.max() + bin_m, bin_m)
-    centres, heights = [], []
-    for lo in edges:
-        m = (r >= lo) & (r < lo + bin_m)
-        tops = [top[m & (sec == k)].max() for k in range(sectors) if (m & (sec == k)).any()]
-        if len(tops) >= sectors // 2:
-            centres.append(lo + bin_m / 2)
-            heights.append(float(np.median(tops + [0.0] * (sectors - len(tops)))))
-    c, h = np.array(centres), np.array(heights)
-    hmax = h.max()
-    sel = (h > 0.2 * hmax) & (h < 0.8 * hmax)
-    if sel.sum() < 3:
+    angles = []
+    for k in range(sectors):
+        rk, tk = r[sec == k], top[sec == k]
+        if len(rk) < 10:
+            continue
+        idx = (rk / bin_m).astype(int)
+        c = np.unique(idx)
+        h = np.array([tk[idx == i].max() for i in c])
+        c = (c + 0.5) * bin_m
+        peak = int(np.argmax(h))
+        sel = (np.arange(len(h)) > peak) & (h > 0.2 * h[peak]) & (h < 0.8 * h[peak])
+        if sel.sum() >= 3:
+            angles.append(float(np.degrees(np.arctan(-np.polyfit(c[sel], h[sel], 1)[0]))))
+    if len(angles) < sectors // 2:
         raise ValueError("heap too flat or too small to fit a slope")
-    slope = np.polyfit(c[sel], h[sel], 1)[0]
-    return float(np.degrees(np.arctan(-slope)))
+    return float(np.median(angles))
 
 
 def packing_fraction(atoms: dict[str, np.ndarray], radius_m: float, z_top_m: float) -> float:

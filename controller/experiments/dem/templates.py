@@ -71,11 +71,13 @@ def _pair_table(pp: float, pw: float, base: float) -> str:
     return " ".join(f"{v:.6g}" for row in m for v in row)
 
 
-def header(p: DemParams, domain: Domain, base_friction: float | None = None, tool_cohesion: bool = True) -> str:
+def header(p: DemParams, domain: Domain, base_friction: float | None = None, tool_cohesion: bool = True,
+           tool_friction: float | None = None) -> str:
     """Box, materials, contact model, integration: shared by every input.
 
-    `tool_cohesion` False makes the tool/container walls non-adhesive (the heap test's tube, which
-    must release the column; the spatula keeps the powder's cohesion, as real powder sticks to it).
+    `tool_cohesion` False and `tool_friction` 0 make the tool walls smooth and non-adhesive: the
+    heap test's tube must release the column (a cohesive plug otherwise rides up with it); the
+    spatula keeps the powder's cohesion and the wall friction, as real powder sticks to it.
     """
     cohesive = p.cohesion_j_m3 > 0.0
     base = p.friction if base_friction is None else base_friction
@@ -100,7 +102,7 @@ def header(p: DemParams, domain: Domain, base_friction: float | None = None, too
         "fix m3 all property/global coefficientRestitution peratomtypepair 3 "
         + " ".join([f"{p.restitution}"] * 9),
         "fix m4 all property/global coefficientFriction peratomtypepair 3 "
-        + _pair_table(p.friction, p.wall_friction, base),
+        + _pair_table(p.friction, p.wall_friction if tool_friction is None else tool_friction, base),
         "fix m5 all property/global coefficientRollingFriction peratomtypepair 3 "
         + _pair_table(p.rolling_friction, p.rolling_friction, p.rolling_friction),
     ]
@@ -168,7 +170,7 @@ def heap_input(p: DemParams, seed: int, setup: HeapSetup = HeapSetup()) -> str:
     """Writes `filled.dump` (for the packing fraction) and `heap.dump` (for the angle)."""
     r = setup.tube_radius_m
     rmax = max(p.radii_mm) / 1000.0
-    text = header(p, setup.domain, base_friction=setup.base_friction, tool_cohesion=False)
+    text = header(p, setup.domain, base_friction=setup.base_friction, tool_cohesion=False, tool_friction=0.0)
     text += f"fix floor all wall/gran {wall_model(p)} primitive type 3 zplane 0.0\n"
     text += "fix tube all mesh/surface file tube.stl type 2\n"
     text += f"fix wtube all wall/gran {wall_model(p)} mesh n_meshes 1 meshes tube\n"
@@ -384,8 +386,8 @@ def scoop_input(p: DemParams, seed: int, bed: BedSetup, spoon_pose: ToolPose, st
         x, z = lift_pose.x_m, lift_pose.z_m
         a, b = d.outer_length_mm / 2000.0, d.outer_width_mm / 2000.0
         w.lines += [
-            f"region bowlzone block {x - a:.6g} {x + a:.6g} {-b:.6g} {b:.6g} {z - d.outer_depth_mm / 1000.0:.6g} "
-            f"{z + 0.015:.6g} units box",
+            f"region bowlzone block {x - a:.6g} {x + a:.6g} {-b:.6g} {b:.6g} {z:.6g} "
+            f"{z + d.outer_depth_mm / 1000.0 + 0.015:.6g} units box",
             "group carried region bowlzone",
             "group strays subtract all carried",
             "delete_atoms group strays",
