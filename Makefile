@@ -11,7 +11,7 @@ ROOMS := controller drivers models statecharts
 MODULES := $(sort $(shell find $(ROOMS) -name '*.py' -not -path '*/__pycache__/*' 2>/dev/null))
 LAYOUT_STAMP := $(VENV)/.layout-$(word 1,$(shell echo '$(MODULES)' | md5sum))
 
-.PHONY: demo test bench system venv clean
+.PHONY: demo test bench mutate system venv clean
 
 demo: venv
 	$(BIN)/powderbot weigh --material flour --target-mg 15
@@ -25,6 +25,13 @@ test: venv
 
 bench: venv
 	$(BIN)/python bench/run_all.py
+
+# Mutation testing (mutmut 3) of the decision modules, each against its own tests, under nice:
+# prints the kill rate per module (docs/mutation.md). About 12 min on two shared cores; not in CI.
+# `make mutate MUTATE="safety daemon"` runs only those modules.
+MUTATE ?=
+mutate: venv
+	nice -n 10 $(BIN)/python tools/mutate.py $(MUTATE)
 
 # System libraries: libusb for pyrealsense2, graphviz for diagrams, socat for the gripper tests.
 system:
