@@ -71,11 +71,27 @@ class DaemonProcess:
             cmd += ["--record", str(self.record)]
         stderr = open(self.tmp / f"stderr-{self.starts}.txt", "wb")  # noqa: SIM115 - the child owns it
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr)
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline().decode()  # the readiness line: "... listening on URL"
-        assert " on http://" in line, (self.tmp / f"stderr-{self.starts}.txt").read_text()[-3000:]
+        _STARTED.append(self)
+        try:
+            assert self.proc.stdout is not None
+            line = self.proc.stdout.readline().decode()  # the readiness line: "... listening on URL"
+            assert " on http://" in line, (self.tmp / f"stderr-{self.starts}.txt").read_text()[-3000:]
+        except BaseException:
+            self.stop()  # a daemon that did not come up must not outlive the failed start
+            raise
         self.url = line.rsplit(" on ", 1)[1].strip()
         return self
+
+    def stop(self) -> None:
+        """End the process whatever state it is in (SIGTERM, then SIGKILL); a no-op once it has exited."""
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(WAIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(WAIT_S)
 
     def terminate(self) -> int:
         assert self.proc is not None
@@ -91,12 +107,28 @@ class DaemonProcess:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
 
+_STARTED: list[DaemonProcess] = []  # every daemon a test started, so that none outlives its test
+
+
+@pytest.fixture(autouse=True)
+def _no_daemon_left_behind() -> Iterator[None]:
+    """Stop the daemons a test started itself, even when it failed before stopping them."""
+    shared = {id(d) for d in _STARTED}  # module-scoped daemons, set up before this fixture
+    yield
+    for d in [d for d in _STARTED if id(d) not in shared]:
+        d.stop()
+        _STARTED.remove(d)
+
+
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonProcess]:
     """One daemon for the tests that leave it idle; its orderly shutdown is checked at the end."""
     d = DaemonProcess(tmp_path_factory.mktemp("daemon")).start()
-    yield d
-    assert d.terminate() == 0
+    try:
+        yield d
+        assert d.terminate() == 0
+    finally:
+        d.stop()
 
 
 @pytest.fixture
@@ -384,8 +416,11 @@ async def test_unknown_job_and_route_are_404_and_bad_query_is_422(
 @pytest.fixture(scope="module")
 def token_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonProcess]:
     d = DaemonProcess(tmp_path_factory.mktemp("token"), token=TOKEN).start()
-    yield d
-    assert d.terminate() == 0
+    try:
+        yield d
+        assert d.terminate() == 0
+    finally:
+        d.stop()
 
 
 async def test_every_request_needs_the_token_when_one_is_set(
