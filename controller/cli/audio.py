@@ -38,7 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--data", type=Path, default=DEFAULT_DATA)
     tr.add_argument("--model", action="append", default=None, help="ridge, sum_ridge, cnn, lstm, gru, sumfc, sumgru")
     tr.add_argument("--out-dir", type=Path, default=Path("runs/audio/models"))
-    tr.add_argument("--epochs", type=int, default=40)
+    tr.add_argument("--epochs", type=int, default=60)
+    tr.add_argument("--lr", type=float, default=3e-3)
+    tr.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per network")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--json", action="store_true")
     tr.set_defaults(func=_run_train)
@@ -55,8 +57,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="side protocols besides the all-powder one (default: all three)",
     )
     ev.add_argument("--lomo", action="append", default=None, help="powders to hold out (default: every powder)")
-    ev.add_argument("--epochs", type=int, default=40, help="epochs of the main models")
+    ev.add_argument("--epochs", type=int, default=60, help="epochs of the main models")
+    ev.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per main network")
     ev.add_argument("--side-epochs", type=int, default=15, help="epochs in the cross-validation protocols")
+    ev.add_argument("--side-seconds", type=float, default=60.0, help="wall-clock cap per side-protocol network")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out-dir", type=Path, default=Path("runs/audio/eval"))
     ev.add_argument("--figures", type=Path, default=None, help="write audio_*.png here (docs/results)")
@@ -67,6 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     po.add_argument("--model", type=Path, default=None, help="a step ONNX (default: the shipped SumGRU)")
     po.add_argument("--material", action="append", default=None)
     po.add_argument("--trials", type=int, default=30)
+    po.add_argument("--min-target-mg", type=float, default=1.0)
     po.add_argument("--max-target-mg", type=float, default=40.0)
     po.add_argument("--seed", type=int, default=0)
     po.add_argument("--figure", type=Path, default=None)
@@ -107,7 +112,7 @@ def _run_train(args: argparse.Namespace) -> int:
             ds.mass_mg[tr],
             ds.x[va],
             ds.mass_mg[va],
-            TrainConfig(max_epochs=args.epochs, seed=args.seed),
+            TrainConfig(max_epochs=args.epochs, lr=args.lr, max_seconds=args.max_seconds, seed=args.seed),
         )
         path = export(f, args.out_dir, ds.material_names)
         sel = ds.mass_mg[te] > EMPTY_MG
@@ -129,10 +134,11 @@ def _run_eval(args: argparse.Namespace) -> int:
     report, fitted = evaluate.run_all(
         ds,
         heldout,
-        TrainConfig(max_epochs=args.epochs, seed=args.seed),
+        TrainConfig(max_epochs=args.epochs, max_seconds=args.max_seconds, seed=args.seed),
         _log,
         models=tuple(args.model or MODELS),
-        quick_cfg=TrainConfig(max_epochs=args.side_epochs, patience=4, seed=args.seed),
+        quick_cfg=TrainConfig(max_epochs=args.side_epochs, patience=5, max_seconds=args.side_seconds,
+                              seed=args.seed),
         lomo=args.lomo,
         protocols=("all", *(args.protocol or ("lolo", "lomo", "curve"))),
     )
@@ -155,7 +161,6 @@ def _run_eval(args: argparse.Namespace) -> int:
 
 
 def _run_pour(args: argparse.Namespace) -> int:
-    import numpy as np
 
     from powderbot.controller.experiments import audio_pour
     from powderbot.drivers.lab.materials import builtin_library
@@ -164,16 +169,9 @@ def _run_pour(args: argparse.Namespace) -> int:
     library = builtin_library()
     materials = [library.get(n) for n in (args.material or ["SiO2", "NaCl", "flour"])]
     estimator = StreamingEstimator(args.model or shipped_model_path())
-    trials = audio_pour.run(materials, estimator, args.trials, args.max_target_mg, args.seed)
-    summary: dict[str, dict[str, float]] = {}
-    for m in materials:
-        errs = np.array([t.error_mg for t in trials if t.material == m.name])
-        summary[m.name] = {
-            "mean_error_mg": float(errs.mean()),
-            "sd_error_mg": float(errs.std()),
-            "rmse_mg": float(np.sqrt(np.mean(errs**2))),
-            "trials": float(len(errs)),
-        }
+    trials = audio_pour.run(materials, estimator, args.trials, args.max_target_mg, args.seed,
+                            min_target_mg=args.min_target_mg)
+    summary = audio_pour.summarise(trials)
     if args.figure is not None:
         from powderbot.models.training.audio import figures
 
@@ -183,7 +181,8 @@ def _run_pour(args: argparse.Namespace) -> int:
     else:
         for name, s in summary.items():
             print(
-                f"{name}: error {s['mean_error_mg']:+.2f} ± {s['sd_error_mg']:.2f} mg (RMSE {s['rmse_mg']:.2f}, "
-                f"{int(s['trials'])} pours)"
+                f"{name}: error {s['mean_error_mg']:+.2f} ± {s['sd_error_mg']:.2f} mg (RMSE {s['rmse_mg']:.2f}) over "
+                f"{int(s['stopped_on_audio'])} pours stopped on audio; {int(s['ran_out'])} of {int(s['trials'])} "
+                "ran out of powder before the target"
             )
     return 0

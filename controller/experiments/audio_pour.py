@@ -79,11 +79,42 @@ def pour_to_mass(material: Material, target_mg: float, estimator: StreamingEstim
 
 
 def run(materials: list[Material], estimator: StreamingEstimator, trials: int, max_target_mg: float,
-        seed: int) -> list[PourTrial]:
-    """`trials` pours per powder at targets uniform in [1, max_target_mg] mg."""
+        seed: int, min_target_mg: float = 1.0) -> list[PourTrial]:
+    """`trials` pours per powder at targets uniform in [min_target_mg, max_target_mg] mg."""
     out = []
     for i, material in enumerate(materials):
         rng = np.random.default_rng([seed, i])
         for _ in range(trials):
-            out.append(pour_to_mass(material, float(rng.uniform(1.0, max_target_mg)), estimator, rng))
+            out.append(pour_to_mass(material, float(rng.uniform(min_target_mg, max_target_mg)), estimator, rng))
+    return out
+
+
+TARGET_LEVELS_MG = ((0.0, 2.0), (2.0, 10.0), (10.0, math.inf))
+
+
+def _stats(errs: np.ndarray) -> dict[str, float]:
+    if not len(errs):
+        return {"mean_error_mg": math.nan, "sd_error_mg": math.nan, "rmse_mg": math.nan, "n": 0.0}
+    return {"mean_error_mg": float(errs.mean()), "sd_error_mg": float(errs.std()),
+            "rmse_mg": float(np.sqrt(np.mean(errs**2))), "n": float(len(errs))}
+
+
+def summarise(trials: list[PourTrial]) -> dict[str, dict[str, float]]:
+    """Per powder: final-mass error (poured − commanded) of the pours that stopped on audio, overall
+    and by target level; pours whose spatula emptied before the estimate reached the target are
+    counted apart (their error is the load's shortfall, not the estimator's)."""
+    out: dict[str, dict[str, float]] = {}
+    for name in dict.fromkeys(t.material for t in trials):
+        sel = [t for t in trials if t.material == name]
+        ok = [t for t in sel if t.stopped_on_audio]
+        row = _stats(np.array([t.error_mg for t in ok]))
+        row.update(trials=float(len(sel)), stopped_on_audio=float(len(ok)), ran_out=float(len(sel) - len(ok)),
+                   mean_abs_relative_error=float(np.mean([abs(t.error_mg) / t.target_mg for t in ok])) if ok
+                   else math.nan)
+        for lo, hi in TARGET_LEVELS_MG:
+            level = f"{lo:g}-{hi:g} mg" if hi < math.inf else f">{lo:g} mg"
+            errs = np.array([t.error_mg for t in ok if lo < t.target_mg <= hi])
+            for key, value in _stats(errs).items():
+                row[f"{level} {key}"] = value
+        out[name] = row
     return out

@@ -42,6 +42,24 @@ def _session(path: Path) -> ort.InferenceSession:
         raise AudioModelError(f"{path}: cannot load: {exc}") from exc
 
 
+FEATURE_METADATA = {
+    "audio.sample_rate_hz": float(F.SAMPLE_RATE_HZ),
+    "audio.frame_s": F.FRAME_S,
+    "audio.n_bands": float(F.N_BANDS),
+    "audio.db_offset": F.DB_OFFSET,
+    "audio.db_scale": F.DB_SCALE,
+}
+
+
+def check_feature_metadata(path: Path, meta: dict[str, str]) -> None:
+    """The model must have been trained on the features this runtime computes (rate, frame, dB scaling)."""
+    for key, expected in FEATURE_METADATA.items():
+        if key not in meta:
+            raise AudioModelError(f"{path}: no {key} in the model's metadata (re-export with `powderbot audio train`)")
+        if abs(float(meta[key]) - expected) > 1e-9 * max(1.0, abs(expected)):
+            raise AudioModelError(f"{path}: trained with {key} = {meta[key]}, the runtime computes {expected}")
+
+
 class StreamingEstimator:
     """A one-frame ONNX step model: frame (1, bands), h, c, total → mass_mg and the next state."""
 
@@ -52,10 +70,14 @@ class StreamingEstimator:
         if names != ["frame", "h", "c", "total"]:
             raise AudioModelError(f"{path}: inputs {names}, expected ['frame', 'h', 'c', 'total'] (a step model)")
         meta = self.session.get_modelmeta().custom_metadata_map
+        self.metadata = dict(meta)
         self.model = meta.get("audio.model", "?")
         self.n_bands = int(self.session.get_inputs()[0].shape[1])
         if self.n_bands != F.N_BANDS:
             raise AudioModelError(f"{path}: {self.n_bands} bands, the features give {F.N_BANDS}")
+        check_feature_metadata(path, meta)
+        # The net's mass unit (mg) inside the graph, recorded for provenance; outputs are already mg.
+        self.mass_scale_mg = float(meta.get("audio.mass_scale_mg", "nan"))
         self.reset()
 
     def reset(self) -> None:

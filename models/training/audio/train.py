@@ -1,5 +1,6 @@
 """Fit the seven estimators and export them: ridge and summed ridge in closed form, the networks
-with torch (minibatch 32, MSE on the final mass, early stopping on a validation set, as §3.4).
+with torch (minibatch 32, Adam, MSE on the final mass in the net's mass unit, learning rate halved
+on a validation plateau, early stopping on the validation set and a wall-clock cap, as §3.4).
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ RIDGE_LAMBDAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
 
 @dataclass
 class TrainConfig:
-    max_epochs: int = 40
-    patience: int = 6
+    max_epochs: int = 60
+    patience: int = 10  # epochs without a better validation RMSE before stopping
     batch_size: int = 32
     lr: float = 3e-3
+    lr_patience: int = 3  # epochs on a plateau before the learning rate is halved
+    max_seconds: float = 300.0  # wall-clock cap per model (the shared two-core machine)
     seed: int = 0
 
 
@@ -84,8 +87,11 @@ def fit_net(name: str, x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndar
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     net = nets.build(name, x.shape[1], x.shape[2])
+    net.set_scaling(x, y)
+    unit = float(net.mass_scale_mg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y.astype(np.float32))
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
+    xt, yt = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y.astype(np.float32))
     rng = np.random.default_rng(cfg.seed)
     fitted = Fitted(name, net=net)
     best_err, best_state, since = float("inf"), copy.deepcopy(net.state_dict()), 0
@@ -95,19 +101,22 @@ def fit_net(name: str, x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndar
         for i in range(0, len(order), cfg.batch_size):
             idx = torch.from_numpy(order[i : i + cfg.batch_size])
             pred = net(xt[idx])[:, -1]
-            loss = torch.mean(((pred - yt[idx]) / nets.MASS_SCALE_MG) ** 2)
+            loss = torch.mean(((pred - yt[idx]) / unit) ** 2)
             opt.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
         err = float(np.sqrt(np.mean((fitted.final(xv) - yv) ** 2)))
         fitted.history.append(err)
+        sched.step(err)
         if err < best_err - 1e-4:
             best_err, best_state, since = err, copy.deepcopy(net.state_dict()), 0
         else:
             since += 1
             if since >= cfg.patience:
                 break
+        if time.perf_counter() - t0 > cfg.max_seconds:
+            break
     net.load_state_dict(best_state)
     fitted.epochs = len(fitted.history)
     fitted.seconds = time.perf_counter() - t0
@@ -126,7 +135,8 @@ def export(fitted: Fitted, out_dir: Path, materials: list[str]) -> Path:
     one-frame ONNX step with its state as inputs and outputs (`runtime.StreamingEstimator`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = {"audio.model": fitted.name, "audio.n_bands": str(F.N_BANDS), "audio.frame_s": str(F.FRAME_S),
-            "audio.sample_rate_hz": str(F.SAMPLE_RATE_HZ), "audio.materials": json.dumps(materials)}
+            "audio.sample_rate_hz": str(F.SAMPLE_RATE_HZ), "audio.materials": json.dumps(materials),
+            "audio.db_offset": str(F.DB_OFFSET), "audio.db_scale": str(F.DB_SCALE)}
     if fitted.ridge is not None:
         path = out_dir / f"audio_{fitted.name}.npz"
         fitted.ridge.save(path)
@@ -137,8 +147,12 @@ def export(fitted: Fitted, out_dir: Path, materials: list[str]) -> Path:
     from powderbot.models.training.audio import nets
 
     net = fitted.net
-    assert isinstance(net, torch.nn.Module)
+    assert isinstance(net, nets.Scaled)
     net.eval()
+    meta["audio.mass_scale_mg"] = repr(float(net.mass_scale_mg))
+    meta["audio.epochs"] = str(fitted.epochs)
+    if fitted.history:
+        meta["audio.validation_rmse_mg"] = f"{min(fitted.history):.3f}"
     path = out_dir / f"audio_{fitted.name}.onnx"
     if fitted.name == "cnn":
         dummy = torch.zeros(1, 100, F.N_BANDS)
