@@ -30,6 +30,8 @@ class RecordingKinematics:
         self.targets: list[np.ndarray] = []
         self.seeds: list[np.ndarray] = []
         self.q_min, self.q_max = np.full(7, -3.0), np.full(7, 3.0)
+        self.limit_tolerances: list[float] = []
+        self.residual_m = 0.0123
 
     def forward(self, q: np.ndarray) -> np.ndarray:
         return self.start.copy()
@@ -42,10 +44,12 @@ class RecordingKinematics:
         return np.full(7, float(len(self.targets)))
 
     def solve(self, target: np.ndarray, seed: np.ndarray) -> SimpleNamespace:
+        def at_limit(lo: np.ndarray, hi: np.ndarray, tol_rad: float) -> list[int]:
+            self.limit_tolerances.append(tol_rad)
+            return [4, 6]
+
         return SimpleNamespace(
-            position_error_m=0.0123,
-            orientation_error_rad=math.radians(3.0),
-            joints_at_limit=lambda lo, hi, tol_rad: [4, 6],
+            position_error_m=self.residual_m, orientation_error_rad=math.radians(3.0), joints_at_limit=at_limit
         )
 
     def poses(self) -> list[ToolPose]:
@@ -261,3 +265,33 @@ def test_format_pose_gives_metres_to_0_1_mm_and_degrees_to_0_1() -> None:
     assert format_pose(pose) == (
         "(x=0.1235 m, y=-0.5000 m, z=0.0200 m, roll=1.2°, pitch=-40.0°, yaw=180.0°)"
     )
+
+
+def test_a_roll_between_waypoints_is_followed_about_the_x_axis() -> None:
+    kin = RecordingKinematics(INSIDE)
+    _check([ToolPose(0.45, 0.0, 0.3, roll_deg=20.0, yaw_deg=10.0)], kin, max_step_deg=7.5)
+    last = kin.poses()[-1]
+    assert (last.roll_deg, last.pitch_deg, last.yaw_deg) == pytest.approx((20.0, 0.0, 10.0), abs=1e-6)
+    rolls = [p.roll_deg for p in kin.poses()]
+    assert rolls == sorted(rolls) and len(rolls) == 3
+
+
+def test_by_default_a_21_degree_turn_is_checked_in_three_steps() -> None:
+    kin = RecordingKinematics(INSIDE)
+    _check([ToolPose(0.45, 0.0, 0.3, pitch_deg=21.0)], kin)
+    assert len(kin.targets) == 3
+
+
+def test_an_unreachable_waypoint_reports_its_residual_in_mm_and_joints_within_0_02_rad_of_a_limit() -> None:
+    kin = RecordingKinematics(INSIDE, unreachable=0.0)
+    kin.residual_m = 0.1
+    with pytest.raises(PathViolation) as info:
+        check_path([INSIDE], ZONE, kin, np.zeros(7), device="fr3")  # type: ignore[arg-type]
+    assert str(info.value).startswith("fr3: waypoint 0 ")
+    assert info.value.reason.startswith("out of reach (best IK residual 100.0 mm, 3.0°)")
+    assert kin.limit_tolerances == [0.02]
+
+
+def test_a_nan_coordinate_is_reported_for_the_device_named() -> None:
+    with pytest.raises(PathViolation, match="^fr3: waypoint 0 .*: non-finite coordinate$"):
+        check_path([ToolPose(math.nan, 0, 0.3)], ZONE, RecordingKinematics(INSIDE), np.zeros(7), device="fr3")  # type: ignore[arg-type]

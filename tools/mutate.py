@@ -34,7 +34,7 @@ SCRATCH = ROOT / "out" / "mutate"
 # started as `powderbot daemon`) would test the unmutated install, so only in-process tests are listed.
 MODULES: dict[str, tuple[str, list[str]]] = {
     "safety": ("drivers/safety.py", ["tests/test_fr3_kinematics.py", "tests/test_safety_pinned.py"]),
-    "scoop_loop": ("controller/scoop_loop.py", ["tests/test_scoop_loop_pinned.py", "tests/test_statechart.py"]),
+    "scoop_loop": ("controller/scoop_loop.py", ["tests/test_scoop_loop_pinned.py"]),
     "flip_actions": (
         "models/flip_actions.py",
         ["tests/test_flip_actions_pinned.py", "tests/test_policy_runtime.py", "tests/test_training_env.py"],
@@ -47,7 +47,7 @@ MODULES: dict[str, tuple[str, list[str]]] = {
         ["tests/test_controller.py", "tests/test_statechart.py", "tests/test_controller_pinned.py"],
     ),
     "daemon": ("controller/service/daemon.py", ["tests/test_daemon_pinned.py", "tests/test_persistent_lab.py"]),
-    "store": ("controller/service/store.py", ["tests/test_store_pinned.py", "tests/test_daemon_pinned.py"]),
+    "store": ("controller/service/store.py", ["tests/test_store_pinned.py"]),
     "sbi_codec": ("drivers/balances/sbi_codec.py", ["tests/test_sbi_codec.py", "tests/test_codecs_pinned.py"]),
     "mtsics_codec": ("drivers/balances/mtsics_codec.py", ["tests/test_mtsics_codec.py", "tests/test_codecs_pinned.py"]),
     "ohaus_codec": ("drivers/balances/ohaus_codec.py", ["tests/test_ohaus_codec.py", "tests/test_codecs_pinned.py"]),
