@@ -308,3 +308,17 @@ def test_scoop_csv_export(tmp_path: Path):
     rows = (cli.export_csv(tmp_path)).read_text().splitlines()
     assert rows[0].startswith("powder,seed,pitch_deg")
     assert rows[1].startswith("SiO2,0,40.0,15.0,25.0,True,50.0,9,50.0,7.5")
+
+
+def test_failed_runs_are_retried_on_resume(tmp_path: Path):
+    out, calls = tmp_path / "r.jsonl", []
+
+    def flaky(job: sweep.Job, timeout_s: float) -> dict[str, object]:
+        calls.append(job.key)
+        return {"ok": len(calls) > 1, "error": "" if len(calls) > 1 else "timeout", "wall_s": 0.0, "result": {}}
+
+    sweep.run_sweep(_fake_jobs(1), out, run=flaky, version="t", progress=False)
+    sweep.run_sweep(_fake_jobs(1), out, run=flaky, version="t", progress=False)
+    sweep.run_sweep(_fake_jobs(1), out, run=flaky, version="t", progress=False)
+    assert calls == ["fake|0", "fake|0"]
+    assert [r["ok"] for r in sweep.read_records(out)] == [False, True]

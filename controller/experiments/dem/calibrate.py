@@ -22,7 +22,9 @@ MU_S = 0.8
 MU_S_SENS = (0.5, 1.0)  # sensitivity in sliding friction, at MU_R_GRID[1]
 MU_R_GRID = (0.1, 0.3, 0.6, 1.0)
 MU_R_COHESIVE = 0.3  # rolling friction kept for the cohesive powders
-CED_GRID = (12000.0, 24000.0, 48000.0, 96000.0, 192000.0)  # J/m³ at REF_DENSITY
+CED_GRID = (12000.0, 15000.0, 18000.0, 21000.0, 24000.0)  # J/m³ at REF_DENSITY
+# (a first pass found heaps of ~32° at 12000 and standing columns from 24000 on: the cohesive
+# collapse is abrupt, so the grid resolves that transition)
 # With E ∝ ρ_p and cohesion ∝ ρ_p every force scales with the particle density, so angle and packing
 # do not depend on it: one grid at a reference density serves every powder, and the cohesion is
 # carried as energy density per kg/m³ of particle density.
@@ -159,7 +161,10 @@ def with_density(chosen: dict[str, dict[str, object]], recs: list[dict]) -> dict
     return chosen
 
 
-def verify_jobs(chosen: dict[str, dict[str, object]], seeds: tuple[int, ...] = (1, 2)) -> list[sweep.Job]:
+VERIFY_SEEDS = (1,)  # a bed packing the grids did not use (more seeds when CPU allows)
+
+
+def verify_jobs(chosen: dict[str, dict[str, object]], seeds: tuple[int, ...] = VERIFY_SEEDS) -> list[sweep.Job]:
     js = []
     for name, entry in chosen.items():
         js += heap_jobs_for(name, params_of(entry), seeds, "verify")
@@ -201,10 +206,12 @@ def calibrate(data_dir: Path, workers: int = 2, timeout_s: float = 300.0, progre
     beds = bed_jobs(chosen)
     sweep.run_sweep(beds, heap, workers=workers, timeout_s=timeout_s, progress=progress)
     chosen = with_density(chosen, _current(heap, beds))
+    out = data_dir / "calibration.json"
+    out.write_text(json.dumps(summarise(chosen, []), indent=1, sort_keys=True) + "\n")  # usable before verify
     ver = verify_jobs(chosen)
     sweep.run_sweep(ver, heap, workers=workers, timeout_s=timeout_s, progress=progress)
     result = summarise(chosen, _current(heap, ver))
-    (data_dir / "calibration.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    out.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result
 
 

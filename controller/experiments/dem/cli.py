@@ -77,9 +77,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     result = calibrate.calibrate(Path(args.data), workers=args.workers, timeout_s=args.timeout)
     for name, e in result.items():
-        print(f"{name:10s} target {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}° "
-              f"(sd {e.get('achieved_angle_sd_deg', float('nan'))}); bulk {e['target_bulk_density_g_cm3']} -> "
-              f"{e.get('achieved_bulk_density_g_cm3')} g/cm³; mu_r {e['rolling_friction']}, CED {e['cohesion_j_m3']}")
+        print(f"{name:10s} angle {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}°; "
+              f"bulk {e['target_bulk_density_g_cm3']} -> {e.get('achieved_bed_bulk_density_g_cm3')} g/cm³; "
+              f"mu_r {e['rolling_friction']}, cohesion {e['dem']['cohesion_j_m3']} J/m³")  # type: ignore[index]
     return 0
 
 

@@ -168,10 +168,14 @@ def reduce_heap(workdir: Path, setup: templates.HeapSetup = HEAP) -> dict[str, o
     heap = runner.last_frame(workdir / "heap.dump")
     phi = runner.packing_fraction(filled, setup.tube_radius_m, 0.6 * setup.fill_height_m)
     height_mm = float((heap["z"] + heap["radius"]).max()) * 1e3
-    if height_mm > 1.1 * setup.fill_height_m * 1e3:
-        raise ValueError(f"column lifted with the tube (top at {height_mm:.1f} mm): no heap formed")
-    return {"angle_deg": round(runner.heap_angle_deg(heap), 3), "packing_fraction": round(phi, 4),
-            "n_particles": int(len(filled["x"])), "heap_height_mm": round(height_mm, 2)}
+    out: dict[str, object] = {"packing_fraction": round(phi, 4), "n_particles": int(len(filled["x"])),
+                              "heap_height_mm": round(height_mm, 2)}
+    if height_mm > 0.8 * setup.fill_height_m * 1e3:
+        # The column did not collapse (a cohesive column stands): the angle is 90° at the least.
+        out.update(angle_deg=90.0, standing_column=True)
+    else:
+        out.update(angle_deg=round(runner.heap_angle_deg(heap), 3), standing_column=False)
+    return out
 
 
 def density_for(bulk_g_cm3: float, packing: float) -> float:
@@ -197,3 +201,30 @@ def reduce_bed(workdir: Path, geom: paths.ScoopGeometry) -> dict[str, object]:
     solid = float((4.0 / 3.0 * np.pi * b["radius"][below] ** 3).sum())
     return {"packing_fraction": round(solid / (bed.strip_area_m2() * bed.fill_height_m), 4),
             "n_particles": int(len(b["x"]))}
+
+
+POUR = templates.PourSetup()
+
+
+def pour_job(p: templates.DemParams, seed: int, setup: templates.PourSetup = POUR) -> runner.JobFiles:
+    disk = mesh.disk_triangles(setup.base_radius_m, setup.base_z_m)
+    return runner.JobFiles(templates.pour_input(p, seed, setup), {"base.stl": mesh.to_ascii_stl(disk, "base")})
+
+
+def reduce_pour(workdir: Path, setup: templates.PourSetup = POUR) -> dict[str, object]:
+    """Cone on the fixed base: flank angle (sector median) of the spheres above the base, and
+    the fixed-base angle atan(h / R) from the cone's height."""
+    a = runner.last_frame(workdir / "pour.dump")
+    on = (a["z"] > setup.base_z_m) & (np.hypot(a["x"], a["y"]) < setup.base_radius_m + 0.001)
+    cone = {k: v[on] for k, v in a.items()}
+    cone["z"] = cone["z"] - setup.base_z_m
+    r = np.hypot(cone["x"], cone["y"])
+    top = cone["z"] + cone["radius"]
+    h = float(np.median(np.sort(top[r < 0.003])[-3:])) if (r < 0.003).sum() >= 3 else float(top.max())
+    out: dict[str, object] = {"n_on_base": int(on.sum()), "cone_height_mm": round(h * 1e3, 2),
+                              "fixed_base_angle_deg": round(math.degrees(math.atan(h / setup.base_radius_m)), 3)}
+    try:
+        out["angle_deg"] = round(runner.heap_angle_deg(cone), 3)
+    except ValueError:
+        out["angle_deg"] = out["fixed_base_angle_deg"]
+    return out

@@ -169,3 +169,14 @@ def open_edges(tris: list[Triangle], decimals: int = 9) -> int:
             e = tuple(sorted((keys[i], keys[(i + 1) % 3])))
             count[e] = count.get(e, 0) + 1  # type: ignore[index]
     return sum(1 for c in count.values() if c != 2)
+
+
+def disk_triangles(radius_m: float, z_m: float, sectors: int = 36) -> list[Triangle]:
+    """Flat disk (triangle fan) for the pour test's fixed base, in m."""
+    c = np.array([0.0, 0.0, z_m])
+    tris: list[Triangle] = []
+    for j in range(sectors):
+        p0, p1 = 2 * math.pi * j / sectors, 2 * math.pi * (j + 1) / sectors
+        tris.append((c, np.array([radius_m * math.cos(p0), radius_m * math.sin(p0), z_m]),
+                     np.array([radius_m * math.cos(p1), radius_m * math.sin(p1), z_m])))
+    return tris

@@ -58,7 +58,8 @@ def liggghts_runner(job: Job, timeout_s: float) -> dict[str, object]:
 
 
 def done_keys(path: Path) -> set[tuple[str, str]]:
-    """(key, input sha256) of the runs already in the file; torn last lines are ignored."""
+    """(key, input sha256) of the successful runs in the file (failed ones are retried on resume);
+    torn lines are ignored."""
     keys: set[tuple[str, str]] = set()
     if not path.exists():
         return keys
@@ -67,7 +68,8 @@ def done_keys(path: Path) -> set[tuple[str, str]]:
             rec = json.loads(line)
         except json.JSONDecodeError:
             continue
-        keys.add((rec.get("key", ""), rec.get("input_sha256", "")))
+        if rec.get("ok"):
+            keys.add((rec.get("key", ""), rec.get("input_sha256", "")))
     return keys
 
 

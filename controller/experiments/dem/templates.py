@@ -418,3 +418,50 @@ def _emit(w: MotionWriter, seg) -> None:  # seg: paths.Segment (kept untyped to 
         w.rotate(seg.dpitch_deg, seg.duration_s)
     if any(abs(c) > 0 for c in seg.delta_m):
         w.translate(seg.delta_m, seg.duration_s)
+
+
+# ---------------------------------------------------------------- poured heap on a fixed base
+
+
+@dataclass(frozen=True)
+class PourSetup:
+    """Fixed-base pour test: a slow stream onto a rough disk; the excess falls off its edge.
+
+    Why, besides the lifted tube: a coarse cohesive column either collapses or stands, so the tube
+    cannot resolve angles above ~35°; a poured cone on a fixed base grows steeper gradually.
+    """
+
+    base_radius_m: float = 0.012
+    base_z_m: float = 0.015
+    n_particles: int = 1400
+    pour_s: float = 1.2
+    rest_s: float = 0.5
+    funnel_radius_m: float = 0.003
+    funnel_height_m: float = 0.022  # above the base
+    base_friction: float = 0.9
+    domain: Domain = field(default_factory=lambda: Domain((-0.035, -0.035, 0.0), (0.035, 0.035, 0.07)))
+
+
+def pour_input(p: DemParams, seed: int, setup: PourSetup = PourSetup()) -> str:
+    """Writes `pour.dump` with the final state; the base is the mesh `base.stl` (type 3)."""
+    rate = setup.n_particles / setup.pour_s
+    every = steps(0.02, p)
+    fz = setup.base_z_m + setup.funnel_height_m
+    text = header(p, setup.domain, base_friction=setup.base_friction)
+    text += f"fix floor all wall/gran {wall_model(p)} primitive type 3 zplane 0.0\n"
+    text += "fix base all mesh/surface file base.stl type 3\n"
+    text += f"fix wbase all wall/gran {wall_model(p)} mesh n_meshes 1 meshes base\n"
+    text += particle_templates(p, seed)
+    text += (
+        f"region funnel cylinder z 0 0 {setup.funnel_radius_m:.6g} {fz:.6g} {fz + 0.006:.6g} units box\n"
+        f"fix ins all insert/rate/region seed {PRIMES[(seed + 5) % len(PRIMES)]} distributiontemplate pdd "
+        f"nparticles {setup.n_particles} particlerate {rate:.6g} insert_every {every} overlapcheck yes "
+        "vel constant 0.0 0.0 -0.2 region funnel ntry_mc 10000\n"
+        "fix integr all nve/sphere\n"
+        f"run {steps(setup.pour_s + 0.1, p)}\n"
+        f"run {steps(setup.rest_s, p)}\n"
+        "dump dpour all custom 1 pour.dump id x y z radius mass\n"
+        "run 1\n"
+        "undump dpour\n"
+    )
+    return text
