@@ -4,7 +4,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-SYSTEM_PACKAGES := libusb-1.0-0 graphviz socat
+SYSTEM_PACKAGES := libusb-1.0-0 graphviz socat chromium chromium-driver
 ROOMS := controller drivers models statecharts
 # The strict editable install links each module file into build/, so mypy and editors resolve
 # `powderbot.*`; re-link whenever a module is added, moved or removed.

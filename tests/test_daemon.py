@@ -394,7 +394,8 @@ async def test_bad_job_requests_get_a_specific_4xx_and_the_daemon_keeps_serving(
     async with http.post(f"{daemon.url}/jobs", data=body, headers={"Content-Type": "application/json"}) as resp:
         assert resp.status == status
         error = await resp.json()
-    assert error["field"] == field and error["error"] and "Traceback" not in error["error"]
+    assert error["field"] == field and error["detail"] and "Traceback" not in error["detail"]
+    assert resp.content_type == "application/problem+json" and error["status"] == status
     assert (await get(http, daemon, "/state"))["state"] in ("idle", "held")
 
 
@@ -409,7 +410,7 @@ async def test_unknown_job_and_route_are_404_and_bad_query_is_422(
     ]:
         async with http.get(f"{daemon.url}{path}") as resp:
             assert resp.status == status, path
-            assert (await resp.json())["error"]
+            assert (await resp.json())["detail"]
 
 
 # --- security ------------------------------------------------------------------------------------

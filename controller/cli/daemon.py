@@ -1,7 +1,7 @@
-"""`powderbot daemon` and its clients: submit, jobs, job, cancel, abort, hold, resume, refill, watch.
+"""`powderbot daemon` and its clients: submit, jobs, job, cancel, abort, hold, resume, refill, watch, plot.
 
-The clients speak plain HTTP/JSON to a running daemon (standard library only), with `--url`
-(default $POWDERBOT_URL or http://127.0.0.1:8765) and `--token` (default $POWDERBOT_TOKEN).
+The clients use the public `powderbot.controller.service.client.Client`, with `--url` (default
+$POWDERBOT_URL or http://127.0.0.1:8765) and `--token` (default $POWDERBOT_TOKEN).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.modes import Mode
-from powderbot.controller.service.client import DEFAULT_URL, Client, DaemonUnavailable
+from powderbot.controller.service.client import DEFAULT_URL, Client, DaemonError, DaemonUnavailable, Job
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.materials import library_with
 
@@ -116,8 +117,9 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     _client_args(p)
     p.set_defaults(func=_submit)
 
-    p = subparsers.add_parser("jobs", help="list the daemon's jobs")
+    p = subparsers.add_parser("jobs", help="list the daemon's jobs (the most recent --limit, oldest first)")
     p.add_argument("--status", default=None, help="only jobs with this status")
+    p.add_argument("--limit", type=int, default=50, help="how many of the most recent jobs (default 50; 0: all)")
     _client_args(p)
     p.set_defaults(func=_jobs)
 
@@ -129,20 +131,20 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("cancel", help="cancel a queued job")
     p.add_argument("id")
     _client_args(p)
-    p.set_defaults(func=lambda a: _post(a, f"/jobs/{a.id}/cancel"))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.cancel(a.id)))
 
     p = subparsers.add_parser("abort", help="abort the running job (the arm retreats)")
     _client_args(p)
-    p.set_defaults(func=lambda a: _post(a, "/abort"))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.abort()))
 
     p = subparsers.add_parser("hold", help="hold the cell: no job starts until resume")
     p.add_argument("--reason", default="", help="why (shown in the daemon's state)")
     _client_args(p)
-    p.set_defaults(func=lambda a: _post(a, "/hold", {"reason": a.reason}))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.hold(a.reason)))
 
     p = subparsers.add_parser("resume", help="leave held and carry on with the queue")
     _client_args(p)
-    p.set_defaults(func=lambda a: _post(a, "/resume"))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.resume()))
 
     p = subparsers.add_parser("refill", help="tell the daemon a source container was refilled (simulated lab)")
     p.add_argument("--material", required=True, help="powder name or alias")
@@ -155,6 +157,12 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     _client_args(p)
     p.set_defaults(func=_watch)
 
+    p = subparsers.add_parser("plot", help="plot a job's mass against time to a PNG (from the daemon)")
+    p.add_argument("id", help="job id")
+    p.add_argument("--out", type=Path, default=None, help="PNG file to write (default: <id>.png)")
+    _client_args(p)
+    p.set_defaults(func=_plot)
+
 
 def _client(args: argparse.Namespace) -> Client:
     return Client(args.url, args.token)
@@ -165,13 +173,15 @@ def _print(args: argparse.Namespace, data: dict[str, Any], text: str) -> None:
 
 
 def _submit(args: argparse.Namespace) -> int:
-    body = {"material": args.material, "target_mg": args.target_mg, "mode": args.mode, "label": args.label}
-    if args.tolerance_mg is not None:
-        body["tolerance_mg"] = args.tolerance_mg
-    if args.seed is not None:
-        body["seed"] = args.seed
-    _, job = _client(args).call("POST", "/jobs", body)
-    _print(args, job, job["id"])
+    job = _client(args).submit(
+        args.material,
+        args.target_mg,
+        tolerance_mg=args.tolerance_mg,
+        mode=args.mode,
+        label=args.label,
+        seed=args.seed,
+    )
+    _print(args, dict(job), job["id"])
     if args.wait:
         args.job = job["id"]
         return _watch(args)
@@ -179,27 +189,33 @@ def _submit(args: argparse.Namespace) -> int:
 
 
 def _jobs(args: argparse.Namespace) -> int:
-    query = f"?status={args.status}" if args.status else ""
-    _, data = _client(args).call("GET", f"/jobs{query}")
+    """The most recent `--limit` jobs (following the cursors), printed oldest first."""
+    client = _client(args)
+    jobs = []
+    for job in client.iter_jobs(status=args.status, order="desc", page_size=min(args.limit or 200, 200)):
+        jobs.append(job)
+        if args.limit and len(jobs) >= args.limit:
+            break
+    jobs.reverse()
     lines = [f"{'id':<13} {'status':<12} {'material':<10} {'target':>8} {'final':>8}  label"]
-    for job in data["jobs"]:
+    for job in jobs:
         req = job["request"]
         final = "—" if job.get("final_mg") is None else f"{job['final_mg']:.1f}"
         lines.append(
             f"{job['id']:<13} {job['status']:<12} {req['material']:<10} {req['target_mg']:>8g} "
             f"{final:>8}  {req.get('label', '')}"
         )
-    _print(args, data, "\n".join(lines))
+    _print(args, {"jobs": jobs}, "\n".join(lines))
     return EXIT_OK
 
 
 def _job(args: argparse.Namespace) -> int:
-    _, job = _client(args).call("GET", f"/jobs/{args.id}")
-    _print(args, job, _job_text(job))
+    job = _client(args).job(args.id)
+    _print(args, dict(job), _job_text(job))
     return EXIT_OK
 
 
-def _job_text(job: dict[str, Any]) -> str:
+def _job_text(job: Job | dict[str, Any]) -> str:
     req, result = job["request"], job.get("result") or {}
     final = "—" if result.get("final_mg") is None else f"{result['final_mg']:.1f} mg"
     error = "" if result.get("error_mg") is None else f" (error {result['error_mg']:+.2f} mg)"
@@ -210,10 +226,14 @@ def _job_text(job: dict[str, Any]) -> str:
     return text + (f"\n  {reason}" if reason else "")
 
 
-def _post(args: argparse.Namespace, path: str, body: dict[str, Any] | None = None) -> int:
-    status, data = _client(args).call("POST", path, body)
-    if status == 409:
-        print(f"powderbot: refused: {data.get('error')}", file=sys.stderr)
+def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int:
+    """Run one client call; the daemon's 409 (not possible now) is exit 1 with its reason."""
+    try:
+        data = dict(action(_client(args)))
+    except DaemonError as exc:
+        if exc.status != 409:
+            raise
+        print(f"powderbot: refused: {exc.detail}", file=sys.stderr)
         return EXIT_FAILED
     _print(args, data, json.dumps(data, indent=2))
     return EXIT_OK
@@ -221,15 +241,25 @@ def _post(args: argparse.Namespace, path: str, body: dict[str, Any] | None = Non
 
 def _refill(args: argparse.Namespace) -> int:
     """POST /refill; the cell stays held after a depletion until `powderbot resume`."""
-    body: dict[str, Any] = {"material": args.material}
-    if args.mass_g is not None:
-        body["mass_g"] = args.mass_g
-    status, data = _client(args).call("POST", "/refill", body)
-    if status == 409:
-        print(f"powderbot: refused: {data.get('error')}", file=sys.stderr)
+    try:
+        data = _client(args).refill(args.material, args.mass_g)
+    except DaemonError as exc:
+        if exc.status != 409:
+            raise
+        print(f"powderbot: refused: {exc.detail}", file=sys.stderr)
         return EXIT_FAILED
     text = f"{data['material']}: {data['before_g']:.3f} g → {data['container_mass_g']:.3f} g"
-    _print(args, data, text)
+    _print(args, dict(data), text)
+    return EXIT_OK
+
+
+def _plot(args: argparse.Namespace) -> int:
+    """GET /jobs/{id}/plot.png into a file; prints its path."""
+    png = _client(args).job_plot(args.id)
+    out: Path = args.out or Path(f"{args.id}.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(png)
+    _print(args, {"id": args.id, "plot": str(out), "bytes": len(png)}, str(out))
     return EXIT_OK
 
 
@@ -267,7 +297,7 @@ def _watch_event(client: Client, args: argparse.Namespace, kind: str, data: dict
     """Show one event; the exit status once the followed job has finished, else None."""
     if kind == "state":  # connected: a job may have ended before we subscribed
         print(f"daemon {data['state']}" + (f" ({data['held_reason']})" if data.get("held_reason") else ""))
-        if args.job and (job := client.call("GET", f"/jobs/{args.job}")[1])["status"] in FINISHED:
+        if args.job and (job := client.job(args.job))["status"] in FINISHED:
             return _finished(job)
         return None
     if args.json:
@@ -275,11 +305,11 @@ def _watch_event(client: Client, args: argparse.Namespace, kind: str, data: dict
     elif (line := watch_line(kind, data)) is not None:
         print(line, flush=True)
     if args.job and kind == "job_status" and data["data"]["status"] in FINISHED:
-        return _finished(client.call("GET", f"/jobs/{args.job}")[1])
+        return _finished(client.job(args.job))
     return None
 
 
-def _finished(job: dict[str, Any]) -> int:
+def _finished(job: Job) -> int:
     print(_job_text(job))
     if job["status"] == "done" and job.get("outcome") != "ok":
         return EXIT_FAILED

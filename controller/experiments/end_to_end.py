@@ -15,7 +15,7 @@ import numpy as np
 
 from powderbot.controller.controller import WeighingController
 from powderbot.controller.experiments import paper
-from powderbot.controller.experiments.plots import DPI, pyplot
+from powderbot.controller.experiments.plots import DPI, clipped_sd, pyplot
 from powderbot.controller.experiments.runner import run_tasks, task_seed
 from powderbot.controller.experiments.tables import markdown_table, mean_sd, pm, write_csv
 from powderbot.controller.lab.config import LabConfig
@@ -183,11 +183,12 @@ def plot_end_to_end(cells: Sequence[dict], path: Path) -> Path:
         for i, mode in enumerate(modes):
             got = {c["powder"]: c for c in cells if c["target_mg"] == target and c["mode"] == mode}
             x = np.arange(len(powders)) + (i - (len(modes) - 1) / 2) * width
+            maes = [got[p]["mae_mg"] for p in powders]
             ax.bar(
                 x,
-                [got[p]["mae_mg"] for p in powders],
+                maes,
                 width,
-                yerr=[got[p]["sd_mg"] for p in powders],
+                yerr=clipped_sd(maes, [got[p]["sd_mg"] for p in powders]),
                 capsize=2,
                 label=f"{mode} (sim)",
                 alpha=0.85,
@@ -204,7 +205,11 @@ def plot_end_to_end(cells: Sequence[dict], path: Path) -> Path:
             )
         ax.set_xticks(np.arange(len(powders)), powders)
         ax.set_ylabel("|error| (mg)")
-        ax.set_title(f"target {target:g} mg: mean absolute error ± sd (bars: sim, black ticks: paper)")
+        ax.set_title(
+            f"target {target:g} mg: mean absolute error ± sd, lower bar clipped at 0 mg "
+            "(bars: sim, black ticks: paper)"
+        )
+        ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8, ncol=5)
     fig.tight_layout()

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.experiments.plots import DPI, pyplot
+from powderbot.controller.experiments.plots import DPI, clipped_sd, pyplot
 from powderbot.controller.experiments.rig import SimScoopRig
 from powderbot.controller.experiments.runner import run_tasks, task_seed
 from powderbot.controller.experiments.tables import markdown_table, mean_sd, write_csv
@@ -144,9 +144,11 @@ def plot_grid(rows: Sequence[dict], path: Path) -> Path:
     for ax, (parameter, tag) in zip(axes, (("pitch_deg", "a"), ("depth_mm", "b"), ("length_mm", "c")), strict=True):
         for powder, points in level_means(rows, parameter).items():
             x, mean, sd = (np.array(v) for v in zip(*points, strict=True))
-            ax.errorbar(x, mean, yerr=sd, marker="o", capsize=3, label=powder)
-        ax.axhspan(MIN_MASS_MG, ax.get_ylim()[1], color="tab:green", alpha=0.08)
-        ax.axhline(MIN_MASS_MG, color="tab:green", lw=1, ls="--")
+            ax.errorbar(x, mean, yerr=clipped_sd(mean, sd), marker="o", capsize=3, label=powder)
+        band = f"≥ {MIN_MASS_MG:g} mg: enough for the policy (§3.3)"
+        ax.axhspan(MIN_MASS_MG, ax.get_ylim()[1], color="tab:green", alpha=0.08, label=band)
+        line = f"{MIN_MASS_MG:g} mg: lower edge of the optimal load"
+        ax.axhline(MIN_MASS_MG, color="tab:green", lw=1, ls="--", label=line)
         ax.set_xlabel(LABELS[parameter])
         ax.set_title(f"({tag}) scooped mass vs {LABELS[parameter].split(' (')[0]}")
         ax.grid(alpha=0.3)

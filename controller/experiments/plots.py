@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from types import ModuleType
 
 DPI = 110
@@ -14,3 +15,10 @@ def pyplot() -> ModuleType:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def clipped_sd(means: Sequence[float], sds: Sequence[float], floor: float = 0.0) -> list[list[float]]:
+    """Asymmetric ±sd bars whose lower arm stops at `floor` (a mass or |error| is never negative):
+    the `yerr=[lower, upper]` matplotlib takes."""
+    lower = [min(sd, max(mean - floor, 0.0)) for mean, sd in zip(means, sds, strict=True)]
+    return [lower, list(sds)]

@@ -6,27 +6,16 @@ and the PyLabRobot backend calls it through `asyncio.to_thread`.
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from powderbot.controller.service.client import Client, DaemonUnavailable
+from powderbot.controller.service.client import Client, DaemonError, DaemonUnavailable
 from powderbot.drivers.errors import PowderbotError
 
 FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
 RECONNECT_S = 30.0  # how long to keep trying to get back to a daemon whose stream broke off
-# The client reports a refused submission as "POST /jobs: 422 <the daemon's message>"; the daemon's
-# message starts with the field at fault (pydantic: "target_mg: ...", the lab's checks:
-# "unknown material ...", "target 5000 mg is outside ...", "tolerance_mg must be ...").
-_REFUSAL = re.compile(r"^POST /jobs: 422 (?P<message>.*)$", re.S)
-_FIELD_PREFIXES = (
-    ("unknown material", "material"),
-    ("material", "material"),
-    ("target", "target_mg"),
-    ("tolerance", "tolerance_mg"),
-)
 
 
 class JobRefused(PowderbotError):
@@ -80,23 +69,16 @@ def submit(
     label: str = "",
     seed: int | None = None,
 ) -> str:
-    """Queue a job and return its id; a refusal (422) becomes JobRefused naming the field.
+    """Queue a job and return its id; a refusal (422) becomes JobRefused with the problem's field.
 
     `seed` fixes the simulated lab's world for the job (reproducible runs); real devices ignore it.
     """
-    body: dict[str, Any] = {"material": material, "target_mg": float(target_mg), "label": label}
-    if tolerance_mg is not None:
-        body["tolerance_mg"] = float(tolerance_mg)
-    if seed is not None:
-        body["seed"] = seed
     try:
-        _, job = client.call("POST", "/jobs", body)
-    except DaemonUnavailable as exc:
-        if (match := _REFUSAL.match(str(exc))) is None:
+        job = client.submit(material, float(target_mg), tolerance_mg=tolerance_mg, label=label, seed=seed)
+    except DaemonError as exc:
+        if exc.status != 422:
             raise
-        message = match["message"]
-        field = next((f for prefix, f in _FIELD_PREFIXES if message.lower().startswith(prefix)), "other")
-        raise JobRefused(message, field) from None
+        raise JobRefused(exc.detail, exc.field or "other") from None
     return str(job["id"])
 
 
@@ -125,9 +107,9 @@ def follow(
                     last_seq = event["seq"]
                 finished_now = kind == "job_status" and event.get("data", {}).get("status") in FINISHED
                 if kind == "state" or finished_now:  # on (re)connect the job may have ended unseen
-                    job = client.call("GET", f"/jobs/{job_id}")[1]
+                    job = client.job(job_id)
                     if job["status"] in FINISHED:
-                        return JobEnd.from_job(job)
+                        return JobEnd.from_job(dict(job))
                     continue
                 tracker.update(kind, event.get("data", {}))
         except DaemonUnavailable as exc:

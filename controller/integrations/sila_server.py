@@ -146,7 +146,7 @@ class PowderDosingImpl(FeatureImplementationBase):
         except DaemonUnavailable as exc:
             raise DaemonUnreachable(str(exc)) from None
         if status == 409:
-            raise RequestRefused(str(data.get("error") or f"{method} {path} refused"))
+            raise RequestRefused(str(data.get("detail") or f"{method} {path} refused"))
         return data
 
 

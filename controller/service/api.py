@@ -1,27 +1,38 @@
 """The daemon's HTTP API (aiohttp, in the controller's event loop): routes, validation, errors.
 
-Every error is a JSON object `{"error": message, "field": name-or-null, "errors": [...]}` with a
-specific 4xx status; a bug answers 500 with no trace (the trace goes to the log). A configured
-token is required on every request as `Authorization: Bearer <token>`. The OpenAPI document at
-`/openapi.json` is built here from the same pydantic models that validate the requests.
+Every error is an RFC 9457 `application/problem+json` object (type, title, status, detail, and
+the `field` at fault plus all `errors` as extensions) with a specific 4xx status; a bug answers
+500 with no trace (the trace goes to the log). A configured token is required on every request
+but the web view's static files, as `Authorization: Bearer <token>`. Cross-site requests (a
+foreign Origin or Host) and non-JSON bodies are refused. The OpenAPI document at `/openapi.json`
+is built here from the same pydantic models that validate the requests, and it declares every
+response; unknown query parameters are refused by its parameter lists.
 """
 
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
+import hashlib
 import hmac
+import ipaddress
 import json
+import re
 from collections.abc import Awaitable, Callable
+from importlib import resources
 from typing import Any, Literal, TypeVar
+from urllib.parse import urlencode, urlsplit
 
 import structlog
 from aiohttp import web
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from powderbot.controller.modes import Mode
-from powderbot.controller.results import JobRejected, JobRequest
+from powderbot.controller.results import JobRejected, JobRequest, Outcome
 from powderbot.controller.service.daemon import Conflict, Daemon, JobNotFound
 from powderbot.controller.service.events import Event
+from powderbot.controller.service.job_plot import plot_png
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import STATUSES, JobStore
 from powderbot.statecharts.diagram import render
@@ -38,6 +49,7 @@ DAEMON: web.AppKey[Daemon] = web.AppKey("daemon", Daemon)
 LAG: web.AppKey[LoopLagMonitor] = web.AppKey("lag", LoopLagMonitor)
 CLOSING: web.AppKey[asyncio.Event] = web.AppKey("closing", asyncio.Event)
 BODY_LIMIT: web.AppKey[int] = web.AppKey("body_limit", int)
+GUARD: web.AppKey[HostGuard] = web.AppKey("guard")
 
 
 class JobSubmission(BaseModel):
@@ -70,13 +82,78 @@ class RefillRequest(BaseModel):
     )
 
 
+PROBLEM_BASE = "urn:powderbot:problem:"  # + a slug below: each problem's `type`
+PROBLEM_SLUGS = {
+    400: "malformed-request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not-found",
+    405: "method-not-allowed",
+    409: "conflict",
+    413: "body-too-large",
+    415: "unsupported-media-type",
+    422: "invalid-field",
+    500: "internal-error",
+}
+PROBLEM_TITLES = {
+    400: "Malformed request",
+    401: "Missing or wrong bearer token",
+    403: "Cross-site request refused",
+    404: "Not found",
+    405: "Method not allowed",
+    409: "Not possible in the current state",
+    413: "Request body too large",
+    415: "Request body must be JSON",
+    422: "Invalid field",
+    500: "Internal server error",
+}
+PROBLEM_JSON = "application/problem+json"
+
+
 class ApiError(Exception):
-    def __init__(self, status: int, message: str, field: str | None = None, errors: list[dict] | None = None):
+    """An RFC 9457 problem: `status`, `detail`, the `field` at fault (an extension) and all `errors`."""
+
+    def __init__(
+        self,
+        status: int,
+        message: str,
+        field: str | None = None,
+        errors: list[dict] | None = None,
+        *,
+        slug: str | None = None,
+        title: str | None = None,
+    ):
         super().__init__(message)
         self.status = status
         self.message = message
         self.field = field
         self.errors = errors or [{"field": field, "message": message}]
+        self.slug = slug
+        self.title = title
+
+
+def problem(
+    status: int,
+    detail: str,
+    field: str | None = None,
+    errors: list[dict] | None = None,
+    *,
+    slug: str | None = None,
+    title: str | None = None,
+    instance: str | None = None,
+) -> dict[str, Any]:
+    """The problem-details object (RFC 9457) with this API's extensions `field` and `errors`."""
+    body: dict[str, Any] = {
+        "type": PROBLEM_BASE + (slug or PROBLEM_SLUGS.get(status, "error")),
+        "title": title or PROBLEM_TITLES.get(status, "Error"),
+        "status": status,
+        "detail": detail,
+        "field": field,
+        "errors": errors or [{"field": field, "message": detail}],
+    }
+    if instance is not None:
+        body["instance"] = instance
+    return body
 
 
 def error_response(
@@ -85,41 +162,154 @@ def error_response(
     field: str | None = None,
     errors: list[dict] | None = None,
     headers: dict[str, str] | None = None,
+    *,
+    slug: str | None = None,
+    title: str | None = None,
+    instance: str | None = None,
 ) -> web.Response:
-    body = {"error": message, "field": field, "errors": errors or [{"field": field, "message": message}]}
-    return web.json_response(body, status=status, headers=headers)
+    """An `application/problem+json` response."""
+    body = problem(status, message, field, errors, slug=slug, title=title, instance=instance)
+    return web.json_response(body, status=status, headers=headers, content_type=PROBLEM_JSON)
 
 
 # --- middleware ------------------------------------------------------------------------------------
 @web.middleware
 async def errors_middleware(request: web.Request, handler: Handler) -> web.StreamResponse:
-    """Every failure as a JSON body with a specific status; never a trace to the client."""
+    """Every failure as a problem-details body with a specific status; never a trace to the client."""
     try:
         return await handler(request)
     except ApiError as exc:
-        return error_response(exc.status, exc.message, exc.field, exc.errors)
+        return error_response(
+            exc.status, exc.message, exc.field, exc.errors, slug=exc.slug, title=exc.title, instance=request.path
+        )
     except web.HTTPRequestEntityTooLarge as exc:
         limit = request.app[BODY_LIMIT]
-        return error_response(exc.status, f"request body too large: the limit is {limit} bytes")
+        return error_response(exc.status, f"request body too large: the limit is {limit} bytes", instance=request.path)
     except web.HTTPException as exc:
         if exc.status < 400:
             raise
         allow = {"Allow": exc.headers["Allow"]} if "Allow" in exc.headers else None
-        return error_response(exc.status, f"{exc.reason}: {request.method} {request.path}", headers=allow)
+        return error_response(
+            exc.status, f"{exc.reason}: {request.method} {request.path}", headers=allow, instance=request.path
+        )
     except Exception:
         log.exception("api_internal_error", method=request.method, path=request.path)
-        return error_response(500, "internal server error (details are in the daemon's log)")
+        return error_response(500, "internal server error (details are in the daemon's log)", instance=request.path)
+
+
+PUBLIC_PATHS = ("/", "/web/")  # the web view's static files: no data in them, so no token needed
+
+
+def _is_public(request: web.Request) -> bool:
+    return request.method in ("GET", "HEAD") and (request.path == "/" or request.path.startswith("/web/"))
 
 
 def auth_middleware(token: str | None) -> Callable[..., Awaitable[web.StreamResponse]]:
+    """A configured token is required on every request but the web view's static files."""
     expected = f"Bearer {token}".encode() if token else None
 
     @web.middleware
     async def check(request: web.Request, handler: Handler) -> web.StreamResponse:
-        if expected is not None:
-            given = request.headers.get("Authorization", "").encode()
+        if expected is not None and not _is_public(request):
+            given = request.headers.get("Authorization", "").encode("utf-8", "surrogateescape")
             if not hmac.compare_digest(given, expected):
                 raise ApiError(401, "missing or wrong bearer token (Authorization: Bearer <token>)", "Authorization")
+        return await handler(request)
+
+    return check
+
+
+class HostGuard:
+    """Which `Host` values the daemon answers to: its own address once bound (stops DNS rebinding).
+
+    On a loopback address any loopback name with the daemon's port is its own (localhost,
+    127.0.0.1, [::1]); on a named address only that address. Bound to a wildcard (0.0.0.0, ::)
+    it has no one address, and the required token guards it instead.
+    """
+
+    def __init__(self) -> None:
+        self.allowed: frozenset[str] | None = frozenset()  # nothing until bound; None: any host
+
+    def bind(self, host: str, port: int) -> None:
+        """Called once the site listens, with the address it bound."""
+        if host in ("0.0.0.0", "::", ""):
+            self.allowed = None
+            return
+        names = {host.lower()}
+        if _loopback(host):
+            names |= {"localhost", "127.0.0.1", "::1"}
+        hosts = {f"[{n}]" if ":" in n else n for n in names}
+        allowed = {f"{h}:{port}" for h in hosts}
+        if port == 80:
+            allowed |= hosts
+        self.allowed = frozenset(allowed)
+
+    def host_ok(self, host: str) -> bool:
+        return self.allowed is None or host.lower() in self.allowed
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+JSON_TYPES = ("application/json",)
+
+
+def _is_json_type(content_type: str) -> bool:
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media in JSON_TYPES or (media.startswith("application/") and media.endswith("+json"))
+
+
+@web.middleware
+async def guard_middleware(request: web.Request, handler: Handler) -> web.StreamResponse:
+    """Refuse cross-site requests and non-JSON bodies before anything else reads the request.
+
+    * `Host` must be the daemon's own address (a DNS-rebinding page sends its own name);
+    * an `Origin` (or `Sec-Fetch-Site: cross-site`) from another site is refused: browsers send
+      both on cross-site requests, and a form or `fetch` with `text/plain` needs no preflight;
+    * a body must be `application/json`: a `text/plain` POST never reaches a handler.
+    """
+    guard = request.app[GUARD]
+    host = request.headers.get("Host", "")
+    if not guard.host_ok(host):
+        raise ApiError(403, f"Host {host!r} is not this daemon's address", "Host", slug="foreign-host",
+                       title="Foreign Host refused")
+    origin = request.headers.get("Origin")
+    if origin is not None:
+        parsed = urlsplit(origin)
+        if parsed.scheme not in ("http", "https") or parsed.netloc.lower() != host.lower():
+            raise ApiError(403, f"Origin {origin!r} is not this daemon's own (cross-site requests are refused)",
+                           "Origin", slug="foreign-origin", title="Cross-site request refused")
+    if request.headers.get("Sec-Fetch-Site") == "cross-site":
+        raise ApiError(403, "cross-site requests are refused", "Sec-Fetch-Site", slug="foreign-origin",
+                       title="Cross-site request refused")
+    if request.method in ("POST", "PUT", "PATCH"):
+        content_type = request.headers.get("Content-Type")
+        has_body = (request.content_length or 0) > 0 or "chunked" in request.headers.get("Transfer-Encoding", "")
+        if (content_type is not None and not _is_json_type(content_type)) or (has_body and content_type is None):
+            raise ApiError(415, f"request bodies must be application/json, got {content_type or 'no Content-Type'}",
+                           "Content-Type")
+    return await handler(request)
+
+
+def query_middleware(allowed: dict[tuple[str, str], frozenset[str]]) -> Callable[..., Awaitable[web.StreamResponse]]:
+    """An unknown query parameter is a 422 naming it, never silently ignored (`?offset=`)."""
+
+    @web.middleware
+    async def check(request: web.Request, handler: Handler) -> web.StreamResponse:
+        route = request.match_info.route.resource
+        if route is not None:
+            method = "GET" if request.method == "HEAD" else request.method
+            known = allowed.get((method, route.canonical), frozenset())
+            for name in request.query:
+                if name not in known:
+                    accepted = ", ".join(sorted(known)) or "none"
+                    raise ApiError(422, f"unknown query parameter {name!r} (accepted: {accepted})", name)
         return await handler(request)
 
     return check
@@ -176,26 +366,88 @@ def _summary(job: dict[str, Any]) -> dict[str, Any]:
 
 
 # --- handlers --------------------------------------------------------------------------------------
+IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,200}$")  # visible ASCII, as the IETF draft's examples
+
+
+def _digest(spec: JobSubmission) -> str:
+    """What makes two submissions "the same body": the validated request, defaults filled in."""
+    return hashlib.sha256(json.dumps(spec.model_dump(), sort_keys=True).encode()).hexdigest()
+
+
 async def submit_job(request: web.Request) -> web.Response:
+    """Queue a job. With an `Idempotency-Key` a retried submission answers the first one's job."""
+    key = request.headers.get("Idempotency-Key")
+    if key is not None and not IDEMPOTENCY_KEY.match(key):
+        raise ApiError(422, "Idempotency-Key must be 1–200 visible ASCII characters", "Idempotency-Key")
     spec = validated(JobSubmission, await json_body(request))
     daemon = request.app[DAEMON]
+    digest = _digest(spec)
+    # No await from here to set_idempotency: two concurrent retries cannot both create a job.
+    if key is not None and (seen := daemon.store.by_idempotency_key(key)) is not None:
+        job, first_digest = seen
+        if first_digest != digest:
+            raise ApiError(
+                422,
+                f"Idempotency-Key {key!r} was used for a different request (job {job['id']})",
+                "Idempotency-Key",
+                slug="idempotency-key-reused",
+                title="Idempotency-Key reused with a different body",
+            )
+        headers = {"Location": f"/jobs/{job['id']}", "Idempotent-Replayed": "true"}
+        return web.json_response({"id": job["id"], "status": job["status"]}, status=200, headers=headers)
     try:
         job = daemon.submit(JobRequest(**spec.model_dump()))
     except JobRejected as exc:
         raise ApiError(422, str(exc), exc.field) from None
+    if key is not None:
+        daemon.store.set_idempotency(job["id"], key, digest)
     return web.json_response(
         {"id": job["id"], "status": job["status"]}, status=201, headers={"Location": f"/jobs/{job['id']}"}
     )
 
 
+def encode_cursor(seq: int, order: str, status: str | None) -> str:
+    """An opaque cursor: where the next page starts, and the query it belongs to."""
+    raw = json.dumps({"v": 1, "after": seq, "order": order, "status": status}, separators=(",", ":"))
+    return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")
+
+
+def decode_cursor(text: str, order: str, status: str | None) -> int:
+    """The seq a cursor continues after; 422 if it is not one of ours or belongs to another query."""
+    try:
+        data = json.loads(base64.urlsafe_b64decode(text + "=" * (-len(text) % 4)))
+        seq = data["after"]
+        ok = data.get("v") == 1 and isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0
+    except (ValueError, TypeError, KeyError, binascii.Error):
+        ok = False
+    if not ok:
+        raise ApiError(422, "cursor is not one this daemon issued (use the `next` of a previous page)", "cursor")
+    if data.get("order") != order or data.get("status") != status:
+        raise ApiError(422, "cursor belongs to a query with another status or order", "cursor")
+    return int(seq)
+
+
 async def list_jobs(request: web.Request) -> web.Response:
+    """A page of jobs in submission order (`order=desc`: newest first) and the cursor of the next."""
     status = request.query.get("status")
     if status is not None and status not in STATUSES:
         raise ApiError(422, f"status must be one of {', '.join(STATUSES)}, got {status!r}", "status")
+    order = request.query.get("order", "asc")
+    if order not in ("asc", "desc"):
+        raise ApiError(422, f"order must be asc or desc, got {order!r}", "order")
     limit = int_query(request, "limit", 200, 1, 1000)
-    store = request.app[DAEMON].store
-    jobs = store.with_status(status)[-limit:] if status else store.recent(limit)
-    return web.json_response({"jobs": [_summary(j) for j in jobs]})
+    cursor = request.query.get("cursor")
+    after = decode_cursor(cursor, order, status) if cursor is not None else None
+    rows = request.app[DAEMON].store.page(status=status, after_seq=after, limit=limit + 1, descending=order == "desc")
+    more = len(rows) > limit
+    rows = rows[:limit]
+    next_cursor = encode_cursor(rows[-1][0], order, status) if more else None
+    headers = {}
+    if next_cursor is not None:
+        query = {"cursor": next_cursor, "limit": str(limit), "order": order, **({"status": status} if status else {})}
+        headers["Link"] = f'</jobs?{urlencode(query)}>; rel="next"'
+    body = {"jobs": [_summary(job) for _, job in rows], "next": next_cursor}
+    return web.json_response(body, headers=headers)
 
 
 def _job_or_404(request: web.Request) -> dict[str, Any]:
@@ -269,6 +521,42 @@ async def statechart_svg(request: web.Request) -> web.Response:
     if state not in _svg_cache:
         _svg_cache[state] = await asyncio.to_thread(render, "svg", active=state)
     return web.Response(body=_svg_cache[state], content_type="image/svg+xml")
+
+
+async def job_plot(request: web.Request) -> web.Response:
+    """The job's mass against dispensing time as a PNG (matplotlib Agg, rendered off the loop)."""
+    job = _job_or_404(request)
+    events = request.app[DAEMON].store.events(job["id"])
+    png = await asyncio.to_thread(plot_png, job, events)
+    return web.Response(body=png, content_type="image/png", headers={"Cache-Control": "no-store"})
+
+
+WEB_FILES = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css"}
+WEB_HEADERS = {
+    # The page loads only its own files and talks only to this daemon; no one may frame its buttons.
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; frame-ancestors 'none'; "
+    "base-uri 'none'; form-action 'none'",
+    "X-Frame-Options": "DENY",
+    "X-Content-Type-Options": "nosniff",
+    "Cache-Control": "no-cache",
+}
+
+
+def _web_file(name: str) -> bytes:
+    return resources.files("powderbot.controller.service").joinpath("web", name).read_bytes()
+
+
+async def web_index(request: web.Request) -> web.Response:
+    """The live web view (controller/service/web/index.html)."""
+    return web.Response(body=_web_file("index.html"), content_type="text/html", charset="utf-8", headers=WEB_HEADERS)
+
+
+async def web_asset(request: web.Request) -> web.Response:
+    """The web view's script and style sheet."""
+    name = request.match_info["name"]
+    if name not in WEB_FILES:
+        raise ApiError(404, f"no web file {name!r}", "name")
+    return web.Response(body=_web_file(name), content_type=WEB_FILES[name], charset="utf-8", headers=WEB_HEADERS)
 
 
 async def metrics(request: web.Request) -> web.Response:
@@ -360,18 +648,26 @@ async def _replay_stored(response: web.StreamResponse, store: JobStore, after: i
 
 
 # --- the application -------------------------------------------------------------------------------
-def build_app(daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor) -> web.Application:
-    app = web.Application(middlewares=[errors_middleware, auth_middleware(token)], client_max_size=max_body_bytes)
+def build_app(
+    daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor
+) -> web.Application:
+    """The aiohttp application; the server calls `app[GUARD].bind(host, port)` once it listens."""
+    spec = openapi()
+    app = web.Application(
+        middlewares=[errors_middleware, guard_middleware, auth_middleware(token), query_middleware(query_names(spec))],
+        client_max_size=max_body_bytes,
+    )
     app[DAEMON] = daemon
     app[LAG] = lag
     app[CLOSING] = asyncio.Event()
     app[BODY_LIMIT] = max_body_bytes
-    spec = openapi()
+    app[GUARD] = HostGuard()
     app.router.add_get("/openapi.json", lambda request: _json(spec))
     app.router.add_post("/jobs", submit_job)
     app.router.add_get("/jobs", list_jobs)
     app.router.add_get("/jobs/{id}", get_job)
     app.router.add_get("/jobs/{id}/events", job_events)
+    app.router.add_get("/jobs/{id}/plot.png", job_plot)
     app.router.add_post("/jobs/{id}/cancel", cancel_job)
     app.router.add_post("/abort", abort)
     app.router.add_post("/hold", hold)
@@ -382,7 +678,18 @@ def build_app(daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: Lo
     app.router.add_get("/events", event_stream)
     app.router.add_get("/metrics", metrics)
     app.router.add_post("/metrics/reset", reset_metrics)
+    app.router.add_get("/", web_index)
+    app.router.add_get("/web/{name}", web_asset)
     return app
+
+
+def query_names(spec: dict[str, Any]) -> dict[tuple[str, str], frozenset[str]]:
+    """(method, path) → the query parameters the OpenAPI document declares for it."""
+    return {
+        (method.upper(), path): frozenset(p["name"] for p in op.get("parameters", []) if p["in"] == "query")
+        for path, item in spec["paths"].items()
+        for method, op in item.items()
+    }
 
 
 async def _json(data: dict[str, Any]) -> web.Response:
@@ -394,24 +701,23 @@ def _ref(name: str) -> dict[str, str]:
     return {"$ref": f"#/components/schemas/{name}"}
 
 
-def _responses(ok: int, ok_schema: dict[str, Any] | None, description: str, *errors: int) -> dict[str, Any]:
-    reasons = {
-        400: "malformed JSON",
-        401: "missing or wrong bearer token",
-        404: "no such job or route",
-        409: "not possible in the current state",
-        413: "request body too large",
-        422: "a field is invalid (the error names it)",
-        500: "internal error",
-    }
-    media = "image/svg+xml" if ok_schema is None else "application/json"
-    schema = {"type": "string"} if ok_schema is None else ok_schema
+ERROR_REASONS = {
+    400: "malformed JSON",
+    401: "missing or wrong bearer token",
+    403: "a foreign Origin or Host (cross-site requests are refused)",
+    404: "no such job or file",
+    409: "not possible in the current state",
+    413: "request body too large",
+    415: "the request body is not application/json",
+    422: "a field, header or query parameter is invalid (the problem's `field` names it)",
+}
+
+
+def _responses(ok: int, schema: dict[str, Any], description: str, *errors: int, media: str = "application/json"
+               ) -> dict[str, Any]:
     out: dict[str, Any] = {str(ok): {"description": description, "content": {media: {"schema": schema}}}}
-    for code in (401, *errors):
-        out[str(code)] = {
-            "description": reasons[code],
-            "content": {"application/json": {"schema": _ref("Error")}},
-        }
+    for code in sorted({401, 403, 422, *errors}):
+        out[str(code)] = {"description": ERROR_REASONS[code], "content": {PROBLEM_JSON: {"schema": _ref("Problem")}}}
     return out
 
 
@@ -419,91 +725,207 @@ def _body(name: str, required: bool) -> dict[str, Any]:
     return {"required": required, "content": {"application/json": {"schema": _ref(name)}}}
 
 
-def openapi() -> dict[str, Any]:
-    """The OpenAPI 3.1 document of this API (request schemas generated from the pydantic models)."""
-    job_id = {"name": "id", "in": "path", "required": True, "schema": {"type": "string"}}
-    obj = {"type": "object"}
-    schemas = {
+def _object(required: list[str], properties: dict[str, Any], *, closed: bool = True) -> dict[str, Any]:
+    schema: dict[str, Any] = {"type": "object", "required": required, "properties": properties}
+    if closed:
+        schema["additionalProperties"] = False
+    return schema
+
+
+NUMBER_OR_NULL = {"type": ["number", "null"]}
+STRING_OR_NULL = {"type": ["string", "null"]}
+
+
+def schemas() -> dict[str, Any]:
+    """The components' schemas: request bodies from the pydantic models, responses by hand."""
+    job_fields = {
+        "id": {"type": "string"},
+        "status": {"enum": list(STATUSES)},
+        "request": _ref("JobRequest"),
+        "created_at": {"type": "number", "description": "Unix time"},
+        "started_at": NUMBER_OR_NULL,
+        "finished_at": NUMBER_OR_NULL,
+        "outcome": {"enum": [o.value for o in Outcome] + [None]},
+        "note": STRING_OR_NULL,
+        "sim": {
+            "type": ["object", "null"],
+            "description": "the simulated world the job ran in, to replay it: seed and starting container",
+            "properties": {"seed": {"type": "integer"}, "container_mass_g": {"type": ["number", "null"]}},
+        },
+    }
+    summary_fields = {**job_fields, "final_mg": NUMBER_OR_NULL, "error_mg": NUMBER_OR_NULL}
+    return {
         "JobSubmission": JobSubmission.model_json_schema(),
         "HoldRequest": HoldRequest.model_json_schema(),
         "RefillRequest": RefillRequest.model_json_schema(),
-        "Error": {
-            "type": "object",
-            "required": ["error", "field", "errors"],
-            "properties": {
-                "error": {"type": "string"},
-                "field": {"type": ["string", "null"]},
-                "errors": {"type": "array", "items": obj},
-            },
-        },
-        "Job": {
-            "type": "object",
-            "required": ["id", "status", "request"],
-            "properties": {
-                "id": {"type": "string"},
-                "status": {"enum": list(STATUSES)},
-                "request": obj,
-                "outcome": {"type": ["string", "null"]},
-                "note": {"type": ["string", "null"]},
-                "result": {"type": ["object", "null"]},
-                "sim": {
-                    "type": ["object", "null"],
-                    "description": "the simulated world the job ran in, to replay it: seed and starting container",
-                    "properties": {"seed": {"type": "integer"}, "container_mass_g": {"type": "number"}},
+        "Problem": _object(
+            ["type", "title", "status", "detail", "field", "errors"],
+            {
+                "type": {"type": "string", "format": "uri", "description": PROBLEM_BASE + "<slug>"},
+                "title": {"type": "string"},
+                "status": {"type": "integer"},
+                "detail": {"type": "string"},
+                "instance": {"type": "string"},
+                "field": {**STRING_OR_NULL, "description": "the request field, header or parameter at fault"},
+                "errors": {
+                    "type": "array",
+                    "items": _object(["field", "message"], {"field": STRING_OR_NULL, "message": {"type": "string"}}),
                 },
             },
-        },
-        "State": {
-            "type": "object",
-            "required": ["state", "held", "held_reason", "current_job", "queued"],
-            "properties": {
-                "state": {"type": "string"},
+        ),
+        "JobRequest": _object(
+            ["id", "material", "target_mg", "tolerance_mg", "mode", "label", "seed"],
+            {
+                "id": {"type": "string"},
+                "material": {"type": "string"},
+                "target_mg": {"type": "number"},
+                "tolerance_mg": NUMBER_OR_NULL,
+                "mode": {"type": "string"},
+                "label": {"type": "string"},
+                "seed": {"type": ["integer", "null"]},
+            },
+        ),
+        "JobCreated": _object(["id", "status"], {"id": {"type": "string"}, "status": {"enum": list(STATUSES)}}),
+        "JobResult": _object(
+            ["job_id", "material", "target_mg", "tolerance_mg", "mode", "outcome"],
+            {
+                "job_id": {"type": "string"},
+                "material": {"type": "string"},
+                "target_mg": {"type": "number"},
+                "tolerance_mg": {"type": "number"},
+                "mode": {"type": "string"},
+                "outcome": {"enum": [o.value for o in Outcome]},
+                "reason": {"type": "string"},
+                "final_mg": NUMBER_OR_NULL,
+                "error_mg": NUMBER_OR_NULL,
+                "state_trace": {"type": "array", "items": {"type": "string"}},
+                "scoop_attempts": {"type": "array", "items": {"type": "object"}},
+                "dispense_steps": {"type": "array", "items": {"type": "object"}},
+                "durations_s": {"type": "object", "additionalProperties": {"type": "number"}},
+            },
+            closed=False,  # the controller's full record: more diagnostics than listed here
+        ),
+        "Job": _object(
+            [*job_fields, "result"], {**job_fields, "result": {"oneOf": [_ref("JobResult"), {"type": "null"}]}}
+        ),
+        "JobSummary": _object(list(summary_fields), summary_fields),
+        "JobPage": _object(
+            ["jobs", "next"],
+            {
+                "jobs": {"type": "array", "items": _ref("JobSummary")},
+                "next": {**STRING_OR_NULL, "description": "opaque cursor of the next page (null: the last page)"},
+            },
+        ),
+        "Event": _object(
+            ["seq", "at", "kind", "data"],
+            {
+                "seq": {"type": "integer"},
+                "at": {"type": "number"},
+                "kind": {"type": "string"},
+                "job_id": STRING_OR_NULL,
+                "data": {"type": "object"},
+            },
+        ),
+        "JobEvents": _object(
+            ["job_id", "events"], {"job_id": {"type": "string"}, "events": {"type": "array", "items": _ref("Event")}}
+        ),
+        "AbortAccepted": _object(["aborting"], {"aborting": {"type": "string", "description": "the job's id"}}),
+        "State": _object(
+            [
+                "state",
+                "held",
+                "held_reason",
+                "hold_pending",
+                "current_job",
+                "queued",
+                "lab",
+                "simulated",
+                "speedup",
+                "containers_g",
+            ],
+            {
+                "state": {"type": "string", "description": "the statechart's current (leaf) state"},
                 "held": {"type": "boolean"},
                 "held_reason": {"type": "string"},
                 "hold_pending": {"type": "boolean"},
-                "current_job": {"type": ["string", "null"]},
-                "queued": {"type": "integer"},
+                "current_job": STRING_OR_NULL,
+                "queued": {"type": "integer", "minimum": 0},
+                "lab": {"type": "string"},
+                "simulated": {"type": "boolean"},
+                "speedup": {"type": "number"},
                 "containers_g": {
                     "type": "object",
                     "additionalProperties": {"type": "number"},
                     "description": "grams in each simulated source container a job has used",
                 },
             },
-        },
+        ),
+        "RefillResult": _object(
+            ["material", "before_g", "container_mass_g"],
+            {"material": {"type": "string"}, "before_g": {"type": "number"}, "container_mass_g": {"type": "number"}},
+        ),
+        "Metrics": _object(
+            ["loop_lag_ms"],
+            {"loop_lag_ms": {"type": "object", "additionalProperties": {"type": ["number", "integer", "null"]}}},
+        ),
+        "OpenAPI": {"type": "object", "required": ["openapi", "paths"]},
     }
+
+
+def _query(name: str, schema: dict[str, Any], description: str = "") -> dict[str, Any]:
+    return {"name": name, "in": "query", "required": False, "schema": schema, "description": description}
+
+
+def openapi() -> dict[str, Any]:
+    """The OpenAPI 3.1 document of this API (request schemas generated from the pydantic models)."""
+    job_id = {"name": "id", "in": "path", "required": True, "schema": {"type": "string"}}
     paging = [
-        {"name": "status", "in": "query", "required": False, "schema": {"enum": list(STATUSES)}},
-        {
-            "name": "limit",
-            "in": "query",
-            "required": False,
-            "schema": {"type": "integer", "minimum": 1, "maximum": 1000},
-        },
+        _query("status", {"enum": list(STATUSES)}),
+        _query("limit", {"type": "integer", "minimum": 1, "maximum": 1000}, "page size (default 200)"),
+        _query("cursor", {"type": "string"}, "the `next` of the previous page"),
+        _query("order", {"enum": ["asc", "desc"]}, "submission order (default asc); desc: newest first"),
     ]
     event_paging = [
-        {"name": "after", "in": "query", "required": False, "schema": {"type": "integer", "minimum": 0}},
-        {
-            "name": "limit",
-            "in": "query",
-            "required": False,
-            "schema": {"type": "integer", "minimum": 1, "maximum": 100000},
-        },
+        _query("after", {"type": "integer", "minimum": 0}),
+        _query("limit", {"type": "integer", "minimum": 1, "maximum": 100000}),
     ]
+    idempotency = {
+        "name": "Idempotency-Key",
+        "in": "header",
+        "required": False,
+        "schema": {"type": "string", "pattern": "^[\\x21-\\x7e]{1,200}$"},
+        "description": "a retried submission with the same key and body answers 200 with the first job",
+    }
+    created_headers = {"Location": {"schema": {"type": "string"}}}
+    submit_responses = _responses(201, _ref("JobCreated"), "queued", 400, 413, 415)
+    submit_responses["201"]["headers"] = created_headers
+    submit_responses["200"] = {
+        "description": "the job an earlier request with this Idempotency-Key and body created",
+        "headers": {**created_headers, "Idempotent-Replayed": {"schema": {"const": "true"}}},
+        "content": {"application/json": {"schema": _ref("JobCreated")}},
+    }
+    list_responses = _responses(200, _ref("JobPage"), "a page of jobs")
+    list_responses["200"]["headers"] = {"Link": {"schema": {"type": "string"}, "description": 'rel="next"'}}
+    svg = {"type": "string"}
     paths = {
         "/jobs": {
             "post": {
+                "operationId": "submitJob",
                 "summary": "queue a weighing job",
+                "parameters": [idempotency],
                 "requestBody": _body("JobSubmission", True),
-                "responses": _responses(201, obj, "queued: {id, status}", 400, 413, 422),
+                "responses": submit_responses,
             },
             "get": {
-                "summary": "jobs in submission order",
+                "operationId": "listJobs",
+                "summary": "jobs in submission order, a page at a time",
                 "parameters": paging,
-                "responses": _responses(200, obj, "{jobs: [...]}", 422),
+                "responses": list_responses,
             },
         },
         "/jobs/{id}": {
             "get": {
+                "operationId": "getJob",
                 "summary": "one job with its result",
                 "parameters": [job_id],
                 "responses": _responses(200, _ref("Job"), "the job", 404),
@@ -511,98 +933,128 @@ def openapi() -> dict[str, Any]:
         },
         "/jobs/{id}/events": {
             "get": {
+                "operationId": "getJobEvents",
                 "summary": "a job's stored events",
                 "parameters": [job_id, *event_paging],
-                "responses": _responses(200, obj, "{job_id, events}", 404, 422),
+                "responses": _responses(200, _ref("JobEvents"), "the job's events", 404),
+            }
+        },
+        "/jobs/{id}/plot.png": {
+            "get": {
+                "operationId": "getJobPlot",
+                "summary": "the job's mass against dispensing time",
+                "parameters": [job_id],
+                "responses": _responses(200, {"type": "string", "format": "binary"}, "PNG", 404, media="image/png"),
             }
         },
         "/jobs/{id}/cancel": {
             "post": {
+                "operationId": "cancelJob",
                 "summary": "cancel a queued job",
                 "parameters": [job_id],
-                "responses": _responses(200, _ref("Job"), "cancelled", 404, 409),
+                "responses": _responses(200, _ref("Job"), "cancelled", 404, 409, 415),
             }
         },
         "/abort": {
             "post": {
+                "operationId": "abortJob",
                 "summary": "abort the running job (safe retreat)",
-                "responses": _responses(202, obj, "{aborting: id}", 409),
+                "responses": _responses(202, _ref("AbortAccepted"), "aborting", 409, 415),
             }
         },
         "/hold": {
             "post": {
+                "operationId": "holdCell",
                 "summary": "hold the cell (after the running job, if any)",
                 "requestBody": _body("HoldRequest", False),
-                "responses": _responses(200, _ref("State"), "state", 400, 409, 413, 422),
+                "responses": _responses(200, _ref("State"), "state", 400, 409, 413, 415),
             }
         },
         "/resume": {
             "post": {
+                "operationId": "resumeCell",
                 "summary": "leave held and carry on with the queue",
-                "responses": _responses(200, _ref("State"), "state", 400, 413),
+                "responses": _responses(200, _ref("State"), "state", 400, 413, 415),
             }
         },
         "/refill": {
             "post": {
+                "operationId": "refillContainer",
                 "summary": "the operator refilled a simulated source container (the depletion alert asks for it)",
                 "requestBody": _body("RefillRequest", True),
-                "responses": _responses(
-                    200,
-                    {
-                        "type": "object",
-                        "required": ["material", "before_g", "container_mass_g"],
-                        "properties": {
-                            "material": {"type": "string"},
-                            "before_g": {"type": "number"},
-                            "container_mass_g": {"type": "number"},
-                        },
-                    },
-                    "{material, before_g, container_mass_g}",
-                    400,
-                    409,
-                    413,
-                    422,
-                ),
+                "responses": _responses(200, _ref("RefillResult"), "refilled", 400, 409, 413, 415),
             }
         },
         "/state": {
             "get": {
+                "operationId": "getState",
                 "summary": "controller state, held reason, current job",
                 "responses": _responses(200, _ref("State"), "state"),
             }
         },
         "/statechart.svg": {
             "get": {
+                "operationId": "getStatechart",
                 "summary": "the statechart with the current state highlighted",
-                "responses": _responses(200, None, "SVG"),
+                "responses": _responses(200, svg, "SVG", media="image/svg+xml"),
             }
         },
         "/events": {
             "get": {
+                "operationId": "streamEvents",
                 "summary": "server-sent events: transitions, fill samples, scale readings, jobs",
                 "parameters": [
-                    {"name": "job", "in": "query", "required": False, "schema": {"type": "string"}},
-                    {"name": "after", "in": "query", "required": False, "schema": {"type": "integer", "minimum": 0}},
+                    _query("job", {"type": "string"}),
+                    _query("after", {"type": "integer", "minimum": 0}),
                     {"name": "Last-Event-ID", "in": "header", "required": False, "schema": {"type": "integer"}},
                 ],
-                "responses": {
-                    "200": {
-                        "description": "text/event-stream",
-                        "content": {"text/event-stream": {"schema": {"type": "string"}}},
-                    },
-                    "401": {"description": "missing or wrong bearer token"},
-                },
+                "responses": _responses(200, {"type": "string"}, "the event stream", media="text/event-stream"),
             }
         },
-        "/metrics": {"get": {"summary": "event loop lag", "responses": _responses(200, obj, "metrics")}},
-        "/metrics/reset": {"post": {"summary": "restart the lag window", "responses": _responses(200, obj, "metrics")}},
-        "/openapi.json": {"get": {"summary": "this document", "responses": _responses(200, obj, "OpenAPI")}},
+        "/metrics": {
+            "get": {
+                "operationId": "getMetrics",
+                "summary": "event loop lag",
+                "responses": _responses(200, _ref("Metrics"), "metrics"),
+            }
+        },
+        "/metrics/reset": {
+            "post": {
+                "operationId": "resetMetrics",
+                "summary": "restart the lag window",
+                "responses": _responses(200, _ref("Metrics"), "metrics", 415),
+            }
+        },
+        "/openapi.json": {
+            "get": {
+                "operationId": "getOpenAPI",
+                "summary": "this document",
+                "responses": _responses(200, _ref("OpenAPI"), "OpenAPI"),
+            }
+        },
+        "/": {
+            "get": {
+                "operationId": "getWebView",
+                "summary": "the live web view (no token needed for the page; it asks for one)",
+                "security": [],
+                "responses": _responses(200, {"type": "string"}, "HTML", media="text/html"),
+            }
+        },
+        "/web/{name}": {
+            "get": {
+                "operationId": "getWebAsset",
+                "summary": "the web view's script and style sheet",
+                "security": [],
+                "parameters": [{"name": "name", "in": "path", "required": True, "schema": {"enum": list(WEB_FILES)}}],
+                "responses": _responses(200, {"type": "string"}, "file", 404, media="text/plain"),
+            }
+        },
     }
     return {
         "openapi": "3.1.0",
-        "info": {"title": "powderbot daemon", "version": "1", "description": __doc__.strip().splitlines()[0]},
+        "info": {"title": "powderbot daemon", "version": "2", "description": __doc__.strip().splitlines()[0]},
         "components": {
-            "schemas": schemas,
+            "schemas": schemas(),
             "securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}},
         },
         "security": [{"bearer": []}],

@@ -19,7 +19,7 @@ from aiohttp import web
 
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.policies import load_policy
-from powderbot.controller.service.api import CLOSING, build_app
+from powderbot.controller.service.api import CLOSING, GUARD, build_app
 from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
@@ -96,6 +96,7 @@ async def serve(options: ServeOptions) -> int:
         site = web.TCPSite(runner, options.host, options.port)
         await site.start()
         host, port = runner.addresses[0][:2]
+        app[GUARD].bind(options.host, port)  # from now on only this address's Host is answered
         url = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
         log.info(
             "daemon_listening",
