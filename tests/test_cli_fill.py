@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -12,14 +13,26 @@ import pytest
 from powderbot.controller.cli import fill
 from powderbot.controller.cli.exit_codes import EXIT_USAGE
 from powderbot.controller.cli.main import COMMANDS, main
+from powderbot.controller.lab.config import default_lab_text
 
 POWDER_BGR = (123, 153, 197)
 BACKGROUND_BGR = (40, 30, 20)
 
 
 @pytest.fixture
+def lab_file(tmp_path: Path) -> Path:
+    """The shipped lab file with the authors' ROIs, so the drawn frame below matches it."""
+    text = default_lab_text()
+    text = re.sub(r"^spoon_roi = {[^}]*}", "spoon_roi = { x = 175, y = 220, w = 90, h = 55 }", text, flags=re.M)
+    text = re.sub(r"^container_roi = {[^}]*}", "container_roi = { x = 340, y = 320, w = 50, h = 35 }", text, flags=re.M)
+    path = tmp_path / "lab.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture
 def frame_png(tmp_path: Path) -> Path:
-    """The lab's default ROIs (spoon 175,220,90,55; container 340,320,50,35) with a 20 % fill."""
+    """A frame for the authors' ROIs (spoon 175,220,90,55; container 340,320,50,35) with a 20 % fill."""
     image = np.full((480, 640, 3), BACKGROUND_BGR, np.uint8)
     image[320:355, 340:390] = POWDER_BGR
     image[220:231, 175:265] = POWDER_BGR  # 11 rows × 90 = 990 px of 4950
@@ -32,15 +45,15 @@ def test_fill_is_registered():
     assert fill in COMMANDS
 
 
-def test_prints_p_fill_with_the_lab_rois(frame_png, capsys):
-    assert main(["fill", str(frame_png)]) == 0
+def test_prints_p_fill_with_the_lab_rois(frame_png, lab_file, capsys):
+    assert main(["fill", str(frame_png), "--lab", str(lab_file)]) == 0
     out = capsys.readouterr().out
     assert "P_fill = 20.00 %" in out
     assert "[175, 220, 90, 55]" in out
 
 
-def test_json_report(frame_png, capsys):
-    assert main(["fill", str(frame_png), "--json", "--tau", "25"]) == 0
+def test_json_report(frame_png, lab_file, capsys):
+    assert main(["fill", str(frame_png), "--lab", str(lab_file), "--json", "--tau", "25"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["p_fill"] == pytest.approx(20.0)
     assert report["spoon_roi"] == [175, 220, 90, 55]
@@ -58,9 +71,9 @@ def test_rois_from_the_command_line(frame_png, capsys):
     assert report["p_fill"] == 0.0
 
 
-def test_overlay_marks_rois_mask_and_component(frame_png, tmp_path, capsys):
+def test_overlay_marks_rois_mask_and_component(frame_png, lab_file, tmp_path, capsys):
     overlay = tmp_path / "overlay.png"
-    assert main(["fill", str(frame_png), "--overlay", str(overlay)]) == 0
+    assert main(["fill", str(frame_png), "--lab", str(lab_file), "--overlay", str(overlay)]) == 0
     image = cv2.imread(str(overlay))
     original = cv2.imread(str(frame_png))
     assert image is not None and original is not None

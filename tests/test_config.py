@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
 from powderbot.controller.lab.config import default_lab_text, load_lab, parse_lab
 from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.lab.geometry import CameraConfig
 
 
 def test_shipped_simulated_lab_loads_with_the_papers_defaults() -> None:
@@ -16,7 +18,10 @@ def test_shipped_simulated_lab_loads_with_the_papers_defaults() -> None:
     assert (lab.scoop.t_empty, lab.scoop.t_clumps) == (16.0, 28.0)
     assert (lab.scoop.pitch_step_deg, lab.scoop.depth_step_mm) == (5.0, 1.0)
     assert (lab.fill.tau_colour, lab.fill.samples, lab.fill.update_interval_s) == (30.0, 5, 2.0)
-    assert lab.camera.spoon_roi.as_tuple() == (175, 220, 90, 55)
+    assert CameraConfig().spoon_roi.as_tuple() == (175, 220, 90, 55)  # authors' code, 640×480
+    assert CameraConfig().container_roi.as_tuple() == (340, 320, 50, 35)
+    # The shipped lab keeps the authors' ROI sizes, placed on its rendered camera view.
+    assert lab.camera.spoon_roi.as_tuple()[2:] == (90, 55) and lab.camera.container_roi.as_tuple()[2:] == (50, 35)
     assert lab.dispense.episode_length == 10 and lab.dispense.error_threshold_mg == 1.0
 
 
@@ -26,13 +31,15 @@ def _with(replacement: tuple[str, str]) -> str:
     return text.replace(replacement[0], replacement[1])
 
 
+def _with_roi(name: str, roi: str) -> str:
+    """The shipped lab file with `name` (spoon_roi or container_roi) set to `roi`."""
+    text, n = re.subn(rf"^{name} = {{[^}}]*}}", f"{name} = {roi}", default_lab_text(), flags=re.M)
+    assert n == 1
+    return text
+
+
 def test_roi_outside_the_frame_is_rejected_naming_the_roi() -> None:
-    text = _with(
-        (
-            "spoon_roi = { x = 175, y = 220, w = 90, h = 55 }",
-            "spoon_roi = { x = 600, y = 220, w = 90, h = 55 }",
-        )
-    )
+    text = _with_roi("spoon_roi", "{ x = 600, y = 220, w = 90, h = 55 }")
     with pytest.raises(
         ConfigError, match=r"my_lab.toml: field 'camera'.*spoon_roi .* outside the 640×480 frame"
     ):
@@ -40,12 +47,7 @@ def test_roi_outside_the_frame_is_rejected_naming_the_roi() -> None:
 
 
 def test_zero_size_roi_is_rejected() -> None:
-    text = _with(
-        (
-            "container_roi = { x = 340, y = 320, w = 50, h = 35 }",
-            "container_roi = { x = 340, y = 320, w = 0, h = 35 }",
-        )
-    )
+    text = _with_roi("container_roi", "{ x = 340, y = 320, w = 0, h = 35 }")
     with pytest.raises(ConfigError, match=r"field 'camera.container_roi.w'"):
         parse_lab(text, "lab.toml")
 
