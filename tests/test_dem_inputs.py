@@ -322,3 +322,12 @@ def test_failed_runs_are_retried_on_resume(tmp_path: Path):
     sweep.run_sweep(_fake_jobs(1), out, run=flaky, version="t", progress=False)
     assert calls == ["fake|0", "fake|0"]
     assert [r["ok"] for r in sweep.read_records(out)] == [False, True]
+
+
+def test_pour_input_streams_onto_a_fixed_rough_base():
+    text = templates.pour_input(PC, 0)
+    assert "insert/rate/region" in text and "nparticles 1400" in text
+    assert "fix base all mesh/surface file base.stl type 3" in text
+    files = jobs.pour_job(PC, 0).files
+    disk = mesh.parse_ascii_stl(files["base.stl"])
+    assert all(abs(p[2] - templates.PourSetup().base_z_m) < 1e-12 for t in disk for p in t)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 DEFAULT_DATA = Path("drivers/sim/dem_data")
 PITCHES_DEG = (20.0, 30.0, 40.0, 50.0, 60.0)  # Section 3.2 grid (10° step)
@@ -63,11 +64,13 @@ def export_csv(data_dir: Path) -> Path:
         w = csv.writer(fh)
         w.writerow(cols)
         for r in sweep.read_records(data_dir / "scoop.jsonl"):
-            res, s = r.get("result", {}), r["settings"]
-            released = sum(a["released_mg"] for a in res.get("actions", [])) if res.get("actions") else ""
+            res: dict[str, Any] = r.get("result") or {}  # type: ignore[assignment]
+            s: dict[str, Any] = r["settings"]  # type: ignore[assignment]
+            acts = res.get("actions") or []
+            released = round(sum(a["released_mg"] for a in acts), 3) if acts else ""
             w.writerow([r["powder"], r["seed"], s["pitch_deg"], s["depth_mm"], s["length_mm"], r["ok"],
                         res.get("scooped_mg", ""), res.get("scooped_spheres", ""), res.get("carried_mg", ""),
-                        round(released, 3) if released != "" else "", res.get("bed_bulk_density_g_cm3", ""),
+                        released, res.get("bed_bulk_density_g_cm3", ""),
                         res.get("n_particles", ""), r["wall_s"], r["input_sha256"]])
     return out
 
@@ -79,7 +82,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     for name, e in result.items():
         print(f"{name:10s} angle {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}°; "
               f"bulk {e['target_bulk_density_g_cm3']} -> {e.get('achieved_bed_bulk_density_g_cm3')} g/cm³; "
-              f"mu_r {e['rolling_friction']}, cohesion {e['dem']['cohesion_j_m3']} J/m³")  # type: ignore[index]
+              f"mu_r {e['rolling_friction']}, cohesion {e['dem']['cohesion_j_m3']} J/m³")
     return 0
 
 
@@ -94,15 +97,21 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         repo = Path(args.repo).resolve()
         committer = sweep.GitCommitter(repo, [str(data)], args.commit_every,
                                        "DEM sweep: scoop/tilt-shake records as they arrive (issue 14)")
+
+    def on_record(rec: dict[str, object]) -> None:
+        if committer is not None:
+            export_csv(data)
+            committer.maybe()
+
     sweep.run_sweep(job_list, data / "scoop.jsonl", workers=args.workers, timeout_s=args.timeout,
-                    on_record=(lambda rec: (export_csv(data), committer.maybe())) if committer else None)
+                    on_record=on_record)
     export_csv(data)
     if committer:
         committer.maybe(force=True)
     return 0
 
 
-def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add `dem calibrate` and `dem sweep` (resumable; skips runs already in the data files)."""
     dem = subparsers.add_parser("dem", help="offline LIGGGHTS DEM: calibration and scoop/tilt-shake sweep")
     sub = dem.add_subparsers(dest="dem_command", required=True)

@@ -105,7 +105,7 @@ def spatula_triangles(dims: SpatulaDims = SpatulaDims()) -> list[Triangle]:
         np.array([x_back + 0.5, dims.handle_width_mm / 2, dims.handle_thickness_mm]),
     )
     lift = np.array([0.0, 0.0, dims.outer_depth_mm])
-    return [tuple(p + lift for p in t) for t in _rim(dims) + inner + outer + handle]  # type: ignore[misc]
+    return [(a + lift, b + lift, c + lift) for a, b, c in _rim(dims) + inner + outer + handle]
 
 
 def pose_matrix(pitch_deg: float) -> np.ndarray:
@@ -119,7 +119,7 @@ def transform(tris: list[Triangle], pitch_deg: float, origin_m: tuple[float, flo
     """Tool-frame mm -> world m at a TCP position and pitch."""
     r = pose_matrix(pitch_deg)
     o = np.array(origin_m)
-    return [tuple(r @ (p / 1000.0) + o for p in t) for t in tris]  # type: ignore[misc]
+    return [(r @ (a / 1000.0) + o, r @ (b / 1000.0) + o, r @ (c / 1000.0) + o) for a, b, c in tris]
 
 
 def tube_triangles(radius_m: float, z0_m: float, z1_m: float, sectors: int = 36) -> list[Triangle]:
@@ -162,12 +162,12 @@ def parse_ascii_stl(text: str) -> list[Triangle]:
 
 def open_edges(tris: list[Triangle], decimals: int = 9) -> int:
     """Edges not shared by exactly two triangles (0 for a watertight mesh)."""
-    count: dict[tuple[tuple[float, ...], tuple[float, ...]], int] = {}
+    count: dict[tuple[tuple[float, ...], ...], int] = {}
     for t in tris:
-        keys = [tuple(np.round(p, decimals)) for p in t]
+        keys = [tuple(float(v) for v in np.round(p, decimals)) for p in t]
         for i in range(3):
             e = tuple(sorted((keys[i], keys[(i + 1) % 3])))
-            count[e] = count.get(e, 0) + 1  # type: ignore[index]
+            count[e] = count.get(e, 0) + 1
     return sum(1 for c in count.values() if c != 2)
 
 

@@ -108,13 +108,17 @@ def run_sweep(jobs: Iterable[Job], out: Path, run: Runner = liggghts_runner, wor
     lock = threading.Lock()
     records: list[dict[str, object]] = []
     bar = tqdm(total=len(todo), desc=out.name, disable=not progress, unit="run")
+
+    def one(j: Job) -> tuple[Job, dict[str, object]]:
+        return j, run(j, timeout_s)
+
     with ThreadPoolExecutor(max_workers=workers) as pool:
         pending: set[Future[tuple[Job, dict[str, object]]]] = set()
         queue = list(todo)
         while queue or pending:
             while queue and len(pending) < workers:
                 job = queue.pop(0)
-                pending.add(pool.submit(lambda j=job: (j, run(j, timeout_s))))
+                pending.add(pool.submit(one, job))
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
                 job, outcome = fut.result()
