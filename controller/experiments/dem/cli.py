@@ -28,26 +28,21 @@ def fig3_settings() -> list[tuple[float, float, float]]:
 
 
 def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None = None) -> list:
-    """Jobs ordered so that partial data is useful: seed by seed, setting by setting, all powders."""
-    from powderbot.controller.experiments.dem import calibrate, jobs, sweep
+    """Jobs ordered so that partial data is useful: factor by factor (pitch, depth, length), each
+    with all its seeds (the pitch trend needs them), setting by setting, all powders."""
+    from powderbot.controller.experiments.dem import calibrate, jobs
 
     cal = calibrate.load_calibration(data_dir)
     names = [n for n in cal if powders is None or n in powders]
     geom = jobs.lab_geometry()
     out = []
-    for seed in seeds:
-        for pitch, depth, length in fig3_settings():
-            for name in names:
-                spec = jobs.ScoopSpec(name, pitch, depth, length, seed)
-                p = cal[name]
-
-                def build(spec: jobs.ScoopSpec = spec, p=p):  # noqa: ANN202
-                    files, meta = jobs.build_scoop(spec, p, geom)
-                    return files, lambda d, meta=meta: jobs.reduce_scoop(d, meta)
-
-                settings = {"pitch_deg": pitch, "depth_mm": depth, "length_mm": length, "v_max_m_s": jobs.V_MAX_M_S,
-                            "episode_actions": [a.__dict__ for a in jobs.episode_actions(spec.key())]}
-                out.append(sweep.Job(spec.key(), "scoop", name, seed, p, settings, build))
+    settings = fig3_settings()
+    groups = [settings[:5], settings[5:9], settings[9:]]  # pitch; depth (centre done); length
+    for group in groups:
+        for seed in seeds:
+            for pitch, depth, length in group:
+                for name in names:
+                    out.append(_scoop_job(jobs.ScoopSpec(name, pitch, depth, length, seed), cal[name], geom))
     return out
 
 
@@ -73,6 +68,18 @@ def export_csv(data_dir: Path) -> Path:
                         released, res.get("bed_bulk_density_g_cm3", ""),
                         res.get("n_particles", ""), r["wall_s"], r["input_sha256"]])
     return out
+
+
+def _scoop_job(spec: Any, p: Any, geom: Any) -> Any:
+    from powderbot.controller.experiments.dem import jobs, sweep
+
+    def build() -> Any:
+        files, meta = jobs.build_scoop(spec, p, geom)
+        return files, lambda d: jobs.reduce_scoop(d, meta)
+
+    settings = {"pitch_deg": spec.pitch_deg, "depth_mm": spec.depth_mm, "length_mm": spec.length_mm,
+                "v_max_m_s": jobs.V_MAX_M_S, "episode_actions": [a.__dict__ for a in jobs.episode_actions(spec.key())]}
+    return sweep.Job(spec.key(), "scoop", spec.powder, spec.seed, p, settings, build)
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
