@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable
 from types import ModuleType
 
 DPI = 110
@@ -17,8 +17,8 @@ def pyplot() -> ModuleType:
     return plt
 
 
-def clipped_sd(means: Sequence[float], sds: Sequence[float], floor: float = 0.0) -> list[list[float]]:
+def clipped_sd(means: Iterable[float], sds: Iterable[float], floor: float = 0.0) -> list[list[float]]:
     """Asymmetric ±sd bars whose lower arm stops at `floor` (a mass or |error| is never negative):
     the `yerr=[lower, upper]` matplotlib takes."""
-    lower = [min(sd, max(mean - floor, 0.0)) for mean, sd in zip(means, sds, strict=True)]
-    return [lower, list(sds)]
+    pairs = [(float(mean), float(sd)) for mean, sd in zip(means, sds, strict=True)]
+    return [[min(sd, max(mean - floor, 0.0)) for mean, sd in pairs], [sd for _, sd in pairs]]

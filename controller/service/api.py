@@ -227,11 +227,15 @@ class HostGuard:
     it has no one address, and the required token guards it instead.
     """
 
+    LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "[::1]"})
+
     def __init__(self) -> None:
-        self.allowed: frozenset[str] | None = frozenset()  # nothing until bound; None: any host
+        self.allowed: frozenset[str] | None = None  # None: any host (a wildcard bind, with a token)
+        self.bound = False  # not yet bound (an app under test): loopback names on any port
 
     def bind(self, host: str, port: int) -> None:
         """Called once the site listens, with the address it bound."""
+        self.bound = True
         if host in ("0.0.0.0", "::", ""):
             self.allowed = None
             return
@@ -245,6 +249,10 @@ class HostGuard:
         self.allowed = frozenset(allowed)
 
     def host_ok(self, host: str) -> bool:
+        """Whether a request's Host header names this daemon."""
+        if not self.bound:
+            name = host.lower().rsplit(":", 1)[0] if not host.endswith("]") else host.lower()
+            return name in self.LOOPBACK_NAMES
         return self.allowed is None or host.lower() in self.allowed
 
 
@@ -272,7 +280,8 @@ async def guard_middleware(request: web.Request, handler: Handler) -> web.Stream
     * `Host` must be the daemon's own address (a DNS-rebinding page sends its own name);
     * an `Origin` (or `Sec-Fetch-Site: cross-site`) from another site is refused: browsers send
       both on cross-site requests, and a form or `fetch` with `text/plain` needs no preflight;
-    * a body must be `application/json`: a `text/plain` POST never reaches a handler.
+    * a body must be `application/json`: a `text/plain` POST never reaches a handler (an empty
+      body's Content-Type does not matter: some clients label nothing `application/octet-stream`).
     """
     guard = request.app[GUARD]
     host = request.headers.get("Host", "")
@@ -291,7 +300,7 @@ async def guard_middleware(request: web.Request, handler: Handler) -> web.Stream
     if request.method in ("POST", "PUT", "PATCH"):
         content_type = request.headers.get("Content-Type")
         has_body = (request.content_length or 0) > 0 or "chunked" in request.headers.get("Transfer-Encoding", "")
-        if (content_type is not None and not _is_json_type(content_type)) or (has_body and content_type is None):
+        if has_body and (content_type is None or not _is_json_type(content_type)):
             raise ApiError(415, f"request bodies must be application/json, got {content_type or 'no Content-Type'}",
                            "Content-Type")
     return await handler(request)
