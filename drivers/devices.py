@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import structlog
 
@@ -20,6 +20,7 @@ class Devices:
     camera: Camera
     clock: Clock
     sim: SimLab | None = None  # the simulated lab behind any `sim` devices (tests inspect it)
+    injected_faults: list[str] = field(default_factory=list)  # faults drivers/faults.py injected so far
 
     def all(self) -> list[Arm | Gripper | Scale | Camera]:
         return [self.arm, self.gripper, self.scale, self.camera]

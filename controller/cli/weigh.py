@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import sys
 from pathlib import Path
 
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import WeighingController, validate_request
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
@@ -17,10 +18,11 @@ from powderbot.controller.modes import Mode
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.service.events import Event, EventBus
-from powderbot.controller.service.job_run import record_outcome
-from powderbot.controller.service.store import JobStore
+from powderbot.controller.service.job_run import power_on_failure, record_outcome
+from powderbot.controller.service.store import JobStore, json_safe
 from powderbot.controller.sessions.record import start_recording
 from powderbot.drivers.clock import LoopClock, run_fast
+from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.materials import library_with
 from powderbot.drivers.replay.frames import FRAME_FORMATS
 
@@ -33,6 +35,28 @@ OUTCOME_EXIT = {
 }
 
 
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number (no NaN, no infinity)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def seed_int(text: str) -> int:
+    """An argparse type: a seed, 0 ≤ seed < 2**32."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"a seed must be in [0, 2**32), got {value}")
+    return value
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "weigh",
@@ -41,8 +65,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "FLIP dispensing, unload. Exit 0 only when the dose is within tolerance.",
     )
     p.add_argument("--material", required=True, help="powder name or alias (flour, NaCl, sand, …)")
-    p.add_argument("--target-mg", type=float, required=True, help="mass to dispense, mg")
-    p.add_argument("--tolerance-mg", type=float, default=None, help="accepted |error| (default: lab file)")
+    p.add_argument("--target-mg", type=finite_float, required=True, help="mass to dispense, mg")
+    p.add_argument("--tolerance-mg", type=finite_float, default=None, help="accepted |error| (default: lab file)")
     p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
     p.add_argument(
@@ -51,10 +75,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=[m.value for m in Mode],
         help="method of Tables 2–3 (default adaptive-dual)",
     )
-    p.add_argument("--seed", type=int, default=None, help="simulated lab seed (default: lab file)")
+    p.add_argument("--seed", type=seed_int, default=None, help="simulated lab seed (default: lab file)")
     p.add_argument(
         "--container-mass-g",
-        type=float,
+        type=finite_float,
         default=None,
         help="simulated container's starting grams (default: full); with --seed, replays a daemon job's `sim`",
     )
@@ -89,6 +113,9 @@ def run(args: argparse.Namespace) -> int:
         mode=args.mode,
         seed=args.seed,
     )
+    validate_request(lab, request)  # before anything is built or recorded: a rejected job leaves nothing
+    if args.container_mass_g is not None and args.container_mass_g <= 0:
+        raise ConfigError(f"--container-mass-g must be positive, got {args.container_mass_g}")
     simulated_time = lab.is_simulated and not args.realtime
     store = JobStore(args.db or Path(lab.results_db))
     try:
@@ -96,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         store.close()
     if args.json:
-        print(json.dumps(result.summary()))
+        print(json.dumps(json_safe(result.summary()), allow_nan=False))
     else:
         _print_result(result)
     return OUTCOME_EXIT[result.outcome]
@@ -122,7 +149,11 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
     store.add(request, status="running")
     progress = None if args.quiet else asyncio.create_task(_show_progress(events))
     try:
-        result = await controller.run_job(request)
+        await controller.power_on_if_needed()
+        if controller.state != "idle":  # a device failed at power-on: a fault with its own error, exit 3
+            result = power_on_failure(request, lab, controller.held_reason)
+        else:
+            result = await controller.run_job(request)
     finally:
         if progress is not None:
             progress.cancel()

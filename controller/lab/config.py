@@ -9,11 +9,12 @@ from __future__ import annotations
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
 from powderbot.drivers.errors import ConfigError, format_validation_error
+from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.geometry import LabLayout, Strict
 from powderbot.drivers.protocols import DynamicsFactor
 
@@ -27,9 +28,7 @@ class FillConfig(Strict):
     reduce: Literal["mean", "vote"] = "mean"  # the paper's mean, or the authors' majority vote
     frame_timeout_s: float = Field(default=2.0, gt=0)
     max_frame_retries: int = Field(default=3, ge=0)
-    max_reference_spread: float = Field(
-        default=12.0, gt=0
-    )  # container ROI LAB std above this: low confidence
+    max_reference_spread: float = Field(default=12.0, gt=0)  # container ROI LAB std above this: low confidence
 
 
 class ScoopConfig(Strict):
@@ -46,8 +45,8 @@ class ScoopConfig(Strict):
     depth_max_mm: float = 18.0
     t_empty: float = 16.0  # % fill, Section 3.3
     t_clumps: float = 28.0  # % fill, Section 3.4
-    waypoints: int = Field(default=100, ge=3)  # authors' code
-    max_attempts: int = Field(default=20, ge=1)
+    waypoints: int = Field(default=100, ge=3, le=2000)  # authors' code
+    max_attempts: int = Field(default=20, ge=1, le=1000)
     lift_mm: float = Field(default=40.0, gt=0)  # lift after the stroke, before measuring
 
     @model_validator(mode="after")
@@ -67,12 +66,27 @@ class DispenseConfig(Strict):
     pitch_start_deg: float = Field(default=10.0, ge=0.0, le=45.0)  # θ_dispensing
     pitch_min_deg: float = 0.0
     pitch_max_deg: float = 45.0
-    episode_length: int = Field(default=10, ge=1)  # ε_length
+    episode_length: int = Field(default=10, ge=1, le=10_000)  # ε_length
     error_threshold_mg: float = Field(default=1.0, gt=0)  # E_threshold
     target_min_mg: float = Field(default=5.0, gt=0)
     target_max_mg: float = Field(default=50.0, gt=0)
     tolerance_mg: float = Field(default=2.0, gt=0)  # a job is 'ok' within this
-    settle_timeout_s: float = Field(default=15.0, gt=0)
+    settle_timeout_s: float = Field(default=15.0, gt=0, le=3600)
+    # A reading above this (the most the spatula can carry, generously) is a glitch, never a weight.
+    spoon_capacity_mg: float = Field(default=500.0, gt=0, le=100_000)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> DispenseConfig:
+        if self.target_min_mg >= self.target_max_mg:
+            raise ValueError(f"target_min_mg ({self.target_min_mg}) must be below target_max_mg ({self.target_max_mg})")
+        if self.pitch_min_deg > self.pitch_start_deg or self.pitch_start_deg > self.pitch_max_deg:
+            raise ValueError("pitch_start_deg must lie within [pitch_min_deg, pitch_max_deg]")
+        if self.target_max_mg > self.spoon_capacity_mg:
+            raise ValueError(
+                f"target_max_mg ({self.target_max_mg}) is more than spoon_capacity_mg ({self.spoon_capacity_mg})"
+            )
+        return self
+
     policy_model: str = "builtin:flip_random.onnx"  # or a path, or "scripted:proportional"
 
 
@@ -93,17 +107,13 @@ class VelocityConfig(Strict):
 class WatchdogConfig(Strict):
     """Longest robot time each state may take before it is treated as a fault."""
 
-    load_container_s: float = 120.0
-    grasp_tool_s: float = 120.0
-    scoop_loop_s: float = 900.0
-    transfer_s: float = 120.0
-    dispense_s: float = 600.0
-    unload_s: float = 180.0
-    retreat_s: float = 120.0
-
-
-
-
+    load_container_s: float = Field(default=120.0, gt=0, le=86_400)
+    grasp_tool_s: float = Field(default=120.0, gt=0, le=86_400)
+    scoop_loop_s: float = Field(default=900.0, gt=0, le=86_400)
+    transfer_s: float = Field(default=120.0, gt=0, le=86_400)
+    dispense_s: float = Field(default=600.0, gt=0, le=86_400)
+    unload_s: float = Field(default=180.0, gt=0, le=86_400)
+    retreat_s: float = Field(default=120.0, gt=0, le=86_400)
 
 
 class DaemonConfig(Strict):
@@ -126,8 +136,44 @@ class LabConfig(LabLayout):
     velocity: VelocityConfig = VelocityConfig()
     watchdogs: WatchdogConfig = WatchdogConfig()
     daemon: DaemonConfig = DaemonConfig()
+    faults: FaultsConfig = FaultsConfig()  # injected faults (none by default; see drivers/faults.py)
 
     source: str = Field(default="<memory>", exclude=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _real_arm_names_its_camera(cls, data: Any) -> Any:
+        """A real arm needs a real camera table: never a silently simulated camera beside it."""
+        if isinstance(data, dict):
+            devices = data.get("devices")
+            if isinstance(devices, dict):
+                arm = devices.get("arm")
+                if isinstance(arm, dict) and arm.get("driver", "sim") != "sim" and "camera" not in devices:
+                    raise ValueError(
+                        f"[devices.arm] driver = {arm.get('driver')!r} is a real arm, but [devices.camera] is "
+                        'missing: name the camera (driver = "realsense", or "sim" on purpose)'
+                    )
+        return data
+
+    @model_validator(mode="after")
+    def _procedure_fits_the_layout(self) -> LabConfig:
+        """Cross-checks between the procedure's parameters and the layout, before any motion."""
+        zone, loc, scoop = self.safe_zone, self.locations, self.scoop
+        deepest = loc.scoop_start.z_m - scoop.depth_max_mm / 1000.0
+        if deepest < zone.z_min_m:
+            raise ValueError(
+                f"the deepest scoop (scoop_start.z_m {loc.scoop_start.z_m} m − depth_max_mm {scoop.depth_max_mm} mm "
+                f"= {deepest:.4f} m) goes below safe_zone.z_min_m ({zone.z_min_m} m)"
+            )
+        end_x = loc.scoop_start.x_m + scoop.length_mm / 1000.0
+        if not zone.x_min_m <= end_x <= zone.x_max_m:
+            raise ValueError(
+                f"the scoop stroke ends at x = {end_x:.4f} m (scoop_start.x_m + length_mm), outside the safe zone"
+            )
+        lift = loc.scoop_start.z_m + scoop.lift_mm / 1000.0
+        if lift > zone.z_max_m:
+            raise ValueError(f"the lift after the stroke reaches z = {lift:.4f} m, above safe_zone.z_max_m")
+        return self
 
 
 DEFAULT_LAB = "sim_lab.toml"

@@ -8,6 +8,7 @@ import structlog
 
 from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.devices import Devices
+from powderbot.drivers.faults import FaultsConfig, PlausibleScale, inject_faults
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
 from powderbot.drivers.settings import FrankyArmSettings, MtSicsSettings, RealSenseSettings, RobotiqRtuSettings
@@ -28,10 +29,13 @@ def build_devices(
     fill_height_mm: float | None = None,
     container_mass_g: float | None = None,
     lux: float | None = None,
+    faults: FaultsConfig | None = None,
 ) -> Devices:
     """Devices per `[devices]`; any `sim` device shares one simulated world of `material`.
 
     `container_mass_g` starts the simulated container there (a `SimStock`'s, across jobs).
+    `faults` (default: the lab file's `[faults]`) wraps the devices to fail at its rates, seeded
+    by the job's seed; every scale reading passes the plausibility guard (`PlausibleScale`).
     The caller picks the clock: `LoopClock` on a `FastForwardLoop` for a simulated lab in tests
     and the CLI, a real-time clock whenever a real device is configured.
     """
@@ -49,7 +53,14 @@ def build_devices(
     gripper: Gripper = sim.gripper if d.gripper.driver == "sim" else _real_gripper(lab, clock)
     scale: Scale = sim.scale if d.scale.driver == "sim" else _real_scale(lab, clock)
     camera: Camera = sim.camera if d.camera.driver == "sim" else _real_camera(lab, clock)
-    return Devices(arm, gripper, scale, camera, clock, sim)
+    devices = Devices(arm, gripper, scale, camera, clock, sim)
+    faults = lab.faults if faults is None else faults
+    if faults.active:
+        devices, injected = inject_faults(devices, faults, lab.sim.seed if seed is None else seed)
+        devices.injected_faults = injected
+    negative_mg = max(5.0, 20.0 * devices.scale.readability_mg)
+    devices.scale = PlausibleScale(devices.scale, lab.dispense.spoon_capacity_mg, negative_mg)
+    return devices
 
 
 def _real_arm(lab: LabConfig, clock: Clock) -> Arm:

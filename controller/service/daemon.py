@@ -18,9 +18,11 @@ the first job a `StandbyCell` runs the same chart. A job starts only from `idle`
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import structlog
 
@@ -30,13 +32,14 @@ from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.service.events import EventBus
-from powderbot.controller.service.job_run import record_outcome
+from powderbot.controller.service.job_run import power_on_failure, record_outcome
 from powderbot.controller.service.recovery import interrupted_result
 from powderbot.controller.service.standby import StandbyCell
 from powderbot.controller.service.store import JobStore
 from powderbot.controller.sessions.record import start_recording
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import ConfigError, PowderbotError
+from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
 from powderbot.drivers.protocols import Clock
 
@@ -44,6 +47,7 @@ log = structlog.get_logger("powderbot.daemon")
 
 
 START_WAIT_WALL_S = 10.0  # how long abort waits for a just-started job to reach execute
+T = TypeVar("T")
 
 
 class JobNotFound(PowderbotError):
@@ -77,8 +81,11 @@ class Daemon:
         *,
         record_dir: Path | None = None,
         lab_dir: Path | None = None,
+        faults: FaultsConfig | None = None,
     ) -> None:
-        self.lab = lab
+        """`faults` (the daemon's fault option) replaces the lab file's `[faults]` for every job."""
+        self.lab = lab if faults is None else lab.model_copy(update={"faults": faults})
+        lab = self.lab
         self.record_dir = record_dir
         self.lab_dir = lab_dir
         self.store = store
@@ -102,19 +109,72 @@ class Daemon:
             SimStock(lab, jobs_seeded=store.count()) if lab.devices.arm.driver == "sim" else None
         )
         self._job_material: str | None = None  # the running job's material (refill must wait for it)
+        self._claiming: str | None = None  # the job whose claim is being written (cancel must wait)
+        self._persisted_hold: str | None = None  # the hold reason the store has (None: not held)
+        # SQLite work the daemon waits for runs on one worker thread, never on the event loop.
+        self._db_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jobstore")
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
 
     # --- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
-        """Recover from a crash (if any), bring the cell up, and start taking jobs."""
-        interrupted = self._recover()
+        """Recover from a crash (if any), bring the cell up (held again if it was held), take jobs."""
+        self._loop = asyncio.get_running_loop()
+        loop = self._loop
+
+        def on_failure(message: str) -> None:  # from the store's writer thread
+            loop.call_soon_threadsafe(self._store_failed, message)
+
+        self.store.on_failure = on_failure
+        self.store.start_writer()
+        self._persisted_hold = await self._db(self.store.held_reason)
+        interrupted = self._recover()  # its writes go to the background writer
         await self.cell.fire("power_on")
         if interrupted:
             ids = ", ".join(interrupted)
             await self.cell.fire(
                 "hold", reason=f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
             )
-        self._runner = asyncio.get_running_loop().create_task(self._run_queue(), name="job-runner")
+        elif self._persisted_hold is not None:
+            await self.cell.fire("hold", reason=self._persisted_hold)
+        self._sync_hold()
+        if self.store.failure is not None:
+            self._store_failed(self.store.failure)
+        self._runner = loop.create_task(self._run_queue(), name="job-runner")
         self._wake.set()
+
+    async def _db(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run a job-store call on the store's worker thread (the event loop never waits on SQLite)."""
+        return await asyncio.get_running_loop().run_in_executor(self._db_pool, fn, *args)
+
+    def _sync_hold(self) -> None:
+        """Persist the cell's hold (or its absence) whenever it changed: a restart comes back held."""
+        reason = (self.cell.held_reason or "held") if self.cell.state == "held" else None
+        if reason != self._persisted_hold:
+            self.store.set_hold(reason)
+            self._persisted_hold = reason
+
+    def _store_failed(self, message: str) -> None:
+        """A store write failed (disk full, locked, I/O): alert, and hold the cell (after the running job)."""
+        reason = f"{message}: free space (or release the database), then resume"
+        log.error("store_write_failed", error=message)
+        self._emit_for(self.current_job, "operator_alert", alert="store_write_failed", message=reason)
+        if self.cell.state == "held":
+            return
+        if self.current_job is not None or self.cell.state != "idle":
+            self.hold_pending = reason
+        else:
+            self._spawn(self._hold_now(reason))
+
+    async def _hold_now(self, reason: str) -> None:
+        if self.cell.state == "idle":
+            await self.cell.fire("hold", reason=reason)
+            self._sync_hold()
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     async def stop(self) -> None:
         """Shutdown: abort the running job (safe retreat), wait for its result to be stored, stop."""
@@ -132,6 +192,10 @@ class Daemon:
         if self._runner is not None:
             self._runner.cancel()
             await asyncio.gather(self._runner, return_exceptions=True)
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self._db(self.store.drain)
+        self._db_pool.shutdown(wait=True)
 
     def _recover(self) -> list[str]:
         """Mark jobs left `running` by a dead daemon as `interrupted`, with what their events say."""
@@ -154,6 +218,8 @@ class Daemon:
             raise JobRejected(str(exc), "material") from None
         request = JobRequest(**{**asdict(request), "material": material.name})
         validate_request(self.lab, request)
+        if self.store.failure is not None:
+            raise Conflict(f"{self.store.failure}: no job is accepted until space is freed and the cell resumed")
         self.store.add(request)
         self._emit_for(
             request.id, "job_status", status="queued", material=request.material, target_mg=request.target_mg
@@ -163,6 +229,8 @@ class Daemon:
 
     def cancel(self, job_id: str) -> dict[str, Any]:
         job = self.job(job_id)
+        if job_id == self._claiming:
+            raise Conflict(f"job {job_id} is starting: abort it once it runs")
         if job["status"] != "queued":
             raise Conflict(f"job {job_id} is {job['status']}: only queued jobs can be cancelled (abort a running one)")
         self.store.set_status(job_id, "cancelled", note="cancelled by operator")
@@ -182,15 +250,20 @@ class Daemon:
             self.hold_pending = reason
         elif self.cell.state == "idle":
             await self.cell.fire("hold", reason=reason)
+            self._sync_hold()
         else:
             raise Conflict(f"the cell is {self.cell.state}; hold applies to an idle cell or a running queue")
         return self.snapshot()
 
     async def resume(self) -> dict[str, Any]:
         """Held → idle and carry on with the queue; cancels a pending hold. Idempotent."""
+        if self.store.failure is not None or self.store.pending:
+            if not await self._db(self.store.retry):
+                raise Conflict(f"still held: {self.store.failure}; free space (or release the database), then resume")
         self.hold_pending = None
         if self.cell.state == "held":
             await self.cell.fire("resume")
+        self._sync_hold()
         self._wake.set()
         return self.snapshot()
 
@@ -249,6 +322,7 @@ class Daemon:
                 if self.hold_pending is not None and self.cell.state == "idle":
                     reason, self.hold_pending = self.hold_pending, None
                     await self.cell.fire("hold", reason=reason)
+                    self._sync_hold()
                 if self.cell.state != "idle":
                     break
                 job = self.store.next_queued()
@@ -256,7 +330,16 @@ class Daemon:
                     break
                 # Claimed here, synchronously and only if still queued: a cancel that lands before
                 # this wins, and from here on an abort finds the job (see _abort_current).
-                if not self.store.claim(job["id"]):
+                self._claiming = job["id"]
+                try:
+                    claimed = await self._db(self.store.claim, job["id"])
+                finally:
+                    self._claiming = None
+                if self.store.failure is not None:
+                    break  # _store_failed holds the cell
+                if not claimed or self._stopping or self.cell.state != "idle":
+                    if claimed:  # stopping or held meanwhile: back in the queue, it never started
+                        self.store.set_status(job["id"], "queued")
                     continue
                 self.current_job, self.abort_requested, self._starting = job["id"], False, True
                 self._emit_for(job["id"], "job_status", status="running")
@@ -276,7 +359,7 @@ class Daemon:
             if self.stock is not None:
                 seed = self.stock.next_seed() if seed is None else seed
                 container_g = self.stock.container_mass_g(material)
-                self.store.record_sim(request.id, {"seed": seed, "container_mass_g": container_g})
+                self.store.record_sim(request.id, {"seed": seed, "container_mass_g": container_g})  # queued write
                 self._emit_for(request.id, "sim_world", seed=seed, container_mass_g=container_g)
 
             def build() -> Devices:
@@ -307,7 +390,12 @@ class Daemon:
             self._starting = False
             self.controller = WeighingController(self.lab, devices, self.policy, self.events)
             self.cell = self.controller
-            result = await self.controller.run_job(request)
+            await self.controller.power_on_if_needed()
+            if self.controller.state != "idle":  # a device failed at power-on: the cell is held with its error
+                result = power_on_failure(request, self.lab, self.controller.held_reason)
+                self._emit_for(request.id, "job_result", outcome=result.outcome.value, reason=result.reason)
+            else:
+                result = await self.controller.run_job(request)
             if world is not None and self.stock is not None:
                 self.stock.keep(world)  # what was taken out stays out, whatever the outcome
                 world = None
@@ -326,6 +414,7 @@ class Daemon:
             self._job_material = None
             if devices is not None:
                 await devices.close()
+            self._sync_hold()  # before the status: a crash between them must not lose the hold
             self.store.set_status(request.id, status, note=note)
             self._emit_for(request.id, "job_status", status=status, note=note)
             self.controller = None

@@ -24,16 +24,20 @@ from powderbot.drivers.settings import (
 class Strict(BaseModel):
     """A record that rejects unknown keys, so a typo in the lab file is an error, not a default."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN or inf is never a lab value
+
+
+ANGLE = Field(default=0.0, ge=-360.0, le=360.0)
+METRES = Field(ge=-5.0, le=5.0)  # an FR3 reaches ~0.9 m; anything beyond 5 m is a unit mistake
 
 
 class PoseConfig(Strict):
-    x_m: float
-    y_m: float
-    z_m: float
-    roll_deg: float = 0.0
-    pitch_deg: float = 0.0
-    yaw_deg: float = 0.0
+    x_m: float = METRES
+    y_m: float = METRES
+    z_m: float = METRES
+    roll_deg: float = ANGLE
+    pitch_deg: float = ANGLE
+    yaw_deg: float = ANGLE
 
     def pose(self) -> ToolPose:
         return ToolPose(self.x_m, self.y_m, self.z_m, self.roll_deg, self.pitch_deg, self.yaw_deg)
@@ -48,18 +52,25 @@ class Locations(Strict):
     tool_holder: PoseConfig
     vial: PoseConfig  # the TCP pose above the vial on the scale where dispensing starts
     scoop_start: PoseConfig  # point A of eqn (1)
-    transit_z_m: float = Field(gt=0.0)  # transfers travel at this height between locations
+    transit_z_m: float = Field(gt=0.0, le=5.0)  # transfers travel at this height between locations
+
+    def named(self) -> dict[str, PoseConfig]:
+        """Every registered pose by its lab-file name."""
+        return {name: getattr(self, name) for name in LOCATION_NAMES}
+
+
+LOCATION_NAMES = ("home", "container_holder", "scoop_station", "tool_holder", "vial", "scoop_start")
 
 
 class SafeZone(Strict):
     """An axis-aligned box the TCP must stay inside; the paper's 'safezone'."""
 
-    x_min_m: float
-    x_max_m: float
-    y_min_m: float
-    y_max_m: float
-    z_min_m: float
-    z_max_m: float
+    x_min_m: float = METRES
+    x_max_m: float = METRES
+    y_min_m: float = METRES
+    y_max_m: float = METRES
+    z_min_m: float = METRES
+    z_max_m: float = METRES
 
     @model_validator(mode="after")
     def _ordered(self) -> SafeZone:
@@ -124,8 +135,8 @@ class DevicesConfig(Strict):
 class SimConfig(Strict):
     """Only the simulated lab reads this."""
 
-    seed: int = 0
-    speedup: float = Field(default=200.0, gt=0)
+    seed: int = Field(default=0, ge=0, lt=2**32)
+    speedup: float = Field(default=200.0, gt=0, le=100_000.0)
     fill_height_mm: float = Field(default=17.0, ge=0)  # powder surface above the container floor
     container_mass_g: float | None = Field(default=None, gt=0)  # overrides fill_height_mm
 
@@ -140,7 +151,45 @@ class LabLayout(Strict):
     devices: DevicesConfig = DevicesConfig()
     sim: SimConfig = SimConfig()
 
+    @model_validator(mode="after")
+    def _locations_safe_and_reachable(self) -> LabLayout:
+        """Before anything moves: every location (and the transit height) inside the safe zone,
+        and every location within the FR3's reach from its ready pose."""
+        problems = location_problems(self)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
     @property
     def is_simulated(self) -> bool:
         d = self.devices
         return all(s.driver == "sim" for s in (d.arm, d.gripper, d.scale, d.camera))
+
+
+def location_problems(layout: LabLayout) -> list[str]:
+    """What is wrong with the registered locations: outside the safe zone, or out of reach."""
+    from powderbot.drivers.franka.kinematics import READY_Q, Fr3Kinematics, tool_transform
+    from powderbot.drivers.settings import FrankyArmSettings
+
+    zone = layout.safe_zone
+    problems = []
+    loc = layout.locations
+    if not zone.z_min_m <= loc.transit_z_m <= zone.z_max_m:
+        problems.append(
+            f"locations.transit_z_m = {loc.transit_z_m} m is outside the safe zone's z range "
+            f"[{zone.z_min_m}, {zone.z_max_m}]"
+        )
+    arm = layout.devices.arm
+    tcp = tool_transform(arm.tcp_offset_m, arm.tcp_flange_yaw_deg) if isinstance(arm, FrankyArmSettings) else None
+    kinematics = Fr3Kinematics(tcp)
+    for name, pose in loc.named().items():
+        p = pose.pose()
+        if not zone.contains(p.x_m, p.y_m, p.z_m):
+            problems.append(
+                f"locations.{name} ({p.x_m}, {p.y_m}, {p.z_m}) m is outside the safe zone "
+                f"x [{zone.x_min_m}, {zone.x_max_m}], y [{zone.y_min_m}, {zone.y_max_m}], "
+                f"z [{zone.z_min_m}, {zone.z_max_m}]"
+            )
+        elif kinematics.inverse(p, READY_Q) is None:
+            problems.append(f"locations.{name} ({p.x_m}, {p.y_m}, {p.z_m}) m is out of the FR3's reach")
+    return problems

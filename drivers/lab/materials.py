@@ -221,6 +221,12 @@ def load_materials_file(path: Path) -> list[Material]:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: materials file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: the materials file is a directory") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: the materials file is not UTF-8 text (binary?)") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the materials file: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     entries = data.get("material")
@@ -239,6 +245,21 @@ def library_with(path: Path | None) -> MaterialLibrary:
     """The built-in library, extended (or overridden by name) with a user materials file."""
     library = builtin_library()
     if path is not None:
+        seen: dict[str, str] = {}
         for material in load_materials_file(path):
+            for key in (material.name, *material.aliases):
+                if key.lower() in seen:
+                    raise ConfigError(
+                        f"{path}: material {material.name!r}: {key!r} is already {seen[key.lower()]!r} in this file"
+                    )
+                seen[key.lower()] = material.name
+                shipped = library._by_key.get(key.lower())
+                if shipped is not None and shipped.name.lower() != material.name.lower() or (
+                    shipped is not None and key.lower() != material.name.lower()
+                ):
+                    raise ConfigError(
+                        f"{path}: material {material.name!r}: {key!r} already names the shipped {shipped.name!r}; "
+                        "choose another name or alias"
+                    )
             library.add(material)
     return library
