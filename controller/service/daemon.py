@@ -37,6 +37,7 @@ from powderbot.controller.service.recovery import interrupted_result
 from powderbot.controller.service.standby import StandbyCell
 from powderbot.controller.service.store import JobStore
 from powderbot.controller.sessions.record import start_recording
+from powderbot.drivers.clock import FastForwardLoop
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import ConfigError, PowderbotError
 from powderbot.drivers.faults import FaultsConfig
@@ -144,8 +145,14 @@ class Daemon:
         self._wake.set()
 
     async def _db(self, fn: Callable[..., T], *args: Any) -> T:
-        """Run a job-store call on the store's worker thread (the event loop never waits on SQLite)."""
-        return await asyncio.get_running_loop().run_in_executor(self._db_pool, fn, *args)
+        """Run a job-store call on the store's worker thread (the event loop never waits on SQLite).
+
+        On simulated time (`FastForwardLoop`) it runs inline: a thread's wall time would let the
+        simulated timers race past it (the same rule as the simulated arm's IK)."""
+        loop = asyncio.get_running_loop()
+        if isinstance(loop, FastForwardLoop):
+            return fn(*args)
+        return await loop.run_in_executor(self._db_pool, fn, *args)
 
     def _sync_hold(self) -> None:
         """Persist the cell's hold (or its absence) whenever it changed: a restart comes back held."""
