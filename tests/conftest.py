@@ -9,6 +9,15 @@ import pytest
 
 from powderbot.drivers.clock import FastForwardLoop
 
+# sila2 compiles and registers SiLAFramework.proto when it is first imported. Once onnx has loaded
+# protobuf's (upb) descriptor pool first, that registration fails with "duplicate file name
+# SiLAFramework.proto", so a test process that loads both (test_sila beside the ONNX tests) imports
+# sila2 first. `powderbot sila` itself never imports onnx.
+try:
+    import sila2.framework  # noqa: F401
+except ImportError:  # sila2 is in the `sila` and `test` extras only
+    pass
+
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "simtime: run on simulated time (drivers.clock.FastForwardLoop)")
