@@ -79,17 +79,17 @@ KINDS = (
     "depletion",
 )
 
-# `--faults random`: every kind at a rate that faults roughly one job in three or four.
+# `--faults random`: every kind at a rate that faults roughly one job in four.
 RANDOM_RATES = {
-    "scale_silent": 0.002,
-    "scale_garbled": 0.004,
-    "scale_nan": 0.003,
-    "scale_unsettled": 0.003,
-    "scale_glitch": 0.004,
-    "gripper_fault": 0.01,
-    "arm_reflex": 0.004,
-    "arm_control_error": 0.003,
-    "camera_stall": 0.002,
+    "scale_silent": 0.001,
+    "scale_garbled": 0.002,
+    "scale_nan": 0.002,
+    "scale_unsettled": 0.002,
+    "scale_glitch": 0.002,
+    "gripper_fault": 0.005,
+    "arm_reflex": 0.002,
+    "arm_control_error": 0.001,
+    "camera_stall": 0.001,
     "camera_drop": 0.02,
     "depletion": 0.03,
 }

@@ -23,6 +23,7 @@ from powderbot.controller.cli import (
     scoopmodel,
     sila,
     sim,
+    soak,
     statechart,
     weigh,
 )
@@ -31,7 +32,7 @@ from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
 COMMANDS = [
-    sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, audio, scoopmodel
+    sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, audio, scoopmodel, soak
 ]
 
 

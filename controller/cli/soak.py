@@ -1,0 +1,81 @@
+"""`powderbot soak`: many jobs through the real daemon and its HTTP API, with injected faults, audited."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+from pathlib import Path
+
+from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
+from powderbot.controller.lab.config import load_lab
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.faults import parse_faults
+from powderbot.drivers.lab.materials import library_with
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = subparsers.add_parser(
+        "soak",
+        help="run many jobs through the daemon with injected faults and audit the store",
+        description="Runs the daemon in process on the simulated lab (scaled clock) behind its HTTP API, "
+        "submits --jobs jobs over HTTP, refills and resumes whenever the cell is held, then reports jobs "
+        "started, recorded outcomes, lost records, motions outside the safe zone and while held. "
+        "Exit 0 when nothing was lost, left the zone or moved while held.",
+    )
+    p.add_argument("--jobs", type=_positive_int, default=100, help="jobs to run (default 100)")
+    p.add_argument(
+        "--faults", default="random", help="none, random, or kind=rate,… (kinds: drivers/faults.py; default random)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the jobs, the lab and the faults")
+    p.add_argument("--speedup", type=float, default=300.0, help="simulated seconds per wall second (default 300)")
+    p.add_argument("--time-limit-s", type=float, default=None, help="stop submitting after this many wall seconds")
+    p.add_argument("--lab", type=Path, default=None, help="lab file (must be fully simulated)")
+    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    p.add_argument("--db", type=Path, default=None, help="keep the job store here (default: a temporary file)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from powderbot.controller.service.soak import run_soak, table
+
+    configure_logging(json=False, level="ERROR")
+    logging.getLogger("transitions").setLevel(logging.ERROR)
+    lab = load_lab(args.lab)
+    if not lab.is_simulated:
+        raise ConfigError(f"{lab.source}: a soak runs on the simulated lab only; every [devices] driver must be sim")
+    if not 0 < args.speedup <= 100_000:
+        raise ConfigError(f"--speedup must be in (0, 100000], got {args.speedup}")
+    faults = parse_faults(args.faults, seed=args.seed)
+    report = asyncio.run(
+        run_soak(
+            lab,
+            library_with(args.materials),
+            args.jobs,
+            faults,
+            speedup=args.speedup,
+            seed=args.seed,
+            db=args.db,
+            time_limit_s=args.time_limit_s,
+        )
+    )
+    if args.json:
+        print(json.dumps(report.to_dict(), allow_nan=False))
+    else:
+        print(table(report))
+        for line in report.lost[:20]:
+            print(f"  lost: {line}")
+    return EXIT_OK if report.ok else EXIT_FAILED
