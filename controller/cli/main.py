@@ -32,7 +32,8 @@ from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
 COMMANDS = [
-    sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, audio, scoopmodel, soak
+    sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, audio, scoopmodel,
+    soak,
 ]
 
 
