@@ -136,7 +136,7 @@ class SimConfig(Strict):
     """Only the simulated lab reads this."""
 
     seed: int = Field(default=0, ge=0, lt=2**32)
-    speedup: float = Field(default=200.0, gt=0, le=100_000.0)
+    speedup: float = Field(default=50.0, gt=0, le=100_000.0)
     fill_height_mm: float = Field(default=17.0, ge=0)  # powder surface above the container floor
     container_mass_g: float | None = Field(default=None, gt=0)  # overrides fill_height_mm
 
