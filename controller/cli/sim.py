@@ -6,12 +6,14 @@ import argparse
 import json
 from pathlib import Path
 
+from powderbot.controller.experiments.dem.cli import register_dem_commands
 from powderbot.drivers.errors import ConfigError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     sim = subparsers.add_parser("sim", help="explore a powder in the simulated lab")
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
+    register_dem_commands(sim_sub)  # `sim dem calibrate|sweep`: the offline particle simulation
 
     scoop = sim_sub.add_parser("scoop", help="run N simulated scoops and print masses and fill fractions")
     _common(scoop)
