@@ -6,6 +6,7 @@ import argparse
 import asyncio
 
 from powderbot.drivers.balances.emulator import PROTOCOLS, BalanceEmulator, BalanceProtocol
+from powderbot.drivers.faults import FaultsConfig, parse_faults
 
 _DRIVERS = {"sbi": "sartorius-sbi", "ohaus": "fisherbrand", "mtsics": "mt-sics"}
 
@@ -22,6 +23,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     balance.add_argument("--protocol", choices=PROTOCOLS, required=True)
     balance.add_argument("--mass-mg", type=float, default=0.0, help="load on the pan (default 0)")
     balance.add_argument("--auto-print", action="store_true", help="print weights continuously")
+    _fault_options(balance, "scale_silent=0.01,scale_nan=0.02")
     balance.set_defaults(func=_run_balance)
     gripper = devices.add_parser(
         "gripper",
@@ -32,16 +34,33 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     gripper.add_argument(
         "--object-position", type=int, default=None, help="gPO at which closing fingers meet an object"
     )
+    _fault_options(gripper, "gripper_fault=0.05")
     gripper.set_defaults(func=_run_gripper)
 
 
+def _fault_options(parser: argparse.ArgumentParser, example: str) -> None:
+    parser.add_argument(
+        "--faults",
+        default="none",
+        help=f"injected faults, as the lab file's [faults]: none, random or kind=rate,… (e.g. {example})",
+    )
+    parser.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (default 0)")
+
+
+def _faults(args: argparse.Namespace) -> FaultsConfig:
+    return parse_faults(args.faults, seed=args.fault_seed)  # ConfigError (exit 2) names a wrong kind
+
+
 def _run_balance(args: argparse.Namespace) -> int:
-    asyncio.run(_serve_balance(args.protocol, args.mass_mg, args.auto_print))
+    faults = _faults(args)
+    asyncio.run(_serve_balance(args.protocol, args.mass_mg, args.auto_print, faults))
     return 0
 
 
-async def _serve_balance(protocol: BalanceProtocol, mass_mg: float, auto_print: bool) -> None:
-    emulator = BalanceEmulator(protocol, mass_mg=mass_mg)
+async def _serve_balance(
+    protocol: BalanceProtocol, mass_mg: float, auto_print: bool, faults: FaultsConfig | None = None
+) -> None:
+    emulator = BalanceEmulator(protocol, mass_mg=mass_mg, faults=faults)
     emulator.auto_print = auto_print
     path = await emulator.start_pty()
     print(
@@ -55,14 +74,15 @@ async def _serve_balance(protocol: BalanceProtocol, mass_mg: float, auto_print: 
 
 
 def _run_gripper(args: argparse.Namespace) -> int:
-    asyncio.run(_serve_gripper(args.device_id, args.object_position))
+    faults = _faults(args)
+    asyncio.run(_serve_gripper(args.device_id, args.object_position, faults))
     return 0
 
 
-async def _serve_gripper(device_id: int, object_position: int | None) -> None:
+async def _serve_gripper(device_id: int, object_position: int | None, faults: FaultsConfig | None = None) -> None:
     from powderbot.drivers.robotiq.emulator import RobotiqEmulator  # imported when run, not for --help
 
-    emulator = RobotiqEmulator(device_id=device_id, object_position=object_position)
+    emulator = RobotiqEmulator(device_id=device_id, object_position=object_position, faults=faults)
     path = await emulator.start()
     print(
         f"Robotiq 2F-85 emulator on {path} (driver 'robotiq-rtu', device id {device_id}, Modbus RTU); "

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import random
 import re
 import tty
 from collections.abc import Callable, Coroutine
@@ -23,6 +24,7 @@ from powderbot.drivers.balances import ohaus_codec as ohaus
 from powderbot.drivers.balances import sbi_codec as sbi
 from powderbot.drivers.balances.mass_units import is_mass_unit, to_mg
 from powderbot.drivers.clock import real_clock
+from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.protocols import Clock
 
 log = structlog.get_logger(__name__)
@@ -117,6 +119,7 @@ class BalanceEmulator:
         firmware: str = "01-02-03",
         capacity_g: float = 220.0,
         zero_range_pct: float = 2.0,
+        faults: FaultsConfig | None = None,
     ) -> None:
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
@@ -138,6 +141,11 @@ class BalanceEmulator:
         self.underload = False
         self.fault_line: str | None = None
         self.silent = False
+        # Injected faults (drivers/faults.py), seeded: each printed line rolls for each kind.
+        self.faults = faults or FaultsConfig()
+        self._fault_rng = random.Random(f"balance:{self.faults.seed}")
+        self._unsettled = False
+        self._glitch_mg = 0.0
         self.tare_mg = 0.0
         self.zero_mg = 0.0  # MT-SICS: the load `Z` last zeroed, from the power-on zero
         self.capacity_g = capacity_g  # MT-SICS: beyond it weights read `S +`, `I2` reports it
@@ -170,14 +178,18 @@ class BalanceEmulator:
 
     @property
     def net_mg(self) -> float:
-        return self.gross_mg - self.tare_mg
+        return self.gross_mg - self.tare_mg + self._glitch_mg
 
     def is_overloaded(self) -> bool:
         """Set by a test, or the load beyond capacity (MT-SICS only knows its capacity)."""
         return self.overload or (self.protocol == "mtsics" and self.gross_mg > self.capacity_g * 1000.0)
 
     def is_stable(self) -> bool:
-        return self.stable and self.clock.now() >= self._settled_at
+        return self.stable and not self._unsettled and self.clock.now() >= self._settled_at
+
+    def _roll(self, kind: str) -> bool:
+        rate: float = getattr(self.faults, kind)
+        return rate > 0.0 and self._fault_rng.random() < rate
 
     def inject(self, garbage: bytes) -> None:
         """Send `garbage` glued in front of the next line the balance prints."""
@@ -280,10 +292,17 @@ class BalanceEmulator:
             write(data)
 
     def _emit(self, line: bytes) -> None:
-        if self.silent:
+        if self.silent or self._roll("scale_silent"):
+            self.silent = True  # a silent balance stays silent
             return
+        if self._roll("scale_garbled"):
+            line = bytes(self._fault_rng.randrange(256) for _ in range(len(line) - 2)) + line[-2:]
+        elif self._roll("scale_nan"):
+            line = b"     NaN " + self.unit.encode("ascii") + line[-2:]
         data, self._garbage = self._garbage + line, b""
         self._write(data)
+        self._glitch_mg = self.faults.glitch_mg if self._roll("scale_glitch") else 0.0  # the next line's
+        self._unsettled = self._unsettled or self._roll("scale_unsettled")
 
     def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
         task = asyncio.get_running_loop().create_task(coro)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import random
 import time
 import tty
 from contextlib import suppress
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 import structlog
 
+from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.robotiq.modbus_codec import (
     INPUT_ADDRESS,
     OUTPUT_ADDRESS,
@@ -105,8 +107,12 @@ class RobotiqEmulator:
         activation_s: float = 0.3,
         full_stroke_s: float = 0.3,
         object_position: int | None = None,
+        faults: FaultsConfig | None = None,
     ) -> None:
+        """`faults.gripper_fault` is the chance that a command raises gFLT 0x0E (overcurrent, major)."""
         self.port = port
+        self.faults = faults or FaultsConfig()
+        self._fault_rng = random.Random(f"gripper:{self.faults.seed}")
         self.device_id = device_id
         self.baudrate = baudrate  # a pty ignores it; kept for the record
         self.activation_s = activation_s
@@ -285,6 +291,9 @@ class RobotiqEmulator:
         self._output[offset : offset + len(values)] = values
         if offset < REGISTER_COUNT:
             self._command(list(self._output[:REGISTER_COUNT]))
+        rate = self.faults.gripper_fault
+        if rate > 0.0 and self._fault_rng.random() < rate:
+            self.inject_fault(0x0E)  # injected: overcurrent, held until a new rising edge of rACT
 
     def _input_block(self) -> list[int]:
         return encode_status(self.status()) + [0] * (BLOCK_REGISTERS - REGISTER_COUNT)
