@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from enum import Enum
+from typing import TYPE_CHECKING
 
-from powderbot.controller.lab.config import VelocityConfig
 from powderbot.drivers.protocols import DynamicsFactor
+
+if TYPE_CHECKING:  # the CLI offers the modes as choices before any lab file is loaded
+    from powderbot.controller.lab.config import VelocityConfig
 
 
 class Mode(Enum):
@@ -37,4 +40,4 @@ def dispense_dynamics(
         name = "fast"
     else:
         name = "slow"
-    return name, VelocityConfig.factor(getattr(velocity, name))
+    return name, velocity.factor(getattr(velocity, name))

@@ -7,22 +7,20 @@ $POWDERBOT_URL or http://127.0.0.1:8765) and `--token` (default $POWDERBOT_TOKEN
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
-from powderbot.controller.lab.config import load_lab
-from powderbot.controller.lab.logs import configure_logging
-from powderbot.controller.modes import Mode
-from powderbot.controller.service.client import DEFAULT_URL, Client, DaemonError, DaemonUnavailable, Job
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.lab.materials import library_with
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.controller.service.client import Client, Job
+
 
 FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
 STATUS_EXIT = {
@@ -72,7 +70,12 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_daemon(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.lab.logs import configure_logging
     from powderbot.controller.service.server import ServeOptions, serve
+    from powderbot.drivers.lab.materials import library_with
 
     configure_logging(json=True, level=args.log_level, file=args.log_file)
     lab = load_lab(args.lab)
@@ -96,6 +99,8 @@ def _run_daemon(args: argparse.Namespace) -> int:
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
+    from powderbot.controller.service.client import DEFAULT_URL
+
     p.add_argument(
         "--url",
         default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
@@ -106,6 +111,8 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 
 
 def _register_clients(subparsers: argparse._SubParsersAction) -> None:
+    from powderbot.controller.modes import Mode
+
     p = subparsers.add_parser("submit", help="queue a weighing job on a running daemon")
     p.add_argument("--material", required=True, help="powder name or alias")
     p.add_argument("--target-mg", type=float, required=True, help="mass to dispense, mg")
@@ -165,6 +172,8 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _client(args: argparse.Namespace) -> Client:
+    from powderbot.controller.service.client import Client
+
     return Client(args.url, args.token)
 
 
@@ -228,6 +237,8 @@ def _job_text(job: Job | dict[str, Any]) -> str:
 
 def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int:
     """Run one client call; the daemon's 409 (not possible now) is exit 1 with its reason."""
+    from powderbot.controller.service.client import DaemonError
+
     try:
         data = dict(action(_client(args)))
     except DaemonError as exc:
@@ -241,6 +252,8 @@ def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int
 
 def _refill(args: argparse.Namespace) -> int:
     """POST /refill; the cell stays held after a depletion until `powderbot resume`."""
+    from powderbot.controller.service.client import DaemonError
+
     try:
         data = _client(args).refill(args.material, args.mass_g)
     except DaemonError as exc:
@@ -268,6 +281,8 @@ WATCH_RECONNECT_S = 30.0  # how long `watch` keeps trying to get back to a daemo
 
 def _watch(args: argparse.Namespace) -> int:
     """Follow the event stream; if it breaks off, reconnect and resume after the last event seen."""
+    from powderbot.controller.service.client import DaemonUnavailable
+
     client = _client(args)
     query = f"?job={args.job}" if args.job else ""
     last_seq: int | None = None

@@ -24,11 +24,12 @@ import urllib.parse
 import urllib.request
 import uuid
 from collections.abc import AsyncIterator, Iterable, Iterator
-from typing import Any, Literal, NotRequired, TypedDict, cast
-
-import aiohttp
+from typing import TYPE_CHECKING, Any, Literal, NotRequired, TypedDict, cast
 
 from powderbot.drivers.errors import PowderbotError
+
+if TYPE_CHECKING:  # aiohttp loads with the first AsyncClient request, not with the CLI
+    import aiohttp
 
 DEFAULT_URL = "http://127.0.0.1:8765"
 SUBMIT_RETRIES = 2  # resends of a submission whose answer was lost (same Idempotency-Key)
@@ -379,6 +380,8 @@ class AsyncClient:
         return headers
 
     def _http(self) -> aiohttp.ClientSession:
+        import aiohttp
+
         if self._session is None:
             self._session = aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(total=self.timeout_s))
         return self._session
@@ -387,6 +390,8 @@ class AsyncClient:
         self, method: str, path: str, body: dict[str, Any] | None = None, headers: dict[str, str] | None = None
     ) -> tuple[int, bytes]:
         """(status, body bytes) of a 2xx answer; an error answer raises DaemonError."""
+        import aiohttp
+
         try:
             async with self._http().request(method, self.url + path, json=body, headers=self._headers(headers)) as r:
                 raw = await r.read()
@@ -497,6 +502,8 @@ class AsyncClient:
         self, job_id: str | None = None, last_event_id: int | None = None
     ) -> AsyncIterator[tuple[str, Event]]:
         """GET /events as (kind, event) pairs until the daemon closes the stream (see Client.stream)."""
+        import aiohttp
+
         headers = self._headers({"Accept": "text/event-stream"})
         if last_event_id is not None:
             headers["Last-Event-ID"] = str(last_event_id)
