@@ -56,7 +56,7 @@ def test_settling_leaves_no_slope_steeper_than_the_angle_of_repose_and_conserves
 
 
 def test_the_trench_after_a_stroke_is_settled() -> None:
-    m = material("sugar")
+    m = material("semolina")  # keeps bowl and heap at 40°, so the stroke takes enough to leave a trench
     bed = Bed.flat(GRID, 17.0)
     bed.scoop(centre_stroke(), 40.0, m, np.random.default_rng(0))
     assert bed.max_slope_excess_mm(m.angle_of_repose_deg) <= 2e-3

@@ -1,5 +1,9 @@
-"""The shipped policy in the simulated dispensing model: ≤ 2 mg MAE per powder at 15 and 20 mg.
+"""The shipped policy in the simulated dispensing model: better than the scripted baseline, and no
+worse than the figures measured when the model was last changed (ADR 0010).
 
+There is no absolute bar: a fixed "≤ 2 mg per powder" was tighter than the paper's own real-robot
+results and pulled the simulator towards ease. A change that makes the simulation harder may raise
+these figures; then measure again and update MEASURED_MAE_MG in the same commit, saying why.
 Seeded and short (common random numbers: policy and baseline see the same loads and noise). Each
 episode starts from the load Algorithm 2's scoop loop accepts and dispenses at the profile the
 dual-velocity rule picks from its final pitch, as a weighing does (docs/policy.md also gives each
@@ -30,6 +34,25 @@ POWDERS = [m.name for m in builtin_library().materials]
 # profile falls so far short that no policy can average ≤ 2 mg: why dual velocity dispenses cohesive
 # powders fast (test_physics_limit; the paper's low-velocity baseline fails on flour too).
 SLOW_OUT_OF_REACH: list[tuple[str, float]] = [("flour", 15.0), ("flour", 20.0)]
+# Policy MAE (mg) per cell, measured on this physics with these episodes (2026-12-15, after the bowl
+# drains past the heap angle; baseline MAE beside each). A cell may regress by REGRESSION_MARGIN.
+MEASURED_MAE_MG = {
+    ("SiO2", 15.0): 0.50,  # baseline 2.05
+    ("SiO2", 20.0): 0.43,  # baseline 2.12
+    ("sugar", 15.0): 0.66,  # baseline 3.41
+    ("sugar", 20.0): 0.72,  # baseline 3.33
+    ("NaCl", 15.0): 0.77,  # baseline 1.80
+    ("NaCl", 20.0): 0.54,  # baseline 1.62
+    ("semolina", 15.0): 0.48,  # baseline 2.98
+    ("semolina", 20.0): 0.72,  # baseline 2.92
+    ("NaHCO3", 15.0): 0.70,  # baseline 2.13
+    ("NaHCO3", 20.0): 0.75,  # baseline 2.36
+    ("pectin", 15.0): 1.06,  # baseline 2.45
+    ("pectin", 20.0): 0.88,  # baseline 2.73
+    ("flour", 15.0): 1.64,  # baseline 2.47
+    ("flour", 20.0): 1.39,  # baseline 2.23
+}
+REGRESSION_MARGIN = 1.25  # ×, plus 0.1 mg (one Entris digit) for cells near zero
 
 
 @cache
@@ -48,9 +71,21 @@ def _summary(name: str, target: float, which: str) -> EvalSummary:
 
 @pytest.mark.parametrize("target", TARGETS, ids=lambda t: f"{t:g}mg")
 @pytest.mark.parametrize("name", POWDERS)
-def test_policy_mae_within_2mg(name: str, target: float) -> None:
+def test_policy_does_not_regress_from_the_measured_figure(name: str, target: float) -> None:
     s = _summary(name, target, "policy")
-    assert s.mean_abs_error_mg <= 2.0, f"{name} at {target:g} mg: MAE {s.mean_abs_error_mg:.2f} mg"
+    limit = MEASURED_MAE_MG[(name, target)] * REGRESSION_MARGIN + 0.1
+    assert s.mean_abs_error_mg <= limit, f"{name} at {target:g} mg: MAE {s.mean_abs_error_mg:.2f} mg > {limit:.2f}"
+
+
+@pytest.mark.parametrize("target", TARGETS, ids=lambda t: f"{t:g}mg")
+@pytest.mark.parametrize("name", POWDERS)
+def test_policy_beats_the_scripted_baseline_on_every_powder(name: str, target: float) -> None:
+    policy, baseline = _summary(name, target, "policy"), _summary(name, target, "baseline")
+    assert policy.mean_abs_error_mg < baseline.mean_abs_error_mg, f"{name} at {target:g} mg"
+
+
+def test_measured_table_covers_every_cell() -> None:
+    assert set(MEASURED_MAE_MG) == {(n, t) for n in POWDERS for t in TARGETS}
 
 
 def test_policy_beats_scripted_baseline_overall() -> None:

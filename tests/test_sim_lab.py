@@ -37,7 +37,7 @@ async def _scoop(sim, pitch: float = 40.0, depth: float = 15.0, length: float = 
 
 
 async def test_scoop_outcome_comes_from_the_executed_path_and_depletes_the_container() -> None:
-    sim = await _ready()
+    sim = await _ready("semolina")  # below its heap angle at 40°: the bowl and a heap stay on
     before = sim.world.container_mass_mg
     mass = await _scoop(sim)
     assert 10.0 < mass < 200.0
@@ -72,7 +72,7 @@ async def test_target_outside_the_safe_zone_is_refused_before_moving() -> None:
 
 async def test_tilting_over_the_vial_fills_it_and_the_scale_settles() -> None:
     sim = await _ready("SiO2")
-    await _scoop(sim)
+    await _scoop(sim, pitch=20.0)  # below sand's heap angle, so the spoon carries a heap to pour
     vial = LAB.locations.vial.pose()
     await sim.arm.move_path([Waypoint(vial.with_position(vial.x_m, vial.y_m, 0.3)), Waypoint(vial)], DYN)
     tare = await sim.scale.tare()

@@ -96,16 +96,28 @@ def swept_volume_mm3(stroke: StrokeGeometry) -> float:
 def holding_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
     """What the blade can carry out of the bed at this pitch and depth.
 
-    The bowl layer tilts away with cos θ; the heap above it obeys the same geometric law as in
-    dispensing (`heap_retained_fraction`), so a free-flowing powder keeps no heap once the pitch
-    passes its heap angle — why sand and salt end the scoop loop at a low pitch (Section 3.4); a
-    deeper stroke loads a taller heap.
+    The bowl's dish drains past the heap angle (`bowl_retained_mm3`); the heap above it obeys the
+    same geometric law as in dispensing (`heap_retained_fraction`), so a free-flowing powder keeps
+    no heap once the pitch passes its heap angle; a deeper stroke loads a taller heap.
     """
-    theta = math.radians(stroke.pitch_deg)
     depth_factor = (max(stroke.penetration_mm, 0.0) / REFERENCE_PENETRATION_MM) ** PENETRATION_EXPONENT
-    bowl = bowl_volume_mm3() * max(0.0, math.cos(theta))
+    bowl = bowl_retained_mm3(material, stroke.pitch_deg)
     heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, stroke.pitch_deg)
     return bowl + heap * depth_factor
+
+
+def bowl_retained_mm3(material: Material, pitch_deg: float) -> float:
+    """What the bowl's dish keeps at a blade pitch θ: all of it up to the heap angle φ, past it
+    only the wedge between the dish floor and a free surface at φ, ½·w·d²/tan(θ − φ) (geometry).
+
+    This replaces a cos θ factor without a source. ADR 0008 had rejected this variant because the
+    fixed-scoop baselines then missed Table 2 on sand; the tables are not a target (ADR 0010).
+    """
+    full = bowl_volume_mm3()
+    excess = math.radians(pitch_deg - heap_angle_deg(material))
+    if excess <= 0.0:
+        return full
+    return min(full, 0.5 * BLADE_WIDTH_MM * BOWL_DEPTH_MM**2 / math.tan(min(excess, math.radians(89.0))))
 
 
 def heap_retained_fraction(material: Material, tilt_deg: float) -> float:
