@@ -71,18 +71,19 @@ def with_scoop(lab: LabConfig, **changes: float) -> LabConfig:
 # --- the golden sessions ------------------------------------------------------------------------
 
 
-async def test_free_flowing_sugar_is_accepted_first_time_and_dispensed_ok() -> None:
+async def test_free_flowing_sugar_under_at_40_is_lowered_to_30_and_dispensed_slowly() -> None:
     report = await replay_session(SESSIONS / "sugar_ok")
-    assert decisions(report) == [(40.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(1) + dispense(6) + END_OK
+    assert decisions(report) == [(40.0, 15.0, "under"), (35.0, 15.0, "under"), (30.0, 15.0, "accepted")]
+    assert report.result.state_trace == START + scoops(3) + dispense(7) + END_OK
     assert report.result.outcome.value == "ok"
-    assert report.result.final_mg == pytest.approx(20.2)
+    assert report.result.dispense_velocity == "slow"  # accepted below the 40° dual-velocity threshold
+    assert report.result.final_mg == pytest.approx(19.5)
 
 
 async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_45_and_accepted() -> None:
     report = await replay_session(SESSIONS / "flour_over_then_ok")
     assert decisions(report) == [(40.0, 15.0, "over"), (45.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(2) + dispense(10) + END_OK
+    assert report.result.state_trace == START + scoops(2) + dispense(6) + END_OK
     assert report.result.outcome.value == "ok"
     assert report.result.dispense_velocity == "fast"
 
@@ -107,8 +108,8 @@ async def test_depleted_container_walks_to_the_most_aggressive_scoop_then_holds(
 
 async def test_scale_fault_mid_dispense_retreats_and_holds_with_the_timeout_as_reason() -> None:
     report = await replay_session(SESSIONS / "scale_fault")
-    assert decisions(report) == [(40.0, 15.0, "under"), (35.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(2) + dispense(2) + ["retreat", "held"]
+    assert decisions(report) == [(40.0, 15.0, "accepted")]
+    assert report.result.state_trace == START + scoops(1) + dispense(2) + ["retreat", "held"]
     assert report.result.outcome.value == "fault"
     assert report.result.reason == "DeviceTimeout: sim scale: no reply to print within 2.0 s"
     assert len(report.result.dispense_steps) == 1

@@ -44,7 +44,7 @@ class Scenario:
 
 
 SCENARIOS = (
-    Scenario("sugar_ok", "sugar", 20.0, 0, "free-flowing powder: first scoop accepted, dispensed"),
+    Scenario("sugar_ok", "sugar", 20.0, 0, "free-flowing powder: under at 40°, accepted at 30°, dispensed slowly"),
     Scenario("flour_over_then_ok", "flour", 20.0, 1, "cohesive powder: over-scoop at 40°, accepted at 45°"),
     Scenario("depleted", "sugar", 20.0, 0, "depleted container (2 mm of powder)", fill_height_mm=2.0),
     Scenario(
