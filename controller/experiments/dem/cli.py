@@ -135,6 +135,16 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--commit-every", type=float, default=0.0,
                            help="git-commit the data folder every N seconds (0 = never)")
             p.add_argument("--repo", default=".", help="repository to commit in")
+    compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
+    compare.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the records")
+    compare.set_defaults(func=_cmd_compare)
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments.dem import compare
+
+    print(compare.markdown(compare.residuals(Path(args.data) / "scoop.csv")), end="")
+    return 0
 
 
 def _stop_on_signal() -> None:
