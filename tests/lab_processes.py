@@ -63,9 +63,9 @@ def _readline(proc: subprocess.Popen[bytes], timeout_s: float) -> str:
 
 
 @contextmanager
-def daemon(tmp: Path, speedup: float = 100.0) -> Iterator[str]:
+def daemon(tmp: Path, speedup: float = 100.0, extra: tuple[str, ...] = ()) -> Iterator[str]:
     """A daemon on the simulated lab with its own job store; yields its URL."""
     args = ["daemon", "--port", "0", "--db", str(tmp / "jobs.sqlite"), "--speedup", str(speedup)]
-    args += ["--log-file", str(tmp / "daemon.jsonl")]
+    args += ["--log-file", str(tmp / "daemon.jsonl"), *extra]
     with powderbot_process(args, tmp / "daemon-stderr.txt", " listening on http://") as (_, line):
         yield line.rsplit(" on ", 1)[1].strip()

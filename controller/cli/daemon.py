@@ -66,6 +66,13 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="record every job as a replayable session in DIR/<job id>/ (see docs/replay.md)",
     )
+    p.add_argument(
+        "--faults",
+        default=None,
+        metavar="SPEC",
+        help="inject faults into every job: 'random', 'none', or 'kind=rate,...' (replaces the lab's [faults])",
+    )
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (default 0)")
     p.set_defaults(func=_run_daemon)
 
 
@@ -75,6 +82,7 @@ def _run_daemon(args: argparse.Namespace) -> int:
     from powderbot.controller.lab.config import load_lab
     from powderbot.controller.lab.logs import configure_logging
     from powderbot.controller.service.server import ServeOptions, serve
+    from powderbot.drivers.faults import parse_faults
     from powderbot.drivers.lab.materials import library_with
 
     configure_logging(json=True, level=args.log_level, file=args.log_file)
@@ -94,6 +102,7 @@ def _run_daemon(args: argparse.Namespace) -> int:
         token=args.token or os.environ.get("POWDERBOT_TOKEN") or lab.daemon.token,
         speedup=speedup,
         record_dir=args.record,
+        faults=None if args.faults is None else parse_faults(args.faults, args.fault_seed),
     )
     return asyncio.run(serve(options))
 

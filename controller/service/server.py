@@ -25,6 +25,7 @@ from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import ScaledClock
 from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
 from powderbot.models import fill
 
@@ -42,6 +43,7 @@ class ServeOptions:
     token: str | None
     speedup: float
     record_dir: Path | None = None  # record every job as a replayable session under this folder
+    faults: FaultsConfig | None = None  # `--faults`: replaces the lab file's [faults] for every job
 
 
 def is_loopback(host: str) -> bool:
@@ -83,6 +85,7 @@ async def serve(options: ServeOptions) -> int:
         ScaledClock(options.speedup),
         record_dir=options.record_dir,
         lab_dir=options.lab_dir,
+        faults=options.faults,
     )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
