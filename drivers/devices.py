@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import structlog
 
 from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
-from powderbot.drivers.sim.lab import SimLab
+
+if TYPE_CHECKING:  # a bundle of real drivers needs no simulator loaded
+    from powderbot.drivers.sim.lab import SimLab
 
 log = structlog.get_logger("powderbot.devices")
 

@@ -15,12 +15,12 @@ colours the edges the path took.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import graphviz
-
-from powderbot.statecharts.factory import build_machine
 from powderbot.statecharts.weighing import SEP, WEIGHING, Statechart, StateSpec, TransitionSpec
+
+if TYPE_CHECKING:  # graphviz and transitions load only to draw a graph (the CLI offers FORMATS first)
+    import graphviz
 
 Format = Literal["mermaid", "dot", "svg", "png"]
 FORMATS: tuple[Format, ...] = ("mermaid", "dot", "svg", "png")
@@ -115,6 +115,8 @@ def graphviz_graph(
     chart: Statechart = WEIGHING, *, active: str | None = None, path: Sequence[str] = ()
 ) -> graphviz.Digraph:
     """The chart as transitions draws it, with `active` and the `path` (states and edges) marked."""
+    from powderbot.statecharts.factory import build_machine
+
     _check_states(chart, active, path)
     edges = path_edges(chart, path)
     model: Any = _Inert()

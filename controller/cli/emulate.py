@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
+from typing import TYPE_CHECKING
 
-from powderbot.drivers.balances.emulator import PROTOCOLS, BalanceEmulator, BalanceProtocol
-from powderbot.drivers.faults import FaultsConfig, parse_faults
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.drivers.balances.emulator import BalanceProtocol
+    from powderbot.drivers.faults import FaultsConfig
+
 
 _DRIVERS = {"sbi": "sartorius-sbi", "ohaus": "fisherbrand", "mtsics": "mt-sics"}
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from powderbot.drivers.balances.emulator import PROTOCOLS
+
     emulate = subparsers.add_parser("emulate", help="serve an emulated device until Ctrl-C")
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)
     balance = devices.add_parser(
@@ -48,10 +52,14 @@ def _fault_options(parser: argparse.ArgumentParser, example: str) -> None:
 
 
 def _faults(args: argparse.Namespace) -> FaultsConfig:
+    from powderbot.drivers.faults import parse_faults
+
     return parse_faults(args.faults, seed=args.fault_seed)  # ConfigError (exit 2) names a wrong kind
 
 
 def _run_balance(args: argparse.Namespace) -> int:
+    import asyncio
+
     faults = _faults(args)
     asyncio.run(_serve_balance(args.protocol, args.mass_mg, args.auto_print, faults))
     return 0
@@ -60,6 +68,10 @@ def _run_balance(args: argparse.Namespace) -> int:
 async def _serve_balance(
     protocol: BalanceProtocol, mass_mg: float, auto_print: bool, faults: FaultsConfig | None = None
 ) -> None:
+    import asyncio
+
+    from powderbot.drivers.balances.emulator import BalanceEmulator
+
     emulator = BalanceEmulator(protocol, mass_mg=mass_mg, faults=faults)
     emulator.auto_print = auto_print
     path = await emulator.start_pty()
@@ -74,19 +86,22 @@ async def _serve_balance(
 
 
 def _run_gripper(args: argparse.Namespace) -> int:
+    import asyncio
+
     faults = _faults(args)
     asyncio.run(_serve_gripper(args.device_id, args.object_position, faults))
     return 0
 
 
 async def _serve_gripper(device_id: int, object_position: int | None, faults: FaultsConfig | None = None) -> None:
+    import asyncio
+
     from powderbot.drivers.robotiq.emulator import RobotiqEmulator  # imported when run, not for --help
 
     emulator = RobotiqEmulator(device_id=device_id, object_position=object_position, faults=faults)
     path = await emulator.start()
     print(
-        f"Robotiq 2F-85 emulator on {path} (driver 'robotiq-rtu', device id {device_id}, Modbus RTU); "
-        "Ctrl-C to stop",
+        f"Robotiq 2F-85 emulator on {path} (driver 'robotiq-rtu', device id {device_id}, Modbus RTU); Ctrl-C to stop",
         flush=True,
     )
     try:

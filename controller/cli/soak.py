@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
-import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
-from powderbot.controller.lab.config import load_lab
-from powderbot.controller.lab.logs import configure_logging
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.faults import parse_faults
-from powderbot.drivers.lab.materials import library_with
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    pass
 
 
 def _positive_int(text: str) -> int:
@@ -50,7 +48,14 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.lab.logs import configure_logging
     from powderbot.controller.service.soak import run_soak, table
+    from powderbot.drivers.faults import parse_faults
+    from powderbot.drivers.lab.materials import library_with
 
     configure_logging(json=False, level="ERROR")
     logging.getLogger("transitions").setLevel(logging.ERROR)
