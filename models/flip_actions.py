@@ -19,6 +19,8 @@ ACT_DIM = 2
 # action]; one step of history is the part of it that says how the powder answered the last action.
 MEMORY_KIND = "prev_obs_action"
 MEMORY_INPUT_DIM = 2 * OBS_DIM + ACT_DIM
+# A recurrent actor (RecurrentPPO's LSTM) takes o_t alone and carries (h, c) between steps.
+LSTM_MEMORY_KIND = "lstm"
 NO_ACTION = (0.0, -1.0)  # a₁ = 0: no incline, a₂ = −1: no shake; "before the first step"
 MASS_OBS_SCALE = 0.5  # w / 2, masses in mg
 PITCH_OBS_SCALE = 5.0  # 5 · pitch in radians

@@ -3,6 +3,10 @@
 The model is checked on load against `flip_actions` (shapes, names, scaling metadata) because a
 mismatched scaling would not crash, it would just pour the wrong amount. Single steps reuse one
 input buffer and a one-thread session: this sits in the dispense loop between scale readings.
+
+Three actor kinds (`flip.memory`): stateless (`none`), one step of history (`prev_obs_action`), and
+an LSTM (`lstm`, RecurrentPPO) whose (h, c) state the runtime carries between steps and zeroes on
+`reset()`, which the controller calls at the start of each dispense.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from powderbot.models import flip_actions as fa
 SHIPPED_MODEL = "flip_random.onnx"
 INPUT_NAME = "obs"
 OUTPUT_NAME = "action"
+STATE_INPUTS = ("h_in", "c_in")  # an LSTM actor's recurrent state, [1, batch, H] each
+STATE_OUTPUTS = ("h_out", "c_out")
 REQUIRED_METADATA = ("flip.model_version", "flip.reference_obs", "flip.reference_action")
 
 
@@ -33,30 +39,51 @@ def shipped_model_path(name: str = SHIPPED_MODEL) -> Path:
 
 
 def input_dim_for(memory: str) -> int:
-    """Width of the network input for a `flip.memory` kind ("none" or `fa.MEMORY_KIND`)."""
-    if memory == "none":
+    """Width of the network input for a `flip.memory` kind ("none", `fa.MEMORY_KIND` or "lstm")."""
+    if memory in ("none", fa.LSTM_MEMORY_KIND):
         return fa.OBS_DIM
     if memory == fa.MEMORY_KIND:
         return fa.MEMORY_INPUT_DIM
-    raise ValueError(f"unknown memory kind {memory!r} (this runtime knows 'none' and {fa.MEMORY_KIND!r})")
+    raise ValueError(
+        f"unknown memory kind {memory!r} (this runtime knows 'none', {fa.MEMORY_KIND!r} and {fa.LSTM_MEMORY_KIND!r})"
+    )
+
+
+def _lstm_hidden_size(meta: dict[str, str], source: str) -> int:
+    try:
+        hidden = int(meta["flip.lstm_hidden_size"])
+    except (KeyError, ValueError):
+        raise PolicyError(f"{source}: an LSTM policy needs an integer flip.lstm_hidden_size in its metadata") from None
+    if hidden < 1:
+        raise PolicyError(f"{source}: flip.lstm_hidden_size must be ≥ 1, got {hidden}")
+    return hidden
 
 
 def _check_signature(session: ort.InferenceSession, source: str) -> None:
     problems = []
     inputs, outputs = session.get_inputs(), session.get_outputs()
     meta = session.get_modelmeta().custom_metadata_map
+    memory = meta.get("flip.memory", "none")
     try:
-        dim = input_dim_for(meta.get("flip.memory", "none"))
+        dim = input_dim_for(memory)
     except ValueError as exc:
         raise PolicyError(f"{source}: not a usable FLIP policy: metadata flip.memory: {exc}") from None
-    if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
-        problems.append(f"inputs {[i.name for i in inputs]} (expected ['{INPUT_NAME}'])")
+    lstm = memory == fa.LSTM_MEMORY_KIND
+    in_names = [INPUT_NAME, *STATE_INPUTS] if lstm else [INPUT_NAME]
+    out_names = [OUTPUT_NAME, *STATE_OUTPUTS] if lstm else [OUTPUT_NAME]
+    if [i.name for i in inputs] != in_names:
+        problems.append(f"inputs {[i.name for i in inputs]} (expected {in_names})")
     elif inputs[0].type != "tensor(float)" or len(inputs[0].shape) != 2 or inputs[0].shape[1] != dim:
         problems.append(f"input {inputs[0].type} {inputs[0].shape} (expected tensor(float) [batch, {dim}])")
-    if len(outputs) != 1 or outputs[0].name != OUTPUT_NAME:
-        problems.append(f"outputs {[o.name for o in outputs]} (expected ['{OUTPUT_NAME}'])")
+    if [o.name for o in outputs] != out_names:
+        problems.append(f"outputs {[o.name for o in outputs]} (expected {out_names})")
     elif outputs[0].type != "tensor(float)" or len(outputs[0].shape) != 2 or outputs[0].shape[1] != fa.ACT_DIM:
         problems.append(f"output {outputs[0].type} {outputs[0].shape} (expected tensor(float) [batch, {fa.ACT_DIM}])")
+    if lstm and not problems:
+        hidden = _lstm_hidden_size(meta, source)
+        for tensor in (*inputs[1:], *outputs[1:]):
+            if len(tensor.shape) != 3 or tensor.shape[0] != 1 or tensor.shape[2] != hidden:
+                problems.append(f"state {tensor.name} {tensor.shape} (expected [1, batch, {hidden}])")
     for key, expected in fa.SCALING_METADATA.items():
         if meta.get(key) != expected:
             problems.append(f"metadata {key}={meta.get(key)!r} (this runtime uses {expected!r})")
@@ -66,10 +93,11 @@ def _check_signature(session: ort.InferenceSession, source: str) -> None:
 
 
 class FlipPolicy:
-    """An MLP actor, stateless or with one step of memory ([o_t, o_{t−1}, a_{t−1}], `flip.memory`).
+    """An MLP actor, stateless or with one step of memory ([o_t, o_{t−1}, a_{t−1}], `flip.memory`),
+    or an LSTM actor (`flip.memory = lstm`).
 
-    With memory, `act` remembers its last observation and action until `reset()`, which the
-    controller calls at the start of every dispensing episode.
+    With memory, `act` remembers its last observation and action (or the LSTM's (h, c)) until
+    `reset()`, which the controller calls at the start of every dispensing episode.
     """
 
     def __init__(self, session: ort.InferenceSession, source: str) -> None:
@@ -82,6 +110,11 @@ class FlipPolicy:
         self._obs = np.zeros((1, self.input_dim), dtype=np.float32)
         self._prev_obs: np.ndarray | None = None
         self._prev_action: tuple[float, float] | None = None
+        self.lstm_hidden_size = (
+            _lstm_hidden_size(self.metadata, source) if self.memory == fa.LSTM_MEMORY_KIND else 0
+        )
+        self._h = np.zeros((1, 1, self.lstm_hidden_size), dtype=np.float32)
+        self._c = np.zeros((1, 1, self.lstm_hidden_size), dtype=np.float32)
 
     @classmethod
     def load(cls, path: Path | None = None) -> FlipPolicy:
@@ -100,12 +133,22 @@ class FlipPolicy:
         return cls(session, str(target))
 
     def reset(self) -> None:
-        """Start of a dispensing episode: forget the previous observation and action."""
+        """Start of a dispensing episode: forget the previous observation and action (and zero (h, c))."""
         self._prev_obs = None
         self._prev_action = None
+        self._h = np.zeros_like(self._h)
+        self._c = np.zeros_like(self._c)
+
+    @property
+    def recurrent(self) -> bool:
+        return self.memory == fa.LSTM_MEMORY_KIND
 
     def raw_actions(self, inputs: np.ndarray) -> np.ndarray:
-        """Normalised actions for a batch of network inputs [n, input_dim] (already scaled)."""
+        """Normalised actions for a batch of network inputs [n, input_dim] (already scaled).
+
+        For an LSTM actor the rows are one episode's steps in order, from a zero state (each row is
+        one step, the state carried to the next); the policy's own state is left untouched.
+        """
         inputs = np.asarray(inputs, dtype=np.float32)
         if inputs.ndim != 2:
             raise PolicyError(f"inputs must be [batch, {self.input_dim}], got shape {inputs.shape}")
@@ -113,7 +156,20 @@ class FlipPolicy:
             fa.check_observation(inputs, self.input_dim)
         except ValueError as exc:
             raise PolicyError(str(exc)) from None
-        return self.session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
+        if not self.recurrent:
+            return self.session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
+        h, c = np.zeros_like(self._h), np.zeros_like(self._c)
+        rows = []
+        for row in inputs:
+            a, h, c = self._run_lstm(row[None, :], h, c)
+            rows.append(a[0])
+        return np.stack(rows) if rows else np.zeros((0, fa.ACT_DIM), dtype=np.float32)
+
+    def _run_lstm(self, obs: np.ndarray, h: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a, h_out, c_out = self.session.run(
+            [OUTPUT_NAME, *STATE_OUTPUTS], {INPUT_NAME: obs, STATE_INPUTS[0]: h, STATE_INPUTS[1]: c}
+        )
+        return a, h_out, c_out
 
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> fa.DispenseAction:
         """One step in physical units; NaN/inf inputs raise PolicyError, never give an action."""
@@ -123,11 +179,17 @@ class FlipPolicy:
                 f"non-finite observation: w={w_current_mg!r} mg, pitch={pitch_deg!r}°, goal={w_goal_mg!r} mg"
             )
         buf = self._obs
-        buf[0, :] = fa.memory_input(obs, self._prev_obs, self._prev_action) if self.memory != "none" else obs
-        a = self.session.run([OUTPUT_NAME], {INPUT_NAME: buf})[0][0]
+        buf[0, :] = fa.memory_input(obs, self._prev_obs, self._prev_action) if self.memory == fa.MEMORY_KIND else obs
+        if self.recurrent:
+            out, h, c = self._run_lstm(buf, self._h, self._c)
+            a = out[0]
+        else:
+            a = self.session.run([OUTPUT_NAME], {INPUT_NAME: buf})[0][0]
         a1, a2 = float(a[0]), float(a[1])
         if not (np.isfinite(a1) and np.isfinite(a2)):
             raise PolicyError(f"{self.source}: model produced a non-finite action {a.tolist()}")
+        if self.recurrent:
+            self._h, self._c = h, c  # only a good step moves the state on
         self._prev_obs, self._prev_action = obs, (a1, a2)
         return fa.to_physical(a1, a2)
 

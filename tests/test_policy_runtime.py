@@ -197,7 +197,10 @@ def test_actor_with_memory_sees_its_last_observation_and_action_until_reset(tmp_
 
 
 def test_unknown_memory_kind_and_wrong_memory_width_are_refused(tmp_path: Path) -> None:
-    with pytest.raises(PolicyError, match="flip.memory: unknown memory kind 'lstm'"):
-        FlipPolicy.load(_memory_model(tmp_path, memory="lstm"))
+    with pytest.raises(PolicyError, match="flip.memory: unknown memory kind 'gru'"):
+        FlipPolicy.load(_memory_model(tmp_path, memory="gru"))
+    # An LSTM kind on a graph without state inputs and outputs cannot carry its state: refused.
+    with pytest.raises(PolicyError, match=r"expected \['obs', 'h_in', 'c_in'\]"):
+        FlipPolicy.load(_memory_model(tmp_path, memory="lstm", width=fa.OBS_DIM))
     with pytest.raises(PolicyError, match=r"expected tensor\(float\) \[batch, 8\]"):
         FlipPolicy.load(_memory_model(tmp_path, width=fa.OBS_DIM))

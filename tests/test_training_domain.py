@@ -8,7 +8,7 @@ import pytest
 from powderbot.controller.lab.config import ScoopConfig, VelocityConfig
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
-from powderbot.models.training import domain
+from powderbot.models.training import domain, worlds
 from powderbot.models.training.evaluate import episode_velocity
 
 LIBRARY = builtin_library()
@@ -70,3 +70,22 @@ def test_training_episodes_without_dual_share_draw_both_speeds_and_goals_in_rang
     episodes = [domain.new_episode(rng) for _ in range(200)]
     assert {round(e.velocity, 2) for e in episodes} == {0.25, 0.4}
     assert all(domain.GOAL_RANGE_MG[0] <= e.goal_mg <= domain.GOAL_RANGE_MG[1] for e in episodes)
+
+
+def test_randomised_training_episodes_draw_physics_and_balance_and_nominal_ones_do_not() -> None:
+    rng = np.random.default_rng(5)
+    randomised = [domain.new_episode(rng, randomise_world=True) for _ in range(60)]
+    assert len({e.params for e in randomised}) == 60
+    assert {e.sensor.readability_mg for e in randomised if e.sensor} == {0.1, 1.0}
+    assert all(e.model.params is e.params for e in randomised)  # the physics sees the drawn constants
+    nominal = [domain.new_episode(np.random.default_rng(5)) for _ in range(3)]
+    assert all(e.params == physics.DispenseParams() and e.sensor == worlds.NOMINAL.sensor for e in nominal)
+
+
+def test_the_scoop_loop_scoops_with_the_worlds_packing() -> None:
+    sugar = LIBRARY.get("sugar")
+    loose = physics.DispenseParams(packing_mean=0.62, packing_sd=0.0)
+    dense = physics.DispenseParams(packing_mean=0.98, packing_sd=0.0)
+    a = domain.scoop_loop_load(sugar, np.random.default_rng(1), dispense_params=loose)
+    b = domain.scoop_loop_load(sugar, np.random.default_rng(1), dispense_params=dense)
+    assert (a.scoop_pitch_deg, a.load.powder_mm3) != (b.scoop_pitch_deg, b.load.powder_mm3)

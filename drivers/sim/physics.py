@@ -50,6 +50,38 @@ LUMP_FALL_TILT_MARGIN_DEG = 6.0
 
 
 @dataclass(frozen=True)
+class DispenseParams:
+    """The dispensing physics' uncertain constants, in one record the world and training share.
+
+    The defaults are the module constants above (today's behaviour). Training's domain
+    randomisation (`models/training/worlds.py`) draws other values within physical ranges; the
+    per-powder hysteresis and flow unit are scaled, so a randomised world keeps each powder's order.
+    """
+
+    hysteresis_scale: float = 1.0  # × the material's start/stop hysteresis
+    flow_unit_scale: float = 1.0  # × the mass of a grain/agglomerate (`Material.flow_unit_mg`)
+    shake_release_full: float = SHAKE_RELEASE_FULL
+    speed_overrun_gain: float = SPEED_OVERRUN_GAIN
+    bowl_hold_extra_deg: float = BOWL_HOLD_EXTRA_DEG
+    shake_margin_scale_deg: float = SHAKE_MARGIN_SCALE_DEG
+    lump_fall_tilt_margin_deg: float = LUMP_FALL_TILT_MARGIN_DEG
+    packing_mean: float = PACKING_MEAN
+    packing_sd: float = PACKING_SD
+
+    def __post_init__(self) -> None:
+        for name in ("hysteresis_scale", "flow_unit_scale", "shake_release_full", "shake_margin_scale_deg"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"DispenseParams.{name} must be > 0, got {getattr(self, name)}")
+        if self.speed_overrun_gain < 0.0 or self.packing_sd < 0.0:
+            raise ValueError("DispenseParams: speed_overrun_gain and packing_sd must be ≥ 0")
+        if not 0.0 < self.packing_mean <= 1.0:
+            raise ValueError(f"DispenseParams.packing_mean must lie in (0, 1], got {self.packing_mean}")
+
+
+DEFAULT_DISPENSE_PARAMS = DispenseParams()
+
+
+@dataclass(frozen=True)
 class StrokeGeometry:
     """What the executed path did relative to the powder surface."""
 
@@ -153,10 +185,15 @@ def expected_lump_count(material: Material, stroke: StrokeGeometry) -> float:
     return material.lump_rate * pitch_term**2 * depth_term
 
 
-def scoop(material: Material, stroke: StrokeGeometry, rng: np.random.Generator) -> SpoonLoad:
+def scoop(
+    material: Material,
+    stroke: StrokeGeometry,
+    rng: np.random.Generator,
+    params: DispenseParams = DEFAULT_DISPENSE_PARAMS,
+) -> SpoonLoad:
     """One stochastic scoop: packing noise on the retained volume, Poisson lumps of log-normal mass."""
     volume = expected_scoop_volume_mm3(material, stroke)
-    packing = float(np.clip(rng.normal(PACKING_MEAN, PACKING_SD), 0.6, 1.0))
+    packing = float(np.clip(rng.normal(params.packing_mean, params.packing_sd), 0.6, 1.0))
     n_lumps = int(rng.poisson(expected_lump_count(material, stroke)))
     lumps = [float(m) for m in _lognormal(rng, material.lump_mass_mg, LUMP_SIZE_SIGMA, n_lumps)]
     return SpoonLoad(powder_mm3=volume * packing, lumps_mg=lumps)
@@ -180,7 +217,9 @@ def quantised_release(mass_mg: float, unit_mg: float, rng: np.random.Generator) 
     return float(_lognormal(rng, unit_mg, 0.3, n).sum())
 
 
-def dispense_capacity_mm3(material: Material, tilt_deg: float) -> float:
+def dispense_capacity_mm3(
+    material: Material, tilt_deg: float, params: DispenseParams = DEFAULT_DISPENSE_PARAMS
+) -> float:
     """Bulk volume the spoon retains at a tip-down tilt β: the heap above the blade plus its bowl layer.
 
     The heap follows `heap_retained_fraction`; the bowl layer drains as tan β approaches tan of the
@@ -188,15 +227,15 @@ def dispense_capacity_mm3(material: Material, tilt_deg: float) -> float:
     """
     beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
     heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, tilt_deg)
-    bowl_angle = math.radians(min(material.angle_of_repose_deg + BOWL_HOLD_EXTRA_DEG, 89.0))
+    bowl_angle = math.radians(min(material.angle_of_repose_deg + params.bowl_hold_extra_deg, 89.0))
     bowl = bowl_volume_mm3() * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
     return bowl + heap
 
 
-def speed_overrun(material: Material, velocity: float) -> float:
+def speed_overrun(material: Material, velocity: float, params: DispenseParams = DEFAULT_DISPENSE_PARAMS) -> float:
     """Fraction by which a fast motion over-releases a free-flowing powder (inertia of the flow)."""
     relative = max(0.0, velocity / REFERENCE_VELOCITY - 1.0)
-    return SPEED_OVERRUN_GAIN * relative * (1.0 - material.cohesion)
+    return params.speed_overrun_gain * relative * (1.0 - material.cohesion)
 
 
 def shake_acceleration_g(amplitude_mm: float, velocity: float) -> float:
@@ -217,26 +256,28 @@ class DispenseModel:
     """The spoon over the vial: tilt it and shake it, powder falls. Synchronous and pure-Python fast.
 
     `tilt_deg` is the tool pitch (tip down). Returns of `tilt_to` and `shake` are the mg that fell.
+    `params` holds the uncertain constants (defaults: the module constants).
     """
 
     material: Material
     load: SpoonLoad
     tilt_deg: float
     rng: np.random.Generator
+    params: DispenseParams = DEFAULT_DISPENSE_PARAMS
 
     def spoon_mass_mg(self) -> float:
         return self.load.mass_mg(self.material)
 
     def tilt_to(self, tilt_deg: float, velocity: float) -> float:
         """Avalanche when the load exceeds what the new tilt holds plus the start/stop hysteresis."""
-        m = self.material
+        m, p = self.material, self.params
         rho = m.density_mg_per_mm3
         previous, self.tilt_deg = self.tilt_deg, tilt_deg
         released = 0.0
-        hold_start = dispense_capacity_mm3(m, tilt_deg - m.hysteresis_deg)
+        hold_start = dispense_capacity_mm3(m, tilt_deg - m.hysteresis_deg * p.hysteresis_scale, p)
         if tilt_deg > previous and self.load.powder_mm3 > hold_start:
-            stop = dispense_capacity_mm3(m, tilt_deg)
-            excess = (self.load.powder_mm3 - stop) * (1.0 + speed_overrun(m, velocity))
+            stop = dispense_capacity_mm3(m, tilt_deg, p)
+            excess = (self.load.powder_mm3 - stop) * (1.0 + speed_overrun(m, velocity, p))
             released += self._release_powder(excess * rho)
         released += self._release_lumps(shaking=0.0)
         return released
@@ -250,8 +291,8 @@ class DispenseModel:
             return 0.0
         amplitude_mm = min(amplitude_mm, SHAKE_MAX_MM)
         margin = self.tilt_deg - shake_onset_deg(m, amplitude_mm, velocity)
-        mobilised = 1.0 - math.exp(-max(0.0, margin) / SHAKE_MARGIN_SCALE_DEG)
-        share = SHAKE_RELEASE_FULL * (amplitude_mm / SHAKE_MAX_MM) * mobilised
+        mobilised = 1.0 - math.exp(-max(0.0, margin) / self.params.shake_margin_scale_deg)
+        share = self.params.shake_release_full * (amplitude_mm / SHAKE_MAX_MM) * mobilised
         expected = self.load.powder_mm3 * m.density_mg_per_mm3 * share
         released = self._release_powder(expected)
         released += self._release_lumps(shaking=amplitude_mm / SHAKE_MAX_MM)
@@ -259,7 +300,8 @@ class DispenseModel:
 
     def _release_powder(self, expected_mg: float) -> float:
         available = self.load.powder_mm3 * self.material.density_mg_per_mm3
-        out = min(available, quantised_release(min(expected_mg, available), self.material.flow_unit_mg, self.rng))
+        unit = self.material.flow_unit_mg * self.params.flow_unit_scale
+        out = min(available, quantised_release(min(expected_mg, available), unit, self.rng))
         self.load.powder_mm3 = max(0.0, self.load.powder_mm3 - out / self.material.density_mg_per_mm3)
         return out
 
@@ -267,7 +309,7 @@ class DispenseModel:
         """A lump rolls off once the tilt nears the heap angle, sooner when shaken."""
         if not self.load.lumps_mg:
             return 0.0
-        threshold = heap_angle_deg(self.material) - LUMP_FALL_TILT_MARGIN_DEG - 20.0 * shaking
+        threshold = heap_angle_deg(self.material) - self.params.lump_fall_tilt_margin_deg - 20.0 * shaking
         p = 1.0 / (1.0 + math.exp(-(self.tilt_deg - threshold) / 3.0))
         kept, fell = [], 0.0
         for lump in self.load.lumps_mg:

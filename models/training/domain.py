@@ -21,6 +21,7 @@ from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.drivers.lab.materials import Material, MaterialSpec, builtin_library, material_from_spec
 from powderbot.drivers.sim import physics
 from powderbot.models import flip_actions as fa
+from powderbot.models.training import worlds
 from powderbot.models.training.episode import DispenseEpisode
 
 AOR_RANGE_DEG = (27.0, 52.0)
@@ -100,7 +101,12 @@ def _pitch_for_volume(material: Material, volume: float, penetration_mm: float, 
     return 0.5 * (lo + hi)
 
 
-def random_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig | None = None) -> LoadDraw:
+def random_load(
+    material: Material,
+    rng: np.random.Generator,
+    scoop: ScoopConfig | None = None,
+    dispense_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
+) -> LoadDraw:
     """A spoon load in the scoop loop's accepted range, lumps included in its volume."""
     cfg = scoop or ScoopConfig()
     v_lo, v_hi = accepted_volume_range(cfg)
@@ -112,7 +118,7 @@ def random_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig
     rho = material.density_mg_per_mm3
     lumps: list[float] = []
     for _ in range(MAX_LUMP_REDRAWS):  # lumps larger than the accepted volume would have been rejected
-        lumps = physics.scoop(material, stroke, rng).lumps_mg
+        lumps = physics.scoop(material, stroke, rng, dispense_params).lumps_mg
         if sum(lumps) / rho < 0.8 * volume:
             break
     else:
@@ -121,7 +127,12 @@ def random_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig
     return LoadDraw(physics.SpoonLoad(powder, lumps), pitch, depth)
 
 
-def scoop_loop_load(material: Material, rng: np.random.Generator, scoop: ScoopConfig | None = None) -> LoadDraw:
+def scoop_loop_load(
+    material: Material,
+    rng: np.random.Generator,
+    scoop: ScoopConfig | None = None,
+    dispense_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
+) -> LoadDraw:
     """The load Algorithm 2's scoop loop (lines 1–23) accepts, scooping with `physics.scoop`.
 
     A full container at the reference stroke length, judged on the true fill without camera noise:
@@ -134,7 +145,7 @@ def scoop_loop_load(material: Material, rng: np.random.Generator, scoop: ScoopCo
         stroke = physics.StrokeGeometry(
             params.pitch_deg, params.depth_mm - SCOOP_START_ABOVE_SURFACE_MM, physics.REFERENCE_CHORD_MM
         )
-        load = physics.scoop(material, stroke, rng)
+        load = physics.scoop(material, stroke, rng, dispense_params)
         p_fill = physics.fill_fraction_percent(load.volume_mm3(material))
         verdict = scoop_loop.classify(p_fill, cfg.t_empty, cfg.t_clumps)
         if verdict is scoop_loop.ScoopVerdict.ACCEPTED:
@@ -153,15 +164,24 @@ def new_episode(
     episode_length: int = fa.EPISODE_LENGTH,
     load_source: str = "range",
     dual_speed_share: float = 0.0,
+    randomise_world: bool = False,
 ) -> DispenseEpisode:
     """Draw one episode's domain: powder, load, speed and goal, all from `rng`.
+
+    With `randomise_world` the physics constants and the balance are drawn too
+    (`worlds.sample_world`); otherwise the episode is in the nominal world.
 
     Loads are uniform over the accepted fill range (`range`) or what Algorithm 2's loop accepts
     (`scoop-loop`). With probability `dual_speed_share` the speed is the one the dual-velocity rule
     picks from the load's scoop pitch (the pairing a weighing uses), otherwise slow or fast at random.
     """
     material = materials[int(rng.integers(len(materials)))] if materials else random_material(rng)
-    draw = scoop_loop_load(material, rng) if load_source == "scoop-loop" else random_load(material, rng)
+    world = worlds.sample_world(rng) if randomise_world else worlds.NOMINAL
+    p = world.dispense
+    if load_source == "scoop-loop":
+        draw = scoop_loop_load(material, rng, dispense_params=p)
+    else:
+        draw = random_load(material, rng, dispense_params=p)
     if velocities:
         velocity = float(rng.choice(velocities))
     elif rng.random() < dual_speed_share:
@@ -169,4 +189,6 @@ def new_episode(
     else:
         velocity = random_velocity(rng)
     goal = float(rng.uniform(*goal_range_mg))
-    return DispenseEpisode(material, draw.load, goal, velocity, rng, episode_length=episode_length)
+    return DispenseEpisode(
+        material, draw.load, goal, velocity, rng, episode_length=episode_length, params=p, sensor=world.sensor
+    )

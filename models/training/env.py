@@ -31,6 +31,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         load_source: str = "range",
         dual_speed_share: float = 0.0,
         memory: bool = False,
+        randomise_world: bool = False,
     ) -> None:
         if load_source not in domain.LOAD_SOURCES:
             raise ValueError(f"unknown load source {load_source!r}; expected one of {', '.join(domain.LOAD_SOURCES)}")
@@ -42,6 +43,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.velocities = velocities
         self.goal_range_mg = goal_range_mg
         self.episode_length = episode_length
+        self.randomise_world = randomise_world  # domain randomisation of physics and balance (worlds.py)
         self.memory = memory  # observations become [o_t, o_{t−1}, a_{t−1}] (flip_actions.memory_input)
         dim = fa.MEMORY_INPUT_DIM if memory else fa.OBS_DIM
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
@@ -59,6 +61,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
             self.episode_length,
             self.load_source,
             self.dual_speed_share,
+            self.randomise_world,
         )
         obs = self.episode.observation()
         self._prev_obs = obs

@@ -2,7 +2,9 @@
 
 No gymnasium or torch here, so `powderbot policy eval` and the accuracy test run on the runtime
 dependencies alone. Each step inclines, then shakes, then reads the settled scale as the sim scale
-would (true mass + N(0, noise), quantised to the readability).
+would (true mass + N(0, noise), quantised to the readability). A world (`worlds.World`) may change
+the physics constants (`physics.DispenseParams`) and the balance (`worlds.SensorParams`: readability,
+noise, a per-episode zero offset and a settle lag); without one the episode is the nominal world.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.settings import SimScaleSettings
 from powderbot.drivers.sim import physics
 from powderbot.models import flip_actions as fa
+from powderbot.models.training.worlds import SensorParams
 
 
 @dataclass
@@ -43,17 +46,28 @@ class DispenseEpisode:
     dispense: DispenseConfig = field(default_factory=DispenseConfig)
     scale: SimScaleSettings = field(default_factory=SimScaleSettings)
     episode_length: int = fa.EPISODE_LENGTH
+    params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS
+    sensor: SensorParams | None = None  # None: the sim balance's readability and noise (`scale`)
 
     def __post_init__(self) -> None:
+        if self.sensor is None:
+            self.sensor = SensorParams.from_settings(self.scale)
         self.pitch_deg = self.dispense.pitch_start_deg
-        self.model = physics.DispenseModel(self.material, self.load.copy(), self.pitch_deg, self.rng)
+        self.model = physics.DispenseModel(self.material, self.load.copy(), self.pitch_deg, self.rng, self.params)
         self.vial_mg = 0.0
+        self._last_step_mg = 0.0
+        # Drawn only when the world has a drift, so the nominal world keeps its random stream.
+        sd = self.sensor.zero_offset_sd_mg
+        self.zero_offset_mg = float(self.rng.normal(0.0, sd)) if sd > 0.0 else 0.0
         self.reading_mg = self.read_scale()
         self.steps = 0
 
     def read_scale(self) -> float:
-        value = self.vial_mg + self.rng.normal(0.0, self.scale.noise_mg)
-        step = self.scale.readability_mg
+        sensor = self.sensor
+        assert sensor is not None
+        value = self.vial_mg + self.zero_offset_mg - sensor.settle_lag * self._last_step_mg
+        value += self.rng.normal(0.0, sensor.noise_mg)
+        step = sensor.readability_mg
         return round(round(value / step) * step, 6)
 
     def observation(self) -> np.ndarray:
@@ -64,11 +78,13 @@ class DispenseEpisode:
         new_pitch = fa.apply_incline(
             self.pitch_deg, act.incline_deg, self.dispense.pitch_min_deg, self.dispense.pitch_max_deg
         )
+        before = self.vial_mg
         if new_pitch != self.pitch_deg:
             self.vial_mg += self.model.tilt_to(new_pitch, self.velocity)
             self.pitch_deg = new_pitch
         if act.shake_mm > 0.0:
             self.vial_mg += self.model.shake(act.shake_mm, self.velocity)
+        self._last_step_mg = self.vial_mg - before
         self.steps += 1
         self.reading_mg = self.read_scale()
         # Success and overshoot are judged on the reading, as the controller would.

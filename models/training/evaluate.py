@@ -4,6 +4,8 @@ Uses `DispenseEpisode`, the same stepping code as the training env; numpy only. 
 starts from the load the scoop loop accepts (`domain.scoop_loop_load`). The speed profile is the
 one the controller's dual-velocity rule picks from that scoop's final pitch (`"dual"`, what a
 weighing runs), or fixed slow or fast, or both alternating, to show what each profile alone does.
+A `world` (`worlds.py`) sets the physics constants and the balance; the same seed gives the same
+random streams in every world and for every controller (common random numbers).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from powderbot.drivers.lab.materials import Material
 from powderbot.models import flip_actions as fa
 from powderbot.models.training import domain
 from powderbot.models.training.episode import DispenseEpisode
+from powderbot.models.training.worlds import NOMINAL, World
 
 # (w_current_mg, pitch_deg, w_goal_mg) -> (a1, a2)
 Controller = Callable[[float, float, float], tuple[float, float]]
@@ -73,12 +76,13 @@ def evaluate(
     reset: Callable[[], None] | None = None,
     episode_length: int = fa.EPISODE_LENGTH,
     tolerance_mg: float = 2.0,
+    world: World = NOMINAL,
 ) -> EvalSummary:
     """Same seed → same loads, speeds and noise for every controller (common random numbers)."""
     velocity_cfg = VelocityConfig()
     errors, steps, loads, velocities = [], [], [], []
     for i in range(episodes):
-        draw = domain.scoop_loop_load(material, np.random.default_rng([seed, i, 0]))
+        draw = domain.scoop_loop_load(material, np.random.default_rng([seed, i, 0]), dispense_params=world.dispense)
         velocity = episode_velocity(speed, i, draw.scoop_pitch_deg, velocity_cfg)
         ep = DispenseEpisode(
             material,
@@ -87,6 +91,8 @@ def evaluate(
             velocity,
             np.random.default_rng([seed, i, 1]),
             episode_length=episode_length,
+            params=world.dispense,
+            sensor=world.sensor,
         )
         run_episode(ep, controller, reset)
         errors.append(ep.error_mg)

@@ -1,8 +1,10 @@
-"""Train the Random FLIP policy with SAC (stable-baselines3) on `FlipDispenseEnv`.
+"""Train the Random FLIP policy on `FlipDispenseEnv`: SAC (stable-baselines3) with an MLP actor, or
+RecurrentPPO (sb3-contrib) with an LSTM actor; either with domain randomisation (`--randomise`).
 
 Writes a run directory: `config.json` (everything needed to reproduce it, the command included),
 `model.zip`, `episodes.csv` (return and final error per episode) and `curve.png`.
 Why SAC with an MLP actor: docs/decisions/0002-flip-policy-algorithm.md.
+`python -m powderbot.models.training.train --algorithm recurrent-ppo --randomise --timesteps N`.
 """
 
 from __future__ import annotations
@@ -41,6 +43,16 @@ class TrainConfig:
     load_source: str = "range"  # "range": uniform over the accepted fill; "scoop-loop": Algorithm 2's loads
     dual_speed_share: float = 0.0  # share of episodes at the dual-velocity pairing, the rest random
     memory: bool = False  # actor input [o_t, o_{t−1}, a_{t−1}] instead of o_t alone
+    randomise_world: bool = False  # domain randomisation of physics and balance (worlds.sample_world)
+    algorithm: str = "sac"  # "sac" (MLP actor) or "recurrent-ppo" (sb3-contrib, LSTM actor)
+    # RecurrentPPO only: parallel envs, rollout length per env, epochs per update, LSTM width.
+    n_envs: int = 8
+    n_steps: int = 128
+    n_epochs: int = 5
+    lstm_hidden_size: int = 64
+
+
+ALGORITHMS = ("sac", "recurrent-ppo")
 
 
 class _ScaledReward(gym.RewardWrapper):
@@ -59,19 +71,22 @@ def _progress_callback(total: int, log: list[dict[str, float]]):
         """A tqdm bar plus one row per finished episode (return, |error|) for the curve."""
 
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, unit="step", desc="SAC", mininterval=2.0)
-            self.ret = 0.0
+            self.bar = tqdm(total=total, unit="step", desc="train", mininterval=10.0)
 
         def _on_step(self) -> bool:
-            self.bar.update(1)
-            self.ret += float(self.locals["rewards"][0])
-            if self.locals["dones"][0]:
-                info = self.locals["infos"][0]
-                log.append({"step": self.num_timesteps, "return": self.ret, "abs_error_mg": abs(info["error_mg"])})
-                self.ret = 0.0
-                if len(log) % 200 == 0:
-                    recent = np.mean([r["abs_error_mg"] for r in log[-200:]])
-                    self.bar.set_postfix(mae_mg=f"{recent:.2f}", episodes=len(log))
+            rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
+            self.bar.update(len(rewards))
+            if not hasattr(self, "rets"):
+                self.rets = np.zeros(len(rewards))
+            self.rets += np.asarray(rewards, dtype=float)
+            for k, done in enumerate(dones):
+                if done:
+                    error = abs(infos[k]["error_mg"])
+                    log.append({"step": self.num_timesteps, "return": float(self.rets[k]), "abs_error_mg": error})
+                    self.rets[k] = 0.0
+                    if len(log) % 200 == 0:
+                        recent = np.mean([r["abs_error_mg"] for r in log[-200:]])
+                        self.bar.set_postfix(mae_mg=f"{recent:.2f}", episodes=len(log))
             return True
 
         def _on_training_end(self) -> None:
@@ -125,41 +140,75 @@ def _new_run_dir(runs_dir: Path, seed: int) -> Path:
 def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | None = None) -> Path:
     """Train and return the run directory."""
     import torch
-    from stable_baselines3 import SAC
 
+    if config.algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {config.algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
+    if config.algorithm == "recurrent-ppo" and config.memory:
+        raise ValueError("an LSTM actor carries its own memory: --memory is for the SAC MLP actor only")
     torch.set_num_threads(config.torch_threads)
     run_dir = _new_run_dir(runs_dir, config.seed)
     meta: dict[str, Any] = {
         "config": asdict(config),
-        "algorithm": "SAC",
+        "algorithm": "SAC" if config.algorithm == "sac" else "RecurrentPPO",
         "command": command or " ".join(["powderbot", *sys.argv[1:]]),
         "scaling": fa.SCALING_METADATA,
     }
     (run_dir / "config.json").write_text(json.dumps(meta, indent=2))
-    env = _ScaledReward(
-        FlipDispenseEnv(
-            episode_length=config.episode_length,
-            load_source=config.load_source,
-            dual_speed_share=config.dual_speed_share,
-            memory=config.memory,
-        ),
-        config.reward_scale,
-    )
-    env.reset(seed=config.seed)
-    model = SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=config.learning_rate,
-        batch_size=config.batch_size,
-        buffer_size=config.buffer_size,
-        learning_starts=config.learning_starts,
-        gamma=config.gamma,
-        tau=config.tau,
-        policy_kwargs={"net_arch": list(config.net_arch)},
-        seed=config.seed,
-        device="cpu",
-        verbose=0,
-    )
+
+    def make_env() -> gym.Env:
+        return _ScaledReward(
+            FlipDispenseEnv(
+                episode_length=config.episode_length,
+                load_source=config.load_source,
+                dual_speed_share=config.dual_speed_share,
+                memory=config.memory,
+                randomise_world=config.randomise_world,
+            ),
+            config.reward_scale,
+        )
+
+    model: Any
+    if config.algorithm == "sac":
+        from stable_baselines3 import SAC
+
+        env = make_env()
+        env.reset(seed=config.seed)
+        model = SAC(
+            "MlpPolicy",
+            env,
+            learning_rate=config.learning_rate,
+            batch_size=config.batch_size,
+            buffer_size=config.buffer_size,
+            learning_starts=config.learning_starts,
+            gamma=config.gamma,
+            tau=config.tau,
+            policy_kwargs={"net_arch": list(config.net_arch)},
+            seed=config.seed,
+            device="cpu",
+            verbose=0,
+        )
+    else:
+        from sb3_contrib import RecurrentPPO
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        vec = DummyVecEnv([make_env for _ in range(config.n_envs)])
+        vec.seed(config.seed)
+        model = RecurrentPPO(
+            "MlpLstmPolicy",
+            vec,
+            learning_rate=config.learning_rate,
+            n_steps=config.n_steps,
+            batch_size=config.batch_size,
+            n_epochs=config.n_epochs,
+            gamma=config.gamma,
+            policy_kwargs={
+                "lstm_hidden_size": config.lstm_hidden_size,
+                "net_arch": {"pi": list(config.net_arch), "vf": list(config.net_arch)},
+            },
+            seed=config.seed,
+            device="cpu",
+            verbose=0,
+        )
     log: list[dict[str, float]] = []
     started = time.monotonic()
     model.learn(total_timesteps=config.total_timesteps, callback=_progress_callback(config.total_timesteps, log))
@@ -173,3 +222,36 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
         writer.writerows(log)
     _plot_curve(log, run_dir / "curve.png")
     return run_dir
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algorithm", choices=ALGORITHMS, default="sac")
+    parser.add_argument("--timesteps", type=int, default=60_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--randomise", action="store_true", help="domain randomisation (models/training/worlds.py)")
+    parser.add_argument("--loads", choices=("range", "scoop-loop"), default="range")
+    parser.add_argument("--dual-share", type=float, default=0.0)
+    parser.add_argument("--memory", action="store_true")
+    parser.add_argument("--net-arch", type=int, nargs="+", default=None, help="hidden layers (default 128 128)")
+    parser.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    args = parser.parse_args(argv)
+    extra: dict[str, Any] = {"net_arch": args.net_arch} if args.net_arch else {}
+    config = TrainConfig(
+        seed=args.seed,
+        total_timesteps=args.timesteps,
+        load_source=args.loads,
+        dual_speed_share=args.dual_share,
+        memory=args.memory,
+        randomise_world=args.randomise,
+        algorithm=args.algorithm,
+        **extra,
+    )
+    command = "python -m powderbot.models.training.train " + " ".join(sys.argv[1:] if argv is None else argv)
+    print(f"run directory: {train(config, args.runs_dir, command)}")
+
+
+if __name__ == "__main__":
+    main()
