@@ -49,6 +49,10 @@ class Scaled(nn.Module):
     `features.network_input` frames and reads milligrams.
     """
 
+    in_mean: torch.Tensor  # registered buffers (typed here: nn.Module's __getattr__ is untyped)
+    in_std: torch.Tensor
+    mass_scale_mg: torch.Tensor
+
     def __init__(self, n_bands: int) -> None:
         super().__init__()
         self.register_buffer("in_mean", torch.zeros(n_bands))
@@ -115,7 +119,9 @@ class SumFC(Scaled):
         self.net = nn.Sequential(nn.Linear(n_bands, HIDDEN), nn.ReLU(), nn.Dropout(0.1),
                                  nn.Linear(HIDDEN, HIDDEN), nn.ReLU(), nn.Dropout(0.1),
                                  nn.Linear(HIDDEN, 1))
-        nn.init.constant_(self.net[-1].bias, INCREMENT_BIAS_INIT)
+        last = self.net[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.constant_(last.bias, INCREMENT_BIAS_INIT)
 
     def increment(self, x: torch.Tensor) -> torch.Tensor:
         """Mass (mg) landed in each frame, ≥ 0: (B, T, bands) → (B, T)."""
