@@ -100,7 +100,7 @@ async def test_depletion_across_jobs_asks_for_a_refill_and_the_refill_ends_it() 
     try:
         # Find, by refills, a container that one job can still scoop from but the stroke nearly misses.
         low_g, high_g = 0.5, SimStock(LAB).container_mass_g(sugar)
-        for _ in range(6):
+        for _ in range(8):  # to about 0.1 g, a few spoonfuls
             mid_g = (low_g + high_g) / 2
             daemon.refill("sugar", mid_g)
             await daemon.resume()
@@ -112,7 +112,7 @@ async def test_depletion_across_jobs_asks_for_a_refill_and_the_refill_ends_it() 
         daemon.refill("sugar", high_g)
         await daemon.resume()
         jobs = []
-        for _ in range(15):
+        for _ in range(30):
             jobs.append(await _run(daemon, store, target_mg=50.0))
             if jobs[-1]["outcome"] == "depleted":
                 break
