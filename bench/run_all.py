@@ -12,6 +12,7 @@ ORDER = [
     "bench_fill.py",
     "bench_policy.py",
     "bench_weighing.py",
+    "bench_throughput.py",
     "bench_replay.py",
     "bench_daemon.py",
 ]

@@ -8,6 +8,8 @@ world only through the drivers, and tracks what it holds from its own actions.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -31,7 +33,7 @@ from powderbot.controller.scoop_loop import (
 from powderbot.controller.service.events import EventBus
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
-from powderbot.drivers.protocols import DynamicsFactor, Waypoint
+from powderbot.drivers.protocols import DynamicsFactor, ScaleReading, ToolPose, Waypoint
 from powderbot.models.flip_actions import apply_incline, is_done
 from powderbot.statecharts.factory import build_machine
 
@@ -94,6 +96,33 @@ class _JobState:
     depleted: bool = False
     fault: str = ""
     state_entered_s: float = 0.0
+    vial: int = 0  # index into `locations.vials`
+    needs_tare: bool = True  # False while topping up a vial already tared
+    topups: int = 0  # rescoops for this vial after the spatula ran short
+    episode_first_step: int = 0  # index of this dispense episode's first step
+
+
+@dataclass
+class BatchResult:
+    """A batch job's answer: one result per vial dosed (or stopped at), and the vials never started."""
+
+    results: list[JobResult]
+    queued: list[JobRequest]
+
+
+@dataclass
+class _Spoon:
+    """What the controller knows about the load on the spatula, from its fill and the balance."""
+
+    fill: float = 0.0  # P_fill of the accepted scoop now on the blade
+    dispensed_mg: float = 0.0  # weighed out of it so far
+    mg_per_fill: float | None = None  # learned when a scoop ran short: what a % of fill delivers
+
+    def remaining_mg(self) -> float | None:
+        return None if self.mg_per_fill is None else self.fill * self.mg_per_fill - self.dispensed_mg
+
+
+RACK_RADIUS_M = 0.10  # from a vial to another this close, the spatula crosses the rack without the transit climb
 
 
 class WeighingController:
@@ -121,6 +150,11 @@ class WeighingController:
         self.container_at_station = False
         self.last_result: JobResult | None = None
         self.held_reason = ""
+        self._tare_task: asyncio.Task[ScaleReading] | None = None  # a tare running during the transfer
+        self._queue: list[JobRequest] = []  # a batch's vials still to dose, after the current one
+        self._done: list[JobResult] = []  # a batch's finished vials
+        self._spoon = _Spoon()
+        self.last_batch: BatchResult | None = None
 
     # --- public API ---------------------------------------------------------------------------
     async def power_on_if_needed(self) -> None:
@@ -128,20 +162,66 @@ class WeighingController:
             await self.fire("power_on")
             await self.machine.wait_for("idle", "held")
 
-    async def run_job(self, request: JobRequest, mode: Mode | None = None) -> JobResult:
-        """Validate the job, run it to its end, and return the result (never raises on a fault)."""
+    async def run_job(
+        self, request: JobRequest, mode: Mode | None = None, start: ScoopParams | None = None
+    ) -> JobResult:
+        """Validate the job, run it to its end, and return the result (never raises on a fault).
+
+        `start`: the first scoop's θ and D (what the store learned, `scoop_memory.learned_start`);
+        used by adaptive modes when `[throughput] warm_start` is on.
+        """
         self.validate(request)
         await self.power_on_if_needed()
         if self.state != "idle":
             raise RuntimeError(f"controller is {self.state}, not idle: clear it before starting a job")
         self.last_result = None
-        await self.fire("start", job=request, mode=mode or Mode.parse(request.mode))
+        await self.fire("start", job=request, mode=mode or Mode.parse(request.mode), start=start)
         if self.job is None and self.last_result is None:  # begin_job failed: the job never started
             raise RuntimeError(f"job {request.id} did not start (controller is {self.state})")
         await self.machine.wait_for(*FINAL_STATES)
         if self.last_result is None:
             raise RuntimeError(f"job {request.id} ended in {self.state} without a result")
         return self.last_result
+
+    async def run_batch(
+        self, requests: list[JobRequest], mode: Mode | None = None, start: ScoopParams | None = None
+    ) -> BatchResult:
+        """Dose one powder into `len(requests)` vials (`locations.vials`, in order) in one trip.
+
+        The container and spatula stay out for the whole batch and the spatula is refilled only when
+        it runs short. Returns one result per vial reached; on depletion, abort or fault the vials
+        not yet started come back as `queued`.
+        """
+        self.validate_batch(requests)
+        await self.power_on_if_needed()
+        if self.state != "idle":
+            raise RuntimeError(f"controller is {self.state}, not idle: clear it before starting a job")
+        self.last_result = self.last_batch = None
+        first = requests[0]
+        await self.fire("start", job=first, mode=mode or Mode.parse(first.mode), start=start, batch=requests)
+        if self.job is None and self.last_result is None:
+            raise RuntimeError(f"job {first.id} did not start (controller is {self.state})")
+        await self.machine.wait_for(*FINAL_STATES)
+        if self.last_batch is None:
+            raise RuntimeError(f"batch {first.id} ended in {self.state} without a result")
+        return self.last_batch
+
+    def validate_batch(self, requests: list[JobRequest]) -> None:
+        """One powder, one mode, no more vials than the lab's rack holds; each target as `validate`."""
+        from powderbot.controller.results import JobRejected
+
+        if not requests:
+            raise JobRejected("a batch needs at least one vial", "vials")
+        if len(requests) > len(self.lab.locations.vials):
+            raise JobRejected(
+                f"{len(requests)} vials asked for, the lab file lists {len(self.lab.locations.vials)} "
+                f"([locations] vials, {self.lab.source})",
+                "vials",
+            )
+        for r in requests:
+            self.validate(r)
+            if r.material != requests[0].material or r.mode != requests[0].mode:
+                raise JobRejected("a batch doses one powder in one mode", "vials")
 
     def validate(self, request: JobRequest) -> None:
         """Refuse a job before anything moves: target range, tolerance, mode."""
@@ -187,6 +267,15 @@ class WeighingController:
             self._finish_job()
 
     def _finish_job(self) -> None:
+        result = self._finish_vial()
+        self.last_result = result
+        self.last_batch = BatchResult([*self._done, result], list(self._queue))
+        self._done, self._queue = [], []
+        self.job = None
+        self.events.job_id = None
+
+    def _finish_vial(self) -> JobResult:
+        """Close the current vial's result: its robot time, outcome and the `job_result` event."""
         job = self._job
         result = job.result
         result.total_s = self.clock.now() - result.started_at_s
@@ -211,9 +300,9 @@ class WeighingController:
             reason=result.reason,
             scoop_attempts=len(result.scoop_attempts),
             dispense_steps=len(result.dispense_steps),
+            vial=job.vial,
         )
-        self.job = None
-        self.events.job_id = None
+        return result
 
     # --- transition actions --------------------------------------------------------------------
     async def connect_devices(self, event: EventData) -> None:
@@ -228,7 +317,12 @@ class WeighingController:
         result = JobResult(request.id, request.material, request.target_mg, tolerance, mode.value)
         result.started_at_s = self.clock.now()
         params = initial_params(self.lab.scoop) if mode.adaptive else FIXED_SCOOP
+        start: ScoopParams | None = event.kwargs.get("start")
+        if mode.adaptive and start is not None and self.lab.throughput.warm_start and start.within(self.lab.scoop):
+            params = start
         self.job = _JobState(request, mode, result, params, state_entered_s=self.clock.now())
+        batch: list[JobRequest] = event.kwargs.get("batch") or [request]
+        self._queue, self._done, self._spoon = list(batch[1:]), [], _Spoon()
         self.events.job_id = request.id
         self._emit("job_started", material=request.material, target_mg=request.target_mg, mode=mode.value)
 
@@ -313,8 +407,24 @@ class WeighingController:
     def is_dispense_finished(self, event: EventData) -> bool:
         job = self._job
         d = self.lab.dispense
-        steps = len(job.result.dispense_steps)
+        steps = len(job.result.dispense_steps) - job.episode_first_step
         return is_done(job.w_current_mg, job.request.target_mg, steps, d.error_threshold_mg, d.episode_length)
+
+    def _may_top_up(self) -> bool:
+        return self._job.topups < self.lab.throughput.max_topups and self._job.mode.adaptive
+
+    def is_spatula_short(self, event: EventData) -> bool:
+        """The episode ended short of the target by more than the tolerance: refill and top the vial up."""
+        job = self._job
+        return self._may_top_up() and job.w_current_mg < job.request.target_mg - job.result.tolerance_mg
+
+    def has_next_vial(self, event: EventData) -> bool:
+        return bool(self._queue)
+
+    def needs_rescoop(self, event: EventData) -> bool:
+        """What is left on the spatula (as learned from a scoop that ran short) will not dose the next vial."""
+        remaining = self._spoon.remaining_mg()
+        return remaining is not None and remaining < self._job.request.target_mg
 
     def was_aborted(self, event: EventData) -> bool:
         return self.job is not None and self.job.aborted
@@ -335,6 +445,7 @@ class WeighingController:
     async def do_grasp_tool(self, event: EventData) -> None:
         """Stage 2: take the spatula from its holder."""
         if not self.holding_tool:
+            self.hands.laden = False  # a parked spatula is brushed clean
             await self.hands.pick(self.lab.locations.tool_holder, "tool holder")
             self.holding_tool = True
         self._durations("grasp_tool")
@@ -377,12 +488,30 @@ class WeighingController:
         job.result.scoop_attempts.append(attempt)
         self._emit("scoop_attempt", **{k: v for k, v in attempt.__dict__.items() if k != "samples"})
         if self.is_scoop_accepted(event):
+            self._spoon.fill, self._spoon.dispensed_mg = measurement.p_fill, 0.0
             self._durations("scoop_loop")
 
     async def do_transfer(self, event: EventData) -> None:
-        """Stage 4: carry the loaded spatula, level, over the vial on the scale."""
+        """Stage 4: carry the loaded spatula, level, over the vial on the scale.
+
+        With `[throughput] overlap_tare` the balance tares while the arm travels (the pan is still
+        empty of this dose and the arm is away from it); prepare awaits that tare.
+        """
         job = self._job
-        await self.hands.go_to(self.lab.locations.vial.pose().with_pitch(0.0), "transfer to vial")
+        if self.lab.throughput.overlap_tare and job.needs_tare and self._tare_task is None:
+            self._tare_task = asyncio.create_task(
+                self.devices.scale.tare(self.lab.dispense.settle_timeout_s), name="tare-during-transfer"
+            )
+            await asyncio.sleep(0)  # the tare is sent first: one call order, recorded and replayed alike
+        target = self._vial_pose().with_pitch(0.0)
+        here = await self.hands.pose()
+        over_rack = math.hypot(here.x_m - target.x_m, here.y_m - target.y_m) <= RACK_RADIUS_M
+        if self.lab.throughput.local_moves and over_rack and here.z_m >= target.z_m - 1e-6:
+            # From the last vial to the next one of the rack: level the blade there, then straight across.
+            path = [Waypoint(here.with_pitch(0.0)), Waypoint(target)]
+            await self.hands.move(path, f"across the rack to vial {job.vial + 1}")
+        else:
+            await self.hands.go_to(target, f"transfer to vial {job.vial + 1}")
         name, job.dispense_dynamics = dispense_dynamics(job.mode, job.params.pitch_deg, self.lab.velocity)
         job.result.dispense_velocity = name
         self._durations("transfer")
@@ -391,10 +520,18 @@ class WeighingController:
         """Algorithm 2 lines 24–26: tare (w ← 0), move to θ_dispensing, reset the policy."""
         job = self._job
         d = self.lab.dispense
-        reading = await self.devices.scale.tare(d.settle_timeout_s)
+        task, self._tare_task = self._tare_task, None
+        if job.needs_tare:
+            reading = await task if task is not None else await self.devices.scale.tare(d.settle_timeout_s)
+            why = "tare"
+        else:  # topping up after a rescoop: the balance still reads this vial's dose so far
+            reading = await self.devices.scale.read_stable(d.settle_timeout_s)
+            why = "top-up"
+        job.needs_tare = False
         job.w_current_mg = reading.mass_mg
-        self._emit("scale_reading", mass_mg=reading.mass_mg, stable=reading.stable, why="tare")
-        vial = self.lab.locations.vial.pose()
+        job.episode_first_step = len(job.result.dispense_steps)
+        self._emit("scale_reading", mass_mg=reading.mass_mg, stable=reading.stable, why=why)
+        vial = self._vial_pose()
         await self.hands.move([Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics)
         job.pitch_deg = d.pitch_start_deg
         self.policy.reset()
@@ -407,7 +544,7 @@ class WeighingController:
         action = self.policy.act(job.w_current_mg, job.pitch_deg, job.request.target_mg)
         new_pitch = apply_incline(job.pitch_deg, action.incline_deg, d.pitch_min_deg, d.pitch_max_deg)
         if new_pitch != job.pitch_deg:
-            vial = self.lab.locations.vial.pose()
+            vial = self._vial_pose()
             await self.devices.arm.move_path([Waypoint(vial.with_pitch(new_pitch))], job.dispense_dynamics)
             job.pitch_deg = new_pitch
         shake_mm = action.shake_mm  # already 0 when shorter than the policy's minimum shake
@@ -419,6 +556,7 @@ class WeighingController:
         """Line 29's weight: the settled reading after both actions of the step."""
         job = self._job
         reading = await self.devices.scale.read_stable(self.lab.dispense.settle_timeout_s)
+        self._spoon.dispensed_mg += reading.mass_mg - job.w_current_mg
         job.w_current_mg = reading.mass_mg
         assert job.pending_action is not None
         raw, incline, pitch, shake = job.pending_action
@@ -439,6 +577,46 @@ class WeighingController:
         if self.is_dispense_finished(event):
             self._durations("dispense")
 
+    def _vial_pose(self) -> ToolPose:
+        return self.lab.locations.vials[self._job.vial].pose()
+
+    async def record_topup(self, event: EventData) -> None:
+        """The spatula ran short in this vial: learn what its scoop delivered, then rescoop."""
+        job = self._job
+        job.topups += 1
+        spoon = self._spoon
+        if spoon.fill > 0.0 and spoon.dispensed_mg > 0.0:
+            spoon.mg_per_fill = spoon.dispensed_mg / spoon.fill
+        self._emit("spatula_short", vial=job.vial, mass_mg=job.w_current_mg, target_mg=job.request.target_mg)
+
+    async def do_next_vial(self, event: EventData) -> None:
+        """Batch: close this vial's result and start the next vial's, keeping tool, container and θ, D."""
+        previous = self._job
+        self._done.append(self._finish_vial())
+        request = self._queue.pop(0)
+        result = JobResult(
+            request.id,
+            request.material,
+            request.target_mg,
+            request.tolerance_mg or self.lab.dispense.tolerance_mg,
+            previous.mode.value,
+        )
+        now = self.clock.now()
+        result.started_at_s = now
+        result.dispense_velocity = previous.result.dispense_velocity
+        self.job = _JobState(
+            request,
+            previous.mode,
+            result,
+            previous.params,
+            verdict=previous.verdict,
+            dispense_dynamics=previous.dispense_dynamics,
+            state_entered_s=now,
+            vial=previous.vial + 1,
+        )
+        self.events.job_id = request.id
+        self._emit("job_started", material=request.material, target_mg=request.target_mg, vial=previous.vial + 1)
+
     async def do_unload(self, event: EventData) -> None:
         """Stage 6: spatula and container back to their holders, robot home."""
         await self._return_everything()
@@ -449,6 +627,7 @@ class WeighingController:
         if self.holding_tool:
             await self.hands.place(loc.tool_holder, "tool holder")
             self.holding_tool = False
+            self.hands.laden = False
         if self.container_at_station:
             await self.hands.pick(loc.scoop_station, "scoop station")
             await self.hands.place(loc.container_holder, "container holder")
@@ -461,6 +640,7 @@ class WeighingController:
 
     async def do_retreat(self, event: EventData) -> None:
         """Safe retreat: stop, recover, lift clear, then put things back if the devices allow it."""
+        await self._cancel_tare()
         arm = self.devices.arm
         await arm.stop()
         await arm.recover()
@@ -476,6 +656,14 @@ class WeighingController:
             self._emit("retreat", stage="stopped", reason=str(exc))
             raise RetreatIncomplete(f"retreat could not return the tool and container: {exc}") from exc
         self._emit("retreat", stage="home")
+
+    async def _cancel_tare(self) -> None:
+        task, self._tare_task = self._tare_task, None
+        if task is None:
+            return
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
 
     async def do_report_aborted(self, event: EventData) -> None:
         self._emit("job_aborted")

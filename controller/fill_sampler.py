@@ -1,4 +1,10 @@
-"""Algorithm 1 as an asyncio task: sample P_fill every Δt_update and reduce N samples to one value.
+"""Algorithm 1 as an asyncio task: sample P_fill N times and reduce the samples to one value.
+
+Two ways to take the N samples (`[fill] sampling`): "interval", one every Δt_update (the authors'
+code, which waits out the spatula's ringing after the lift by brute force), or "still", N
+consecutive frames of the 30 fps stream as soon as the blade is seen to be still: the spoon ROI's
+image shift between consecutive frames (phase correlation) stays under `still_shift_px` for
+`still_frames` frames in a row. A frame that moves again discards the samples taken so far.
 
 `measure()` is a plain coroutine (the controller awaits it after each scoop); `start()` runs the same
 coroutine as a background task for callers that want to do other work meanwhile. Neither creates
@@ -10,11 +16,15 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import math
 import statistics
 from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Literal
+
+import cv2
+import numpy as np
 
 from powderbot.controller.lab.config import FillConfig
 from powderbot.controller.lab.logs import get_logger
@@ -51,6 +61,8 @@ class FillMeasurement:
     low_confidence_samples: int
     low_confidence: bool  # more than half of the samples had an unreliable container reference
     fill_class: ScoopVerdict | None  # the class of p_fill when thresholds are known, else None
+    waited_s: float = 0.0  # from the start of the measurement to the first sample
+    still: bool = True  # "still" sampling: the blade was still for every sample (False: timed out)
 
 
 SampleCallback = Callable[[FillSample], Awaitable[None] | None]
@@ -72,6 +84,22 @@ def vote(values: list[float], t_empty: float, t_clumps: float) -> tuple[float, S
         return value, winners[0]
     value = statistics.median(values)
     return value, classify(value, t_empty, t_clumps)
+
+
+def image_shift_px(before: np.ndarray, after: np.ndarray) -> float:
+    """How far (px) the content of a greyscale crop moved between two frames (phase correlation)."""
+    window = _hann(before.shape)
+    (dx, dy), _ = cv2.phaseCorrelate(before, after, window)
+    return float(math.hypot(dx, dy))
+
+
+_HANN: dict[tuple[int, ...], np.ndarray] = {}
+
+
+def _hann(shape: tuple[int, ...]) -> np.ndarray:
+    if shape not in _HANN:
+        _HANN[shape] = cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
+    return _HANN[shape]
 
 
 class FillSampler:
@@ -137,6 +165,53 @@ class FillSampler:
             self._busy = False
 
     async def _measure(self) -> FillMeasurement:
+        if self.config.sampling == "still":
+            return await self._measure_when_still()
+        return await self._measure_at_intervals()
+
+    async def _measure_when_still(self) -> FillMeasurement:
+        """N consecutive frames once the blade's image has stopped moving (module docstring)."""
+        cfg = self.config
+        started = self.clock.now()
+        deadline = started + cfg.still_timeout_s
+        history: list[FillSample] = []
+        previous: np.ndarray | None = None
+        still_run = 0
+        timed_out = False
+        first_sample_s = started
+        while True:
+            frame = await self._frame(len(history))
+            arrived_s = self.clock.now()
+            roi = self._spoon_grey(frame)
+            shift = math.inf if previous is None else image_shift_px(previous, roi)
+            previous = roi
+            if shift <= cfg.still_shift_px:
+                still_run += 1
+            elif not timed_out:
+                still_run = 0
+                history.clear()  # it moved again: what was sampled so far may be blurred or displaced
+            if not timed_out and arrived_s >= deadline:
+                timed_out = True
+                log.warning("fill_not_still", camera=self.camera.name, waited_s=round(arrived_s - started, 3))
+            if still_run < cfg.still_frames and not timed_out:
+                continue
+            if not history:
+                first_sample_s = arrived_s
+            estimate = self._estimate(frame)
+            sample = FillSample(
+                len(history), arrived_s, estimate.p_fill, estimate.low_confidence, frame.index, estimate
+            )
+            history.append(sample)
+            await self._publish(sample)
+            if len(history) == cfg.samples:
+                return self._reduce(tuple(history), waited_s=first_sample_s - started, still=not timed_out)
+
+    def _spoon_grey(self, frame: Frame) -> np.ndarray:
+        r = self.camera_config.spoon_roi
+        crop = frame.color_bgr[r.y : r.y + r.h, r.x : r.x + r.w]
+        return cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY).astype(np.float32)
+
+    async def _measure_at_intervals(self) -> FillMeasurement:
         cfg = self.config
         history: deque[FillSample] = deque(maxlen=cfg.samples)  # H_fill
         t_update = self.clock.now()
@@ -212,7 +287,7 @@ class FillSampler:
             if inspect.isawaitable(result):
                 await result
 
-    def _reduce(self, samples: tuple[FillSample, ...]) -> FillMeasurement:
+    def _reduce(self, samples: tuple[FillSample, ...], *, waited_s: float = 0.0, still: bool = True) -> FillMeasurement:
         values = [s.p_fill for s in samples]
         fill_class: ScoopVerdict | None = None
         if self.config.reduce == "vote":
@@ -230,6 +305,8 @@ class FillSampler:
             low_confidence_samples=low,
             low_confidence=2 * low > len(samples),
             fill_class=fill_class,
+            waited_s=waited_s,
+            still=still,
         )
         log.info(
             "fill_measured",

@@ -14,7 +14,9 @@ from powderbot.drivers.sim.lab import build_sim_lab
 from powderbot.drivers.sim.world import Place
 
 pytestmark = pytest.mark.simtime
-LAB = load_lab()
+_SHIPPED = load_lab()
+# These tests pin the interval sampling of the authors' code; the "still" sampling is tests/test_throughput.py's.
+LAB = _SHIPPED.model_copy(update={"fill": _SHIPPED.fill.model_copy(update={"sampling": "interval"})})
 
 
 def _loaded_spoon(volume_mm3: float):  # noqa: ANN202

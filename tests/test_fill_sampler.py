@@ -77,7 +77,7 @@ class RecordingClock(ScaledClock):
 
 
 def config(**overrides) -> FillConfig:
-    values = dict(update_interval_s=DT, samples=5, frame_timeout_s=2.0, max_frame_retries=2)
+    values = dict(update_interval_s=DT, samples=5, frame_timeout_s=2.0, max_frame_retries=2, sampling="interval")
     return FillConfig(**{**values, **overrides})
 
 

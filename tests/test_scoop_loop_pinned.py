@@ -123,7 +123,9 @@ def test_initial_parameters_are_the_configured_ones() -> None:
 
 @pytest.fixture(scope="module")
 def lab() -> LabConfig:
-    return load_lab()
+    # Algorithm 2's scoop loop of one dose: no top-up rescoop after the dispense (issue 18's addition).
+    shipped = load_lab()
+    return shipped.model_copy(update={"throughput": shipped.throughput.model_copy(update={"max_topups": 0})})
 
 
 @pytest.fixture(scope="module")

@@ -80,6 +80,9 @@ class RecordingModel:
     async def do_settle(self, event: EventData) -> None:
         await self._work("do_settle")
 
+    async def do_next_vial(self, event: EventData) -> None:
+        await self._work("do_next_vial")
+
     async def do_unload(self, event: EventData) -> None:
         await self._work("do_unload")
 
@@ -113,6 +116,15 @@ class RecordingModel:
     def is_dispense_finished(self, event: EventData) -> bool:
         return self.steps >= self.steps_to_finish
 
+    def is_spatula_short(self, event: EventData) -> bool:
+        return False
+
+    def has_next_vial(self, event: EventData) -> bool:
+        return False
+
+    def needs_rescoop(self, event: EventData) -> bool:
+        return False
+
     def was_aborted(self, event: EventData) -> bool:
         return self.stop_reason == "abort"
 
@@ -130,6 +142,9 @@ class RecordingModel:
 
     def raise_aggression(self, event: EventData) -> None:
         self.calls.append("raise_aggression")
+
+    def record_topup(self, event: EventData) -> None:
+        self.calls.append("record_topup")
 
     def lower_aggression(self, event: EventData) -> None:
         self.calls.append("lower_aggression")

@@ -17,6 +17,7 @@ from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.modes import Mode
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
+from powderbot.controller.scoop_memory import learned_start
 from powderbot.controller.service.events import Event, EventBus
 from powderbot.controller.service.job_run import power_on_failure, record_outcome
 from powderbot.controller.service.store import JobStore, json_safe
@@ -57,6 +58,17 @@ def seed_int(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: an integer ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "weigh",
@@ -83,6 +95,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="simulated container's starting grams (default: full); with --seed, replays a daemon job's `sim`",
     )
     p.add_argument("--realtime", action="store_true", help="run the simulated lab in real time")
+    p.add_argument(
+        "--vials",
+        type=positive_int,
+        default=1,
+        help="batch: dose the target into this many vials of [locations] vials in one trip (default 1)",
+    )
+    p.add_argument(
+        "--baseline",
+        action="store_true",
+        help="turn issue 18's savings off (fixed-gap fill sampling, one velocity, tare at the vial, "
+        "no warm start, no top-up): today's method, for comparison",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
     p.add_argument("--quiet", action="store_true", help="no live progress")
@@ -105,31 +129,50 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     configure_logging(json=False, level="WARNING")
     lab = load_lab(args.lab)
+    if args.baseline:
+        lab = lab.baseline()
     material = library_with(args.materials).get(args.material)
-    request = JobRequest(
-        material=material.name,
-        target_mg=args.target_mg,
-        tolerance_mg=args.tolerance_mg,
-        mode=args.mode,
-        seed=args.seed,
-    )
+    requests = [
+        JobRequest(
+            material=material.name,
+            target_mg=args.target_mg,
+            tolerance_mg=args.tolerance_mg,
+            mode=args.mode,
+            label="" if args.vials == 1 else f"vial {i + 1} of {args.vials}",
+            seed=args.seed,
+        )
+        for i in range(args.vials)
+    ]
+    request = requests[0]
     validate_request(lab, request)  # before anything is built or recorded: a rejected job leaves nothing
+    if args.vials > len(lab.locations.vials):
+        raise ConfigError(f"--vials {args.vials}: the lab file lists {len(lab.locations.vials)} ([locations] vials)")
+    if args.vials > 1 and args.record is not None:
+        raise ConfigError("--record records one job: leave out --vials")
     if args.container_mass_g is not None and args.container_mass_g <= 0:
         raise ConfigError(f"--container-mass-g must be positive, got {args.container_mass_g}")
     simulated_time = lab.is_simulated and not args.realtime
     store = JobStore(args.db or Path(lab.results_db))
     try:
-        result = (run_fast if simulated_time else asyncio.run)(_weigh(lab, material, request, store, args))
+        results = (run_fast if simulated_time else asyncio.run)(_weigh(lab, material, requests, store, args))
     finally:
         store.close()
-    if args.json:
-        print(json.dumps(json_safe(result.summary()), allow_nan=False))
-    else:
-        _print_result(result)
-    return OUTCOME_EXIT[result.outcome]
+    for result in results:
+        if args.json:
+            print(json.dumps(json_safe(result.summary()), allow_nan=False))
+        else:
+            _print_result(result)
+    if len(results) < len(requests) and not args.json:
+        print(f"  {len(requests) - len(results)} vial(s) not started: left queued (see the job store)")
+    return max(OUTCOME_EXIT[r.outcome] for r in results)
 
 
-async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argparse.Namespace) -> JobResult:  # noqa: ANN001
+async def _weigh(
+    lab, material, requests: list[JobRequest], store: JobStore, args: argparse.Namespace
+) -> list[JobResult]:  # noqa: ANN001
+    """Run the job (or the batch, one request per vial); results in vial order, those reached."""
+    request = requests[0]
+    start = learned_start(store.recent(500), material.name, lab.scoop) if lab.throughput.warm_start else None
     events = EventBus(store, log_events=False)
     policy = load_policy(lab.dispense.policy_model, _lab_dir(args.lab))
     devices = build_devices(lab, material, LoopClock(), seed=request.seed, container_mass_g=args.container_mass_g)
@@ -145,21 +188,25 @@ async def _weigh(lab, material, request: JobRequest, store: JobStore, args: argp
             frames=args.record_frames,
         )
     controller = WeighingController(lab, devices, policy, events)
-    controller.validate(request)
-    store.add(request, status="running")
+    controller.validate_batch(requests)
+    for r in requests:
+        store.add(r, status="running" if r is request else "queued")
     progress = None if args.quiet else asyncio.create_task(_show_progress(events))
     try:
         await controller.power_on_if_needed()
         if controller.state != "idle":  # a device failed at power-on: a fault with its own error, exit 3
-            result = power_on_failure(request, lab, controller.held_reason)
+            results = [power_on_failure(request, lab, controller.held_reason)]
+        elif len(requests) == 1:
+            results = [await controller.run_job(request, start=start)]
         else:
-            result = await controller.run_job(request)
+            results = (await controller.run_batch(requests, start=start)).results
     finally:
         if progress is not None:
             progress.cancel()
         await devices.close()
-    record_outcome(result, devices, store)
-    return result
+    for result in results:
+        record_outcome(result, devices, store)
+    return results
 
 
 def _lab_dir(path: Path | None) -> Path | None:

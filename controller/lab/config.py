@@ -29,6 +29,13 @@ class FillConfig(Strict):
     frame_timeout_s: float = Field(default=2.0, gt=0)
     max_frame_retries: int = Field(default=3, ge=0)
     max_reference_spread: float = Field(default=12.0, gt=0)  # container ROI LAB std above this: low confidence
+    # "interval": N samples Δt_update apart (the authors' code); "still": N consecutive camera frames
+    # as soon as the blade is seen to be still (its image moves less than still_shift_px between
+    # frames for still_frames frames in a row), at most still_timeout_s after the lift.
+    sampling: Literal["interval", "still"] = "still"
+    still_shift_px: float = Field(default=1.0, gt=0)
+    still_frames: int = Field(default=3, ge=1, le=100)
+    still_timeout_s: float = Field(default=4.0, gt=0)
 
 
 class ScoopConfig(Strict):
@@ -104,6 +111,22 @@ class VelocityConfig(Strict):
         return DynamicsFactor(*values)
 
 
+class ThroughputConfig(Strict):
+    """Robot-time savings that leave Algorithms 1–2 as they are (issue 18); `baseline()` turns them off."""
+
+    # Dynamics for moves without a loaded spatula (empty gripper, the container, the empty tool),
+    # within the FR3's limits (the simulated arm also caps joint speed at DQ_MAX × velocity).
+    unladen: tuple[float, float, float] | None = (0.7, 0.5, 0.4)
+    warm_start: bool = True  # first scoop at this powder's last accepted θ and D (the job store)
+    overlap_tare: bool = True  # tare while the loaded spatula travels to the vial
+    local_moves: bool = True  # rescoop straight back to point A, vial to vial across the rack (no transit climb)
+    max_topups: int = Field(default=2, ge=0, le=20)  # rescoops for a vial whose dose ran the spatula short
+
+    @staticmethod
+    def off() -> ThroughputConfig:
+        return ThroughputConfig(unladen=None, warm_start=False, overlap_tare=False, local_moves=False, max_topups=0)
+
+
 class WatchdogConfig(Strict):
     """Longest robot time each state may take before it is treated as a fault."""
 
@@ -135,10 +158,22 @@ class LabConfig(LabLayout):
     dispense: DispenseConfig = DispenseConfig()
     velocity: VelocityConfig = VelocityConfig()
     watchdogs: WatchdogConfig = WatchdogConfig()
+    throughput: ThroughputConfig = ThroughputConfig()
     daemon: DaemonConfig = DaemonConfig()
     faults: FaultsConfig = FaultsConfig()  # injected faults (none by default; see drivers/faults.py)
 
     source: str = Field(default="<memory>", exclude=True)
+
+    def baseline(self) -> LabConfig:
+        """This lab with issue 18's savings off: fixed-gap fill sampling, one velocity, tare at the vial."""
+        lab = self.model_copy(
+            update={
+                "fill": self.fill.model_copy(update={"sampling": "interval"}),
+                "throughput": ThroughputConfig.off(),
+            }
+        )
+        lab.source = self.source
+        return lab
 
     @model_validator(mode="before")
     @classmethod

@@ -53,6 +53,14 @@ class Locations(Strict):
     vial: PoseConfig  # the TCP pose above the vial on the scale where dispensing starts
     scoop_start: PoseConfig  # point A of eqn (1)
     transit_z_m: float = Field(gt=0.0, le=5.0)  # transfers travel at this height between locations
+    # Batch jobs: the vials of a rack on the same balance pan, in dosing order (default: `vial` alone).
+    vials: list[PoseConfig] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _vials_default(self) -> Locations:
+        if not self.vials:
+            self.vials = [self.vial]
+        return self
 
     def named(self) -> dict[str, PoseConfig]:
         """Every registered pose by its lab-file name."""

@@ -10,7 +10,7 @@ import numpy as np
 
 from powderbot.drivers.clock import FastForwardLoop
 from powderbot.drivers.errors import DeviceNotConnected
-from powderbot.drivers.franka.kinematics import READY_Q, Fr3Kinematics
+from powderbot.drivers.franka.kinematics import DQ_MAX_RAD_S, READY_Q, Fr3Kinematics
 from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ArmState, Clock, DynamicsFactor, ToolPose, Waypoint
 from powderbot.drivers.safety import PathViolation, check_path, zone_violation
@@ -74,6 +74,7 @@ class SimArm:
         solved = await self._solve([waypoints[i] for i in checked])
         joints = _fill_joints(checked, solved, len(waypoints))
         durations = _segment_durations(self.world.tcp, waypoints, dynamics.velocity)
+        durations = _joint_limited(durations, checked, solved, self._q, dynamics.velocity)
         done = 0
         try:
             for pose_index, duration in enumerate(durations):
@@ -137,6 +138,44 @@ def _segment_durations(start: ToolPose, waypoints: list[Waypoint], velocity: flo
         durations.append(t)
         previous = pose
     return durations
+
+
+def _joint_limited(
+    durations: list[float], checked: list[int], solved: list[np.ndarray], q0: np.ndarray, velocity: float
+) -> list[float]:
+    """Stretch each run of segments between solved waypoints so no joint exceeds DQ_MAX × velocity.
+
+    The velocity factor scales the FR3's joint speed limits as franky's relative dynamics do, so a
+    fast Cartesian profile that would need a joint to turn faster than allowed takes longer instead.
+    """
+    out = list(durations)
+    limit = DQ_MAX_RAD_S * max(min(velocity, 1.0), 1e-3)
+    previous_q, start = q0, 0
+    for index, q in zip(checked, solved, strict=True):
+        run = range(start, index + 1)
+        needed = float(np.max(np.abs(q - previous_q) / limit))
+        planned = sum(out[i] for i in run)
+        if needed > planned > 0.0:
+            for i in run:
+                out[i] *= needed / planned
+        elif needed > planned:
+            out[index] = needed
+        previous_q, start = q, index + 1
+    return out
+
+
+def joint_speeds_rad_s(
+    durations: list[float], checked: list[int], solved: list[np.ndarray], q0: np.ndarray
+) -> np.ndarray:
+    """Peak mean speed of each joint over the runs between solved waypoints (tests read it)."""
+    peak = np.zeros(len(q0))
+    previous_q, start = q0, 0
+    for index, q in zip(checked, solved, strict=True):
+        planned = sum(durations[start : index + 1])
+        if planned > 0.0:
+            peak = np.maximum(peak, np.abs(q - previous_q) / planned)
+        previous_q, start = q, index + 1
+    return peak
 
 
 def motions_zone_check(poses: list[ToolPose], zone: SafeZone, device: str) -> None:

@@ -64,6 +64,7 @@ class SimCamera:
         self._depth_noise: list[np.ndarray] = []
         self._sigma_key: float | None = None
         self._sigma = np.zeros(0, np.float32)
+        self._render_at_s: float | None = None  # a frame's instant (a bare render() shows the blade at rest)
 
     def prepare(self) -> None:
         """Draw the sensor-noise bank (~0.3 s of CPU) now, not in the middle of a job; idempotent.
@@ -93,7 +94,11 @@ class SimCamera:
             if waited >= timeout_s:
                 raise DeviceTimeout(self.name, f"no frame within {timeout_s:.2f} s (frames dropped)")
         self.index += 1
-        colour, depth = self.render_with_depth()
+        self._render_at_s = self.clock.now()
+        try:
+            colour, depth = self.render_with_depth()
+        finally:
+            self._render_at_s = None
         return Frame(self.index, self.clock.now(), colour, depth_mm=depth)
 
     async def stream(self) -> AsyncIterator[Frame]:
@@ -315,9 +320,12 @@ class SimCamera:
     def _draw_spoon(self, frame: np.ndarray, depth: np.ndarray) -> None:
         cloud, colours = self._spoon_colours()
         tcp = self.world.tcp
-        # The blade trembles a little on the arm: each frame's edges land on slightly different pixels.
+        # The blade trembles a little on the arm: each frame's edges land on slightly different pixels;
+        # right after a motion it also rings (the world's tool vibration), so a still blade and a
+        # vibrating one look different and the sampler can tell them apart from the pixels alone.
         jitter = self.world.camera_rng.normal(0.0, TREMBLE_MM, 3)
-        centre = np.array(tcp.position()) * 1000.0 + jitter
+        ringing = np.array(self.world.tool_vibration_mm(self._render_at_s)) if self._render_at_s is not None else 0.0
+        centre = np.array(tcp.position()) * 1000.0 + jitter + ringing
         pts = render.blade_to_world(cloud.points_mm, centre, tcp.pitch_deg, tcp.yaw_deg)
         u, v, z = self.pinhole.project(pts)
         pix, win = render.splat(u, v, z, self.camera.width_px, self.camera.height_px)

@@ -23,6 +23,16 @@ from powderbot.drivers.sim import physics
 
 GRASP_TOLERANCE_M = 0.015  # how close the TCP must be to a holder to grasp or release there
 VIAL_RADIUS_M = 0.012  # powder tilted out within this radius of the vial axis lands in the vial
+# The held tool rings after the arm stops: a damped oscillation of the blade, mostly vertical (the
+# spatula and fingers as a cantilever). Assumptions, not measurements: 1 mm right after a move at
+# the authors' transfer velocity (0.25), proportional to the velocity factor; a shake by its
+# acceleration, as the balance model; 8 Hz, decaying with τ = 0.25 s (an FR3 at rest within ~1 s).
+TOOL_VIBRATION_MM = 1.0
+TOOL_SHAKE_VIBRATION_MM = 2.0  # after a full 15.4 mm shake at velocity 0.25
+TOOL_VIBRATION_HZ = 8.0
+TOOL_VIBRATION_TAU_S = 0.25
+_REFERENCE_VELOCITY = 0.25
+_REFERENCE_SHAKE_M = 0.0154
 
 
 def container_area_mm2(lab: LabLayout) -> float:
@@ -81,9 +91,7 @@ class PowderWorld:
         self.material = material
         self.seed = seed
         streams = np.random.SeedSequence(seed).spawn(4)
-        self.scoop_rng, self.dispense_rng, self.scale_rng, self.camera_rng = (
-            np.random.default_rng(s) for s in streams
-        )
+        self.scoop_rng, self.dispense_rng, self.scale_rng, self.camera_rng = (np.random.default_rng(s) for s in streams)
         self.container_area_mm2 = container_area_mm2(lab)
         if container_mass_g is None:
             container_mass_g = full_container_mass_g(lab, material, fill_height_mm)
@@ -95,6 +103,7 @@ class PowderWorld:
         self.spoon = physics.SpoonLoad()
         self.dispenser = physics.DispenseModel(material, self.spoon, 0.0, self.dispense_rng)
         self.vial_mg = 0.0
+        self.vial_masses_mg: dict[int, float] = {}  # per vial of `locations.vials`
         self.spilled_mg = 0.0
         self.pan_changed_at_s = -1e9
         # Every load change on the pan (time, mass added): a balance's response follows each step.
@@ -143,6 +152,24 @@ class PowderWorld:
                     f"waypoint {i} at z = {pose.z_m:.4f} m would hit the container floor "
                     f"(floor at {geometry.bottom_z_m:.4f} m)",
                 )
+
+    def tool_vibration_mm(self, t_s: float) -> tuple[float, float, float]:
+        """Displacement (x, y, z mm) of the held blade from its commanded pose at `t_s`: the ringing
+        left by the arm's last motion (`last_motion`), decaying as e^(−t/τ)."""
+        motion = self.last_motion
+        if motion is None or self.tool_place is not Place.GRIPPER or t_s < motion.ended_at_s:
+            return (0.0, 0.0, 0.0)
+        if motion.kind == "shake":
+            amplitude = (
+                TOOL_SHAKE_VIBRATION_MM
+                * (motion.amplitude_m / _REFERENCE_SHAKE_M)
+                * (motion.velocity / _REFERENCE_VELOCITY) ** 2
+            )
+        else:
+            amplitude = TOOL_VIBRATION_MM * motion.velocity / _REFERENCE_VELOCITY
+        dt = t_s - motion.ended_at_s
+        a = amplitude * math.exp(-dt / TOOL_VIBRATION_TAU_S) * math.cos(2.0 * math.pi * TOOL_VIBRATION_HZ * dt)
+        return (0.35 * a, 0.0, a)
 
     # --- what the robot did ---------------------------------------------------------------------
     def on_path(self, poses: list[ToolPose], velocity: float, now_s: float) -> None:
@@ -224,10 +251,15 @@ class PowderWorld:
         """Powder that leaves the spatula falls into the vial, back into the container, or is spilled."""
         if released_mg <= 0.0:
             return
-        vial = self.lab.locations.vial
         cx, cy = self._station_axis()
-        if math.hypot(pose.x_m - vial.x_m, pose.y_m - vial.y_m) <= VIAL_RADIUS_M:
-            self.vial_mg += released_mg
+        hit = [
+            i
+            for i, v in enumerate(self.lab.locations.vials)
+            if math.hypot(pose.x_m - v.x_m, pose.y_m - v.y_m) <= VIAL_RADIUS_M
+        ]
+        if hit:
+            self.vial_mg += released_mg  # everything on the balance pan (the rack's vials)
+            self.vial_masses_mg[hit[0]] = self.vial_masses_mg.get(hit[0], 0.0) + released_mg
             self.pan_changed_at_s = now_s
             self.pan_steps.append((now_s, released_mg))
             where = "vial"

@@ -1,0 +1,125 @@
+"""Robot time per dose and its error, per powder: today's method beside issue 18's, in one process.
+
+Single doses: the seven powders at 15 and 20 mg, `--seeds` seeds each, on simulated time. "today"
+runs the lab with `LabConfig.baseline()` (fixed-gap fill sampling, one velocity, tare at the vial,
+no warm start, no top-up); "now" runs the lab as shipped, with the job memory of this run (each
+powder's first job starts cold, later ones from its last accepted θ, D). Batched: 8 vials of 15 mg,
+today as 8 separate jobs, now as one batch job. Robot time per dose of a batch = its total / vials.
+
+Run: python bench/bench_throughput.py [--seeds N] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from collections import defaultdict
+from typing import Any
+
+from powderbot.controller.controller import WeighingController
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.lab.logs import configure_logging
+from powderbot.controller.policies import load_policy
+from powderbot.controller.results import JobRequest, JobResult
+from powderbot.controller.scoop_memory import learned_start
+from powderbot.controller.service.events import EventBus
+from powderbot.drivers.clock import LoopClock, run_fast
+from powderbot.drivers.lab.materials import builtin_library
+
+POWDERS = ("SiO2", "sugar", "NaCl", "semolina", "NaHCO3", "pectin", "flour")
+STAGES = ("load_container", "grasp_tool", "scoop_loop", "transfer", "dispense", "unload")
+
+
+async def _jobs(
+    lab: LabConfig, material: str, seed: int, targets: list[float], memory: list[dict[str, Any]], batch: bool
+) -> list[JobResult]:
+    """Run `targets` on one simulated lab: one job each, or one batch job (one vial each)."""
+    devices = build_devices(lab, builtin_library().get(material), LoopClock(), seed=seed)
+    controller = WeighingController(lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False))
+    start = learned_start(memory, material, lab.scoop) if lab.throughput.warm_start else None
+    try:
+        if batch:
+            requests = [JobRequest(material, t) for t in targets]
+            results = (await controller.run_batch(requests, start=start)).results
+        else:
+            results = [await controller.run_job(JobRequest(material, targets[0]), start=start)]
+    finally:
+        await devices.close()
+    memory.extend({"result": r.to_dict()} for r in results)
+    return results
+
+
+def _row(results: list[JobResult]) -> dict[str, float]:
+    doses = len(results)
+    stages = defaultdict(float)
+    for r in results:
+        for k, v in r.durations_s.items():
+            stages[k] += v / doses
+    errors = [abs(r.error_mg) for r in results if r.error_mg is not None]
+    return {
+        "per_dose_s": sum(r.total_s for r in results) / doses,
+        "abs_error_mg": statistics.fmean(errors) if errors else float("nan"),
+        "ok": sum(r.within_tolerance for r in results) / doses,
+        **{k: stages.get(k, 0.0) for k in STAGES},
+    }
+
+
+def _print(title: str, table: dict[str, dict[str, dict[str, float]]]) -> None:
+    print(title)
+    head = "  ".join(f"{s[:8]:>8s}" for s in STAGES)
+    print(f"  {'powder':9s} {'run':5s} {'s/dose':>7s} {'|err|mg':>7s} {'ok':>5s}  {head}")
+    for powder, runs in table.items():
+        for run, row in runs.items():
+            stages = "  ".join(f"{row[s]:8.1f}" for s in STAGES)
+            print(
+                f"  {powder:9s} {run:5s} {row['per_dose_s']:7.1f} {row['abs_error_mg']:7.2f} {row['ok']:5.0%}  {stages}"
+            )
+    for run in ("today", "now"):
+        rows = [runs[run] for runs in table.values()]
+        print(
+            f"  {'mean':9s} {run:5s} {statistics.fmean(r['per_dose_s'] for r in rows):7.1f} "
+            f"{statistics.fmean(r['abs_error_mg'] for r in rows):7.2f} {statistics.fmean(r['ok'] for r in rows):5.0%}"
+        )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=2, help="seeds per powder and target (single doses)")
+    parser.add_argument("--quick", action="store_true", help="three powders, one seed, 4 vials")
+    args = parser.parse_args(argv)
+    configure_logging(json=False, level="ERROR")
+    lab = load_lab()
+    labs = {"today": lab.baseline(), "now": lab}
+    powders = POWDERS[:3] if args.quick else POWDERS
+    seeds = range(1, 2 if args.quick else args.seeds + 1)
+    vials = 4 if args.quick else 8
+
+    single: dict[str, dict[str, dict[str, float]]] = {}
+    batched: dict[str, dict[str, dict[str, float]]] = {}
+    for powder in powders:
+        single[powder], batched[powder] = {}, {}
+        for run, run_lab in labs.items():
+            memory: list[dict[str, Any]] = []
+            results = [
+                r
+                for seed in seeds
+                for target in (15.0, 20.0)
+                for r in run_fast(_jobs(run_lab, powder, seed, [target], memory, batch=False))
+            ]
+            single[powder][run] = _row(results)
+            targets = [15.0] * vials
+            if run == "today":  # today: every vial is its own job, each paying the whole trip
+                results = [
+                    r for i in range(vials) for r in run_fast(_jobs(run_lab, powder, 100 + i, [15.0], [], False))
+                ]
+            else:
+                results = run_fast(_jobs(run_lab, powder, 100, targets, memory, batch=True))
+            batched[powder][run] = _row(results)
+    _print(f"single doses, 15 and 20 mg × {len(seeds)} seed(s): robot time per dose (s), stages per dose (s)", single)
+    print()
+    _print(f"{vials} vials of 15 mg: today {vials} jobs, now one batch job (robot s per dose)", batched)
+
+
+if __name__ == "__main__":
+    main()
