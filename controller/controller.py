@@ -117,11 +117,16 @@ class _Spoon:
     fill: float = 0.0  # P_fill of the accepted scoop now on the blade
     dispensed_mg: float = 0.0  # weighed out of it so far
     mg_per_fill: float | None = None  # learned when a scoop ran short: what a % of fill delivers
+    flow_pitch_deg: float | None = None  # the steepest pitch at which this load still poured
 
     def remaining_mg(self) -> float | None:
         return None if self.mg_per_fill is None else self.fill * self.mg_per_fill - self.dispensed_mg
 
 
+STALL_STEPS = 3  # steps in a row that add less than STALL_GAIN_MG ...
+STALL_GAIN_MG = 0.3  # ... at a pitch steeper than where the load last poured: the spatula is spent
+CONFIRM_S = 0.2  # a stable reading is trusted once a second one this much later agrees ...
+CONFIRM_MG = 0.2  # ... within this (two digits of a 0.1 mg balance)
 RACK_RADIUS_M = 0.10  # from a vial to another this close, the spatula crosses the rack without the transit climb
 
 
@@ -408,15 +413,34 @@ class WeighingController:
         job = self._job
         d = self.lab.dispense
         steps = len(job.result.dispense_steps) - job.episode_first_step
-        return is_done(job.w_current_mg, job.request.target_mg, steps, d.error_threshold_mg, d.episode_length)
+        done = is_done(job.w_current_mg, job.request.target_mg, steps, d.error_threshold_mg, d.episode_length)
+        return done or (self._may_top_up() and self._ran_dry())
+
+    def _ran_dry(self) -> bool:
+        """This load poured before, yet STALL_STEPS steps at a steeper pitch added nothing: it is spent."""
+        job = self._job
+        flow = self._spoon.flow_pitch_deg
+        steps = job.result.dispense_steps[job.episode_first_step :]
+        if flow is None or len(steps) < STALL_STEPS + 1:
+            return False
+        recent = steps[-(STALL_STEPS + 1) :]
+        gains = [b.reading_mg - a.reading_mg for a, b in zip(recent, recent[1:], strict=False)]
+        return all(g < STALL_GAIN_MG for g in gains) and all(s.pitch_deg > flow + 1.0 for s in recent[1:])
 
     def _may_top_up(self) -> bool:
-        return self._job.topups < self.lab.throughput.max_topups and self._job.mode.adaptive
+        """Only a batch's later vials: they dose from a load the earlier vials have spent. A single dose
+        (or the first vial) pours from a fresh accepted scoop, and refilling it mid-dose risks a dump."""
+        job = self._job
+        return job.vial > 0 and job.topups < self.lab.throughput.max_topups and job.mode.adaptive
 
     def is_spatula_short(self, event: EventData) -> bool:
-        """The episode ended short of the target by more than the tolerance: refill and top the vial up."""
+        """The episode ended more than the tolerance short (or the load ran dry short of E_threshold):
+        refill the spatula and top the vial up."""
         job = self._job
-        return self._may_top_up() and job.w_current_mg < job.request.target_mg - job.result.tolerance_mg
+        if not self._may_top_up():
+            return False
+        short = job.request.target_mg - job.w_current_mg
+        return short > job.result.tolerance_mg or (short > self.lab.dispense.error_threshold_mg and self._ran_dry())
 
     def has_next_vial(self, event: EventData) -> bool:
         return bool(self._queue)
@@ -488,7 +512,7 @@ class WeighingController:
         job.result.scoop_attempts.append(attempt)
         self._emit("scoop_attempt", **{k: v for k, v in attempt.__dict__.items() if k != "samples"})
         if self.is_scoop_accepted(event):
-            self._spoon.fill, self._spoon.dispensed_mg = measurement.p_fill, 0.0
+            self._spoon.fill, self._spoon.dispensed_mg, self._spoon.flow_pitch_deg = measurement.p_fill, 0.0, None
             self._durations("scoop_loop")
 
     async def do_transfer(self, event: EventData) -> None:
@@ -555,8 +579,12 @@ class WeighingController:
     async def do_settle(self, event: EventData) -> None:
         """Line 29's weight: the settled reading after both actions of the step."""
         job = self._job
-        reading = await self.devices.scale.read_stable(self.lab.dispense.settle_timeout_s)
-        self._spoon.dispensed_mg += reading.mass_mg - job.w_current_mg
+        reading = await self._settled_reading()
+        gain = reading.mass_mg - job.w_current_mg
+        self._spoon.dispensed_mg += gain
+        if gain >= STALL_GAIN_MG:
+            pitch = job.pending_action[2] if job.pending_action is not None else job.pitch_deg
+            self._spoon.flow_pitch_deg = max(self._spoon.flow_pitch_deg or 0.0, pitch)
         job.w_current_mg = reading.mass_mg
         assert job.pending_action is not None
         raw, incline, pitch, shake = job.pending_action
@@ -576,6 +604,22 @@ class WeighingController:
         self._emit("dispense_step", **step.__dict__)
         if self.is_dispense_finished(event):
             self._durations("dispense")
+
+    async def _settled_reading(self) -> ScaleReading:
+        """The balance's stable reading, confirmed by a second one CONFIRM_S later (`[throughput]
+        confirm_stable`): a balance can call itself stable just as a load step begins to show, and a
+        dose steered by that reading overshoots."""
+        scale, timeout = self.devices.scale, self.lab.dispense.settle_timeout_s
+        deadline = self.clock.now() + timeout
+        reading = await scale.read_stable(timeout)
+        if not self.lab.throughput.confirm_stable:
+            return reading
+        while True:
+            await self.clock.sleep(CONFIRM_S)
+            again = await scale.read_stable(max(deadline - self.clock.now(), CONFIRM_S))
+            if abs(again.mass_mg - reading.mass_mg) <= CONFIRM_MG:
+                return again
+            reading = again
 
     def _vial_pose(self) -> ToolPose:
         return self.lab.locations.vials[self._job.vial].pose()

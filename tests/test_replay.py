@@ -77,7 +77,7 @@ async def test_free_flowing_sugar_under_at_40_is_lowered_to_30_and_dispensed_slo
     assert report.result.state_trace == START + scoops(3) + dispense(7) + END_OK
     assert report.result.outcome.value == "ok"
     assert report.result.dispense_velocity == "slow"  # accepted below the 40° dual-velocity threshold
-    assert report.result.final_mg == pytest.approx(19.2)
+    assert report.result.final_mg == pytest.approx(19.8)
 
 
 async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_45_and_accepted() -> None:

@@ -121,10 +121,13 @@ class ThroughputConfig(Strict):
     overlap_tare: bool = True  # tare while the loaded spatula travels to the vial
     local_moves: bool = True  # rescoop straight back to point A, vial to vial across the rack (no transit climb)
     max_topups: int = Field(default=2, ge=0, le=20)  # rescoops for a vial whose dose ran the spatula short
+    confirm_stable: bool = True  # after each dispense step, a second stable reading must agree with the first
 
     @staticmethod
     def off() -> ThroughputConfig:
-        return ThroughputConfig(unladen=None, warm_start=False, overlap_tare=False, local_moves=False, max_topups=0)
+        return ThroughputConfig(
+            unladen=None, warm_start=False, overlap_tare=False, local_moves=False, max_topups=0, confirm_stable=False
+        )
 
 
 class WatchdogConfig(Strict):
