@@ -50,6 +50,10 @@ class TrainConfig:
     n_steps: int = 128
     n_epochs: int = 5
     lstm_hidden_size: int = 64
+    # Budget: stop learning (and save) once this much wall or process CPU time has passed (None: no limit).
+    max_wall_s: float | None = None
+    max_cpu_s: float | None = None
+    resume_from: str | None = None  # a run folder: continue its model.zip for total_timesteps more steps
 
 
 ALGORITHMS = ("sac", "recurrent-ppo")
@@ -64,13 +68,21 @@ class _ScaledReward(gym.RewardWrapper):
         return float(reward) * self.scale
 
 
-def _progress_callback(total: int, log: list[dict[str, float]]):
+def _progress_callback(
+    total: int, log: list[dict[str, float]], max_wall_s: float | None = None, max_cpu_s: float | None = None
+):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class ProgressAndLog(BaseCallback):
         """A tqdm bar plus one row per finished episode (return, |error|) for the curve."""
 
+        def _over_budget(self) -> bool:
+            wall = max_wall_s is not None and time.monotonic() - self.wall0 > max_wall_s
+            cpu = max_cpu_s is not None and time.process_time() - self.cpu0 > max_cpu_s
+            return wall or cpu
+
         def _on_training_start(self) -> None:
+            self.wall0, self.cpu0 = time.monotonic(), time.process_time()
             self.bar = tqdm(total=total, unit="step", desc="train", mininterval=10.0)
 
         def _on_step(self) -> bool:
@@ -87,7 +99,7 @@ def _progress_callback(total: int, log: list[dict[str, float]]):
                     if len(log) % 200 == 0:
                         recent = np.mean([r["abs_error_mg"] for r in log[-200:]])
                         self.bar.set_postfix(mae_mg=f"{recent:.2f}", episodes=len(log))
-            return True
+            return not self._over_budget()
 
         def _on_training_end(self) -> None:
             self.bar.close()
@@ -210,9 +222,17 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
             verbose=0,
         )
     log: list[dict[str, float]] = []
-    started = time.monotonic()
-    model.learn(total_timesteps=config.total_timesteps, callback=_progress_callback(config.total_timesteps, log))
+    started, cpu_started = time.monotonic(), time.process_time()
+    callback = _progress_callback(config.total_timesteps, log, config.max_wall_s, config.max_cpu_s)
+    if config.resume_from is not None:  # same env and algorithm, the trained weights and step count
+        previous = Path(config.resume_from) / "model.zip"
+        model = type(model).load(previous, env=model.get_env(), device="cpu")
+        meta["resumed_timesteps"] = int(model.num_timesteps)
+    fresh = config.resume_from is None
+    model.learn(total_timesteps=config.total_timesteps, callback=callback, reset_num_timesteps=fresh)
     meta["wall_time_s"] = round(time.monotonic() - started, 1)
+    meta["cpu_time_s"] = round(time.process_time() - cpu_started, 1)
+    meta["timesteps_done"] = int(model.num_timesteps)
     meta["episodes"] = len(log)
     (run_dir / "config.json").write_text(json.dumps(meta, indent=2))
     model.save(run_dir / "model.zip")
@@ -237,6 +257,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--memory", action="store_true")
     parser.add_argument("--net-arch", type=int, nargs="+", default=None, help="hidden layers (default 128 128)")
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    parser.add_argument("--max-wall-s", type=float, default=None, help="stop and save after this wall time")
+    parser.add_argument("--max-cpu-s", type=float, default=None, help="stop and save after this process CPU time")
+    parser.add_argument("--resume", default=None, help="continue this run folder's model for --timesteps more")
     args = parser.parse_args(argv)
     extra: dict[str, Any] = {"net_arch": args.net_arch} if args.net_arch else {}
     config = TrainConfig(
@@ -247,6 +270,9 @@ def main(argv: list[str] | None = None) -> None:
         memory=args.memory,
         randomise_world=args.randomise,
         algorithm=args.algorithm,
+        max_wall_s=args.max_wall_s,
+        max_cpu_s=args.max_cpu_s,
+        resume_from=args.resume,
         **extra,
     )
     command = "python -m powderbot.models.training.train " + " ".join(sys.argv[1:] if argv is None else argv)
