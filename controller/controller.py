@@ -127,6 +127,7 @@ STALL_STEPS = 3  # steps in a row that add less than STALL_GAIN_MG ...
 STALL_GAIN_MG = 0.3  # ... at a pitch steeper than where the load last poured: the spatula is spent
 CONFIRM_S = 0.2  # a stable reading is trusted once a second one this much later agrees ...
 CONFIRM_MG = 0.2  # ... within this (two digits of a 0.1 mg balance)
+CONFIRM_MAX = 20  # confirmations before the latest stable reading is taken as it is
 RACK_RADIUS_M = 0.10  # from a vial to another this close, the spatula crosses the rack without the transit climb
 
 
@@ -610,16 +611,17 @@ class WeighingController:
         confirm_stable`): a balance can call itself stable just as a load step begins to show, and a
         dose steered by that reading overshoots."""
         scale, timeout = self.devices.scale, self.lab.dispense.settle_timeout_s
-        deadline = self.clock.now() + timeout
         reading = await scale.read_stable(timeout)
         if not self.lab.throughput.confirm_stable:
             return reading
-        while True:
+        # Fixed arguments (no deadline arithmetic): a recorded session replays call for call.
+        for _ in range(CONFIRM_MAX):
             await self.clock.sleep(CONFIRM_S)
-            again = await scale.read_stable(max(deadline - self.clock.now(), CONFIRM_S))
+            again = await scale.read_stable(timeout)
             if abs(again.mass_mg - reading.mass_mg) <= CONFIRM_MG:
                 return again
             reading = again
+        return reading
 
     def _vial_pose(self) -> ToolPose:
         return self.lab.locations.vials[self._job.vial].pose()
