@@ -3,29 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
-import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
-from powderbot.controller.controller import WeighingController, validate_request
-from powderbot.controller.lab.config import load_lab
-from powderbot.controller.lab.devices import build_devices
-from powderbot.controller.lab.logs import configure_logging
-from powderbot.controller.modes import Mode
-from powderbot.controller.policies import load_policy
-from powderbot.controller.results import JobRequest, JobResult, Outcome
-from powderbot.controller.scoop_memory import learned_start
-from powderbot.controller.service.events import Event, EventBus
-from powderbot.controller.service.job_run import power_on_failure, record_outcome
-from powderbot.controller.service.store import JobStore, json_safe
-from powderbot.controller.sessions.record import start_recording
-from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.errors import ConfigError
-from powderbot.drivers.lab.materials import library_with
-from powderbot.drivers.replay.frames import FRAME_FORMATS
+
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.controller.results import JobRequest, JobResult, Outcome
+    from powderbot.controller.service.events import Event, EventBus
+    from powderbot.controller.service.store import JobStore
+
 
 OUTCOME_EXIT = {
     Outcome.OK: EXIT_OK,
@@ -38,6 +28,8 @@ OUTCOME_EXIT = {
 
 def finite_float(text: str) -> float:
     """An argparse type: a finite number (no NaN, no infinity)."""
+    import math
+
     try:
         value = float(text)
     except ValueError:
@@ -70,6 +62,9 @@ def positive_int(text: str) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from powderbot.controller.modes import Mode
+    from powderbot.drivers.replay.frames import FRAME_FORMATS
+
     p = subparsers.add_parser(
         "weigh",
         help="weigh out one dose (simulated lab by default)",
@@ -127,6 +122,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from powderbot.controller.controller import validate_request
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.lab.logs import configure_logging
+    from powderbot.controller.results import JobRequest
+    from powderbot.controller.service.store import JobStore, json_safe
+    from powderbot.drivers.clock import run_fast
+    from powderbot.drivers.lab.materials import library_with
+
     configure_logging(json=False, level="WARNING")
     lab = load_lab(args.lab)
     if args.baseline:
@@ -171,6 +176,17 @@ async def _weigh(
     lab, material, requests: list[JobRequest], store: JobStore, args: argparse.Namespace
 ) -> list[JobResult]:  # noqa: ANN001
     """Run the job (or the batch, one request per vial); results in vial order, those reached."""
+    import asyncio
+
+    from powderbot.controller.controller import WeighingController
+    from powderbot.controller.lab.devices import build_devices
+    from powderbot.controller.policies import load_policy
+    from powderbot.controller.scoop_memory import learned_start
+    from powderbot.controller.service.events import EventBus
+    from powderbot.controller.service.job_run import power_on_failure, record_outcome
+    from powderbot.controller.sessions.record import start_recording
+    from powderbot.drivers.clock import LoopClock
+
     request = requests[0]
     start = learned_start(store.recent(500), material.name, lab.scoop) if lab.throughput.warm_start else None
     events = EventBus(store, log_events=False)
