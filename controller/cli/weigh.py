@@ -9,10 +9,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
+from powderbot.controller.results import Outcome
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
-    from powderbot.controller.results import JobRequest, JobResult, Outcome
+    from powderbot.controller.results import JobRequest, JobResult
     from powderbot.controller.service.events import Event, EventBus
     from powderbot.controller.service.store import JobStore
 
