@@ -5,10 +5,9 @@ from __future__ import annotations
 from enum import Enum
 from typing import TYPE_CHECKING
 
-from powderbot.drivers.protocols import DynamicsFactor
-
 if TYPE_CHECKING:  # the CLI offers the modes as choices before any lab file is loaded
     from powderbot.controller.lab.config import VelocityConfig
+    from powderbot.drivers.protocols import DynamicsFactor
 
 
 class Mode(Enum):

@@ -6,7 +6,7 @@ import argparse
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
-    from powderbot.drivers.balances.emulator import BalanceProtocol
+    from powderbot.drivers.balances import BalanceProtocol
     from powderbot.drivers.faults import FaultsConfig
 
 
@@ -14,7 +14,7 @@ _DRIVERS = {"sbi": "sartorius-sbi", "ohaus": "fisherbrand", "mtsics": "mt-sics"}
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from powderbot.drivers.balances.emulator import PROTOCOLS
+    from powderbot.drivers.balances import PROTOCOLS
 
     emulate = subparsers.add_parser("emulate", help="serve an emulated device until Ctrl-C")
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)

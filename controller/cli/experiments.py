@@ -23,7 +23,7 @@ EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "all
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from powderbot.controller.experiments.runner import default_workers
+    from powderbot.controller.experiments import default_workers
 
     cal = subparsers.add_parser("calibrate", help="calibrate the fill thresholds (Section 3.3)")
     cal_sub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT", required=True)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import TypeVar
@@ -30,10 +29,6 @@ def task_seed(base: int, *keys: int | str) -> int:
             key = int.from_bytes(hashlib.blake2b(key.encode(), digest_size=4).digest(), "little")
         words.append(int(key))
     return int(np.random.SeedSequence(words).generate_state(1)[0])
-
-
-def default_workers() -> int:
-    return max(1, os.cpu_count() or 1)
 
 
 def quiet_logging() -> None:

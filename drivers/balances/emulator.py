@@ -15,10 +15,11 @@ import tty
 from collections.abc import Callable, Coroutine
 from contextlib import suppress
 from decimal import Decimal, InvalidOperation
-from typing import Any, Literal
+from typing import Any
 
 import structlog
 
+from powderbot.drivers.balances import PROTOCOLS, BalanceProtocol
 from powderbot.drivers.balances import mtsics_codec as mtsics
 from powderbot.drivers.balances import ohaus_codec as ohaus
 from powderbot.drivers.balances import sbi_codec as sbi
@@ -29,8 +30,6 @@ from powderbot.drivers.protocols import Clock
 
 log = structlog.get_logger(__name__)
 
-BalanceProtocol = Literal["sbi", "ohaus", "mtsics"]
-PROTOCOLS: tuple[BalanceProtocol, ...] = ("sbi", "ohaus", "mtsics")
 _DECIMALS = {"sbi": 3, "ohaus": 3, "mtsics": 4}
 _INTERVAL_PRINT = re.compile(r"(\d+)P")
 _SBI_SINGLE = b"PTUVKLMNORQSZ"  # format-1 commands: one letter after ESC, CR LF optional (manual)
