@@ -7,21 +7,12 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from powderbot.controller.cli.arg_types import positive_int
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
     pass
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -33,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "started, recorded outcomes, lost records, motions outside the safe zone and while held. "
         "Exit 0 when nothing was lost, left the zone or moved while held.",
     )
-    p.add_argument("--jobs", type=_positive_int, default=100, help="jobs to run (default 100)")
+    p.add_argument("--jobs", type=positive_int, default=100, help="jobs to run (default 100)")
     p.add_argument(
         "--faults", default="random", help="none, random, or kind=rate,… (kinds: drivers/faults.py; default random)"
     )
