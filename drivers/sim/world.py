@@ -10,6 +10,7 @@ cannot change each other's draws.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -75,6 +76,11 @@ class WorldEvent:
     detail: dict[str, float | str] = field(default_factory=dict)
 
 
+# Told of every release as it lands: (mass_mg, time_s, tilt_deg, into "vial" | "container" | "spilled").
+# The simulated microphone is one (issue 17): what it hears follows what the world lets fall.
+ReleaseListener = Callable[[float, float, float, str], None]
+
+
 class PowderWorld:
     """Container, spatula, vial and scale pan of the simulated lab."""
 
@@ -110,6 +116,7 @@ class PowderWorld:
         self.pan_steps: list[tuple[float, float]] = []
         self.last_motion: ArmMotion | None = None
         self.events: list[WorldEvent] = []
+        self.release_listeners: list[ReleaseListener] = []
 
     # --- geometry -------------------------------------------------------------------------------
     def surface_height_mm(self) -> float:
@@ -272,6 +279,8 @@ class PowderWorld:
             self.spilled_mg += released_mg
             where = "spilled"
         self.events.append(WorldEvent(how, now_s, {"released_mg": released_mg, "into": where}))
+        for listener in self.release_listeners:
+            listener(released_mg, now_s, self.dispenser.tilt_deg, where)
 
     def on_gripper_close(self) -> bool:
         """Close the fingers; return whether they closed on something."""
