@@ -156,13 +156,17 @@ class EventStream:
 
     async def until(self, predicate: Any, timeout_s: float = WAIT_S) -> list[tuple[str, dict[str, Any]]]:
         """Every event up to and including the first that satisfies `predicate(kind, payload)`."""
-        seen = []
-        async with asyncio.timeout(timeout_s):
-            while True:
-                kind, payload = await self.next()
-                seen.append((kind, payload))
-                if predicate(kind, payload):
-                    return seen
+        seen: list[tuple[str, dict[str, Any]]] = []
+        try:
+            async with asyncio.timeout(timeout_s):
+                while True:
+                    kind, payload = await self.next()
+                    seen.append((kind, payload))
+                    if predicate(kind, payload):
+                        return seen
+        except TimeoutError:
+            tail = [(k, p.get("data", p)) for k, p in seen[-8:]]
+            raise TimeoutError(f"no such event in {timeout_s} s; {len(seen)} seen, the last: {tail}") from None
 
 
 async def open_stream(http: aiohttp.ClientSession, d: DaemonProcess) -> EventStream:
@@ -558,7 +562,7 @@ async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue
     assert any(s.startswith("execute_dispense") for s in job["result"]["state_trace"])
     # Nothing can be awaited for "nothing happens": give a held cell 1 s (100 s of robot time) to move.
     with pytest.raises(TimeoutError):
-        await stream.until(lambda k, p: True, timeout_s=1.0)
+        await stream.until(lambda k, p: k in ("arm_motion", "job_status", "transition"), timeout_s=1.0)
     assert [(await get(http, d, f"/jobs/{j}"))["status"] for j in behind] == ["queued", "queued"]
 
     status, state = await post(http, d, "/resume")

@@ -174,3 +174,27 @@ def test_a_store_from_before_the_sim_column_is_upgraded(tmp_path: Path) -> None:
     assert store.get("a")["sim"] == {"seed": 1}  # type: ignore[index]
     store.close()
     JobStore(path).close()  # opening it again does not add the column twice
+
+
+def test_a_job_the_writer_commits_between_the_two_reads_is_still_seen(tmp_path: Path) -> None:
+    """The daemon's writer thread may commit a pending job row at any moment; a query racing it
+    must see the job either pending or in the file. Here the commit lands right after the file
+    read: read in the wrong order, the queue looks empty and a waiting job is never run."""
+    store = JobStore(tmp_path / "jobs.sqlite")
+    store.failure = "simulated: the writer has not run yet"  # keeps new writes pending in memory
+    try:
+        _add(store, "waiting")
+        assert store.pending == 1
+        store.failure = None
+        read_file = store._query_jobs
+
+        def read_then_commit(query: str, params: tuple[object, ...] = ()) -> list[dict[str, object]]:
+            rows = read_file(query, params)
+            store.retry()  # the writer commits now, between the file read and the pending read
+            return rows
+
+        store._query_jobs = read_then_commit  # type: ignore[method-assign]
+        queued = store.next_queued()
+        assert queued is not None and queued["id"] == "waiting"
+    finally:
+        store.close()

@@ -141,6 +141,7 @@ class Daemon:
         self._sync_hold()
         if self.store.failure is not None:
             self._store_failed(self.store.failure)
+        await self._db(self.store.drain)  # the crash record and the hold are on disk before any request
         self._runner = loop.create_task(self._run_queue(), name="job-runner")
         self._wake.set()
 

@@ -10,6 +10,8 @@ records its single job the same way.
 Writes that fail (a full disk, a database locked by another process, an I/O error) are not lost
 and do not raise into the caller: they stay in memory, in order, readable as if written, the store
 reports `failure` (and calls `on_failure` once), and `retry()` writes them when the cause is gone.
+`on_events_written` says which events are in the file, so that the event bus shows clients only
+what a crash cannot take back.
 With `start_writer()` (the daemon) events are written by one background thread, so a slow or
 locked database never stalls the event loop; job rows are written by the caller, which in the
 daemon is a worker thread.
@@ -155,6 +157,8 @@ class JobStore:
         self._cell: dict[str, str | None] = {}  # cell keys with a pending write
         self.failure: str | None = None  # why the last write failed; None once everything is written
         self.on_failure: Callable[[str], None] | None = None  # called (any thread) when writes start failing
+        # Called (any thread) after each commit with the highest event seq now in the file.
+        self.on_events_written: Callable[[int], None] | None = None
         self.fault_hook: Callable[[], None] | None = None  # tests: raise from here to fail a write
         self._write_lock = threading.RLock()  # one flush at a time on the write connection
         self._writer: threading.Thread | None = None
@@ -228,6 +232,9 @@ class JobStore:
                     if write.cell is not None and self._cell.get(write.cell[0], "") == write.cell[1]:
                         self._cell.pop(write.cell[0], None)
                 self.failure = None
+            written = [w.event["seq"] for w in batch if w.event is not None]
+            if written and self.on_events_written is not None:
+                self.on_events_written(max(written))
             return True
 
     def _failed(self, exc: Exception) -> None:
@@ -380,10 +387,16 @@ class JobStore:
         with self._read_lock:
             return [_job_row(r) for r in self._read.execute(query, params).fetchall()]
 
-    def _merged(self, rows: list[JobRow], keep: Callable[[JobRow], bool]) -> list[JobRow]:
-        """File rows overlaid with the pending ones (those replace or join them), in submission order."""
+    def _merged(self, query: str, params: tuple[Any, ...], keep: Callable[[JobRow], bool]) -> list[JobRow]:
+        """The file's rows for `query` overlaid with the pending ones (those replace or join them),
+        in submission order.
+
+        The pending rows are read first: a row the writer commits between the two reads is then
+        in one or the other (both, at worst). Read the other way round, a job written in between
+        is in neither, and the queue runner would not see a job that is waiting."""
         with self._lock:
             pending = {k: dict(v) for k, v in self._jobs.items()}
+        rows = self._query_jobs(query, params)
         by_id = {r["id"]: r for r in rows if r["id"] not in pending}
         by_id.update({k: v for k, v in pending.items() if keep(v)})
         return sorted(by_id.values(), key=lambda r: r["seq"])
@@ -393,12 +406,14 @@ class JobStore:
         return None if row is None else _public(row)
 
     def recent(self, limit: int = 200) -> list[JobRow]:
-        rows = self._query_jobs("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,))
-        return [_public(r) for r in self._merged(rows, lambda r: True)[-limit:]] if limit > 0 else []
+        if limit <= 0:
+            return []
+        rows = self._merged("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,), lambda r: True)
+        return [_public(r) for r in rows[-limit:]]
 
     def with_status(self, status: str) -> list[JobRow]:
-        rows = self._query_jobs("SELECT * FROM jobs WHERE status=? ORDER BY seq", (status,))
-        return [_public(r) for r in self._merged(rows, lambda r: r["status"] == status)]
+        query = "SELECT * FROM jobs WHERE status=? ORDER BY seq"
+        return [_public(r) for r in self._merged(query, (status,), lambda r: r["status"] == status)]
 
     def next_queued(self) -> JobRow | None:
         queued = self.with_status("queued")
@@ -497,7 +512,7 @@ class JobStore:
             past = after_seq is None or (row["seq"] < after_seq if descending else row["seq"] > after_seq)
             return past and (status is None or row["status"] == status)
 
-        rows = self._merged(self._query_jobs(query, (*params, limit)), keep)
+        rows = self._merged(query, (*params, limit), keep)
         if descending:
             rows.reverse()
         return [(int(r["seq"]), _public(r)) for r in rows[:limit]]
