@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command impo
     from powderbot.drivers.lab.materials import Material
 
 
-EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "all")
+EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "session", "all")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,6 +44,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     exp.add_argument("--runs", type=int, default=10, help="end-to-end runs per cell (default 10)")
     exp.add_argument("--trials", type=int, default=5, help="grid/calibration trials per level (default 5)")
     exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
+    exp.add_argument(
+        "--jobs",
+        type=int,
+        default=20,
+        help="session: jobs in turn on one persistent lab, powders round-robin (default 20); the paper-table "
+        "experiments give every job a fresh, full world instead",
+    )
+    exp.add_argument("--powders", nargs="+", default=None, help="session: powder names or aliases (default: all)")
+    exp.add_argument(
+        "--target-mg", type=float, nargs="+", default=[15.0, 20.0], help="session: targets in turn (default 15 20)"
+    )
+    exp.add_argument("--mode", default="adaptive-dual", help="session: weighing mode (default adaptive-dual)")
+    exp.add_argument(
+        "--container-g",
+        type=float,
+        default=None,
+        help="session: grams in each container at the start (default: full), to reach depletion in fewer jobs",
+    )
+    exp.add_argument(
+        "--refill", action="store_true", help="session: the operator refills a container after a depleted job"
+    )
     exp.add_argument(
         "--results",
         type=Path,
@@ -170,6 +191,8 @@ def _run_experiment(args: argparse.Namespace) -> int:
         return out
 
     which = args.which
+    if which == "session":
+        return _run_session(args, lab, materials)
     grid_paths = cal = light = jobs = None
     if which in ("grid-search", "all"):
         grid_paths = timed(
@@ -240,6 +263,37 @@ def _run_experiment(args: argparse.Namespace) -> int:
         )
         print(report.write_results(results, args.results))
     print("wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()), file=sys.stderr)
+    return 0
+
+
+def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]) -> int:
+    """One persistent simulated lab (`SimStock`) for the run: containers deplete, seeds recorded per job."""
+    from powderbot.controller.experiments import session
+    from powderbot.controller.modes import Mode
+
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be ≥ 1, got {args.jobs}")
+    if any(t <= 0 for t in args.target_mg):
+        raise ConfigError(f"--target-mg must be > 0, got {' '.join(f'{t:g}' for t in args.target_mg)}")
+    if args.container_g is not None and args.container_g <= 0:
+        raise ConfigError(f"--container-g must be > 0, got {args.container_g:g}")
+    modes = [m.value for m in Mode]
+    if args.mode not in modes:
+        raise ConfigError(f"--mode {args.mode!r}: expected one of {', '.join(modes)}")
+    rows, paths = session.run_session(
+        lab,
+        materials,
+        args.out / "session",
+        jobs=args.jobs,
+        targets=args.target_mg,
+        mode=args.mode,
+        seed=args.seed,
+        policy=args.policy,
+        container_g=args.container_g,
+        refill=args.refill,
+    )
+    _print_paths(paths)
+    print(paths[1].read_text())
     return 0
 
 
