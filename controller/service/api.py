@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from powderbot.controller.modes import Mode
 from powderbot.controller.results import JobRejected, JobRequest, Outcome
+from powderbot.controller.service.batch import VIAL_STATUSES, BatchRequest, VialSpec
 from powderbot.controller.service.daemon import Conflict, Daemon, JobNotFound
 from powderbot.controller.service.events import Event
 from powderbot.controller.service.job_plot import plot_png
@@ -63,6 +64,46 @@ class JobSubmission(BaseModel):
     mode: ModeName = Field(default="adaptive-dual", description="method of Tables 2–3")  # type: ignore[valid-type]
     label: str = Field(default="", max_length=200)
     seed: int | None = Field(default=None, ge=0, le=2**32 - 1, description="simulated lab seed")
+
+
+class VialSubmission(BaseModel):
+    """One vial of a batch (POST /jobs with `vials`)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    target_mg: float = Field(gt=0, le=1e6, allow_inf_nan=False, description="mass to dispense into this vial, mg")
+    tolerance_mg: float | None = Field(
+        default=None, gt=0, le=1e6, allow_inf_nan=False, description="this vial's accepted |error| (default: batch's)"
+    )
+
+
+MAX_VIALS = 1000  # a bound on the body; the lab's rack (`[locations] vials`) is the real limit
+
+
+class BatchSubmission(BaseModel):
+    """Body of POST /jobs for a batch: one powder into the rack's vials, in order, in one trip.
+
+    The lab's own limits are checked after this: no more vials than `[locations] vials` lists,
+    and each target within the lab's range (a refusal names `vials.<i>.target_mg`)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    material: str = Field(min_length=1, max_length=100, description="powder name or alias (flour, NaCl, …)")
+    vials: list[VialSubmission] = Field(
+        min_length=1, max_length=MAX_VIALS, description="the vials, dosed into `[locations] vials` in this order"
+    )
+    tolerance_mg: float | None = Field(
+        default=None, gt=0, le=1e6, allow_inf_nan=False, description="accepted |error| of a vial without its own"
+    )
+    mode: ModeName = Field(default="adaptive-dual", description="method of Tables 2–3")  # type: ignore[valid-type]
+    label: str = Field(default="", max_length=200)
+    seed: int | None = Field(default=None, ge=0, le=2**32 - 1, description="simulated lab seed")
+
+    def request(self) -> BatchRequest:
+        vials = [VialSpec(v.target_mg, v.tolerance_mg) for v in self.vials]
+        return BatchRequest.of(
+            self.material, vials, tolerance_mg=self.tolerance_mg, mode=self.mode, label=self.label, seed=self.seed
+        )
 
 
 class HoldRequest(BaseModel):
@@ -378,7 +419,7 @@ def _summary(job: dict[str, Any]) -> dict[str, Any]:
 IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,200}$")  # visible ASCII, as the IETF draft's examples
 
 
-def _digest(spec: JobSubmission) -> str:
+def _digest(spec: JobSubmission | BatchSubmission) -> str:
     """What makes two submissions "the same body": the validated request, defaults filled in."""
     return hashlib.sha256(json.dumps(spec.model_dump(), sort_keys=True).encode()).hexdigest()
 
@@ -388,7 +429,11 @@ async def submit_job(request: web.Request) -> web.Response:
     key = request.headers.get("Idempotency-Key")
     if key is not None and not IDEMPOTENCY_KEY.match(key):
         raise ApiError(422, "Idempotency-Key must be 1–200 visible ASCII characters", "Idempotency-Key")
-    spec = validated(JobSubmission, await json_body(request))
+    body = await json_body(request)
+    # A body with `vials` is a batch; one with both `vials` and `target_mg` is refused by name.
+    spec: JobSubmission | BatchSubmission = (
+        validated(BatchSubmission, body) if "vials" in body else validated(JobSubmission, body)
+    )
     daemon = request.app[DAEMON]
     digest = _digest(spec)
     # No await from here to set_idempotency: two concurrent retries cannot both create a job.
@@ -405,7 +450,8 @@ async def submit_job(request: web.Request) -> web.Response:
         headers = {"Location": f"/jobs/{job['id']}", "Idempotent-Replayed": "true"}
         return web.json_response({"id": job["id"], "status": job["status"]}, status=200, headers=headers)
     try:
-        job = daemon.submit(JobRequest(**spec.model_dump()))
+        submitted = spec.request() if isinstance(spec, BatchSubmission) else JobRequest(**spec.model_dump())
+        job = daemon.submit(submitted)
     except JobRejected as exc:
         raise ApiError(422, str(exc), exc.field) from None
     if key is not None:
@@ -763,8 +809,12 @@ def schemas() -> dict[str, Any]:
         },
     }
     summary_fields = {**job_fields, "final_mg": NUMBER_OR_NULL, "error_mg": NUMBER_OR_NULL}
+    batch = BatchSubmission.model_json_schema(ref_template="#/components/schemas/{model}")
+    nested = batch.pop("$defs", {})
     return {
         "JobSubmission": JobSubmission.model_json_schema(),
+        "BatchSubmission": batch,
+        **nested,
         "HoldRequest": HoldRequest.model_json_schema(),
         "RefillRequest": RefillRequest.model_json_schema(),
         "Problem": _object(
@@ -787,11 +837,27 @@ def schemas() -> dict[str, Any]:
             {
                 "id": {"type": "string"},
                 "material": {"type": "string"},
-                "target_mg": {"type": "number"},
+                "target_mg": {"type": "number", "description": "a batch's: the total of its vials"},
                 "tolerance_mg": NUMBER_OR_NULL,
                 "mode": {"type": "string"},
                 "label": {"type": "string"},
                 "seed": {"type": ["integer", "null"]},
+                "vials": {
+                    "type": "array",
+                    "description": "a batch only: its vials, in dosing order",
+                    "items": _object(
+                        ["target_mg", "tolerance_mg"], {"target_mg": {"type": "number"}, "tolerance_mg": NUMBER_OR_NULL}
+                    ),
+                },
+                "first_vial": {
+                    "type": "integer",
+                    "minimum": 0,
+                    "description": "a batch only: the rack position (index into [locations] vials) of its first vial",
+                },
+                "remainder_of": {
+                    **STRING_OR_NULL,
+                    "description": "a batch only: the batch whose vials left undosed this job doses",
+                },
             },
         ),
         "JobCreated": _object(["id", "status"], {"id": {"type": "string"}, "status": {"enum": list(STATUSES)}}),
@@ -814,8 +880,42 @@ def schemas() -> dict[str, Any]:
             },
             closed=False,  # the controller's full record: more diagnostics than listed here
         ),
+        "BatchResult": _object(
+            ["job_id", "material", "target_mg", "outcome", "vials", "first_vial", "remainder"],
+            {
+                "job_id": {"type": "string"},
+                "material": {"type": "string"},
+                "target_mg": {"type": "number", "description": "the vials' total"},
+                "outcome": {"enum": [o.value for o in Outcome]},
+                "reason": {"type": "string"},
+                "final_mg": {**NUMBER_OR_NULL, "description": "the total dosed"},
+                "total_s": {"type": "number", "description": "robot time of the whole trip"},
+                "first_vial": {"type": "integer", "minimum": 0},
+                "remainder": {**STRING_OR_NULL, "description": "the queued job dosing the vials left"},
+                "vials": {"type": "array", "items": _ref("VialRecord")},
+            },
+            closed=False,  # the trip's attempts, steps and stage durations, as a JobResult has them
+        ),
+        "VialRecord": _object(
+            ["vial", "rack", "target_mg", "status", "outcome", "final_mg", "error_mg", "queued_as", "result"],
+            {
+                "vial": {"type": "integer", "minimum": 0, "description": "index in the batch (events' `vial`)"},
+                "rack": {"type": "integer", "minimum": 0, "description": "index into [locations] vials"},
+                "target_mg": {"type": "number"},
+                "tolerance_mg": NUMBER_OR_NULL,
+                "status": {"enum": list(VIAL_STATUSES)},
+                "outcome": {"enum": [o.value for o in Outcome] + [None]},
+                "final_mg": NUMBER_OR_NULL,
+                "error_mg": NUMBER_OR_NULL,
+                "reason": {"type": "string"},
+                "total_s": NUMBER_OR_NULL,
+                "queued_as": {**STRING_OR_NULL, "description": "the remainder job that doses this vial"},
+                "result": {"anyOf": [_ref("JobResult"), {"type": "null"}]},
+            },
+        ),
         "Job": _object(
-            [*job_fields, "result"], {**job_fields, "result": {"oneOf": [_ref("JobResult"), {"type": "null"}]}}
+            [*job_fields, "result"],
+            {**job_fields, "result": {"anyOf": [_ref("BatchResult"), _ref("JobResult"), {"type": "null"}]}},
         ),
         "JobSummary": _object(list(summary_fields), summary_fields),
         "JobPage": _object(
@@ -920,9 +1020,14 @@ def openapi() -> dict[str, Any]:
         "/jobs": {
             "post": {
                 "operationId": "submitJob",
-                "summary": "queue a weighing job",
+                "summary": "queue a weighing job, or a batch (`vials`: one powder into several vials in one trip)",
                 "parameters": [idempotency],
-                "requestBody": _body("JobSubmission", True),
+                "requestBody": {
+                    "required": True,
+                    "content": {
+                        "application/json": {"schema": {"oneOf": [_ref("JobSubmission"), _ref("BatchSubmission")]}}
+                    },
+                },
                 "responses": submit_responses,
             },
             "get": {

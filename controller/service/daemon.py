@@ -20,7 +20,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -31,9 +31,10 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
+from powderbot.controller.service.batch import BatchRequest, is_batch, rack_lab, validate_batch, vial_summaries
 from powderbot.controller.service.events import EventBus
-from powderbot.controller.service.job_run import power_on_failure, record_outcome
-from powderbot.controller.service.recovery import interrupted_result
+from powderbot.controller.service.job_run import BatchEnd, finish_batch, power_on_failure, record_outcome
+from powderbot.controller.service.recovery import interrupted_batch, interrupted_result
 from powderbot.controller.service.standby import StandbyCell
 from powderbot.controller.service.store import JobStore
 from powderbot.controller.sessions.record import start_recording
@@ -208,8 +209,18 @@ class Daemon:
     def _recover(self) -> list[str]:
         """Mark jobs left `running` by a dead daemon as `interrupted`, with what their events say."""
         ids = []
+        queued = self.store.with_status("queued")
         for job in self.store.with_status("running"):
-            result = interrupted_result(job, self.store.events(job["id"]), self.lab.dispense.tolerance_mg)
+            events, tolerance = self.store.events(job["id"]), self.lab.dispense.tolerance_mg
+            if is_batch(job["request"]):
+                record, remainder = interrupted_batch(BatchRequest.from_row(job["request"]), events, tolerance)
+                if any(q["request"].get("remainder_of") == job["id"] for q in queued):
+                    remainder = None  # the daemon died just after queueing it: once is enough
+                else:
+                    self._queue_remainder(remainder)
+                result: JobResult = record
+            else:
+                result = interrupted_result(job, events, tolerance)
             self.store.record_result(result, "interrupted")
             self.store.set_status(job["id"], "interrupted", note=result.reason)
             self._emit_for(job["id"], "job_status", status="interrupted", reason=result.reason)
@@ -219,21 +230,48 @@ class Daemon:
 
     # --- operator requests ---------------------------------------------------------------------
     def submit(self, request: JobRequest) -> dict[str, Any]:
-        """Queue a job after the checks the controller would make; JobRejected names the field."""
+        """Queue a job (a `BatchRequest`: one job for several vials) after the checks the
+        controller would make; JobRejected names the field."""
         try:
             material = self.library.get(request.material)
         except ConfigError as exc:
             raise JobRejected(str(exc), "material") from None
-        request = JobRequest(**{**asdict(request), "material": material.name})
-        validate_request(self.lab, request)
+        request = replace(request, material=material.name)
+        if isinstance(request, BatchRequest):
+            validate_batch(self.lab, request)
+            if self.record_dir is not None:
+                raise JobRejected(
+                    "this daemon records every job as a session (--record), and a session holds one dose: "
+                    "submit the vials as single jobs",
+                    "vials",
+                )
+        else:
+            validate_request(self.lab, request)
         if self.store.failure is not None:
             raise Conflict(f"{self.store.failure}: no job is accepted until space is freed and the cell resumed")
         self.store.add(request)
+        extra = {"vials": len(request.vials)} if isinstance(request, BatchRequest) else {}
         self._emit_for(
-            request.id, "job_status", status="queued", material=request.material, target_mg=request.target_mg
+            request.id, "job_status", status="queued", material=request.material, target_mg=request.target_mg, **extra
         )
         self._wake.set()
         return self.store.get(request.id) or {}
+
+    def _queue_remainder(self, remainder: BatchRequest | None) -> None:
+        """Queue what a stopped batch left (it runs before the other queued jobs: see `_next_job`)."""
+        if remainder is None:
+            return
+        self.store.add(remainder)
+        self._emit_for(
+            remainder.id,
+            "job_status",
+            status="queued",
+            material=remainder.material,
+            target_mg=remainder.target_mg,
+            vials=len(remainder.vials),
+            remainder_of=remainder.remainder_of,
+        )
+        log.info("batch_remainder_queued", job_id=remainder.id, remainder_of=remainder.remainder_of)
 
     def cancel(self, job_id: str) -> dict[str, Any]:
         job = self.job(job_id)
@@ -333,7 +371,7 @@ class Daemon:
                     self._sync_hold()
                 if self.cell.state != "idle":
                     break
-                job = self.store.next_queued()
+                job = self._next_job()
                 if job is None:
                     break
                 # Claimed here, synchronously and only if still queued: a cancel that lands before
@@ -354,10 +392,18 @@ class Daemon:
                 self._job_task = asyncio.get_running_loop().create_task(self._run_job(job), name=f"job-{job['id']}")
                 await asyncio.wait({self._job_task})
 
+    def _next_job(self) -> dict[str, Any] | None:
+        """The next job to run: a stopped batch's remainder first (it continues a job that was
+        already running, on the rack positions it left), else the oldest queued job."""
+        queued = self.store.with_status("queued")
+        return next((j for j in queued if j["request"].get("remainder_of")), queued[0] if queued else None)
+
     async def _run_job(self, job: dict[str, Any]) -> None:
         """Run a job `_run_queue` has claimed (the store already says `running`)."""
-        request = JobRequest(**job["request"])
+        batch = BatchRequest.from_row(job["request"]) if is_batch(job["request"]) else None
+        request = batch.vial_requests()[0] if batch is not None else JobRequest(**job["request"])
         status, note = "failed", None
+        results: list[JobResult] = []
         devices = None
         world = None
         try:
@@ -380,9 +426,9 @@ class Daemon:
             devices = await asyncio.to_thread(build)
             world = devices.sim.world if devices.sim is not None and self.stock is not None else None
             if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
-                status, note = self._aborted_before_start(request)
+                status, note = self._aborted_before_start(request, batch)
                 return
-            if self.record_dir is not None:
+            if self.record_dir is not None and batch is None:  # a batch is never recorded (see submit)
                 devices = start_recording(
                     devices,
                     self.record_dir / request.id,
@@ -396,22 +442,35 @@ class Daemon:
             devices.arm = AuditedArm(devices.arm, self.events)
             # No await from here into run_job: an abort from now on reaches the controller.
             self._starting = False
-            self.controller = WeighingController(self.lab, devices, self.policy, self.events)
+            lab = self.lab if batch is None else rack_lab(self.lab, batch)
+            self.controller = WeighingController(lab, devices, self.policy, self.events)
             self.cell = self.controller
             await self.controller.power_on_if_needed()
             if self.controller.state != "idle":  # a device failed at power-on: the cell is held with its error
                 result = power_on_failure(request, self.lab, self.controller.held_reason)
                 self._emit_for(request.id, "job_result", outcome=result.outcome.value, reason=result.reason)
+                results = [result]
+            elif batch is not None:
+                results = (await self.controller.run_batch(batch.vial_requests())).results
+                result = results[-1]
             else:
                 result = await self.controller.run_job(request)
             if world is not None and self.stock is not None:
                 self.stock.keep(world)  # what was taken out stays out, whatever the outcome
                 world = None
-            status = record_outcome(result, devices, self.store)
+            end: BatchEnd | None = None
+            if batch is not None:
+                end = self._finish_batch(batch, results)
+                status = end.status
+            else:
+                status = record_outcome(result, devices, self.store)
             if result.outcome is Outcome.DEPLETED:
-                self._alert_refill(request.id, material.name)
+                self._alert_refill(request.id, material.name, end)
             if self._shutdown_abort and result.outcome is Outcome.ABORTED:
                 note = "aborted by daemon shutdown"
+            if end is not None and end.remainder is not None:
+                queued = f"{len(end.remainder.vials)} vial(s) queued as job {end.remainder.id}"
+                note = f"{note}; {queued}" if note else queued
         except Exception as exc:  # the job could not run (devices would not connect, …): record why
             note = f"{type(exc).__name__}: {exc}"
             log.exception("job_failed_to_run", job_id=request.id)
@@ -429,22 +488,43 @@ class Daemon:
             self.current_job = None
             self.abort_requested = False
 
-    def _alert_refill(self, job_id: str, material: str) -> None:
+    def _finish_batch(self, batch: BatchRequest, results: list[JobResult]) -> BatchEnd:
+        """Record a batch's vials; what it left (a depletion, fault or shutdown) is queued again,
+        before the batch's own record names it (a crash in between is caught by `_recover`)."""
+        end = finish_batch(batch, results, requeue=self._shutdown_abort or results[-1].outcome is not Outcome.ABORTED)
+        self._queue_remainder(end.remainder)
+        self.store.record_result(end.record, end.status)
+        self._emit_for(
+            batch.id,
+            "batch_result",
+            outcome=end.record.outcome.value,
+            vials=vial_summaries(end.record),
+            remainder=end.record.remainder,
+        )
+        return end
+
+    def _alert_refill(self, job_id: str, material: str, end: BatchEnd | None = None) -> None:
         """The depletion alert asks for the operator's refill (then resume: the cell is held)."""
         how = (
             f"POST /refill {{\"material\": \"{material}\"}} or `powderbot refill --material {material}`"
             if self.stock is not None
             else "refill it by hand"
         )
+        rest = ""
+        if end is not None and end.remainder is not None:
+            rest = (
+                f" (the batch's {len(end.remainder.vials)} vial(s) left wait as job {end.remainder.id}, "
+                "which runs first: cancel it to skip them)"
+            )
         self._emit_for(
             job_id,
             "operator_alert",
             alert="refill_needed",
             material=material,
-            message=f"the {material} container is depleted: {how}, then resume",
+            message=f"the {material} container is depleted: {how}, then resume{rest}",
         )
 
-    def _aborted_before_start(self, request: JobRequest) -> tuple[str, str]:
+    def _aborted_before_start(self, request: JobRequest, batch: BatchRequest | None = None) -> tuple[str, str]:
         """Record a job aborted while its devices were being built: nothing moved."""
         note = "aborted by daemon shutdown" if self._shutdown_abort else "aborted by operator"
         note += " before the job started (nothing moved)"
@@ -452,6 +532,11 @@ class Daemon:
         result = JobResult(
             request.id, request.material, request.target_mg, tolerance, request.mode, Outcome.ABORTED, note
         )
+        if batch is not None:
+            end = self._finish_batch(batch, [result])
+            log.info("job_aborted_before_start", job_id=request.id)
+            rest = f"; {len(end.remainder.vials)} vial(s) queued as job {end.remainder.id}" if end.remainder else ""
+            return "aborted", note + rest
         self.store.record_result(result, "aborted")
         log.info("job_aborted_before_start", job_id=request.id)
         return "aborted", note
