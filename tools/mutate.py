@@ -40,7 +40,10 @@ MODULES: dict[str, tuple[str, list[str]]] = {
         ["tests/test_flip_actions_pinned.py", "tests/test_policy_runtime.py", "tests/test_training_env.py"],
     ),
     "fill": ("models/fill.py", ["tests/test_fill_estimator.py", "tests/test_fill_pinned.py"]),
-    "weighing": ("statecharts/weighing.py", ["tests/test_statechart.py", "tests/test_statechart_snapshot.py"]),
+    "weighing": (
+        "statecharts/weighing.py",
+        ["tests/test_statechart.py", "tests/test_statechart_snapshot.py", "tests/test_statechart_pinned.py"],
+    ),
     "factory": ("statecharts/factory.py", ["tests/test_statechart.py"]),
     "controller": (
         "controller/controller.py",
