@@ -11,6 +11,7 @@ never doses twice. The CLI, the integrations, tests and benchmarks use these cli
     client = Client("http://127.0.0.1:8765", token=None)
     job = client.submit("flour", 15.0)
     client.job(job["id"])["status"]
+    batch = client.submit_batch("sugar", [15.0, 20.0, 15.0])  # one trip, three vials of the rack
 """
 
 from __future__ import annotations
@@ -46,11 +47,14 @@ class JobCreated(TypedDict):
 class JobRequest(TypedDict):
     id: str
     material: str
-    target_mg: float
+    target_mg: float  # a batch's: the total of its vials
     tolerance_mg: float | None
     mode: str
     label: str
     seed: int | None
+    vials: NotRequired[list[dict[str, Any]]]  # a batch only: {target_mg, tolerance_mg} per vial
+    first_vial: NotRequired[int]  # a batch only: the rack position of its first vial
+    remainder_of: NotRequired[str | None]  # a batch only: the batch whose vials left it doses
 
 
 class JobSummary(TypedDict):
@@ -169,6 +173,24 @@ def _submission(
     return body
 
 
+def _batch_submission(
+    material: str,
+    vials: Iterable[float | tuple[float, float | None]],
+    tolerance_mg: float | None,
+    mode: str | None,
+    label: str,
+    seed: int | None,
+) -> dict[str, Any]:
+    """A batch's body: each vial a target, or (target, its own tolerance)."""
+    listed = [v if isinstance(v, tuple) else (v, None) for v in vials]
+    body = _submission(material, 0.0, tolerance_mg, mode, label, seed)
+    del body["target_mg"]
+    body["vials"] = [
+        {"target_mg": float(t), **({"tolerance_mg": float(tol)} if tol is not None else {})} for t, tol in listed
+    ]
+    return body
+
+
 def _events_path(job_id: str | None) -> str:
     return _query("/events", {"job": job_id})
 
@@ -240,7 +262,24 @@ class Client:
         idempotency_key: str | None = None,
     ) -> JobCreated:
         """POST /jobs with an Idempotency-Key; a lost answer is retried with the same key."""
-        body = _submission(material, target_mg, tolerance_mg, mode, label, seed)
+        return self._post_job(_submission(material, target_mg, tolerance_mg, mode, label, seed), idempotency_key)
+
+    def submit_batch(
+        self,
+        material: str,
+        vials: Iterable[float | tuple[float, float | None]],
+        *,
+        tolerance_mg: float | None = None,
+        mode: str | None = None,
+        label: str = "",
+        seed: int | None = None,
+        idempotency_key: str | None = None,
+    ) -> JobCreated:
+        """POST /jobs with `vials` (a target each, or (target, tolerance)): one job, one trip."""
+        body = _batch_submission(material, vials, tolerance_mg, mode, label, seed)
+        return self._post_job(body, idempotency_key)
+
+    def _post_job(self, body: dict[str, Any], idempotency_key: str | None) -> JobCreated:
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
         for attempt in range(SUBMIT_RETRIES + 1):
             try:
@@ -424,7 +463,24 @@ class AsyncClient:
         idempotency_key: str | None = None,
     ) -> JobCreated:
         """POST /jobs with an Idempotency-Key; a lost answer is retried with the same key."""
-        body = _submission(material, target_mg, tolerance_mg, mode, label, seed)
+        return await self._post_job(_submission(material, target_mg, tolerance_mg, mode, label, seed), idempotency_key)
+
+    async def submit_batch(
+        self,
+        material: str,
+        vials: Iterable[float | tuple[float, float | None]],
+        *,
+        tolerance_mg: float | None = None,
+        mode: str | None = None,
+        label: str = "",
+        seed: int | None = None,
+        idempotency_key: str | None = None,
+    ) -> JobCreated:
+        """POST /jobs with `vials`: one job, one trip (see Client.submit_batch)."""
+        body = _batch_submission(material, vials, tolerance_mg, mode, label, seed)
+        return await self._post_job(body, idempotency_key)
+
+    async def _post_job(self, body: dict[str, Any], idempotency_key: str | None) -> JobCreated:
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
         for attempt in range(SUBMIT_RETRIES + 1):
             try:
