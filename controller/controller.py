@@ -12,11 +12,13 @@ import asyncio
 import contextlib
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import structlog
 from transitions.core import EventData
 
+from powderbot.controller.audio_settle import StepListener
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.manipulation import Manipulator
@@ -577,42 +579,95 @@ class WeighingController:
             await self.devices.arm.shake(shake_mm / 1000.0, job.dispense_dynamics)
         job.pending_action = (tuple(action.raw), action.incline_deg, new_pitch, shake_mm)
 
+    # Issue 17: the microphone's step listener, built at the first settle that listens.
+    _listener: StepListener | None = None
+
     async def do_settle(self, event: EventData) -> None:
-        """Line 29's weight: the settled reading after both actions of the step."""
+        """Line 29's weight: the settled reading after both actions of the step.
+
+        With `[audio] settle`, a step the microphone heard nothing fall in is shortened (one
+        stable reading, unconfirmed) or skipped (the last stable reading stands), unless it is the
+        episode's first step or the loop would stop on it: every final mass is a stable reading.
+        """
         job = self._job
-        reading = await self._settled_reading()
-        gain = reading.mass_mg - job.w_current_mg
-        self._spoon.dispensed_mg += gain
-        if gain >= STALL_GAIN_MG:
-            pitch = job.pending_action[2] if job.pending_action is not None else job.pitch_deg
-            self._spoon.flow_pitch_deg = max(self._spoon.flow_pitch_deg or 0.0, pitch)
-        job.w_current_mg = reading.mass_mg
+        audio = self.lab.audio
+        listener = self._step_listener()
+        heard: float | None = None
+        if listener is not None:
+            if len(job.result.dispense_steps) == job.episode_first_step:
+                listener.pause()  # a new episode: the audio since the last settle is not this step's
+            heard = await listener.heard_mg()
+        quiet = heard is not None and heard < audio.nothing_fell_mg
+        if quiet and audio.settle == "skip" and not self._would_finish_at(job.w_current_mg, event):
+            self._emit("audio_settle", heard_mg=heard, settle="skipped", mass_mg=job.w_current_mg)
+            self._record_step(job.w_current_mg, event)
+        else:
+            reading = await self._settled_reading(confirm=not (quiet and audio.settle == "shorten"))
+            if heard is not None:
+                self._emit("audio_settle", heard_mg=heard, settle="shortened" if quiet else "full",
+                           mass_mg=reading.mass_mg)
+            gain = reading.mass_mg - job.w_current_mg
+            self._spoon.dispensed_mg += gain
+            if gain >= STALL_GAIN_MG:
+                pitch = job.pending_action[2] if job.pending_action is not None else job.pitch_deg
+                self._spoon.flow_pitch_deg = max(self._spoon.flow_pitch_deg or 0.0, pitch)
+            job.w_current_mg = reading.mass_mg
+            self._record_step(reading.mass_mg, event)
+        if listener is not None:
+            await listener.caught_up()  # the next step's audio starts where this settle ended
+
+    def _step(self, reading_mg: float) -> DispenseStep:
+        job = self._job
         assert job.pending_action is not None
         raw, incline, pitch, shake = job.pending_action
-        step = DispenseStep(
+        return DispenseStep(
             index=len(job.result.dispense_steps) + 1,
             raw_action=(float(raw[0]), float(raw[1])),
             incline_deg=incline,
             pitch_deg=pitch,
             shake_mm=shake,
-            reading_mg=reading.mass_mg,
-            error_mg=reading.mass_mg - job.request.target_mg,
+            reading_mg=reading_mg,
+            error_mg=reading_mg - job.request.target_mg,
             duration_s=self.clock.now() - job.step_started_s,
         )
+
+    def _record_step(self, reading_mg: float, event: EventData) -> None:
+        job = self._job
+        step = self._step(reading_mg)
         job.result.dispense_steps.append(step)
-        job.result.final_mg = reading.mass_mg
+        job.result.final_mg = reading_mg
         job.result.error_mg = step.error_mg
         self._emit("dispense_step", **step.__dict__)
         if self.is_dispense_finished(event):
             self._durations("dispense")
 
-    async def _settled_reading(self) -> ScaleReading:
+    def _would_finish_at(self, reading_mg: float, event: EventData) -> bool:
+        """Would the loop stop after a step that read `reading_mg`? (Asked before skipping its settle.)"""
+        steps = self._job.result.dispense_steps
+        steps.append(self._step(reading_mg))
+        try:
+            return self.is_dispense_finished(event)
+        finally:
+            steps.pop()
+
+    def _step_listener(self) -> StepListener | None:
+        """The microphone's listener when `[audio] settle` is on and the lab has a microphone."""
+        microphone = self.devices.microphone
+        if self.lab.audio.settle == "off" or microphone is None:
+            return None
+        if self._listener is None or self._listener.microphone is not microphone:
+            source = Path(self.lab.source)
+            lab_dir = source.parent if source.is_file() else None
+            self._listener = StepListener.for_model(microphone, self.lab.audio, self.clock, lab_dir)
+        return self._listener
+
+    async def _settled_reading(self, confirm: bool = True) -> ScaleReading:
         """The balance's stable reading, confirmed by a second one CONFIRM_S later (`[throughput]
         confirm_stable`): a balance can call itself stable just as a load step begins to show, and a
-        dose steered by that reading overshoots."""
+        dose steered by that reading overshoots. `confirm=False`: the microphone heard nothing fall."""
         scale, timeout = self.devices.scale, self.lab.dispense.settle_timeout_s
         reading = await scale.read_stable(timeout)
-        if not self.lab.throughput.confirm_stable:
+        if not (confirm and self.lab.throughput.confirm_stable):
             return reading
         # Fixed arguments (no deadline arithmetic): a recorded session replays call for call.
         for _ in range(CONFIRM_MAX):

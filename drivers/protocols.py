@@ -232,3 +232,7 @@ class Microphone(Protocol):
     async def read(self, duration_s: float, timeout_s: float = 1.0) -> AudioBlock:
         """The next `duration_s` of audio after the previous read (waits until it has been recorded)."""
         ...
+
+    async def flush(self) -> None:
+        """Drop the audio not yet read, so the next read starts now (a listener that paused)."""
+        ...

@@ -216,7 +216,7 @@ class SimMicrophoneSettings(_Strict):
     """The simulated contact microphone (drivers/sim/microphone.py)."""
 
     driver: Literal["sim"] = "sim"
-    sample_rate_hz: int = Field(default=32000, ge=8000, le=192000)
+    sample_rate_hz: int = Field(default=25600, ge=8000, le=192000)  # the audio models' rate (models/audio/features.py)
     gain_db: float = Field(default=0.0, ge=-40.0, le=60.0)
     seed: int = 0
 
@@ -226,7 +226,7 @@ class SoundDeviceMicrophoneSettings(_Strict):
 
     driver: Literal["sounddevice"]
     device: str | int | None = None  # PortAudio device name or index; None: the system default input
-    sample_rate_hz: int = Field(default=32000, ge=8000, le=192000)
+    sample_rate_hz: int = Field(default=25600, ge=8000, le=192000)  # the audio models' rate (models/audio/features.py)
     gain_db: float = Field(default=0.0, ge=-40.0, le=60.0)  # digital gain applied to every sample
     channel: int = Field(default=0, ge=0)  # which input channel carries the contact microphone
     block_size: int = Field(default=512, ge=16)  # frames per PortAudio callback

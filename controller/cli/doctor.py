@@ -16,7 +16,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "doctor",
         help="check every configured device (no motion)",
-        description="Connect to the arm, gripper, scale and camera of a lab file and print what each "
+        description="Connect to the arm, gripper, scale, camera and microphone of a lab file and print what each "
         "reports (model, serial, firmware, status). Nothing moves: the gripper is not activated.",
     )
     p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         for role, entry in report.items():
             mark = "ok  " if entry["ok"] else "FAIL"
             detail = entry.get("error") or ", ".join(f"{k}={v}" for k, v in entry["info"].items())
-            print(f"{mark} {role:8s} {entry['driver']:14s} {detail}")
+            print(f"{mark} {role:10s} {entry['driver']:14s} {detail}")
     return EXIT_OK if all(e["ok"] for e in report.values()) else EXIT_DEVICE
 
 
@@ -51,12 +51,15 @@ async def _check(lab) -> dict[str, dict[str, Any]]:  # noqa: ANN001
     devices = build_devices(lab, builtin_library().materials[0], ScaledClock(1.0))
     settings = lab.devices
     report: dict[str, dict[str, Any]] = {}
-    for role, device, driver in (
+    roles: list[tuple[str, Any, str]] = [
         ("arm", devices.arm, settings.arm.driver),
         ("gripper", devices.gripper, settings.gripper.driver),
         ("scale", devices.scale, settings.scale.driver),
         ("camera", devices.camera, settings.camera.driver),
-    ):
+    ]
+    if devices.microphone is not None:
+        roles.append(("microphone", devices.microphone, settings.microphone.driver))
+    for role, device, driver in roles:
         entry: dict[str, Any] = {"driver": driver, "name": device.name, "ok": False, "info": {}}
         try:
             await device.connect()
@@ -92,6 +95,12 @@ async def _describe(role: str, device: Any) -> dict[str, Any]:
     elif role == "camera":
         frame = await device.frame()
         info.update(frame_shape="x".join(map(str, frame.color_bgr.shape)))
+    elif role == "microphone":
+        block = await device.read(0.2)  # 0.2 s of the room: the level says whether the input is live
+        import numpy as np
+
+        rms = float(np.sqrt(np.mean(np.square(block.samples, dtype=np.float64)))) if len(block.samples) else 0.0
+        info.update(sample_rate_hz=block.sample_rate_hz, rms_dbfs=round(20.0 * np.log10(max(rms, 1e-12)), 1))
     return info
 
 

@@ -130,6 +130,21 @@ class ThroughputConfig(Strict):
         )
 
 
+class AudioSettleConfig(Strict):
+    """Issue 17: the microphone's estimate of what fell during a dispense step, as an extra input.
+
+    When it says nothing fell, "shorten" accepts the balance's first stable reading (no
+    confirmation read) and "skip" takes no reading at all for that step (the last one stands).
+    The first step of an episode, and any step after which the loop would stop, always take the
+    full settle: the balance alone judges the final mass. Off by default (docs/audio.md measures it).
+    """
+
+    settle: Literal["off", "shorten", "skip"] = "off"
+    model: str = "builtin:audio_sumgru.onnx"  # a streaming step model (models/audio), or a path
+    nothing_fell_mg: float = Field(default=2.2, gt=0, le=50)  # a step estimate below this: nothing fell
+    listen_s: float = Field(default=0.3, gt=0, le=5)  # audio after the step: fall, ringing, the estimator's lag
+
+
 class WatchdogConfig(Strict):
     """Longest robot time each state may take before it is treated as a fault."""
 
@@ -162,6 +177,7 @@ class LabConfig(LabLayout):
     velocity: VelocityConfig = VelocityConfig()
     watchdogs: WatchdogConfig = WatchdogConfig()
     throughput: ThroughputConfig = ThroughputConfig()
+    audio: AudioSettleConfig = AudioSettleConfig()
     daemon: DaemonConfig = DaemonConfig()
     faults: FaultsConfig = FaultsConfig()  # injected faults (none by default; see drivers/faults.py)
 
@@ -192,6 +208,28 @@ class LabConfig(LabLayout):
                         'missing: name the camera (driver = "realsense", or "sim" on purpose)'
                     )
         return data
+
+    @model_validator(mode="after")
+    def _audio_hears_this_lab(self) -> LabConfig:
+        """Dosing on audio needs a microphone that hears the powder this lab's arm pours, at the models' rate."""
+        if self.audio.settle == "off":
+            return self
+        from powderbot.models.audio.features import SAMPLE_RATE_HZ
+
+        d = self.devices
+        mic = d.microphone
+        if mic.sample_rate_hz != SAMPLE_RATE_HZ:
+            raise ValueError(
+                f"[audio] settle = {self.audio.settle!r} needs [devices.microphone] sample_rate_hz = {SAMPLE_RATE_HZ} "
+                f"(the audio models' rate), got {mic.sample_rate_hz}"
+            )
+        real = [role for role in ("arm", "scale") if getattr(d, role).driver != "sim"]
+        if mic.driver == "sim" and real:
+            raise ValueError(
+                f"[audio] settle = {self.audio.settle!r} with a simulated microphone beside a real {real[0]}: it "
+                'would hear silence and skip real settles; set [devices.microphone] driver = "sounddevice"'
+            )
+        return self
 
     @model_validator(mode="after")
     def _procedure_fits_the_layout(self) -> LabConfig:

@@ -10,9 +10,15 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.faults import FaultsConfig, PlausibleScale, inject_faults
 from powderbot.drivers.lab.materials import Material
-from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Scale
-from powderbot.drivers.settings import FrankyArmSettings, MtSicsSettings, RealSenseSettings, RobotiqRtuSettings
-from powderbot.drivers.sim.lab import SimStock, build_sim_lab
+from powderbot.drivers.protocols import Arm, Camera, Clock, Gripper, Microphone, Scale
+from powderbot.drivers.settings import (
+    FrankyArmSettings,
+    MtSicsSettings,
+    RealSenseSettings,
+    RobotiqRtuSettings,
+    SimMicrophoneSettings,
+)
+from powderbot.drivers.sim.lab import SimLab, SimStock, build_sim_lab
 
 __all__ = ["SimStock", "build_devices"]  # SimStock: the daemon's simulated lab across jobs
 
@@ -53,11 +59,13 @@ def build_devices(
     gripper: Gripper = sim.gripper if d.gripper.driver == "sim" else _real_gripper(lab, clock)
     scale: Scale = sim.scale if d.scale.driver == "sim" else _real_scale(lab, clock)
     camera: Camera = sim.camera if d.camera.driver == "sim" else _real_camera(lab, clock)
-    devices = Devices(arm, gripper, scale, camera, clock, sim)
+    microphone = _sim_microphone(lab, sim, material) if d.microphone.driver == "sim" else _real_microphone(lab, clock)
+    devices = Devices(arm, gripper, scale, camera, clock, sim, microphone=microphone)
     faults = lab.faults if faults is None else faults
     if faults.active:
         devices, injected = inject_faults(devices, faults, lab.sim.seed if seed is None else seed)
         devices.injected_faults = injected
+        devices.microphone = microphone  # faults are injected into the four; the microphone is heard as it is
     negative_mg = max(5.0, 20.0 * devices.scale.readability_mg)
     devices.scale = PlausibleScale(devices.scale, lab.dispense.spoon_capacity_mg, negative_mg)
     return devices
@@ -94,6 +102,23 @@ def _real_camera(lab: LabConfig, clock: Clock) -> Camera:
     from powderbot.drivers.realsense.camera import RealSenseCamera
 
     return RealSenseCamera(_settings(lab.devices.camera, RealSenseSettings))
+
+
+def _sim_microphone(lab: LabConfig, sim: SimLab, material: Material) -> Microphone:
+    """The simulated contact microphone, told of every release by the simulated world."""
+    from powderbot.drivers.sim.microphone import SimMicrophone
+
+    settings = _settings(lab.devices.microphone, SimMicrophoneSettings)
+    microphone = SimMicrophone(sim.clock, material, settings)
+    sim.world.release_listeners.append(microphone.on_world_release)
+    return microphone
+
+
+def _real_microphone(lab: LabConfig, clock: Clock) -> Microphone:
+    from powderbot.drivers.microphone.sounddevice_mic import SoundDeviceMicrophone
+    from powderbot.drivers.settings import SoundDeviceMicrophoneSettings
+
+    return SoundDeviceMicrophone(_settings(lab.devices.microphone, SoundDeviceMicrophoneSettings), clock)
 
 
 def _settings(settings: object, kind: type[S]) -> S:

@@ -13,10 +13,12 @@ from powderbot.drivers.settings import (
     ArmSettings,
     CameraSettings,
     GripperSettings,
+    MicrophoneSettings,
     ScaleSettings,
     SimArmSettings,
     SimCameraSettings,
     SimGripperSettings,
+    SimMicrophoneSettings,
     SimScaleSettings,
 )
 
@@ -138,6 +140,7 @@ class DevicesConfig(Strict):
     gripper: GripperSettings = SimGripperSettings()
     scale: ScaleSettings = SimScaleSettings()
     camera: CameraSettings = SimCameraSettings()
+    microphone: MicrophoneSettings = SimMicrophoneSettings()  # contact microphone on the spatula holder (issue 17)
 
 
 class SimConfig(Strict):

@@ -114,6 +114,17 @@ class SoundDeviceMicrophone:
         self._delivered += n
         return AudioBlock(start, self.sample_rate_hz, samples)
 
+    async def flush(self) -> None:
+        """Drop what is buffered (and forget samples dropped while nobody read): the next read starts now."""
+        if self._stream is None:
+            raise DeviceNotConnected(self.name, "connect() first")
+        with self._lock:
+            self._delivered += self._buffered + self._dropped  # timestamps still count every sample
+            self._blocks.clear()
+            self._buffered = 0
+            self._dropped = 0
+            self._status_error = None
+
     async def close(self) -> None:
         if self._stream is not None:
             self._stream.stop()

@@ -20,8 +20,9 @@ over the room floor. Constants say where they come from; "assumption" marks the 
 measured and would be the first to recalibrate against a recording (record one with the real
 driver, compare band powers). The time stamps are the lab clock's.
 
-Release events come either from `on_release` (what `PowderWorld._land` would call with a one-line
-hook) or from `WorldEventTap`, which reads the world's own event log without changing the world.
+Release events come from `on_world_release` (the simulated lab registers it in
+`PowderWorld.release_listeners`), from `on_release` (tests, the pour experiment) or from
+`WorldEventTap`, which reads the world's own event log without changing the world.
 """
 
 from __future__ import annotations
@@ -76,6 +77,9 @@ MODES: tuple[tuple[float, float, float], ...] = (
     (7300.0, 0.5, 30.0),
     (10100.0, 0.3, 30.0),
 )
+# A world release is stamped at the end of the motion that caused it (drivers/sim/world.py); a
+# dispensing step's incline or shake lasts a few tenths of a second (WorldEventTap's spread too).
+WORLD_SPREAD_S = 0.3
 KERNEL_S = 0.025  # modes with Q ≤ 30 above 1 kHz have decayed by > 40 dB after 25 ms
 # Hertz contact: t_c = 2.87·(m*² / (R·E*²·v))^(1/5) (Johnson, Contact Mechanics, §11.4).
 # E* of a crystalline grain on glass ≈ 10 GPa (salt, sugar, sand: 20–70 GPa, reduced); of a
@@ -310,8 +314,27 @@ class SimMicrophone:
         if mass_mg > 0.0:
             self.releases.append(ReleaseEvent(time_s, mass_mg, duration_s, drop_height_m, tilt_deg))
 
+    def on_world_release(self, mass_mg: float, time_s: float, tilt_deg: float, into: str) -> None:
+        """`PowderWorld.release_listeners`: what left the spatula, stamped at the end of its motion.
+
+        The world stamps a motion's release when the motion ends, so it is spread over the
+        `WORLD_SPREAD_S` before. Every release slides off the blade (heard through the holder);
+        only powder that lands in the vial strikes glass: the container's bed and the bench are
+        soft and far from the sensor (no vial impact, drop height 0).
+        """
+        drop = DEFAULT_DROP_HEIGHT_M if into == "vial" else 0.0
+        self.on_release(mass_mg, time_s, WORLD_SPREAD_S, drop, tilt_deg)
+
     def on_motion(self, start_s: float, end_s: float, speed_deg_s: float) -> None:
         self.motions.append(MotionEvent(start_s, end_s, speed_deg_s))
+
+    async def flush(self) -> None:
+        """Skip to the lab clock's now: the audio not read is never synthesised."""
+        if not self._connected:
+            raise DeviceNotConnected(self.name, "connect() first")
+        behind = self.clock.now() - (self._start_s + self._next_sample / self.sample_rate_hz)
+        if behind > 0:
+            self._next_sample += int(behind * self.sample_rate_hz)
 
     async def read(self, duration_s: float, timeout_s: float = 1.0) -> AudioBlock:
         if not self._connected:
