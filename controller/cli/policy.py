@@ -14,12 +14,62 @@ from pathlib import Path
 
 from powderbot.drivers.errors import ConfigError
 
+RANDOMISE_HELP = (
+    "domain randomisation, drawn per episode: a comma-separated subset of powder (the dispensing physics' "
+    "uncertain constants: hysteresis, flow unit, shake release, overrun, bowl hold, lump roll-off, packing), "
+    "balance (which of the lab's balances reads: 0.1 or 1 mg) and sensor (that balance's draft noise, zero "
+    "offset and settle lag), or all, or none (default none: the nominal world). The powder itself (AoR, "
+    "density, size) is always drawn. Ranges and their reasons: models/training/worlds.py, docs/policy.md"
+)
+HELD_OUT_SEED_HELP = (
+    "also judge the policy in a world drawn from this seed beyond the training ranges (every parameter of "
+    "the randomised categories, or of all of them, lies outside its range; the same seed, the same world)"
+)
+
+
+def randomise_option(text: str) -> frozenset[str]:
+    """--randomise as categories; a bad name is a ConfigError (one line, exit 2), checked when the command runs."""
+    from powderbot.models.training.worlds import parse_categories
+
+    try:
+        return parse_categories(text)
+    except ValueError as exc:
+        raise ConfigError(f"--randomise: {exc}") from None
+
+
+def count_option(name: str, text: str, minimum: int) -> int:
+    """An integer option ≥ `minimum`, or a ConfigError naming the option and the value."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise ConfigError(f"{name}: not an integer: {text!r}") from None
+    if value < minimum:
+        raise ConfigError(f"{name} must be ≥ {minimum}, got {value}")
+    return value
+
+
+def seed_option(text: str | None) -> int | None:
+    """--held-out-seed: None, or a seed in [0, 2**32) (else a ConfigError naming the value)."""
+    if text is None:
+        return None
+    value = count_option("--held-out-seed", text, 0)
+    if value >= 2**32:
+        raise ConfigError(f"--held-out-seed must be < 2**32, got {value}")
+    return value
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     policy = subparsers.add_parser("policy", help="train, export and evaluate the FLIP dispensing policy")
     sub = policy.add_subparsers(dest="policy_command", metavar="POLICY_COMMAND", required=True)
 
-    train = sub.add_parser("train", help="train Random FLIP with SAC in the simulated dispensing model")
+    train = sub.add_parser(
+        "train",
+        help="train Random FLIP with SAC in the simulated dispensing model",
+        description="Train Random FLIP (SAC, MLP actor) in the simulated dispensing model. With --randomise the "
+        "episodes also draw powder physics, balance and/or sensor parameters within physical ranges; the run "
+        "is then judged in the training world and in held-out worlds it never saw (--held-out-seed, "
+        "--eval-episodes).",
+    )
     train.add_argument("--timesteps", type=int, default=60_000, help="environment steps (default 60000)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--runs-dir", type=Path, default=Path("runs"), help="parent of the run folder")
@@ -39,6 +89,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--memory",
         action="store_true",
         help="give the actor the previous observation and action as well (one step of history)",
+    )
+    train.add_argument("--randomise", default="none", metavar="CATS", help=RANDOMISE_HELP)
+    train.add_argument("--held-out-seed", default=None, metavar="N", help=HELD_OUT_SEED_HELP)
+    train.add_argument(
+        "--eval-episodes",
+        default="50",
+        metavar="N",
+        help="after training: export RUN/flip.onnx and write RUN/held_out.json, the error per powder in the "
+        "training world (nominal), in the held-out worlds and the gap, N episodes per powder and target "
+        "(default 50; 0 skips it)",
     )
     train.set_defaults(func=_run_train)
 
@@ -64,6 +124,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_run_eval)
 
+    held = sub.add_parser(
+        "held-out",
+        help="per powder: the policy's error in the training world, in held-out worlds, and the gap",
+        description="Per powder, the MAE (mg, mean of the 15 and 20 mg targets) in the training world (nominal: "
+        "the lab's constants), in each held-out world (sticky, slippery, coarse-balance, and with "
+        "--held-out-seed one drawn beyond the training ranges) and the gap (held-out mean − training). "
+        "Every world runs the same episodes.",
+    )
+    held.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped model)")
+    held.add_argument("--held-out-seed", default=None, metavar="N", help=HELD_OUT_SEED_HELP)
+    held.add_argument(
+        "--randomise",
+        default="none",
+        metavar="CATS",
+        help="the categories the policy was trained with (powder,balance,sensor, all, none): the seeded "
+        "world lies beyond their ranges (default none: beyond all of them)",
+    )
+    held.add_argument("--no-fixed", action="store_true", help="only the seeded world, not the three fixed ones")
+    held.add_argument("--episodes", default="50", help="per powder, world and target (default 50)")
+    held.add_argument("--seed", type=int, default=0, help="the episodes' seed (the same in every world)")
+    held.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: the built-ins)")
+    held.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    held.add_argument("--json", action="store_true", help="print one JSON object")
+    held.set_defaults(func=_run_held_out)
+
 
 def _run_train(args: argparse.Namespace) -> int:
     try:
@@ -71,6 +156,8 @@ def _run_train(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise ConfigError(f"training needs the 'train' extra (pip install 'powderbot[train]'): {exc}") from None
     command = "powderbot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
+    eval_episodes = count_option("--eval-episodes", args.eval_episodes, 0)
     if args.timesteps < 1 or not 0.0 <= args.dual_share <= 1.0:
         raise ConfigError("--timesteps must be ≥ 1 and --dual-share within [0, 1]")
     config = TrainConfig(
@@ -79,9 +166,40 @@ def _run_train(args: argparse.Namespace) -> int:
         load_source=args.loads,
         dual_speed_share=args.dual_share,
         memory=args.memory,
+        randomise=tuple(sorted(randomise)),
+        held_out_seed=held_out_seed,
     )
     run_dir = train(config, args.runs_dir, command)
     print(f"run directory: {run_dir}")
+    if eval_episodes > 0:
+        from powderbot.models.training.export import export_run
+        from powderbot.models.training.generalisation import generalisation, held_out_worlds, text_table
+
+        onnx = run_dir / "flip.onnx"
+        export_run(run_dir, onnx)
+        worlds = held_out_worlds(held_out_seed, randomise)
+        result = generalisation(onnx, worlds, episodes=eval_episodes, seed=args.seed)
+        (run_dir / "held_out.json").write_text(json.dumps(result, indent=2))
+        print(text_table(result))
+        print(f"wrote {run_dir / 'held_out.json'}")
+    return 0
+
+
+def _run_held_out(args: argparse.Namespace) -> int:
+    from powderbot.drivers.lab.materials import library_with
+    from powderbot.models.training.generalisation import generalisation, held_out_worlds, text_table
+
+    randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
+    episodes = count_option("--episodes", args.episodes, 1)
+    if args.no_fixed and held_out_seed is None:
+        raise ConfigError("--no-fixed leaves no held-out world: give --held-out-seed N")
+    if args.model is not None and not args.model.is_file():
+        raise ConfigError(f"{args.model}: no such ONNX file")
+    library = library_with(args.materials)
+    materials = [library.get(n) for n in args.powders] if args.powders else None
+    worlds = held_out_worlds(held_out_seed, randomise, fixed=not args.no_fixed)
+    result = generalisation(args.model, worlds, episodes=episodes, seed=args.seed, materials=materials)
+    print(json.dumps(result, indent=2) if args.json else text_table(result))
     return 0
 
 

@@ -165,18 +165,21 @@ def new_episode(
     load_source: str = "range",
     dual_speed_share: float = 0.0,
     randomise_world: bool = False,
+    randomise: frozenset[str] = frozenset(),
 ) -> DispenseEpisode:
     """Draw one episode's domain: powder, load, speed and goal, all from `rng`.
 
     With `randomise_world` the physics constants and the balance are drawn too
-    (`worlds.sample_world`); otherwise the episode is in the nominal world.
+    (`worlds.sample_world`); `randomise` names the categories to draw instead (`worlds.CATEGORIES`:
+    powder, balance, sensor). With neither the episode is in the nominal world.
 
     Loads are uniform over the accepted fill range (`range`) or what Algorithm 2's loop accepts
     (`scoop-loop`). With probability `dual_speed_share` the speed is the one the dual-velocity rule
     picks from the load's scoop pitch (the pairing a weighing uses), otherwise slow or fast at random.
     """
     material = materials[int(rng.integers(len(materials)))] if materials else random_material(rng)
-    world = worlds.sample_world(rng) if randomise_world else worlds.NOMINAL
+    categories = worlds.ALL_CATEGORIES if randomise_world else randomise
+    world = worlds.sample_world(rng, categories) if categories else worlds.NOMINAL
     p = world.dispense
     if load_source == "scoop-loop":
         draw = scoop_loop_load(material, rng, dispense_params=p)

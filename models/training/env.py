@@ -13,7 +13,7 @@ import numpy as np
 
 from powderbot.drivers.lab.materials import Material
 from powderbot.models import flip_actions as fa
-from powderbot.models.training import domain
+from powderbot.models.training import domain, worlds
 from powderbot.models.training.episode import DispenseEpisode
 
 
@@ -32,6 +32,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         dual_speed_share: float = 0.0,
         memory: bool = False,
         randomise_world: bool = False,
+        randomise: frozenset[str] = frozenset(),
     ) -> None:
         if load_source not in domain.LOAD_SOURCES:
             raise ValueError(f"unknown load source {load_source!r}; expected one of {', '.join(domain.LOAD_SOURCES)}")
@@ -44,6 +45,12 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.goal_range_mg = goal_range_mg
         self.episode_length = episode_length
         self.randomise_world = randomise_world  # domain randomisation of physics and balance (worlds.py)
+        unknown = set(randomise) - set(worlds.CATEGORIES)
+        if unknown:
+            raise ValueError(
+                f"unknown randomisation {sorted(unknown)}; expected some of {', '.join(worlds.CATEGORIES)}"
+            )
+        self.randomise = frozenset(randomise)  # or only these categories (worlds.CATEGORIES)
         self.memory = memory  # observations become [o_t, o_{t−1}, a_{t−1}] (flip_actions.memory_input)
         dim = fa.MEMORY_INPUT_DIM if memory else fa.OBS_DIM
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
@@ -62,6 +69,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
             self.load_source,
             self.dual_speed_share,
             self.randomise_world,
+            self.randomise,
         )
         obs = self.episode.observation()
         self._prev_obs = obs

@@ -44,6 +44,8 @@ class TrainConfig:
     dual_speed_share: float = 0.0  # share of episodes at the dual-velocity pairing, the rest random
     memory: bool = False  # actor input [o_t, o_{t−1}, a_{t−1}] instead of o_t alone
     randomise_world: bool = False  # domain randomisation of physics and balance (worlds.sample_world)
+    randomise: tuple[str, ...] = ()  # or only these categories of worlds.CATEGORIES (powder, balance, sensor)
+    held_out_seed: int | None = None  # the seeded held-out world (worlds.held_out_world) the run is judged in
     algorithm: str = "sac"  # "sac" (MLP actor) or "recurrent-ppo" (sb3-contrib, LSTM actor)
     # RecurrentPPO only: parallel envs, rollout length per env, epochs per update, LSTM width.
     n_envs: int = 8
@@ -135,6 +137,24 @@ def _plot_curve(log: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
+REPLAY_BUFFER_FILE = "replay_buffer.pkl"
+
+
+def _restore_replay_buffer(model: Any, previous_run: Path, config: TrainConfig) -> str:
+    """Give a resumed SAC run the replay buffer it had, or refill one before it updates.
+
+    model.zip holds no replay buffer. Without one, SB3 would update at once (the step count is past
+    `learning_starts`) on batches drawn from the first few transitions. Older runs saved none: then
+    the run collects `learning_starts` fresh transitions (random actions, as a new run does) first.
+    """
+    saved = previous_run / REPLAY_BUFFER_FILE
+    if saved.is_file():
+        model.load_replay_buffer(saved)
+        return f"loaded ({model.replay_buffer.size()} transitions)"
+    model.learning_starts = int(model.num_timesteps) + config.learning_starts
+    return f"none saved: refilled with {config.learning_starts} transitions before updating"
+
+
 def _new_run_dir(runs_dir: Path, seed: int) -> Path:
     """runs/flip-<time>-s<seed>, with a suffix when two runs start in the same second."""
     stem = f"flip-{datetime.now().strftime('%Y%m%d-%H%M%S')}-s{seed}"
@@ -175,6 +195,7 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
                 dual_speed_share=config.dual_speed_share,
                 memory=config.memory,
                 randomise_world=config.randomise_world,
+                randomise=frozenset(config.randomise),
             ),
             config.reward_scale,
         )
@@ -228,6 +249,8 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
         previous = Path(config.resume_from) / "model.zip"
         model = type(model).load(previous, env=model.get_env(), device="cpu")
         meta["resumed_timesteps"] = int(model.num_timesteps)
+        if config.algorithm == "sac":
+            meta["resumed_replay_buffer"] = _restore_replay_buffer(model, Path(config.resume_from), config)
     fresh = config.resume_from is None
     model.learn(total_timesteps=config.total_timesteps, callback=callback, reset_num_timesteps=fresh)
     meta["wall_time_s"] = round(time.monotonic() - started, 1)
@@ -236,6 +259,8 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
     meta["episodes"] = len(log)
     (run_dir / "config.json").write_text(json.dumps(meta, indent=2))
     model.save(run_dir / "model.zip")
+    if config.algorithm == "sac":  # model.zip leaves SAC's replay buffer out; --resume needs it
+        model.save_replay_buffer(run_dir / REPLAY_BUFFER_FILE)
     with (run_dir / "episodes.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["step", "return", "abs_error_mg"])
         writer.writeheader()

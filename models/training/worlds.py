@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from powderbot.drivers.settings import SimScaleSettings
+from powderbot.drivers.settings import SIM_SCALE_MODELS, SimScaleSettings
 from powderbot.drivers.sim import physics
 
 
@@ -123,21 +123,128 @@ SETTLE_LAG = Range(
 )
 
 
-def sample_world(rng: np.random.Generator) -> World:
-    """One training world: every physics constant and the balance drawn from the ranges above."""
-    dispense = physics.DispenseParams(
-        **{name: r.draw(rng) for name, r in DR_RANGES.items()},
-        packing_sd=physics.PACKING_SD,
-    )
-    readability = float(READABILITIES_MG[int(rng.integers(len(READABILITIES_MG)))])
-    ranges = SENSOR_RANGES[readability]
-    sensor = SensorParams(
-        readability_mg=readability,
-        noise_mg=ranges["noise_mg"].draw(rng),
-        settle_lag=SETTLE_LAG.draw(rng),
-        zero_offset_sd_mg=ranges["zero_offset_sd_mg"].draw(rng),
-    )
+# What `--randomise` can draw per episode. The powder's identity (AoR, density, size) is always drawn
+# (`domain.random_material`); these are the uncertain constants on top of it.
+CATEGORIES: dict[str, str] = {
+    "powder": "how the powder flows: the dispensing physics constants of DR_RANGES",
+    "balance": "which of the lab's two balances reads (0.1 or 1 mg), at its nominal draft noise",
+    "sensor": "how the balance reads: noise σ, zero offset σ and settle lag within that balance's ranges",
+}
+ALL_CATEGORIES = frozenset(CATEGORIES)
+# Draft noise σ of each of the lab's balances when the sensor is not randomised.
+NOMINAL_NOISE_MG = {m["readability_mg"]: m["noise_mg"] for m in SIM_SCALE_MODELS.values()}
+
+
+def parse_categories(text: str) -> frozenset[str]:
+    """`powder,sensor,balance` (any subset, comma-separated), `all` or `none`."""
+    text = text.strip()
+    if text == "all":
+        return ALL_CATEGORIES
+    if text == "none":
+        return frozenset()
+    names = [n.strip() for n in text.split(",")]
+    unknown = [n for n in names if n not in CATEGORIES]
+    if unknown or not names:
+        raise ValueError(
+            f"unknown randomisation {', '.join(map(repr, unknown)) or repr(text)}; "
+            f"expected a comma-separated subset of {','.join(CATEGORIES)}, or all, or none"
+        )
+    return frozenset(names)
+
+
+def sample_world(rng: np.random.Generator, randomise: frozenset[str] = ALL_CATEGORIES) -> World:
+    """One training world: the categories in `randomise` drawn from the ranges above, the rest nominal.
+
+    With every category the draws are in the historical order (physics, readability, noise, lag,
+    offset), so runs trained before categories existed replay unchanged.
+    """
+    dispense = physics.DEFAULT_DISPENSE_PARAMS
+    if "powder" in randomise:
+        dispense = physics.DispenseParams(
+            **{name: r.draw(rng) for name, r in DR_RANGES.items()},
+            packing_sd=physics.PACKING_SD,
+        )
+    readability = NOMINAL.sensor.readability_mg
+    if "balance" in randomise:
+        readability = float(READABILITIES_MG[int(rng.integers(len(READABILITIES_MG)))])
+    if "sensor" in randomise:
+        ranges = SENSOR_RANGES[readability]
+        sensor = SensorParams(
+            readability_mg=readability,
+            noise_mg=ranges["noise_mg"].draw(rng),
+            settle_lag=SETTLE_LAG.draw(rng),
+            zero_offset_sd_mg=ranges["zero_offset_sd_mg"].draw(rng),
+        )
+    else:
+        sensor = SensorParams(readability_mg=readability, noise_mg=NOMINAL_NOISE_MG[readability])
     return World("randomised", dispense, sensor)
+
+
+# A seeded held-out world lies this far beyond a training bound, as a share of the range's width
+# (in log space for log-uniform ranges): far enough to be unseen, near enough to stay physical.
+BEYOND_SHARE = (0.25, 0.75)
+# Physical limits a held-out draw is clipped to (a share stays below 1, angles and scales positive).
+_PHYSICAL = {
+    "shake_release_full": (0.02, 0.95),
+    "packing_mean": (0.5, 1.0),
+    "speed_overrun_gain": (0.05, 3.0),
+}
+# Balances the training never reads: a semi-micro balance and a coarser precision one.
+HELD_OUT_READABILITIES_MG = (0.01, 2.0)
+
+
+def _beyond(r: Range, rng: np.random.Generator, limits: tuple[float, float] | None) -> float:
+    """A value outside `r`: below its low or above its high bound, whichever sides stay physical."""
+    share = float(rng.uniform(*BEYOND_SHARE))
+    if r.log:
+        width = math.log(r.hi / r.lo)
+        sides = [r.lo * math.exp(-share * width), r.hi * math.exp(share * width)]
+    else:
+        width = r.hi - r.lo
+        sides = [r.lo - share * width, r.hi + share * width]
+    lo, hi = limits if limits is not None else (0.0, math.inf)
+    valid = [v for v in sides if lo <= v <= hi and (v > 0.0 or r.lo <= 0.0) and v >= 0.0]
+    if not valid:
+        raise ValueError(f"no held-out value beyond [{r.lo}, {r.hi}] within the limits {limits}")
+    return float(valid[int(rng.integers(len(valid)))])
+
+
+def held_out_world(seed: int, randomise: frozenset[str] = ALL_CATEGORIES) -> World:
+    """A world drawn from `seed` that training never sees: each parameter of the `randomise`
+    categories (all of them when none is randomised) lies beyond its training range.
+
+    The same seed gives the same world, so a held-out evaluation is reproducible by its seed.
+    """
+    categories = randomise or ALL_CATEGORIES
+    rng = np.random.default_rng([seed, 15])
+    dispense = physics.DEFAULT_DISPENSE_PARAMS
+    if "powder" in categories:
+        dispense = physics.DispenseParams(
+            **{name: _beyond(r, rng, _PHYSICAL.get(name)) for name, r in DR_RANGES.items()},
+            packing_sd=physics.PACKING_SD,
+        )
+    readability = NOMINAL.sensor.readability_mg
+    if "balance" in categories:
+        readability = float(HELD_OUT_READABILITIES_MG[int(rng.integers(len(HELD_OUT_READABILITIES_MG)))])
+    # A held-out balance has no ranges of its own: the nearest training balance's, scaled by readability.
+    nearest = min(SENSOR_RANGES, key=lambda d: abs(math.log(readability / d)))
+    scale, ranges = readability / nearest, SENSOR_RANGES[nearest]
+    if "sensor" in categories:
+        sensor = SensorParams(
+            readability_mg=readability,
+            noise_mg=_beyond(ranges["noise_mg"], rng, (0.0, 10.0)) * scale,
+            settle_lag=_beyond(SETTLE_LAG, rng, (0.0, 0.2)),
+            zero_offset_sd_mg=_beyond(ranges["zero_offset_sd_mg"], rng, (0.0, 10.0)) * scale,
+        )
+    else:
+        sensor = SensorParams(readability_mg=readability, noise_mg=NOMINAL_NOISE_MG.get(readability, 0.3 * readability))
+    names = "+".join(sorted(categories))
+    return World(
+        f"held-out-{seed}",
+        dispense,
+        sensor,
+        description=f"drawn from seed {seed} beyond the training ranges of {names}",
+    )
 
 
 HELD_OUT: dict[str, World] = {
