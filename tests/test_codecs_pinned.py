@@ -1,0 +1,149 @@
+"""The balance codecs, pinned as behaviour (issue 22): every refused line is refused with the error
+type the driver acts on, the device's name (so a lab with two balances says which) and the bytes
+that were wrong; status and fault lines are told apart from weights at their exact spellings."""
+
+from __future__ import annotations
+
+import pytest
+
+from powderbot.drivers.balances import mtsics_codec, ohaus_codec, sbi_codec
+from powderbot.drivers.errors import (
+    CommandRejected,
+    DeviceFault,
+    ProtocolError,
+    ScaleOverload,
+    ScaleUnderload,
+)
+
+DEVICE = "balance-7"
+
+
+def _refused(parse: object, line: bytes, error: type[Exception], *quoted: str) -> str:
+    with pytest.raises(error) as info:
+        parse(line, device=DEVICE)  # type: ignore[operator]
+    assert type(info.value) is error  # the exact class: the driver treats overload and a fault apart
+    message = str(info.value)
+    assert message.startswith(f"{DEVICE}: "), message
+    assert getattr(info.value, "device", None) == DEVICE
+    for text in quoted:
+        assert text in message, message
+    return message
+
+
+# --- Sartorius SBI ---------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("line", "error", "quoted"),
+    [
+        (b"N     +    1.234 g  \xff\r\n", ProtocolError, ("non-ASCII", r"\xff")),
+        (b"N     +    1.2\x0734 g  \r\n", ProtocolError, ("control characters", r"\x07")),
+        (b"N     +    1.2\x7f34 g  \r\n", ProtocolError, ("control characters", r"\x7f")),  # DEL is not text
+        (b"+ 1.234 g\r\n", ProtocolError, ("11-byte line", "neither a 16- nor a 22-character line")),
+        (b"N#    +    1.234 g  \r\n", ProtocolError, ("bad ID field 'N#    '",)),
+        (b"N     +    1.2x4 g  \r\n", ProtocolError, ("malformed weight field", "1.2x4")),
+        (b"N     +    1.234 ct \r\n", ProtocolError, ("unit 'ct'",)),
+        (b"Stat       app.err   \r\n", DeviceFault, ("balance reports APP.ERR", "app.err")),
+        (b"Err 12\r\n", DeviceFault, ("balance reports error 12", "Err 12")),
+        (b"Stat         High   \r\n", ScaleOverload, ("overload", "High")),
+        (b"High\r\n", ScaleOverload, ("overload",)),
+        (b"Stat          Low   \r\n", ScaleUnderload, ("underload", "Low")),
+        (b"low\r\n", ScaleUnderload, ("underload",)),
+        (b"Stat L\r\n", ScaleUnderload, ("underload",)),
+        (b"Stat H\r\n", ScaleOverload, ("overload",)),
+    ],
+)
+def test_sbi_refuses_each_bad_or_fault_line_naming_the_device_and_the_line(
+    line: bytes, error: type[Exception], quoted: tuple[str, ...]
+) -> None:
+    _refused(sbi_codec.parse_line, line, error, *quoted)
+
+
+def test_sbi_status_lines_are_returned_and_the_tilde_and_spacing_of_a_weight_kept() -> None:
+    assert sbi_codec.parse_line(b"Stat    Cal.Ext.   \r\n") == sbi_codec.SbiStatus("Cal.Ext.")
+    # the words of a status are rejoined by one space
+    assert sbi_codec.parse_line(b"Stat   Cal.   Ext.\r\n") == sbi_codec.SbiStatus("Cal. Ext.")
+    weight = sbi_codec.parse_line(b"?N     +    1.234    \r\n", default_unit="g")
+    assert isinstance(weight, sbi_codec.SbiWeight) and not weight.stable and weight.mass_mg == pytest.approx(1234.0)
+    stable = sbi_codec.parse_line(b"N     -    0.012 g  \r\n")
+    assert stable == sbi_codec.SbiWeight(-12.0, stable=True, unit="g", ident="N")
+    assert sbi_codec.parse_line(b"G     +    1.000 g  ") == sbi_codec.SbiWeight(1000.0, True, "g", "G")  # no CR LF
+    assert sbi_codec.encode(sbi_codec.SbiCommand.PRINT) == b"\x1bP\r\n"
+
+
+def test_sbi_a_questioned_line_that_is_not_a_weight_after_the_mark_is_still_named() -> None:
+    _refused(sbi_codec.parse_line, b"?garbage\r\n", ProtocolError, "neither a 16- nor a 22-character line")
+
+
+def test_sbi_free_text_replies_are_stripped_and_fault_lines_in_them_raise() -> None:
+    assert sbi_codec.parse_text(b"  ENTRIS224I-1S  \r\n") == "ENTRIS224I-1S"
+    _refused(sbi_codec.parse_text, b"SYS.ERR\r\n", DeviceFault, "SYS.ERR")
+    _refused(sbi_codec.parse_text, b"\xfe\r\n", ProtocolError, "non-ASCII")
+
+
+# --- Mettler Toledo MT-SICS ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("line", "error", "quoted"),
+    [
+        (b"S S      1.2345 g\xb5\r\n", ProtocolError, ("non-ASCII",)),
+        (b"S S   1.23\x0045 g\r\n", ProtocolError, ("control characters",)),
+        (b"S S   1.23\x7f45 g\r\n", ProtocolError, ("control characters",)),
+        (b"ES\r\n", CommandRejected, ("ES (syntax error",)),
+        (b"ET\r\n", ProtocolError, ("ET (transmission error",)),
+        (b"EL\r\n", CommandRejected, ("EL (logical error",)),
+        (b"S S      1.2345 ct\r\n", ProtocolError, ("unit 'ct'",)),
+        (b"hello there\r\n", ProtocolError, ("not an MT-SICS reply", "hello there")),
+        (b"T L\r\n", CommandRejected, ("T rejected (L:",)),
+        (b"S + extra\r\n", ProtocolError, ("unexpected text after S +", "extra")),
+        (b"S +\r\n", ScaleOverload, ("overload: load above capacity (S +)",)),
+        (b"SI -\r\n", ScaleUnderload, ("underload: load below zero range (SI -)",)),
+        (b"T +\r\n", DeviceFault, ("T failed: upper limit",)),
+        (b"Z -\r\n", DeviceFault, ("Z failed: lower limit",)),
+    ],
+)
+def test_mtsics_refuses_each_bad_or_fault_reply_naming_the_device(
+    line: bytes, error: type[Exception], quoted: tuple[str, ...]
+) -> None:
+    _refused(mtsics_codec.parse_reply, line, error, *quoted)
+
+
+def test_mtsics_weights_acks_and_busy_replies() -> None:
+    assert mtsics_codec.parse_reply(b"S S      1.2345 g\r\n") == mtsics_codec.SicsWeight(1234.5, True, "g", "S")
+    assert mtsics_codec.parse_reply(b"SI D     -0.0012 g\r\n") == mtsics_codec.SicsWeight(-1.2, False, "g", "SI")
+    assert mtsics_codec.parse_reply(b'I4 A "B123456789"\r\n') == mtsics_codec.SicsAck("I4", "B123456789")
+    assert mtsics_codec.parse_reply(b"Z A\r\n") == mtsics_codec.SicsAck("Z", "")
+    assert mtsics_codec.parse_reply(b"S I\r\n") == mtsics_codec.SicsBusy("S")
+    assert mtsics_codec.split_balance_type("XPR226CDU 220.0 g") == ("XPR226CDU", 220000.0)
+    assert mtsics_codec.split_balance_type(" WXS ") == ("WXS", None)
+
+
+# --- Ohaus-style (Fisherbrand) ---------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("line", "error", "quoted"),
+    [
+        (b"   1.234 g \xe9\r\n", ProtocolError, ("non-ASCII",)),
+        (b"   1.2\x0834 g  \r\n", ProtocolError, ("control characters",)),
+        (b"   1.2\x7f34 g  \r\n", ProtocolError, ("control characters",)),
+        (b"ES\r\n", CommandRejected, ("ES (invalid command)",)),
+        (b" -OL-\r\n", ScaleOverload, ("overload", "-OL-")),
+        (b"overload\r\n", ScaleOverload, ("overload",)),
+        (b"UL\r\n", ScaleUnderload, ("underload", "UL")),
+        (b"   1.2.34 g  \r\n", ProtocolError, ("not a weight line", "1.2.34")),
+        (b"   1.234 g extra words\r\n", ProtocolError, ("not a weight line",)),
+        (b"   1.234 ct  \r\n", ProtocolError, ("unit 'ct'",)),
+    ],
+)
+def test_ohaus_refuses_each_bad_or_fault_line_naming_the_device(
+    line: bytes, error: type[Exception], quoted: tuple[str, ...]
+) -> None:
+    _refused(ohaus_codec.parse_line, line, error, *quoted)
+
+
+def test_ohaus_weights_with_a_detached_sign_a_mode_and_the_unstable_mark() -> None:
+    assert ohaus_codec.parse_line(b"   1.234 g   N\r\n") == ohaus_codec.OhausWeight(1234.0, True, "g", "N")
+    assert ohaus_codec.parse_line(b"-  1.234 g ?\r\n") == ohaus_codec.OhausWeight(-1234.0, False, "g", "")
+    assert ohaus_codec.parse_line(b"  12.5 mg? GROSS\r\n") == ohaus_codec.OhausWeight(12.5, False, "mg", "G")
+    assert ohaus_codec.parse_text(b" PV 1.20 \r\n") == "PV 1.20"
+    _refused(ohaus_codec.parse_text, b"ES\r\n", CommandRejected, "ES")
+    assert ohaus_codec.encode_interval_print(1).startswith(b"1P") and ohaus_codec.encode_interval_print(3600)
+    for bad in (0, 3601):
+        with pytest.raises(ValueError, match=f"1…3600 s, got {bad}"):
+            ohaus_codec.encode_interval_print(bad)
