@@ -13,7 +13,7 @@ import contextlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import structlog
 from transitions.core import EventData
@@ -38,6 +38,9 @@ from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.protocols import DynamicsFactor, ScaleReading, ToolPose, Waypoint
 from powderbot.models.flip_actions import apply_incline, is_done
 from powderbot.statecharts.factory import build_machine
+
+if TYPE_CHECKING:
+    from powderbot.controller.scoop_planner import PlannedStroke, ScoopPlanner
 
 log = structlog.get_logger("powderbot.controller")
 
@@ -102,6 +105,10 @@ class _JobState:
     needs_tare: bool = True  # False while topping up a vial already tared
     topups: int = 0  # rescoops for this vial after the spatula ran short
     episode_first_step: int = 0  # index of this dispense episode's first step
+    goal_mg: float = 0.0  # issue 16's planner: the spoon load it plans the next stroke for ...
+    need_mg: float = 0.0  # ... and the least a stroke must be predicted to take
+    plan: PlannedStroke | None = None  # the stroke last planned (None: Algorithm 2 at point A)
+    plan_unreachable: bool = False  # no feasible stroke is predicted to take need_mg: deplete, no stroke
 
 
 @dataclass
@@ -144,10 +151,12 @@ class WeighingController:
         devices: Devices,
         policy: DispensePolicy,
         events: EventBus | None = None,
+        scoop_planner: ScoopPlanner | None = None,
     ) -> None:
         self.lab = lab
         self.devices = devices
         self.policy = policy
+        self.scoop_planner = scoop_planner  # issue 16: plans each stroke of adaptive modes on the height map
         self.events = events or EventBus()
         self.clock = devices.clock
         self.hands = Manipulator(lab, devices.arm, devices.gripper)
@@ -329,6 +338,7 @@ class WeighingController:
         if mode.adaptive and start is not None and self.lab.throughput.warm_start and start.within(self.lab.scoop):
             params = start
         self.job = _JobState(request, mode, result, params, state_entered_s=self.clock.now())
+        self._start_goal(self.job)
         batch: list[JobRequest] = event.kwargs.get("batch") or [request]
         self._queue, self._done, self._spoon = list(batch[1:]), [], _Spoon()
         self.events.job_id = request.id
@@ -340,9 +350,29 @@ class WeighingController:
     async def lower_aggression(self, event: EventData) -> None:
         self._adjust()
 
+    def _start_goal(self, job: _JobState) -> None:
+        if self.scoop_planner is not None and job.mode.adaptive:
+            job.goal_mg = self.scoop_planner.initial_goal_mg(job.request.target_mg)
+            job.need_mg = job.request.target_mg  # a load short of the dose cannot dose it
+
+    def _planning(self) -> bool:
+        return self.scoop_planner is not None and self._job.mode.adaptive
+
     def _adjust(self) -> None:
         job = self._job
         assert job.verdict is not None
+        if self.scoop_planner is not None and self._planning() and job.last_fill is not None:
+            # The planner's correction: the fill verdict moves the goal, not θ and D.
+            before_goal = job.goal_mg
+            job.goal_mg = self.scoop_planner.corrected_goal_mg(job.goal_mg, job.verdict, job.last_fill.p_fill)
+            self._emit(
+                "scoop_correction",
+                verdict=job.verdict.value,
+                goal_mg=job.goal_mg,
+                previous_goal_mg=before_goal,
+                need_mg=job.need_mg,
+            )
+            return
         before = job.params
         job.params = corrected(before, job.verdict, self.lab.scoop)
         self._emit(
@@ -359,7 +389,17 @@ class WeighingController:
         job.depleted = True
         n = len(job.result.scoop_attempts)
         where = f"θ={job.params.pitch_deg}°, D={job.params.depth_mm} mm"
-        if is_most_aggressive(job.params, self.lab.scoop):
+        if job.plan_unreachable:
+            why = (
+                f"the scoop planner finds no stroke predicted to take {job.need_mg:.1f} mg anywhere in the "
+                f"container (goal {job.goal_mg:.1f} mg; {n} attempts before)"
+            )
+        elif job.plan is not None and job.plan.at_limit:
+            why = (
+                f"under-scoop on the largest stroke the scoop planner finds ({job.plan.predicted_mg:.1f} mg "
+                f"predicted for a goal of {job.plan.goal_mg:.1f} mg) after {n} attempts"
+            )
+        elif is_most_aggressive(job.params, self.lab.scoop):
             why = f"under-scoop at the most aggressive parameters ({where}) after {n} attempts"
         else:
             why = f"still under-scooping after {n} attempts (the limit, [scoop] max_attempts; last {where})"
@@ -394,6 +434,8 @@ class WeighingController:
     # --- guards --------------------------------------------------------------------------------
     def is_scoop_accepted(self, event: EventData) -> bool:
         job = self._job
+        if job.plan_unreachable:
+            return False
         if job.verdict is ScoopVerdict.ACCEPTED or not job.mode.adaptive:
             return True
         # Algorithm 2 leaves the loop when D leaves its limits; on the over side it goes on to dispense.
@@ -481,11 +523,42 @@ class WeighingController:
         """Algorithm 2 line 4: SCOOP(θ, D) along eqn (1) from point A, then lift into view."""
         job = self._job
         job.step_started_s = self.clock.now()
+        if self.scoop_planner is not None and self._planning():
+            await self._planned_scoop(self.scoop_planner)
+            return
         await self.hands.scoop(job.params.pitch_deg, job.params.depth_mm, self.lab.scoop.length_mm)
+
+    async def _planned_scoop(self, planner: ScoopPlanner) -> None:
+        """Issue 16: plan start point, θ, D and L on the bed's height map, then stroke; no stroke at all
+        when nothing feasible is predicted to take what the job needs (do_measure then depletes)."""
+        job = self._job
+        plan = await planner.plan(job.goal_mg, job.need_mg)
+        if plan is None:
+            job.plan_unreachable = True
+            self._emit("scoop_plan", reachable=False, goal_mg=job.goal_mg, need_mg=job.need_mg)
+            return
+        job.plan = plan
+        job.params = ScoopParams(plan.pitch_deg, plan.depth_mm)
+        self._emit(
+            "scoop_plan",
+            reachable=True,
+            goal_mg=plan.goal_mg,
+            predicted_mg=plan.predicted_mg,
+            x_mm=plan.x_mm,
+            y_mm=plan.y_mm,
+            pitch_deg=plan.pitch_deg,
+            depth_mm=plan.depth_mm,
+            length_mm=plan.length_mm,
+        )
+        await self.hands.scoop(plan.pitch_deg, plan.depth_mm, plan.length_mm, start=plan.start)
+        await self.hands.move([Waypoint(planner.view_pose())], "into the camera's view", self.hands.transfer_dynamics)
 
     async def do_measure(self, event: EventData) -> None:
         """Algorithm 2 line 5: MEASUREVOLUME() with the concurrent fill sampler (Algorithm 1)."""
         job = self._job
+        if job.plan_unreachable:  # nothing was scooped: nothing to measure, the loop depletes
+            job.verdict, job.exhausted = ScoopVerdict.UNDER, True
+            return
         sampler = FillSampler(
             self.devices.camera,
             self.clock,
@@ -500,12 +573,15 @@ class WeighingController:
         measurement = await sampler.measure()
         job.last_fill = measurement
         job.verdict = classify(measurement.p_fill, self.lab.scoop.t_empty, self.lab.scoop.t_clumps)
-        job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
+        if self._planning():  # the largest stroke the planner found still under-scoops: nothing bigger to try
+            job.exhausted = job.plan is not None and job.plan.at_limit and job.verdict is ScoopVerdict.UNDER
+        else:
+            job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
         attempt = ScoopAttempt(
             index=len(job.result.scoop_attempts) + 1,
             pitch_deg=job.params.pitch_deg,
             depth_mm=job.params.depth_mm,
-            length_mm=self.lab.scoop.length_mm,
+            length_mm=job.plan.length_mm if job.plan is not None else self.lab.scoop.length_mm,
             p_fill=measurement.p_fill,
             samples=[s.p_fill for s in measurement.samples],
             verdict=job.verdict.value,
@@ -715,6 +791,7 @@ class WeighingController:
             state_entered_s=now,
             vial=previous.vial + 1,
         )
+        self._start_goal(self.job)
         self.events.job_id = request.id
         self._emit("job_started", material=request.material, target_mg=request.target_mg, vial=previous.vial + 1)
 

@@ -79,13 +79,16 @@ class Manipulator:
         await self.gripper.open()
         await self.move([Waypoint(above)], f"leave {what}")
 
-    async def scoop(self, pitch_deg: float, depth_mm: float, length_mm: float, what: str = "scoop") -> None:
+    async def scoop(
+        self, pitch_deg: float, depth_mm: float, length_mm: float, what: str = "scoop", start: ToolPose | None = None
+    ) -> None:
         """SCOOP(θ, D) of Algorithm 2: eqn (1) from point A, then lift the blade into the camera's view.
 
+        `start`: a planned point A (issue 16's planner); default the lab's `scoop_start`.
         The whole stroke is checked (container walls and floor, safe zone) before the arm moves.
         """
         cfg, loc = self.lab.scoop, self.lab.locations
-        start = loc.scoop_start.pose()
+        start = start or loc.scoop_start.pose()
         path = motions.scoop_path(start, pitch_deg, depth_mm, length_mm, cfg.waypoints)
         motions.check_scoop_in_container(path, self.lab.container, (loc.scoop_station.x_m, loc.scoop_station.y_m))
         approach = motions.scoop_approach(start, pitch_deg)

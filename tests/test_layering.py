@@ -22,6 +22,7 @@ MAY_IMPORT_SIM = {
     "controller/lab/devices.py",  # builds the simulated devices from the lab file
     "controller/cli/sim.py",  # `powderbot sim …`, a simulator exploration tool
     "controller/cli/camera.py",  # `record-frames --source sim`
+    "controller/lab/surface.py",  # the scoop planner's height map: the simulated bed's rendered depth
 }
 MAY_IMPORT_SIM_UNDER = ("controller/experiments/", "models/training/")
 

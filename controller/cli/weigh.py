@@ -69,6 +69,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="turn issue 18's savings off (fixed-gap fill sampling, one velocity, tare at the vial, "
         "no warm start, no top-up): today's method, for comparison",
     )
+    p.add_argument(
+        "--scoop-planner",
+        default=None,
+        choices=["algorithm2", "cem"],
+        help="cem: plan each stroke (start point, θ, D, L) on the bed's height map with the scoop model, "
+        "Algorithm 2's fill check still judging it (issue 16; default: the lab file's [scoop] planner)",
+    )
+    p.add_argument(
+        "--sim-bed",
+        action="store_true",
+        help="simulated lab: keep the bed as a height field the strokes carve (always on with the cem "
+        "planner; for Algorithm 2 on the same bed)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
     p.add_argument("--quiet", action="store_true", help="no live progress")
@@ -121,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--vials {args.vials}: the lab file lists {len(lab.locations.vials)} ([locations] vials)")
     if args.vials > 1 and args.record is not None:
         raise ConfigError("--record records one job: leave out --vials")
+    _check_planner(lab, request, args)
     if args.container_mass_g is not None and args.container_mass_g <= 0:
         raise ConfigError(f"--container-mass-g must be positive, got {args.container_mass_g}")
     simulated_time = lab.is_simulated and not args.realtime
@@ -170,7 +184,8 @@ async def _weigh(
             _lab_dir(args.lab),
             frames=args.record_frames,
         )
-    controller = WeighingController(lab, devices, policy, events)
+    planner = _scoop_planner(lab, material, devices, request, args)
+    controller = WeighingController(lab, devices, policy, events, scoop_planner=planner)
     controller.validate_batch(requests)
     for r in requests:
         store.add(r, status="running" if r is request else "queued")
@@ -190,6 +205,39 @@ async def _weigh(
     for result in results:
         record_outcome(result, devices, store)
     return results
+
+
+def _planner_choice(lab, args: argparse.Namespace) -> str:  # noqa: ANN001
+    return args.scoop_planner or lab.scoop.planner
+
+
+def _check_planner(lab, request: JobRequest, args: argparse.Namespace) -> None:  # noqa: ANN001
+    """Refuse what the planner cannot do before anything is built or recorded."""
+    from powderbot.controller.modes import Mode
+
+    if _planner_choice(lab, args) != "cem":
+        return
+    if not Mode.parse(request.mode).adaptive:
+        raise ConfigError(f"--scoop-planner cem plans the adaptive scoop loop; mode {request.mode} has a fixed stroke")
+    if args.record is not None:
+        raise ConfigError("--record does not record the planner's height maps yet: leave out --scoop-planner cem")
+
+
+def _scoop_planner(lab, material, devices, request: JobRequest, args: argparse.Namespace):  # noqa: ANN001, ANN202
+    """Issue 16's planner when `--scoop-planner cem` (or `[scoop] planner = "cem"`); the simulated
+    bed becomes a carved height field for it (and for `--sim-bed`)."""
+    from powderbot.controller.lab.surface import bed_surface, carve_sim_bed
+
+    if _planner_choice(lab, args) != "cem":
+        if args.sim_bed:
+            carve_sim_bed(devices)
+        return None
+    from powderbot.controller.scoop_planner import ScoopPlanner, onnx_predictor
+
+    surface = bed_surface(lab, devices)
+    predict = onnx_predictor(lab.scoop.planner_model, material, _lab_dir(args.lab))
+    seed = lab.sim.seed if request.seed is None else request.seed
+    return ScoopPlanner(lab, surface, predict, seed)
 
 
 def _lab_dir(path: Path | None) -> Path | None:

@@ -55,6 +55,12 @@ class ScoopConfig(Strict):
     waypoints: int = Field(default=100, ge=3, le=2000)  # authors' code
     max_attempts: int = Field(default=20, ge=1, le=1000)
     lift_mm: float = Field(default=40.0, gt=0)  # lift after the stroke, before measuring
+    # Issue 16: "cem" plans each stroke (start point, θ, D, L) on the bed's height map with the
+    # scoop model; Algorithm 2's fill check still judges it (docs/scoopmodel.md).
+    planner: Literal["algorithm2", "cem"] = "algorithm2"
+    planner_model: str = "builtin:scoopmodel.onnx"  # or a path, relative to the lab file
+    planner_load_factor: float = Field(default=2.0, ge=1.0, le=20.0)  # first goal: this × the target
+    planner_goal_step_max: float = Field(default=2.0, gt=1.0, le=10.0)  # most a fill verdict changes the goal
 
     @model_validator(mode="after")
     def _limits(self) -> ScoopConfig:

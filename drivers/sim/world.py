@@ -18,9 +18,11 @@ import numpy as np
 
 from powderbot.drivers.errors import DeviceFault, SafetyViolation
 from powderbot.drivers.lab.geometry import LabLayout, PoseConfig
+from powderbot.drivers.lab.heightgrid import ContainerGrid
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import ToolPose
 from powderbot.drivers.sim import physics
+from powderbot.drivers.sim.bed import Bed
 
 GRASP_TOLERANCE_M = 0.015  # how close the TCP must be to a holder to grasp or release there
 VIAL_RADIUS_M = 0.012  # powder tilted out within this radius of the vial axis lands in the vial
@@ -117,10 +119,25 @@ class PowderWorld:
         self.last_motion: ArmMotion | None = None
         self.events: list[WorldEvent] = []
         self.release_listeners: list[ReleaseListener] = []
+        self.bed: Bed | None = None  # a carved height field instead of the flat bed (`use_bed`)
+
+    def use_bed(self) -> Bed:
+        """From now on keep the container's powder as a height field that each stroke carves
+        (`drivers/sim/bed.py`): the scoop planner of issue 16 needs a bed that remembers its scoops.
+        Starts level with what the container holds; the scoop's mass then follows the bed."""
+        if self.bed is None:
+            c = self.lab.container
+            grid = ContainerGrid(c.inner_radius_mm, c.depth_mm)
+            self.bed = Bed.of_volume(grid, self.container_mass_mg / self.material.density_mg_per_mm3)
+            self.container_mass_mg = self.bed.mass_mg(self.material)
+        return self.bed
 
     # --- geometry -------------------------------------------------------------------------------
     def surface_height_mm(self) -> float:
-        """Powder surface above the container floor (a flat bed: scoops are small against it)."""
+        """Powder surface above the container floor (a flat bed: scoops are small against it; with
+        `use_bed`, the bed's mean height)."""
+        if self.bed is not None:
+            return self.bed.mean_height_mm()
         volume = self.container_mass_mg / self.material.density_mg_per_mm3
         return volume / self.container_area_mm2
 
@@ -198,14 +215,14 @@ class PowderWorld:
                 stroke_poses.append(pose)
                 continue
             if stroke_poses:
-                self._scoop(self._stroke(stroke_poses), now_s)
+                self._scoop(self._stroke(stroke_poses), now_s, stroke_poses)
                 self.dispenser.tilt_deg = stroke_poses[-1].pitch_deg
                 stroke_poses = []
             if abs(pose.pitch_deg - self.dispenser.tilt_deg) > 1e-9:
                 released = self.dispenser.tilt_to(pose.pitch_deg, velocity)
                 self._land(released, pose, now_s, "tilt")
         if stroke_poses:  # the path ended in the bed: the blade is still buried
-            self._scoop(self._stroke(stroke_poses), now_s)
+            self._scoop(self._stroke(stroke_poses), now_s, stroke_poses)
             self.dispenser.tilt_deg = stroke_poses[-1].pitch_deg
         self.tcp = poses[-1]
 
@@ -221,6 +238,9 @@ class PowderWorld:
             return False
         cx, cy = self._station_axis()
         inside = math.hypot(pose.x_m - cx, pose.y_m - cy) <= self.lab.container.inner_radius_mm / 1000.0
+        if inside and self.bed is not None:
+            local_mm = float(self.bed.height_at_mm((pose.x_m - cx) * 1000.0, (pose.y_m - cy) * 1000.0))
+            return pose.z_m < self.lab.container.bottom_z_m + local_mm / 1000.0
         return inside and pose.z_m < self.surface_z_m()
 
     def _stroke(self, under: list[ToolPose]) -> physics.StrokeGeometry:
@@ -231,10 +251,13 @@ class PowderWorld:
         pitch = float(np.mean([p.pitch_deg for p in under]))
         return physics.StrokeGeometry(pitch, penetration_m * 1000.0, chord_m * 1000.0)
 
-    def _scoop(self, stroke: physics.StrokeGeometry, now_s: float) -> None:
+    def _scoop(self, stroke: physics.StrokeGeometry, now_s: float, poses: list[ToolPose]) -> None:
         # Whatever was on the blade goes back into the bed before the new stroke loads it.
         self.container_mass_mg += self.spoon.mass_mg(self.material)
-        load = physics.scoop(self.material, stroke, self.scoop_rng)
+        if self.bed is not None:
+            stroke, load = self._scoop_bed(poses)
+        else:
+            load = physics.scoop(self.material, stroke, self.scoop_rng)
         taken = min(load.mass_mg(self.material), self.container_mass_mg)
         if taken < load.mass_mg(self.material):  # the bed ran out
             load = physics.SpoonLoad(taken / self.material.density_mg_per_mm3, [])
@@ -253,6 +276,20 @@ class PowderWorld:
                 },
             )
         )
+
+    def _scoop_bed(self, poses: list[ToolPose]) -> tuple[physics.StrokeGeometry, physics.SpoonLoad]:
+        """The stroke on the carved bed: the old load falls back where the blade entered, then the
+        executed path (container frame) carves; the container's mass is the bed's."""
+        assert self.bed is not None
+        cx, cy = self._station_axis()
+        floor_m = self.lab.container.bottom_z_m
+        path = np.array([[(p.x_m - cx) * 1000.0, (p.y_m - cy) * 1000.0, (p.z_m - floor_m) * 1000.0] for p in poses])
+        aor = self.material.angle_of_repose_deg
+        self.bed.deposit(self.spoon.volume_mm3(self.material), float(path[0, 0]), float(path[0, 1]), aor)
+        pitch = float(np.mean([p.pitch_deg for p in poses]))
+        result = self.bed.scoop(path, pitch, self.material, self.scoop_rng)
+        self.container_mass_mg = self.bed.mass_mg(self.material) + result.load.mass_mg(self.material)
+        return result.stroke, result.load
 
     def _land(self, released_mg: float, pose: ToolPose, now_s: float, how: str) -> None:
         """Powder that leaves the spatula falls into the vial, back into the container, or is spilled."""
@@ -274,6 +311,10 @@ class PowderWorld:
             self.lab.container.inner_radius_mm / 1000.0
         ):
             self.container_mass_mg += released_mg
+            if self.bed is not None:
+                volume = released_mg / self.material.density_mg_per_mm3
+                x_mm, y_mm = (pose.x_m - cx) * 1000.0, (pose.y_m - cy) * 1000.0
+                self.bed.deposit(volume, x_mm, y_mm, self.material.angle_of_repose_deg)
             where = "container"
         else:
             self.spilled_mg += released_mg

@@ -1,0 +1,162 @@
+"""Issue 16's planner in the scoop loop: `weigh --scoop-planner cem` on the simulated lab's carved bed,
+strokes kept inside the walls and the safe zone, and depletion raised before a stroke is wasted."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from powderbot.controller import motions
+from powderbot.controller.cli.main import main
+from powderbot.controller.controller import WeighingController
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.lab.surface import bed_surface
+from powderbot.controller.policies import load_policy
+from powderbot.controller.results import JobRequest, Outcome
+from powderbot.controller.scoop_loop import ScoopVerdict
+from powderbot.controller.scoop_planner import ScoopPlanner, constraints_for, onnx_predictor
+from powderbot.controller.service.events import EventBus
+from powderbot.drivers.clock import LoopClock
+from powderbot.drivers.devices import Devices
+from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.sim.surface import SimBedSurface
+from powderbot.models.scoopmodel.planner import MassPredictor
+
+pytestmark = pytest.mark.simtime
+LAB = load_lab()
+POLICY = load_policy(LAB.dispense.policy_model)
+
+
+def planned_controller(
+    material: str, predict: MassPredictor | None = None, lab: LabConfig = LAB, **kwargs: float
+) -> tuple[WeighingController, Devices, list]:
+    m = builtin_library().get(material)
+    devices = build_devices(lab, m, LoopClock(), seed=5, **kwargs)
+    planner = ScoopPlanner(lab, bed_surface(lab, devices), predict or onnx_predictor(lab.scoop.planner_model, m), 5)
+    events = EventBus(log_events=False)
+    seen: list = []
+    original = events.emit
+
+    def record(kind: str, **data: object) -> None:
+        seen.append((kind, data))
+        original(kind, **data)
+
+    events.emit = record  # type: ignore[method-assign]
+    return WeighingController(lab, devices, POLICY, events, scoop_planner=planner), devices, seen
+
+
+async def test_cem_plans_each_stroke_on_the_carved_bed_and_the_job_ends_judged() -> None:
+    controller, devices, seen = planned_controller("sugar")
+    world = devices.sim.world  # type: ignore[union-attr]
+    before = world.bed.volume_mm3()  # type: ignore[union-attr]
+    result = await controller.run_job(JobRequest("sugar", 15.0))
+    assert result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE), result.summary()
+    plans = [d for k, d in seen if k == "scoop_plan"]
+    assert len(plans) == len(result.scoop_attempts) >= 1 and all(p["reachable"] for p in plans)
+    # Each attempt records the planned stroke, not Algorithm 2's θ/D at point A.
+    for plan, attempt in zip(plans, result.scoop_attempts, strict=True):
+        assert (attempt.pitch_deg, attempt.depth_mm, attempt.length_mm) == (
+            plan["pitch_deg"],
+            plan["depth_mm"],
+            plan["length_mm"],
+        )
+    # The world scooped from its height field: the bed lost what the strokes took and is carved.
+    bed = world.bed
+    assert bed is not None and bed.volume_mm3() < before
+    assert world.container_mass_mg == pytest.approx(bed.mass_mg(world.material), rel=1e-9)
+    assert np.ptp(bed.height_mm[bed.mask]) > 0.5
+
+
+def test_weigh_cli_runs_a_job_with_the_cem_planner(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(
+        ["weigh", "--material", "NaCl", "--target-mg", "20", "--scoop-planner", "cem", "--json", "--quiet",
+         "--db", str(tmp_path / "r.sqlite")]
+    )  # fmt: skip
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code in (0, 1) and out["outcome"] in ("ok", "out_of_tolerance"), out
+
+
+def test_cem_with_a_fixed_mode_is_refused_as_bad_usage(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(
+        ["weigh", "--material", "NaCl", "--target-mg", "20", "--scoop-planner", "cem", "--mode", "fixed-high",
+         "--db", str(tmp_path / "r.sqlite")]
+    )  # fmt: skip
+    assert code == 2 and "fixed stroke" in capsys.readouterr().err
+
+
+def _greedy_for_plus_x(maps: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """A predictor that wants the stroke as far along +x and as long and deep as possible: the
+    optimum presses against the wall, the floor and the safe zone."""
+    return 1000.0 + actions[:, 0] + actions[:, 5] + actions[:, 4]
+
+
+async def test_planned_strokes_stay_inside_the_walls_floor_and_safe_zone() -> None:
+    station = LAB.locations.scoop_station
+    # A safe zone that ends 10 mm past the container's axis: most of the +x half is out of bounds.
+    zone = LAB.safe_zone.model_copy(update={"x_max_m": station.x_m + 0.010})
+    lab = LAB.model_copy(update={"safe_zone": zone})
+    controller, devices, _ = planned_controller("flour", _greedy_for_plus_x, lab=lab)
+    planner = controller.scoop_planner
+    assert planner is not None
+    plans = [await planner.plan(2000.0, 0.0) for _ in range(5)]
+    c = constraints_for(lab)
+    limit = c.grid.inner_radius_mm - c.blade_half_length_mm
+    for plan in plans:
+        assert plan is not None
+        end_x = plan.x_mm + plan.length_mm
+        assert end_x <= 10.0 + 1e-9  # the safe zone's edge, container frame
+        assert end_x > 10.0 - 3.0  # the greedy optimum is pressed against it, not far inside
+        assert math.hypot(plan.x_mm, plan.y_mm) <= limit and math.hypot(end_x, plan.y_mm) <= limit
+        floor_mm = (plan.start.z_m - LAB.container.bottom_z_m) * 1000.0 - plan.depth_mm
+        assert floor_mm >= c.floor_clearance_mm - 1e-9
+        # The controller's own checks (what the arm would be refused on) pass on the planned path.
+        path = motions.scoop_path(plan.start, plan.pitch_deg, plan.depth_mm, plan.length_mm, LAB.scoop.waypoints)
+        motions.check_scoop_in_container(path, lab.container, (station.x_m, station.y_m))
+        motions.check_safe_zone(path, zone, "planned scoop")
+
+
+def _at_most_5_mg(maps: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    return np.full(len(actions), 5.0)
+
+
+@pytest.mark.parametrize(
+    ("why", "predict", "fill_height_mm"),
+    [
+        ("no stroke is predicted to take the dose", _at_most_5_mg, None),
+        ("the bed is below the shallowest feasible stroke", None, 5.0),
+    ],
+)
+async def test_an_unreachable_payload_raises_depletion_without_a_stroke(
+    why: str, predict: MassPredictor | None, fill_height_mm: float | None
+) -> None:
+    kwargs = {} if fill_height_mm is None else {"fill_height_mm": fill_height_mm}
+    controller, devices, seen = planned_controller("semolina", predict, **kwargs)
+    world = devices.sim.world  # type: ignore[union-attr]
+    before = world.bed.volume_mm3()  # type: ignore[union-attr]
+    result = await controller.run_job(JobRequest("semolina", 15.0))
+    assert result.outcome is Outcome.DEPLETED, why
+    assert "scoop planner" in result.reason
+    assert result.scoop_attempts == []
+    assert not [e for e in world.events if e.kind == "scoop"]  # the blade never entered the bed
+    assert world.bed.volume_mm3() == pytest.approx(before)  # type: ignore[union-attr]
+    assert [d["reachable"] for k, d in seen if k == "scoop_plan"] == [False]
+    assert any(k == "operator_alert" for k, _ in seen)
+
+
+def test_fill_verdicts_move_the_goal_toward_the_band_and_no_further_than_the_step() -> None:
+    planner = ScoopPlanner(LAB, SimBedSurface.__new__(SimBedSurface), _at_most_5_mg)
+    s = LAB.scoop
+    assert planner.initial_goal_mg(15.0) == pytest.approx(s.planner_load_factor * 15.0)
+    up = planner.corrected_goal_mg(30.0, ScoopVerdict.UNDER, s.t_empty - 2.0)
+    assert 30.0 < up <= 30.0 * s.planner_goal_step_max
+    assert planner.corrected_goal_mg(30.0, ScoopVerdict.UNDER, 0.0) == pytest.approx(30.0 * s.planner_goal_step_max)
+    down = planner.corrected_goal_mg(30.0, ScoopVerdict.OVER, s.t_clumps + 2.0)
+    assert 30.0 / s.planner_goal_step_max <= down < 30.0
+    # Nearer the band's middle, a smaller change.
+    assert planner.corrected_goal_mg(30.0, ScoopVerdict.UNDER, s.t_empty - 1.0) < up
+    assert planner.corrected_goal_mg(30.0, ScoopVerdict.ACCEPTED, 20.0) == 30.0
