@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from powderbot.models import flip_actions as fa
+from powderbot.models.training import worlds
 from powderbot.models.training.env import FlipDispenseEnv
 
 
@@ -269,6 +270,15 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
     return run_dir
 
 
+def _categories_arg(text: str) -> frozenset[str]:
+    import argparse
+
+    try:
+        return worlds.parse_categories(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def main(argv: list[str] | None = None) -> None:
     import argparse
 
@@ -276,7 +286,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--algorithm", choices=ALGORITHMS, default="sac")
     parser.add_argument("--timesteps", type=int, default=60_000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--randomise", action="store_true", help="domain randomisation (models/training/worlds.py)")
+    parser.add_argument(
+        "--randomise",
+        nargs="?",
+        const="all",
+        default="none",
+        type=_categories_arg,
+        metavar="CATS",
+        help="domain randomisation (models/training/worlds.py): powder,balance,sensor (any subset), all (the "
+        "default when given without a value) or none",
+    )
     parser.add_argument("--loads", choices=("range", "scoop-loop"), default="range")
     parser.add_argument("--dual-share", type=float, default=0.0)
     parser.add_argument("--memory", action="store_true")
@@ -293,7 +312,7 @@ def main(argv: list[str] | None = None) -> None:
         load_source=args.loads,
         dual_speed_share=args.dual_share,
         memory=args.memory,
-        randomise_world=args.randomise,
+        randomise=tuple(sorted(args.randomise)),
         algorithm=args.algorithm,
         max_wall_s=args.max_wall_s,
         max_cpu_s=args.max_cpu_s,
