@@ -10,6 +10,7 @@ import pytest
 
 from powderbot.controller.cli.main import main
 from powderbot.controller.experiments import session
+from powderbot.controller.experiments.report import session_section
 from powderbot.controller.experiments.tables import read_csv
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import SimStock
@@ -70,6 +71,8 @@ def test_the_cli_writes_the_session_and_rejects_bad_input(tmp_path, capsys) -> N
     assert [int(r["job"]) for r in rows] == [1, 2]
     assert float(rows[1]["container_g_before"]) == pytest.approx(float(rows[0]["container_g_after"]))
     assert "persistent" in (out / "session" / "session.md").read_text()
+    section = session_section(out / "session" / "session.md")  # as docs/results.md shows it
+    assert section.startswith("## A lab session on one persistent lab\n") and "| sugar | 2 |" in section
     capsys.readouterr()
     for bad in (["--jobs", "0"], ["--container-g", "-1"], ["--mode", "sideways"], ["--target-mg", "0"]):
         assert main(["experiment", "session", "--out", str(out), "--quiet", *bad]) == 2

@@ -191,6 +191,8 @@ def _run_experiment(args: argparse.Namespace) -> int:
         return out
 
     which = args.which
+    if which in ("session", "all"):
+        _check_session_options(args)
     if which == "session":
         return _run_session(args, lab, materials)
     grid_paths = cal = light = jobs = None
@@ -245,6 +247,26 @@ def _run_experiment(args: argparse.Namespace) -> int:
             **common,
         )
         _print_paths(paths)
+    session_md = None
+    if which == "all":  # a lab session on one persistent lab, beside the paper's fresh-world tables
+        from powderbot.controller.experiments import session
+
+        _, session_paths = timed(
+            "session",
+            session.run_session,
+            lab,
+            materials,
+            args.out / "session",
+            jobs=args.jobs,
+            targets=args.target_mg,
+            mode=args.mode,
+            seed=args.seed,
+            policy=args.policy,
+            container_g=args.container_g,
+            refill=args.refill,
+        )
+        _print_paths(session_paths)
+        session_md = session_paths[1]
     wall["total"] = time.perf_counter() - started
     if which == "all":
         assert grid_paths is not None and cal is not None and light is not None and jobs is not None
@@ -260,6 +282,7 @@ def _run_experiment(args: argparse.Namespace) -> int:
             lighting=light,
             jobs=jobs,
             wall_s=wall,
+            session_md=session_md,
         )
         print(report.write_results(results, args.results))
     print("wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()), file=sys.stderr)
@@ -269,18 +292,9 @@ def _run_experiment(args: argparse.Namespace) -> int:
 def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]) -> int:
     """One persistent simulated lab (`SimStock`) for the run: containers deplete, seeds recorded per job."""
     from powderbot.controller.experiments import session
-    from powderbot.controller.modes import Mode
 
-    if args.jobs < 1:
-        raise ConfigError(f"--jobs must be ≥ 1, got {args.jobs}")
-    if any(t <= 0 for t in args.target_mg):
-        raise ConfigError(f"--target-mg must be > 0, got {' '.join(f'{t:g}' for t in args.target_mg)}")
-    if args.container_g is not None and args.container_g <= 0:
-        raise ConfigError(f"--container-g must be > 0, got {args.container_g:g}")
-    modes = [m.value for m in Mode]
-    if args.mode not in modes:
-        raise ConfigError(f"--mode {args.mode!r}: expected one of {', '.join(modes)}")
-    rows, paths = session.run_session(
+    _check_session_options(args)
+    _, paths = session.run_session(
         lab,
         materials,
         args.out / "session",
@@ -295,6 +309,21 @@ def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Mater
     _print_paths(paths)
     print(paths[1].read_text())
     return 0
+
+
+def _check_session_options(args: argparse.Namespace) -> None:
+    """The session's options, checked before any job runs (one line, exit 2)."""
+    from powderbot.controller.modes import Mode
+
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be ≥ 1, got {args.jobs}")
+    if any(t <= 0 for t in args.target_mg):
+        raise ConfigError(f"--target-mg must be > 0, got {' '.join(f'{t:g}' for t in args.target_mg)}")
+    if args.container_g is not None and args.container_g <= 0:
+        raise ConfigError(f"--container-g must be > 0, got {args.container_g:g}")
+    modes = [m.value for m in Mode]
+    if args.mode not in modes:
+        raise ConfigError(f"--mode {args.mode!r}: expected one of {', '.join(modes)}")
 
 
 def _gather_figures(out: Path) -> None:
