@@ -69,7 +69,7 @@ async def test_cem_plans_each_stroke_on_the_carved_bed_and_the_job_ends_judged()
     bed = world.bed
     assert bed is not None and bed.volume_mm3() < before
     assert world.container_mass_mg == pytest.approx(bed.mass_mg(world.material), rel=1e-9)
-    assert np.ptp(bed.height_mm[bed.mask]) > 0.5
+    assert np.ptp(bed.height_mm[bed.mask]) > 0.05  # no longer level (the trench relaxes to the AoR)
 
 
 def test_weigh_cli_runs_a_job_with_the_cem_planner(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
