@@ -160,3 +160,13 @@ def test_fill_verdicts_move_the_goal_toward_the_band_and_no_further_than_the_ste
     # Nearer the band's middle, a smaller change.
     assert planner.corrected_goal_mg(30.0, ScoopVerdict.UNDER, s.t_empty - 1.0) < up
     assert planner.corrected_goal_mg(30.0, ScoopVerdict.ACCEPTED, 20.0) == 30.0
+
+
+def test_scoopmodel_jobs_compares_the_methods_on_the_same_seed(tmp_path: Path) -> None:
+    out = tmp_path / "jobs.json"
+    assert main(["scoopmodel", "jobs", "--seeds", "1", "--only", "SiO2", "--json", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    rows = {r["method"]: r for r in report["summary"]}
+    assert set(rows) == {"algorithm2", "algorithm2-bed", "cem"}
+    assert all(r["jobs"] == 1 and r["mean_scoop_attempts"] >= 1 and r["mean_robot_s"] > 0 for r in rows.values())
+    assert {j["seed"] for j in report["jobs"]} == {1}

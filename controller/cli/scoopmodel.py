@@ -2,7 +2,8 @@
 
 `data` samples random strokes on the simulated bed; `train` (extra `train`: torch) fits the
 two-branch net and exports ONNX; `eval` runs the ONNX model (onnxruntime only) against the
-geometric baseline and plans scoops with CEM. Heavy imports happen inside the run functions.
+geometric baseline and plans scoops with CEM; `jobs` runs whole weighings with the planner in the
+scoop loop and with Algorithm 2 alone. Heavy imports happen inside the run functions.
 """
 
 from __future__ import annotations
@@ -45,6 +46,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--figures", type=Path, default=None, help="write scoopmodel_*.png here")
     _common(ev)
     ev.set_defaults(func=_run_eval)
+
+    jobs = sub.add_parser("jobs", help="whole weighings: scoop attempts and robot time, CEM planner vs Algorithm 2")
+    jobs.add_argument("--seeds", type=int, default=4, help="jobs per powder and method (seeds 1..N, default 4)")
+    jobs.add_argument("--target-mg", type=float, default=15.0)
+    jobs.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    _common(jobs)
+    jobs.set_defaults(func=_run_jobs)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -116,4 +124,21 @@ def _run_eval(args: argparse.Namespace) -> int:
     curve = json.loads(args.learning_curve.read_text()) if args.learning_curve else None
     report = evaluate_all(args.data, args.model, materials, args.trials, args.seed, ranges, args.figures, curve)
     _print(report, args.json)
+    return 0
+
+
+def _run_jobs(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments.scoop_planner_jobs import run_jobs
+    from powderbot.controller.lab.config import load_lab
+    from powderbot.drivers.errors import ConfigError
+
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds must be at least 1, got {args.seeds}")
+    lab = load_lab(args.lab)
+    _, materials = _setup(args)
+    report = run_jobs(lab, list(materials.values()), range(1, args.seeds + 1), args.target_mg, progress=not args.json)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2))
+    _print(report if args.json else report["summary"], args.json)
     return 0
