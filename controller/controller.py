@@ -157,6 +157,12 @@ class WeighingController:
         self.devices = devices
         self.policy = policy
         self.scoop_planner = scoop_planner  # issue 16: plans each stroke of adaptive modes on the height map
+        if lab.scoop.planner == "cem" and scoop_planner is None:
+            log.warning(
+                "scoop_planner_not_built",
+                lab=lab.source,
+                detail="[scoop] planner = cem, but only `powderbot weigh` builds the planner yet: Algorithm 2 alone",
+            )
         self.events = events or EventBus()
         self.clock = devices.clock
         self.hands = Manipulator(lab, devices.arm, devices.gripper)

@@ -116,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     lab = load_lab(args.lab)
     if args.baseline:
         lab = lab.baseline()
+    if args.scoop_planner is not None:
+        lab.scoop = lab.scoop.model_copy(update={"planner": args.scoop_planner})
     material = library_with(args.materials).get(args.material)
     requests = [
         JobRequest(
