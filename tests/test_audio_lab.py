@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -11,12 +13,17 @@ from powderbot.controller.audio_settle import StepListener
 from powderbot.controller.controller import WeighingController
 from powderbot.controller.lab.config import LabConfig, default_lab_text, load_lab, parse_lab
 from powderbot.controller.lab.devices import build_devices
-from powderbot.controller.policies import load_policy
+from powderbot.controller.policies import ScriptedPolicy, load_policy
 from powderbot.controller.results import JobRequest
 from powderbot.controller.service.events import EventBus
+from powderbot.controller.sessions.record import start_recording
+from powderbot.controller.sessions.replay import replay_session
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.protocols import AudioBlock
+from powderbot.drivers.replay import codec
+from powderbot.drivers.replay.session import Session
 from powderbot.drivers.sim.microphone import ROOM_NOISE_RMS_FS, SimMicrophone
 from powderbot.drivers.sim.world import Place
 
@@ -221,3 +228,32 @@ def test_shortened_settles_still_take_a_stable_reading_every_step() -> None:
 def test_with_audio_off_no_step_is_heard() -> None:
     result, _, verdicts = _job("off", 2.2, "NaCl", 1)
     assert verdicts == [] and result.dispense_steps
+
+
+# --- sessions --------------------------------------------------------------------------------------
+@pytest.mark.simtime
+async def test_a_job_dosing_on_audio_records_the_microphone_and_replays_call_for_call(tmp_path: Path) -> None:
+    lab = _lab_with(audio='settle = "skip"')
+    material = LIB.get("flour")
+    request = JobRequest(material.name, 15.0, seed=2, id="audio-job")
+    devices = build_devices(lab, material, LoopClock(), seed=2)
+    recording = start_recording(devices, tmp_path / "s", lab, material, request, "scripted:proportional")
+    controller = WeighingController(lab, recording, ScriptedPolicy())
+    try:
+        result = await controller.run_job(request)
+    finally:
+        await recording.close()
+    recording.record_result(result)
+    session = Session.load(tmp_path / "s")
+    reads = [c for c in session.calls if c.device == "microphone" and c.method == "read"]
+    assert reads and session.manifest["devices"]["microphone"]["sample_rate_hz"] == 25600
+    report = await replay_session(session)  # the same audio gives the same skips, so the same calls
+    assert report.calls_replayed == len(session.calls)
+    assert report.result.final_mg == result.final_mg
+
+
+def test_audio_blocks_survive_the_session_codec_bit_for_bit() -> None:
+    block = AudioBlock(1.25, 25600, np.random.default_rng(0).standard_normal(2048).astype(np.float32) * 1e-3)
+    back = codec.decode(json.loads(json.dumps(codec.encode(block))))
+    assert isinstance(back, AudioBlock) and back.start_s == 1.25 and back.sample_rate_hz == 25600
+    assert back.samples.dtype == np.float32 and np.array_equal(back.samples, block.samples)

@@ -9,6 +9,7 @@ session's frame store (`{"type": "Frame", "frame": k, …}`), never as pixels. F
 
 from __future__ import annotations
 
+import base64
 import builtins
 import importlib
 import math
@@ -22,6 +23,7 @@ import numpy as np
 from powderbot.drivers import errors as driver_errors
 from powderbot.drivers.protocols import (
     ArmState,
+    AudioBlock,
     DynamicsFactor,
     Frame,
     GripperObject,
@@ -69,6 +71,13 @@ def encode(value: Any, frames: FrameSink | None = None) -> JSON:
             "timestamp_s": float(value.timestamp_s),
             "depth": value.depth is not None,
         }
+    if isinstance(value, AudioBlock):  # the samples bit for bit (float32 little-endian, base64)
+        return {
+            "type": "AudioBlock",
+            "start_s": float(value.start_s),
+            "sample_rate_hz": int(value.sample_rate_hz),
+            "samples": base64.b64encode(np.asarray(value.samples, "<f4").tobytes()).decode("ascii"),
+        }
     if is_dataclass(value) and not isinstance(value, type) and type(value).__name__ in DATACLASSES:
         out: dict[str, JSON] = {"type": type(value).__name__}
         for f in fields(value):
@@ -101,6 +110,12 @@ def decode(data: JSON, frames: FrameSource | None = None) -> Any:
             raise CodecError(f"{tag} has no member {data.get('name')!r}") from None
     if tag == "Frame":
         return _decode_frame(data, frames)
+    if tag == "AudioBlock":
+        try:
+            samples = np.frombuffer(base64.b64decode(data["samples"], validate=True), "<f4").astype(np.float32)
+            return AudioBlock(float(data["start_s"]), int(data["sample_rate_hz"]), samples)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CodecError(f"bad AudioBlock: {exc}") from None
     cls = DATACLASSES.get(tag)
     if cls is None:
         raise CodecError(f"unknown value type {tag!r} (known: {', '.join(sorted(DATACLASSES))}, Frame)")

@@ -26,7 +26,7 @@ from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.frames import FrameFormat, FrameWriter, Region
 from powderbot.drivers.replay.session import RESULT, CallRecord, SessionWriter
-from powderbot.drivers.replay.surface import ArmCalls, CameraCalls, GripperCalls, ScaleCalls
+from powderbot.drivers.replay.surface import ArmCalls, CameraCalls, GripperCalls, MicrophoneCalls, ScaleCalls
 
 LIBRARIES = ("numpy", "opencv-python-headless", "onnxruntime", "pydantic", "transitions", "pyrealsense2")
 
@@ -100,6 +100,12 @@ class RecordingCamera(CameraCalls, _Recording):
     pass
 
 
+class RecordingMicrophone(MicrophoneCalls, _Recording):
+    def __init__(self, role: str, inner: Any, sequencer: _Sequencer) -> None:
+        super().__init__(role, inner, sequencer)
+        self.sample_rate_hz = inner.sample_rate_hz
+
+
 @dataclass
 class RecordingDevices(Devices):
     """A `Devices` bundle whose calls are recorded; `close()` also finishes the session folder."""
@@ -155,6 +161,7 @@ def wrap_for_recording(
         devices.sim,
         session=writer,
         frame_writer=frame_writer,
+        microphone=None if (mic := devices.microphone) is None else RecordingMicrophone("microphone", mic, sequencer),
     )
 
 
@@ -170,13 +177,22 @@ def environment(devices: Devices) -> dict[str, Any]:
             role: {"name": device.name, "driver": f"{type(device).__module__}.{type(device).__qualname__}"}
             | ({"readability_mg": devices.scale.readability_mg} if role == "scale" else {})
             for role, device in zip(("arm", "gripper", "scale", "camera"), devices.all(), strict=True)
-        },
+        }
+        | _microphone_entry(devices),
         "clock": {
             "type": type(devices.clock).__name__,
             "speedup": getattr(devices.clock, "speedup", 1.0),
             "simulated_time": _on_simulated_time(),
         },
     }
+
+
+def _microphone_entry(devices: Devices) -> dict[str, Any]:
+    mic = devices.microphone
+    if mic is None:
+        return {}
+    driver = f"{type(mic).__module__}.{type(mic).__qualname__}"
+    return {"microphone": {"name": mic.name, "driver": driver, "sample_rate_hz": mic.sample_rate_hz}}
 
 
 def _on_simulated_time() -> bool:

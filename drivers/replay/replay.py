@@ -21,7 +21,7 @@ from powderbot.drivers.protocols import Clock
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import Difference, first_difference
 from powderbot.drivers.replay.session import CallRecord, Session
-from powderbot.drivers.replay.surface import ArmCalls, CameraCalls, GripperCalls, ScaleCalls
+from powderbot.drivers.replay.surface import ArmCalls, CameraCalls, GripperCalls, MicrophoneCalls, ScaleCalls
 
 _CANCEL_GRACE_S = 1e-3  # a recorded cancellation must reach the replayed call within this
 
@@ -267,6 +267,12 @@ class ReplayCamera(CameraCalls, _Replaying):
     pass
 
 
+class ReplayMicrophone(MicrophoneCalls, _Replaying):
+    def __init__(self, role: str, name: str, player: Player, sample_rate_hz: int) -> None:
+        super().__init__(role, name, player)
+        self.sample_rate_hz = sample_rate_hz
+
+
 def replay_devices(session: Session, clock: Clock) -> tuple[Devices, Player]:
     """A `Devices` bundle that answers from `session`, and the player behind it."""
     player = Player(session, clock)
@@ -279,4 +285,8 @@ def replay_devices(session: Session, clock: Clock) -> tuple[Devices, Player]:
         ReplayCamera("camera", names["camera"], player),
         clock,
     )
+    recorded_microphone = session.manifest.get("devices", {}).get("microphone")
+    if recorded_microphone is not None:  # sessions before issue 17, and labs without one, have none
+        rate = int(recorded_microphone.get("sample_rate_hz", 25600))
+        devices.microphone = ReplayMicrophone("microphone", names["microphone"], player, rate)
     return devices, player

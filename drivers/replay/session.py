@@ -27,7 +27,7 @@ MANIFEST = "manifest.json"
 CALLS = "calls.jsonl"
 RESULT = "result.json"
 POLICY = "policy.onnx"
-DEVICES = ("arm", "gripper", "scale", "camera")
+DEVICES = ("arm", "gripper", "scale", "camera", "microphone")  # the microphone only where the lab has one
 _CALL_KEYS = ("seq", "device", "method", "args", "t_start", "t_end")
 
 

@@ -8,7 +8,15 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from powderbot.drivers.protocols import ArmState, DynamicsFactor, Frame, GripperStatus, ScaleReading, Waypoint
+from powderbot.drivers.protocols import (
+    ArmState,
+    AudioBlock,
+    DynamicsFactor,
+    Frame,
+    GripperStatus,
+    ScaleReading,
+    Waypoint,
+)
 
 
 class _Calls:
@@ -83,9 +91,20 @@ class CameraCalls(_Calls):
         return await self._call("frame", {"timeout_s": timeout_s})
 
 
+class MicrophoneCalls(_Calls):
+    sample_rate_hz: int
+
+    async def read(self, duration_s: float, timeout_s: float = 1.0) -> AudioBlock:
+        return await self._call("read", {"duration_s": duration_s, "timeout_s": timeout_s})
+
+    async def flush(self) -> None:
+        await self._call("flush", {})
+
+
 SURFACES: dict[str, type[_Calls]] = {
     "arm": ArmCalls,
     "gripper": GripperCalls,
     "scale": ScaleCalls,
     "camera": CameraCalls,
+    "microphone": MicrophoneCalls,
 }
