@@ -51,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="session: jobs in turn on one persistent lab, powders round-robin (default 20); the paper-table "
         "experiments give every job a fresh, full world instead",
     )
-    exp.add_argument("--powders", nargs="+", default=None, help="session: powder names or aliases (default: all)")
+    exp.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: all)")
     exp.add_argument(
         "--target-mg", type=float, nargs="+", default=[15.0, 20.0], help="session: targets in turn (default 15 20)"
     )
