@@ -1,7 +1,8 @@
-"""`powderbot policy train|export|eval`: the Random FLIP dispensing policy.
+"""`powderbot policy train|export|eval|held-out`: the Random FLIP dispensing policy.
 
 `train` and `export` need the optional `train` extra (torch, stable-baselines3, gymnasium, onnx);
-`eval` runs the ONNX policy and the scripted baseline on the runtime dependencies alone.
+`eval` (the ONNX policy against the scripted baseline) and `held-out` (training world against
+held-out worlds, per powder) run on the runtime dependencies alone.
 """
 
 from __future__ import annotations
@@ -151,13 +152,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> int:
+    randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
+    eval_episodes = count_option("--eval-episodes", args.eval_episodes, 0)
     try:
         from powderbot.models.training.train import TrainConfig, train
     except ImportError as exc:
         raise ConfigError(f"training needs the 'train' extra (pip install 'powderbot[train]'): {exc}") from None
     command = "powderbot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
-    eval_episodes = count_option("--eval-episodes", args.eval_episodes, 0)
     if args.timesteps < 1 or not 0.0 <= args.dual_share <= 1.0:
         raise ConfigError("--timesteps must be ≥ 1 and --dual-share within [0, 1]")
     config = TrainConfig(
