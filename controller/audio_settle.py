@@ -16,7 +16,7 @@ from pathlib import Path
 import structlog
 
 from powderbot.controller.lab.config import AudioSettleConfig
-from powderbot.drivers.errors import PowderbotError
+from powderbot.drivers.errors import DeviceError
 from powderbot.drivers.protocols import Clock, Microphone
 from powderbot.models.audio import features as F
 from powderbot.models.audio.runtime import AudioMassMeter, StreamingEstimator, shipped_model_path
@@ -63,7 +63,7 @@ class StepListener:
         """The settle is over: the next step's audio starts here, heard by a fresh estimator."""
         try:
             await self.microphone.flush()
-        except PowderbotError as exc:
+        except DeviceError as exc:
             log.warning("audio_unavailable", device=self.microphone.name, error=str(exc))
             self.aligned = False
             return
@@ -83,7 +83,7 @@ class StepListener:
             return True
         try:
             block = await self.microphone.read(frames * F.FRAME_S)
-        except PowderbotError as exc:
+        except DeviceError as exc:
             log.warning("audio_unavailable", device=self.microphone.name, error=str(exc))
             self.aligned = False
             return False

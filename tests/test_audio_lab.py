@@ -19,7 +19,7 @@ from powderbot.controller.service.events import EventBus
 from powderbot.controller.sessions.record import start_recording
 from powderbot.controller.sessions.replay import replay_session
 from powderbot.drivers.clock import LoopClock, run_fast
-from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.errors import ConfigError, DeviceTimeout
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.protocols import AudioBlock
 from powderbot.drivers.replay import codec
@@ -257,3 +257,33 @@ def test_audio_blocks_survive_the_session_codec_bit_for_bit() -> None:
     back = codec.decode(json.loads(json.dumps(codec.encode(block))))
     assert isinstance(back, AudioBlock) and back.start_s == 1.25 and back.sample_rate_hz == 25600
     assert back.samples.dtype == np.float32 and np.array_equal(back.samples, block.samples)
+
+
+class _FailingMicrophone:
+    name = "broken microphone"
+    sample_rate_hz = 25600
+
+    def __init__(self, fail_flush: bool) -> None:
+        self.fail_flush = fail_flush
+
+    async def connect(self) -> None: ...
+    async def close(self) -> None: ...
+
+    async def read(self, duration_s: float, timeout_s: float = 1.0) -> AudioBlock:
+        raise DeviceTimeout(self.name, "no audio")
+
+    async def flush(self) -> None:
+        if self.fail_flush:
+            raise DeviceTimeout(self.name, "no audio")
+
+
+@pytest.mark.parametrize("fail_flush", [False, True])
+def test_a_failing_microphone_makes_the_step_unheard_not_the_job_fail(fail_flush: bool) -> None:
+    async def run() -> float | None:
+        clock = LoopClock()
+        listener = StepListener.for_model(_FailingMicrophone(fail_flush), load_lab().audio, clock)
+        await listener.caught_up()
+        await clock.sleep(1.0)
+        return await listener.heard_mg()
+
+    assert run_fast(run()) is None  # None: the settle weighs on the balance alone
