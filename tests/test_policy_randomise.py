@@ -121,6 +121,15 @@ def test_the_seeded_held_out_world_lies_outside_every_randomised_range(spec: str
     assert worlds.held_out_world(1, categories) != worlds.held_out_world(2, categories)
 
 
+def test_a_held_out_category_does_not_depend_on_the_others() -> None:
+    for seed in range(10):
+        every = worlds.held_out_world(seed)
+        assert every.dispense == worlds.held_out_world(seed, frozenset({"powder"})).dispense
+        assert every.sensor.readability_mg == worlds.held_out_world(seed, frozenset({"balance"})).sensor.readability_mg
+    readabilities = {worlds.held_out_world(seed).sensor.readability_mg for seed in range(10)}
+    assert readabilities == set(worlds.HELD_OUT_READABILITIES_MG)
+
+
 def test_the_env_draws_only_the_categories_asked_for() -> None:
     env = FlipDispenseEnv(randomise=frozenset({"balance"}))
     readings = set()

@@ -216,25 +216,26 @@ def held_out_world(seed: int, randomise: frozenset[str] = ALL_CATEGORIES) -> Wor
     The same seed gives the same world, so a held-out evaluation is reproducible by its seed.
     """
     categories = randomise or ALL_CATEGORIES
-    rng = np.random.default_rng([seed, 15])
+    # One stream per category: a category's held-out values do not depend on which others are drawn.
+    rng_powder, rng_balance, rng_sensor = (np.random.default_rng([seed, 15, k]) for k in range(3))
     dispense = physics.DEFAULT_DISPENSE_PARAMS
     if "powder" in categories:
         dispense = physics.DispenseParams(
-            **{name: _beyond(r, rng, _PHYSICAL.get(name)) for name, r in DR_RANGES.items()},
+            **{name: _beyond(r, rng_powder, _PHYSICAL.get(name)) for name, r in DR_RANGES.items()},
             packing_sd=physics.PACKING_SD,
         )
     readability = NOMINAL.sensor.readability_mg
     if "balance" in categories:
-        readability = float(HELD_OUT_READABILITIES_MG[int(rng.integers(len(HELD_OUT_READABILITIES_MG)))])
+        readability = float(HELD_OUT_READABILITIES_MG[int(rng_balance.integers(len(HELD_OUT_READABILITIES_MG)))])
     # A held-out balance has no ranges of its own: the nearest training balance's, scaled by readability.
     nearest = min(SENSOR_RANGES, key=lambda d: abs(math.log(readability / d)))
     scale, ranges = readability / nearest, SENSOR_RANGES[nearest]
     if "sensor" in categories:
         sensor = SensorParams(
             readability_mg=readability,
-            noise_mg=_beyond(ranges["noise_mg"], rng, (0.0, 10.0)) * scale,
-            settle_lag=_beyond(SETTLE_LAG, rng, (0.0, 0.2)),
-            zero_offset_sd_mg=_beyond(ranges["zero_offset_sd_mg"], rng, (0.0, 10.0)) * scale,
+            noise_mg=_beyond(ranges["noise_mg"], rng_sensor, (0.0, 10.0)) * scale,
+            settle_lag=_beyond(SETTLE_LAG, rng_sensor, (0.0, 0.2)),
+            zero_offset_sd_mg=_beyond(ranges["zero_offset_sd_mg"], rng_sensor, (0.0, 10.0)) * scale,
         )
     else:
         sensor = SensorParams(readability_mg=readability, noise_mg=NOMINAL_NOISE_MG.get(readability, 0.3 * readability))
