@@ -1,4 +1,4 @@
-"""The balance codecs, pinned as behaviour (issue 22): every refused line is refused with the error
+"""The balance and gripper codecs, pinned as behaviour (issue 22): every refused line is refused with the error
 type the driver acts on, the device's name (so a lab with two balances says which) and the bytes
 that were wrong; status and fault lines are told apart from weights at their exact spellings."""
 
@@ -13,6 +13,15 @@ from powderbot.drivers.errors import (
     ProtocolError,
     ScaleOverload,
     ScaleUnderload,
+)
+from powderbot.drivers.robotiq.modbus_codec import (
+    FaultSeverity,
+    RobotiqStatus,
+    classify_fault,
+    decode_status,
+    describe_fault,
+    encode_status,
+    pack_command,
 )
 
 DEVICE = "balance-7"
@@ -147,3 +156,53 @@ def test_ohaus_weights_with_a_detached_sign_a_mode_and_the_unstable_mark() -> No
     for bad in (0, 3601):
         with pytest.raises(ValueError, match=f"1…3600 s, got {bad}"):
             ohaus_codec.encode_interval_print(bad)
+
+
+# --- Robotiq 2F-85 registers -----------------------------------------------------------------------
+def test_robotiq_each_action_bit_alone_and_the_defaults() -> None:
+    assert pack_command(activate=False) == [0x0000, 0, 0xFFFF]  # defaults: position 0, full speed and force
+    assert pack_command(activate=True) == [0x0100, 0, 0xFFFF]
+    assert pack_command(activate=False, go_to=True)[0] == 0x0800
+    assert pack_command(activate=False, auto_release=True)[0] == 0x1000
+    assert pack_command(activate=False, release_open=True)[0] == 0x2000
+    assert pack_command(activate=True, go_to=True, auto_release=True, release_open=True)[0] == 0x3900
+    assert pack_command(activate=True, go_to=True, position=200, speed=0x12, force=0x34) == [0x0900, 200, 0x1234]
+
+
+@pytest.mark.parametrize("field", ["position", "speed", "force"])
+def test_robotiq_a_byte_outside_0_to_255_is_refused_by_name(field: str) -> None:
+    pack_command(activate=True, **{field: 255})
+    pack_command(activate=True, **{field: 0})
+    with pytest.raises(ValueError, match=f"^{field} must be 0..255, got 256$"):
+        pack_command(activate=True, **{field: 256})
+    with pytest.raises(ValueError, match=f"^{field} must be 0..255, got -1$"):
+        pack_command(activate=True, **{field: -1})
+
+
+def test_robotiq_status_bits_decode_one_by_one_and_round_trip() -> None:
+    assert decode_status([0x0100, 0, 0]).g_act and not decode_status([0x0800, 0, 0]).g_act
+    assert decode_status([0x0800, 0, 0]).g_gto and not decode_status([0x0100, 0, 0]).g_gto
+    full = decode_status([0xFFFF, 0xFFFF, 0xFFFF])  # 0xFFFF is a valid register value
+    fields = (full.g_sta, full.g_obj, full.g_flt, full.k_flt, full.g_pr, full.g_po, full.g_cu)
+    assert fields == (3, 3, 15, 15, 255, 255, 255)
+    for status in (
+        RobotiqStatus(True, False, 3, 2, 0, 0, 10, 20, 30),
+        RobotiqStatus(False, True, 1, 0, 0x0A, 3, 0, 255, 1),
+        RobotiqStatus(False, False, 0, 0, 0, 0, 0, 0, 0),
+    ):
+        assert decode_status(encode_status(status)) == status
+    assert encode_status(RobotiqStatus(False, True, 0, 0, 0, 0, 0, 0, 0))[0] == 0x0800
+    assert encode_status(RobotiqStatus(True, False, 0, 0, 0, 0, 0, 0, 0))[0] == 0x0100
+
+
+@pytest.mark.parametrize("registers", [[0, 0], [0, 0, 0, 0], [0x10000, 0, 0], [0, -1, 0]])
+def test_robotiq_a_wrong_register_count_or_value_is_refused_with_the_registers(registers: list[int]) -> None:
+    with pytest.raises(ValueError, match=rf"expected 3 16-bit registers, got \[{', '.join(map(str, registers))}\]"):
+        decode_status(registers)
+
+
+def test_robotiq_faults_by_severity_and_description() -> None:
+    assert (classify_fault(0), describe_fault(0)) == (FaultSeverity.NONE, "no fault")
+    assert classify_fault(0x07) is FaultSeverity.PRIORITY and classify_fault(0x09) is FaultSeverity.MINOR
+    assert classify_fault(0x0E) is FaultSeverity.MAJOR and describe_fault(0x0E) == "overcurrent triggered"
+    assert (classify_fault(0x03), describe_fault(0x03)) == (FaultSeverity.UNKNOWN, "unknown fault 0x03")

@@ -52,7 +52,10 @@ def classify_fault(g_flt: int) -> FaultSeverity:
 
 
 def describe_fault(g_flt: int) -> str:
-    return _FAULTS.get(g_flt, (FaultSeverity.UNKNOWN, f"unknown fault 0x{g_flt:02X}"))[1] or "no fault"
+    """The manual's words for a gFLT code (0: "no fault")."""
+    if g_flt == 0:
+        return "no fault"
+    return _FAULTS.get(g_flt, (FaultSeverity.UNKNOWN, f"unknown fault 0x{g_flt:02X}"))[1]
 
 
 def _byte(name: str, value: int) -> int:
