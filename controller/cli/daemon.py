@@ -1,7 +1,8 @@
 """`powderbot daemon` and its clients: submit, jobs, job, cancel, abort, hold, resume, refill, watch, plot.
 
 The clients use the public `powderbot.controller.service.client.Client`, with `--url` (default
-$POWDERBOT_URL or http://127.0.0.1:8765) and `--token` (default $POWDERBOT_TOKEN).
+$POWDERBOT_URL or http://127.0.0.1:8765) and a token from `--token-file`, $POWDERBOT_TOKEN or `--token`
+(the last is visible to every user of the machine in the process list, /proc/PID/cmdline).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from powderbot.controller.cli.arg_types import daemon_url, finite_float, port_number, seed_int, token_args
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
 from powderbot.drivers.errors import ConfigError
 
@@ -48,14 +50,14 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
     p.add_argument("--host", default=None, help="address to bind (default: [daemon] host, 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="port (default: [daemon] port, 8765; 0 picks one)")
+    p.add_argument("--port", type=port_number, default=None, help="port (default: [daemon] port, 8765; 0 picks one)")
     p.add_argument("--db", type=Path, default=None, help="job store (default: the lab file's results_db)")
     p.add_argument("--log-file", type=Path, default=None, help="also write JSON-line logs here")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    p.add_argument("--token", default=None, help="bearer token (default: $POWDERBOT_TOKEN, then [daemon] token)")
+    token_args(p, default=os.environ.get("POWDERBOT_TOKEN") or None, fallback="$POWDERBOT_TOKEN, then [daemon] token")
     p.add_argument(
         "--speedup",
-        type=float,
+        type=finite_float,
         default=None,
         help="simulated robot time per wall second (default: [sim] speedup; real devices: 1)",
     )
@@ -72,7 +74,7 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
         metavar="SPEC",
         help="inject faults into every job: 'random', 'none', or 'kind=rate,...' (replaces the lab's [faults])",
     )
-    p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (default 0)")
+    p.add_argument("--fault-seed", type=seed_int, default=0, help="seed of the injected faults (default 0)")
     p.set_defaults(func=_run_daemon)
 
 
@@ -91,6 +93,8 @@ def _run_daemon(args: argparse.Namespace) -> int:
         raise ConfigError("--speedup applies to a fully simulated lab only: real devices run in real time")
     if args.speedup is not None and args.speedup <= 0:
         raise ConfigError(f"--speedup must be positive, got {args.speedup}")
+    if args.record is not None and args.record.exists() and not args.record.is_dir():
+        raise ConfigError(f"--record {args.record}: not a directory")
     speedup = (args.speedup or lab.sim.speedup) if lab.is_simulated else 1.0
     options = ServeOptions(
         lab=lab,
@@ -99,7 +103,7 @@ def _run_daemon(args: argparse.Namespace) -> int:
         db=args.db or Path(lab.results_db),
         host=args.host or lab.daemon.host,
         port=lab.daemon.port if args.port is None else args.port,
-        token=args.token or os.environ.get("POWDERBOT_TOKEN") or lab.daemon.token,
+        token=args.token or lab.daemon.token,  # --token, --token-file or $POWDERBOT_TOKEN first
         speedup=speedup,
         record_dir=args.record,
         faults=None if args.faults is None else parse_faults(args.faults, args.fault_seed),
@@ -112,30 +116,24 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument(
         "--url",
-        default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
+        type=daemon_url,
+        default=os.environ.get("POWDERBOT_URL") or DEFAULT_URL,
         help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})",
     )
-    p.add_argument("--token", default=os.environ.get("POWDERBOT_TOKEN"), help="bearer token (default $POWDERBOT_TOKEN)")
+    token_args(p, default=os.environ.get("POWDERBOT_TOKEN") or None, fallback="$POWDERBOT_TOKEN")
     p.add_argument("--json", action="store_true", help="print the daemon's JSON answer")
 
 
 def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     from powderbot.controller.modes import Mode
 
-    p = subparsers.add_parser("submit", help="queue a weighing job (or a batch, --vials) on a running daemon")
+    p = subparsers.add_parser("submit", help="queue a weighing job on a running daemon")
     p.add_argument("--material", required=True, help="powder name or alias")
-    dose = p.add_mutually_exclusive_group(required=True)
-    dose.add_argument("--target-mg", type=float, help="mass to dispense, mg")
-    dose.add_argument(
-        "--vials",
-        type=_vial_targets,
-        metavar="MG,MG,…",
-        help="a batch: these targets (mg) into the rack's vials in order, in one trip",
-    )
-    p.add_argument("--tolerance-mg", type=float, default=None, help="accepted |error| (default: lab file)")
+    p.add_argument("--target-mg", type=finite_float, required=True, help="mass to dispense, mg")
+    p.add_argument("--tolerance-mg", type=finite_float, default=None, help="accepted |error| (default: lab file)")
     p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode])
     p.add_argument("--label", default="", help="free text kept with the job")
-    p.add_argument("--seed", type=int, default=None, help="simulated lab seed")
+    p.add_argument("--seed", type=seed_int, default=None, help="simulated lab seed")
     p.add_argument("--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)")
     _client_args(p)
     p.set_defaults(func=_submit)
@@ -171,7 +169,7 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("refill", help="tell the daemon a source container was refilled (simulated lab)")
     p.add_argument("--material", required=True, help="powder name or alias")
-    p.add_argument("--mass-g", type=float, default=None, help="grams now in it (default: the lab file's fill)")
+    p.add_argument("--mass-g", type=finite_float, default=None, help="grams now in it (default: the lab file's fill)")
     _client_args(p)
     p.set_defaults(func=_refill)
 
@@ -197,23 +195,15 @@ def _print(args: argparse.Namespace, data: dict[str, Any], text: str) -> None:
     print(json.dumps(data) if args.json else text)
 
 
-def _vial_targets(text: str) -> list[float]:
-    """`--vials 15,20,15`: one positive finite target per vial."""
-    from powderbot.controller.cli.arg_types import finite_float
-
-    targets = [finite_float(part.strip()) for part in text.split(",")]
-    if any(t <= 0 for t in targets):
-        raise argparse.ArgumentTypeError(f"every vial's target must be positive, got {text!r}")
-    return targets
-
-
 def _submit(args: argparse.Namespace) -> int:
-    options = {"tolerance_mg": args.tolerance_mg, "mode": args.mode, "label": args.label, "seed": args.seed}
-    client = _client(args)
-    if args.vials is not None:
-        job = client.submit_batch(args.material, args.vials, **options)
-    else:
-        job = client.submit(args.material, args.target_mg, **options)
+    job = _client(args).submit(
+        args.material,
+        args.target_mg,
+        tolerance_mg=args.tolerance_mg,
+        mode=args.mode,
+        label=args.label,
+        seed=args.seed,
+    )
     _print(args, dict(job), job["id"])
     if args.wait:
         args.job = job["id"]
@@ -256,14 +246,7 @@ def _job_text(job: Job | dict[str, Any]) -> str:
     if job.get("outcome"):
         text += f", outcome {job['outcome']}"
     reason = job.get("note") or result.get("reason")
-    text += f"\n  {reason}" if reason else ""
-    for vial in result.get("vials", []):  # a batch: one line per vial
-        mass = "—" if vial["final_mg"] is None else f"{vial['final_mg']:.1f} mg"
-        error = "" if vial["error_mg"] is None else f" (error {vial['error_mg']:+.2f} mg)"
-        queued = f" as job {vial['queued_as']}" if vial.get("queued_as") else ""
-        text += f"\n  vial {vial['vial']} (rack {vial['rack']}): {vial['target_mg']:g} mg → {mass}{error}, "
-        text += f"{vial['status']}{queued}"
-    return text
+    return text + (f"\n  {reason}" if reason else "")
 
 
 def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int:

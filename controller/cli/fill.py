@@ -61,12 +61,28 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
+def check_overlay_path(path: Path) -> None:
+    """Before any work: an image format OpenCV can write, into a folder that exists."""
+    import cv2
+
+    if path.is_dir():
+        raise ConfigError(f"--overlay {path}: is a directory, not an image file")
+    if not cv2.haveImageWriter(str(path)):
+        raise ConfigError(
+            f"--overlay {path}: OpenCV cannot write {path.suffix or 'a file without suffix'}; use .png or .jpg"
+        )
+    if not path.parent.is_dir():
+        raise ConfigError(f"--overlay {path}: no such folder {path.parent}")
+
+
 def run(args: argparse.Namespace) -> int:
     import cv2
 
     from powderbot.controller.lab.config import load_lab
     from powderbot.models.fill import estimate_fill
 
+    if args.overlay is not None:
+        check_overlay_path(args.overlay)
     lab = load_lab(args.lab)
     image = read_image(args.image)
     spoon = parse_roi(args.spoon_roi, "--spoon-roi") if args.spoon_roi else lab.camera.spoon_roi.as_tuple()
@@ -86,8 +102,12 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"{args.image}: {exc}") from None
     if args.overlay is not None:
-        if not cv2.imwrite(str(args.overlay), render_overlay(image, estimate)):
-            raise ConfigError(f"{args.overlay}: could not write the overlay (is it a .png path?)")
+        try:
+            written = cv2.imwrite(str(args.overlay), render_overlay(image, estimate))
+        except cv2.error:
+            written = False
+        if not written:
+            raise ConfigError(f"--overlay {args.overlay}: could not write the overlay")
     print(json.dumps(_report(args, estimate, tau)) if args.json else _text(estimate, tau))
     return 0
 

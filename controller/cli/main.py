@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 from powderbot.controller.cli import (
     audio,
@@ -39,8 +40,15 @@ COMMANDS = [
 
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad usage is one line naming what is wrong (exit 2), not the usage block before it."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="powderbot",
         description=(
             "Weigh out milligrams of powder with a robot arm: adaptive scooping under visual "

@@ -12,6 +12,7 @@ import sys
 import threading
 from pathlib import Path
 
+from powderbot.controller.cli.arg_types import daemon_url, port_number, seed_int, token_args
 from powderbot.controller.cli.exit_codes import EXIT_OK
 from powderbot.controller.service.client import DEFAULT_URL, Client, DaemonUnavailable
 from powderbot.drivers.errors import ConfigError
@@ -30,16 +31,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--url",
-        default=os.environ.get("POWDERBOT_URL", DEFAULT_URL),
+        type=daemon_url,
+        default=os.environ.get("POWDERBOT_URL") or DEFAULT_URL,
         help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})",
     )
-    p.add_argument("--token", default=os.environ.get("POWDERBOT_TOKEN"), help="daemon token (default $POWDERBOT_TOKEN)")
+    token_args(p, default=os.environ.get("POWDERBOT_TOKEN") or None, fallback="$POWDERBOT_TOKEN")
     p.add_argument("--host", default="127.0.0.1", help="address the SiLA server binds (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"SiLA server port (default {DEFAULT_PORT})")
+    p.add_argument("--port", type=port_number, default=DEFAULT_PORT, help=f"SiLA server port (default {DEFAULT_PORT})")
     p.add_argument("--materials", type=Path, default=None, help="the daemon's --materials file, if it has one")
     p.add_argument("--name", default="powderbot", help="SiLA server name")
     p.add_argument("--uuid", default=None, help="SiLA server UUID (default: a new one each start)")
-    p.add_argument("--seed", type=int, default=None, help="simulated lab seed for every job (reproducible runs)")
+    p.add_argument("--seed", type=seed_int, default=None, help="simulated lab seed for every job (reproducible runs)")
     p.add_argument("--cert", type=Path, default=None, help="PEM certificate chain (with --key)")
     p.add_argument("--key", type=Path, default=None, help="PEM private key (with --cert)")
     p.add_argument(

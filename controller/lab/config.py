@@ -284,7 +284,13 @@ def load_lab(path: Path | str | None = None) -> LabConfig:
         return parse_lab(default_lab_text(), f"<builtin {DEFAULT_LAB}>")
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: lab file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: the lab file is a directory") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: the lab file is not UTF-8 text (binary?)") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the lab file: {exc.strerror or exc}") from None
     return parse_lab(text, str(p))

@@ -119,8 +119,11 @@ class Daemon:
         self._tasks: set[asyncio.Task[Any]] = set()
 
     # --- lifecycle -----------------------------------------------------------------------------
-    async def start(self) -> None:
-        """Recover from a crash (if any), bring the cell up (held again if it was held), take jobs."""
+    async def start(self, *, take_jobs: bool = True) -> None:
+        """Recover from a crash (if any), bring the cell up (held again if it was held), take jobs.
+
+        With `take_jobs=False` the queue waits for `take_jobs()`: the server calls it once its port
+        is bound, so a daemon that cannot listen never claims a queued job."""
         self._loop = asyncio.get_running_loop()
         loop = self._loop
 
@@ -143,7 +146,15 @@ class Daemon:
         if self.store.failure is not None:
             self._store_failed(self.store.failure)
         await self._db(self.store.drain)  # the crash record and the hold are on disk before any request
-        self._runner = loop.create_task(self._run_queue(), name="job-runner")
+        if take_jobs:
+            self.take_jobs()
+
+    def take_jobs(self) -> None:
+        """Start the queue runner (once, after `start`): from now on queued jobs run in order."""
+        if self._loop is None:
+            raise RuntimeError("Daemon.take_jobs() before Daemon.start()")
+        if self._runner is None:
+            self._runner = self._loop.create_task(self._run_queue(), name="job-runner")
         self._wake.set()
 
     async def _db(self, fn: Callable[..., T], *args: Any) -> T:

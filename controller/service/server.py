@@ -7,8 +7,10 @@ the arm retreated), its result stored, the HTTP streams closed, and the process 
 from __future__ import annotations
 
 import asyncio
+import errno
 import ipaddress
 import logging
+import os
 import signal
 import sys
 from dataclasses import dataclass
@@ -66,6 +68,17 @@ def check_exposure(host: str, token: str | None) -> None:
         raise ConfigError("the daemon token must be at least 16 characters")
 
 
+def listen_error(host: str, port: int, exc: BaseException) -> str:
+    """One line for a failed bind: which address, and the system's reason without asyncio's wrapping."""
+    code = getattr(exc, "errno", None)
+    if isinstance(code, int) and code > 0:
+        reason = os.strerror(code).lower()
+    else:  # a resolver error (negative errno) or the IDNA codec's
+        reason = getattr(exc, "strerror", None) or str(exc)
+    hint = " (another daemon? choose another --port)" if code == errno.EADDRINUSE else ""
+    return f"cannot listen on {host} port {port}: {reason}{hint}"
+
+
 async def serve(options: ServeOptions) -> int:
     """Run until SIGTERM/SIGINT; returns the exit status (0 after an orderly shutdown)."""
     lab = options.lab
@@ -91,13 +104,17 @@ async def serve(options: ServeOptions) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    await daemon.start()
+    await daemon.start(take_jobs=False)  # the queue starts only once the port is ours
     app = build_app(daemon, token=options.token, max_body_bytes=lab.daemon.max_body_bytes, lag=lag)
     runner = web.AppRunner(app, access_log=None, handle_signals=False)
     await runner.setup()
     try:
-        site = web.TCPSite(runner, options.host, options.port)
-        await site.start()
+        try:
+            await web.TCPSite(runner, options.host, options.port).start()
+        except (OSError, UnicodeError) as exc:  # port in use or not ours, an unknown host
+            await daemon.stop()  # nothing was claimed: the queue stays as it was
+            raise ConfigError(listen_error(options.host, options.port, exc)) from None
+        daemon.take_jobs()
         host, port = runner.addresses[0][:2]
         app[GUARD].bind(options.host, port)  # from now on only this address's Host is answered
         url = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"

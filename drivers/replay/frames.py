@@ -12,6 +12,8 @@ Three formats, chosen when recording:
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -160,7 +162,7 @@ class FrameReader:
                     depth = _paste(data, "depth", data["depth_regions"], depth_shape, np.uint16)
                     present = data["has_depth"]
                     self._depth = [d if p else None for d, p in zip(depth, present, strict=True)]
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated, not a zip
             raise FrameStoreError(f"{path}: not a readable frame store ({exc})") from None
 
 
