@@ -18,10 +18,10 @@ import math
 import random
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from powderbot.drivers.devices import Devices
-from powderbot.drivers.errors import ConfigError, DeviceFault, DeviceTimeout, ProtocolError
+from powderbot.drivers.errors import ConfigError, DeviceFault, DeviceTimeout, ProtocolError, format_validation_error
 from powderbot.drivers.protocols import (
     Arm,
     ArmState,
@@ -121,6 +121,8 @@ def parse_faults(text: str, seed: int = 0) -> FaultsConfig:
         values[key] = number
     try:
         return FaultsConfig(**values)
+    except ValidationError as exc:  # one line per bad field, not pydantic's multi-line report
+        raise ConfigError(format_validation_error("--faults", exc)) from None
     except ValueError as exc:
         raise ConfigError(f"--faults {text!r}: {exc}") from None
 

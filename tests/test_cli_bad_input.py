@@ -209,6 +209,10 @@ def test_replay_of_a_corrupt_frame_store_is_exit_2(
         (["submit", "--material", "sugar", "--target-mg", "nan"], "--target-mg"),
         (["submit", "--material", "sugar", "--target-mg", "15", "--seed", "-1"], "--seed"),
         (["refill", "--material", "sugar", "--mass-g", "inf"], "--mass-g"),
+        (["daemon", "--faults", "scale_silent=2"], "'scale_silent'"),
+        (["soak", "--faults", "arm_reflex=-0.5"], "'arm_reflex'"),
+        (["soak", "--seed", "-1"], "--seed"),
+        (["soak", "--time-limit-s", "nan"], "--time-limit-s"),
     ],
 )
 def test_bad_numbers_are_refused_before_anything_starts(

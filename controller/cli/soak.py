@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from powderbot.controller.cli.arg_types import positive_int
+from powderbot.controller.cli.arg_types import finite_float, positive_int, seed_int
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
 from powderbot.drivers.errors import ConfigError
 
@@ -28,9 +28,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument(
         "--faults", default="random", help="none, random, or kind=rate,… (kinds: drivers/faults.py; default random)"
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the jobs, the lab and the faults")
-    p.add_argument("--speedup", type=float, default=300.0, help="simulated seconds per wall second (default 300)")
-    p.add_argument("--time-limit-s", type=float, default=None, help="stop submitting after this many wall seconds")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the jobs, the lab and the faults")
+    p.add_argument(
+        "--speedup", type=finite_float, default=300.0, help="simulated seconds per wall second (default 300)"
+    )
+    p.add_argument(
+        "--time-limit-s", type=finite_float, default=None, help="stop submitting after this many wall seconds"
+    )
     p.add_argument("--lab", type=Path, default=None, help="lab file (must be fully simulated)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
     p.add_argument("--db", type=Path, default=None, help="keep the job store here (default: a temporary file)")
