@@ -280,3 +280,24 @@ def test_a_port_in_use_is_exit_2_naming_it_and_the_queued_job_stays_queued(
     job = store.get("waiting-job")
     store.close()
     assert job is not None and job["status"] == "queued" and job["started_at"] is None
+
+
+@pytest.mark.parametrize("command", [["scoopmodel", "eval"], ["scoopmodel", "train"]])
+def test_scoopmodel_without_its_data_file_is_exit_2(
+    command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing = tmp_path / "data.npz"
+    code, err = run_cli([*command, "--data", str(missing)], capsys)
+    assert code == 2
+    assert_one_line(err, "--data", str(missing), "scoopmodel data")
+
+
+def test_watch_of_a_job_the_daemon_does_not_have_is_exit_2_not_a_reconnect_loop(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from lab_processes import daemon
+
+    with daemon(tmp_path) as url:
+        code, err = run_cli(["watch", "--job", "no-such-job", "--url", url], capsys)
+    assert code == 2
+    assert_one_line(err, "404", "no-such-job")

@@ -295,7 +295,7 @@ WATCH_RECONNECT_S = 30.0  # how long `watch` keeps trying to get back to a daemo
 
 def _watch(args: argparse.Namespace) -> int:
     """Follow the event stream; if it breaks off, reconnect and resume after the last event seen."""
-    from powderbot.controller.service.client import DaemonUnavailable
+    from powderbot.controller.service.client import DaemonError, DaemonUnavailable
 
     client = _client(args)
     query = f"?job={args.job}" if args.job else ""
@@ -313,7 +313,7 @@ def _watch(args: argparse.Namespace) -> int:
                 if (status := _watch_event(client, args, kind, data)) is not None:
                     return status
         except DaemonUnavailable as exc:
-            if not connected:
+            if not connected or isinstance(exc, DaemonError):  # an answer (404: no such job) is final
                 raise
             deadline = deadline or time.monotonic() + WATCH_RECONNECT_S
             if time.monotonic() > deadline:

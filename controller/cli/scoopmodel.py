@@ -81,6 +81,14 @@ def _setup(args: argparse.Namespace):  # noqa: ANN202
     return ranges, {library.get(n).name: library.get(n) for n in names}
 
 
+def _need_file(path: Path | None, option: str, made_by: str) -> None:
+    """A missing input is one line saying which command makes it, not a FileNotFoundError traceback."""
+    from powderbot.drivers.errors import ConfigError
+
+    if path is not None and not path.is_file():
+        raise ConfigError(f"{option} {path}: no such file (made by `powderbot scoopmodel {made_by}`)")
+
+
 def _print(result: object, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, indent=2))
@@ -105,6 +113,7 @@ def _run_train(args: argparse.Namespace) -> int:
     from powderbot.models.training.scoopmodel.pipeline import learning_curve, train_and_export
     from powderbot.models.training.scoopmodel.train import TrainConfig
 
+    _need_file(args.data, "--data", "data")
     _, materials = _setup(args)
     config = TrainConfig(epochs=args.epochs, seed=args.seed)
     report = train_and_export(args.data, args.out, materials, config)
@@ -120,6 +129,9 @@ def _run_train(args: argparse.Namespace) -> int:
 def _run_eval(args: argparse.Namespace) -> int:
     from powderbot.models.training.scoopmodel.pipeline import evaluate_all
 
+    _need_file(args.data, "--data", "data")
+    _need_file(args.model, "--model", "train")
+    _need_file(args.learning_curve, "--learning-curve", "train --learning-curve")
     ranges, materials = _setup(args)
     curve = json.loads(args.learning_curve.read_text()) if args.learning_curve else None
     report = evaluate_all(args.data, args.model, materials, args.trials, args.seed, ranges, args.figures, curve)
