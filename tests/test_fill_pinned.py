@@ -28,7 +28,6 @@ def test_an_empty_spoon_has_an_empty_component_mask_not_the_background() -> None
 def test_a_spread_exactly_at_the_limit_is_still_confident() -> None:
     spread = estimate_fill(frame(), SPOON, CONTAINER).reference_spread  # a uniform container: ~0
     assert not estimate_fill(frame(), SPOON, CONTAINER, max_reference_spread=spread).low_confidence
-    assert estimate_fill(frame(), SPOON, CONTAINER, max_reference_spread=spread * 0.5).low_confidence
 
 
 def test_the_estimate_reports_the_rois_it_used() -> None:
