@@ -301,3 +301,39 @@ def test_watch_of_a_job_the_daemon_does_not_have_is_exit_2_not_a_reconnect_loop(
         code, err = run_cli(["watch", "--job", "no-such-job", "--url", url], capsys)
     assert code == 2
     assert_one_line(err, "404", "no-such-job")
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["sim", "scoop", "--material", "flour", "--seed", "-1"], "--seed"),
+        (["sim", "grid", "--seed", "-1"], "--seed"),
+        (["experiment", "grid-search", "--seed", "-1"], "--seed"),
+        (["audio", "dataset", "--seed", "-1"], "--seed"),
+    ],
+)
+def test_negative_seeds_are_usage_errors(argv: list[str], words: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = run_cli(argv, capsys)
+    assert code == 2
+    assert_one_line(err, words)
+
+
+def test_outputs_under_a_file_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder\n")
+    session = SESSIONS / "flour_over_then_ok"
+    code, err = run_cli(["replay", str(session), "--diagram", str(blocker / "chart.svg")], capsys)
+    assert code == 2
+    assert_one_line(err, "--diagram", "cannot write it")
+    code, err = run_cli(["experiment", "grid-search", "--out", str(blocker / "grid")], capsys)
+    assert code == 2
+    assert_one_line(err, "--out", "cannot make the folder")
+
+
+@pytest.mark.parametrize("command", [["audio", "eval"], ["audio", "train"]])
+def test_audio_without_its_dataset_is_exit_2(
+    command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, err = run_cli([*command, "--data", str(tmp_path / "none.npz")], capsys)
+    assert code == 2
+    assert_one_line(err, "--data", "audio dataset")

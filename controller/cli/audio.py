@@ -13,6 +13,8 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from powderbot.controller.cli.arg_types import seed_int
+
 DEFAULT_DATA = Path("runs/audio/dataset.npz")
 DEFAULT_HELDOUT = Path("runs/audio/heldout.npz")
 
@@ -23,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     ds = sub.add_parser("dataset", help="simulate pours and dosing steps heard by the simulated microphone")
     ds.add_argument("--clips-per-powder", type=int, default=400)
-    ds.add_argument("--seed", type=int, default=0)
+    ds.add_argument("--seed", type=seed_int, default=0)
     ds.add_argument("--materials", type=Path, default=None, help="TOML with extra [[material]] tables")
     ds.add_argument("--out", type=Path, default=DEFAULT_DATA)
     ds.add_argument(
@@ -41,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--epochs", type=int, default=60)
     tr.add_argument("--lr", type=float, default=3e-3)
     tr.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per network")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=seed_int, default=0)
     tr.add_argument("--json", action="store_true")
     tr.set_defaults(func=_run_train)
 
@@ -61,7 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per main network")
     ev.add_argument("--side-epochs", type=int, default=15, help="epochs in the cross-validation protocols")
     ev.add_argument("--side-seconds", type=float, default=60.0, help="wall-clock cap per side-protocol network")
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--seed", type=seed_int, default=0)
     ev.add_argument("--out-dir", type=Path, default=Path("runs/audio/eval"))
     ev.add_argument("--figures", type=Path, default=None, help="write audio_*.png here (docs/results)")
     ev.add_argument("--json", action="store_true", help="print the report (one rmse_mg per model) as JSON")
@@ -73,7 +75,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     po.add_argument("--trials", type=int, default=30)
     po.add_argument("--min-target-mg", type=float, default=1.0)
     po.add_argument("--max-target-mg", type=float, default=40.0)
-    po.add_argument("--seed", type=int, default=0)
+    po.add_argument("--seed", type=seed_int, default=0)
     po.add_argument("--figure", type=Path, default=None)
     po.add_argument("--json", action="store_true")
     po.set_defaults(func=_run_pour)
@@ -97,11 +99,20 @@ def _run_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _need_dataset(path: Path) -> None:
+    """A missing dataset is one line saying how to make it, not a FileNotFoundError traceback."""
+    from powderbot.drivers.errors import ConfigError
+
+    if not path.is_file():
+        raise ConfigError(f"--data {path}: no such file (made by `powderbot audio dataset`)")
+
+
 def _run_train(args: argparse.Namespace) -> int:
     from powderbot.models.training.audio.dataset import AudioDataset
     from powderbot.models.training.audio.evaluate import EMPTY_MG, rmse, split
     from powderbot.models.training.audio.train import MODELS, TrainConfig, export, fit
 
+    _need_dataset(args.data)
     ds = AudioDataset.load(args.data)
     tr, va, te = split(ds, args.seed)
     out: dict[str, dict[str, object]] = {}
@@ -129,6 +140,7 @@ def _run_eval(args: argparse.Namespace) -> int:
     from powderbot.models.training.audio.dataset import AudioDataset
     from powderbot.models.training.audio.train import MODELS, TrainConfig, export
 
+    _need_dataset(args.data)
     ds = AudioDataset.load(args.data)
     heldout = AudioDataset.load(args.heldout) if args.heldout.exists() else None
     report, fitted = evaluate.run_all(

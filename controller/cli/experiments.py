@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from powderbot.controller.cli.arg_types import seed_int
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -76,7 +77,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _common(p: argparse.ArgumentParser, workers: int, out: str) -> None:
     p.add_argument("--out", type=Path, default=Path(out), help=f"output folder (default {out})")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--workers", type=int, default=workers, help=f"worker processes (default {workers})")
     p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
@@ -95,7 +96,10 @@ def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[La
     library = library_with(args.materials)
     names = getattr(args, "powders", None)
     materials = [library.get(n) for n in names] if names else list(library.materials)
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: cannot make the folder: {exc.strerror or exc}") from None
     return lab, materials
 
 

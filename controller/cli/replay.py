@@ -91,8 +91,11 @@ def _draw(out: Path, report: ReplayReport) -> None:
     if fmt is None or fmt not in FORMATS:
         raise ConfigError(f"--diagram {out}: unknown suffix; use one of {', '.join(sorted(_SUFFIX_FORMAT))}")
     path = ["off", "idle", *report.result.state_trace]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(render(fmt, path=path, active=path[-1]))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(render(fmt, path=path, active=path[-1]))
+    except OSError as exc:
+        raise ConfigError(f"--diagram {out}: cannot write it: {exc.strerror or exc}") from None
 
 
 def _print(report: ReplayReport) -> None:

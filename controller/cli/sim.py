@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from powderbot.controller.cli.arg_types import seed_int
 from powderbot.controller.experiments.dem.cli import register_dem_commands
 from powderbot.drivers.errors import ConfigError
 
@@ -42,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     grid = sim_sub.add_parser("grid", help="scooped mass against θ, D and L per powder (Fig. 3), CSV + PNG")
     grid.add_argument("--out", type=Path, default=Path("out/grid"), help="output folder (default out/grid)")
     grid.add_argument("--trials", type=int, default=5)
-    grid.add_argument("--seed", type=int, default=0)
+    grid.add_argument("--seed", type=seed_int, default=0)
     grid.add_argument("--lab", type=Path, default=None)
     grid.add_argument("--materials", type=Path, default=None)
     grid.set_defaults(func=_run_grid)
@@ -52,7 +53,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--material", required=True, help="powder name or alias (e.g. flour, NaCl, sand)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
     p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
