@@ -15,7 +15,7 @@ from typing import Any
 import aiohttp
 import jsonschema_rs
 import pytest
-from test_daemon import WAIT_S, DaemonProcess, finished, get, in_dispense, open_stream, post
+from test_daemon import WAIT_S, DaemonProcess, EventStream, finished, get, in_dispense, open_stream, post
 
 from powderbot.controller.lab.config import load_lab
 
@@ -269,4 +269,35 @@ async def test_kill_9_mid_batch_keeps_the_vials_done_and_queues_the_ones_not_sta
     assert remainder["finished_at"] <= after["started_at"]
     assert [v["rack"] for v in remainder["result"]["vials"]] == [3]
     assert transfer_targets(await events(http, d, remainder_id)) == [RACK[3]]
+    assert d.terminate() == 0
+
+
+async def _replayed_stream(http: aiohttp.ClientSession, d: DaemonProcess) -> EventStream:
+    """The event stream from the first stored event on (a job may end before a new stream subscribes)."""
+    response = await http.get(f"{d.url}/events?after=0", headers=d.headers(), timeout=aiohttp.ClientTimeout(total=None))
+    assert response.status == 200
+    return EventStream(response)
+
+
+async def test_sigterm_mid_batch_leaves_the_vials_not_started_queued_for_the_next_start(
+    tmp_path: Path, http: aiohttp.ClientSession
+) -> None:
+    d = DaemonProcess(tmp_path, speedup=30.0).start()
+    stream = await open_stream(http, d)
+    batch = await submit_batch(http, d, material="sugar", vials=[{"target_mg": 15.0}] * 3, seed=6)
+    await stream.until(vial_started(1))
+    await stream.until(in_dispense)
+    assert d.terminate() == 0
+    stream.response.close()
+
+    d.start()
+    job = await get(http, d, f"/jobs/{batch}")
+    assert (job["status"], job["outcome"]) == ("aborted", "aborted") and "daemon shutdown" in job["note"]
+    assert [v["status"] for v in job["result"]["vials"]] == ["done", "aborted", "queued"]
+    remainder_id = job["result"]["remainder"]
+    assert remainder_id in job["note"]
+    await (await _replayed_stream(http, d)).until(finished(remainder_id))  # a clean shutdown leaves the cell idle
+    remainder = await get(http, d, f"/jobs/{remainder_id}")
+    assert remainder["status"] == "done" and remainder["request"]["first_vial"] == 2
+    assert transfer_targets(await events(http, d, remainder_id)) == [RACK[2]]
     assert d.terminate() == 0
