@@ -48,7 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.set_defaults(func=_run_eval)
 
     jobs = sub.add_parser("jobs", help="whole weighings: scoop attempts and robot time, CEM planner vs Algorithm 2")
-    jobs.add_argument("--seeds", type=int, default=4, help="jobs per powder and method (seeds 1..N, default 4)")
+    jobs.add_argument("--seeds", type=int, default=4, help="jobs per powder and method (default 4)")
+    jobs.add_argument("--first-seed", type=int, default=1, help="seeds first..first+N-1 (default 1)")
     jobs.add_argument("--target-mg", type=float, default=15.0)
     jobs.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     _common(jobs)
@@ -132,9 +133,14 @@ def _run_eval(args: argparse.Namespace) -> int:
     _need_file(args.data, "--data", "data")
     _need_file(args.model, "--model", "train")
     _need_file(args.learning_curve, "--learning-curve", "train --learning-curve")
+    from powderbot.drivers.lab.materials import library_with
+
     ranges, materials = _setup(args)
     curve = json.loads(args.learning_curve.read_text()) if args.learning_curve else None
-    report = evaluate_all(args.data, args.model, materials, args.trials, args.seed, ranges, args.figures, curve)
+    trained = {m.name: m for m in library_with(args.materials).materials}
+    report = evaluate_all(
+        args.data, args.model, materials, args.trials, args.seed, ranges, args.figures, curve, trained
+    )
     _print(report, args.json)
     return 0
 
@@ -148,7 +154,8 @@ def _run_jobs(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seeds must be at least 1, got {args.seeds}")
     lab = load_lab(args.lab)
     _, materials = _setup(args)
-    report = run_jobs(lab, list(materials.values()), range(1, args.seeds + 1), args.target_mg, progress=not args.json)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    report = run_jobs(lab, list(materials.values()), seeds, args.target_mg, progress=not args.json)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2))

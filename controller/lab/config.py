@@ -59,7 +59,7 @@ class ScoopConfig(Strict):
     # scoop model; Algorithm 2's fill check still judges it (docs/scoopmodel.md).
     planner: Literal["algorithm2", "cem"] = "algorithm2"
     planner_model: str = "builtin:scoopmodel.onnx"  # or a path, relative to the lab file
-    planner_load_factor: float = Field(default=2.0, ge=1.0, le=20.0)  # first goal: this × the target
+    planner_load_factor: float = Field(default=3.0, ge=1.0, le=20.0)  # first goal: this × the target (measured)
     planner_goal_step_max: float = Field(default=2.0, gt=1.0, le=10.0)  # most a fill verdict changes the goal
 
     @model_validator(mode="after")

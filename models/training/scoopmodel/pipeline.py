@@ -60,13 +60,16 @@ def evaluate_all(
     ranges: ActionRanges,
     figures: Path | None,
     learning: list[dict] | None = None,
+    trained: dict[str, Material] | None = None,
 ) -> dict:
     """RMSE vs baseline on the test split, then planned-scoop error per powder with CEM on the model and
-    on the baseline. Goals are drawn between the 20th and 80th percentile of that powder's training scoops."""
+    on the baseline. Goals are drawn between the 20th and 80th percentile of that powder's training scoops
+    (all training scoops for a held-out powder). `trained`: the data's powders, for the RMSE part, when
+    `materials` names held-out ones only (default: `materials`)."""
     data = ScoopDataset.load(data_path)
     tr, te = ev.split(data, seed)
     model = ScoopModel(model_path)
-    report = ev.evaluate_model(model, tr, te, materials)
+    report = ev.evaluate_model(model, tr, te, trained or materials)
     payload = ev.payloads_mg(tr)
     planned = []
     for name, material in materials.items():
