@@ -127,9 +127,16 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     from powderbot.controller.modes import Mode
 
-    p = subparsers.add_parser("submit", help="queue a weighing job on a running daemon")
+    p = subparsers.add_parser("submit", help="queue a weighing job (or a batch, --vials) on a running daemon")
     p.add_argument("--material", required=True, help="powder name or alias")
-    p.add_argument("--target-mg", type=finite_float, required=True, help="mass to dispense, mg")
+    dose = p.add_mutually_exclusive_group(required=True)
+    dose.add_argument("--target-mg", type=finite_float, help="mass to dispense, mg")
+    dose.add_argument(
+        "--vials",
+        type=_vial_targets,
+        metavar="MG,MG,…",
+        help="a batch: these targets (mg) into the rack's vials in order, in one trip",
+    )
     p.add_argument("--tolerance-mg", type=finite_float, default=None, help="accepted |error| (default: lab file)")
     p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode])
     p.add_argument("--label", default="", help="free text kept with the job")
@@ -195,15 +202,21 @@ def _print(args: argparse.Namespace, data: dict[str, Any], text: str) -> None:
     print(json.dumps(data) if args.json else text)
 
 
+def _vial_targets(text: str) -> list[float]:
+    """`--vials 15,20,15`: one positive finite target per vial."""
+    targets = [finite_float(part.strip()) for part in text.split(",")]
+    if any(t <= 0 for t in targets):
+        raise argparse.ArgumentTypeError(f"every vial's target must be positive, got {text!r}")
+    return targets
+
+
 def _submit(args: argparse.Namespace) -> int:
-    job = _client(args).submit(
-        args.material,
-        args.target_mg,
-        tolerance_mg=args.tolerance_mg,
-        mode=args.mode,
-        label=args.label,
-        seed=args.seed,
-    )
+    options = {"tolerance_mg": args.tolerance_mg, "mode": args.mode, "label": args.label, "seed": args.seed}
+    client = _client(args)
+    if args.vials is not None:
+        job = client.submit_batch(args.material, args.vials, **options)
+    else:
+        job = client.submit(args.material, args.target_mg, **options)
     _print(args, dict(job), job["id"])
     if args.wait:
         args.job = job["id"]
@@ -246,7 +259,14 @@ def _job_text(job: Job | dict[str, Any]) -> str:
     if job.get("outcome"):
         text += f", outcome {job['outcome']}"
     reason = job.get("note") or result.get("reason")
-    return text + (f"\n  {reason}" if reason else "")
+    text += f"\n  {reason}" if reason else ""
+    for vial in result.get("vials", []):  # a batch: one line per vial
+        mass = "—" if vial["final_mg"] is None else f"{vial['final_mg']:.1f} mg"
+        error = "" if vial["error_mg"] is None else f" (error {vial['error_mg']:+.2f} mg)"
+        queued = f" as job {vial['queued_as']}" if vial.get("queued_as") else ""
+        text += f"\n  vial {vial['vial']} (rack {vial['rack']}): {vial['target_mg']:g} mg → {mass}{error}, "
+        text += f"{vial['status']}{queued}"
+    return text
 
 
 def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int:
