@@ -13,7 +13,7 @@ import pytest
 from powderbot.controller import motions
 from powderbot.controller.cli.main import main
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.config import LabConfig, default_lab_text, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.surface import bed_surface
 from powderbot.controller.policies import load_policy
@@ -170,3 +170,14 @@ def test_scoopmodel_jobs_compares_the_methods_on_the_same_seed(tmp_path: Path) -
     assert set(rows) == {"algorithm2", "algorithm2-bed", "cem"}
     assert all(r["jobs"] == 1 and r["mean_scoop_attempts"] >= 1 and r["mean_robot_s"] > 0 for r in rows.values())
     assert {j["seed"] for j in report["jobs"]} == {1}
+
+
+def test_the_lab_files_scoop_planner_setting_is_honoured(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    source = default_lab_text()
+    assert 'planner = "algorithm2"' in source
+    lab_file = tmp_path / "lab.toml"
+    lab_file.write_text(source.replace('planner = "algorithm2"', 'planner = "cem"'), encoding="utf-8")
+    args = ["weigh", "--material", "NaCl", "--target-mg", "20", "--mode", "fixed-high", "--lab", str(lab_file),
+            "--db", str(tmp_path / "r.sqlite")]  # fmt: skip
+    assert main(args) == 2 and "fixed stroke" in capsys.readouterr().err  # the lab file asked for the planner
+    assert main([*args, "--scoop-planner", "algorithm2", "--quiet"]) in (0, 1)  # the flag overrides it
