@@ -301,3 +301,74 @@ async def test_sigterm_mid_batch_leaves_the_vials_not_started_queued_for_the_nex
     assert remainder["status"] == "done" and remainder["request"]["first_vial"] == 2
     assert transfer_targets(await events(http, d, remainder_id)) == [RACK[2]]
     assert d.terminate() == 0
+
+
+# --- rebuilding a batch from its events (the crash record), in process -----------------------------
+def _event(kind: str, at: float, **data: Any) -> dict[str, Any]:
+    return {"seq": int(at * 10), "at": at, "kind": kind, "data": data}
+
+
+def _vial_events(vial: int, at: float, *, closed: bool, dispensed: bool) -> list[dict[str, Any]]:
+    started = _event("job_started", at, material="sugar", target_mg=15.0, **({"vial": vial} if vial else {}))
+    out = [started, _event("transition", at + 1, state="execute_transfer")]
+    if dispensed:
+        out += [
+            _event("transition", at + 2, state="execute_dispense_prepare"),
+            _event(
+                "dispense_step",
+                at + 3,
+                index=1,
+                raw_action=[0.5, 0.5],
+                incline_deg=1.0,
+                pitch_deg=11.0,
+                shake_mm=5.0,
+                reading_mg=14.6,
+                error_mg=-0.4,
+                duration_s=3.0,
+            ),
+        ]
+    if closed:
+        out.append(_event("job_result", at + 4, outcome="ok", final_mg=14.6, error_mg=-0.4, reason="", vial=vial))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("open_vial", "fates", "first_queued"),
+    [
+        ("dispensing", ["done", "done", "interrupted", "queued"], 3),  # powder may be in vial 2: not redone
+        ("scooping", ["done", "done", "queued", "queued"], 2),  # vial 2 never reached dispensing: redone
+        (None, ["done", "done", "queued", "queued"], 2),  # died between vials 1 and 2
+    ],
+)
+def test_an_interrupted_batch_keeps_the_closed_vials_and_queues_from_the_first_not_dosed(
+    open_vial: str | None, fates: list[str], first_queued: int
+) -> None:
+    from powderbot.controller.service.batch import BatchRequest, VialSpec
+    from powderbot.controller.service.recovery import interrupted_batch
+
+    batch = BatchRequest.of("sugar", [VialSpec(15.0)] * 4, first_vial=1)
+    events = _vial_events(0, 0.0, closed=True, dispensed=True) + _vial_events(1, 10.0, closed=True, dispensed=True)
+    if open_vial is not None:
+        events += _vial_events(2, 20.0, closed=False, dispensed=open_vial == "dispensing")
+    record, remainder = interrupted_batch(batch, events, LAB.dispense.tolerance_mg)
+    assert [v["status"] for v in record.vials] == fates
+    assert [v["rack"] for v in record.vials] == [1, 2, 3, 4]
+    assert record.outcome.value == "fault" and record.reason.startswith("interrupted: the daemon stopped")
+    assert ("after vial 1 ended" in record.reason) == (open_vial is None)
+    assert remainder is not None and remainder.remainder_of == batch.id
+    assert remainder.first_vial == 1 + first_queued and len(remainder.vials) == 4 - first_queued
+    assert record.remainder == remainder.id
+    assert [v["final_mg"] for v in record.vials[:2]] == [14.6, 14.6]
+
+
+def test_a_batch_interrupted_before_its_first_vial_queues_every_vial_and_one_finished_queues_none() -> None:
+    from powderbot.controller.service.batch import BatchRequest, VialSpec
+    from powderbot.controller.service.recovery import interrupted_batch
+
+    batch = BatchRequest.of("sugar", [VialSpec(15.0), VialSpec(20.0)])
+    record, remainder = interrupted_batch(batch, [_event("job_status", 0.0, status="running")], 2.0)
+    assert remainder is not None and remainder.first_vial == 0 and [v.target_mg for v in remainder.vials] == [15, 20]
+    assert [v["status"] for v in record.vials] == ["queued", "queued"]
+    done = _vial_events(0, 0.0, closed=True, dispensed=True) + _vial_events(1, 10.0, closed=True, dispensed=True)
+    record, remainder = interrupted_batch(batch, done, 2.0)
+    assert remainder is None and [v["status"] for v in record.vials] == ["done", "done"]

@@ -81,6 +81,8 @@ def interrupted_batch(
     remainder = batch.remainder(start) if start is not None and start < len(batch.vials) else None
     last = results[-1].state_trace[-1] if results[-1].state_trace else "starting"
     reason = f"interrupted: the daemon stopped while vial {len(results) - 1} was in {last}"
+    if not open_vial:
+        reason = f"interrupted: the daemon stopped after vial {len(results) - 1} ended"
     if remainder is not None:
         reason += f"; {len(remainder.vials)} vial(s) queued as job {remainder.id}"
     record = batch_record(batch, results, Outcome.FAULT, reason, start, remainder, interrupted=open_vial)
