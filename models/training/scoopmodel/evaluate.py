@@ -169,6 +169,8 @@ def plot_learning_curve(curve: list[dict[str, float]], path: Path) -> None:
     axes[1].plot(n, [c["unchanged_h_rmse_mm"] for c in curve], ":", label="surface unchanged")
     axes[1].set(xlabel="training samples", ylabel="H′ RMSE (mm)", xscale="log")
     for ax in axes:
+        ax.minorticks_off()  # log-scale minor labels collide at these few sizes
+        ax.set_xticks(n, [str(k) for k in n])
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     fig.tight_layout()
