@@ -337,3 +337,25 @@ def test_audio_without_its_dataset_is_exit_2(
     code, err = run_cli([*command, "--data", str(tmp_path / "none.npz")], capsys)
     assert code == 2
     assert_one_line(err, "--data", "audio dataset")
+
+
+def test_weigh_record_into_a_file_is_exit_2_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "not-a-folder"
+    target.write_text("keep me")
+    code, err = run_cli(["weigh", "--material", "sugar", "--target-mg", "15", "--record", str(target)], capsys)
+    assert code == 2
+    assert_one_line(err, "--record", "is a file")
+    assert target.read_text() == "keep me"
+
+
+def test_a_session_writer_refuses_a_file_or_an_uncreatable_folder_by_name(tmp_path: Path) -> None:
+    from powderbot.drivers.replay.session import SessionError, SessionWriter
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(SessionError, match="file: is a file"):
+        SessionWriter(blocker, {})
+    with pytest.raises(SessionError, match="cannot create the session folder"):
+        SessionWriter(blocker / "inside", {})  # a folder under a file

@@ -136,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--vials {args.vials}: the lab file lists {len(lab.locations.vials)} ([locations] vials)")
     if args.vials > 1 and args.record is not None:
         raise ConfigError("--record records one job: leave out --vials")
+    if args.record is not None and args.record.exists() and not args.record.is_dir():
+        raise ConfigError(f"--record {args.record}: is a file; record into a folder (new, or empty)")
     _check_planner(lab, request, args)
     if args.container_mass_g is not None and args.container_mass_g <= 0:
         raise ConfigError(f"--container-mass-g must be positive, got {args.container_mass_g}")

@@ -107,9 +107,14 @@ class SessionWriter:
 
     def __init__(self, folder: Path, manifest: dict[str, Any]) -> None:
         self.folder = folder
+        if folder.exists() and not folder.is_dir():
+            raise SessionError(f"{folder}: is a file; record into a folder (new, or empty)")
         if (folder / CALLS).exists():
             raise SessionError(f"{folder}: already holds a session; record into an empty folder")
-        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SessionError(f"{folder}: cannot create the session folder ({exc.strerror})") from None
         self.manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, **manifest, "complete": False}
         self._write_manifest()
         self._calls: IO[str] | None = (folder / CALLS).open("w", encoding="utf-8")
