@@ -111,6 +111,11 @@ def test_the_weighing_chart_explains_a_fault_mid_dispense_as_the_fault_edge() ->
         ),
         (_chart((StateSpec("a"),), (TransitionSpec("go", "a", "a", after=("trigger",)),)), r"clash .*\['trigger'\]"),
         (_chart((StateSpec("a"),), (TransitionSpec("go", "a", "a", unless=("go",)),)), r"clash .*\['go'\]"),
+        (_chart((StateSpec("a"),), (TransitionSpec("go", "a", "a", before=("state",)),)), r"clash .*\['state'\]"),
+        (
+            _chart((StateSpec("a"),), (TransitionSpec("go", "a", "a", before=("get_graph",)),)),
+            r"clash .*\['get_graph'\]",
+        ),
     ],
 )
 def test_validate_names_each_malformed_declaration(chart: Statechart, message: str) -> None:
@@ -122,6 +127,9 @@ def test_validate_reports_every_problem_at_once_and_passes_a_good_chart() -> Non
     chart = _chart((StateSpec("Bad", done="x"), StateSpec("b")), (TransitionSpec("go", "b", "c"),))
     with pytest.raises(ValueError) as info:
         validate(chart)
-    assert str(info.value).count("; ") == 2  # the name, the done event without activity, the unknown state
+    assert str(info.value) == (
+        "statechart 'tiny': state name 'Bad' must be camelCase letters/digits (no '_'); "
+        "Bad: a done event needs an activity; transition go: unknown state 'c'"
+    )
     validate(TINY)
     validate(WEIGHING)
