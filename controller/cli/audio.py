@@ -13,7 +13,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from powderbot.controller.cli.arg_types import seed_int
+from powderbot.controller.cli.arg_types import positive_int, seed_int
 
 DEFAULT_DATA = Path("runs/audio/dataset.npz")
 DEFAULT_HELDOUT = Path("runs/audio/heldout.npz")
@@ -59,6 +59,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="side protocols besides the all-powder one (default: all three)",
     )
     ev.add_argument("--lomo", action="append", default=None, help="powders to hold out (default: every powder)")
+    ev.add_argument(
+        "--curve-size",
+        action="append",
+        type=positive_int,
+        default=None,
+        help="training clips per learning-curve point (repeatable; default: 125, 500, 1000)",
+    )
     ev.add_argument("--epochs", type=int, default=60, help="epochs of the main models")
     ev.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per main network")
     ev.add_argument("--side-epochs", type=int, default=15, help="epochs in the cross-validation protocols")
@@ -152,6 +159,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         quick_cfg=TrainConfig(max_epochs=args.side_epochs, patience=5, max_seconds=args.side_seconds,
                               seed=args.seed),
         lomo=args.lomo,
+        sizes=tuple(sorted(set(args.curve_size))) if args.curve_size else evaluate.CURVE_SIZES,
         protocols=("all", *(args.protocol or ("lolo", "lomo", "curve"))),
     )
     args.out_dir.mkdir(parents=True, exist_ok=True)

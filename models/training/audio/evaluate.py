@@ -24,6 +24,7 @@ from powderbot.models.training.audio.train import MODELS, Fitted, TrainConfig, f
 
 EMPTY_MG = 0.05  # a clip is empty if less than this fell (below the balance's 0.1 mg readability)
 MASS_LEVELS_MG = ((EMPTY_MG, 2.0), (2.0, 10.0), (10.0, 1e9))
+CURVE_SIZES = (125, 500, 1000)  # training clips per learning-curve point (`--curve-size` overrides)
 
 
 def rmse(a: np.ndarray, b: np.ndarray) -> float:
@@ -174,7 +175,10 @@ def learning_curve(
     rng = np.random.default_rng(cfg.seed + 1)
     order = rng.permutation(tr)
     for size in sizes:
-        if size > len(order):
+        if size > len(order):  # said, not silently dropped: the caller asked for this point
+            note = f"learning curve n={size} skipped: the training set has only {len(order)} clips"
+            report.notes.append(note)
+            log(note)
             continue
         report.learning_curve[str(size)] = {}
         for name in models:
@@ -215,7 +219,7 @@ def run_all(
     models: tuple[str, ...] = MODELS,
     quick_cfg: TrainConfig | None = None,
     lomo: list[str] | None = None,
-    sizes: tuple[int, ...] = (125, 500, 1000),
+    sizes: tuple[int, ...] = CURVE_SIZES,
     protocols: tuple[str, ...] = ("all", "lolo", "lomo", "curve"),
 ) -> tuple[Report, dict[str, Fitted]]:
     report = Report()

@@ -1,0 +1,72 @@
+"""`powderbot audio eval --curve-size`: the learning curve's points reach the protocol, and a point
+larger than the training set is said, not silently dropped (ridge only: no torch needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from powderbot.controller.cli.main import main
+from powderbot.models.audio import features as F
+from powderbot.models.training.audio import evaluate
+from powderbot.models.training.audio.dataset import AudioDataset
+from powderbot.models.training.audio.train import TrainConfig
+
+
+def _dataset(n_per_powder: int = 40, frames: int = 6) -> AudioDataset:
+    """Two powders whose summed band energy is the mass: the summed ridge can learn it."""
+    rng = np.random.default_rng(0)
+    n = 2 * n_per_powder
+    mass = rng.uniform(0.0, 20.0, n).astype(np.float32)
+    x = rng.normal(0.0, 0.01, (n, frames, F.N_BANDS)).astype(np.float32)
+    x[:, :, 0] += mass[:, None] / frames
+    cum = np.cumsum(np.repeat(mass[:, None] / frames, frames, axis=1), axis=1)
+    material = np.repeat(np.arange(2, dtype=np.int16), n_per_powder)
+    kind = np.array(["pour", "step"] * n_per_powder)
+    return AudioDataset(x, mass, cum, material, kind, ["a", "b"])
+
+
+def test_learning_curve_runs_each_size_and_notes_one_beyond_the_training_set() -> None:
+    ds = _dataset()
+    report = evaluate.Report()
+    logged: list[str] = []
+    evaluate.learning_curve(ds, ("sum_ridge",), TrainConfig(seed=0), report, logged.append, (10, 56, 57))
+    # 70 % of 40 clips per powder = 28 per powder, 56 in all: 57 is one too many, 56 would fit
+    assert sorted(report.learning_curve, key=int) == ["10", "56"]
+    assert all(np.isfinite(v["sum_ridge"]) for v in report.learning_curve.values())
+    assert report.notes == ["learning curve n=57 skipped: the training set has only 56 clips"]
+    assert report.notes[0] in logged
+
+
+def test_curve_size_reaches_the_protocol_sorted_and_deduplicated(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = tmp_path / "d.npz"
+    np.savez(data, x=np.zeros((1, 1, 1)), mass_mg=np.zeros(1), cum_mg=np.zeros((1, 1)),
+             material=np.zeros(1, np.int16), kind=np.array(["pour"]), material_names=np.array(["a"]))
+    seen: dict[str, Any] = {}
+
+    def fake_run_all(*args: Any, **kwargs: Any) -> Any:
+        seen.update(kwargs)
+        raise KeyboardInterrupt  # stop before training and writing anything
+
+    monkeypatch.setattr(evaluate, "run_all", fake_run_all)
+    argv = ["audio", "eval", "--data", str(data), "--heldout", str(tmp_path / "none.npz"),
+            "--out-dir", str(tmp_path / "out"), "--protocol", "curve"]
+    main([*argv, "--curve-size", "1960", "--curve-size", "125", "--curve-size", "1960"])
+    assert seen["sizes"] == (125, 1960)
+    assert seen["protocols"] == ("all", "curve")
+    main(argv)
+    assert seen["sizes"] == evaluate.CURVE_SIZES
+
+
+@pytest.mark.parametrize("bad", ["0", "-5", "many"])
+def test_curve_size_must_be_a_positive_integer(bad: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["audio", "eval", "--curve-size", bad])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--curve-size" in err and bad in err
