@@ -88,6 +88,26 @@ def test_sbi_free_text_replies_are_stripped_and_fault_lines_in_them_raise() -> N
     _refused(sbi_codec.parse_text, b"\xfe\r\n", ProtocolError, "non-ASCII")
 
 
+
+def test_sbi_lines_as_the_emulator_prints_them() -> None:
+    assert sbi_codec.format_weight(1234.0) == b"N     +    1.234 g  \r\n"  # defaults: g, 3 decimals, stable, ID N
+    assert sbi_codec.format_weight(12.0, stable=False, question_mark=True) == b"?N     +    0.012    \r\n"
+    assert sbi_codec.format_weight(12.0, stable=False) == b"N     +    0.012    \r\n"
+    assert sbi_codec.format_weight(12.0, question_mark=True) == b"N     +    0.012 g  \r\n"  # only unstable lines
+    assert sbi_codec.format_weight(0.0)[6:7] == b"+" and sbi_codec.format_weight(-12.0)[6:7] == b"-"
+    assert sbi_codec.format_weight(9999999.0) == b"N     + 9999.999 g  \r\n"  # exactly the 8-character field
+    with pytest.raises(ValueError, match="does not fit the 8-character SBI value field"):
+        sbi_codec.format_weight(10000000.0)
+    assert sbi_codec.format_status("High") == b"Stat         High   \r\n"
+    with pytest.raises(ScaleOverload):
+        sbi_codec.parse_line(sbi_codec.format_status("High"))
+
+
+def test_sbi_an_unstable_line_needs_a_mass_unit_to_fall_back_on() -> None:
+    with pytest.raises(ValueError, match="default_unit must be mg, g or kg, got 'lb'"):
+        sbi_codec.parse_line(b"N     +    0.012    \r\n", default_unit="lb")
+    assert sbi_codec.parse_line(b"N     +    12.00    \r\n", default_unit="mg").mass_mg == pytest.approx(12.0)  # type: ignore[union-attr]
+
 # --- Mettler Toledo MT-SICS ------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("line", "error", "quoted"),
