@@ -16,17 +16,17 @@ from powderbot.models.training.audio.dataset import AudioDataset
 from powderbot.models.training.audio.train import TrainConfig
 
 
-def _dataset(n_per_powder: int = 40, frames: int = 6) -> AudioDataset:
-    """Two powders whose summed band energy is the mass: the summed ridge can learn it."""
+def _dataset(n_per_powder: int = 40, frames: int = 6, powders: int = 2) -> AudioDataset:
+    """Powders whose summed band energy is the mass: the summed ridge can learn it."""
     rng = np.random.default_rng(0)
-    n = 2 * n_per_powder
+    n = powders * n_per_powder
     mass = rng.uniform(0.0, 20.0, n).astype(np.float32)
     x = rng.normal(0.0, 0.01, (n, frames, F.N_BANDS)).astype(np.float32)
     x[:, :, 0] += mass[:, None] / frames
     cum = np.cumsum(np.repeat(mass[:, None] / frames, frames, axis=1), axis=1)
-    material = np.repeat(np.arange(2, dtype=np.int16), n_per_powder)
-    kind = np.array(["pour", "step"] * n_per_powder)
-    return AudioDataset(x, mass, cum, material, kind, ["a", "b"])
+    material = np.repeat(np.arange(powders, dtype=np.int16), n_per_powder)
+    kind = np.array(["pour", "step"] * (n // 2))
+    return AudioDataset(x, mass, cum, material, kind, [f"p{i}" for i in range(powders)])
 
 
 def test_learning_curve_runs_each_size_and_notes_one_beyond_the_training_set() -> None:
@@ -70,3 +70,22 @@ def test_curve_size_must_be_a_positive_integer(bad: str, capsys: pytest.CaptureF
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "--curve-size" in err and bad in err
+
+
+def test_leave_one_level_out_folds_hold_out_disjoint_mass_ranges_with_a_baseline() -> None:
+    ds = _dataset(n_per_powder=100, powders=1)  # folds are per-powder percentiles: one powder
+    report = evaluate.Report()
+    evaluate.leave_one_level_out(ds, ("sum_ridge",), TrainConfig(seed=0), report, lambda _: None)
+    rows = report.leave_one_level_out_folds
+    assert len(rows) == 5
+    nonempty = int((ds.mass_mg > evaluate.EMPTY_MG).sum())
+    assert sum(r["clips"] for r in rows) == nonempty  # every non-empty clip is tested exactly once
+    for lower, upper in zip(rows, rows[1:], strict=False):
+        assert lower["max_mg"] <= upper["min_mg"]  # fold k+1 holds out heavier clips than fold k
+    # the extremes are extrapolation: the training mean is far off there, close in the middle fold
+    assert rows[-1]["mean_of_training"] > 3 * rows[2]["mean_of_training"]
+    assert rows[0]["mean_of_training"] > 3 * rows[2]["mean_of_training"]
+    assert report.leave_one_level_out["sum_ridge"] == pytest.approx(np.mean([r["sum_ridge"] for r in rows]))
+    assert report.baseline_rmse_mg["lolo_mean_of_training"] == pytest.approx(
+        np.mean([r["mean_of_training"] for r in rows])
+    )

@@ -58,6 +58,8 @@ class Report:
     empty_mean_estimate_mg: dict[str, float] = field(default_factory=dict)
     baseline_rmse_mg: dict[str, float] = field(default_factory=dict)
     leave_one_level_out: dict[str, float] = field(default_factory=dict)
+    # per fold: its held-out mass range, clip count, each model's RMSE and the training-mean baseline
+    leave_one_level_out_folds: list[dict[str, float]] = field(default_factory=list)
     leave_one_material_out: dict[str, dict[str, float]] = field(default_factory=dict)
     heldout_powders: dict[str, dict[str, float]] = field(default_factory=dict)
     learning_curve: dict[str, dict[str, float]] = field(default_factory=dict)
@@ -118,15 +120,25 @@ def leave_one_level_out(
         edges = np.percentile(ds.mass_mg[idx], np.linspace(0, 100, folds + 1))
         fold[idx] = np.clip(np.searchsorted(edges, ds.mass_mg[idx], side="right") - 1, 0, folds - 1)
     errs: dict[str, list[float]] = {n: [] for n in models}
+    base: list[float] = []
     rng = np.random.default_rng(cfg.seed)
     for k in range(folds):
         rest = rng.permutation(np.flatnonzero(fold != k))
         va, tr, te = rest[: len(rest) // 7], rest[len(rest) // 7 :], np.flatnonzero(fold == k)
+        y, ytr = ds.mass_mg[te], ds.mass_mg[tr]
+        # what a model that learnt nothing of the held-out level says: the training mean (non-empty)
+        base.append(rmse(np.full(len(te), ytr[ytr > EMPTY_MG].mean()), y))
+        row = {"min_mg": float(y.min()), "max_mg": float(y.max()), "clips": float(len(te)),
+               "mean_of_training": base[-1]}
         for name in models:
             f = _fit(name, ds, tr, va, cfg)
-            errs[name].append(rmse(f.final(ds.x[te]), ds.mass_mg[te]))
-        log(f"leave-one-level-out fold {k}: " + ", ".join(f"{n} {errs[n][-1]:.1f}" for n in models))
+            errs[name].append(rmse(f.final(ds.x[te]), y))
+            row[name] = errs[name][-1]
+        report.leave_one_level_out_folds.append(row)
+        log(f"leave-one-level-out fold {k} ({y.min():.2f}-{y.max():.2f} mg, baseline {base[-1]:.1f}): "
+            + ", ".join(f"{n} {errs[n][-1]:.1f}" for n in models))
     report.leave_one_level_out = {n: float(np.mean(v)) for n, v in errs.items()}
+    report.baseline_rmse_mg["lolo_mean_of_training"] = float(np.mean(base))
 
 
 def leave_one_material_out(
