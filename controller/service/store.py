@@ -205,7 +205,7 @@ class JobStore:
         with self._write_lock:
             with self._lock:
                 batch = list(self._pending)
-            if not batch:
+            if not batch and self.failure is None:  # a failed claim leaves nothing pending: try the file
                 return True
             try:
                 if self.fault_hook is not None:
@@ -387,15 +387,20 @@ class JobStore:
         with self._read_lock:
             return [_job_row(r) for r in self._read.execute(query, params).fetchall()]
 
-    def _merged(self, query: str, params: tuple[Any, ...], keep: Callable[[JobRow], bool]) -> list[JobRow]:
+    def _merged(
+        self, query: str, params: tuple[Any, ...], keep: Callable[[JobRow], bool], limit: int | None = None
+    ) -> list[JobRow]:
         """The file's rows for `query` overlaid with the pending ones (those replace or join them),
-        in submission order.
+        in submission order. With `limit`, `query` ends in LIMIT ?, which is given `limit` plus the
+        number of pending rows: a pending row may replace a file row that no longer matches.
 
         The pending rows are read first: a row the writer commits between the two reads is then
         in one or the other (both, at worst). Read the other way round, a job written in between
         is in neither, and the queue runner would not see a job that is waiting."""
         with self._lock:
             pending = {k: dict(v) for k, v in self._jobs.items()}
+        if limit is not None:
+            params = (*params, limit + len(pending))
         rows = self._query_jobs(query, params)
         by_id = {r["id"]: r for r in rows if r["id"] not in pending}
         by_id.update({k: v for k, v in pending.items() if keep(v)})
@@ -512,7 +517,7 @@ class JobStore:
             past = after_seq is None or (row["seq"] < after_seq if descending else row["seq"] > after_seq)
             return past and (status is None or row["status"] == status)
 
-        rows = self._merged(query, (*params, limit), keep)
+        rows = self._merged(query, tuple(params), keep, limit)
         if descending:
             rows.reverse()
         return [(int(r["seq"]), _public(r)) for r in rows[:limit]]
