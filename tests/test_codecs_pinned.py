@@ -226,3 +226,19 @@ def test_robotiq_faults_by_severity_and_description() -> None:
     assert classify_fault(0x07) is FaultSeverity.PRIORITY and classify_fault(0x09) is FaultSeverity.MINOR
     assert classify_fault(0x0E) is FaultSeverity.MAJOR and describe_fault(0x0E) == "overcurrent triggered"
     assert (classify_fault(0x03), describe_fault(0x03)) == (FaultSeverity.UNKNOWN, "unknown fault 0x03")
+
+
+def test_ohaus_lines_as_the_emulator_prints_them_and_a_detached_plus_sign() -> None:
+    assert ohaus_codec.format_weight(1234.0) == b"     1.234 g   \r\n"  # defaults: g, 3 decimals, stable
+    assert ohaus_codec.format_weight(1234.0, stable=False, mode="N") == b"     1.234 g  ? N\r\n"
+    assert ohaus_codec.format_weight(999999999.0) == b"999999.999 g   \r\n"  # exactly the 10-character field
+    with pytest.raises(ValueError, match="9999999.999 g does not fit the 10-character value field"):
+        ohaus_codec.format_weight(9999999999.0)
+    assert ohaus_codec.parse_line(b"+ 1.234 g\r\n") == ohaus_codec.OhausWeight(1234.0, True, "g", "")
+    message = _refused(ohaus_codec.parse_line, b"ES\r\n", CommandRejected)
+    assert message == f"{DEVICE}: balance answered ES (invalid command); is it set to the Ohaus-style protocol?"
+
+
+def test_ohaus_free_text_errors_name_the_device_and_the_line() -> None:
+    _refused(ohaus_codec.parse_text, b"PV \xff\r\n", ProtocolError, "non-ASCII")
+    _refused(ohaus_codec.parse_text, b"-OL-\r\n", ScaleOverload, "-OL-")
