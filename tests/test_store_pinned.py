@@ -713,3 +713,33 @@ def test_drain_writes_at_once_when_the_disk_is_free_again(tmp_path: Path) -> Non
     assert store.drain(timeout_s=0.5) is True
     assert store.pending == 0
     store.close()
+
+
+def test_an_idle_writer_waits_rather_than_spinning(tmp_path: Path) -> None:
+    store = JobStore(tmp_path / "jobs.sqlite")
+    store.start_writer()
+    store.append_event(None, "tick", {})
+    assert store.drain() is True
+    cpu = time.process_time()
+    time.sleep(0.3)
+    assert time.process_time() - cpu < 0.05  # a writer polling an empty queue would burn a core
+    store.close()
+
+
+def test_a_write_that_breaks_the_files_constraints_raises_and_leaves_none_of_its_transaction(tmp_path: Path) -> None:
+    """Two stores numbering events in one file is a bug, not a full disk: the clash raises, and
+    the job written in the same transaction is rolled back with it."""
+    path = tmp_path / "jobs.sqlite"
+    first, second = JobStore(path), JobStore(path)
+    first.append_event(None, "tick", {})  # seq 1, which the second store will also use
+    _hold_writes(second)
+    _add(second, "x")
+    second.append_event(None, "tick", {})
+    second.fault_hook = None
+    with pytest.raises(sqlite3.IntegrityError):
+        second.retry()
+    assert not second._db.in_transaction
+    assert first.get("x") is None and len(first.events_after(0)) == 1
+    first.close()
+    second._read.close()
+    second._db.close()
