@@ -66,15 +66,20 @@ def rmse_per_powder(report: Report, out: Path) -> Path:
 
 def learning_curve(report: Report, out: Path) -> Path:
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = plt.subplots(figsize=(6.2, 3.5))
     sizes = sorted(report.learning_curve, key=int)
     for model in next(iter(report.learning_curve.values())):
         ax.plot([int(s) for s in sizes], [report.learning_curve[s][model] for s in sizes], "o-", label=model)
     ax.set_xscale("log")
+    ax.set_xticks([int(s) for s in sizes], [s for s in sizes])  # the sizes run, not log-minor clutter
+    ax.minorticks_off()
+    if "mean_of_training" in report.baseline_rmse_mg:
+        ax.axhline(report.baseline_rmse_mg["mean_of_training"], color="grey", ls="--", lw=1,
+                   label="training mean")
     ax.set_xlabel("training clips (all powders)")
     ax.set_ylabel("RMSE (mg)")
     ax.set_ylim(0, None)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
