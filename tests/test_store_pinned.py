@@ -364,8 +364,20 @@ def test_once_the_hold_is_written_the_file_is_read_so_another_connections_change
     assert first.held_reason() == "cleared by another client"
     second.set_hold(None)
     assert first.held_reason() is None
+    first.set_hold("door open")  # one change, written at once
+    second.set_hold("e-stop")
+    assert first.held_reason() == "e-stop"
     first.close()
     second.close()
+
+
+def test_an_empty_hold_reason_set_twice_while_the_disk_is_full_is_written_once_space_is_free(store: JobStore) -> None:
+    _hold_writes(store)
+    store.set_hold("")
+    store.set_hold("")
+    assert store.held_reason() == ""
+    _free_space(store)
+    assert store.held_reason() == ""
 
 
 def test_a_write_that_fails_keeps_every_pending_write_in_order_readable_and_calls_on_failure_once(
@@ -743,3 +755,14 @@ def test_a_write_that_breaks_the_files_constraints_raises_and_leaves_none_of_its
     first.close()
     second._read.close()
     second._db.close()
+
+
+def test_drain_returns_soon_after_the_writer_has_written(tmp_path: Path) -> None:
+    store = JobStore(tmp_path / "jobs.sqlite")
+    store.fault_hook = lambda: time.sleep(0.1)  # a slow disk: each write takes 0.1 s
+    store.start_writer()
+    store.append_event(None, "tick", {})
+    started = time.monotonic()
+    assert store.drain(timeout_s=5.0) is True
+    assert time.monotonic() - started < 0.6  # it polls; it does not sleep for long stretches
+    store.close()
