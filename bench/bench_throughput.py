@@ -6,7 +6,11 @@ no warm start, no top-up); "now" runs the lab as shipped, with the job memory of
 powder's first job starts cold, later ones from its last accepted θ, D). Batched: 8 vials of 15 mg,
 today as 8 separate jobs, now as one batch job. Robot time per dose of a batch = its total / vials.
 
-Run: python bench/bench_throughput.py [--seeds N] [--quick]
+Ablation (`--ablate FLAG`, repeatable; `a+b` reverts several at once, `all` each in turn): "now"
+with that issue-18 setting set back to what `LabConfig.baseline()` has, single doses only, to find
+which saving costs accuracy. FLAG is `sampling` ([fill]) or a `[throughput]` field.
+
+Run: python bench/bench_throughput.py [--seeds N] [--quick] [--powders a,b] [--ablate FLAG ...]
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from collections import defaultdict
 from typing import Any
 
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.config import LabConfig, ThroughputConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
@@ -28,6 +32,7 @@ from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import builtin_library
 
 POWDERS = ("SiO2", "sugar", "NaCl", "semolina", "NaHCO3", "pectin", "flour")
+ABLATABLE = ("sampling", *ThroughputConfig.model_fields)
 STAGES = ("load_container", "grasp_tool", "scoop_loop", "transfer", "dispense", "unload")
 
 
@@ -50,6 +55,33 @@ async def _jobs(
     return results
 
 
+def ablated(lab: LabConfig, flags: list[str]) -> LabConfig:
+    """`lab` with each of `flags` set back to its value in `lab.baseline()`, the rest as shipped."""
+    base = lab.baseline()
+    fill, throughput = lab.fill, lab.throughput
+    for flag in flags:
+        if flag == "sampling":
+            fill = fill.model_copy(update={"sampling": base.fill.sampling})
+        elif flag in ThroughputConfig.model_fields:
+            throughput = throughput.model_copy(update={flag: getattr(base.throughput, flag)})
+        else:
+            raise ValueError(f"unknown --ablate flag {flag!r}: choose from {', '.join(ABLATABLE)}, or all")
+    out = lab.model_copy(update={"fill": fill, "throughput": throughput})
+    out.source = lab.source
+    return out
+
+
+def _ablations(values: list[str]) -> list[list[str]]:
+    """`--ablate` values as lists of flags: `all` expands to each flag alone, `a+b` is one combination."""
+    runs: list[list[str]] = []
+    for value in values:
+        if value == "all":
+            runs.extend([f] for f in ABLATABLE)
+        else:
+            runs.append([f.strip() for f in value.split("+") if f.strip()])
+    return runs
+
+
 def _row(results: list[JobResult]) -> dict[str, float]:
     doses = len(results)
     stages = defaultdict(float)
@@ -68,17 +100,19 @@ def _row(results: list[JobResult]) -> dict[str, float]:
 def _print(title: str, table: dict[str, dict[str, dict[str, float]]]) -> None:
     print(title)
     head = "  ".join(f"{s[:8]:>8s}" for s in STAGES)
-    print(f"  {'powder':9s} {'run':5s} {'s/dose':>7s} {'|err|mg':>7s} {'ok':>5s}  {head}")
+    width = max(5, *(len(run) for runs in table.values() for run in runs))
+    print(f"  {'powder':9s} {'run':{width}s} {'s/dose':>7s} {'|err|mg':>7s} {'ok':>5s}  {head}")
     for powder, runs in table.items():
         for run, row in runs.items():
             stages = "  ".join(f"{row[s]:8.1f}" for s in STAGES)
             print(
-                f"  {powder:9s} {run:5s} {row['per_dose_s']:7.1f} {row['abs_error_mg']:7.2f} {row['ok']:5.0%}  {stages}"
+                f"  {powder:9s} {run:{width}s} {row['per_dose_s']:7.1f} {row['abs_error_mg']:7.2f} "
+                f"{row['ok']:5.0%}  {stages}"
             )
-    for run in ("today", "now"):
+    for run in next(iter(table.values())):
         rows = [runs[run] for runs in table.values()]
         print(
-            f"  {'mean':9s} {run:5s} {statistics.fmean(r['per_dose_s'] for r in rows):7.1f} "
+            f"  {'mean':9s} {run:{width}s} {statistics.fmean(r['per_dose_s'] for r in rows):7.1f} "
             f"{statistics.fmean(r['abs_error_mg'] for r in rows):7.2f} {statistics.fmean(r['ok'] for r in rows):5.0%}"
         )
 
@@ -87,11 +121,32 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=2, help="seeds per powder and target (single doses)")
     parser.add_argument("--quick", action="store_true", help="three powders, one seed, 4 vials")
+    parser.add_argument("--powders", help=f"comma-separated subset of {','.join(POWDERS)}")
+    parser.add_argument(
+        "--ablate",
+        action="append",
+        default=[],
+        metavar="FLAG",
+        help=f"also run now with FLAG back at today's value (single doses only): {', '.join(ABLATABLE)}, a+b, all",
+    )
     args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be at least 1, got {args.seeds}")
+    powders = POWDERS[:3] if args.quick else POWDERS
+    if args.powders:
+        powders = tuple(p.strip() for p in args.powders.split(",") if p.strip())
+        unknown = [p for p in powders if p not in POWDERS]
+        if unknown or not powders:
+            named = ", ".join(unknown) or "(none given)"
+            parser.error(f"--powders: unknown powder(s) {named}; choose from {', '.join(POWDERS)}")
     configure_logging(json=False, level="ERROR")
     lab = load_lab()
     labs = {"today": lab.baseline(), "now": lab}
-    powders = POWDERS[:3] if args.quick else POWDERS
+    for flags in _ablations(args.ablate):
+        try:
+            labs["now-" + "+".join(flags)] = ablated(lab, flags)
+        except ValueError as exc:
+            parser.error(str(exc))
     seeds = range(1, 2 if args.quick else args.seeds + 1)
     vials = 4 if args.quick else 8
 
@@ -108,6 +163,8 @@ def main(argv: list[str] | None = None) -> None:
                 for r in run_fast(_jobs(run_lab, powder, seed, [target], memory, batch=False))
             ]
             single[powder][run] = _row(results)
+            if args.ablate:
+                continue
             targets = [15.0] * vials
             if run == "today":  # today: every vial is its own job, each paying the whole trip
                 results = [
@@ -117,6 +174,8 @@ def main(argv: list[str] | None = None) -> None:
                 results = run_fast(_jobs(run_lab, powder, 100, targets, memory, batch=True))
             batched[powder][run] = _row(results)
     _print(f"single doses, 15 and 20 mg × {len(seeds)} seed(s): robot time per dose (s), stages per dose (s)", single)
+    if args.ablate:
+        return
     print()
     _print(f"{vials} vials of 15 mg: today {vials} jobs, now one batch job (robot s per dose)", batched)
 
