@@ -161,7 +161,8 @@ class WeighingController:
             log.warning(
                 "scoop_planner_not_built",
                 lab=lab.source,
-                detail="[scoop] planner = cem, but only `powderbot weigh` builds the planner yet: Algorithm 2 alone",
+                detail="[scoop] planner = cem, but this caller built no planner (see build_scoop_planner): "
+                "Algorithm 2 alone",
             )
         self.events = events or EventBus()
         self.clock = devices.clock

@@ -18,6 +18,7 @@ import numpy as np
 
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.scoop_loop import ScoopVerdict
+from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.heightgrid import ContainerGrid
 from powderbot.drivers.lab.materials import Material
@@ -163,3 +164,32 @@ class ScoopPlanner:
         s, start = self.lab.scoop, self.lab.locations.scoop_start.pose()
         return ToolPose(start.x_m + s.length_mm / 1000.0, start.y_m, start.z_m + s.lift_mm / 1000.0,
                         start.roll_deg, 0.0, start.yaw_deg)  # fmt: skip
+
+
+def check_planner_setup(lab: LabConfig, *, recording: bool) -> None:
+    """Refuse, before any job, a `[scoop] planner = "cem"` this lab cannot run (ConfigError)."""
+    if lab.scoop.planner != "cem":
+        return
+    if lab.devices.camera.driver != "sim":
+        raise ConfigError(
+            "[scoop] planner = cem needs the bed's height map: on a real cell that is the D405's depth in "
+            "the container frame, and the lab file has no camera pose over the container yet (docs/scoopmodel.md)"
+        )
+    if recording:
+        raise ConfigError("recording does not record the scoop planner's height maps yet: [scoop] planner = cem")
+
+
+def build_scoop_planner(
+    lab: LabConfig, material: Material, devices: Devices, seed: int | None, lab_dir: Path | None = None
+) -> ScoopPlanner | None:
+    """The planner for one job when the lab file asks for it (`[scoop] planner = "cem"`), else None.
+
+    The simulated bed becomes a carved height field for it, so a job's strokes change the surface
+    its next stroke is planned on."""
+    if lab.scoop.planner != "cem":
+        return None
+    from powderbot.controller.lab.surface import bed_surface
+
+    surface = bed_surface(lab, devices)
+    predict = onnx_predictor(lab.scoop.planner_model, material, lab_dir)
+    return ScoopPlanner(lab, surface, predict, lab.sim.seed if seed is None else seed)

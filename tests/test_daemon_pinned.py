@@ -258,3 +258,35 @@ async def test_a_job_left_running_by_a_crash_is_interrupted_and_the_cell_starts_
     finally:
         await daemon.stop()
         store.close()
+
+
+# --- the scoop planner (issue 16) -------------------------------------------------------------------
+async def test_a_lab_that_asks_for_the_cem_planner_gets_it_in_the_daemon() -> None:
+    lab = LAB.model_copy(update={"scoop": LAB.scoop.model_copy(update={"planner": "cem"})})
+    store = JobStore(":memory:")
+    daemon = Daemon(lab, store, LIBRARY, POLICY, LoopClock())
+    await daemon.start()
+    try:
+        job = await _finished(store, _submit(daemon))
+        assert job["status"] == "done", job["note"]
+        assert "scoop_plan" in _kinds(store, job["id"])  # planned on the bed, not Algorithm 2 alone
+    finally:
+        await daemon.stop()
+        store.close()
+
+
+def test_a_cem_planner_the_daemon_cannot_run_is_refused_before_any_job(tmp_path: Any) -> None:
+    from powderbot.drivers.errors import ConfigError
+
+    cem = LAB.scoop.model_copy(update={"planner": "cem"})
+    camera = LAB.devices.camera.model_copy(update={"driver": "realsense"})
+    real_camera = LAB.devices.model_copy(update={"camera": camera})
+
+    def daemon(lab: Any, **kwargs: Any) -> Daemon:
+        return Daemon(lab, JobStore(":memory:"), LIBRARY, POLICY, LoopClock(), **kwargs)
+
+    with pytest.raises(ConfigError, match="needs the bed's height map"):
+        daemon(LAB.model_copy(update={"scoop": cem, "devices": real_camera}))
+    with pytest.raises(ConfigError, match="recording does not record the scoop planner's height maps"):
+        daemon(LAB.model_copy(update={"scoop": cem}), record_dir=tmp_path)
+    daemon(LAB, record_dir=tmp_path)  # Algorithm 2 records as before

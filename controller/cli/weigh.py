@@ -230,18 +230,15 @@ def _check_planner(lab, request: JobRequest, args: argparse.Namespace) -> None: 
 def _scoop_planner(lab, material, devices, request: JobRequest, args: argparse.Namespace):  # noqa: ANN001, ANN202
     """Issue 16's planner when `--scoop-planner cem` (or `[scoop] planner = "cem"`); the simulated
     bed becomes a carved height field for it (and for `--sim-bed`)."""
-    from powderbot.controller.lab.surface import bed_surface, carve_sim_bed
+    from powderbot.controller.lab.surface import carve_sim_bed
 
     if _planner_choice(lab, args) != "cem":
         if args.sim_bed:
             carve_sim_bed(devices)
         return None
-    from powderbot.controller.scoop_planner import ScoopPlanner, onnx_predictor
+    from powderbot.controller.scoop_planner import build_scoop_planner
 
-    surface = bed_surface(lab, devices)
-    predict = onnx_predictor(lab.scoop.planner_model, material, _lab_dir(args.lab))
-    seed = lab.sim.seed if request.seed is None else request.seed
-    return ScoopPlanner(lab, surface, predict, seed)
+    return build_scoop_planner(lab, material, devices, request.seed, _lab_dir(args.lab))
 
 
 def _lab_dir(path: Path | None) -> Path | None:

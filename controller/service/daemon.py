@@ -31,6 +31,7 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
+from powderbot.controller.scoop_planner import ScoopPlanner, build_scoop_planner, check_planner_setup
 from powderbot.controller.service.batch import BatchRequest, is_batch, rack_lab, validate_batch, vial_summaries
 from powderbot.controller.service.events import EventBus
 from powderbot.controller.service.job_run import BatchEnd, finish_batch, power_on_failure, record_outcome
@@ -88,6 +89,7 @@ class Daemon:
         """`faults` (the daemon's fault option) replaces the lab file's `[faults]` for every job."""
         self.lab = lab if faults is None else lab.model_copy(update={"faults": faults})
         lab = self.lab
+        check_planner_setup(lab, recording=record_dir is not None)  # before any job: one clear error
         self.record_dir = record_dir
         self.lab_dir = lab_dir
         self.store = store
@@ -427,14 +429,15 @@ class Daemon:
                 self.store.record_sim(request.id, {"seed": seed, "container_mass_g": container_g})  # queued write
                 self._emit_for(request.id, "sim_world", seed=seed, container_mass_g=container_g)
 
-            def build() -> Devices:
+            def build() -> tuple[Devices, ScoopPlanner | None]:
                 built = build_devices(self.lab, material, self.clock, seed=seed, container_mass_g=container_g)
                 if built.sim is not None:  # the camera-noise bank (~0.3 s of CPU), not in power_on
                     built.sim.camera.prepare()
-                return built
+                return built, build_scoop_planner(self.lab, material, built, seed, self.lab_dir)
 
-            # Building the devices (a simulated world, its camera-noise bank) is CPU work: off the loop.
-            devices = await asyncio.to_thread(build)
+            # Building the devices (a simulated world, its camera-noise bank) and loading the scoop
+            # model is CPU work: off the loop.
+            devices, planner = await asyncio.to_thread(build)
             world = devices.sim.world if devices.sim is not None and self.stock is not None else None
             if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
                 status, note = self._aborted_before_start(request, batch)
@@ -454,7 +457,7 @@ class Daemon:
             # No await from here into run_job: an abort from now on reaches the controller.
             self._starting = False
             lab = self.lab if batch is None else rack_lab(self.lab, batch)
-            self.controller = WeighingController(lab, devices, self.policy, self.events)
+            self.controller = WeighingController(lab, devices, self.policy, self.events, scoop_planner=planner)
             self.cell = self.controller
             await self.controller.power_on_if_needed()
             if self.controller.state != "idle":  # a device failed at power-on: the cell is held with its error
