@@ -120,6 +120,7 @@ def _print(title: str, table: dict[str, dict[str, dict[str, float]]]) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=2, help="seeds per powder and target (single doses)")
+    parser.add_argument("--first-seed", type=int, default=1, help="first seed of the single doses (fresh seeds: > 1)")
     parser.add_argument("--quick", action="store_true", help="three powders, one seed, 4 vials")
     parser.add_argument("--powders", help=f"comma-separated subset of {','.join(POWDERS)}")
     parser.add_argument(
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
             labs["now-" + "+".join(flags)] = ablated(lab, flags)
         except ValueError as exc:
             parser.error(str(exc))
-    seeds = range(1, 2 if args.quick else args.seeds + 1)
+    seeds = range(args.first_seed, args.first_seed + (1 if args.quick else args.seeds))
     vials = 4 if args.quick else 8
 
     single: dict[str, dict[str, dict[str, float]]] = {}
@@ -173,7 +174,8 @@ def main(argv: list[str] | None = None) -> None:
             else:
                 results = run_fast(_jobs(run_lab, powder, 100, targets, memory, batch=True))
             batched[powder][run] = _row(results)
-    _print(f"single doses, 15 and 20 mg × {len(seeds)} seed(s): robot time per dose (s), stages per dose (s)", single)
+    span = f"seeds {seeds.start}-{seeds.stop - 1}"
+    _print(f"single doses, 15 and 20 mg × {span}: robot time per dose (s), stages per dose (s)", single)
     if args.ablate:
         return
     print()
