@@ -9,6 +9,7 @@ from contextlib import aclosing
 from typing import Any
 
 import pytest
+import structlog
 
 from powderbot.controller.cli import emulate as cli_emulate
 from powderbot.drivers.balances.emulator import BalanceEmulator, BalanceProtocol
@@ -304,11 +305,13 @@ async def test_info_reports_model_serial_and_firmware(rig: Rig, protocol: Balanc
     assert await scale.info() == ScaleInfo(model=model, serial="0037454321", firmware="00-37-09")
 
 
-async def test_connect_warns_that_the_driver_is_unverified(
-    rig: Rig, capsys: pytest.CaptureFixture[str]
-) -> None:
-    await rig("ohaus")
-    assert "Fisherbrand FPRS22 protocol UNVERIFIED" in capsys.readouterr().out
+async def test_connect_warns_that_the_driver_is_unverified(rig: Rig) -> None:
+    # The log event itself: where it is printed depends on how an earlier test configured logging.
+    with structlog.testing.capture_logs() as logs:
+        await rig("ohaus")
+    warnings = [e for e in logs if e["event"] == "balance_driver_unverified"]
+    assert warnings and warnings[0]["log_level"] == "warning"
+    assert "Fisherbrand FPRS22 protocol UNVERIFIED" in warnings[0]["unverified"]
 
 
 async def test_commands_before_connect_are_refused(clock: ScaledClock) -> None:

@@ -108,13 +108,13 @@ def _run_data(args: argparse.Namespace) -> int:
 def _run_train(args: argparse.Namespace) -> int:
     import importlib.util
 
+    _need_file(args.data, "--data", "data")  # the user's input first, whatever is installed
     if importlib.util.find_spec("torch") is None:
         print("powderbot: error: scoopmodel train needs the `train` extra (pip install '.[train]')", file=sys.stderr)
         return 2
     from powderbot.models.training.scoopmodel.pipeline import learning_curve, train_and_export
     from powderbot.models.training.scoopmodel.train import TrainConfig
 
-    _need_file(args.data, "--data", "data")
     _, materials = _setup(args)
     config = TrainConfig(epochs=args.epochs, seed=args.seed)
     report = train_and_export(args.data, args.out, materials, config)
