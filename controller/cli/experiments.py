@@ -253,22 +253,7 @@ def _run_experiment(args: argparse.Namespace) -> int:
         _print_paths(paths)
     session_md = None
     if which == "all":  # a lab session on one persistent lab, beside the paper's fresh-world tables
-        from powderbot.controller.experiments import session
-
-        _, session_paths = timed(
-            "session",
-            session.run_session,
-            lab,
-            materials,
-            args.out / "session",
-            jobs=args.jobs,
-            targets=args.target_mg,
-            mode=args.mode,
-            seed=args.seed,
-            policy=args.policy,
-            container_g=args.container_g,
-            refill=args.refill,
-        )
+        session_paths = timed("session", _session, args, lab, materials)
         _print_paths(session_paths)
         session_md = session_paths[1]
     wall["total"] = time.perf_counter() - started
@@ -295,9 +280,17 @@ def _run_experiment(args: argparse.Namespace) -> int:
 
 def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]) -> int:
     """One persistent simulated lab (`SimStock`) for the run: containers deplete, seeds recorded per job."""
+    _check_session_options(args)
+    paths = _session(args, lab, materials)
+    _print_paths(paths)
+    print(paths[1].read_text())
+    return 0
+
+
+def _session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]) -> list[Path]:
+    """`session.run_session` with the command line's options; returns the files it wrote."""
     from powderbot.controller.experiments import session
 
-    _check_session_options(args)
     _, paths = session.run_session(
         lab,
         materials,
@@ -310,9 +303,7 @@ def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Mater
         container_g=args.container_g,
         refill=args.refill,
     )
-    _print_paths(paths)
-    print(paths[1].read_text())
-    return 0
+    return paths
 
 
 def _check_session_options(args: argparse.Namespace) -> None:
