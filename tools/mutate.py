@@ -44,7 +44,7 @@ MODULES: dict[str, tuple[str, list[str]]] = {
         "statecharts/weighing.py",
         ["tests/test_statechart.py", "tests/test_statechart_snapshot.py", "tests/test_statechart_pinned.py"],
     ),
-    "factory": ("statecharts/factory.py", ["tests/test_statechart.py"]),
+    "factory": ("statecharts/factory.py", ["tests/test_statechart.py", "tests/test_factory_pinned.py"]),
     "controller": (
         "controller/controller.py",
         ["tests/test_controller.py", "tests/test_statechart.py", "tests/test_controller_pinned.py"],
