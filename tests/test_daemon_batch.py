@@ -15,7 +15,17 @@ from typing import Any
 import aiohttp
 import jsonschema_rs
 import pytest
-from test_daemon import WAIT_S, DaemonProcess, EventStream, finished, get, in_dispense, open_stream, post
+from test_daemon import (
+    WAIT_S,
+    DaemonProcess,
+    EventStream,
+    _no_daemon_left_behind,  # noqa: F401 - autouse: stops this module's own daemons too, even on failure
+    finished,
+    get,
+    in_dispense,
+    open_stream,
+    post,
+)
 
 from powderbot.controller.lab.config import load_lab
 

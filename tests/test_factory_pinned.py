@@ -199,7 +199,7 @@ def test_the_default_machine_draws_nothing_and_the_graph_machine_draws_the_chart
     graph = _machine(model, graph=True)
     assert type(graph) is PowderbotGraphMachine
     source = model.get_graph().source  # type: ignore[attr-defined]  # graphviz's Digraph
-    assert 'label="tiny chart' in source or "label=<tiny chart" in source or "tiny chart" in source
+    assert "tiny chart" in source  # the chart's name is the diagram's title
     assert "[is_good]" in source  # the guards are shown on the edges
 
 
