@@ -13,6 +13,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from powderbot.controller.cli.arg_types import seed_int
 from powderbot.drivers.errors import ConfigError
 
 RANDOMISE_HELP = (
@@ -50,13 +51,13 @@ def count_option(name: str, text: str, minimum: int) -> int:
 
 
 def seed_option(text: str | None) -> int | None:
-    """--held-out-seed: None, or a seed in [0, 2**32) (else a ConfigError naming the value)."""
+    """--held-out-seed: None, or a seed as `arg_types.seed_int` takes it (else a ConfigError naming it)."""
     if text is None:
         return None
-    value = count_option("--held-out-seed", text, 0)
-    if value >= 2**32:
-        raise ConfigError(f"--held-out-seed must be < 2**32, got {value}")
-    return value
+    try:
+        return seed_int(text)
+    except argparse.ArgumentTypeError as exc:
+        raise ConfigError(f"--held-out-seed: {exc}") from None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
