@@ -30,7 +30,7 @@ def _loaded_spoon(volume_mm3: float):  # noqa: ANN202
 
 
 async def test_n_samples_at_the_update_interval_from_the_sim_camera() -> None:
-    sim = _loaded_spoon(50.0)
+    sim = _loaded_spoon(110.0)
     samples = []
     sampler = FillSampler(sim.camera, sim.clock, LAB.fill, LAB.camera, on_sample=samples.append)
     t0 = sim.clock.now()
@@ -39,13 +39,13 @@ async def test_n_samples_at_the_update_interval_from_the_sim_camera() -> None:
     gaps = [b.timestamp_s - a.timestamp_s for a, b in zip(samples, samples[1:], strict=False)]
     assert all(g == pytest.approx(LAB.fill.update_interval_s, abs=0.05) for g in gaps)
     assert samples[0].timestamp_s - t0 == pytest.approx(LAB.fill.update_interval_s, abs=0.05)
-    assert 16.0 < measurement.p_fill < 28.0  # 50 mm³ reads as an acceptable scoop
+    assert 16.0 < measurement.p_fill < 28.0  # 110 mm³ reads as an acceptable scoop
     assert len({round(s.p_fill, 3) for s in samples}) > 1  # frames differ; the mean is a real average
 
 
 async def test_a_fuller_spoon_reads_fuller() -> None:
     readings = []
-    for volume in (10.0, 40.0, 90.0):
+    for volume in (10.0, 110.0, 200.0):
         sim = _loaded_spoon(volume)
         readings.append((await FillSampler(sim.camera, sim.clock, LAB.fill, LAB.camera).measure()).p_fill)
     assert readings == sorted(readings) and readings[0] < LAB.scoop.t_empty < readings[1]

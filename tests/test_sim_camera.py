@@ -50,11 +50,18 @@ def test_more_powder_on_the_spoon_renders_a_larger_powder_area() -> None:
 
 
 def test_a_heap_is_at_most_as_steep_as_the_powders_heap_angle() -> None:
-    x, y, blade, top = render.heap_surface_mm(40.0, 35.0, 12.0, 6.0, 0.6)
+    x, y, blade, top = render.heap_surface_mm(120.0, 35.0, 11.5, 6.0, 2.7)  # fills the 66 mm³ cavity
     held = float(np.maximum(top - blade, 0).sum() * render.SPLAT_STEP_MM**2)
-    assert held == pytest.approx(40.0, rel=0.02)
+    assert held == pytest.approx(120.0, rel=0.02)
     gy, gx = np.gradient(top, render.SPLAT_STEP_MM)
-    assert np.percentile(np.hypot(gx, gy), 99) <= np.tan(np.radians(35.0)) * 1.5
+    covered = (top - blade) > 0.5  # the powder's own surface, not the cavity's steel wall
+    assert np.percentile(np.hypot(gx, gy)[covered], 99) <= np.tan(np.radians(35.0)) * 1.5
+
+
+def test_a_small_load_sits_in_the_cavity_below_the_rim() -> None:
+    x, y, blade, top = render.heap_surface_mm(20.0, 35.0, 11.5, 6.0, 2.7)
+    powder = (top - blade) > 0.0
+    assert float(top[powder].max()) < 0.0 and float(blade.min()) == pytest.approx(-2.7, abs=0.05)
 
 
 def test_lumps_show_on_the_spoon() -> None:

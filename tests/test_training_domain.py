@@ -20,24 +20,32 @@ def _draws(name: str, n: int = 40) -> list[domain.LoadDraw]:
 
 
 @pytest.mark.parametrize("name", ["SiO2", "sugar", "NaCl", "semolina", "NaHCO3", "pectin", "flour"])
-def test_scoop_loop_loads_lie_in_the_accepted_fill_range(name: str) -> None:
+def test_scoop_loop_loads_are_accepted_or_over_scoops_the_loop_could_not_correct(name: str) -> None:
     cfg = ScoopConfig()
     material = LIBRARY.get(name)
     for draw in _draws(name):
         fill = physics.fill_fraction_percent(draw.load.volume_mm3(material))
-        assert cfg.t_empty <= fill <= cfg.t_clumps
         assert cfg.pitch_min_deg <= draw.scoop_pitch_deg <= cfg.pitch_max_deg
+        assert fill >= cfg.t_empty
+        if fill > cfg.t_clumps:  # handed over at the limit, as the controller does (Algorithm 2, over side)
+            assert draw.scoop_pitch_deg == cfg.pitch_max_deg or draw.scoop_depth_mm < cfg.depth_init_mm
 
 
-def test_free_flowing_powders_end_the_loop_below_40_degrees_and_cohesive_ones_at_or_above() -> None:
+def test_an_over_scoop_is_dispensed_at_the_loops_limit_instead_of_failing() -> None:
+    cfg = ScoopConfig(t_empty=2.0, t_clumps=3.0)  # every scoop is an over-scoop
+    draw = domain.scoop_loop_load(LIBRARY.get("flour"), np.random.default_rng(0), cfg)
+    assert draw.scoop_pitch_deg == cfg.pitch_max_deg
+    assert physics.fill_fraction_percent(draw.load.volume_mm3(LIBRARY.get("flour"))) > cfg.t_clumps
+
+
+def test_cohesive_powders_end_the_loop_at_a_steeper_pitch_than_free_flowing_ones() -> None:
     sand = [d.scoop_pitch_deg for d in _draws("SiO2")]
     flour = [d.scoop_pitch_deg for d in _draws("flour")]
-    assert np.mean(np.array(sand) < 40.0) > 0.8
-    assert min(flour) >= 40.0
+    assert np.mean(flour) > np.mean(sand)
 
 
 def test_a_loop_that_can_never_accept_says_so() -> None:
-    impossible = ScoopConfig(t_empty=40.0, t_clumps=44.0)
+    impossible = ScoopConfig(t_empty=physics.FILL_MAX_PERCENT + 1.0, t_clumps=physics.FILL_MAX_PERCENT + 4.0)
     with pytest.raises(RuntimeError, match="SiO2"):
         domain.scoop_loop_load(LIBRARY.get("SiO2"), np.random.default_rng(0), impossible)
 
@@ -53,16 +61,18 @@ def test_episode_velocity_follows_the_dual_rule_or_the_fixed_profile() -> None:
         episode_velocity("medium", 0, 25.0, cfg)
 
 
-def test_training_episodes_at_full_dual_share_use_the_dual_pairing() -> None:
+def test_training_episodes_at_full_dual_share_use_the_dual_pairing(monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = VelocityConfig()
-    sand, flour = LIBRARY.get("SiO2"), LIBRARY.get("flour")
-    for material, expected in ((sand, cfg.slow[0]), (flour, cfg.fast[0])):
+    flour = LIBRARY.get("flour")
+    for pitch, expected in ((35.0, cfg.slow[0]), (45.0, cfg.fast[0])):
+        load = domain.LoadDraw(physics.SpoonLoad(100.0), pitch, 15.0)
+        monkeypatch.setattr(domain, "scoop_loop_load", lambda *a, _load=load, **k: _load)
         rng = np.random.default_rng(9)
         speeds = [
-            domain.new_episode(rng, [material], load_source="scoop-loop", dual_speed_share=1.0).velocity
-            for _ in range(20)
+            domain.new_episode(rng, [flour], load_source="scoop-loop", dual_speed_share=1.0).velocity
+            for _ in range(10)
         ]
-        assert np.mean(np.isclose(speeds, expected)) > 0.8, (material.name, speeds)
+        assert np.allclose(speeds, expected), (pitch, speeds)
 
 
 def test_training_episodes_without_dual_share_draw_both_speeds_and_goals_in_range() -> None:

@@ -42,7 +42,7 @@ def _pour(params: physics.DispenseParams, name: str = "NaHCO3", seeds: int = 30,
     material = LIBRARY.get(name)
     out = []
     for s in range(seeds):
-        load = physics.SpoonLoad(40.0, [])
+        load = physics.SpoonLoad(200.0, [])
         model = physics.DispenseModel(material, load, 10.0, np.random.default_rng(s), params)
         out.append(model.tilt_to(40.0, 0.25) + model.shake(shake, 0.25))
     return np.asarray(out)
@@ -66,16 +66,16 @@ def test_each_dispense_param_reaches_the_physics() -> None:
     )  # no overrun at the reference speed …
     fast = [
         physics.DispenseModel(
-            LIBRARY.get("SiO2"), physics.SpoonLoad(40.0, []), 10.0, np.random.default_rng(1), p
+            LIBRARY.get("SiO2"), physics.SpoonLoad(140.0, []), 10.0, np.random.default_rng(1), p
         ).tilt_to(30.0, 0.4)
         for p in (physics.DispenseParams(speed_overrun_gain=0.0), physics.DispenseParams(speed_overrun_gain=2.0))
     ]
     assert fast[1] > fast[0] * 1.2  # … but the gain drives it at the fast profile
-    # A larger hysteresis holds the avalanche back: salt at 31° holds 62 mm³, starts above 79 mm³
-    # (nominal 4.9° of hysteresis) or above 108 mm³ (3×), so a 90 mm³ load only avalanches nominally.
+    # A larger hysteresis holds the avalanche back: salt at 31° holds 144 mm³, starts above 176 mm³
+    # (nominal 4.9° of hysteresis) or above 228 mm³ (3×), so a 200 mm³ load only avalanches nominally.
     step = [
         physics.DispenseModel(
-            LIBRARY.get("NaCl"), physics.SpoonLoad(90.0, []), 28.0, np.random.default_rng(2), p
+            LIBRARY.get("NaCl"), physics.SpoonLoad(200.0, []), 28.0, np.random.default_rng(2), p
         ).tilt_to(31.0, 0.25)
         for p in (physics.DispenseParams(), physics.DispenseParams(hysteresis_scale=3.0))
     ]

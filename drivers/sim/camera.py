@@ -20,7 +20,7 @@ from powderbot.drivers.errors import DeviceTimeout
 from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.settings import SimCameraSettings
-from powderbot.drivers.sim import physics, render
+from powderbot.drivers.sim import physics, render, spatula
 from powderbot.drivers.sim.world import PowderWorld
 
 TREMBLE_MM = 0.05  # sd of the blade's position between frames: the arm at standstill, servoing
@@ -247,7 +247,7 @@ class SimCamera:
             render.srgb_to_linear(material.color_rgb),
             physics.BLADE_LENGTH_MM,
             physics.BLADE_WIDTH_MM,
-            physics.BOWL_DEPTH_MM,
+            spatula.CAVITY_DEPTH_MM,
             seed=hash(lumps) & 0xFFFFFFFF,
         )
         exp, _ = self._exposure(self._bed_key_mm())

@@ -42,7 +42,7 @@ G_M_S2 = 9.81
 # Drop height from the spatula tip to the powder in the vial. The lab file puts the vial's pose at
 # z = 0.16 m with the tip held over its mouth; 30 mm is an assumption for a 20 ml vial part-filled.
 DEFAULT_DROP_HEIGHT_M = 0.030
-# The last 6 mm of the 12 mm blade (physics.BLADE_LENGTH_MM) is what a sliding grain runs down.
+# The last half of the blade (physics.BLADE_LENGTH_MM, 11.5 mm) is what a sliding grain runs down.
 BLADE_SLIDE_M = physics.BLADE_LENGTH_MM / 2000.0
 # Coupling of the two impact paths into the contact microphone on the spatula holder, as a share
 # of the impact energy reaching the sensor. Assumption: the blade is glued to the sensor (1); the

@@ -9,8 +9,9 @@ A particle simulation is far too slow to train or evaluate a policy on two CPU c
   shake-driven release near the angle of repose, granular quanta and falling lumps, and a speed
   (dynamics factor) that makes free-flowing powders overrun.
 
-Every constant is named below with its reasoning; calibration is against Section 3.2 of the paper
-and Table 1 only. `docs/simulation.md` gives the formulas.
+Every constant is named below with its provenance: a measured property (Table 1, the spatula), a fit
+to the offline LIGGGHTS DEM (`drivers/sim/dem_data`), or a stated assumption. The paper's results
+(Fig. 3–5, Tables 2–3) are never a target. `docs/simulation.md` gives the formulas and residuals.
 """
 
 from __future__ import annotations
@@ -21,17 +22,28 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from powderbot.drivers.lab.materials import Material
+from powderbot.drivers.sim import spatula
 
-# The spatula's blade (mm): a small scoop like the authors' printed spatula.
-BLADE_LENGTH_MM = 12.0
-BLADE_WIDTH_MM = 6.0
-BOWL_DEPTH_MM = 0.6
-# Cohesive powders stand steeper than their angle of repose when lifted out of a bed.
+# The spatula (drivers/sim/spatula.py, measured): the heap stands on the rim's outline, the cavity
+# below it holds ≈ 66 mm³. BLADE_* is the outline (camera, wall check, microphone).
+BLADE_LENGTH_MM = spatula.OUTER_LENGTH_MM
+BLADE_WIDTH_MM = spatula.OUTER_WIDTH_MM
+# Cohesive powders stand steeper than their angle of repose when lifted out of a bed (assumption).
 COHESIVE_HEAP_EXTRA_DEG = 8.0
 # Depth below the surface at the central scoop (D = 15 mm from a point A 3 mm above the surface).
 REFERENCE_PENETRATION_MM = 12.0
-PENETRATION_EXPONENT = 0.8
+PENETRATION_EXPONENT = 0.8  # assumption: the DEM's depth factor is within its granularity (simulation.md)
 REFERENCE_CHORD_MM = 22.4  # submerged chord of the central stroke (L = 25 mm)
+# DEM fits (drivers/sim/dem_data/scoop.csv, `powderbot sim dem compare`; docs/simulation.md "Refit"):
+# - the share of the load lost per degree of pitch above 20° falls linearly with the angle of
+#   repose (least squares over the seven powders' θ grids, both seeds; residuals ≤ 0.22 %/°);
+PITCH_SHEDDING_PER_DEG_AT_ZERO_AOR = 0.01746  # compare.fit_pitch_shedding
+PITCH_SHEDDING_DROP_PER_AOR_DEG = 0.000248
+PITCH_SHEDDING_FROM_DEG = 20.0  # the paper's lowest pitch: a flatter stroke keeps everything
+# - what a blade carries out of the bed relative to cavity + repose heap (packing included), fitted
+#   on SiO2 only: the one cohesionless powder, whose DEM mass is size-converged (−9 % at 0.7× the
+#   sphere radius); the cohesive powders' DEM levels rest on a coarse-size SJKR cohesion.
+CARRY_FACTOR = 1.83  # compare.fit_carry_factor
 # Packing of the retained powder (powder-physics: η ≈ 0.6–1.0).
 PACKING_MEAN, PACKING_SD = 0.82, 0.08
 LUMP_SIZE_SIGMA = 0.5  # log-normal spread of lump masses
@@ -112,11 +124,12 @@ def heap_angle_deg(material: Material) -> float:
 
 
 def bowl_volume_mm3() -> float:
-    return BLADE_LENGTH_MM * BLADE_WIDTH_MM * BOWL_DEPTH_MM
+    """The cavity under the rim (measured spatula, about 66 mm³)."""
+    return spatula.cavity_volume_mm3()
 
 
 def heap_volume_mm3(angle_deg: float) -> float:
-    """Heap on the blade at a slope angle: V ≈ ℓ·w²·tan θ / 4 (powder-physics notes)."""
+    """Heap on the rim's outline at a slope angle: V ≈ ℓ·w²·tan θ / 4 (powder-physics notes)."""
     return BLADE_LENGTH_MM * BLADE_WIDTH_MM**2 * math.tan(math.radians(angle_deg)) / 4.0
 
 
@@ -125,31 +138,33 @@ def swept_volume_mm3(stroke: StrokeGeometry) -> float:
     return BLADE_WIDTH_MM * (2.0 / 3.0) * stroke.chord_mm * stroke.penetration_mm
 
 
+def pitch_shedding_per_deg(material: Material) -> float:
+    """Share of the load lost per degree of stroke pitch above 20° (DEM fit): free-flowing powder
+    slides off a steeper blade before the lift levels it, cohesive powder holds on."""
+    aor = material.angle_of_repose_deg
+    return max(0.0, PITCH_SHEDDING_PER_DEG_AT_ZERO_AOR - PITCH_SHEDDING_DROP_PER_AOR_DEG * aor)
+
+
+def pitch_retention(material: Material, pitch_deg: float) -> float:
+    """What a stroke at pitch θ keeps of what a flat one would: 1 − σ·(θ − 20°), within [0, 1].
+
+    The DEM (the controller's own stroke, which levels the blade on the way up) keeps 49–78 % of
+    the 20° load at 60°, with no collapse at the heap angle; the earlier geometric drainage past φ
+    (ADR 0010) is replaced by this fit.
+    """
+    lost = pitch_shedding_per_deg(material) * (pitch_deg - PITCH_SHEDDING_FROM_DEG)
+    return min(1.0, max(0.0, 1.0 - lost))
+
+
 def holding_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
     """What the blade can carry out of the bed at this pitch and depth.
 
-    The bowl's dish drains past the heap angle (`bowl_retained_mm3`); the heap above it obeys the
-    same geometric law as in dispensing (`heap_retained_fraction`), so a free-flowing powder keeps
-    no heap once the pitch passes its heap angle; a deeper stroke loads a taller heap.
+    Cavity plus the heap standing on the outline at the heap angle φ (a deeper stroke loads a taller
+    heap), times what the DEM says a blade carries relative to that, times the pitch retention.
     """
     depth_factor = (max(stroke.penetration_mm, 0.0) / REFERENCE_PENETRATION_MM) ** PENETRATION_EXPONENT
-    bowl = bowl_retained_mm3(material, stroke.pitch_deg)
-    heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, stroke.pitch_deg)
-    return bowl + heap * depth_factor
-
-
-def bowl_retained_mm3(material: Material, pitch_deg: float) -> float:
-    """What the bowl's dish keeps at a blade pitch θ: all of it up to the heap angle φ, past it
-    only the wedge between the dish floor and a free surface at φ, ½·w·d²/tan(θ − φ) (geometry).
-
-    This replaces a cos θ factor without a source. ADR 0008 had rejected this variant because the
-    fixed-scoop baselines then missed Table 2 on sand; the tables are not a target (ADR 0010).
-    """
-    full = bowl_volume_mm3()
-    excess = math.radians(pitch_deg - heap_angle_deg(material))
-    if excess <= 0.0:
-        return full
-    return min(full, 0.5 * BLADE_WIDTH_MM * BOWL_DEPTH_MM**2 / math.tan(min(excess, math.radians(89.0))))
+    level = bowl_volume_mm3() + heap_volume_mm3(heap_angle_deg(material)) * depth_factor
+    return CARRY_FACTOR * level * pitch_retention(material, stroke.pitch_deg)
 
 
 def heap_retained_fraction(material: Material, tilt_deg: float) -> float:
@@ -220,16 +235,18 @@ def quantised_release(mass_mg: float, unit_mg: float, rng: np.random.Generator) 
 def dispense_capacity_mm3(
     material: Material, tilt_deg: float, params: DispenseParams = DEFAULT_DISPENSE_PARAMS
 ) -> float:
-    """Bulk volume the spoon retains at a tip-down tilt β: the heap above the blade plus its bowl layer.
+    """Bulk volume the spoon retains at a tip-down tilt β: the heap above the cavity plus the cavity's layer.
 
-    The heap follows `heap_retained_fraction`; the bowl layer drains as tan β approaches tan of the
-    bowl's holding angle.
+    The heap follows `heap_retained_fraction`; the cavity drains as tan β approaches tan of the
+    bowl's holding angle. Both carry `CARRY_FACTOR`, as in scooping: the DEM's spoon holds the load
+    it lifted out of the bed at the first small tilts (its tilt/shake episodes release nothing in
+    the first actions), so what a blade carries is also what it holds level.
     """
     beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
     heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, tilt_deg)
     bowl_angle = math.radians(min(material.angle_of_repose_deg + params.bowl_hold_extra_deg, 89.0))
     bowl = bowl_volume_mm3() * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
-    return bowl + heap
+    return CARRY_FACTOR * (bowl + heap)
 
 
 def speed_overrun(material: Material, velocity: float, params: DispenseParams = DEFAULT_DISPENSE_PARAMS) -> float:
@@ -321,17 +338,21 @@ class DispenseModel:
         return fell
 
 
-FILL_MAX_PERCENT = 45.0  # the blade's share of the spoon ROI, full heap
-FILL_SATURATION_MM3 = 150.0  # bulk volume that covers the whole blade
+# What the rendered camera reports (drivers/sim/render.py through models/fill.py, measured for the
+# seven powders at 20–250 mm³ on the spoon, default light): P_fill rises about linearly, 0.19–0.22 %
+# per mm³ (the cavity hides the first of the load, the heap shows the rest), and saturates at
+# 27.5 % (SiO₂, a low heap) to 40 % (flour, a steep one). Training and policy evaluation use this
+# proxy where the camera is not rendered; the lab itself always renders.
+FILL_PERCENT_PER_MM3 = 0.21
+FILL_MAX_PERCENT = 40.0
 
 
 def fill_fraction_percent(volume_mm3: float) -> float:
-    """Share of the spoon ROI the camera sees covered by `volume_mm3` of powder.
+    """Share of the spoon ROI the camera sees covered by `volume_mm3` of powder (the fit above).
 
-    A heap's visible area grows like V^(2/3); the blade fills at most `FILL_MAX_PERCENT` of the
-    ROI. Because it is a volume, a light powder looks fuller than a dense one of the same mass —
-    the bulk-density sensitivity the paper warns about (Section 3.3).
+    Because it is a volume, a light powder looks fuller than a dense one of the same mass: the
+    bulk-density sensitivity the paper warns about (Section 3.3).
     """
     if volume_mm3 <= 0.0:
         return 0.0
-    return min(FILL_MAX_PERCENT, FILL_MAX_PERCENT * (volume_mm3 / FILL_SATURATION_MM3) ** (2.0 / 3.0))
+    return min(FILL_MAX_PERCENT, FILL_PERCENT_PER_MM3 * volume_mm3)

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from powderbot.drivers.sim import spatula
+
 # --- the bench ---------------------------------------------------------------------------------
 BENCH_SRGB = (104, 98, 92)  # dark grey laminate bench top
 CONTAINER_SRGB = (232, 230, 228)  # white polypropylene container, wall and floor
@@ -346,10 +348,15 @@ class SpoonCloud:
 
 
 def bowl_profile_mm(
-    x_mm: np.ndarray, y_mm: np.ndarray, length_mm: float, width_mm: float, bowl_mm: float
+    x_mm: np.ndarray,
+    y_mm: np.ndarray,
+    bowl_mm: float,
+    cavity_length_mm: float = spatula.CAVITY_LENGTH_MM,
+    cavity_width_mm: float = spatula.CAVITY_WIDTH_MM,
 ) -> np.ndarray:
-    """Depth of the blade's dish below its rim plane: deepest at the centre, zero at the edges."""
-    return bowl_mm * (1.0 - (2.0 * x_mm / length_mm) ** 2) * (1.0 - (2.0 * y_mm / width_mm) ** 2)
+    """Depth of the cavity below the rim plane: half an ellipsoid under the opening, 0 on the rim."""
+    r2 = (2.0 * x_mm / cavity_length_mm) ** 2 + (2.0 * y_mm / cavity_width_mm) ** 2
+    return bowl_mm * np.sqrt(np.clip(1.0 - r2, 0.0, None))
 
 
 def heap_surface_mm(
@@ -369,7 +376,7 @@ def heap_surface_mm(
     xs = np.arange(-length_mm / 2 + step_mm / 2, length_mm / 2, step_mm)
     ys = np.arange(-width_mm / 2 + step_mm / 2, width_mm / 2, step_mm)
     x, y = np.meshgrid(xs, ys)
-    blade = -bowl_profile_mm(x, y, length_mm, width_mm, bowl_mm)
+    blade = -bowl_profile_mm(x, y, bowl_mm)
     roof = math.tan(math.radians(angle_deg)) * np.minimum(length_mm / 2 - np.abs(x), width_mm / 2 - np.abs(y))
     cell = step_mm * step_mm
 

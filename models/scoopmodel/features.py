@@ -102,8 +102,8 @@ def edge_heights_mm(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(inside, edge, np.inf), inside
 
 
-BLADE_WIDTH_MM = 6.0  # the spatula's blade (as the simulated lab's physics.BLADE_WIDTH_MM)
-BLADE_LENGTH_MM = 12.0
+BLADE_WIDTH_MM = 6.0  # the measured spatula's rim outline (as drivers/sim/spatula.py)
+BLADE_LENGTH_MM = 11.5
 
 
 def start_height_mm(height_mm: np.ndarray, valid: np.ndarray, grid: ContainerGrid, xy_mm: np.ndarray) -> np.ndarray:

@@ -34,10 +34,10 @@ LOAD_SOURCES = ("range", "scoop-loop")
 
 
 def volume_for_fill_percent(percent: float) -> float:
-    """Invert `physics.fill_fraction_percent` (fill = F_max · (V / V_sat)^(2/3))."""
+    """Invert `physics.fill_fraction_percent` (fill = k·V below its saturation)."""
     if not 0.0 < percent < physics.FILL_MAX_PERCENT:
         raise ValueError(f"fill {percent}% outside (0, {physics.FILL_MAX_PERCENT})%")
-    return physics.FILL_SATURATION_MM3 * (percent / physics.FILL_MAX_PERCENT) ** 1.5
+    return percent / physics.FILL_PERCENT_PER_MM3
 
 
 def accepted_volume_range(scoop: ScoopConfig | None = None) -> tuple[float, float]:
@@ -135,13 +135,14 @@ def scoop_loop_load(
 ) -> LoadDraw:
     """The load Algorithm 2's scoop loop (lines 1–23) accepts, scooping with `physics.scoop`.
 
+    As in the controller, an over-scoop is dispensed once the loop runs out of attempts or of depth.
     A full container at the reference stroke length, judged on the true fill without camera noise:
     the scoop-loop half of a weighing without the arm, so the dispense policy can be evaluated on
     the loads and final pitches the controller would hand it.
     """
     cfg = scoop or ScoopConfig()
     params = scoop_loop.initial_params(cfg)
-    for _ in range(cfg.max_attempts):
+    for attempt in range(cfg.max_attempts):
         stroke = physics.StrokeGeometry(
             params.pitch_deg, params.depth_mm - SCOOP_START_ABOVE_SURFACE_MM, physics.REFERENCE_CHORD_MM
         )
@@ -150,9 +151,13 @@ def scoop_loop_load(
         verdict = scoop_loop.classify(p_fill, cfg.t_empty, cfg.t_clumps)
         if verdict is scoop_loop.ScoopVerdict.ACCEPTED:
             return LoadDraw(load, params.pitch_deg, params.depth_mm)
-        params = scoop_loop.corrected(params, verdict, cfg)
-        if not params.within(cfg):
+        nxt = scoop_loop.corrected(params, verdict, cfg)
+        last = attempt == cfg.max_attempts - 1 or not nxt.within(cfg)
+        if last and verdict is scoop_loop.ScoopVerdict.OVER:  # the controller dispenses an over-scoop at the limit
+            return LoadDraw(load, params.pitch_deg, params.depth_mm)
+        if not nxt.within(cfg):
             break
+        params = nxt
     raise RuntimeError(f"the scoop loop found no accepted load of {material.name} within {cfg.max_attempts} scoops")
 
 

@@ -82,6 +82,51 @@ def _scoop_job(spec: Any, p: Any, geom: Any) -> Any:
     return sweep.Job(spec.key(), "scoop", spec.powder, spec.seed, p, settings, build)
 
 
+RESOLUTION_SCALES = (0.7, 0.5)  # sphere radius relative to the calibrated 0.7–0.9 mm
+
+
+def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0) -> list:
+    """The centre scoop (θ 40°, D 15, L 25 mm) with every sphere radius scaled, no episode.
+
+    Why: at the calibrated size a 5.5 mm-wide bowl holds three spheres across, so the scooped mass
+    may be an artefact of the coarse-graining. Rerunning one setting with finer spheres shows whether
+    the DEM's level converges, and so which of its numbers the reduced-order model may adopt. The
+    friction knobs are kept (rolling friction sets the heap angle nearly independent of size); SJKR
+    cohesion does not transfer across sizes, so only cohesionless powders are meaningful here.
+    """
+    from dataclasses import replace
+
+    from powderbot.controller.experiments.dem import calibrate, jobs
+
+    cal = calibrate.load_calibration(data_dir)
+    geom = jobs.lab_geometry()
+    out = []
+    for name in powders:
+        if name not in cal:
+            raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
+                             f"(calibrated: {', '.join(sorted(cal))})")
+        for scale in scales:
+            p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
+            spec = jobs.ScoopSpec(name, *CENTRE, seed, episode=False)
+            job = _scoop_job(spec, p, geom)
+            job.key = f"{spec.key()}|r{scale:g}"
+            job.settings["radius_scale"] = scale
+            out.append(job)
+    return out
+
+
+def _cmd_resolution(args: argparse.Namespace) -> int:
+    from powderbot.controller.experiments.dem import sweep
+
+    data = Path(args.data)
+    jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"])
+    for rec in sweep.run_sweep(jobs_, data / "resolution.jsonl", workers=args.workers, timeout_s=args.timeout):
+        res: dict[str, Any] = rec.get("result") or {}  # type: ignore[assignment]
+        print(f"{rec['key']}: ok={rec['ok']} scooped {res.get('scooped_mg')} mg in {res.get('scooped_spheres')} "
+              f"spheres, bed {res.get('bed_bulk_density_g_cm3')} g/cm³, {rec['wall_s']} s {rec.get('error') or ''}")
+    return 0
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from powderbot.controller.experiments.dem import calibrate
 
@@ -135,6 +180,13 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--commit-every", type=float, default=0.0,
                            help="git-commit the data folder every N seconds (0 = never)")
             p.add_argument("--repo", default=".", help="repository to commit in")
+    res = sub.add_parser("resolution", help="the centre scoop with finer spheres: does the DEM's mass converge?")
+    res.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
+    res.add_argument("--workers", type=int, default=1, help="concurrent liggghts ranks (at most 2)")
+    res.add_argument("--timeout", type=float, default=5400.0, help="seconds per run")
+    res.add_argument("--scale", type=float, action="append", help="radius scale (repeatable; default 0.7, 0.5)")
+    res.add_argument("--powder", action="append", help="powders (repeatable; default SiO2, the cohesionless one)")
+    res.set_defaults(func=_cmd_resolution)
     compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
     compare.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the records")
     compare.set_defaults(func=_cmd_compare)
@@ -143,7 +195,9 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
 def _cmd_compare(args: argparse.Namespace) -> int:
     from powderbot.controller.experiments.dem import compare
 
-    print(compare.markdown(compare.residuals(Path(args.data) / "scoop.csv")), end="")
+    rows = compare.residuals(Path(args.data) / "scoop.csv")
+    print(compare.factor_markdown(compare.by_factor(rows)))
+    print(compare.markdown(rows), end="")
     return 0
 
 

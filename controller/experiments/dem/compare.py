@@ -1,7 +1,8 @@
-"""DEM scoop records against the reduced-order scoop model: the residual table of docs/simulation.md.
+"""DEM scoop records against the reduced-order scoop model: the residual tables of docs/simulation.md.
 
-The model is not fitted to these records (ADR 0010 says why); the table shows how far apart the two
-are, per powder and setting, so the next refit starts from a measured gap.
+Two of the model's constants are fitted to these records (`physics.PITCH_SHEDDING_*` on every
+powder's pitch grid, `physics.CARRY_FACTOR` on SiO₂ alone); the tables show what is left, per
+powder and setting and per powder and factor, so a reader can see where the model and the DEM part.
 """
 
 from __future__ import annotations
@@ -64,6 +65,101 @@ def residuals(scoop_csv: Path) -> list[Residual]:
                      model_mass_mg(powder, pitch, depth, length))
         )
     return out
+
+
+def pitch_grid(rows: list[Residual], powder: str) -> list[Residual]:
+    """The powder's pitch factor (D = 15, L = 25 mm), the one every seed of the sweep has covered."""
+    return [r for r in rows if r.powder == powder and _on_factor(r, "pitch")]
+
+
+def fit_pitch_shedding(rows: list[Residual]) -> tuple[float, float]:
+    """(σ at AoR 0, drop per degree of AoR) of `physics.pitch_shedding_per_deg`: per powder, the DEM's
+    least-squares loss per degree above 20° relative to its 20° intercept; then a line over AoR."""
+    lib = builtin_library()
+    aors, rel = [], []
+    for powder in sorted({r.powder for r in rows}):
+        grid = pitch_grid(rows, powder)
+        if len({r.pitch_deg for r in grid}) < 2:
+            continue
+        xs, ys = [r.pitch_deg - physics.PITCH_SHEDDING_FROM_DEG for r in grid], [r.dem_mg for r in grid]
+        slope = _slope(xs, ys)
+        intercept = statistics.fmean(ys) - slope * statistics.fmean(xs)
+        aors.append(lib.get(powder).angle_of_repose_deg)
+        rel.append(-slope / intercept)
+    drop = -_slope(aors, rel)
+    return statistics.fmean(rel) + drop * statistics.fmean(aors), drop
+
+
+def fit_carry_factor(rows: list[Residual], powder: str = "SiO2") -> float:
+    """`physics.CARRY_FACTOR`: the least-squares scale of the model's pitch grid onto the DEM's, for
+    the powder whose DEM mass is size-converged (SiO₂; `powderbot sim dem resolution`)."""
+    grid = pitch_grid(rows, powder)
+    unit = [r.model_mg / physics.CARRY_FACTOR for r in grid]
+    return sum(u * r.dem_mg for u, r in zip(unit, grid, strict=True)) / sum(u * u for u in unit)
+
+
+FACTORS = ("pitch", "depth", "length")
+CENTRE = (40.0, 15.0, 25.0)
+
+
+@dataclass(frozen=True)
+class FactorSummary:
+    """One powder along one factor of the one-factor grid (the centre belongs to every factor)."""
+
+    powder: str
+    factor: str
+    settings: int
+    mean_residual_pct: float  # mean of (model − DEM) / DEM
+    max_abs_residual_pct: float
+    dem_slope: float  # least-squares mg per unit of the factor (° or mm); nan with fewer than 2 levels
+    model_slope: float
+
+
+def _level(r: Residual, factor: str) -> float:
+    return {"pitch": r.pitch_deg, "depth": r.depth_mm, "length": r.length_mm}[factor]
+
+
+def _on_factor(r: Residual, factor: str) -> bool:
+    others = [(v, c) for f, v, c in zip(FACTORS, (r.pitch_deg, r.depth_mm, r.length_mm), CENTRE, strict=True)
+              if f != factor]
+    return all(abs(v - c) < 1e-9 for v, c in others)
+
+
+def _slope(xs: list[float], ys: list[float]) -> float:
+    if len(set(xs)) < 2:
+        return float("nan")
+    mx, my = statistics.fmean(xs), statistics.fmean(ys)
+    return sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
+
+
+def by_factor(rows: list[Residual]) -> list[FactorSummary]:
+    """Per powder and factor: the residual in % of the DEM mass and both slopes along the factor."""
+    out = []
+    for powder in sorted({r.powder for r in rows}):
+        for factor in FACTORS:
+            sel = [r for r in rows if r.powder == powder and _on_factor(r, factor)]
+            if not sel:
+                continue
+            pct = [100.0 * r.residual_mg / r.dem_mg for r in sel]
+            xs = [_level(r, factor) for r in sel]
+            out.append(FactorSummary(powder, factor, len(sel), statistics.fmean(pct), max(abs(v) for v in pct),
+                                     _slope(xs, [r.dem_mg for r in sel]), _slope(xs, [r.model_mg for r in sel])))
+    return out
+
+
+def factor_markdown(rows: list[FactorSummary]) -> str:
+    lines = [
+        "| powder | factor | settings | mean (model − DEM)/DEM | max abs | DEM slope | model slope |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    unit = {"pitch": "mg/°", "depth": "mg/mm", "length": "mg/mm"}
+    for r in rows:
+        def fmt(v: float) -> str:
+            return "–" if math.isnan(v) else f"{v:+.2f} {unit[r.factor]}"
+
+        lines.append(f"| {r.powder} | {r.factor} | {r.settings} | {r.mean_residual_pct:+.0f} % "
+                     f"| {r.max_abs_residual_pct:.0f} % | {fmt(r.dem_slope)} | {fmt(r.model_slope)} |")
+    return "\n".join(lines) + "\n"
 
 
 def markdown(rows: list[Residual]) -> str:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from powderbot.drivers.sim import spatula
+
 Triangle = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
@@ -22,12 +24,12 @@ Triangle = tuple[np.ndarray, np.ndarray, np.ndarray]
 class SpatulaDims:
     """Bowl and handle in mm; defaults measured from the authors' spoon mesh (dem.md), not copied."""
 
-    outer_length_mm: float = 11.5  # rim outline along the blade
-    outer_width_mm: float = 6.0
-    inner_length_mm: float = 8.5  # opening of the cavity
-    inner_width_mm: float = 5.5
-    cavity_depth_mm: float = 2.7
-    outer_depth_mm: float = 3.0
+    outer_length_mm: float = spatula.OUTER_LENGTH_MM  # rim outline along the blade
+    outer_width_mm: float = spatula.OUTER_WIDTH_MM
+    inner_length_mm: float = spatula.CAVITY_LENGTH_MM  # opening of the cavity
+    inner_width_mm: float = spatula.CAVITY_WIDTH_MM
+    cavity_depth_mm: float = spatula.CAVITY_DEPTH_MM
+    outer_depth_mm: float = spatula.OUTER_DEPTH_MM
     handle_length_mm: float = 40.0
     handle_width_mm: float = 4.0
     handle_thickness_mm: float = 1.5
