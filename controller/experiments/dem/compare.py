@@ -147,18 +147,19 @@ def by_factor(rows: list[Residual]) -> list[FactorSummary]:
     return out
 
 
+def _slope_text(v: float, factor: str) -> str:
+    return "–" if math.isnan(v) else f"{v:+.2f} {'mg/°' if factor == 'pitch' else 'mg/mm'}"
+
+
 def factor_markdown(rows: list[FactorSummary]) -> str:
     lines = [
         "| powder | factor | settings | mean (model − DEM)/DEM | max abs | DEM slope | model slope |",
         "|---|---|---|---|---|---|---|",
     ]
-    unit = {"pitch": "mg/°", "depth": "mg/mm", "length": "mg/mm"}
     for r in rows:
-        def fmt(v: float) -> str:
-            return "–" if math.isnan(v) else f"{v:+.2f} {unit[r.factor]}"
-
         lines.append(f"| {r.powder} | {r.factor} | {r.settings} | {r.mean_residual_pct:+.0f} % "
-                     f"| {r.max_abs_residual_pct:.0f} % | {fmt(r.dem_slope)} | {fmt(r.model_slope)} |")
+                     f"| {r.max_abs_residual_pct:.0f} % | {_slope_text(r.dem_slope, r.factor)} "
+                     f"| {_slope_text(r.model_slope, r.factor)} |")
     return "\n".join(lines) + "\n"
 
 
