@@ -45,10 +45,8 @@ MODULES: dict[str, tuple[str, list[str]]] = {
         ["tests/test_statechart.py", "tests/test_statechart_snapshot.py", "tests/test_statechart_pinned.py"],
     ),
     "factory": ("statecharts/factory.py", ["tests/test_statechart.py", "tests/test_factory_pinned.py"]),
-    "controller": (
-        "controller/controller.py",
-        ["tests/test_controller.py", "tests/test_statechart.py", "tests/test_controller_pinned.py"],
-    ),
+    # test_controller.py (whole simulated jobs, ~0.5 s each) is the baseline's; a run with it took over 1 h.
+    "controller": ("controller/controller.py", ["tests/test_controller_pinned.py", "tests/test_statechart.py"]),
     "daemon": ("controller/service/daemon.py", ["tests/test_daemon_pinned.py", "tests/test_persistent_lab.py"]),
     "store": ("controller/service/store.py", ["tests/test_store_pinned.py"]),
     "sbi_codec": ("drivers/balances/sbi_codec.py", ["tests/test_sbi_codec.py", "tests/test_codecs_pinned.py"]),

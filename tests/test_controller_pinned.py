@@ -1,0 +1,1395 @@
+"""The weighing controller's decisions, pinned as behaviour (issue 22), on a bench of fakes.
+
+Every job here runs on simulated time against scripted devices: the fill of each scoop, what each
+shake pours and how the balance answers are set by the test, so nothing depends on the simulated
+physics. The tests pin what the controller decides (outcomes, reasons, the order of its stages and
+of the device calls, the events it emits), never milligrams of a simulated powder.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+
+from powderbot.controller import controller as controller_module
+from powderbot.controller.controller import RetreatIncomplete, WeighingController, validate_request
+from powderbot.controller.fill_sampler import FillMeasurement, FillSample
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
+from powderbot.controller.scoop_loop import ScoopParams, ScoopVerdict
+from powderbot.controller.service.events import Event, EventBus
+from powderbot.drivers.devices import Devices
+from powderbot.drivers.errors import DeviceFault
+from powderbot.drivers.protocols import (
+    ArmState,
+    DynamicsFactor,
+    GripperObject,
+    GripperStatus,
+    ScaleReading,
+    ToolPose,
+    Waypoint,
+)
+from powderbot.models.flip_actions import DispenseAction
+
+LAB = load_lab()
+
+
+def lab_with(**sections: dict[str, Any]) -> LabConfig:
+    """The shipped simulated lab with some fields of some sections changed."""
+    update = {name: getattr(LAB, name).model_copy(update=fields) for name, fields in sections.items()}
+    return LAB.model_copy(update=update)
+
+
+# --- the bench: fake devices on simulated time ------------------------------------------------------
+class RecordingBus(EventBus):
+    """An event bus that keeps every event in order (no subscriber queue to overflow)."""
+
+    def __init__(self) -> None:
+        super().__init__(None, log_events=False)
+        self.log: list[Event] = []
+
+    def emit(self, kind: str, **data: Any) -> Event:
+        event = super().emit(kind, **data)
+        self.log.append(event)
+        return event
+
+    def kinds(self) -> list[str]:
+        return [e.kind for e in self.log]
+
+    def of(self, kind: str) -> list[dict[str, Any]]:
+        return [e.data for e in self.log if e.kind == kind]
+
+
+class Bench:
+    """The cell's devices as fakes that log every call: an arm that goes where it is sent, a gripper
+    that closes on whatever is there, a balance whose pan gets what each shake pours."""
+
+    def __init__(self, lab: LabConfig, pour_mg: float | list[float] = 5.0, scoop_mg: float = 1000.0) -> None:
+        self.lab = lab
+        self.calls: list[tuple[Any, ...]] = []
+        self.pose = lab.locations.home.pose()
+        self.pan_mg = 0.0
+        self.offset_mg = 0.0
+        self.pour = pour_mg  # what each shake pours (a list: one per shake, then the last again)
+        self.scoop_mg = scoop_mg  # what a stroke puts on the blade
+        self.spoon_mg = 0.0
+        self.shakes = 0
+        self.readings: list[float] = []  # offsets added to the next stable readings, in order
+        self.scale_fault: DeviceFault | None = None
+        self.open_fault: DeviceFault | None = None
+        self.grip_misses: set[int] = set()  # the n-th grips (1-based) that close on nothing
+        self.grips = 0
+        self.name = "fake arm"
+
+    # The arm --------------------------------------------------------------------------------
+    async def connect(self) -> None:
+        self.calls.append(("arm.connect",))
+
+    async def close(self) -> None:
+        self.calls.append(("arm.close",))
+
+    async def state(self) -> ArmState:
+        return ArmState(self.pose, ())
+
+    async def move_path(
+        self, waypoints: list[Waypoint], dynamics: DynamicsFactor, stiffness: tuple[float, ...] | None = None
+    ) -> ArmState:
+        await asyncio.sleep(0.5)
+        self.pose = waypoints[-1].pose
+        self.calls.append(("move", self.pose, dynamics, stiffness is not None, [w.pose for w in waypoints]))
+        if stiffness is not None and len(waypoints) > 3:  # the stroke itself
+            self.spoon_mg = self.scoop_mg
+        return ArmState(self.pose, ())
+
+    async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
+        await asyncio.sleep(0.5)
+        pours = self.pour if isinstance(self.pour, list) else [self.pour]
+        mg = min(pours[min(self.shakes, len(pours) - 1)], self.spoon_mg)
+        self.shakes += 1
+        self.spoon_mg -= mg
+        self.pan_mg += mg
+        self.calls.append(("shake", amplitude_m, dynamics))
+        return ArmState(self.pose, ())
+
+    async def stop(self) -> None:
+        self.calls.append(("arm.stop",))
+
+    async def recover(self) -> None:
+        self.calls.append(("arm.recover",))
+
+    def moves(self) -> list[ToolPose]:
+        return [c[1] for c in self.calls if c[0] == "move"]
+
+
+class FakeGripper:
+    name = "fake gripper"
+
+    def __init__(self, bench: Bench) -> None:
+        self.bench = bench
+
+    def _status(self, holding: bool) -> GripperStatus:
+        return GripperStatus(True, GripperObject.CONTACT_CLOSING if holding else GripperObject.AT_TARGET, 200)
+
+    async def connect(self) -> None:
+        self.bench.calls.append(("gripper.connect",))
+
+    async def close(self) -> None:
+        self.bench.calls.append(("gripper.close",))
+
+    async def activate(self) -> GripperStatus:
+        await asyncio.sleep(1.0)
+        self.bench.calls.append(("gripper.activate",))
+        return self._status(False)
+
+    async def open(self, speed: int = 255, force: int = 128) -> GripperStatus:
+        if self.bench.open_fault is not None:
+            raise self.bench.open_fault
+        self.bench.calls.append(("gripper.open", self.bench.pose.position()))
+        return self._status(False)
+
+    async def grip(self, speed: int = 255, force: int = 128) -> GripperStatus:
+        self.bench.grips += 1
+        self.bench.calls.append(("gripper.grip", self.bench.pose.position()))
+        return self._status(self.bench.grips not in self.bench.grip_misses)
+
+    async def status(self) -> GripperStatus:
+        return self._status(False)
+
+
+class FakeScale:
+    name = "fake scale"
+    readability_mg = 0.1
+
+    def __init__(self, bench: Bench) -> None:
+        self.bench = bench
+
+    async def connect(self) -> None:
+        self.bench.calls.append(("scale.connect",))
+
+    async def close(self) -> None:
+        self.bench.calls.append(("scale.close",))
+
+    async def read(self) -> ScaleReading:
+        return ScaleReading(self.bench.pan_mg - self.bench.offset_mg, False, 0.0)
+
+    async def read_stable(self, timeout_s: float = 10.0) -> ScaleReading:
+        await asyncio.sleep(0.1)
+        if self.bench.scale_fault is not None:
+            raise self.bench.scale_fault
+        extra = self.bench.readings.pop(0) if self.bench.readings else 0.0
+        self.bench.calls.append(("scale.read_stable", timeout_s))
+        return ScaleReading(self.bench.pan_mg - self.bench.offset_mg + extra, True, 0.0)
+
+    async def tare(self, timeout_s: float = 10.0) -> ScaleReading:
+        self.bench.calls.append(("scale.tare", timeout_s))
+        await asyncio.sleep(2.0)
+        self.bench.offset_mg = self.bench.pan_mg
+        self.bench.calls.append(("scale.tared",))
+        return ScaleReading(0.0, True, 0.0)
+
+    async def zero(self, timeout_s: float = 10.0) -> ScaleReading:
+        return await self.tare(timeout_s)
+
+
+class FakeCamera:
+    name = "fake camera"
+
+    def __init__(self, bench: Bench) -> None:
+        self.bench = bench
+
+    async def connect(self) -> None:
+        self.bench.calls.append(("camera.connect",))
+
+    async def close(self) -> None:
+        self.bench.calls.append(("camera.close",))
+
+    async def frame(self, timeout_s: float = 1.0) -> Any:
+        raise AssertionError("the scripted fill sampler reads no frames")
+
+
+@dataclass
+class ScriptedPolicy:
+    """Every step the same incline and shake (raw action (0.25, -0.5)); records what it was shown."""
+
+    incline_deg: float = 2.0
+    shake_mm: float = 5.0
+    resets: int = 0
+    seen: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> DispenseAction:
+        self.seen.append((w_current_mg, pitch_deg, w_goal_mg))
+        return DispenseAction(self.incline_deg, self.shake_mm, (0.25, -0.5))
+
+
+class ScriptedFills:
+    """Stands in for the fill sampler: each measurement returns the next scripted P_fill (the last
+    one again once the script runs out), with two samples published to `on_sample`."""
+
+    def __init__(self, fills: list[float]) -> None:
+        self.fills = fills
+        self.made: list[dict[str, Any]] = []
+        self.measured = 0
+
+    def __call__(self, camera: Any, clock: Any, config: Any, camera_config: Any, on_sample: Any = None, **kw: Any):  # noqa: ANN204
+        self.made.append({"camera": camera, "config": config, "camera_config": camera_config, **kw})
+        fills = self
+
+        class Sampler:
+            async def measure(self) -> FillMeasurement:
+                p = fills.fills[min(fills.measured, len(fills.fills) - 1)]
+                fills.measured += 1
+                await asyncio.sleep(2.0)
+                samples = tuple(FillSample(i, 0.0, p + i, i == 1, i, None) for i in range(2))  # type: ignore[arg-type]
+                for s in samples:
+                    on_sample(s)
+                return FillMeasurement(p, samples, "mean", 1, False, None)
+
+        return Sampler()
+
+
+@dataclass
+class Cell:
+    controller: WeighingController
+    bench: Bench
+    bus: RecordingBus
+    policy: ScriptedPolicy
+    fills: ScriptedFills
+
+    async def run(self, request: JobRequest | None = None, **kw: Any) -> JobResult:
+        return await self.controller.run_job(request or JobRequest("sugar", 15.0), **kw)
+
+
+@pytest.fixture
+def make_cell(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[..., Cell]]:
+    def make(
+        lab: LabConfig = LAB,
+        fills: list[float] | None = None,
+        pour_mg: float | list[float] = 5.0,
+        scoop_mg: float = 1000.0,
+        policy: ScriptedPolicy | None = None,
+        **controller_kw: Any,
+    ) -> Cell:
+        bench = Bench(lab, pour_mg, scoop_mg)
+        script = ScriptedFills(fills or [22.0])
+        monkeypatch.setattr(controller_module, "FillSampler", script)
+        from powderbot.drivers.clock import LoopClock
+
+        devices = Devices(bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), LoopClock())  # type: ignore[arg-type]
+        bus = RecordingBus()
+        policy = policy or ScriptedPolicy()
+        controller = WeighingController(lab, devices, policy, bus, **controller_kw)
+        return Cell(controller, bench, bus, policy, script)
+
+    yield make
+
+
+pytestmark = pytest.mark.simtime
+
+DISPENSE = ["execute_dispense_prepare", "execute_dispense_step", "execute_dispense_settle"]
+FIRST = ["execute_loadContainer", "execute_graspTool", "execute_scoopLoop_scoop", "execute_scoopLoop_measure"]
+
+
+# --- refusing a job before anything moves -----------------------------------------------------------
+def _rejected(request: JobRequest, lab: LabConfig = LAB) -> JobRejected:
+    with pytest.raises(JobRejected) as info:
+        validate_request(lab, request)
+    return info.value
+
+
+def test_a_target_that_is_not_a_finite_number_is_refused_naming_target_mg() -> None:
+    for bad in (float("nan"), float("inf"), "15"):
+        error = _rejected(JobRequest("sugar", bad))  # type: ignore[arg-type]
+        assert error.field == "target_mg"
+        assert str(error) == f"target_mg must be a finite number, got {bad!r}"
+
+
+def test_a_target_outside_the_labs_range_is_refused_with_the_range_and_the_lab_file() -> None:
+    for bad in (4.99, 50.01):
+        error = _rejected(JobRequest("sugar", bad))
+        assert error.field == "target_mg"
+        assert str(error) == (
+            f"target {bad} mg is outside this lab's range [5.0, 50.0] mg (<builtin sim_lab.toml>, [dispense])"
+        )
+
+
+def test_targets_exactly_at_the_labs_range_limits_are_accepted() -> None:
+    validate_request(LAB, JobRequest("sugar", 5.0))
+    validate_request(LAB, JobRequest("sugar", 50.0))
+    validate_request(LAB, JobRequest("sugar", 7))  # an int is a number
+
+
+def test_a_tolerance_must_be_positive_and_no_larger_than_the_target() -> None:
+    for bad in (0.0, -1.0, 15.5):
+        error = _rejected(JobRequest("sugar", 15.0, tolerance_mg=bad))
+        assert error.field == "tolerance_mg"
+        assert str(error) == f"tolerance_mg must be in (0, target_mg], got {bad}"
+    validate_request(LAB, JobRequest("sugar", 15.0, tolerance_mg=15.0))
+    validate_request(LAB, JobRequest("sugar", 15.0, tolerance_mg=0.1))
+    validate_request(LAB, JobRequest("sugar", 15.0, tolerance_mg=None))
+
+
+def test_an_unknown_mode_is_refused_naming_mode_and_the_known_ones() -> None:
+    error = _rejected(JobRequest("sugar", 15.0, mode="turbo"))
+    assert error.field == "mode"
+    assert str(error).startswith("unknown mode 'turbo'; expected one of adaptive-dual, adaptive-high")
+    assert error.__cause__ is None and error.__suppress_context__
+
+
+async def test_a_refused_job_moves_nothing_and_leaves_the_controller_off(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    with pytest.raises(JobRejected, match="target"):
+        await cell.run(JobRequest("sugar", 500.0))
+    assert cell.bench.calls == [] and cell.controller.state == "off"
+
+
+def test_a_batch_needs_a_vial_and_no_more_vials_than_the_rack_holds(make_cell: Callable[..., Cell]) -> None:
+    controller = make_cell().controller
+    with pytest.raises(JobRejected, match="^a batch needs at least one vial$") as info:
+        controller.validate_batch([])
+    assert info.value.field == "vials"
+    nine = [JobRequest("sugar", 10.0) for _ in range(9)]
+    with pytest.raises(JobRejected) as info:
+        controller.validate_batch(nine)
+    assert info.value.field == "vials"
+    assert str(info.value) == "9 vials asked for, the lab file lists 8 ([locations] vials, <builtin sim_lab.toml>)"
+    controller.validate_batch(nine[:8])
+
+
+def test_a_batch_doses_one_powder_in_one_mode_and_checks_every_target(make_cell: Callable[..., Cell]) -> None:
+    controller = make_cell().controller
+    for odd in (JobRequest("flour", 10.0), JobRequest("sugar", 10.0, mode="fixed-high")):
+        with pytest.raises(JobRejected, match="^a batch doses one powder in one mode$") as info:
+            controller.validate_batch([JobRequest("sugar", 10.0), odd])
+        assert info.value.field == "vials"
+    with pytest.raises(JobRejected) as info:
+        controller.validate_batch([JobRequest("sugar", 10.0), JobRequest("sugar", 500.0)])
+    assert info.value.field == "target_mg"
+
+
+# --- a whole job -----------------------------------------------------------------------------------
+async def test_power_on_connects_every_device_then_activates_and_opens_the_gripper(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    await cell.controller.power_on_if_needed()
+    assert cell.controller.state == "idle"
+    assert [c[0] for c in cell.bench.calls] == [
+        "arm.connect",
+        "gripper.connect",
+        "scale.connect",
+        "camera.connect",
+        "gripper.activate",
+        "gripper.open",
+    ]
+    await cell.controller.power_on_if_needed()  # already on: nothing again
+    assert len(cell.bench.calls) == 6
+
+
+async def test_a_job_runs_the_stages_in_order_and_ends_ok_within_tolerance(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=5.0)  # 5, 10, 15 mg: on target after three steps
+    result = await cell.run(JobRequest("sugar", 15.0, id="j1"))
+    assert result.outcome is Outcome.OK and result.reason == ""
+    assert (result.job_id, result.material, result.target_mg, result.mode) == ("j1", "sugar", 15.0, "adaptive-dual")
+    assert result.tolerance_mg == LAB.dispense.tolerance_mg  # the lab's when the job names none
+    assert result.state_trace == [
+        *FIRST,
+        "execute_transfer",
+        *DISPENSE,
+        "execute_dispense_step",
+        "execute_dispense_settle",
+        "execute_dispense_step",
+        "execute_dispense_settle",
+        "execute_unload",
+        "complete",
+        "idle",
+    ]
+    assert (result.final_mg, result.error_mg) == (15.0, 0.0)
+    assert [s.reading_mg for s in result.dispense_steps] == [5.0, 10.0, 15.0]
+    assert [s.error_mg for s in result.dispense_steps] == [-10.0, -5.0, 0.0]
+    assert [s.index for s in result.dispense_steps] == [1, 2, 3]
+    assert cell.controller.state == "idle" and cell.controller.job is None
+    assert cell.controller.last_result is result
+    assert cell.controller.events.job_id is None
+
+
+async def test_a_job_records_robot_time_per_stage_and_in_total(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    result = await cell.run()
+    stages = ["load_container", "grasp_tool", "scoop_loop", "transfer", "dispense", "unload"]
+    assert list(result.durations_s) == stages
+    assert all(result.durations_s[s] > 0.0 for s in stages)
+    # The stages follow one another: their sum is the job's robot time up to the unload's end.
+    assert sum(result.durations_s.values()) == pytest.approx(result.total_s, abs=1e-6)
+    assert all(s.duration_s > 0.0 for s in result.dispense_steps)
+    assert result.scoop_attempts[0].duration_s > 2.0  # the stroke and the 2 s measurement
+
+
+async def test_the_procedure_moves_container_tool_vial_and_back_in_order(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    await cell.run()
+    loc = LAB.locations
+    grips = [c[1] for c in cell.bench.calls if c[0] in ("gripper.grip",)]
+    opens = [c[1] for c in cell.bench.calls if c[0] == "gripper.open"][1:]  # after the power-on open
+    assert grips == [
+        loc.container_holder.pose().position(),
+        loc.tool_holder.pose().position(),
+        loc.scoop_station.pose().position(),
+    ]
+    assert opens == [
+        loc.scoop_station.pose().position(),
+        loc.tool_holder.pose().position(),
+        loc.container_holder.pose().position(),
+    ]
+    assert cell.bench.pose.position() == loc.home.pose().position()
+    assert not cell.controller.holding_tool and not cell.controller.container_at_station
+    vial = loc.vials[0]
+    dispensing = [p for p in cell.bench.moves() if (p.x_m, p.y_m, p.z_m) == (vial.x_m, vial.y_m, vial.z_m)]
+    assert [p.pitch_deg for p in dispensing] == [0.0, 10.0, 12.0, 14.0, 16.0]  # level, θ_dispensing, +2° a step
+
+
+async def test_each_dispense_step_inclines_then_shakes_at_the_jobs_dispensing_velocity(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(fills=[22.0])  # accepted at θ = 40°: fast
+    result = await cell.run()
+    fast = LAB.velocity.factor(LAB.velocity.fast)
+    shakes = [c for c in cell.bench.calls if c[0] == "shake"]
+    assert [(amp, dyn) for _, amp, dyn in shakes] == [(0.005, fast)] * 3  # 5 mm, in metres
+    assert result.dispense_velocity == "fast"
+    assert [(s.raw_action, s.incline_deg, s.shake_mm) for s in result.dispense_steps] == [((0.25, -0.5), 2.0, 5.0)] * 3
+    assert [s.pitch_deg for s in result.dispense_steps] == [12.0, 14.0, 16.0]
+    assert cell.policy.resets == 1
+    assert cell.policy.seen == [(0.0, 10.0, 15.0), (5.0, 12.0, 15.0), (10.0, 14.0, 15.0)]
+
+
+async def test_a_step_whose_incline_would_leave_the_pitch_range_keeps_the_pitch_and_does_not_move(
+    make_cell: Callable[..., Cell],
+) -> None:
+    policy = ScriptedPolicy(incline_deg=-11.0, shake_mm=0.0)  # 10° − 11° < θ_min = 0°; no shake
+    cell = make_cell(pour_mg=5.0, policy=policy)
+    result = await cell.run()
+    assert [s.pitch_deg for s in result.dispense_steps] == [10.0] * LAB.dispense.episode_length
+    assert not [c for c in cell.bench.calls if c[0] == "shake"]
+    assert result.outcome is Outcome.OUT_OF_TOLERANCE and result.final_mg == 0.0
+    vial = LAB.locations.vials[0]
+    tilts = [p for p in cell.bench.moves() if (p.x_m, p.y_m, p.z_m) == (vial.x_m, vial.y_m, vial.z_m)]
+    assert [p.pitch_deg for p in tilts] == [0.0, 10.0]  # level, θ_dispensing: no step moved
+
+
+async def test_the_balance_is_tared_before_dispensing_and_its_reading_starts_the_count(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    cell.bench.pan_mg = 123.0  # the empty vial
+    result = await cell.run()
+    assert result.final_mg == 15.0
+    reading = cell.bus.of("scale_reading")
+    assert reading == [{"mass_mg": 0.0, "stable": True, "why": "tare"}]
+    tares = [c for c in cell.bench.calls if c[0] == "scale.tare"]
+    assert tares == [("scale.tare", LAB.dispense.settle_timeout_s)]
+
+
+async def test_the_tare_overlaps_the_transfer_and_is_sent_before_the_arm_moves(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    await cell.run()
+    names = [c[0] for c in cell.bench.calls]
+    lift = max(i for i, c in enumerate(cell.bench.calls) if c[0] == "move" and c[3])  # the last lift
+    assert names[lift + 1] == "scale.tare"  # sent first, then the arm travels while the balance tares
+    assert names[lift + 2] == "move" and names.index("scale.tared") > lift + 2
+
+    serial = make_cell(lab_with(throughput={"overlap_tare": False}))
+    await serial.run()
+    calls = serial.bench.calls
+    tare = [c[0] for c in calls].index("scale.tare")
+    vial = LAB.locations.vials[0]
+    assert calls[tare - 1][0] == "move" and calls[tare - 1][1].position() == (vial.x_m, vial.y_m, vial.z_m)
+
+
+async def test_a_stable_reading_is_confirmed_by_a_second_that_agrees(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=[15.0])
+    # The first stable reading after the shake is 0.5 mg off, the next 0.15 mg: the second agrees.
+    cell.bench.readings = [0.5, 0.0, 0.15]
+    result = await cell.run()
+    assert [s.reading_mg for s in result.dispense_steps] == [pytest.approx(15.15)]
+    reads = [c for c in cell.bench.calls if c[0] == "scale.read_stable"]
+    assert len(reads) == 3  # 15.5, then 0.2 s later 15.0 (0.5 off), then 15.15 (0.15 off: agrees)
+
+
+async def test_confirmation_gives_up_after_twenty_readings_and_takes_the_last(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=[15.0])
+    cell.bench.readings = [(-1) ** i * 0.3 * (i + 1) for i in range(30)]  # never two readings alike
+    result = await cell.run()
+    reads = [c for c in cell.bench.calls if c[0] == "scale.read_stable"]
+    assert len(reads) == 21
+    assert result.dispense_steps[0].reading_mg == pytest.approx(15.0 + (-1) ** 20 * 0.3 * 21)
+
+
+async def test_without_confirm_stable_one_stable_reading_is_taken(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(lab_with(throughput={"confirm_stable": False}), pour_mg=[15.0])
+    cell.bench.readings = [0.5]
+    result = await cell.run()
+    assert [s.reading_mg for s in result.dispense_steps] == [15.5]
+    assert len([c for c in cell.bench.calls if c[0] == "scale.read_stable"]) == 1
+
+
+async def test_readings_within_two_tenths_of_a_mg_agree(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=[15.0])
+    cell.bench.readings = [0.0, 0.2]
+    result = await cell.run()
+    assert [s.reading_mg for s in result.dispense_steps] == [15.2]
+    assert len([c for c in cell.bench.calls if c[0] == "scale.read_stable"]) == 2
+
+
+# --- outcomes ---------------------------------------------------------------------------------------
+async def test_an_error_exactly_at_the_tolerance_is_ok_and_beyond_it_out_of_tolerance(
+    make_cell: Callable[..., Cell],
+) -> None:
+    at = await make_cell(pour_mg=[17.0]).run()  # overshoot by 2.0 mg = the tolerance: the loop stops, ok
+    assert (at.error_mg, at.outcome) == (2.0, Outcome.OK)
+    beyond = await make_cell(pour_mg=[17.5]).run()
+    assert (beyond.error_mg, beyond.outcome) == (2.5, Outcome.OUT_OF_TOLERANCE)
+    short = await make_cell(pour_mg=[12.5, 0.0]).run()  # short by 2.5 mg after the whole episode
+    assert (short.error_mg, short.outcome) == (-2.5, Outcome.OUT_OF_TOLERANCE)
+    assert len(short.dispense_steps) == LAB.dispense.episode_length
+
+
+async def test_the_jobs_own_tolerance_judges_it(make_cell: Callable[..., Cell]) -> None:
+    result = await make_cell(pour_mg=[17.5]).run(JobRequest("sugar", 15.0, tolerance_mg=3.0))
+    assert (result.tolerance_mg, result.outcome) == (3.0, Outcome.OK)
+
+
+async def test_the_dispense_loop_stops_within_the_error_threshold_and_on_an_overshoot(
+    make_cell: Callable[..., Cell],
+) -> None:
+    near = await make_cell(pour_mg=[14.5, 5.0]).run()  # 0.5 mg short: inside E_threshold, stop
+    assert len(near.dispense_steps) == 1 and near.outcome is Outcome.OK
+    over = await make_cell(pour_mg=[16.5, 5.0]).run()  # 1.5 mg over: cannot be taken back, stop
+    assert len(over.dispense_steps) == 1 and over.outcome is Outcome.OK
+    far = await make_cell(pour_mg=[13.5, 0.6, 5.0]).run()  # 1.5 mg short: go on
+    assert len(far.dispense_steps) == 2
+
+
+async def test_a_finished_job_emits_its_result_then_complete(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    result = await cell.run(JobRequest("sugar", 15.0, id="jobx"))
+    assert cell.bus.of("job_started") == [{"material": "sugar", "target_mg": 15.0, "mode": "adaptive-dual"}]
+    assert cell.bus.of("job_result") == [
+        {
+            "outcome": "ok",
+            "final_mg": 15.0,
+            "error_mg": 0.0,
+            "reason": "",
+            "scoop_attempts": 1,
+            "dispense_steps": 3,
+            "vial": 0,
+        }
+    ]
+    assert cell.bus.of("job_complete") == [{"final_mg": 15.0, "error_mg": 0.0}]
+    kinds = cell.bus.kinds()
+    assert kinds.index("job_complete") < kinds.index("job_result")  # the result closes the job at idle
+    started = kinds.index("job_started")
+    assert all(e.job_id == "jobx" for e in cell.bus.log[started : kinds.index("job_result") + 1])
+    assert cell.bus.log[-1].kind == "job_result"
+    transitions = cell.bus.of("transition")
+    assert transitions[0] == {"state": "idle", "trigger": "power_on"}
+    assert transitions[1] == {"state": "execute_loadContainer", "trigger": "start"}
+    assert transitions[-1] == {"state": "idle", "trigger": "finish"}
+    assert [t["state"] for t in transitions[1:]] == result.state_trace
+    steps = cell.bus.of("dispense_step")
+    assert [s["reading_mg"] for s in steps] == [5.0, 10.0, 15.0] and steps[0]["index"] == 1
+    assert set(steps[0]) == {
+        "index",
+        "raw_action",
+        "incline_deg",
+        "pitch_deg",
+        "shake_mm",
+        "reading_mg",
+        "error_mg",
+        "duration_s",
+    }
+
+
+async def test_run_job_refuses_a_held_controller_and_says_so(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    await cell.controller.power_on_if_needed()
+    await cell.controller.fire("hold")
+    assert (cell.controller.state, cell.controller.held_reason) == ("held", "operator hold")
+    with pytest.raises(RuntimeError, match="^controller is held, not idle: clear it before starting a job$"):
+        await cell.run()
+    with pytest.raises(RuntimeError, match="^controller is held, not idle: clear it before starting a job$"):
+        await cell.controller.run_batch([JobRequest("sugar", 15.0)])
+    assert cell.bench.grips == 0
+    await cell.controller.clear_hold()
+    assert cell.controller.state == "idle" and cell.controller.held_reason == ""
+    assert cell.bus.of("hold") == [{"reason": "operator hold"}]
+    assert cell.bus.of("fault_cleared") == [{"reason": "operator hold"}]
+    await cell.controller.clear_hold()  # not held: nothing
+    assert len(cell.bus.of("fault_cleared")) == 1
+    assert (await cell.run()).outcome is Outcome.OK
+
+
+async def test_a_hold_keeps_the_reason_it_was_given(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    await cell.controller.power_on_if_needed()
+    await cell.controller.fire("hold", reason="calibrating")
+    assert cell.controller.held_reason == "calibrating"
+    assert cell.bus.of("hold") == [{"reason": "calibrating"}]
+
+
+async def test_a_job_that_does_not_start_is_an_error_not_a_hang(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+
+    async def broken(event: Any) -> None:
+        raise RuntimeError("no job for you")
+
+    cell.controller.begin_job = broken  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="did not start"):
+        await cell.run(JobRequest("sugar", 15.0, id="nope"))
+
+
+# --- the scoop loop ---------------------------------------------------------------------------------
+async def test_each_scoop_attempt_is_recorded_with_its_stroke_fill_and_verdict(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(fills=[3.0, 50.0, 22.0])
+    result = await cell.run()
+    attempts = [(a.index, a.pitch_deg, a.depth_mm, a.length_mm, a.p_fill, a.verdict) for a in result.scoop_attempts]
+    assert attempts == [
+        (1, 40.0, 15.0, 25.0, 3.0, "under"),
+        (2, 35.0, 15.0, 25.0, 50.0, "over"),
+        (3, 40.0, 15.0, 25.0, 22.0, "accepted"),
+    ]
+    assert result.scoop_attempts[0].samples == [3.0, 4.0] and not result.scoop_attempts[0].low_confidence
+    assert cell.bus.of("scoop_correction") == [
+        {
+            "verdict": "under",
+            "pitch_deg": 35.0,
+            "depth_mm": 15.0,
+            "previous_pitch_deg": 40.0,
+            "previous_depth_mm": 15.0,
+        },
+        {"verdict": "over", "pitch_deg": 40.0, "depth_mm": 15.0, "previous_pitch_deg": 35.0, "previous_depth_mm": 15.0},
+    ]
+    logged = cell.bus.of("scoop_attempt")
+    assert [a["verdict"] for a in logged] == ["under", "over", "accepted"] and "samples" not in logged[0]
+    assert set(logged[0]) == {
+        "index",
+        "pitch_deg",
+        "depth_mm",
+        "length_mm",
+        "p_fill",
+        "verdict",
+        "low_confidence",
+        "duration_s",
+    }
+    assert cell.bus.of("fill_sample")[:2] == [
+        {"index": 0, "p_fill": 3.0, "low_confidence": False},
+        {"index": 1, "p_fill": 4.0, "low_confidence": True},
+    ]
+    assert (
+        result.state_trace[: 2 + 2 * 3]
+        == ["execute_loadContainer", "execute_graspTool"]
+        + [
+            "execute_scoopLoop_scoop",
+            "execute_scoopLoop_measure",
+        ]
+        * 3
+    )
+    scoops = [c for c in cell.bench.calls if c[0] == "move" and c[3]]
+    assert {c[2] for c in scoops} == {DynamicsFactor(*LAB.velocity.transfer)}
+
+
+async def test_the_fill_sampler_gets_the_labs_settings_and_thresholds(make_cell: Callable[..., Cell]) -> None:
+    strict = lab_with(scoop={"t_empty": 10.0, "t_clumps": 30.0})
+    cell = make_cell(strict)
+    await cell.run()
+    made = cell.fills.made[0]
+    assert made["config"] is strict.fill and made["camera_config"] is strict.camera
+    assert made["camera"] is cell.controller.devices.camera
+    assert (made["t_empty"], made["t_clumps"]) == (10.0, 30.0)
+
+
+async def test_the_verdict_uses_the_labs_thresholds(make_cell: Callable[..., Cell]) -> None:
+    result = await make_cell(lab_with(scoop={"t_empty": 10.0, "t_clumps": 12.0}), fills=[11.0]).run()
+    assert [a.verdict for a in result.scoop_attempts] == ["accepted"]
+    result = await make_cell(lab_with(scoop={"t_empty": 12.0, "t_clumps": 14.0}), fills=[11.0, 13.0]).run()
+    assert [a.verdict for a in result.scoop_attempts] == ["under", "accepted"]
+
+
+async def test_a_fixed_mode_takes_the_first_scoop_whatever_its_fill_at_forty_degrees_fifteen_mm(
+    make_cell: Callable[..., Cell],
+) -> None:
+    lab = lab_with(scoop={"pitch_init_deg": 30.0, "depth_init_mm": 13.0})
+    for mode, velocity in (("fixed-high", "fast"), ("fixed-low", "slow")):
+        cell = make_cell(lab, fills=[3.0])
+        result = await cell.run(JobRequest("sugar", 15.0, mode=mode))
+        assert [(a.pitch_deg, a.depth_mm, a.verdict) for a in result.scoop_attempts] == [(40.0, 15.0, "under")]
+        assert result.dispense_velocity == velocity and result.mode == mode
+        assert result.outcome is Outcome.OK
+        assert cell.bus.of("scoop_correction") == []
+    adaptive = await make_cell(lab, fills=[22.0]).run()
+    assert [(a.pitch_deg, a.depth_mm) for a in adaptive.scoop_attempts] == [(30.0, 13.0)]  # the lab's θ, D
+
+
+async def test_a_mode_passed_to_run_job_overrides_the_requests(make_cell: Callable[..., Cell]) -> None:
+    from powderbot.controller.modes import Mode
+
+    result = await make_cell(fills=[3.0]).run(JobRequest("sugar", 15.0), mode=Mode.FIXED_LOW)
+    assert result.mode == "fixed-low" and len(result.scoop_attempts) == 1
+
+
+async def test_dual_velocity_pours_slowly_below_forty_degrees_and_fast_from_forty(
+    make_cell: Callable[..., Cell],
+) -> None:
+    slow = await make_cell(fills=[3.0, 22.0]).run()  # accepted at 35°
+    assert (slow.scoop_attempts[-1].pitch_deg, slow.dispense_velocity) == (35.0, "slow")
+    at = await make_cell(fills=[22.0]).run()  # accepted at exactly 40°
+    assert at.dispense_velocity == "fast"
+    high = await make_cell(fills=[3.0, 22.0]).run(JobRequest("sugar", 15.0, mode="adaptive-high"))
+    assert high.dispense_velocity == "fast"
+    cell = make_cell(fills=[3.0, 22.0])
+    await cell.run()
+    slow_factor = LAB.velocity.factor(LAB.velocity.slow)
+    assert {c[2] for c in cell.bench.calls if c[0] == "shake"} == {slow_factor}
+
+
+async def test_a_warm_start_begins_at_the_learned_stroke_only_when_adaptive_enabled_and_within_limits(
+    make_cell: Callable[..., Cell],
+) -> None:
+    learned = ScoopParams(30.0, 16.0)
+    used = await make_cell().run(start=learned)
+    assert (used.scoop_attempts[0].pitch_deg, used.scoop_attempts[0].depth_mm) == (30.0, 16.0)
+    off = await make_cell(lab_with(throughput={"warm_start": False})).run(start=learned)
+    assert (off.scoop_attempts[0].pitch_deg, off.scoop_attempts[0].depth_mm) == (40.0, 15.0)
+    outside = await make_cell().run(start=ScoopParams(30.0, 19.0))
+    assert (outside.scoop_attempts[0].pitch_deg, outside.scoop_attempts[0].depth_mm) == (40.0, 15.0)
+    fixed = await make_cell().run(JobRequest("sugar", 15.0, mode="fixed-high"), start=learned)
+    assert (fixed.scoop_attempts[0].pitch_deg, fixed.scoop_attempts[0].depth_mm) == (40.0, 15.0)
+
+
+async def test_under_scoops_at_the_most_aggressive_stroke_deplete_the_job_and_hold_the_cell(
+    make_cell: Callable[..., Cell],
+) -> None:
+    lab = lab_with(scoop={"pitch_init_deg": 25.0, "depth_init_mm": 18.0})
+    cell = make_cell(lab, fills=[3.0])
+    result = await cell.run()
+    assert [(a.pitch_deg, a.depth_mm) for a in result.scoop_attempts] == [(25.0, 18.0), (20.0, 18.0)]
+    assert result.outcome is Outcome.DEPLETED
+    reason = (
+        "source container depleted: under-scoop at the most aggressive parameters (θ=20.0°, D=18.0 mm) after 2 attempts"
+    )
+    assert result.reason == reason
+    assert cell.controller.state == "held" and cell.controller.held_reason == reason
+    assert cell.bus.of("operator_alert") == [{"alert": "source_depleted", "message": reason}]
+    assert result.state_trace[-4:] == ["execute_scoopLoop_measure", "retreat", "depleted", "held"]
+    assert not result.dispense_steps and result.final_mg is None
+    assert cell.bench.pose.position() == LAB.locations.home.pose().position()
+    assert not cell.controller.holding_tool and not cell.controller.container_at_station
+    assert cell.bus.of("job_result")[0]["outcome"] == "depleted"
+    assert cell.bus.of("job_result")[0]["reason"] == reason
+
+
+async def test_under_scoops_up_to_the_attempt_limit_deplete_naming_the_limit(make_cell: Callable[..., Cell]) -> None:
+    lab = lab_with(scoop={"max_attempts": 2})
+    result = await make_cell(lab, fills=[3.0]).run()
+    assert len(result.scoop_attempts) == 2 and result.outcome is Outcome.DEPLETED
+    assert result.reason == (
+        "source container depleted: still under-scooping after 2 attempts "
+        "(the limit, [scoop] max_attempts; last θ=35.0°, D=15.0 mm)"
+    )
+
+
+async def test_an_over_scoop_on_the_last_attempt_dispenses_and_an_accepted_one_after_unders_too(
+    make_cell: Callable[..., Cell],
+) -> None:
+    lab = lab_with(scoop={"max_attempts": 2})
+    over = await make_cell(lab, fills=[50.0]).run()
+    assert [a.verdict for a in over.scoop_attempts] == ["over", "over"]
+    assert over.dispense_steps and over.outcome is Outcome.OK
+    late = await make_cell(lab, fills=[3.0, 22.0]).run()
+    assert [a.verdict for a in late.scoop_attempts] == ["under", "accepted"] and late.outcome is Outcome.OK
+
+
+async def test_over_scoops_until_the_depth_leaves_its_range_then_dispense(make_cell: Callable[..., Cell]) -> None:
+    lab = lab_with(scoop={"pitch_init_deg": 60.0, "depth_init_mm": 13.0})
+    result = await make_cell(lab, fills=[50.0]).run()
+    assert [(a.pitch_deg, a.depth_mm) for a in result.scoop_attempts] == [(60.0, 13.0), (60.0, 12.0)]
+    assert result.outcome is Outcome.OK and result.dispense_steps
+
+
+# --- abort, fault and the safe retreat --------------------------------------------------------------
+async def _abort_when(cell: Cell, state: str) -> JobResult:
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for(state)
+    await cell.controller.abort_job()
+    return await job
+
+
+async def test_an_abort_while_dispensing_stops_recovers_lifts_returns_everything_and_records_aborted(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=1.0)
+    result = await _abort_when(cell, "execute_dispense_step")
+    assert result.outcome is Outcome.ABORTED and result.reason == "aborted by operator"
+    assert result.state_trace[-3:] == ["retreat", "aborted", "idle"]
+    calls = [c[0] for c in cell.bench.calls]
+    stop = calls.index("arm.stop")
+    assert calls[stop + 1] == "arm.recover"
+    lift = cell.bench.calls[stop + 2]
+    assert lift[0] == "move" and lift[1].z_m == LAB.locations.transit_z_m and lift[1].pitch_deg == 0.0
+    vial = LAB.locations.vials[0]
+    assert (lift[1].x_m, lift[1].y_m) == (vial.x_m, vial.y_m)  # straight up from where it stopped
+    assert cell.bench.pose.position() == LAB.locations.home.pose().position()
+    assert not cell.controller.holding_tool and not cell.controller.container_at_station
+    assert cell.controller.state == "idle"
+    kinds = cell.bus.kinds()
+    assert kinds.index("abort_requested") < kinds.index("job_aborted")
+    assert cell.bus.of("retreat") == [{"stage": "lifted"}, {"stage": "home"}]
+    assert cell.bus.of("job_result")[0]["outcome"] == "aborted"
+
+
+async def test_an_abort_above_the_transit_height_lifts_no_higher(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_loadContainer")
+    await cell.controller.abort_job()
+    result = await job
+    assert result.outcome is Outcome.ABORTED
+    stop = [c[0] for c in cell.bench.calls].index("arm.recover")
+    lift = cell.bench.calls[stop + 1][1]
+    assert lift.z_m >= LAB.locations.transit_z_m
+
+
+async def test_an_abort_during_the_tare_cancels_it(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_transfer")
+    await cell.controller.abort_job()
+    result = await job
+    assert result.outcome is Outcome.ABORTED
+    assert cell.controller._tare_task is None
+    assert "scale.tared" not in [c[0] for c in cell.bench.calls]  # cancelled before it answered
+
+
+async def test_abort_when_no_job_runs_does_nothing(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    await cell.controller.power_on_if_needed()
+    await cell.controller.abort_job()
+    assert cell.controller.state == "idle" and "abort_requested" not in cell.bus.kinds()
+
+
+async def test_a_device_fault_while_dispensing_retreats_and_holds_with_the_reason(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=1.0)
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_dispense_settle")
+    cell.bench.scale_fault = DeviceFault("fake scale", "no reply")
+    result = await job
+    reason = "DeviceFault: fake scale: no reply"
+    assert result.outcome is Outcome.FAULT and result.reason == reason
+    assert cell.controller.state == "held" and cell.controller.held_reason == reason
+    assert result.state_trace[-2:] == ["retreat", "held"]
+    assert cell.bus.of("fault")[0]["reason"] == reason
+    assert cell.bus.of("fault")[0]["origin"] == "execute_dispense_settle"
+    assert cell.bench.pose.position() == LAB.locations.home.pose().position()  # the retreat still returned all
+    assert cell.bus.of("retreat") == [{"stage": "lifted"}, {"stage": "home"}]
+    await cell.controller.clear_hold()
+    assert cell.controller.state == "idle" and cell.controller.held_reason == ""
+    assert cell.bus.of("fault_cleared") == [{"reason": reason}]
+
+
+async def test_a_spatula_that_is_not_there_faults_the_job_naming_the_holder(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    cell.bench.grip_misses = {2}  # the container is grasped, the tool holder is empty
+    result = await cell.run()
+    assert result.outcome is Outcome.FAULT
+    assert result.reason == "DeviceFault: fake gripper: closed on nothing at the tool holder"
+    assert not cell.controller.holding_tool
+
+
+async def test_an_abort_whose_retreat_cannot_put_the_tool_back_is_a_fault_naming_both(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=1.0)
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_dispense_step")
+    cell.bench.open_fault = DeviceFault("fake gripper", "fingers jammed")
+    await cell.controller.abort_job()
+    result = await job
+    assert result.outcome is Outcome.FAULT
+    assert result.reason == (
+        "aborted by operator; RetreatIncomplete: controller: retreat could not return the tool and container: "
+        "fake gripper: fingers jammed"
+    )
+    assert cell.controller.state == "held" and cell.controller.holding_tool
+    assert result.state_trace[-2:] == ["retreat", "held"]
+    assert cell.bus.of("retreat") == [
+        {"stage": "lifted"},
+        {"stage": "stopped", "reason": "fake gripper: fingers jammed"},
+    ]
+    assert "job_aborted" not in cell.bus.kinds()
+
+
+async def test_a_fault_whose_retreat_fails_keeps_both_reasons(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=1.0)
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_dispense_settle")
+    cell.bench.scale_fault = DeviceFault("fake scale", "no reply")
+    cell.bench.open_fault = DeviceFault("fake gripper", "fingers jammed")
+    result = await job
+    assert result.outcome is Outcome.FAULT
+    assert result.reason == (
+        "DeviceFault: fake scale: no reply; RetreatIncomplete: controller: retreat could not return the tool and "
+        "container: fake gripper: fingers jammed"
+    )
+    assert cell.controller.held_reason.startswith("RetreatIncomplete: ")
+
+
+async def test_a_depletion_whose_retreat_fails_is_a_fault_not_depleted(make_cell: Callable[..., Cell]) -> None:
+    lab = lab_with(scoop={"max_attempts": 1})
+    cell = make_cell(lab, fills=[3.0])
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_scoopLoop_measure")
+    cell.bench.open_fault = DeviceFault("fake gripper", "fingers jammed")
+    result = await job
+    assert result.outcome is Outcome.FAULT
+    assert result.reason == (
+        "RetreatIncomplete: controller: retreat could not return the tool and container: fake gripper: fingers jammed"
+    )
+    assert cell.controller.state == "held"
+
+
+def test_a_retreat_incomplete_is_a_device_fault_of_the_controller() -> None:
+    error = RetreatIncomplete("stuck")
+    assert isinstance(error, DeviceFault) and str(error) == "controller: stuck"
+
+
+async def test_a_fault_with_no_error_is_recorded_as_fault(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    job = asyncio.create_task(cell.run())
+    await cell.controller.machine.wait_for("execute_dispense_step")
+    await cell.controller.fire("fault")
+    result = await job
+    assert (result.outcome, result.reason) == (Outcome.FAULT, "fault")
+    assert cell.bus.of("fault")[0] == {"reason": "fault", "origin": None}
+
+
+async def test_a_second_fault_does_not_replace_the_first_reason(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    await cell.controller.power_on_if_needed()
+    cell.controller.job = None
+    ctl = cell.controller
+    job = asyncio.create_task(cell.run())
+    await ctl.machine.wait_for("execute_dispense_step")
+    assert ctl.job is not None
+    ctl.job.fault = "first"
+    await ctl.fire("fault", error=ValueError("second"))
+    result = await job
+    assert result.reason == "first"
+    assert ctl.held_reason == "ValueError: second"
+
+
+# --- a batch: one trip, several vials -------------------------------------------------------------
+def _batch(n: int, target: float = 10.0) -> list[JobRequest]:
+    return [JobRequest("sugar", target, id=f"v{i}") for i in range(n)]
+
+
+async def test_a_batch_doses_each_vial_in_rack_order_with_one_scoop_and_one_trip(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=5.0)
+    batch = await cell.controller.run_batch(_batch(3))
+    assert [r.job_id for r in batch.results] == ["v0", "v1", "v2"] and batch.queued == []
+    assert [r.outcome for r in batch.results] == [Outcome.OK] * 3
+    assert [r.final_mg for r in batch.results] == [10.0] * 3
+    assert len(cell.fills.made) == 1  # one scoop for all three
+    assert cell.bench.grips == 3  # container, tool, container back: once each
+    assert [e["vial"] for e in cell.bus.of("job_result")] == [0, 1, 2]
+    assert cell.bus.of("job_started")[1:] == [
+        {"material": "sugar", "target_mg": 10.0, "vial": 1},
+        {"material": "sugar", "target_mg": 10.0, "vial": 2},
+    ]
+    assert [e.job_id for e in cell.bus.log if e.kind == "job_result"] == ["v0", "v1", "v2"]
+    tares = [c for c in cell.bench.calls if c[0] == "scale.tare"]
+    assert len(tares) == 3
+    vials = LAB.locations.vials
+    for r, v in zip(batch.results, vials, strict=False):
+        assert r.dispense_velocity == "fast" and r.tolerance_mg == LAB.dispense.tolerance_mg
+        assert (r.material, r.mode, r.target_mg) == ("sugar", "adaptive-dual", 10.0)
+        assert any(p.position() == (v.x_m, v.y_m, v.z_m) and p.pitch_deg == 10.0 for p in cell.bench.moves())
+    later = batch.results[1]
+    assert batch.results[0].state_trace[-1] == "execute_nextVial"
+    assert later.state_trace[0] == "execute_transfer" and later.scoop_attempts == []
+    assert later.started_at_s > batch.results[0].started_at_s
+    assert cell.controller.last_batch is batch and cell.controller.last_result is batch.results[-1]
+    assert cell.controller.state == "idle"
+    # Vial to vial across the rack: straight, no climb to the transit height in between.
+    across = next(c[4] for c in cell.bench.calls if c[0] == "move" and c[1].position() == vials[1].pose().position())
+    assert [(p.position(), p.pitch_deg) for p in across] == [
+        (vials[0].pose().position(), 0.0),
+        (vials[1].pose().position(), 0.0),
+    ]
+
+
+async def test_a_batch_without_local_moves_climbs_between_vials(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(lab_with(throughput={"local_moves": False}), pour_mg=5.0)
+    await cell.controller.run_batch(_batch(2))
+    vials = LAB.locations.vials
+    path = next(c[4] for c in cell.bench.calls if c[0] == "move" and c[1].position() == vials[1].pose().position())
+    assert LAB.locations.transit_z_m in [p.z_m for p in path]
+
+
+async def test_a_later_vial_the_spatula_ran_short_on_is_topped_up_after_a_rescoop(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=4.0, scoop_mg=14.0)  # 14 mg a scoop: vial 0 gets 10 (…12: stops at 12), vial 1 runs dry
+    batch = await cell.controller.run_batch(_batch(2))
+    first, second = batch.results
+    assert first.outcome is Outcome.OK
+    assert second.outcome is Outcome.OK, second.summary()
+    assert "spatula_short" in cell.bus.kinds()
+    assert cell.bus.of("spatula_short")[0]["vial"] == 1 and cell.bus.of("spatula_short")[0]["target_mg"] == 10.0
+    assert len(cell.fills.made) == 2  # the rescoop
+    assert "top-up" in [r["why"] for r in cell.bus.of("scale_reading")]
+    topup = [i for i, s in enumerate(second.state_trace) if s == "execute_scoopLoop_scoop"]
+    assert topup and second.state_trace[topup[0] - 1] == "execute_dispense_settle"
+    assert len([c for c in cell.bench.calls if c[0] == "scale.tare"]) == 2  # vial 1 is not tared again
+
+
+async def test_a_single_dose_that_runs_short_is_not_topped_up(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=4.0, scoop_mg=8.0)
+    result = await cell.run()
+    assert result.outcome is Outcome.OUT_OF_TOLERANCE and result.final_mg == 8.0
+    assert len(cell.fills.made) == 1 and "spatula_short" not in cell.bus.kinds()
+
+
+async def test_top_ups_stop_at_max_topups(make_cell: Callable[..., Cell]) -> None:
+    lab = lab_with(throughput={"max_topups": 1})
+    cell = make_cell(lab, pour_mg=3.0, scoop_mg=3.0)  # every scoop holds 3 mg
+    batch = await cell.controller.run_batch(_batch(2))
+    assert len(cell.bus.of("spatula_short")) == 1
+    assert batch.results[1].outcome is Outcome.OUT_OF_TOLERANCE
+    none = make_cell(lab_with(throughput={"max_topups": 0}), pour_mg=3.0, scoop_mg=3.0)
+    await none.controller.run_batch(_batch(2))
+    assert none.bus.of("spatula_short") == []
+
+
+async def test_a_batch_in_a_fixed_mode_never_tops_up(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=3.0, scoop_mg=12.0)
+    reqs = [JobRequest("sugar", 10.0, mode="fixed-high", id=f"f{i}") for i in range(2)]
+    batch = await cell.controller.run_batch(reqs)
+    assert cell.bus.of("spatula_short") == [] and len(cell.fills.made) == 1
+    assert batch.results[1].outcome is Outcome.OUT_OF_TOLERANCE
+
+
+async def test_a_spent_load_is_rescooped_before_the_next_vial_when_what_is_left_will_not_dose_it(
+    make_cell: Callable[..., Cell],
+) -> None:
+    # 12 mg a scoop: vial 0 takes 10 and stops, vial 1 runs short (a top-up teaches what a scoop
+    # delivers), vial 2 starts with too little left on the blade: rescooped before it is dosed.
+    cell = make_cell(pour_mg=5.0, scoop_mg=12.0)
+    batch = await cell.controller.run_batch(_batch(3))
+    first, second, third = batch.results
+    assert first.state_trace[-1] == "execute_nextVial" and second.state_trace[0] == "execute_transfer"
+    assert second.state_trace[-1] == "execute_nextVial" and third.state_trace[0] == "execute_scoopLoop_scoop"
+    assert [r.outcome for r in batch.results] == [Outcome.OK] * 3
+
+
+async def test_a_depleted_batch_returns_the_vials_not_started_as_queued(make_cell: Callable[..., Cell]) -> None:
+    lab = lab_with(scoop={"max_attempts": 1})
+    cell = make_cell(lab, fills=[3.0])
+    batch = await cell.controller.run_batch(_batch(3))
+    assert [r.outcome for r in batch.results] == [Outcome.DEPLETED]
+    assert [q.id for q in batch.queued] == ["v1", "v2"]
+    assert cell.controller._queue == [] and cell.controller._done == []
+
+
+async def test_a_batch_that_does_not_start_is_an_error(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+
+    async def broken(event: Any) -> None:
+        raise RuntimeError("no")
+
+    cell.controller.begin_job = broken  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="^job v0 did not start"):
+        await cell.controller.run_batch(_batch(2))
+
+
+# --- the verdict guards in isolation ----------------------------------------------------------------
+async def test_the_scoop_verdict_guards(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    ctl = cell.controller
+    from powderbot.controller.controller import _JobState
+    from powderbot.controller.modes import Mode
+
+    result = JobResult("g", "sugar", 15.0, 2.0, "adaptive-dual")
+    ctl.job = _JobState(JobRequest("sugar", 15.0), Mode.ADAPTIVE_DUAL, result, ScoopParams(40.0, 15.0))
+    job = ctl.job
+    job.verdict = ScoopVerdict.OVER
+    assert not ctl.is_scoop_accepted(None) and ctl.is_over_scoop(None) and not ctl.is_under_scoop(None)  # type: ignore[arg-type]
+    job.exhausted = True
+    assert ctl.is_scoop_accepted(None) and not ctl.is_source_depleted(None)  # type: ignore[arg-type]
+    job.verdict = ScoopVerdict.UNDER
+    assert ctl.is_source_depleted(None) and not ctl.is_scoop_accepted(None) and ctl.is_under_scoop(None)  # type: ignore[arg-type]
+    job.exhausted = False
+    assert not ctl.is_source_depleted(None)  # type: ignore[arg-type]
+    job.plan_unreachable = True
+    job.verdict = ScoopVerdict.ACCEPTED
+    assert not ctl.is_scoop_accepted(None)  # type: ignore[arg-type]
+    assert not ctl.was_aborted(None) and not ctl.was_depleted(None)  # type: ignore[arg-type]
+    job.aborted = job.depleted = True
+    assert ctl.was_aborted(None) and ctl.was_depleted(None)  # type: ignore[arg-type]
+    ctl.job = None
+    assert not ctl.was_aborted(None) and not ctl.was_depleted(None)  # type: ignore[arg-type]
+    with pytest.raises(RuntimeError, match="^no job in progress$"):
+        ctl.is_under_scoop(None)  # type: ignore[arg-type]
+
+
+# --- the scoop planner (issue 16): a scripted planner ------------------------------------------------
+class ScriptedPlanner:
+    """Plans the scripted strokes in order (None: nothing feasible); goals ×2 on an under-scoop, ÷2 on an over."""
+
+    def __init__(self, plans: list[Any]) -> None:
+        self.plans = plans
+        self.asked: list[tuple[float, float]] = []
+
+    def initial_goal_mg(self, target_mg: float) -> float:
+        return 3.0 * target_mg
+
+    def corrected_goal_mg(self, goal_mg: float, verdict: ScoopVerdict, p_fill: float) -> float:
+        return goal_mg * (2.0 if verdict is ScoopVerdict.UNDER else 0.5)
+
+    async def plan(self, goal_mg: float, need_mg: float) -> Any:
+        self.asked.append((goal_mg, need_mg))
+        return self.plans[min(len(self.asked) - 1, len(self.plans) - 1)]
+
+    def view_pose(self) -> ToolPose:
+        return ToolPose(0.5, 0.0, 0.25)
+
+
+def _stroke(at_limit: bool = False, pitch: float = 35.0, depth: float = 14.0) -> Any:
+    from powderbot.controller.scoop_planner import PlannedStroke
+
+    start = LAB.locations.scoop_start.pose()
+    return PlannedStroke(start.with_pitch(pitch), pitch, depth, 20.0, 45.0, 40.0, 1.5, -2.5, at_limit)
+
+
+async def test_a_planned_job_strokes_the_plan_measures_it_at_the_view_pose_and_moves_the_goal(
+    make_cell: Callable[..., Cell],
+) -> None:
+    planner = ScriptedPlanner([_stroke(), _stroke(pitch=30.0, depth=16.0)])
+    cell = make_cell(fills=[3.0, 22.0], scoop_planner=planner)
+    result = await cell.run()
+    assert result.outcome is Outcome.OK
+    assert planner.asked == [(45.0, 15.0), (90.0, 15.0)]  # 3 × the dose, then doubled; never less than the dose
+    assert [(a.pitch_deg, a.depth_mm, a.length_mm) for a in result.scoop_attempts] == [
+        (35.0, 14.0, 20.0),
+        (30.0, 16.0, 20.0),
+    ]
+    assert cell.bus.of("scoop_plan")[0] == {
+        "reachable": True,
+        "goal_mg": 45.0,
+        "predicted_mg": 40.0,
+        "x_mm": 1.5,
+        "y_mm": -2.5,
+        "pitch_deg": 35.0,
+        "depth_mm": 14.0,
+        "length_mm": 20.0,
+    }
+    assert cell.bus.of("scoop_correction") == [
+        {"verdict": "under", "goal_mg": 90.0, "previous_goal_mg": 45.0, "need_mg": 15.0}
+    ]
+    views = [c for c in cell.bench.calls if c[0] == "move" and c[1] == planner.view_pose()]
+    assert len(views) == 2 and views[0][2] == DynamicsFactor(*LAB.velocity.transfer)
+    assert result.dispense_velocity == "slow"  # accepted at 30°
+
+
+async def test_when_the_planner_finds_no_stroke_the_job_depletes_without_scooping(
+    make_cell: Callable[..., Cell],
+) -> None:
+    planner = ScriptedPlanner([None])
+    cell = make_cell(scoop_planner=planner)
+    result = await cell.run()
+    assert result.outcome is Outcome.DEPLETED
+    assert result.reason == (
+        "source container depleted: the scoop planner finds no stroke predicted to take 15.0 mg anywhere in the "
+        "container (goal 45.0 mg; 0 attempts before)"
+    )
+    assert result.scoop_attempts == [] and cell.fills.made == []
+    assert cell.bus.of("scoop_plan") == [{"reachable": False, "goal_mg": 45.0, "need_mg": 15.0}]
+    assert not [c for c in cell.bench.calls if c[0] == "move" and c[3]]  # no stroke
+
+
+async def test_an_under_scoop_on_the_planners_largest_stroke_depletes_saying_so(make_cell: Callable[..., Cell]) -> None:
+    planner = ScriptedPlanner([_stroke(at_limit=True)])
+    result = await make_cell(fills=[3.0], scoop_planner=planner).run()
+    assert result.outcome is Outcome.DEPLETED and len(result.scoop_attempts) == 1
+    assert result.reason == (
+        "source container depleted: under-scoop on the largest stroke the scoop planner finds "
+        "(40.0 mg predicted for a goal of 45.0 mg) after 1 attempts"
+    )
+
+
+async def test_the_planners_largest_stroke_is_dispensed_when_its_fill_is_accepted_or_over(
+    make_cell: Callable[..., Cell],
+) -> None:
+    accepted = await make_cell(fills=[22.0], scoop_planner=ScriptedPlanner([_stroke(at_limit=True)])).run()
+    assert accepted.outcome is Outcome.OK and len(accepted.scoop_attempts) == 1
+    planner = ScriptedPlanner([_stroke(at_limit=True)])
+    over = await make_cell(fills=[50.0, 22.0], scoop_planner=planner).run()
+    assert [a.verdict for a in over.scoop_attempts] == ["over", "accepted"]
+    assert planner.asked == [(45.0, 15.0), (22.5, 15.0)]
+
+
+async def test_a_fixed_mode_job_ignores_the_planner(make_cell: Callable[..., Cell]) -> None:
+    planner = ScriptedPlanner([_stroke()])
+    cell = make_cell(fills=[3.0], scoop_planner=planner)
+    result = await cell.run(JobRequest("sugar", 15.0, mode="fixed-high"))
+    assert planner.asked == [] and result.scoop_attempts[0].pitch_deg == 40.0
+    assert result.scoop_attempts[0].length_mm == LAB.scoop.length_mm
+    assert cell.bus.of("scoop_plan") == []
+
+
+# --- listening to the dispense (issue 17): a scripted step listener -----------------------------------
+class FakeMicrophone:
+    name = "fake microphone"
+    sample_rate_hz = 16000
+
+    async def connect(self) -> None: ...
+    async def close(self) -> None: ...
+
+
+class ScriptedListener:
+    """What the microphone heard in each step, in order; nothing (None) after a pause until caught up."""
+
+    made: list[tuple[Any, ...]] = []
+
+    def __init__(self, microphone: Any, heard: list[float]) -> None:
+        self.microphone = microphone
+        self.heard = heard
+        self.aligned = False
+        self.log: list[str] = []
+
+    async def heard_mg(self) -> float | None:
+        if not self.aligned:
+            self.log.append("heard None")
+            return None
+        value = self.heard.pop(0) if self.heard else 0.0
+        self.log.append(f"heard {value}")
+        return value
+
+    async def caught_up(self) -> None:
+        self.aligned = True
+        self.log.append("caught_up")
+
+    def pause(self) -> None:
+        self.aligned = False
+        self.log.append("pause")
+
+
+def _listening(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch, settle: str, heard: list[float], **kw: Any
+) -> tuple[Cell, list[ScriptedListener]]:
+    listeners: list[ScriptedListener] = []
+
+    def for_model(microphone: Any, config: Any, clock: Any, lab_dir: Any = None) -> ScriptedListener:
+        assert lab_dir is None  # the shipped lab is not a file
+        listener = ScriptedListener(microphone, heard)
+        listeners.append(listener)
+        return listener
+
+    monkeypatch.setattr(controller_module.StepListener, "for_model", staticmethod(for_model))
+    cell = make_cell(lab_with(audio={"settle": settle}), **kw)
+    cell.controller.devices.microphone = FakeMicrophone()  # type: ignore[assignment]
+    return cell, listeners
+
+
+async def test_a_step_the_microphone_heard_nothing_fall_in_skips_its_settle(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Step 1 (a new episode: not heard) pours 5 mg, step 2 nothing (heard 0.5 mg), steps 3-4 5 mg each.
+    cell, listeners = _listening(make_cell, monkeypatch, "skip", [0.5, 5.0, 5.0], pour_mg=[5.0, 0.0, 5.0, 5.0])
+    result = await cell.run()
+    assert [s.reading_mg for s in result.dispense_steps] == [5.0, 5.0, 10.0, 15.0]
+    settles = cell.bus.of("audio_settle")
+    assert [s["settle"] for s in settles] == ["skipped", "full", "full"]
+    assert settles[0] == {"heard_mg": 0.5, "settle": "skipped", "mass_mg": 5.0}
+    assert settles[1] == {"heard_mg": 5.0, "settle": "full", "mass_mg": 10.0}
+    assert len(listeners) == 1 and listeners[0].log[:3] == ["pause", "heard None", "caught_up"]
+    reads = [c for c in cell.bench.calls if c[0] == "scale.read_stable"]
+    assert len(reads) == 2 * 3  # three settles, each confirmed; the skipped one read nothing
+    assert result.outcome is Outcome.OK
+
+
+async def test_a_quiet_step_that_would_end_the_dose_is_weighed_not_skipped(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell, _ = _listening(make_cell, monkeypatch, "skip", [5.0, 0.0], pour_mg=[14.5, 0.0])
+    lab_episode = LAB.dispense.episode_length
+    result = await cell.run()
+    # 14.5 mg after step 1 is already within E_threshold: the loop stops there, weighed in full.
+    assert len(result.dispense_steps) == 1 and cell.bus.of("audio_settle") == []
+    cell, _ = _listening(make_cell, monkeypatch, "skip", [0.0] * 20, pour_mg=[5.0, 0.0])
+    result = await cell.run()
+    settles = [s["settle"] for s in cell.bus.of("audio_settle")]
+    assert len(result.dispense_steps) == lab_episode
+    assert settles[:-1] == ["skipped"] * (lab_episode - 2) and settles[-1] != "skipped"  # the last step is weighed
+    reads = [c for c in cell.bench.calls if c[0] == "scale.read_stable"]
+    assert len(reads) == 2 + 2
+
+
+async def test_a_quiet_step_is_weighed_once_unconfirmed_when_settle_is_shorten(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell, _ = _listening(make_cell, monkeypatch, "shorten", [2.0, 5.0, 5.0], pour_mg=[5.0, 0.0, 5.0, 5.0])
+    result = await cell.run()
+    assert [s["settle"] for s in cell.bus.of("audio_settle")] == ["shortened", "full", "full"]
+    assert cell.bus.of("audio_settle")[0] == {"heard_mg": 2.0, "settle": "shortened", "mass_mg": 5.0}
+    reads = [c for c in cell.bench.calls if c[0] == "scale.read_stable"]
+    assert len(reads) == 2 + 1 + 2 + 2  # the first, unheard step and the loud ones confirmed
+    assert result.outcome is Outcome.OK
+
+
+async def test_a_step_heard_at_the_nothing_fell_threshold_counts_as_heard(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    at = LAB.audio.nothing_fell_mg
+    cell, _ = _listening(make_cell, monkeypatch, "skip", [at] * 10, pour_mg=[5.0, 0.0, 5.0, 5.0])
+    await cell.run()
+    assert "skipped" not in [s["settle"] for s in cell.bus.of("audio_settle")]
+
+
+async def test_without_audio_settle_or_a_microphone_nothing_listens(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell, listeners = _listening(make_cell, monkeypatch, "off", [0.0])
+    await cell.run()
+    assert listeners == [] and cell.bus.of("audio_settle") == []
+    cell, listeners = _listening(make_cell, monkeypatch, "skip", [0.0])
+    cell.controller.devices.microphone = None
+    await cell.run()
+    assert listeners == [] and cell.bus.of("audio_settle") == []
+
+
+async def test_the_listener_is_built_once_per_microphone(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell, listeners = _listening(make_cell, monkeypatch, "skip", [5.0] * 10)
+    await cell.run()
+    assert len(listeners) == 1
+    await cell.run()
+    assert len(listeners) == 1
+    cell.controller.devices.microphone = FakeMicrophone()  # type: ignore[assignment]
+    await cell.run()
+    assert len(listeners) == 2 and listeners[1].microphone is cell.controller.devices.microphone
+
+
+def test_a_lab_that_asks_for_the_cem_planner_without_one_runs_algorithm_2(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(lab_with(scoop={"planner": "cem"}))
+    assert cell.controller.scoop_planner is None
