@@ -146,6 +146,28 @@ def test_fig3_grid_is_the_papers_one_factor_grid():
     assert {x[2] for x in s} == {21.0, 23.0, 25.0, 27.0, 29.0}
 
 
+def test_resolution_jobs_scale_every_radius_and_only_the_radius():
+    data = Path(_dem.__file__).resolve().parents[3] / "drivers" / "sim" / "dem_data"
+    base = calibrate.load_calibration(data)["SiO2"]
+    jobs_ = cli.resolution_jobs(data, (0.7, 0.5), ["SiO2"])
+    assert [j.key for j in jobs_] == ["scoop|SiO2|p40|d15|l25|s0|r0.7", "scoop|SiO2|p40|d15|l25|s0|r0.5"]
+    for job, scale in zip(jobs_, (0.7, 0.5), strict=True):
+        assert job.params.radii_mm == pytest.approx([r * scale for r in base.radii_mm])
+        assert job.params.rolling_friction == base.rolling_friction and job.params.cohesion_j_m3 == base.cohesion_j_m3
+        assert job.settings["radius_scale"] == scale and job.settings["episode_actions"] == []
+    assert jobs_[0].sha256() != jobs_[1].sha256()
+    with pytest.raises(SystemExit, match="no calibration for powder 'talc'"):
+        cli.resolution_jobs(data, (0.5,), ["talc"])
+
+
+def test_the_dem_spatula_is_the_sim_labs_spatula():
+    from powderbot.drivers.sim import physics, spatula
+
+    d = mesh.SpatulaDims()
+    assert (d.outer_length_mm, d.outer_width_mm) == (physics.BLADE_LENGTH_MM, physics.BLADE_WIDTH_MM)
+    assert d.cavity_volume_mm3() == pytest.approx(spatula.cavity_volume_mm3(), rel=0.05)
+
+
 # ---------------------------------------------------------------- mesh
 
 

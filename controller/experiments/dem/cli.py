@@ -78,7 +78,8 @@ def _scoop_job(spec: Any, p: Any, geom: Any) -> Any:
         return files, lambda d: jobs.reduce_scoop(d, meta)
 
     settings = {"pitch_deg": spec.pitch_deg, "depth_mm": spec.depth_mm, "length_mm": spec.length_mm,
-                "v_max_m_s": jobs.V_MAX_M_S, "episode_actions": [a.__dict__ for a in jobs.episode_actions(spec.key())]}
+                "v_max_m_s": jobs.V_MAX_M_S,
+                "episode_actions": [a.__dict__ for a in jobs.episode_actions(spec.key())] if spec.episode else []}
     return sweep.Job(spec.key(), "scoop", spec.powder, spec.seed, p, settings, build)
 
 
