@@ -85,3 +85,20 @@ def test_factor_summaries_split_the_one_factor_grid_and_share_the_centre() -> No
     assert by["pitch"].max_abs_residual_pct == pytest.approx(10.0)
     assert by["pitch"].dem_slope == pytest.approx(-5.0) and by["depth"].model_slope == pytest.approx(5.0)
     assert "| x | pitch | 2 | +0 % | 10 % | -5.00 mg/° | -3.50 mg/° |" in compare.factor_markdown(list(by.values()))
+
+
+def test_release_residuals_replay_the_dems_own_actions_on_the_model(tmp_path: Path) -> None:
+    acts = [{"pitch_deg": 12.0, "shake_mm": 5.0, "released_mg": 10.0},
+            {"pitch_deg": 40.0, "shake_mm": 15.0, "released_mg": 30.0}]
+    lines = [
+        {"ok": True, "powder": "SiO2", "result": {"scooped_mg": 200.0, "actions": acts}},
+        {"ok": False, "powder": "SiO2", "result": {"scooped_mg": 100.0, "actions": acts}},  # failed: skipped
+        {"ok": True, "powder": "SiO2", "result": {"scooped_mg": 100.0, "actions": []}},  # no episode: skipped
+    ]
+    f = tmp_path / "scoop.jsonl"
+    f.write_text("\n".join(__import__("json").dumps(x) for x in lines) + "\n{torn")
+    (row,) = compare.release_residuals(f)
+    assert (row.powder, row.episodes, row.load_mg, row.final_pitch_deg) == ("SiO2", 1, 200.0, 40.0)
+    assert row.dem_released_pct == pytest.approx(20.0)
+    assert row.model_released_pct == pytest.approx(100.0 * compare.model_release_mg("SiO2", 200.0, acts) / 200.0)
+    assert 0.0 < row.model_released_pct <= 100.0  # tilting sand to 40° pours some of it, never more than the load

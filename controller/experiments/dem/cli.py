@@ -198,7 +198,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     rows = compare.residuals(Path(args.data) / "scoop.csv")
     print(compare.factor_markdown(compare.by_factor(rows)))
-    print(compare.markdown(rows), end="")
+    print(compare.markdown(rows))
+    print(compare.release_markdown(compare.release_residuals(Path(args.data) / "scoop.jsonl")), end="")
     return 0
 
 

@@ -8,6 +8,7 @@ powder and setting and per powder and factor, so a reader can see where the mode
 from __future__ import annotations
 
 import csv
+import json
 import math
 import statistics
 from dataclasses import dataclass
@@ -174,4 +175,65 @@ def markdown(rows: list[Residual]) -> str:
             f"| {r.powder} | {r.pitch_deg:g} | {r.depth_mm:g} | {r.length_mm:g} | {r.runs} | {r.dem_mg:.0f}{sd} "
             f"| {r.model_mg:.1f} | {r.residual_mg:+.0f} |"
         )
+    return "\n".join(lines) + "\n"
+
+
+EPISODE_VELOCITY = 0.25  # the DEM's tilt/shake speeds are the authors' default profile's (templates.DispenseSetup)
+
+
+@dataclass(frozen=True)
+class ReleaseResidual:
+    """One powder's tilt/shake episodes: the share of the scooped load released, DEM against model."""
+
+    powder: str
+    episodes: int
+    load_mg: float  # mean scooped mass the episodes started from
+    final_pitch_deg: float
+    dem_released_pct: float
+    model_released_pct: float
+
+
+def model_release_mg(powder: str, load_mg: float, actions: list[dict[str, float]], seeds: int = 20) -> float:
+    """Mean mass the reduced-order dispensing model releases for the DEM's own action sequence,
+    starting from the DEM's scooped mass at the episode's start pitch (10°)."""
+    import numpy as np
+
+    material = builtin_library().get(powder)
+    out = []
+    for seed in range(seeds):
+        model = physics.DispenseModel(material, physics.SpoonLoad(load_mg / material.density_mg_per_mm3), 10.0,
+                                      np.random.default_rng(seed))
+        v = EPISODE_VELOCITY
+        out.append(sum(model.tilt_to(a["pitch_deg"], v) + model.shake(a["shake_mm"], v) for a in actions))
+    return statistics.fmean(out)
+
+
+def release_residuals(scoop_jsonl: Path) -> list[ReleaseResidual]:
+    """Per powder, over every successful scoop run that carried a tilt/shake episode."""
+    per: dict[str, list[tuple[float, float, float, float]]] = {}
+    for line in scoop_jsonl.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        res = rec.get("result") or {}
+        acts = res.get("actions") or []
+        if not rec.get("ok") or not acts or not res.get("scooped_mg"):
+            continue
+        load = float(res["scooped_mg"])
+        dem = sum(float(a["released_mg"]) for a in acts)
+        model = model_release_mg(rec["powder"], load, acts)
+        row = (load, 100.0 * dem / load, 100.0 * model / load, float(acts[-1]["pitch_deg"]))
+        per.setdefault(rec["powder"], []).append(row)
+    return [ReleaseResidual(p, len(v), statistics.fmean(x[0] for x in v), statistics.fmean(x[3] for x in v),
+                            statistics.fmean(x[1] for x in v), statistics.fmean(x[2] for x in v))
+            for p, v in sorted(per.items())]
+
+
+def release_markdown(rows: list[ReleaseResidual]) -> str:
+    lines = ["| powder | episodes | load mg | final pitch | DEM released | model released |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.powder} | {r.episodes} | {r.load_mg:.0f} | {r.final_pitch_deg:.0f}° "
+                     f"| {r.dem_released_pct:.0f} % | {r.model_released_pct:.0f} % |")
     return "\n".join(lines) + "\n"
