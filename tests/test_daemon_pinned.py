@@ -804,3 +804,59 @@ async def test_an_aborted_batch_queues_nothing(bay: Bay) -> None:
     job = await bay.finished(batch.id)
     assert job["status"] == "aborted" and job["note"] is None
     assert bay.store.with_status("queued") == []
+
+
+# --- crash recovery, fast --------------------------------------------------------------------------
+async def test_a_crash_mid_job_is_recorded_interrupted_with_an_event_and_the_reason() -> None:
+    store = JobStore(":memory:")
+    store.add(JobRequest("sugar", 15.0, id="a"), status="running")
+    store.add(JobRequest("sugar", 15.0, id="b"), status="running")
+    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
+    await daemon.start()
+    try:
+        reason = "interrupted: the daemon stopped while the job was in starting; no result was recorded"
+        for job_id in ("a", "b"):
+            job = store.get(job_id)
+            assert job is not None and (job["status"], job["outcome"], job["note"]) == ("interrupted", "fault", reason)
+            assert [e["data"] for e in store.events(job_id) if e["kind"] == "job_status"] == [
+                {"status": "interrupted", "reason": reason}
+            ]
+        assert daemon.cell.held_reason == (
+            "job a, b was interrupted by a daemon crash: make the cell safe, then resume"
+        )
+        assert store.held_reason() == daemon.cell.held_reason
+    finally:
+        await daemon.stop()
+        store.close()
+
+
+async def test_a_batch_a_crash_stopped_before_dispensing_is_queued_again_once() -> None:
+    store = JobStore(":memory:")
+    batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 2, seed=1)
+    store.add(batch, status="running")
+    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
+    await daemon.start()
+    await daemon.stop()
+    queued = store.with_status("queued")
+    assert [q["request"]["remainder_of"] for q in queued] == [batch.id]
+    assert len(queued[0]["request"]["vials"]) == 2
+    assert store.get(batch.id)["status"] == "interrupted"  # type: ignore[index]
+    remainder_events = [e["data"] for e in store.events(queued[0]["id"]) if e["kind"] == "job_status"]
+    assert remainder_events == [
+        {"status": "queued", "material": "sugar", "target_mg": 20.0, "vials": 2, "remainder_of": batch.id}
+    ]
+    # The daemon dies again (the remainder is already queued): a restart does not queue it twice.
+    store.set_status(batch.id, "running")
+    again = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
+    await again.start(take_jobs=False)
+    await again.stop()
+    assert len(store.with_status("queued")) == 1
+    store.close()
+
+
+def test_an_event_for_another_job_leaves_the_current_jobs_id(bay: Bay) -> None:
+    bus = bay.daemon.events
+    bus.job_id = "current"
+    bay.daemon._emit_for("other", "note", x=1)
+    assert bus.job_id == "current"
+    assert [e["job_id"] for e in bay.store.events_after(0, limit=100_000) if e["kind"] == "note"] == ["other"]
