@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from powderbot.controller import controller as controller_module
-from powderbot.controller.controller import RetreatIncomplete, WeighingController, validate_request
+from powderbot.controller.controller import BatchResult, RetreatIncomplete, WeighingController, validate_request
 from powderbot.controller.fill_sampler import FillMeasurement, FillSample
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
@@ -36,6 +36,9 @@ from powderbot.drivers.protocols import (
 from powderbot.models.flip_actions import DispenseAction
 
 LAB = load_lab()
+SIM_LIMIT_S = (
+    3600.0  # simulated seconds: a job that does not end by then is stuck (fails fast, not at pytest's timeout)
+)
 
 
 def lab_with(**sections: dict[str, Any]) -> LabConfig:
@@ -263,7 +266,13 @@ class Cell:
     fills: ScriptedFills
 
     async def run(self, request: JobRequest | None = None, **kw: Any) -> JobResult:
-        return await self.controller.run_job(request or JobRequest("sugar", 15.0), **kw)
+        return await asyncio.wait_for(self.controller.run_job(request or JobRequest("sugar", 15.0), **kw), SIM_LIMIT_S)
+
+    async def batch(self, requests: list[JobRequest]) -> BatchResult:
+        return await asyncio.wait_for(self.controller.run_batch(requests), SIM_LIMIT_S)
+
+    async def reach(self, state: str) -> None:
+        await asyncio.wait_for(self.controller.machine.wait_for(state), SIM_LIMIT_S)
 
 
 @pytest.fixture
@@ -624,7 +633,7 @@ async def test_run_job_refuses_a_held_controller_and_says_so(make_cell: Callable
     with pytest.raises(RuntimeError, match="^controller is held, not idle: clear it before starting a job$"):
         await cell.run()
     with pytest.raises(RuntimeError, match="^controller is held, not idle: clear it before starting a job$"):
-        await cell.controller.run_batch([JobRequest("sugar", 15.0)])
+        await cell.batch([JobRequest("sugar", 15.0)])
     assert cell.bench.grips == 0
     await cell.controller.clear_hold()
     assert cell.controller.state == "idle" and cell.controller.held_reason == ""
@@ -825,7 +834,7 @@ async def test_over_scoops_until_the_depth_leaves_its_range_then_dispense(make_c
 # --- abort, fault and the safe retreat --------------------------------------------------------------
 async def _abort_when(cell: Cell, state: str) -> JobResult:
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for(state)
+    await cell.reach(state)
     await cell.controller.abort_job()
     return await job
 
@@ -856,7 +865,7 @@ async def test_an_abort_while_dispensing_stops_recovers_lifts_returns_everything
 async def test_an_abort_above_the_transit_height_lifts_no_higher(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_loadContainer")
+    await cell.reach("execute_loadContainer")
     await cell.controller.abort_job()
     result = await job
     assert result.outcome is Outcome.ABORTED
@@ -868,7 +877,7 @@ async def test_an_abort_above_the_transit_height_lifts_no_higher(make_cell: Call
 async def test_an_abort_during_the_tare_cancels_it(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_transfer")
+    await cell.reach("execute_transfer")
     await cell.controller.abort_job()
     result = await job
     assert result.outcome is Outcome.ABORTED
@@ -888,7 +897,7 @@ async def test_a_device_fault_while_dispensing_retreats_and_holds_with_the_reaso
 ) -> None:
     cell = make_cell(pour_mg=1.0)
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_dispense_settle")
+    await cell.reach("execute_dispense_settle")
     cell.bench.scale_fault = DeviceFault("fake scale", "no reply")
     result = await job
     reason = "DeviceFault: fake scale: no reply"
@@ -918,7 +927,7 @@ async def test_an_abort_whose_retreat_cannot_put_the_tool_back_is_a_fault_naming
 ) -> None:
     cell = make_cell(pour_mg=1.0)
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_dispense_step")
+    await cell.reach("execute_dispense_step")
     cell.bench.open_fault = DeviceFault("fake gripper", "fingers jammed")
     await cell.controller.abort_job()
     result = await job
@@ -939,7 +948,7 @@ async def test_an_abort_whose_retreat_cannot_put_the_tool_back_is_a_fault_naming
 async def test_a_fault_whose_retreat_fails_keeps_both_reasons(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell(pour_mg=1.0)
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_dispense_settle")
+    await cell.reach("execute_dispense_settle")
     cell.bench.scale_fault = DeviceFault("fake scale", "no reply")
     cell.bench.open_fault = DeviceFault("fake gripper", "fingers jammed")
     result = await job
@@ -955,7 +964,7 @@ async def test_a_depletion_whose_retreat_fails_is_a_fault_not_depleted(make_cell
     lab = lab_with(scoop={"max_attempts": 1})
     cell = make_cell(lab, fills=[3.0])
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_scoopLoop_measure")
+    await cell.reach("execute_scoopLoop_measure")
     cell.bench.open_fault = DeviceFault("fake gripper", "fingers jammed")
     result = await job
     assert result.outcome is Outcome.FAULT
@@ -973,7 +982,7 @@ def test_a_retreat_incomplete_is_a_device_fault_of_the_controller() -> None:
 async def test_a_fault_with_no_error_is_recorded_as_fault(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
     job = asyncio.create_task(cell.run())
-    await cell.controller.machine.wait_for("execute_dispense_step")
+    await cell.reach("execute_dispense_step")
     await cell.controller.fire("fault")
     result = await job
     assert (result.outcome, result.reason) == (Outcome.FAULT, "fault")
@@ -982,11 +991,9 @@ async def test_a_fault_with_no_error_is_recorded_as_fault(make_cell: Callable[..
 
 async def test_a_second_fault_does_not_replace_the_first_reason(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
-    await cell.controller.power_on_if_needed()
-    cell.controller.job = None
     ctl = cell.controller
     job = asyncio.create_task(cell.run())
-    await ctl.machine.wait_for("execute_dispense_step")
+    await cell.reach("execute_dispense_step")
     assert ctl.job is not None
     ctl.job.fault = "first"
     await ctl.fire("fault", error=ValueError("second"))
@@ -1004,7 +1011,7 @@ async def test_a_batch_doses_each_vial_in_rack_order_with_one_scoop_and_one_trip
     make_cell: Callable[..., Cell],
 ) -> None:
     cell = make_cell(pour_mg=5.0)
-    batch = await cell.controller.run_batch(_batch(3))
+    batch = await cell.batch(_batch(3))
     assert [r.job_id for r in batch.results] == ["v0", "v1", "v2"] and batch.queued == []
     assert [r.outcome for r in batch.results] == [Outcome.OK] * 3
     assert [r.final_mg for r in batch.results] == [10.0] * 3
@@ -1039,7 +1046,7 @@ async def test_a_batch_doses_each_vial_in_rack_order_with_one_scoop_and_one_trip
 
 async def test_a_batch_without_local_moves_climbs_between_vials(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell(lab_with(throughput={"local_moves": False}), pour_mg=5.0)
-    await cell.controller.run_batch(_batch(2))
+    await cell.batch(_batch(2))
     vials = LAB.locations.vials
     path = next(c[4] for c in cell.bench.calls if c[0] == "move" and c[1].position() == vials[1].pose().position())
     assert LAB.locations.transit_z_m in [p.z_m for p in path]
@@ -1049,7 +1056,7 @@ async def test_a_later_vial_the_spatula_ran_short_on_is_topped_up_after_a_rescoo
     make_cell: Callable[..., Cell],
 ) -> None:
     cell = make_cell(pour_mg=4.0, scoop_mg=14.0)  # 14 mg a scoop: vial 0 gets 10 (…12: stops at 12), vial 1 runs dry
-    batch = await cell.controller.run_batch(_batch(2))
+    batch = await cell.batch(_batch(2))
     first, second = batch.results
     assert first.outcome is Outcome.OK
     assert second.outcome is Outcome.OK, second.summary()
@@ -1072,18 +1079,18 @@ async def test_a_single_dose_that_runs_short_is_not_topped_up(make_cell: Callabl
 async def test_top_ups_stop_at_max_topups(make_cell: Callable[..., Cell]) -> None:
     lab = lab_with(throughput={"max_topups": 1})
     cell = make_cell(lab, pour_mg=3.0, scoop_mg=3.0)  # every scoop holds 3 mg
-    batch = await cell.controller.run_batch(_batch(2))
+    batch = await cell.batch(_batch(2))
     assert len(cell.bus.of("spatula_short")) == 1
     assert batch.results[1].outcome is Outcome.OUT_OF_TOLERANCE
     none = make_cell(lab_with(throughput={"max_topups": 0}), pour_mg=3.0, scoop_mg=3.0)
-    await none.controller.run_batch(_batch(2))
+    await none.batch(_batch(2))
     assert none.bus.of("spatula_short") == []
 
 
 async def test_a_batch_in_a_fixed_mode_never_tops_up(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell(pour_mg=3.0, scoop_mg=12.0)
     reqs = [JobRequest("sugar", 10.0, mode="fixed-high", id=f"f{i}") for i in range(2)]
-    batch = await cell.controller.run_batch(reqs)
+    batch = await cell.batch(reqs)
     assert cell.bus.of("spatula_short") == [] and len(cell.fills.made) == 1
     assert batch.results[1].outcome is Outcome.OUT_OF_TOLERANCE
 
@@ -1094,7 +1101,7 @@ async def test_a_spent_load_is_rescooped_before_the_next_vial_when_what_is_left_
     # 12 mg a scoop: vial 0 takes 10 and stops, vial 1 runs short (a top-up teaches what a scoop
     # delivers), vial 2 starts with too little left on the blade: rescooped before it is dosed.
     cell = make_cell(pour_mg=5.0, scoop_mg=12.0)
-    batch = await cell.controller.run_batch(_batch(3))
+    batch = await cell.batch(_batch(3))
     first, second, third = batch.results
     assert first.state_trace[-1] == "execute_nextVial" and second.state_trace[0] == "execute_transfer"
     assert second.state_trace[-1] == "execute_nextVial" and third.state_trace[0] == "execute_scoopLoop_scoop"
@@ -1104,7 +1111,7 @@ async def test_a_spent_load_is_rescooped_before_the_next_vial_when_what_is_left_
 async def test_a_depleted_batch_returns_the_vials_not_started_as_queued(make_cell: Callable[..., Cell]) -> None:
     lab = lab_with(scoop={"max_attempts": 1})
     cell = make_cell(lab, fills=[3.0])
-    batch = await cell.controller.run_batch(_batch(3))
+    batch = await cell.batch(_batch(3))
     assert [r.outcome for r in batch.results] == [Outcome.DEPLETED]
     assert [q.id for q in batch.queued] == ["v1", "v2"]
     assert cell.controller._queue == [] and cell.controller._done == []
@@ -1118,7 +1125,7 @@ async def test_a_batch_that_does_not_start_is_an_error(make_cell: Callable[..., 
 
     cell.controller.begin_job = broken  # type: ignore[method-assign]
     with pytest.raises(RuntimeError, match="^job v0 did not start"):
-        await cell.controller.run_batch(_batch(2))
+        await cell.batch(_batch(2))
 
 
 # --- the verdict guards in isolation ----------------------------------------------------------------
