@@ -83,6 +83,7 @@ class Bench:
         self.shakes = 0
         self.readings: list[float] = []  # offsets added to the next stable readings, in order
         self.scale_fault: DeviceFault | None = None
+        self.tare_fault: DeviceFault | None = None
         self.open_fault: DeviceFault | None = None
         self.grip_misses: set[int] = set()  # the n-th grips (1-based) that close on nothing
         self.grips = 0
@@ -189,6 +190,9 @@ class FakeScale:
 
     async def tare(self, timeout_s: float = 10.0) -> ScaleReading:
         self.bench.calls.append(("scale.tare", timeout_s))
+        if self.bench.tare_fault is not None:
+            await asyncio.sleep(0.1)
+            raise self.bench.tare_fault
         await asyncio.sleep(2.0)
         self.bench.offset_mg = self.bench.pan_mg
         self.bench.calls.append(("scale.tared",))
@@ -268,8 +272,8 @@ class Cell:
     async def run(self, request: JobRequest | None = None, **kw: Any) -> JobResult:
         return await asyncio.wait_for(self.controller.run_job(request or JobRequest("sugar", 15.0), **kw), SIM_LIMIT_S)
 
-    async def batch(self, requests: list[JobRequest]) -> BatchResult:
-        return await asyncio.wait_for(self.controller.run_batch(requests), SIM_LIMIT_S)
+    async def batch(self, requests: list[JobRequest], **kw: Any) -> BatchResult:
+        return await asyncio.wait_for(self.controller.run_batch(requests, **kw), SIM_LIMIT_S)
 
     async def reach(self, state: str) -> None:
         await asyncio.wait_for(self.controller.machine.wait_for(state), SIM_LIMIT_S)
@@ -1162,14 +1166,17 @@ async def test_the_scoop_verdict_guards(make_cell: Callable[..., Cell]) -> None:
 class ScriptedPlanner:
     """Plans the scripted strokes in order (None: nothing feasible); goals ×2 on an under-scoop, ÷2 on an over."""
 
-    def __init__(self, plans: list[Any]) -> None:
+    def __init__(self, plans: list[Any], view: ToolPose | None = None) -> None:
         self.plans = plans
+        self.view = view or ToolPose(0.5, 0.0, 0.25)
         self.asked: list[tuple[float, float]] = []
+        self.corrections: list[tuple[float, ScoopVerdict, float]] = []
 
     def initial_goal_mg(self, target_mg: float) -> float:
         return 3.0 * target_mg
 
     def corrected_goal_mg(self, goal_mg: float, verdict: ScoopVerdict, p_fill: float) -> float:
+        self.corrections.append((goal_mg, verdict, p_fill))
         return goal_mg * (2.0 if verdict is ScoopVerdict.UNDER else 0.5)
 
     async def plan(self, goal_mg: float, need_mg: float) -> Any:
@@ -1177,14 +1184,15 @@ class ScriptedPlanner:
         return self.plans[min(len(self.asked) - 1, len(self.plans) - 1)]
 
     def view_pose(self) -> ToolPose:
-        return ToolPose(0.5, 0.0, 0.25)
+        return self.view
 
 
 def _stroke(at_limit: bool = False, pitch: float = 35.0, depth: float = 14.0) -> Any:
     from powderbot.controller.scoop_planner import PlannedStroke
 
-    start = LAB.locations.scoop_start.pose()
-    return PlannedStroke(start.with_pitch(pitch), pitch, depth, 20.0, 45.0, 40.0, 1.5, -2.5, at_limit)
+    a = LAB.locations.scoop_start.pose()
+    start = ToolPose(a.x_m + 0.002, a.y_m - 0.001, a.z_m, a.roll_deg, pitch, a.yaw_deg)  # not the lab's point A
+    return PlannedStroke(start, pitch, depth, 20.0, 45.0, 40.0, 1.5, -2.5, at_limit)
 
 
 async def test_a_planned_job_strokes_the_plan_measures_it_at_the_view_pose_and_moves_the_goal(
@@ -1212,6 +1220,9 @@ async def test_a_planned_job_strokes_the_plan_measures_it_at_the_view_pose_and_m
     assert cell.bus.of("scoop_correction") == [
         {"verdict": "under", "goal_mg": 90.0, "previous_goal_mg": 45.0, "need_mg": 15.0}
     ]
+    assert planner.corrections == [(45.0, ScoopVerdict.UNDER, 3.0)]  # the fill it saw
+    start = _stroke().start
+    assert any((p.x_m, p.y_m) == (start.x_m, start.y_m) for c in cell.bench.calls if c[0] == "move" for p in c[4])
     views = [c for c in cell.bench.calls if c[0] == "move" and c[1] == planner.view_pose()]
     assert len(views) == 2 and views[0][2] == DynamicsFactor(*LAB.velocity.transfer)
     assert result.dispense_velocity == "slow"  # accepted at 30°
@@ -1400,3 +1411,207 @@ async def test_the_listener_is_built_once_per_microphone(
 def test_a_lab_that_asks_for_the_cem_planner_without_one_runs_algorithm_2(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell(lab_with(scoop={"planner": "cem"}))
     assert cell.controller.scoop_planner is None
+
+
+# --- more of the procedure's edges ------------------------------------------------------------------
+async def test_a_batch_starts_at_the_learned_stroke_too(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=5.0)
+    batch = await cell.batch(_batch(2), start=ScoopParams(30.0, 16.0))
+    first = batch.results[0].scoop_attempts[0]
+    assert (first.pitch_deg, first.depth_mm) == (30.0, 16.0)
+
+
+async def test_a_job_or_batch_that_ends_without_a_result_is_an_error_naming_it(make_cell: Callable[..., Cell]) -> None:
+    for run in ("job", "batch"):
+        cell = make_cell()
+        ctl = cell.controller
+
+        def lose_the_result(ctl: WeighingController = ctl) -> None:
+            ctl.job = None
+
+        ctl._finish_job = lose_the_result  # type: ignore[method-assign]
+        if run == "job":
+            with pytest.raises(RuntimeError, match="^job j ended in idle without a result$"):
+                await cell.run(JobRequest("sugar", 15.0, id="j"))
+        else:
+            with pytest.raises(RuntimeError, match="^batch v0 ended in idle without a result$"):
+                await cell.batch(_batch(2))
+
+
+async def test_a_retreat_that_would_leave_the_safe_zone_does_not_move_and_holds_naming_the_lift(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=0.5)
+    job = asyncio.create_task(cell.run())
+    await cell.reach("execute_dispense_step")
+    cell.bench.pose = ToolPose(0.8, 0.18, 0.16)  # pushed beyond x_max = 0.75 m
+    await cell.controller.abort_job()
+    result = await job
+    assert result.outcome is Outcome.FAULT and cell.controller.state == "held"
+    assert result.reason.startswith(
+        "SafetyViolation: controller: retreat lift: waypoint 0 at (0.8000, 0.1800, 0.3000) m is outside the safe zone"
+    )
+    assert [c[0] for c in cell.bench.calls][-2:] == ["arm.stop", "arm.recover"]  # nothing moved after
+
+
+async def test_a_view_pose_outside_the_safe_zone_faults_naming_the_move(make_cell: Callable[..., Cell]) -> None:
+    planner = ScriptedPlanner([_stroke()], view=ToolPose(0.8, 0.0, 0.25))
+    result = await make_cell(scoop_planner=planner).run()
+    assert result.outcome is Outcome.FAULT
+    assert result.reason.startswith("SafetyViolation: controller: into the camera's view: waypoint 0 at (0.8000, ")
+
+
+async def test_an_abort_after_the_overlapped_tare_failed_still_retreats_to_aborted(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    cell.bench.tare_fault = DeviceFault("fake scale", "tare refused")
+    job = asyncio.create_task(cell.run())
+    await cell.reach("execute_transfer")
+    await asyncio.sleep(0.3)  # the tare has failed; the arm is still travelling
+    assert cell.controller.state == "execute_transfer"
+    await cell.controller.abort_job()
+    result = await job
+    assert result.outcome is Outcome.ABORTED and cell.controller.state == "idle"
+
+
+async def test_a_tare_that_fails_while_the_arm_travels_faults_the_job_at_the_vial(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    cell.bench.tare_fault = DeviceFault("fake scale", "tare refused")
+    result = await cell.run()
+    assert (result.outcome, result.reason) == (Outcome.FAULT, "DeviceFault: fake scale: tare refused")
+    assert cell.bus.of("fault")[0]["origin"] == "execute_dispense_prepare"
+
+
+async def test_a_later_vial_is_topped_up_at_most_max_topups_times(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(lab_with(throughput={"max_topups": 2}), pour_mg=3.0, scoop_mg=3.0)
+    batch = await cell.batch(_batch(2))
+    assert [e["vial"] for e in cell.bus.of("spatula_short")] == [1, 1]
+    assert batch.results[1].final_mg == 6.0  # what the two rescoops held
+
+
+async def test_each_vial_of_a_batch_records_its_own_stage_times(make_cell: Callable[..., Cell]) -> None:
+    batch = await make_cell(pour_mg=5.0).batch(_batch(2))
+    for result in batch.results:
+        assert sum(result.durations_s.values()) == pytest.approx(result.total_s, abs=1e-6)
+    assert set(batch.results[1].durations_s) == {"transfer", "dispense", "unload"}
+
+
+async def test_a_planned_batch_plans_each_vials_scoop_for_that_vial(make_cell: Callable[..., Cell]) -> None:
+    planner = ScriptedPlanner([_stroke()])
+    cell = make_cell(pour_mg=5.0, scoop_planner=planner)
+    batch = await cell.batch(_batch(2))
+    assert [r.outcome for r in batch.results] == [Outcome.OK, Outcome.OK]
+    assert planner.asked == [(30.0, 10.0)]
+
+
+# --- the spatula's load in a batch, decided from the dispense record ---------------------------------
+def _dosing(
+    cell: Cell, steps: list[tuple[float, float]], *, flow: float | None = 12.0, vial: int = 1, target: float = 10.0
+) -> Any:
+    """Put the controller mid-dose of a later vial: its steps (reading, pitch) so far."""
+    from powderbot.controller.controller import _JobState
+    from powderbot.controller.modes import Mode
+    from powderbot.controller.results import DispenseStep
+
+    result = JobResult("d", "sugar", target, 2.0, "adaptive-dual")
+    result.dispense_steps = [
+        DispenseStep(i + 1, (0.0, 0.0), 2.0, pitch, 5.0, reading, reading - target, 1.0)
+        for i, (reading, pitch) in enumerate(steps)
+    ]
+    job = _JobState(JobRequest("sugar", target), Mode.ADAPTIVE_DUAL, result, ScoopParams(40.0, 15.0), vial=vial)
+    job.w_current_mg = steps[-1][0] if steps else 0.0
+    job.pending_action = ((0.0, 0.0), 2.0, steps[-1][1] if steps else 10.0, 5.0)
+    cell.controller.job = job
+    cell.controller._spoon.flow_pitch_deg = flow
+    return job
+
+
+@pytest.mark.parametrize(
+    ("steps", "spent"),
+    [
+        ([(5.0, 12.0), (5.2, 14.0), (5.4, 16.0), (5.6, 18.0)], True),  # three steeper steps, 0.2 mg each
+        ([(5.2, 14.0), (5.4, 16.0), (5.6, 18.0)], False),  # only three steps so far
+        ([(0.0, 10.0), (5.0, 12.0), (5.2, 14.0), (5.4, 16.0), (5.6, 18.0)], True),  # what came before does not count
+        ([(5.0, 12.0), (5.1, 14.0), (5.2, 16.0), (8.0, 18.0), (8.1, 20.0)], False),  # it poured 2.8 mg two steps ago
+        ([(0.0, 12.0), (0.3, 14.0), (0.3, 16.0), (0.3, 18.0)], False),  # 0.3 mg is a pour, not a stall
+        ([(5.0, 12.0), (5.0, 12.0), (5.0, 12.0), (5.0, 12.0)], False),  # nothing fell, but no steeper than it poured
+        ([(5.0, 12.0), (5.0, 13.0), (5.0, 14.0), (5.0, 15.0)], False),  # the first stalled step only 1° steeper
+        ([(5.0, 12.0), (5.0, 13.5), (5.0, 14.0), (5.0, 15.0)], True),  # 1.5° steeper is steeper
+        ([(5.0, 12.0), (5.0, 12.0), (5.0, 16.0), (5.0, 18.0)], False),  # the first stalled step not steeper
+    ],
+)
+def test_a_load_is_spent_when_three_steps_steeper_than_it_last_poured_add_under_three_tenths_of_a_mg(
+    make_cell: Callable[..., Cell], steps: list[tuple[float, float]], spent: bool
+) -> None:
+    cell = make_cell()
+    _dosing(cell, steps)
+    assert cell.controller._ran_dry() is spent
+
+
+def test_a_load_that_never_poured_is_not_spent(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    _dosing(cell, [(5.0, 12.0), (5.0, 14.0), (5.0, 16.0), (5.0, 18.0)], flow=None)
+    assert not cell.controller._ran_dry()
+
+
+def test_a_spent_load_ends_a_later_vials_episode_and_asks_for_a_top_up(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    _dosing(cell, [(5.0, 12.0), (5.2, 14.0), (5.4, 16.0), (5.6, 18.0)])
+    assert cell.controller.is_dispense_finished(None)  # type: ignore[arg-type]
+    assert cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+    first = make_cell()
+    _dosing(first, [(5.0, 12.0), (5.2, 14.0), (5.4, 16.0), (5.6, 18.0)], vial=0)  # the first vial never tops up
+    assert not first.controller.is_dispense_finished(None)  # type: ignore[arg-type]
+    assert not first.controller.is_spatula_short(None)  # type: ignore[arg-type]
+
+
+def test_a_spent_load_within_the_error_threshold_is_not_topped_up(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    _dosing(cell, [(9.0, 12.0), (9.1, 14.0), (9.2, 16.0), (9.3, 18.0)])  # 0.7 mg short: within E_threshold
+    assert not cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+    _dosing(cell, [(8.0, 12.0), (8.1, 14.0), (8.2, 16.0), (8.4, 18.0)])  # 1.6 mg short, spent
+    assert cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+    _dosing(cell, [(7.0, 12.0), (7.1, 14.0), (7.2, 16.0), (7.9, 18.0)])  # 2.1 mg short, not spent: past tolerance
+    assert cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+    _dosing(cell, [(8.0, 12.0), (8.1, 14.0), (8.2, 16.0), (8.9, 18.0)])  # 1.1 mg short, still pouring
+    assert not cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+
+
+async def test_asking_whether_a_quiet_step_would_end_the_dose_leaves_the_record_as_it_was(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    job = _dosing(cell, [(5.0, 12.0), (5.2, 14.0), (5.4, 16.0)])
+    assert cell.controller._would_finish_at(5.4, None)  # type: ignore[arg-type]  # a fourth stalled step: spent
+    assert len(job.result.dispense_steps) == 3
+    assert not cell.controller._would_finish_at(6.0, None)  # type: ignore[arg-type]
+    assert len(job.result.dispense_steps) == 3
+
+
+def test_whats_left_on_the_spatula_decides_a_rescoop_before_the_next_vial(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    _dosing(cell, [(5.0, 12.0)], target=10.0)
+    spoon = cell.controller._spoon
+    spoon.fill, spoon.dispensed_mg, spoon.mg_per_fill = 20.0, 10.0, None
+    assert not cell.controller.needs_rescoop(None)  # type: ignore[arg-type]  # nothing learned: dose on
+    spoon.mg_per_fill = 1.0  # 20 mg on a full scoop, 10 dispensed: exactly the next target left
+    assert not cell.controller.needs_rescoop(None)  # type: ignore[arg-type]
+    spoon.dispensed_mg = 10.5
+    assert cell.controller.needs_rescoop(None)  # type: ignore[arg-type]
+
+
+async def test_a_top_up_learns_what_a_percent_of_fill_delivers_only_from_a_scoop_that_delivered(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    job = _dosing(cell, [(6.5, 12.0)])
+    spoon = cell.controller._spoon
+    for fill, dispensed, learned in ((0.5, 2.0, 4.0), (20.0, 0.5, 0.025), (0.0, 2.0, None), (20.0, 0.0, None)):
+        spoon.fill, spoon.dispensed_mg, spoon.mg_per_fill = fill, dispensed, None
+        await cell.controller.record_topup(None)  # type: ignore[arg-type]
+        assert spoon.mg_per_fill == learned
+    assert job.topups == 4
+    assert cell.bus.of("spatula_short")[0] == {"vial": 1, "mass_mg": 6.5, "target_mg": 10.0}
