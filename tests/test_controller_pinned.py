@@ -441,6 +441,7 @@ async def test_a_job_records_robot_time_per_stage_and_in_total(make_cell: Callab
     # The stages follow one another: their sum is the job's robot time up to the unload's end.
     assert sum(result.durations_s.values()) == pytest.approx(result.total_s, abs=1e-6)
     assert all(s.duration_s > 0.0 for s in result.dispense_steps)
+    assert sum(s.duration_s for s in result.dispense_steps) < result.durations_s["dispense"]
     assert result.scoop_attempts[0].duration_s > 2.0  # the stroke and the 2 s measurement
 
 
@@ -568,9 +569,9 @@ async def test_an_error_exactly_at_the_tolerance_is_ok_and_beyond_it_out_of_tole
     assert (at.error_mg, at.outcome) == (2.0, Outcome.OK)
     beyond = await make_cell(pour_mg=[17.5]).run()
     assert (beyond.error_mg, beyond.outcome) == (2.5, Outcome.OUT_OF_TOLERANCE)
-    short = await make_cell(pour_mg=[12.5, 0.0]).run()  # short by 2.5 mg after the whole episode
-    assert (short.error_mg, short.outcome) == (-2.5, Outcome.OUT_OF_TOLERANCE)
-    assert len(short.dispense_steps) == LAB.dispense.episode_length
+    short = await make_cell(lab_with(dispense={"episode_length": 4}), pour_mg=[12.5, 0.0]).run()
+    assert (short.error_mg, short.outcome) == (-2.5, Outcome.OUT_OF_TOLERANCE)  # short by 2.5 mg after the episode
+    assert len(short.dispense_steps) == 4
 
 
 async def test_the_jobs_own_tolerance_judges_it(make_cell: Callable[..., Cell]) -> None:
@@ -1577,6 +1578,10 @@ def test_a_spent_load_within_the_error_threshold_is_not_topped_up(make_cell: Cal
     _dosing(cell, [(7.0, 12.0), (7.1, 14.0), (7.2, 16.0), (7.9, 18.0)])  # 2.1 mg short, not spent: past tolerance
     assert cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
     _dosing(cell, [(8.0, 12.0), (8.1, 14.0), (8.2, 16.0), (8.9, 18.0)])  # 1.1 mg short, still pouring
+    assert not cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+    _dosing(cell, [(8.4, 12.0), (8.6, 14.0), (8.8, 16.0), (9.0, 18.0)])  # spent exactly E_threshold short
+    assert not cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
+    _dosing(cell, [(7.0, 12.0), (7.1, 14.0), (7.2, 16.0), (8.0, 18.0)])  # exactly the tolerance short, pouring
     assert not cell.controller.is_spatula_short(None)  # type: ignore[arg-type]
 
 
