@@ -337,7 +337,9 @@ class Bay:
         return self.daemon.submit(JobRequest(material, target_mg, **kw))["id"]
 
     async def finished(self, job_id: str) -> dict[str, Any]:
-        return await _finished(self.store, job_id)
+        """Jobs on fake devices take milliseconds: a job stuck for 10 s of wall time is a failure."""
+        await _until(lambda: self.store.get(job_id)["status"] in FINISHED, f"job {job_id} to finish", wall_s=10)  # type: ignore[index]
+        return self.store.get(job_id)  # type: ignore[return-value]
 
     def statuses(self, job_id: str) -> list[Any]:
         return [e["data"]["status"] for e in self.store.events(job_id) if e["kind"] == "job_status"]
@@ -372,7 +374,7 @@ async def bay(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Bay]:
     try:
         yield bay
     finally:
-        await daemon.stop()
+        await asyncio.wait_for(daemon.stop(), 3600)  # simulated seconds: a stuck job fails the test, not the run
         store.close()
 
 
@@ -485,6 +487,7 @@ async def test_an_abort_of_a_running_job_retreats_records_aborted_and_the_queue_
     await _until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
+        wall_s=10,
     )
     assert await bay.daemon.abort() == first
     job = await bay.finished(first)
@@ -495,7 +498,7 @@ async def test_an_abort_of_a_running_job_retreats_records_aborted_and_the_queue_
 
 async def test_an_abort_while_the_job_powers_on_waits_for_it_to_start_then_aborts(bay: Bay) -> None:
     job_id = bay.submit()
-    await _until(lambda: bay.daemon.controller is not None, "the controller")
+    await _until(lambda: bay.daemon.controller is not None, "the controller", wall_s=10)
     assert bay.daemon.controller is not None and bay.daemon.controller.job is None
     assert await bay.daemon.abort() == job_id
     job = await bay.finished(job_id)
@@ -508,6 +511,7 @@ async def test_a_second_abort_of_a_job_already_retreating_is_a_conflict(bay: Bay
     await _until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
+        wall_s=10,
     )
     await bay.daemon.abort()
     with pytest.raises(Conflict, match=f"^job {job_id} is already ending \\(retreat\\)$"):
@@ -528,7 +532,8 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
     await daemon.start()
     try:
         job_id = bay.submit()
-        await _until(lambda: daemon.controller is not None and daemon.controller.state.startswith("execute"), "execute")
+        executing = lambda: daemon.controller is not None and daemon.controller.state.startswith("execute")  # noqa: E731
+        await _until(executing, "execute", wall_s=10)
     finally:
         await daemon.stop()
     job = store.get(job_id)
@@ -540,11 +545,11 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
 # --- hold, resume and the hold that outlives a restart -------------------------------------------------
 async def test_a_hold_during_a_job_is_pending_until_it_ends_then_persisted(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job")
+    await _until(lambda: bay.daemon.current_job == first, "the first job", wall_s=10)
     snapshot = await bay.daemon.hold("lunch")
     assert snapshot["hold_pending"] is True and bay.daemon.hold_pending == "lunch"
     assert (await bay.finished(first))["status"] == "done"
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=10)
     assert bay.daemon.cell.held_reason == "lunch" and bay.store.held_reason() == "lunch"
     assert bay.store.get(second)["status"] == "queued"  # type: ignore[index]
     assert bay.daemon.hold_pending is None
@@ -603,7 +608,7 @@ async def test_take_jobs_before_start_is_an_error_and_a_daemon_started_without_i
 
 async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jobs(bay: Bay) -> None:
     bay.daemon._store_failed("the job store x cannot be written (disk full)")
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=10)
     reason = "the job store x cannot be written (disk full): free space (or release the database), then resume"
     assert bay.daemon.cell.held_reason == reason
     assert bay.data(None, "operator_alert")[-1] == {"alert": "store_write_failed", "message": reason}
@@ -621,12 +626,12 @@ async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jo
 
 async def test_a_store_failure_during_a_job_holds_the_cell_once_the_job_ends(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job")
+    await _until(lambda: bay.daemon.current_job == first, "the first job", wall_s=10)
     bay.daemon._store_failed("disk full")
     assert bay.daemon.hold_pending == "disk full: free space (or release the database), then resume"
     assert bay.data(first, "operator_alert")[-1]["alert"] == "store_write_failed"
     await bay.finished(first)
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=10)
     assert bay.store.get(second)["status"] == "queued"  # type: ignore[index]
 
 
@@ -717,7 +722,7 @@ async def test_refill_fills_a_container_for_the_next_job_and_says_what_it_held(b
 async def test_refill_of_the_container_a_job_is_using_waits_for_the_job(bay: Bay) -> None:
     bay.pour_mg = 0.5
     job_id = bay.submit()
-    await _until(lambda: bay.daemon.controller is not None, "the job")
+    await _until(lambda: bay.daemon.controller is not None, "the job", wall_s=10)
     with pytest.raises(Conflict, match=f"^job {job_id} is using the sugar container: refill after it ends$"):
         bay.daemon.refill("sugar")
     bay.daemon.refill("flour")  # another container: fine
@@ -799,6 +804,7 @@ async def test_an_aborted_batch_queues_nothing(bay: Bay) -> None:
     await _until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
+        wall_s=10,
     )
     await bay.daemon.abort()
     job = await bay.finished(batch.id)
@@ -860,3 +866,28 @@ def test_an_event_for_another_job_leaves_the_current_jobs_id(bay: Bay) -> None:
     bay.daemon._emit_for("other", "note", x=1)
     assert bus.job_id == "current"
     assert [e["job_id"] for e in bay.store.events_after(0, limit=100_000) if e["kind"] == "note"] == ["other"]
+
+
+async def test_resume_during_a_job_cancels_the_pending_hold_and_the_queue_goes_on(bay: Bay) -> None:
+    first, second = bay.submit(), bay.submit()
+    await _until(lambda: bay.daemon.current_job == first, "the first job", wall_s=10)
+    await bay.daemon.hold("later")
+    assert (await bay.daemon.resume())["hold_pending"] is False
+    assert (await bay.finished(first))["status"] == "done"
+    assert (await bay.finished(second))["status"] == "done"
+    assert bay.data(None, "hold") == [] and bay.store.held_reason() is None
+
+
+async def test_a_job_whose_devices_cannot_be_built_fails_with_the_error_and_the_next_job_runs(bay: Bay) -> None:
+    def broken(bench: Bench) -> None:
+        raise RuntimeError("no balance on /dev/ttyUSB0")
+
+    bay.on_build = broken
+    job_id = bay.submit()
+    job = await bay.finished(job_id)
+    assert (job["status"], job["outcome"], job["note"]) == ("failed", None, "RuntimeError: no balance on /dev/ttyUSB0")
+    assert bay.statuses(job_id) == ["queued", "running", "failed"]
+    assert bay.data(job_id, "job_status")[-1] == {"status": "failed", "note": job["note"]}
+    assert bay.daemon.cell.state == "idle" and bay.daemon.current_job is None and bay.daemon._job_material is None
+    bay.on_build = None
+    assert (await bay.finished(bay.submit()))["status"] == "done"
