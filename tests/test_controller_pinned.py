@@ -1318,13 +1318,13 @@ def _listening(
     listeners: list[ScriptedListener] = []
 
     def for_model(microphone: Any, config: Any, clock: Any, lab_dir: Any = None) -> ScriptedListener:
-        assert lab_dir is None  # the shipped lab is not a file
         listener = ScriptedListener(microphone, heard)
+        listener.built_with = (config, clock, lab_dir)  # type: ignore[attr-defined]
         listeners.append(listener)
         return listener
 
     monkeypatch.setattr(controller_module.StepListener, "for_model", staticmethod(for_model))
-    cell = make_cell(lab_with(audio={"settle": settle}), **kw)
+    cell = make_cell(kw.pop("lab", None) or lab_with(audio={"settle": settle}), **kw)
     cell.controller.devices.microphone = FakeMicrophone()  # type: ignore[assignment]
     return cell, listeners
 
@@ -1620,3 +1620,47 @@ async def test_a_top_up_learns_what_a_percent_of_fill_delivers_only_from_a_scoop
         assert spoon.mg_per_fill == learned
     assert job.topups == 4
     assert cell.bus.of("spatula_short")[0] == {"vial": 1, "mass_mg": 6.5, "target_mg": 10.0}
+
+
+async def test_the_listener_runs_the_labs_audio_model_on_the_cells_clock_relative_to_the_lab_file(
+    make_cell: Callable[..., Cell], monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    cell, listeners = _listening(make_cell, monkeypatch, "skip", [5.0] * 10)
+    await cell.run()
+    lab = cell.controller.lab
+    assert listeners[0].built_with == (lab.audio, cell.controller.clock, None)  # type: ignore[attr-defined]
+    (tmp_path / "lab.toml").write_text("")
+    on_disk = lab_with(audio={"settle": "skip"}).model_copy(update={"source": str(tmp_path / "lab.toml")})
+    cell, listeners = _listening(make_cell, monkeypatch, "skip", [5.0] * 10, lab=on_disk)
+    await cell.run()
+    assert listeners[0].built_with[2] == tmp_path  # type: ignore[attr-defined]
+
+
+async def test_every_stable_reading_waits_up_to_the_settle_timeout(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(lab_with(dispense={"settle_timeout_s": 7.5}), pour_mg=[15.0])
+    cell.bench.readings = [0.5, 0.0]  # the first reading is confirmed by a second one
+    await cell.run()
+    reads = [c for c in cell.bench.calls if c[0] == "scale.read_stable"]
+    assert reads == [("scale.read_stable", 7.5)] * 3
+    assert [c for c in cell.bench.calls if c[0] == "scale.tare"] == [("scale.tare", 7.5)]
+
+
+async def test_readings_exactly_two_tenths_of_a_mg_apart_agree(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=[0.0, 15.0])
+    cell.bench.readings = [0.5, 0.3]  # 0.5 then 0.3 mg: 0.2 apart, exactly
+    result = await cell.run()
+    assert result.dispense_steps[0].reading_mg == 0.3
+
+
+async def test_a_step_that_pours_three_tenths_of_a_mg_marks_the_pitch_the_load_pours_at(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(pour_mg=[0.3, 0.0])  # step 1 at 12° pours 0.3 mg, then nothing
+    await cell.run()
+    assert cell.controller._spoon.flow_pitch_deg == 12.0
+    less = make_cell(pour_mg=[0.25, 0.0])
+    await less.run()
+    assert less.controller._spoon.flow_pitch_deg is None
+    flat = make_cell(lab_with(dispense={"pitch_start_deg": 0.5}), pour_mg=[0.3, 0.0], policy=ScriptedPolicy(0.0))
+    await flat.run()
+    assert flat.controller._spoon.flow_pitch_deg == 0.5  # a pitch below 1° is a pitch too
