@@ -891,3 +891,159 @@ async def test_a_job_whose_devices_cannot_be_built_fails_with_the_error_and_the_
     assert bay.daemon.cell.state == "idle" and bay.daemon.current_job is None and bay.daemon._job_material is None
     bay.on_build = None
     assert (await bay.finished(bay.submit()))["status"] == "done"
+
+
+# --- what the daemon wraps around each job ---------------------------------------------------------------
+async def test_every_motion_of_a_job_is_on_the_event_bus(bay: Bay) -> None:
+    job_id = bay.submit()
+    await bay.finished(job_id)
+    motions = bay.data(job_id, "arm_motion")
+    assert motions and {m["motion"] for m in motions} >= {"shake"}
+
+
+async def test_a_recording_daemon_records_each_job_into_its_own_session_folder(
+    bay: Bay, monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    recorded: list[tuple[Any, ...]] = []
+
+    def start_recording(devices: Any, session_dir: Any, lab: Any, material: Any, request: Any, policy: Any,
+                        lab_dir: Any, **kw: Any) -> Any:  # fmt: skip
+        recorded.append((session_dir, lab, material.name, request.id, policy, lab_dir, kw))
+        return devices
+
+    monkeypatch.setattr(daemon_module, "start_recording", start_recording)
+    bay.daemon.record_dir, bay.daemon.lab_dir = tmp_path, tmp_path / "labs"
+    job_id = bay.submit()
+    assert (await bay.finished(job_id))["status"] == "done"
+    assert recorded == [
+        (tmp_path / job_id, bay.daemon.lab, "sugar", job_id, LAB.dispense.policy_model, tmp_path / "labs",
+         {"embed_policy": True}),
+    ]  # fmt: skip
+
+
+def test_on_a_real_time_loop_the_store_is_called_on_its_worker_thread_not_the_loop() -> None:
+    daemon = Daemon(LAB, JobStore(":memory:"), LIBRARY, ScriptedPolicy(), LoopClock())
+
+    async def where() -> tuple[str, str]:
+        return threading.current_thread().name, await daemon._db(lambda: threading.current_thread().name)
+
+    loop_thread, store_thread = asyncio.run(where())
+    assert store_thread.startswith("jobstore") and store_thread != loop_thread
+    daemon._db_pool.shutdown()
+
+
+async def test_a_store_failure_reported_from_the_writer_thread_holds_the_cell(bay: Bay) -> None:
+    assert bay.store.on_failure is not None
+    writer = threading.Thread(target=bay.store.on_failure, args=("the job store x cannot be written (disk full)",))
+    writer.start()
+    writer.join()
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=10)
+    assert bay.daemon.cell.held_reason.startswith("the job store x cannot be written (disk full): free space")
+
+
+async def test_a_daemon_started_on_a_store_that_already_failed_starts_held(monkeypatch: pytest.MonkeyPatch) -> None:
+    store = JobStore(":memory:")
+    store.failure = "the job store x cannot be written (disk full)"
+    monkeypatch.setattr(store, "drain", lambda *a, **k: True)
+    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
+    await daemon.start()
+    try:
+        await _until(lambda: daemon.cell.state == "held", "the hold", wall_s=10)
+        assert daemon.cell.held_reason.startswith("the job store x cannot be written (disk full)")
+    finally:
+        store.failure = None
+        await daemon.stop()
+        store.close()
+
+
+async def test_a_batch_remainder_doses_the_rack_positions_its_batch_did_not_reach(bay: Bay) -> None:
+    batch = BatchRequest.of("sugar", [VialSpec(10.0)], first_vial=2)
+    bay.daemon.submit(batch)
+    await bay.finished(batch.id)
+    third = LAB.locations.vials[2].pose().position()
+    assert any(p.position() == third and p.pitch_deg == 10.0 for p in bay.benches[0].moves())
+    first = LAB.locations.vials[0].pose().position()
+    assert not any(p.position() == first and p.pitch_deg == 10.0 for p in bay.benches[0].moves())
+
+
+async def test_a_job_claimed_as_the_daemon_stops_goes_back_to_the_queue(
+    bay: Bay, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_claim = bay.store.claim
+
+    def claim_then_stop(job_id: str) -> bool:
+        claimed = real_claim(job_id)
+        bay.daemon._stopping = True  # the daemon began to stop during the claim
+        return claimed
+
+    monkeypatch.setattr(bay.store, "claim", claim_then_stop)
+    job_id = bay.submit()
+    for _ in range(10):
+        await asyncio.sleep(1.0)
+    assert bay.store.get(job_id)["status"] == "queued"  # type: ignore[index]
+    assert bay.statuses(job_id) == ["queued"] and bay.benches == []
+
+
+async def test_a_batch_aborted_while_its_devices_are_built_queues_nothing_and_says_nothing_moved(bay: Bay) -> None:
+    building, release = threading.Event(), threading.Event()
+
+    def slow(bench: Bench) -> None:
+        building.set()
+        release.wait(10)
+
+    bay.on_build = slow
+    batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 2)
+    bay.daemon.submit(batch)
+    await _until(building.is_set, "the devices to be built", wall_s=10)
+    assert await bay.daemon.abort() == batch.id
+    release.set()
+    job = await bay.finished(batch.id)
+    assert (job["status"], job["outcome"]) == ("aborted", "aborted")
+    assert job["note"] == "aborted by operator before the job started (nothing moved)"
+    assert bay.store.with_status("queued") == []
+    assert bay.data(batch.id, "batch_result")[0]["outcome"] == "aborted"
+    assert job["result"]["tolerance_mg"] == LAB.dispense.tolerance_mg
+
+
+async def test_a_single_job_aborted_while_its_devices_are_built_keeps_its_own_tolerance(bay: Bay) -> None:
+    building, release = threading.Event(), threading.Event()
+
+    def slow(bench: Bench) -> None:
+        building.set()
+        release.wait(10)
+
+    bay.on_build = slow
+    job_id = bay.submit(tolerance_mg=1.5)
+    await _until(building.is_set, "the devices to be built", wall_s=10)
+    await bay.daemon.abort()
+    release.set()
+    job = await bay.finished(job_id)
+    assert job["result"]["tolerance_mg"] == 1.5 and job["result"]["outcome"] == "aborted"
+    assert job["result"]["reason"] == "aborted by operator before the job started (nothing moved)"
+    assert bay.benches == [] or not [c for c in bay.benches[0].calls if c[0] == "move"]
+
+
+async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatch: pytest.MonkeyPatch) -> None:
+    fills = ScriptedFills([22.0])
+    monkeypatch.setattr(controller_module, "FillSampler", fills)
+    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
+    store = JobStore(":memory:")
+    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
+    bay = Bay(daemon, store, fills)
+    bay.worlds = []
+    bay.pour_mg = 0.5
+    monkeypatch.setattr(daemon_module, "build_devices", bay.build)
+    await daemon.start()
+    batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 3)
+    try:
+        daemon.submit(batch)
+        dispensing = lambda: daemon.controller is not None and daemon.controller.state.startswith("execute_dispense")  # noqa: E731
+        await _until(dispensing, "dispensing", wall_s=10)
+    finally:
+        await asyncio.wait_for(daemon.stop(), 3600)
+    job = store.get(batch.id)
+    rest = store.with_status("queued")
+    assert job is not None and job["status"] == "aborted" and len(rest) == 1
+    assert len(rest[0]["request"]["vials"]) == 2 and rest[0]["request"]["first_vial"] == 1
+    assert job["note"] == f"aborted by daemon shutdown; 2 vial(s) queued as job {rest[0]['id']}"
+    store.close()
