@@ -481,6 +481,20 @@ async def test_each_dispense_step_inclines_then_shakes_at_the_jobs_dispensing_ve
     assert [s.pitch_deg for s in result.dispense_steps] == [12.0, 14.0, 16.0]
     assert cell.policy.resets == 1
     assert cell.policy.seen == [(0.0, 10.0, 15.0), (5.0, 12.0, 15.0), (10.0, 14.0, 15.0)]
+    vial = LAB.locations.vials[0].pose().position()
+    tilts = [(c[1].pitch_deg, c[2]) for c in cell.bench.calls if c[0] == "move" and c[1].position() == vial]
+    assert tilts[1:] == [(10.0, fast), (12.0, fast), (14.0, fast), (16.0, fast)]  # to θ_dispensing, then each step
+
+
+async def test_an_incline_past_the_labs_steepest_dispensing_pitch_is_skipped(make_cell: Callable[..., Cell]) -> None:
+    result = await make_cell(lab_with(dispense={"pitch_max_deg": 13.0}), pour_mg=[5.0]).run()
+    assert [s.pitch_deg for s in result.dispense_steps] == [12.0, 12.0, 12.0]
+
+
+async def test_a_shake_under_a_millimetre_is_still_shaken(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell(pour_mg=[15.0], policy=ScriptedPolicy(shake_mm=0.95))
+    await cell.run()
+    assert [c[1] for c in cell.bench.calls if c[0] == "shake"] == [pytest.approx(0.00095)]
 
 
 async def test_a_step_whose_incline_would_leave_the_pitch_range_keeps_the_pitch_and_does_not_move(
@@ -512,7 +526,8 @@ async def test_the_balance_is_tared_before_dispensing_and_its_reading_starts_the
 
 async def test_the_tare_overlaps_the_transfer_and_is_sent_before_the_arm_moves(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
-    await cell.run()
+    result = await cell.run()
+    assert result.durations_s["transfer"] == pytest.approx(0.5)  # the fake arm's one move: the tare costs nothing
     names = [c[0] for c in cell.bench.calls]
     lift = max(i for i, c in enumerate(cell.bench.calls) if c[0] == "move" and c[3])  # the last lift
     assert names[lift + 1] == "scale.tare"  # sent first, then the arm travels while the balance tares
@@ -524,6 +539,7 @@ async def test_the_tare_overlaps_the_transfer_and_is_sent_before_the_arm_moves(m
     tare = [c[0] for c in calls].index("scale.tare")
     vial = LAB.locations.vials[0]
     assert calls[tare - 1][0] == "move" and calls[tare - 1][1].position() == (vial.x_m, vial.y_m, vial.z_m)
+    assert calls[tare] == ("scale.tare", LAB.dispense.settle_timeout_s)
 
 
 async def test_a_stable_reading_is_confirmed_by_a_second_that_agrees(make_cell: Callable[..., Cell]) -> None:
@@ -1072,6 +1088,7 @@ async def test_a_later_vial_the_spatula_ran_short_on_is_topped_up_after_a_rescoo
     topup = [i for i, s in enumerate(second.state_trace) if s == "execute_scoopLoop_scoop"]
     assert topup and second.state_trace[topup[0] - 1] == "execute_dispense_settle"
     assert len([c for c in cell.bench.calls if c[0] == "scale.tare"]) == 2  # vial 1 is not tared again
+    assert {c[1] for c in cell.bench.calls if c[0] == "scale.read_stable"} == {LAB.dispense.settle_timeout_s}
 
 
 async def test_a_single_dose_that_runs_short_is_not_topped_up(make_cell: Callable[..., Cell]) -> None:
