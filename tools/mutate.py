@@ -47,7 +47,8 @@ MODULES: dict[str, tuple[str, list[str]]] = {
     "factory": ("statecharts/factory.py", ["tests/test_statechart.py", "tests/test_factory_pinned.py"]),
     # test_controller.py (whole simulated jobs, ~0.5 s each) is the baseline's; a run with it took over 1 h.
     "controller": ("controller/controller.py", ["tests/test_controller_pinned.py", "tests/test_statechart.py"]),
-    "daemon": ("controller/service/daemon.py", ["tests/test_daemon_pinned.py", "tests/test_persistent_lab.py"]),
+    # test_persistent_lab.py (12 whole simulated jobs in one test) is the baseline for the daemon.
+    "daemon": ("controller/service/daemon.py", ["tests/test_daemon_pinned.py"]),
     "store": ("controller/service/store.py", ["tests/test_store_pinned.py"]),
     "sbi_codec": ("drivers/balances/sbi_codec.py", ["tests/test_sbi_codec.py", "tests/test_codecs_pinned.py"]),
     "mtsics_codec": ("drivers/balances/mtsics_codec.py", ["tests/test_mtsics_codec.py", "tests/test_codecs_pinned.py"]),
