@@ -321,11 +321,14 @@ class Bay:
             self.on_build(bench)
         self.benches.append(bench)
         self.built.append({"material": material.name, "seed": seed, "container_mass_g": container_mass_g, "lab": lab})
+        parts = (bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), clock)
+        if container_mass_g is None:  # a real lab: no simulated world
+            return Devices(*parts)  # type: ignore[arg-type]
         # The world's container: what it held, less what reached the pan (`settle_worlds`).
         world = SimpleNamespace(material=material, container_mass_mg=container_mass_g * 1000.0)
         sim = SimpleNamespace(camera=SimpleNamespace(prepare=lambda: None), world=world)
         self.worlds.append((world, bench, world.container_mass_mg))
-        return Devices(bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), clock, sim=sim)  # type: ignore[arg-type]
+        return Devices(*parts, sim=sim)  # type: ignore[arg-type]
 
     worlds: list[tuple[Any, Bench, float]]
 
@@ -1047,3 +1050,132 @@ async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatc
     assert len(rest[0]["request"]["vials"]) == 2 and rest[0]["request"]["first_vial"] == 1
     assert job["note"] == f"aborted by daemon shutdown; 2 vial(s) queued as job {rest[0]['id']}"
     store.close()
+
+
+# --- more edges of the daemon's lifecycle -------------------------------------------------------------
+def _bay_daemon(monkeypatch: pytest.MonkeyPatch, lab: Any = LAB, store: JobStore | None = None) -> Bay:
+    """A daemon (not started) whose jobs run on fake devices, for tests that start and stop it themselves."""
+    fills = ScriptedFills([22.0])
+    monkeypatch.setattr(controller_module, "FillSampler", fills)
+    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
+    store = store or JobStore(":memory:")
+    bay = Bay(Daemon(lab, store, LIBRARY, ScriptedPolicy(), LoopClock()), store, fills)
+    bay.worlds = []
+    monkeypatch.setattr(daemon_module, "build_devices", bay.build)
+    return bay
+
+
+async def test_a_restarted_daemon_continues_the_seed_stream_after_the_stored_jobs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from powderbot.drivers.sim.lab import SimStock
+
+    store = JobStore(":memory:")
+    store.add(JobRequest("sugar", 15.0, id="old1"), status="done")
+    store.add(JobRequest("sugar", 15.0, id="old2"), status="done")
+    bay = _bay_daemon(monkeypatch, store=store)
+    await bay.daemon.start()
+    try:
+        await bay.finished(bay.submit())
+    finally:
+        await asyncio.wait_for(bay.daemon.stop(), 3600)
+    stream = SimStock(LAB)
+    seeds = [stream.next_seed() for _ in range(3)]
+    assert bay.built[0]["seed"] == seeds[2]
+    store.close()
+
+
+async def test_a_held_cell_without_a_reason_is_stored_as_held(bay: Bay) -> None:
+    await bay.daemon.hold()
+    bay.daemon.cell.held_reason = ""
+    bay.daemon._sync_hold()
+    assert bay.store.held_reason() == "held"
+
+
+async def test_a_store_failure_before_the_cell_is_up_holds_it_once_it_is(bay: Bay) -> None:
+    bay.daemon.cell = SimpleNamespace(state="off", held_reason="")  # type: ignore[assignment]
+    bay.daemon._store_failed("disk full")
+    assert bay.daemon.hold_pending == "disk full: free space (or release the database), then resume"
+
+
+async def test_a_job_that_fails_after_powder_moved_still_takes_it_out_of_the_container(
+    bay: Bay, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    class Breaks(daemon_module.WeighingController):  # type: ignore[misc,name-defined]
+        async def run_job(self, request: Any, *args: Any, **kw: Any) -> Any:
+            await super().run_job(request, *args, **kw)
+            raise RuntimeError("the result could not be read")
+
+    full_g = bay.daemon.containers().get("sugar")
+    monkeypatch.setattr(daemon_module, "WeighingController", Breaks)
+    job_id = bay.submit()
+    job = await bay.finished(job_id)
+    assert (job["status"], job["note"]) == ("failed", "RuntimeError: the result could not be read")
+    first_g = job["sim"]["container_mass_g"]
+    assert full_g is None and bay.daemon.containers()["sugar"] == pytest.approx(first_g - 0.015)
+
+
+async def test_a_real_labs_depletion_alert_asks_for_a_refill_by_hand(monkeypatch: pytest.MonkeyPatch) -> None:
+    arm = LAB.devices.arm.model_copy(update={"driver": "franky"})
+    real = LAB.model_copy(
+        update={
+            "devices": LAB.devices.model_copy(update={"arm": arm}),
+            "scoop": LAB.scoop.model_copy(update={"max_attempts": 1}),
+        }
+    )
+    bay = _bay_daemon(monkeypatch, lab=real)
+    bay.fills.fills = [3.0]
+    await bay.daemon.start()
+    try:
+        job_id = bay.submit()
+        job = await bay.finished(job_id)
+        assert job["outcome"] == "depleted" and job["sim"] is None
+        alert = [a for a in bay.data(job_id, "operator_alert") if a["alert"] == "refill_needed"]
+        assert alert[0]["message"] == "the sugar container is depleted: refill it by hand, then resume"
+        assert bay.built[0]["seed"] is None and bay.built[0]["container_mass_g"] is None
+    finally:
+        await asyncio.wait_for(bay.daemon.stop(), 3600)
+        bay.store.close()
+
+
+@pytest.mark.parametrize("vials", [0, 3])
+async def test_shutdown_while_a_job_is_built_ends_it_aborted_before_anything_moved(
+    monkeypatch: pytest.MonkeyPatch, vials: int
+) -> None:
+    bay = _bay_daemon(monkeypatch)
+    building, release = threading.Event(), threading.Event()
+
+    def slow(bench: Bench) -> None:
+        building.set()
+        release.wait(10)
+
+    bay.on_build = slow
+    await bay.daemon.start()
+    request = BatchRequest.of("sugar", [VialSpec(10.0)] * vials) if vials else JobRequest("sugar", 15.0)
+    try:
+        bay.daemon.submit(request)
+        await _until(building.is_set, "the devices to be built", wall_s=10)
+        stopping = asyncio.ensure_future(bay.daemon.stop())
+        await _until(lambda: bay.daemon.abort_requested, "the abort", wall_s=10)
+        release.set()
+        await _until(stopping.done, "the daemon to stop", wall_s=10)  # wall time: the build is a thread
+        await stopping
+    finally:
+        release.set()
+    job = bay.store.get(request.id)
+    assert job is not None and job["status"] == "aborted"
+    note = "aborted by daemon shutdown before the job started (nothing moved)"
+    if vials:
+        rest = bay.store.with_status("queued")
+        assert len(rest) == 1 and len(rest[0]["request"]["vials"]) == 3  # nothing was dosed: all of it again
+        assert job["note"] == f"{note}; 3 vial(s) queued as job {rest[0]['id']}"
+    else:
+        assert job["note"] == note
+    bay.store.close()
+
+
+async def test_an_abort_of_a_job_whose_controller_is_gone_is_already_ending(bay: Bay) -> None:
+    bay.daemon.current_job, bay.daemon.controller, bay.daemon._starting = "x", None, False
+    with pytest.raises(Conflict, match="^job x is already ending$"):
+        await bay.daemon.abort()
+    bay.daemon.current_job = None
