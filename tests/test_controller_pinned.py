@@ -243,9 +243,10 @@ class ScriptedFills:
         self.fills = fills
         self.made: list[dict[str, Any]] = []
         self.measured = 0
+        self.low_confidence = False  # what every measurement says of its container reference
 
     def __call__(self, camera: Any, clock: Any, config: Any, camera_config: Any, on_sample: Any = None, **kw: Any):  # noqa: ANN204
-        self.made.append({"camera": camera, "config": config, "camera_config": camera_config, **kw})
+        self.made.append({"camera": camera, "clock": clock, "config": config, "camera_config": camera_config, **kw})
         fills = self
 
         class Sampler:
@@ -256,7 +257,7 @@ class ScriptedFills:
                 samples = tuple(FillSample(i, 0.0, p + i, i == 1, i, None) for i in range(2))  # type: ignore[arg-type]
                 for s in samples:
                     on_sample(s)
-                return FillMeasurement(p, samples, "mean", 1, False, None)
+                return FillMeasurement(p, samples, "mean", 1, fills.low_confidence, None)
 
         return Sampler()
 
@@ -740,7 +741,7 @@ async def test_the_fill_sampler_gets_the_labs_settings_and_thresholds(make_cell:
     await cell.run()
     made = cell.fills.made[0]
     assert made["config"] is strict.fill and made["camera_config"] is strict.camera
-    assert made["camera"] is cell.controller.devices.camera
+    assert made["camera"] is cell.controller.devices.camera and made["clock"] is cell.controller.clock
     assert (made["t_empty"], made["t_clumps"]) == (10.0, 30.0)
 
 
@@ -1681,3 +1682,76 @@ async def test_a_step_that_pours_three_tenths_of_a_mg_marks_the_pitch_the_load_p
     flat = make_cell(lab_with(dispense={"pitch_start_deg": 0.5}), pour_mg=[0.3, 0.0], policy=ScriptedPolicy(0.0))
     await flat.run()
     assert flat.controller._spoon.flow_pitch_deg == 0.5  # a pitch below 1° is a pitch too
+
+
+async def test_a_low_confidence_measurement_is_recorded_as_such_and_attempts_add_up_to_the_scoop_loop(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell(fills=[3.0, 22.0])
+    cell.fills.low_confidence = True
+    result = await cell.run()
+    assert [a.low_confidence for a in result.scoop_attempts] == [True, True]
+    assert [a["low_confidence"] for a in cell.bus.of("scoop_attempt")] == [True, True]
+    assert sum(a.duration_s for a in result.scoop_attempts) <= result.durations_s["scoop_loop"] + 1e-9
+    plain = await make_cell().run()
+    assert plain.scoop_attempts[0].low_confidence is False
+
+
+# --- the transfer: straight across only from close by, level or above --------------------------------
+def _at(x: float, y: float, z: float) -> Any:
+    from powderbot.drivers.lab.geometry import PoseConfig
+
+    return PoseConfig(x_m=x, y_m=y, z_m=z)
+
+
+def _rack(*vials: Any) -> LabConfig:
+    return LAB.model_copy(
+        update={"locations": LAB.locations.model_copy(update={"vial": vials[0], "vials": list(vials)})}
+    )
+
+
+async def _transfer_path(make_cell: Callable[..., Cell], lab: LabConfig, vial: int = 0, n: int = 1) -> list[ToolPose]:
+    """The waypoints of the move that brought the spatula over `vial` (level)."""
+    cell = make_cell(lab, pour_mg=5.0)
+    if n == 1:
+        await cell.run(JobRequest("sugar", 10.0))
+    else:
+        await cell.batch(_batch(n))
+    target = lab.locations.vials[vial].pose().position()
+    return next(
+        c[4] for c in cell.bench.calls if c[0] == "move" and c[1].position() == target and c[1].pitch_deg == 0.0
+    )
+
+
+async def test_a_transfer_climbs_unless_it_starts_within_ten_cm_of_the_vial_and_no_lower(
+    make_cell: Callable[..., Cell],
+) -> None:
+    probe = make_cell()
+    await probe.run()
+    lift = next(c[1] for c in reversed(probe.bench.calls) if c[0] == "move" and c[3])  # the blade in view
+    transit = LAB.locations.transit_z_m
+    cases = [
+        ((lift.x_m + 0.1375, lift.y_m + 0.05, lift.z_m - 0.01), True),  # 14.6 cm away (5 cm in y)
+        ((lift.x_m + 0.0075, lift.y_m + 0.18, lift.z_m - 0.01), True),  # 18 cm away (0.75 cm in x)
+        ((lift.x_m + 0.0375, lift.y_m + 0.05, lift.z_m + 0.05), True),  # 6 cm away, but below the vial
+        ((lift.x_m + 0.0375, lift.y_m + 0.05, lift.z_m - 0.01), False),  # 6 cm away, above it: straight across
+    ]
+    for (x, y, z), climbs in cases:
+        path = await _transfer_path(make_cell, _rack(_at(x, y, z)))
+        assert (transit in [p.z_m for p in path]) is climbs, (x, y, z)
+
+
+async def test_vial_to_vial_exactly_ten_cm_apart_is_still_across_the_rack(make_cell: Callable[..., Cell]) -> None:
+    path = await _transfer_path(make_cell, _rack(_at(0.6, -0.05, 0.16), _at(0.6, 0.05, 0.16)), vial=1, n=2)
+    assert [p.position() for p in path] == [(0.6, -0.05, 0.16), (0.6, 0.05, 0.16)]
+
+
+async def test_a_vial_outside_the_safe_zone_is_refused_naming_the_transfer(make_cell: Callable[..., Cell]) -> None:
+    result = await make_cell(_rack(_at(0.76, 0.18, 0.16))).run()
+    assert result.outcome is Outcome.FAULT
+    assert result.reason.startswith("SafetyViolation: controller: transfer to vial 1: waypoint ")
+    batch = await make_cell(_rack(_at(0.74, 0.18, 0.16), _at(0.76, 0.18, 0.16)), pour_mg=5.0).batch(_batch(2))
+    assert [r.outcome for r in batch.results] == [Outcome.OK, Outcome.FAULT]
+    assert batch.results[1].reason.startswith(
+        "SafetyViolation: controller: across the rack to vial 2: waypoint 1 at (0.7600, 0.1800, 0.1600) m"
+    )
