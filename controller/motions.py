@@ -103,11 +103,15 @@ def check_safe_zone(waypoints: list[Waypoint], zone: SafeZone, what: str) -> Non
             )
 
 
+# Half the blade for the wall check: the measured spatula's 11.5 mm outline plus a 0.25 mm margin.
+BLADE_WALL_HALF_LENGTH_M = 0.006
+
+
 def check_scoop_in_container(
     waypoints: list[Waypoint],
     geometry: ContainerGeometry,
     axis_xy_m: tuple[float, float],
-    blade_half_length_m: float = 0.006,
+    blade_half_length_m: float = BLADE_WALL_HALF_LENGTH_M,
 ) -> None:
     """Refuse a scoop whose blade would leave the container below its rim or touch the floor."""
     rim_z = geometry.bottom_z_m + geometry.depth_mm / 1000.0

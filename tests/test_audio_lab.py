@@ -236,7 +236,8 @@ async def test_a_job_dosing_on_audio_records_the_microphone_and_replays_call_for
     lab = _lab_with(audio='settle = "skip"')
     material = LIB.get("flour")
     request = JobRequest(material.name, 15.0, seed=2, id="audio-job")
-    devices = build_devices(lab, material, LoopClock(), seed=2)
+    # A shallow bed (7 mm) gives a small load, so the scripted pour takes several steps to hear.
+    devices = build_devices(lab, material, LoopClock(), seed=2, fill_height_mm=7.0)
     recording = start_recording(devices, tmp_path / "s", lab, material, request, "scripted:proportional")
     controller = WeighingController(lab, recording, ScriptedPolicy())
     try:

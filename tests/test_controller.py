@@ -60,10 +60,14 @@ async def test_full_job_ends_judged_by_its_tolerance(lab: LabConfig, policy, mat
     assert result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE), result.summary()
     assert result.error_mg is not None and result.final_mg is not None
     assert (result.outcome is Outcome.OK) == (abs(result.error_mg) <= result.tolerance_mg), result.summary()
-    assert abs(result.error_mg) < 10.0, result.summary()  # a spoonful at most: nothing ran away
-    # Dual velocity (Section 3.4): slow when the accepted scoop's pitch is below the threshold.
-    accepted = [a for a in result.scoop_attempts if a.verdict == "accepted"][-1]
-    slow = accepted.pitch_deg < lab.velocity.dual_threshold_pitch_deg
+    # Nothing ran away: every step but the last was short of the goal by at least E_threshold (1 mg).
+    band = lab.dispense.error_threshold_mg
+    assert all(s.error_mg <= -band + 1e-9 for s in result.dispense_steps[:-1]), result.summary()
+    # The scoop that was dispensed: accepted, or an over-scoop the loop could not correct (Algorithm 2).
+    dispensed = result.scoop_attempts[-1]
+    assert dispensed.verdict in ("accepted", "over"), result.summary()
+    # Dual velocity (Section 3.4): slow when that scoop's pitch is below the threshold.
+    slow = dispensed.pitch_deg < lab.velocity.dual_threshold_pitch_deg
     assert result.dispense_velocity == ("slow" if slow else "fast"), result.summary()
 
 
@@ -76,8 +80,8 @@ async def test_state_trace_follows_the_statechart(lab: LabConfig, policy) -> Non
 
 
 async def test_under_scoop_lowers_pitch_then_deepens(lab: LabConfig, policy) -> None:  # noqa: ANN001
-    # A container filled only 5 mm deep: the central stroke passes over the powder.
-    result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=5.0)
+    # A container filled only 7 mm deep: the central stroke barely dips into the powder.
+    result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=7.0)
     attempts = [(a.pitch_deg, a.depth_mm, a.verdict) for a in result.scoop_attempts]
     assert attempts[0] == (40.0, 15.0, "under")
     pitches = [a[0] for a in attempts]
@@ -173,7 +177,7 @@ async def test_fixed_mode_takes_the_first_scoop_without_correction(lab: LabConfi
 
 
 async def test_dual_velocity_is_slow_below_40_degrees(lab: LabConfig, policy) -> None:  # noqa: ANN001
-    result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=5.0)  # ends at θ = 20°
+    result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=7.0)  # ends at θ = 20°
     assert result.scoop_attempts[-1].pitch_deg < 40.0
     assert result.dispense_velocity == "slow"
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from powderbot.controller import motions
 from powderbot.controller.experiments.plots import DPI, clipped_sd, pyplot
 from powderbot.controller.experiments.rig import SimScoopRig
 from powderbot.controller.experiments.runner import run_tasks, task_seed
@@ -22,7 +23,6 @@ from powderbot.controller.experiments.trials import SimRigSource
 from powderbot.controller.lab.config import LabConfig
 from powderbot.drivers.clock import run_fast
 from powderbot.drivers.lab.materials import Material
-from powderbot.drivers.sim.physics import BLADE_LENGTH_MM
 
 CENTRE = {"pitch_deg": 40.0, "depth_mm": 15.0, "length_mm": 25.0}  # Section 3.2
 SWEEPS: dict[str, tuple[float, ...]] = {
@@ -61,7 +61,7 @@ def lab_for_length(lab: LabConfig, length_mm: float) -> LabConfig:
     does for L = 25 mm, and the container widened if the stroke plus blade would touch its wall."""
     loc = lab.locations
     start = loc.scoop_start.model_copy(update={"x_m": loc.scoop_station.x_m - length_mm / 2000.0})
-    need = length_mm / 2.0 + BLADE_LENGTH_MM / 2.0 + WALL_MARGIN_MM
+    need = length_mm / 2.0 + motions.BLADE_WALL_HALF_LENGTH_M * 1000.0 + WALL_MARGIN_MM
     container = lab.container
     if container.inner_radius_mm < need:
         container = container.model_copy(update={"inner_radius_mm": need})
@@ -170,7 +170,7 @@ def _summary(rows: Sequence[dict], path: Path, trials: int, seed: int, radius: f
         lines.append(
             f"Point A is moved per L so the stroke is centred on the container; the container's inner "
             f"radius is widened from {radius:g} mm to {widened:g} mm, because L = 29 mm plus the "
-            f"{BLADE_LENGTH_MM:g} mm blade does not fit the lab file's container.\n"
+            f"{2000.0 * motions.BLADE_WALL_HALF_LENGTH_M:g} mm blade does not fit the lab file's container.\n"
         )
     for parameter in SWEEPS:
         means = level_means(rows, parameter)

@@ -235,18 +235,20 @@ def quantised_release(mass_mg: float, unit_mg: float, rng: np.random.Generator) 
 def dispense_capacity_mm3(
     material: Material, tilt_deg: float, params: DispenseParams = DEFAULT_DISPENSE_PARAMS
 ) -> float:
-    """Bulk volume the spoon retains at a tip-down tilt β: the heap above the cavity plus the cavity's layer.
+    """Bulk volume the spoon retains at a tip-down tilt β: what stands above the cavity plus the cavity's layer.
 
-    The heap follows `heap_retained_fraction`; the cavity drains as tan β approaches tan of the
-    bowl's holding angle. Both carry `CARRY_FACTOR`, as in scooping: the DEM's spoon holds the load
-    it lifted out of the bed at the first small tilts (its tilt/shake episodes release nothing in
-    the first actions), so what a blade carries is also what it holds level.
+    Level, the spoon holds what it carries out of the bed, κ·(cavity + heap) (`CARRY_FACTOR`): the
+    DEM's spoon keeps its load through the first small tilts of its tilt/shake episodes. Everything
+    above the cavity sheds as a heap does (`heap_retained_fraction`, gone once β reaches φ); the
+    cavity itself never holds more than its geometry and drains as tan β approaches tan of the
+    bowl's holding angle.
     """
     beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
-    heap = heap_volume_mm3(heap_angle_deg(material)) * heap_retained_fraction(material, tilt_deg)
+    cavity = bowl_volume_mm3()
+    above = CARRY_FACTOR * (cavity + heap_volume_mm3(heap_angle_deg(material))) - cavity
     bowl_angle = math.radians(min(material.angle_of_repose_deg + params.bowl_hold_extra_deg, 89.0))
-    bowl = bowl_volume_mm3() * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
-    return CARRY_FACTOR * (bowl + heap)
+    in_cavity = cavity * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
+    return in_cavity + above * heap_retained_fraction(material, tilt_deg)
 
 
 def speed_overrun(material: Material, velocity: float, params: DispenseParams = DEFAULT_DISPENSE_PARAMS) -> float:

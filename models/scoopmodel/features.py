@@ -103,7 +103,9 @@ def edge_heights_mm(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 BLADE_WIDTH_MM = 6.0  # the measured spatula's rim outline (as drivers/sim/spatula.py)
-BLADE_LENGTH_MM = 11.5
+# The controller's wall check (motions.BLADE_WALL_HALF_LENGTH_M) takes a 6 mm half-length: a margin
+# over the measured 11.5 mm outline. The planner must refuse what that check refuses.
+BLADE_LENGTH_MM = 12.0
 
 
 def start_height_mm(height_mm: np.ndarray, valid: np.ndarray, grid: ContainerGrid, xy_mm: np.ndarray) -> np.ndarray:
