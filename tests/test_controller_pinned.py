@@ -1129,6 +1129,12 @@ async def test_a_spent_load_is_rescooped_before_the_next_vial_when_what_is_left_
     assert first.state_trace[-1] == "execute_nextVial" and second.state_trace[0] == "execute_transfer"
     assert second.state_trace[-1] == "execute_nextVial" and third.state_trace[0] == "execute_scoopLoop_scoop"
     assert [r.outcome for r in batch.results] == [Outcome.OK] * 3
+    # Vial 1's top-up learned it from the first scoop: 10 + 2 mg out of a 22 % fill (nothing before it).
+    assert len(cell.bus.of("spatula_short")) == 1
+    assert cell.controller._spoon.mg_per_fill == pytest.approx(12.0 / 22.0)
+    # Its two episodes and two trips to the scoop loop add up to its robot time.
+    assert sum(second.durations_s.values()) == pytest.approx(second.total_s, abs=1e-6)
+    assert second.durations_s["dispense"] > sum(s.duration_s for s in second.dispense_steps[:1])
 
 
 async def test_a_depleted_batch_returns_the_vials_not_started_as_queued(make_cell: Callable[..., Cell]) -> None:
@@ -1755,3 +1761,20 @@ async def test_a_vial_outside_the_safe_zone_is_refused_naming_the_transfer(make_
     assert batch.results[1].reason.startswith(
         "SafetyViolation: controller: across the rack to vial 2: waypoint 1 at (0.7600, 0.1800, 0.1600) m"
     )
+
+
+async def test_an_empty_spatula_travels_unladen_and_a_loaded_one_at_the_transfer_dynamics(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    await cell.run()
+    unladen, transfer = DynamicsFactor(*LAB.throughput.unladen), DynamicsFactor(*LAB.velocity.transfer)  # type: ignore[misc]
+    calls = cell.bench.calls
+    tool = LAB.locations.tool_holder.pose().position()
+    gripped = next(i for i, c in enumerate(calls) if c[0] == "gripper.grip" and c[1] == tool)
+    stroke = next(i for i, c in enumerate(calls) if c[0] == "move" and c[3])
+    carrying_the_empty_tool = [c[2] for c in calls[gripped:stroke] if c[0] == "move"]
+    assert carrying_the_empty_tool and set(carrying_the_empty_tool) == {unladen}
+    vial = LAB.locations.vials[0].pose().position()
+    to_the_vial = next(c[2] for c in calls if c[0] == "move" and c[1].position() == vial)
+    assert to_the_vial == transfer
