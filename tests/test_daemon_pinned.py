@@ -622,9 +622,10 @@ async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jo
     ):
         bay.submit()
     bay.store.failure = None
-    bay.daemon._store_failed("again")  # already held: no second hold
+    assert bay.daemon._tasks == set()  # the hold's task is let go once done
+    bay.daemon._store_failed("again")  # already held: no second hold, none pending
     await asyncio.sleep(1.0)
-    assert bay.daemon.cell.held_reason == reason
+    assert bay.daemon.cell.held_reason == reason and bay.daemon.hold_pending is None
 
 
 async def test_a_store_failure_during_a_job_holds_the_cell_once_the_job_ends(bay: Bay) -> None:
@@ -785,6 +786,7 @@ async def test_a_depleted_batch_queues_its_remaining_vials_first_and_says_so(bay
     assert len(remainder) == 1
     rest = remainder[0]
     assert job["note"] == f"3 vial(s) queued as job {rest['id']}"
+    assert bay.data(batch.id, "batch_result")[0]["remainder"] == rest["id"]
     alert = [a for a in bay.data(batch.id, "operator_alert") if a["alert"] == "refill_needed"][0]
     assert alert["message"].endswith(
         f", then resume (the batch's 3 vial(s) left wait as job {rest['id']}, which runs first: cancel it to skip them)"
@@ -1179,3 +1181,17 @@ async def test_an_abort_of_a_job_whose_controller_is_gone_is_already_ending(bay:
     with pytest.raises(Conflict, match="^job x is already ending$"):
         await bay.daemon.abort()
     bay.daemon.current_job = None
+
+
+async def test_each_job_gets_the_scoop_planner_built_for_its_material_devices_and_seed(
+    bay: Bay, monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    asked: list[tuple[Any, ...]] = []
+
+    def build_scoop_planner(lab: Any, material: Any, devices: Any, seed: Any, lab_dir: Any) -> None:
+        asked.append((lab, material.name, devices.arm, seed, lab_dir))
+
+    monkeypatch.setattr(daemon_module, "build_scoop_planner", build_scoop_planner)
+    bay.daemon.lab_dir = tmp_path
+    await bay.finished(bay.submit(seed=5))
+    assert asked == [(bay.daemon.lab, "sugar", bay.benches[0], 5, tmp_path)]
