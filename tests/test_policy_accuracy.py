@@ -34,23 +34,25 @@ POWDERS = [m.name for m in builtin_library().materials]
 # profile falls so far short that no policy can average ≤ 2 mg: why dual velocity dispenses cohesive
 # powders fast (test_physics_limit; the paper's low-velocity baseline fails on flour too).
 SLOW_OUT_OF_REACH: list[tuple[str, float]] = [("flour", 15.0), ("flour", 20.0)]
-# Policy MAE (mg) per cell, measured on this physics with these episodes (2026-12-15, after the bowl
-# drains past the heap angle; baseline MAE beside each). A cell may regress by REGRESSION_MARGIN.
+# Policy MAE (mg) per cell, measured on this physics with these episodes (2026-12-15, after the scoop
+# model was refitted to the DEM on the measured spatula, ADR 0012; baseline MAE beside each). Loads are
+# 100–200 mg now and every powder ends the loop at ≥ 40°, so dual velocity dispenses fast: sand's
+# first step overshoots (its slow-only MAE is 1.8 mg). A cell may regress by REGRESSION_MARGIN.
 MEASURED_MAE_MG = {
-    ("SiO2", 15.0): 0.50,  # baseline 2.05
-    ("SiO2", 20.0): 0.43,  # baseline 2.12
-    ("sugar", 15.0): 0.66,  # baseline 3.41
-    ("sugar", 20.0): 0.72,  # baseline 3.33
-    ("NaCl", 15.0): 0.77,  # baseline 1.80
-    ("NaCl", 20.0): 0.54,  # baseline 1.62
-    ("semolina", 15.0): 0.48,  # baseline 2.98
-    ("semolina", 20.0): 0.72,  # baseline 2.92
-    ("NaHCO3", 15.0): 0.70,  # baseline 2.13
-    ("NaHCO3", 20.0): 0.75,  # baseline 2.36
-    ("pectin", 15.0): 1.06,  # baseline 2.45
-    ("pectin", 20.0): 0.88,  # baseline 2.73
-    ("flour", 15.0): 1.64,  # baseline 2.47
-    ("flour", 20.0): 1.39,  # baseline 2.23
+    ("SiO2", 15.0): 9.84,  # baseline 42.76
+    ("SiO2", 20.0): 10.71,  # baseline 37.76
+    ("sugar", 15.0): 0.54,  # baseline 15.10
+    ("sugar", 20.0): 0.56,  # baseline 10.10
+    ("NaCl", 15.0): 1.09,  # baseline 31.96
+    ("NaCl", 20.0): 1.14,  # baseline 26.96
+    ("semolina", 15.0): 0.97,  # baseline 13.84
+    ("semolina", 20.0): 1.23,  # baseline 8.84
+    ("NaHCO3", 15.0): 1.34,  # baseline 21.37
+    ("NaHCO3", 20.0): 1.62,  # baseline 16.37
+    ("pectin", 15.0): 1.41,  # baseline 13.70
+    ("pectin", 20.0): 1.33,  # baseline 8.80
+    ("flour", 15.0): 2.84,  # baseline 7.96
+    ("flour", 20.0): 1.92,  # baseline 5.10
 }
 REGRESSION_MARGIN = 1.25  # ×, plus 0.1 mg (one Entris digit) for cells near zero
 

@@ -71,19 +71,20 @@ def with_scoop(lab: LabConfig, **changes: float) -> LabConfig:
 # --- the golden sessions ------------------------------------------------------------------------
 
 
-async def test_free_flowing_sugar_under_at_40_is_lowered_to_30_and_dispensed_slowly() -> None:
+async def test_free_flowing_sugar_over_at_40_is_raised_to_55_and_dispensed_fast() -> None:
     report = await replay_session(SESSIONS / "sugar_ok")
-    assert decisions(report) == [(40.0, 15.0, "under"), (35.0, 15.0, "under"), (30.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(3) + dispense(7) + END_OK
+    over = [(40.0, 15.0, "over"), (45.0, 15.0, "over"), (50.0, 15.0, "over")]
+    assert decisions(report) == [*over, (55.0, 15.0, "accepted")]
+    assert report.result.state_trace == START + scoops(4) + dispense(4) + END_OK
     assert report.result.outcome.value == "ok"
-    assert report.result.dispense_velocity == "slow"  # accepted below the 40° dual-velocity threshold
-    assert report.result.final_mg == pytest.approx(19.8)
+    assert report.result.dispense_velocity == "fast"  # accepted at or above the 40° dual-velocity threshold
+    assert report.result.final_mg == pytest.approx(19.5)
 
 
-async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_45_and_accepted() -> None:
+async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_50_and_accepted() -> None:
     report = await replay_session(SESSIONS / "flour_over_then_ok")
-    assert decisions(report) == [(40.0, 15.0, "over"), (45.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(2) + dispense(10) + END_OK
+    assert decisions(report) == [(40.0, 15.0, "over"), (45.0, 15.0, "over"), (50.0, 15.0, "accepted")]
+    assert report.result.state_trace == START + scoops(3) + dispense(10) + END_OK
     assert report.result.outcome.value == "ok"
     assert report.result.dispense_velocity == "fast"
 
@@ -108,8 +109,9 @@ async def test_depleted_container_walks_to_the_most_aggressive_scoop_then_holds(
 
 async def test_scale_fault_mid_dispense_retreats_and_holds_with_the_timeout_as_reason() -> None:
     report = await replay_session(SESSIONS / "scale_fault")
-    assert decisions(report) == [(40.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(1) + dispense(2) + ["retreat", "held"]
+    over = [(p, 15.0, "over") for p in (40.0, 45.0, 50.0, 55.0)]
+    assert decisions(report) == [*over, (60.0, 15.0, "accepted")]
+    assert report.result.state_trace == START + scoops(5) + dispense(2) + ["retreat", "held"]
     assert report.result.outcome.value == "fault"
     assert report.result.reason == "DeviceTimeout: sim scale: no reply to print within 2.0 s"
     assert len(report.result.dispense_steps) == 1
@@ -167,11 +169,13 @@ async def test_controller_closing_before_a_recorded_command_is_a_divergence(tmp_
     folder = copy_session("sugar_ok", tmp_path)
     calls = [json.loads(line) for line in (folder / "calls.jsonl").read_text().splitlines()]
     first_close = next(i for i, c in enumerate(calls) if c["method"] == "close")
-    calls.insert(first_close, {**calls[first_close], "device": "arm", "method": "stop", "reply": None})
-    for seq, call in enumerate(calls, 1):
-        call["seq"] = seq
+    at = calls[first_close]["seq"]
+    for call in calls:  # make room in the seq order (the file is in completion order, not seq order)
+        if call["seq"] >= at:
+            call["seq"] += 1
+    calls.insert(first_close, {**calls[first_close], "seq": at, "device": "arm", "method": "stop", "reply": None})
     (folder / "calls.jsonl").write_text("".join(json.dumps(c) + "\n" for c in calls))
-    with pytest.raises(ReplayDivergence, match=r"expected arm\.stop, the controller called camera\.close"):
+    with pytest.raises(ReplayDivergence, match=r"expected arm\.stop, the controller called microphone\.close"):
         await replay_session(folder)
 
 

@@ -44,8 +44,10 @@ class Scenario:
 
 
 SCENARIOS = (
-    Scenario("sugar_ok", "sugar", 20.0, 0, "free-flowing powder: under at 40°, accepted at 30°, dispensed slowly"),
-    Scenario("flour_over_then_ok", "flour", 20.0, 1, "cohesive powder: over-scoop at 40°, accepted at 45°"),
+    Scenario(
+        "sugar_ok", "sugar", 20.0, 0, "free-flowing powder: over-scoops at 40–50°, accepted at 55°, dispensed fast"
+    ),
+    Scenario("flour_over_then_ok", "flour", 20.0, 2, "cohesive powder: over-scoops at 40° and 45°, accepted at 50°"),
     Scenario("depleted", "sugar", 20.0, 0, "depleted container (2 mm of powder)", fill_height_mm=2.0),
     Scenario(
         "scale_fault",
