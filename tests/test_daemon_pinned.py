@@ -1055,13 +1055,13 @@ async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatc
 
 
 # --- more edges of the daemon's lifecycle -------------------------------------------------------------
-def _bay_daemon(monkeypatch: pytest.MonkeyPatch, lab: Any = LAB, store: JobStore | None = None) -> Bay:
+def _bay_daemon(monkeypatch: pytest.MonkeyPatch, lab: Any = LAB, store: JobStore | None = None, **kw: Any) -> Bay:
     """A daemon (not started) whose jobs run on fake devices, for tests that start and stop it themselves."""
     fills = ScriptedFills([22.0])
     monkeypatch.setattr(controller_module, "FillSampler", fills)
     monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
     store = store or JobStore(":memory:")
-    bay = Bay(Daemon(lab, store, LIBRARY, ScriptedPolicy(), LoopClock()), store, fills)
+    bay = Bay(Daemon(lab, store, LIBRARY, ScriptedPolicy(), LoopClock(), **kw), store, fills)
     bay.worlds = []
     monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     return bay
@@ -1195,3 +1195,18 @@ async def test_each_job_gets_the_scoop_planner_built_for_its_material_devices_an
     bay.daemon.lab_dir = tmp_path
     await bay.finished(bay.submit(seed=5))
     assert asked == [(bay.daemon.lab, "sugar", bay.benches[0], 5, tmp_path)]
+
+
+async def test_the_lab_folder_given_to_the_daemon_is_where_each_jobs_planner_looks(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    bay = _bay_daemon(monkeypatch, lab_dir=tmp_path)
+    folders: list[Any] = []
+    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: folders.append(args[4]))
+    await bay.daemon.start()
+    try:
+        await bay.finished(bay.submit())
+    finally:
+        await asyncio.wait_for(bay.daemon.stop(), 3600)
+        bay.store.close()
+    assert folders == [tmp_path]
