@@ -201,3 +201,11 @@ async def test_device_source_weighs_a_free_flowing_scoop_through_the_tared_vial(
     await source.finish()
     assert measured.mass_mg == pytest.approx(scooped, abs=2.0)
     assert measured.p_fill > lab.scoop.t_empty
+
+
+def test_disjoint_fill_ranges_fall_back_to_the_mass_criterion_when_allowed_and_say_so() -> None:
+    samples = {"a": [(5.0, 10.0), (9.0, 30.0)], "b": [(12.0, 25.0), (20.0, 40.0)]}
+    choice = choose_t_empty(samples, allow_infeasible=True)
+    assert "highest minimum is 12.00 %" in choice.infeasible and choice.feasible_range == (12.0, 9.0)
+    assert choice.t_empty == 6.0 and choice.guaranteed == ("a", "b")  # the smallest t that guarantees both
+    assert choose_t_empty({"a": [(5.0, 10.0), (9.0, 30.0)]}).infeasible == ""

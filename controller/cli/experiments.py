@@ -222,6 +222,7 @@ def _run_experiment(args: argparse.Namespace) -> int:
             args.out / "calibration",
             trials=args.trials,
             progress=progress,
+            allow_infeasible=which == "all",  # the rest of the report still runs, and says so
             **common,
         )
         _print_paths(cal.paths)

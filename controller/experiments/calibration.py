@@ -89,8 +89,13 @@ def run_fill_calibration(
     workers: int = 1,
     progress: bool = False,
     resolution: float = 1.0,
+    allow_infeasible: bool = False,
 ) -> CalibrationResult:
-    """Fig. 4 on the simulated lab: one task per (powder, θ), each on its own seeded rig."""
+    """Fig. 4 on the simulated lab: one task per (powder, θ), each on its own seeded rig.
+
+    `allow_infeasible`: report a fallback threshold when the powders' P_fill ranges do not overlap
+    (`threshold.choose_t_empty`) instead of failing; `experiment all` uses it so the rest still runs.
+    """
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
     tasks = [
@@ -101,7 +106,7 @@ def run_fill_calibration(
         for chunk in run_tasks(_run_pitch, tasks, workers=workers, desc="fill calibration", progress=progress)
         for r in chunk
     ]
-    return write_calibration(rows, Path(out_dir), resolution=resolution, seed=seed)
+    return write_calibration(rows, Path(out_dir), resolution=resolution, seed=seed, allow_infeasible=allow_infeasible)
 
 
 def write_calibration(
@@ -111,11 +116,12 @@ def write_calibration(
     resolution: float = 1.0,
     seed: int | None = None,
     min_mass_mg: float = MIN_MASS_MG,
+    allow_infeasible: bool = False,
 ) -> CalibrationResult:
     samples: dict[str, list[tuple[float, float]]] = {}
     for r in rows:
         samples.setdefault(r["powder"], []).append((float(r["p_fill"]), float(r["mass_mg"])))
-    choice = choose_t_empty(samples, min_mass_mg, resolution)
+    choice = choose_t_empty(samples, min_mass_mg, resolution, allow_infeasible=allow_infeasible)
     paths = [
         write_csv(out_dir / "fill_calibration.csv", rows),
         plot_calibration(samples, choice, out_dir / "fill_calibration.png"),
@@ -129,6 +135,15 @@ def write_threshold_toml(choice: ThresholdChoice, path: Path) -> Path:
     """A snippet to paste into the lab file's [scoop] table."""
     guaranteed = ", ".join(choice.guaranteed) or "none"
     low, high = choice.feasible_range
+    if choice.infeasible:
+        path.write_text(
+            f"# From `powderbot calibrate fill`: Section 3.3's rule has no answer ({choice.infeasible}).\n"
+            f"# Fallback by the >= {choice.min_mass_mg:g} mg criterion alone ({guaranteed}); some powder will\n"
+            "# always or never read as empty at this value. Check before pasting it into the lab file.\n"
+            "[scoop]\n"
+            f"t_empty = {choice.t_empty:g}  # % fill\n"
+        )
+        return path
     path.write_text(
         "# From `powderbot calibrate fill` (Section 3.3's rule): the smallest P_fill that guarantees\n"
         f"# >= {choice.min_mass_mg:g} mg for the most powders ({guaranteed}) and lies inside every\n"
@@ -180,8 +195,14 @@ def _summary(
     text = (
         "# Fill calibration (Section 3.3, Fig. 4)\n\n"
         + (f"Seed {seed}. " if seed is not None else "")
-        + f"Chosen **t_empty = {choice.t_empty:g} %** (paper: 16 %). Feasible range (inside every powder's "
-        f"P_fill range): {choice.feasible_range[0]:.2f}–{choice.feasible_range[1]:.2f} %. Powders guaranteed "
+        + (
+            f"**Section 3.3's rule has no answer here: {choice.infeasible}.** Fallback, by the mass "
+            f"criterion alone over all observed P_fill: **t_empty = {choice.t_empty:g} %** (paper: 16 %). "
+            if choice.infeasible
+            else f"Chosen **t_empty = {choice.t_empty:g} %** (paper: 16 %). Feasible range (inside every "
+            f"powder's P_fill range): {choice.feasible_range[0]:.2f}–{choice.feasible_range[1]:.2f} %. "
+        )
+        + "Powders guaranteed "
         f"≥ {choice.min_mass_mg:g} mg: {', '.join(choice.guaranteed) or 'none'}; not: "
         f"{', '.join(choice.not_guaranteed) or 'none'}.\n\n"
         + markdown_table(

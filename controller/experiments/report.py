@@ -77,7 +77,8 @@ def _checks(results: AllResults) -> list[list[str]]:
         [
             "t_empty from the Section 3.3 rule",
             f"{paper.T_EMPTY:g} %",
-            f"{results.calibration.choice.t_empty:g} %",
+            f"{results.calibration.choice.t_empty:g} %"
+            + (" (fallback: the rule has no answer, see below)" if results.calibration.choice.infeasible else ""),
         ],
         [
             "successful scoops detected (all lux)",
