@@ -1778,3 +1778,91 @@ async def test_an_empty_spatula_travels_unladen_and_a_loaded_one_at_the_transfer
     vial = LAB.locations.vials[0].pose().position()
     to_the_vial = next(c[2] for c in calls if c[0] == "move" and c[1].position() == vial)
     assert to_the_vial == transfer
+
+
+# --- the cell's clock, watchdogs, power-on and start-up warnings --------------------------------------
+class FastClock:
+    """A clock whose robot time runs `speedup` times faster than the event loop's."""
+
+    def __init__(self, speedup: float) -> None:
+        self.speedup = speedup
+
+    def now(self) -> float:
+        return asyncio.get_running_loop().time() * self.speedup
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds / self.speedup)
+
+    def timeout(self, seconds: float) -> Any:
+        return asyncio.timeout(seconds / self.speedup)
+
+
+class PlainClock(FastClock):
+    """A clock that says nothing of a speedup (a real-time clock)."""
+
+    def __init__(self) -> None:
+        pass
+
+    def now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
+    def timeout(self, seconds: float) -> Any:
+        return asyncio.timeout(seconds)
+
+
+def _clocked(make_cell: Callable[..., Cell], clock: Any, load_container_s: float) -> Cell:
+    cell = make_cell(lab_with(watchdogs={"load_container_s": load_container_s}))
+    cell.controller.devices.clock = clock
+    controller = WeighingController(cell.controller.lab, cell.controller.devices, cell.policy, cell.bus)
+    return Cell(controller, cell.bench, cell.bus, cell.policy, cell.fills)
+
+
+async def test_a_stage_that_outlives_its_watchdog_faults_the_job_naming_it(make_cell: Callable[..., Cell]) -> None:
+    # Loading the container is six moves of the fake arm: 3 s.
+    result = await make_cell(lab_with(watchdogs={"load_container_s": 1.0})).run()
+    assert result.outcome is Outcome.FAULT
+    assert "execute_loadContainer took longer than 1 s (robot time)" in result.reason
+
+
+async def test_watchdogs_count_robot_time_on_a_clock_faster_than_the_loop(make_cell: Callable[..., Cell]) -> None:
+    fast = await _clocked(make_cell, FastClock(4.0), 8.0).run()  # 8 robot s = 2 loop s < the 3 s load
+    assert fast.outcome is Outcome.FAULT and "took longer than 8 s" in fast.reason
+    plain = await _clocked(make_cell, PlainClock(), 5.0).run()  # no speedup: robot time is loop time
+    assert plain.outcome is Outcome.OK
+
+
+async def test_a_device_that_fails_at_power_on_holds_the_controller_with_its_error(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    cell.bench.open_fault = DeviceFault("fake gripper", "not responding")
+    await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
+    assert cell.controller.state == "held"
+    assert cell.controller.held_reason == "DeviceFault: fake gripper: not responding"
+
+
+def test_a_lab_that_asks_for_the_cem_planner_warns_when_none_was_built(make_cell: Callable[..., Cell]) -> None:
+    from structlog.testing import capture_logs
+
+    cem = lab_with(scoop={"planner": "cem"})
+
+    def warnings(**kw: Any) -> list[dict[str, Any]]:
+        with capture_logs() as logs:
+            make_cell(**kw)
+        return [e for e in logs if e["event"] == "scoop_planner_not_built"]
+
+    warned = warnings(lab=cem)
+    assert len(warned) == 1 and warned[0]["lab"] == "<builtin sim_lab.toml>"
+    assert warnings(lab=cem, scoop_planner=ScriptedPlanner([None])) == []  # a planner was built
+    assert warnings(lab=LAB) == []  # Algorithm 2 asked for
+
+
+async def test_the_first_stage_is_timed_from_the_jobs_start_not_the_clocks(make_cell: Callable[..., Cell]) -> None:
+    cell = make_cell()
+    cell.controller.clock.now()  # the clock starts here, before the power-on's second
+    result = await cell.run()
+    assert result.started_at_s >= 1.0
+    assert sum(result.durations_s.values()) == pytest.approx(result.total_s, abs=1e-6)
