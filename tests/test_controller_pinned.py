@@ -1866,3 +1866,16 @@ async def test_the_first_stage_is_timed_from_the_jobs_start_not_the_clocks(make_
     result = await cell.run()
     assert result.started_at_s >= 1.0
     assert sum(result.durations_s.values()) == pytest.approx(result.total_s, abs=1e-6)
+
+
+async def test_an_empty_container_holder_or_a_station_outside_the_zone_is_named_in_the_fault(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    cell.bench.grip_misses = {1}  # nothing in the container holder
+    result = await cell.run()
+    assert result.reason == "DeviceFault: fake gripper: closed on nothing at the container holder"
+    station = LAB.locations.scoop_station.model_copy(update={"x_m": 0.76})
+    far = LAB.model_copy(update={"locations": LAB.locations.model_copy(update={"scoop_station": station})})
+    result = await make_cell(far).run()
+    assert result.reason.startswith("SafetyViolation: controller: approach scoop station: waypoint ")
