@@ -1778,6 +1778,9 @@ async def test_an_empty_spatula_travels_unladen_and_a_loaded_one_at_the_transfer
     vial = LAB.locations.vials[0].pose().position()
     to_the_vial = next(c[2] for c in calls if c[0] == "move" and c[1].position() == vial)
     assert to_the_vial == transfer
+    put_back = max(i for i, c in enumerate(calls) if c[0] == "gripper.open" and c[1] == tool)
+    after_the_tool = [c[2] for c in calls[put_back:] if c[0] == "move"][1:]  # after leaving the holder
+    assert after_the_tool and set(after_the_tool) == {unladen}  # the spatula is parked: nothing rides along
 
 
 # --- the cell's clock, watchdogs, power-on and start-up warnings --------------------------------------
@@ -1879,3 +1882,18 @@ async def test_an_empty_container_holder_or_a_station_outside_the_zone_is_named_
     far = LAB.model_copy(update={"locations": LAB.locations.model_copy(update={"scoop_station": station})})
     result = await make_cell(far).run()
     assert result.reason.startswith("SafetyViolation: controller: approach scoop station: waypoint ")
+
+
+async def test_a_container_gone_from_the_station_or_a_home_outside_the_zone_is_named_at_the_unload(
+    make_cell: Callable[..., Cell],
+) -> None:
+    cell = make_cell()
+    cell.bench.grip_misses = {3}  # container holder, tool holder, then nothing at the scoop station
+    result = await cell.run()
+    assert result.reason == "DeviceFault: fake gripper: closed on nothing at the scoop station"
+    home = LAB.locations.home.model_copy(update={"z_m": 0.65})  # above z_max = 0.60
+    high = LAB.model_copy(update={"locations": LAB.locations.model_copy(update={"home": home})})
+    cell = make_cell(high)
+    cell.bench.pose = LAB.locations.home.pose()  # the arm starts where it can be
+    result = await cell.run()
+    assert result.outcome is Outcome.FAULT and "SafetyViolation: controller: home: waypoint " in result.reason
