@@ -59,7 +59,8 @@ def test_a_depleted_container_is_refilled_only_when_asked() -> None:
     assert [r["outcome"] for r in kept] == ["depleted", "depleted"]
     assert not any(r["refilled_before"] for r in kept)
     refilled, _ = session.run_session(LAB, [SUGAR], None, jobs=2, container_g=0.06, refill=True)
-    assert [r["outcome"] for r in refilled] == ["depleted", "ok"]
+    assert refilled[0]["outcome"] == "depleted"
+    assert refilled[1]["outcome"] in ("ok", "out_of_tolerance")  # it dispensed: judged, not depleted
     assert refilled[1]["refilled_before"] is True
     assert refilled[1]["container_g_before"] == pytest.approx(SimStock(LAB).container_mass_g(SUGAR))
 

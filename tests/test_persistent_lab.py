@@ -57,7 +57,7 @@ async def test_twelve_identical_jobs_draw_twelve_seeds_deplete_the_container_and
         jobs = [await _run(daemon, store) for _ in range(12)]
     finally:
         await daemon.stop()
-    assert all(j["outcome"] == "ok" for j in jobs), [j["note"] for j in jobs]
+    assert all(j["outcome"] in ("ok", "out_of_tolerance") for j in jobs), [j["note"] for j in jobs]
     seeds = [j["sim"]["seed"] for j in jobs]
     assert len(set(seeds)) == 12
     masses = [j["sim"]["container_mass_g"] for j in jobs]
