@@ -392,7 +392,7 @@ async def test_power_on_connects_every_device_then_activates_and_opens_the_gripp
     make_cell: Callable[..., Cell],
 ) -> None:
     cell = make_cell()
-    await cell.controller.power_on_if_needed()
+    await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
     assert cell.controller.state == "idle"
     assert [c[0] for c in cell.bench.calls] == [
         "arm.connect",
@@ -402,7 +402,7 @@ async def test_power_on_connects_every_device_then_activates_and_opens_the_gripp
         "gripper.activate",
         "gripper.open",
     ]
-    await cell.controller.power_on_if_needed()  # already on: nothing again
+    await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)  # already on: nothing again
     assert len(cell.bench.calls) == 6
 
 
@@ -649,7 +649,7 @@ async def test_a_finished_job_emits_its_result_then_complete(make_cell: Callable
 
 async def test_run_job_refuses_a_held_controller_and_says_so(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
-    await cell.controller.power_on_if_needed()
+    await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
     await cell.controller.fire("hold")
     assert (cell.controller.state, cell.controller.held_reason) == ("held", "operator hold")
     with pytest.raises(RuntimeError, match="^controller is held, not idle: clear it before starting a job$"):
@@ -668,7 +668,7 @@ async def test_run_job_refuses_a_held_controller_and_says_so(make_cell: Callable
 
 async def test_a_hold_keeps_the_reason_it_was_given(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
-    await cell.controller.power_on_if_needed()
+    await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
     await cell.controller.fire("hold", reason="calibrating")
     assert cell.controller.held_reason == "calibrating"
     assert cell.bus.of("hold") == [{"reason": "calibrating"}]
@@ -909,7 +909,7 @@ async def test_an_abort_during_the_tare_cancels_it(make_cell: Callable[..., Cell
 
 async def test_abort_when_no_job_runs_does_nothing(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
-    await cell.controller.power_on_if_needed()
+    await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
     await cell.controller.abort_job()
     assert cell.controller.state == "idle" and "abort_requested" not in cell.bus.kinds()
 
