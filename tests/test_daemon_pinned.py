@@ -314,6 +314,7 @@ class Bay:
         self.benches: list[Bench] = []
         self.built: list[dict[str, Any]] = []
         self.on_build: Callable[[Bench], None] | None = None
+        self.worlds: list[tuple[Any, Bench, float]] = []  # each job's world, its bench, what it first held
 
     def build(self, lab: Any, material: Any, clock: Any, seed: Any = None, container_mass_g: Any = None) -> Devices:
         bench = Bench(lab, self.pour_mg, self.scoop_mg)
@@ -329,8 +330,6 @@ class Bay:
         sim = SimpleNamespace(camera=SimpleNamespace(prepare=lambda: None), world=world)
         self.worlds.append((world, bench, world.container_mass_mg))
         return Devices(*parts, sim=sim)  # type: ignore[arg-type]
-
-    worlds: list[tuple[Any, Bench, float]]
 
     def settle_worlds(self) -> None:
         for world, bench, start_mg in self.worlds:
@@ -362,7 +361,6 @@ async def bay(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Bay]:
     store = JobStore(":memory:")
     daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     bay = Bay(daemon, store, fills)
-    bay.worlds = []
     real_keep = daemon.stock.keep if daemon.stock is not None else None
 
     def keep(world: Any) -> None:
@@ -529,7 +527,6 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
     store = JobStore(":memory:")
     daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     bay = Bay(daemon, store, fills)
-    bay.worlds = []
     bay.pour_mg = 0.5
     monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     await daemon.start()
@@ -1035,7 +1032,6 @@ async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatc
     store = JobStore(":memory:")
     daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     bay = Bay(daemon, store, fills)
-    bay.worlds = []
     bay.pour_mg = 0.5
     monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     await daemon.start()
@@ -1062,7 +1058,6 @@ def _bay_daemon(monkeypatch: pytest.MonkeyPatch, lab: Any = LAB, store: JobStore
     monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
     store = store or JobStore(":memory:")
     bay = Bay(Daemon(lab, store, LIBRARY, ScriptedPolicy(), LoopClock(), **kw), store, fills)
-    bay.worlds = []
     monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     return bay
 
