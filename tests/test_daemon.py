@@ -585,7 +585,7 @@ async def test_record_option_writes_a_session_that_replays(tmp_path: Path, http:
 
     # A slower clock: the rendered camera costs milliseconds of CPU, which a 100× clock counts as
     # seconds of robot time (frame timeouts, and with them a different recorded path).
-    d = DaemonProcess(tmp_path, speedup=20.0, record=tmp_path / "sessions").start()
+    d = DaemonProcess(tmp_path, speedup=5.0, record=tmp_path / "sessions").start()
     try:
         stream = await open_stream(http, d)
         job_id = await submit(http, d, material="sugar", target_mg=15.0, seed=3)
