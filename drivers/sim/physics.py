@@ -34,15 +34,15 @@ COHESIVE_HEAP_EXTRA_DEG = 8.0
 REFERENCE_PENETRATION_MM = 12.0
 PENETRATION_EXPONENT = 0.8  # assumption: the DEM's depth factor is within its granularity (simulation.md)
 REFERENCE_CHORD_MM = 22.4  # submerged chord of the central stroke (L = 25 mm)
-# DEM fits (drivers/sim/dem_data/scoop.csv, `powderbot sim dem compare`; docs/simulation.md "Refit"):
+# DEM fits (drivers/sim/dem_data/scoop.csv, `powderbot sim dem compare`; docs/simulation.md, Scooping):
 # - the share of the load lost per degree of pitch above 20° falls linearly with the angle of
 #   repose (least squares over the seven powders' θ grids, both seeds; residuals ≤ 0.22 %/°);
 PITCH_SHEDDING_PER_DEG_AT_ZERO_AOR = 0.01746  # compare.fit_pitch_shedding
 PITCH_SHEDDING_DROP_PER_AOR_DEG = 0.000248
 PITCH_SHEDDING_FROM_DEG = 20.0  # the paper's lowest pitch: a flatter stroke keeps everything
 # - what a blade carries out of the bed relative to cavity + repose heap (packing included), fitted
-#   on SiO2 only: the one cohesionless powder, whose DEM mass is size-converged (−9 % at 0.7× the
-#   sphere radius); the cohesive powders' DEM levels rest on a coarse-size SJKR cohesion.
+#   on SiO2 only: the one cohesionless powder, whose DEM mass is size-converged (−9 % and −11 % at
+#   0.7× and 0.5× the sphere radius); the cohesive powders' DEM levels rest on a coarse-size SJKR cohesion.
 CARRY_FACTOR = 1.83  # compare.fit_carry_factor
 # Packing of the retained powder (powder-physics: η ≈ 0.6–1.0).
 PACKING_MEAN, PACKING_SD = 0.82, 0.08
