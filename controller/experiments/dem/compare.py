@@ -14,6 +14,8 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 
@@ -196,8 +198,6 @@ class ReleaseResidual:
 def model_release_mg(powder: str, load_mg: float, actions: list[dict[str, float]], seeds: int = 20) -> float:
     """Mean mass the reduced-order dispensing model releases for the DEM's own action sequence,
     starting from the DEM's scooped mass at the episode's start pitch (10°)."""
-    import numpy as np
-
     material = builtin_library().get(powder)
     out = []
     for seed in range(seeds):
