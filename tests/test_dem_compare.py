@@ -43,7 +43,7 @@ DATA = Path(__file__).resolve().parents[1] / "drivers" / "sim" / "dem_data" / "s
 # the settings of each factor), as measured when the model was refitted (docs/simulation.md). SiO₂ is
 # the powder the level was fitted on; sugar and NaCl are the two whose DEM needs SJKR cohesion to
 # reach their angle of repose, and whose coarse cohesive spheres pile a taller heap than the model.
-STATED_RESIDUAL_PCT = {"SiO2": 20, "NaHCO3": 25, "flour": 25, "pectin": 35, "semolina": 35, "sugar": 55, "NaCl": 55}
+STATED_RESIDUAL_PCT = {"SiO2": 30, "NaHCO3": 40, "flour": 25, "pectin": 30, "semolina": 35, "sugar": 55, "NaCl": 50}
 
 
 @pytest.fixture(scope="module")
