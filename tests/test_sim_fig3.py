@@ -79,7 +79,7 @@ def test_scooped_mass_rises_with_depth(lab: LabConfig, powder: str) -> None:
 
 @pytest.mark.parametrize("powder", [p for p in POWDERS if p != "NaHCO3"])
 def test_stroke_length_moves_mass_by_under_a_tenth(lab: LabConfig, powder: str) -> None:
-    # Fig. 3c: "within a 10 mg range" on the paper's scoops; this spatula carries 3–4× more (the DEM),
+    # Fig. 3c: "within a 10 mg range" on the paper's scoops; this spatula carries 130–240 mg (the DEM),
     # so the negligible effect is stated relative to the mass.
     means = sweep_means(lab, powder, "length_mm")
     assert max(means) - min(means) < 0.1 * float(np.mean(means)), means
