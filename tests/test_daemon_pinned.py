@@ -355,12 +355,8 @@ class Bay:
 @pytest.fixture
 async def bay(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Bay]:
     """A started daemon on fake devices and an in-memory store; stopped even when the test fails."""
-    fills = ScriptedFills([22.0])
-    monkeypatch.setattr(controller_module, "FillSampler", fills)
-    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
-    store = JobStore(":memory:")
-    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
-    bay = Bay(daemon, store, fills)
+    bay = _bay_daemon(monkeypatch)
+    daemon, store = bay.daemon, bay.store
     real_keep = daemon.stock.keep if daemon.stock is not None else None
 
     def keep(world: Any) -> None:
@@ -370,7 +366,6 @@ async def bay(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Bay]:
 
     if daemon.stock is not None:
         monkeypatch.setattr(daemon.stock, "keep", keep)
-    monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     await daemon.start()
     try:
         yield bay
@@ -521,14 +516,9 @@ async def test_a_second_abort_of_a_job_already_retreating_is_a_conflict(bay: Bay
 
 
 async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pytest.MonkeyPatch) -> None:
-    fills = ScriptedFills([22.0])
-    monkeypatch.setattr(controller_module, "FillSampler", fills)
-    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
-    store = JobStore(":memory:")
-    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
-    bay = Bay(daemon, store, fills)
+    bay = _bay_daemon(monkeypatch)
+    daemon, store = bay.daemon, bay.store
     bay.pour_mg = 0.5
-    monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     await daemon.start()
     try:
         job_id = bay.submit()
@@ -1026,14 +1016,9 @@ async def test_a_single_job_aborted_while_its_devices_are_built_keeps_its_own_to
 
 
 async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatch: pytest.MonkeyPatch) -> None:
-    fills = ScriptedFills([22.0])
-    monkeypatch.setattr(controller_module, "FillSampler", fills)
-    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
-    store = JobStore(":memory:")
-    daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
-    bay = Bay(daemon, store, fills)
+    bay = _bay_daemon(monkeypatch)
+    daemon, store = bay.daemon, bay.store
     bay.pour_mg = 0.5
-    monkeypatch.setattr(daemon_module, "build_devices", bay.build)
     await daemon.start()
     batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 3)
     try:

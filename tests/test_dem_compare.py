@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -96,7 +97,7 @@ def test_release_residuals_replay_the_dems_own_actions_on_the_model(tmp_path: Pa
         {"ok": True, "powder": "SiO2", "result": {"scooped_mg": 100.0, "actions": []}},  # no episode: skipped
     ]
     f = tmp_path / "scoop.jsonl"
-    f.write_text("\n".join(__import__("json").dumps(x) for x in lines) + "\n{torn")
+    f.write_text("\n".join(json.dumps(x) for x in lines) + "\n{torn")
     (row,) = compare.release_residuals(f)
     assert (row.powder, row.episodes, row.load_mg, row.final_pitch_deg) == ("SiO2", 1, 200.0, 40.0)
     assert row.dem_released_pct == pytest.approx(20.0)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from powderbot.controller.experiments.dem import cli
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 
@@ -102,7 +103,6 @@ def fit_carry_factor(rows: list[Residual], powder: str = "SiO2") -> float:
 
 
 FACTORS = ("pitch", "depth", "length")
-CENTRE = (40.0, 15.0, 25.0)
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ def _level(r: Residual, factor: str) -> float:
 
 
 def _on_factor(r: Residual, factor: str) -> bool:
-    others = [(v, c) for f, v, c in zip(FACTORS, (r.pitch_deg, r.depth_mm, r.length_mm), CENTRE, strict=True)
+    others = [(v, c) for f, v, c in zip(FACTORS, (r.pitch_deg, r.depth_mm, r.length_mm), cli.CENTRE, strict=True)
               if f != factor]
     return all(abs(v - c) < 1e-9 for v, c in others)
 
