@@ -168,3 +168,24 @@ def test_world_names_parse() -> None:
     assert [w.name for w in worlds.worlds_named("sticky,coarse-balance")] == ["sticky", "coarse-balance"]
     with pytest.raises(ValueError, match="unknown world"):
         worlds.worlds_named("moon")
+
+
+def test_carry_scale_scales_what_a_stroke_takes_in_the_simulated_lab() -> None:
+    from powderbot.controller.lab.config import load_lab
+
+    lab = load_lab()
+    material = LIBRARY.get("sugar")
+    stroke = physics.StrokeGeometry(40.0, 12.0, 22.4)
+    nominal = physics.expected_scoop_volume_mm3(material, stroke)
+    third = physics.expected_scoop_volume_mm3(material, stroke, physics.DispenseParams(carry_scale=1 / 3))
+    assert third == pytest.approx(nominal / 3, rel=0.1) and third < nominal / 2.5
+    from powderbot.drivers.sim.world import PowderWorld
+
+    world = PowderWorld(lab, material, 3, physics_params=physics.DispenseParams(carry_scale=0.5))
+    assert world.dispenser.params.carry_scale == 0.5
+
+
+def test_release_scale_scales_tilt_and_shake_release() -> None:
+    nominal = _pour(physics.DispenseParams()).mean()
+    assert _pour(physics.DispenseParams(release_scale=1.3)).mean() > nominal * 1.15
+    assert _pour(physics.DispenseParams(release_scale=0.7)).mean() < nominal * 0.85

@@ -184,13 +184,14 @@ class Bed:
         pitch_deg: float,
         material: Material,
         rng: np.random.Generator,
+        params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
     ) -> BedScoop:
         """One stroke: what the blade keeps (physics' holding law on the measured swept volume, random
         packing, cohesive lumps), removed from the bed, which then settles by the angle of repose."""
         region = self.swept(path_xyz_mm, pitch_deg)
         stroke = physics.StrokeGeometry(pitch_deg, region.penetration_mm, region.chord_mm)
-        held = expected_held_volume_mm3(material, stroke, region.swept_volume_mm3)
-        packing = float(np.clip(rng.normal(physics.PACKING_MEAN, physics.PACKING_SD), 0.6, 1.0))
+        held = expected_held_volume_mm3(material, stroke, region.swept_volume_mm3, params)
+        packing = float(np.clip(rng.normal(params.packing_mean, params.packing_sd), 0.6, 1.0))
         powder = held * packing
         n_lumps = int(rng.poisson(physics.expected_lump_count(material, stroke))) if held > 0.0 else 0
         mean = max(material.lump_mass_mg, 1e-9)
@@ -270,12 +271,17 @@ class Bed:
         return SETTLE_MAX_ITERATIONS
 
 
-def expected_held_volume_mm3(material: Material, stroke: physics.StrokeGeometry, swept_mm3: float) -> float:
+def expected_held_volume_mm3(
+    material: Material,
+    stroke: physics.StrokeGeometry,
+    swept_mm3: float,
+    params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
+) -> float:
     """Mean bulk volume the blade keeps from a measured swept volume (no packing noise, no lumps):
     physics' holding law, saturating with what was swept, shed with stroke length as measured."""
     if swept_mm3 <= 0.0 or stroke.penetration_mm <= 0.0:
         return 0.0
-    hold = physics.holding_volume_mm3(material, stroke)
+    hold = physics.holding_volume_mm3(material, stroke, params)
     retained = hold * (1.0 - math.exp(-swept_mm3 / max(hold, 1e-9)))
     shedding = math.exp(-material.stroke_shedding_per_mm * (stroke.chord_mm - physics.REFERENCE_CHORD_MM))
     return min(retained * shedding, swept_mm3)

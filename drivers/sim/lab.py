@@ -11,6 +11,7 @@ from powderbot.drivers.lab.geometry import LabLayout
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.protocols import Clock
 from powderbot.drivers.settings import SimCameraSettings, SimScaleSettings
+from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.arm import SimArm
 from powderbot.drivers.sim.camera import SimCamera
 from powderbot.drivers.sim.gripper import SimGripper
@@ -37,6 +38,7 @@ def build_sim_lab(
     lux: float | None = None,
     fill_height_mm: float | None = None,
     container_mass_g: float | None = None,
+    physics_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
 ) -> SimLab:
     """The simulated lab for one source container of `material`; devices not yet connected.
 
@@ -48,6 +50,7 @@ def build_sim_lab(
         lab.sim.seed if seed is None else seed,
         fill_height_mm=fill_height_mm,
         container_mass_g=container_mass_g,
+        physics_params=physics_params,
     )
     clock = clock or LoopClock()
     scale_settings = (

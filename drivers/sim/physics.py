@@ -79,9 +79,14 @@ class DispenseParams:
     lump_fall_tilt_margin_deg: float = LUMP_FALL_TILT_MARGIN_DEG
     packing_mean: float = PACKING_MEAN
     packing_sd: float = PACKING_SD
+    # World knobs for what no fit pins down: the true load of a real spoon is uncertain by about 5×
+    # (docs/simulation.md), and so is the strength of the release law. 1.0 = the fitted model.
+    carry_scale: float = 1.0  # × what a stroke carries out of the bed (and what the level spoon holds)
+    release_scale: float = 1.0  # × every release: a tilt's avalanche and a shake's share
 
     def __post_init__(self) -> None:
-        for name in ("hysteresis_scale", "flow_unit_scale", "shake_release_full", "shake_margin_scale_deg"):
+        for name in ("hysteresis_scale", "flow_unit_scale", "shake_release_full", "shake_margin_scale_deg",
+                     "carry_scale", "release_scale"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"DispenseParams.{name} must be > 0, got {getattr(self, name)}")
         if self.speed_overrun_gain < 0.0 or self.packing_sd < 0.0:
@@ -156,7 +161,9 @@ def pitch_retention(material: Material, pitch_deg: float) -> float:
     return min(1.0, max(0.0, 1.0 - lost))
 
 
-def holding_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
+def holding_volume_mm3(
+    material: Material, stroke: StrokeGeometry, params: DispenseParams = DEFAULT_DISPENSE_PARAMS
+) -> float:
     """What the blade can carry out of the bed at this pitch and depth.
 
     Cavity plus the heap standing on the outline at the heap angle φ (a deeper stroke loads a taller
@@ -164,7 +171,7 @@ def holding_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
     """
     depth_factor = (max(stroke.penetration_mm, 0.0) / REFERENCE_PENETRATION_MM) ** PENETRATION_EXPONENT
     level = bowl_volume_mm3() + heap_volume_mm3(heap_angle_deg(material)) * depth_factor
-    return CARRY_FACTOR * level * pitch_retention(material, stroke.pitch_deg)
+    return CARRY_FACTOR * params.carry_scale * level * pitch_retention(material, stroke.pitch_deg)
 
 
 def heap_retained_fraction(material: Material, tilt_deg: float) -> float:
@@ -179,11 +186,13 @@ def heap_retained_fraction(material: Material, tilt_deg: float) -> float:
     return max(0.0, 1.0 - (math.sin(beta) / math.sin(phi)) ** 2)
 
 
-def expected_scoop_volume_mm3(material: Material, stroke: StrokeGeometry) -> float:
+def expected_scoop_volume_mm3(
+    material: Material, stroke: StrokeGeometry, params: DispenseParams = DEFAULT_DISPENSE_PARAMS
+) -> float:
     """Mean retained bulk volume of powder (without lumps or packing noise)."""
     if stroke.penetration_mm <= 0.0 or stroke.chord_mm <= 0.0:
         return 0.0
-    hold = holding_volume_mm3(material, stroke)
+    hold = holding_volume_mm3(material, stroke, params)
     swept = swept_volume_mm3(stroke)
     # Saturating: a shallow stroke fills the blade only partly, a full one up to what it holds.
     retained = hold * (1.0 - math.exp(-swept / max(hold, 1e-9)))
@@ -207,7 +216,7 @@ def scoop(
     params: DispenseParams = DEFAULT_DISPENSE_PARAMS,
 ) -> SpoonLoad:
     """One stochastic scoop: packing noise on the retained volume, Poisson lumps of log-normal mass."""
-    volume = expected_scoop_volume_mm3(material, stroke)
+    volume = expected_scoop_volume_mm3(material, stroke, params)
     packing = float(np.clip(rng.normal(params.packing_mean, params.packing_sd), 0.6, 1.0))
     n_lumps = int(rng.poisson(expected_lump_count(material, stroke)))
     lumps = [float(m) for m in _lognormal(rng, material.lump_mass_mg, LUMP_SIZE_SIGMA, n_lumps)]
@@ -245,7 +254,8 @@ def dispense_capacity_mm3(
     """
     beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
     cavity = bowl_volume_mm3()
-    above = CARRY_FACTOR * (cavity + heap_volume_mm3(heap_angle_deg(material))) - cavity
+    level = CARRY_FACTOR * params.carry_scale * (cavity + heap_volume_mm3(heap_angle_deg(material)))
+    above = max(0.0, level - cavity)
     bowl_angle = math.radians(min(material.angle_of_repose_deg + params.bowl_hold_extra_deg, 89.0))
     in_cavity = cavity * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))
     return in_cavity + above * heap_retained_fraction(material, tilt_deg)
@@ -296,7 +306,7 @@ class DispenseModel:
         hold_start = dispense_capacity_mm3(m, tilt_deg - m.hysteresis_deg * p.hysteresis_scale, p)
         if tilt_deg > previous and self.load.powder_mm3 > hold_start:
             stop = dispense_capacity_mm3(m, tilt_deg, p)
-            excess = (self.load.powder_mm3 - stop) * (1.0 + speed_overrun(m, velocity, p))
+            excess = (self.load.powder_mm3 - stop) * (1.0 + speed_overrun(m, velocity, p)) * p.release_scale
             released += self._release_powder(excess * rho)
         released += self._release_lumps(shaking=0.0)
         return released
@@ -311,7 +321,8 @@ class DispenseModel:
         amplitude_mm = min(amplitude_mm, SHAKE_MAX_MM)
         margin = self.tilt_deg - shake_onset_deg(m, amplitude_mm, velocity)
         mobilised = 1.0 - math.exp(-max(0.0, margin) / self.params.shake_margin_scale_deg)
-        share = self.params.shake_release_full * (amplitude_mm / SHAKE_MAX_MM) * mobilised
+        p = self.params
+        share = min(1.0, p.shake_release_full * p.release_scale * (amplitude_mm / SHAKE_MAX_MM) * mobilised)
         expected = self.load.powder_mm3 * m.density_mg_per_mm3 * share
         released = self._release_powder(expected)
         released += self._release_lumps(shaking=amplitude_mm / SHAKE_MAX_MM)

@@ -94,8 +94,10 @@ class PowderWorld:
         *,
         fill_height_mm: float | None = None,
         container_mass_g: float | None = None,
+        physics_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
     ) -> None:
         self.lab = lab
+        self.physics_params = physics_params  # the world's uncertain constants (nominal or a held-out world)
         self.material = material
         self.seed = seed
         streams = np.random.SeedSequence(seed).spawn(4)
@@ -109,7 +111,7 @@ class PowderWorld:
         self.gripper_closed = False
         self.tcp = lab.locations.home.pose()
         self.spoon = physics.SpoonLoad()
-        self.dispenser = physics.DispenseModel(material, self.spoon, 0.0, self.dispense_rng)
+        self.dispenser = physics.DispenseModel(material, self.spoon, 0.0, self.dispense_rng, physics_params)
         self.vial_mg = 0.0
         self.vial_masses_mg: dict[int, float] = {}  # per vial of `locations.vials`
         self.spilled_mg = 0.0
@@ -257,7 +259,7 @@ class PowderWorld:
         if self.bed is not None:
             stroke, load = self._scoop_bed(poses)
         else:
-            load = physics.scoop(self.material, stroke, self.scoop_rng)
+            load = physics.scoop(self.material, stroke, self.scoop_rng, self.physics_params)
         taken = min(load.mass_mg(self.material), self.container_mass_mg)
         if taken < load.mass_mg(self.material):  # the bed ran out
             load = physics.SpoonLoad(taken / self.material.density_mg_per_mm3, [])
@@ -287,7 +289,7 @@ class PowderWorld:
         aor = self.material.angle_of_repose_deg
         self.bed.deposit(self.spoon.volume_mm3(self.material), float(path[0, 0]), float(path[0, 1]), aor)
         pitch = float(np.mean([p.pitch_deg for p in poses]))
-        result = self.bed.scoop(path, pitch, self.material, self.scoop_rng)
+        result = self.bed.scoop(path, pitch, self.material, self.scoop_rng, self.physics_params)
         self.container_mass_mg = self.bed.mass_mg(self.material) + result.load.mass_mg(self.material)
         return result.stroke, result.load
 
