@@ -345,6 +345,59 @@ def test_emulate_command_parses() -> None:
     assert callable(args.func)
 
 
+async def test_emulate_balance_serves_tcp_with_capacity_unit_and_a_changing_load() -> None:
+    """`powderbot emulate balance --tcp 0 …` as a user runs it, read by our MT-SICS driver over TCP."""
+    import re
+    import sys
+    from pathlib import Path
+
+    powderbot = str(Path(sys.executable).with_name("powderbot"))
+    proc = await asyncio.create_subprocess_exec(
+        powderbot, "emulate", "balance", "--protocol", "mtsics", "--tcp", "0", "--capacity-g", "50",
+        "--unit", "mg", "--mass-mg", "100", "--load-rate-mg-s", "20000", "--load-until-mg", "2500",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        assert proc.stdout is not None
+        line = (await proc.stdout.readline()).decode()
+        match = re.search(r"emulator on (socket://\S+) ", line)
+        assert match, line
+        scale = MettlerScale(
+            MtSicsSettings(driver="mt-sics", port=match.group(1), timeout_s=2.0, poll_interval_s=0.02),
+            ScaledClock(1.0),
+        )
+        await scale.connect()
+        try:
+            reading = await scale.read_stable(30.0)  # stable once the load stops changing
+            assert reading.mass_mg == pytest.approx(2500.0)
+            assert await scale.lines.request(b"I2\r\n") == b'I2 A "EMULATED-BALANCE 50.0000 g"'
+            assert await scale.lines.request(b"SI\r\n") == b"S S     2500.0 mg"  # the displayed unit
+        finally:
+            await scale.close()
+    finally:
+        proc.terminate()
+        await proc.wait()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--capacity-g", "0"], ["--capacity-g", "nan"], ["--unit", "lb"], ["--settle-s", "-1"],
+        ["--mass-mg", "1e12"], ["--tcp", "70000"], ["--load-rate-mg-s", "inf"],
+        ["--load-rate-mg-s", "10", "--load-until-mg", "-5"],
+    ],
+)
+def test_emulate_balance_refuses_bad_options_in_one_line(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    from powderbot.controller.cli.main import main
+
+    try:
+        code = main(["emulate", "balance", "--protocol", "mtsics", *argv])
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+
+
 # -- the emulators as the manuals describe the balances ---------------------------------------------
 
 
@@ -389,9 +442,39 @@ async def test_mtsics_level_0_and_1_commands(rig: Rig) -> None:
     assert lines[4] == b"TI S     0.0000 g"
     assert lines[5] == b"TA A     0.0000 g" and lines[6] == b"TAC A"
     assert lines[7:] == [b"D A", b"DW A", b"K A"]
-    i0 = await _sics(emu, scale, "I0", replies=20)
-    assert i0[0] == b'I0 B 0 "I0"' and i0[-1] == b'I0 A 2 "M21"'
+    i0 = await _sics(emu, scale, "I0", replies=24)
+    assert i0[0] == b'I0 B 0 "I0"' and i0[-1] == b'I0 A 2 "ZC"'
+    levels = {line.split()[3].strip(b'"'): int(line.split()[2]) for line in i0}
+    # the reference's level 0: @, I0–I5, S, SI, SIR, Z, ZI; level 1: D, DW, K, SR, T, TA, TAC, TI
+    assert {k for k, v in levels.items() if v == 0} == {b"@", b"I0", b"I1", b"I2", b"I3", b"I4", b"I5", b"S", b"SI",
+                                                         b"SIR", b"Z", b"ZI"}
+    assert {k for k, v in levels.items() if v == 1} == {b"D", b"DW", b"K", b"SR", b"T", b"TA", b"TAC", b"TI"}
     assert await _sics(emu, scale, "XYZ", "K 9", replies=2) == [b"ES", b"K L"]
+
+
+async def test_mtsics_i5_and_the_timed_commands(rig: Rig) -> None:
+    emu, scale = await rig("mtsics", mass_mg=1_500.0, software_id="11671158C")
+    assert await _sics(emu, scale, "I5", "SC 2000", "SC", replies=3) == [
+        b'I5 A "11671158C"', b"SC S     1.5000 g", b"SC S     1.5000 g"
+    ]
+    emu.stable = False  # never settles: after the timeout SC sends the dynamic value, TC tares on it
+    assert await _sics(emu, scale, "SC 100", "TC 100", "SI", replies=3) == [
+        b"SC D     1.5000 g", b"TC D     1.5000 g", b"S D     0.0000 g"
+    ]
+    emu.mass_mg = 2_000.0  # ZC zeroes on the dynamic value within the zero range (2 % of 220 g)
+    assert await _sics(emu, scale, "ZC 100", "SI", replies=2) == [b"ZC A", b"S D     0.0000 g"]
+    emu.mass_mg = 2_250.0  # settles while SC waits: the stable value, before the timeout
+    await scale.lines.send(b"SC 65535\r\n")
+    await until(lambda: emu.received[-1:] == ["SC 65535"])
+    emu.stable = True
+    assert await scale.lines.readline(2.0) == b"SC S     0.2500 g"
+    assert await _sics(emu, scale, "SC x", "SC 70000", "TC 1 2", "I5 1", replies=4) == [
+        b"SC L", b"SC L", b"TC L", b"I5 L"
+    ]
+    emu.mass_mg = 10_000.0
+    assert await _sics(emu, scale, "ZC 100", replies=1) == [b"ZC +"]  # beyond the zero range
+    emu.mass_mg = 230_000.0
+    assert await _sics(emu, scale, "SC 100", "TC 100", replies=2) == [b"SC +", b"TC +"]
 
 
 async def test_mtsics_overload_and_zero_range(rig: Rig) -> None:

@@ -8,14 +8,12 @@ after a bounded time, naming what arrived. It is pinned in the `test` extra.
 from __future__ import annotations
 
 import json
-import shutil
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
 from collections.abc import AsyncIterator, Iterator
-from pathlib import Path
 
 import pytest
 
@@ -24,10 +22,10 @@ from powderbot.drivers.clock import real_clock
 from powderbot.drivers.errors import DeviceTimeout
 from powderbot.drivers.settings import MtSicsSettings
 
-_TCP = shutil.which("mtsics-tcp") or str(Path(sys.executable).with_name("mtsics-tcp"))
-pytestmark = pytest.mark.skipif(
-    not Path(_TCP).exists(), reason="peer test needs mt-sics-emulator (pinned in the test extra)"
-)
+pytest.importorskip("mtsics.transport.tcp", reason="peer test needs mt-sics-emulator (pinned in the test extra)")
+# Its `mtsics-tcp` script is `mtsics.transport.tcp:main`; run it with this interpreter, so a venv
+# that reuses another's site-packages (without its scripts) finds it too.
+_TCP = [sys.executable, "-c", "import sys; from mtsics.transport.tcp import main; sys.exit(main())"]
 
 
 def _free_port() -> int:
@@ -53,7 +51,7 @@ class Peer:
 def peer() -> Iterator[Peer]:
     port, control = _free_port(), _free_port()
     proc = subprocess.Popen(
-        [_TCP, "--host", "127.0.0.1", "--port", str(port), "--control-port", str(control), "--profile", "mt-xs204"],
+        [*_TCP, "--host", "127.0.0.1", "--port", str(port), "--control-port", str(control), "--profile", "mt-xs204"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )

@@ -105,3 +105,17 @@ async def test_overload_and_zero_range_reach_the_client_as_the_reference_says(
         await backend.tare()  # `T +`
     with pytest.raises(MettlerToledoError, match="overload"):
         await backend.read_weight(timeout=0)  # `S +`
+
+
+async def test_timed_read_tare_and_zero(backend: MettlerToledoWXS205SDUBackend, emulator: BalanceEmulator) -> None:
+    """`read_weight(timeout=2)` sends `SC 2000`, `tare(timeout=2)` `TC 2000`, `zero(timeout=2)` `ZC 2000`."""
+    assert await backend.read_weight(timeout=2) == pytest.approx(12.3456)  # stable: `SC S`
+    emulator.stable = False
+    emulator.mass_mg = 12_400.0
+    assert await backend.read_weight(timeout=0.05) == pytest.approx(12.4)  # dynamic after the timeout: `SC D`
+    assert await backend.tare(timeout=0.05) == ["TC", "D", "12.4000", "g"]
+    assert emulator.tare_mg == pytest.approx(12_400.0)
+    emulator.stable, emulator.mass_mg = True, 1.0
+    assert await backend.zero(timeout=2) == ["ZC", "A"]
+    assert await backend.read_weight(timeout=2) == pytest.approx(0.0)
+    assert emulator.received[-5:] == ["SC 2000", "SC 50", "TC 50", "ZC 2000", "SC 2000"]

@@ -7,6 +7,7 @@ frontend must see grams.
 
 from __future__ import annotations
 
+import json
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
@@ -81,11 +82,39 @@ async def test_the_frontend_is_pylabrobots_scale_over_our_backend(rig: Rig, prot
     assert isinstance(scale, PlrScale) and scale.setup_finished
     assert isinstance(scale.backend, PowderbotScaleBackend) and isinstance(scale.backend, ScaleBackend)
     assert scale.name == f"balance-{protocol}"
-    assert scale.backend.serialize() == {
-        "type": "PowderbotScaleBackend",
-        "scale": DRIVERS[protocol][2],
-        "timeout_s": 10.0,
-    }
+    record = scale.backend.serialize()
+    assert record["type"] == "PowderbotScaleBackend" and record["timeout_s"] == 10.0
+    assert record["scale"]["name"] == DRIVERS[protocol][2]
+    assert record["scale"]["settings"]["driver"] == DRIVERS[protocol][2]
+
+
+@ALL
+async def test_serialize_then_deserialize_rebuilds_a_working_scale(rig: Rig, protocol: BalanceProtocol) -> None:
+    """PyLabRobot's own round trip of a backend: `serialize()` → `ScaleBackend.deserialize` → setup → read.
+
+    (PyLabRobot 0.2.2's `Scale` frontend serializes as a Resource, without its backend, so the
+    backend's record is the one that carries the device.)
+    """
+    emu, scale = await rig(protocol, mass_mg=1_234.0)
+    assert "backend" not in scale.serialize()  # theirs, as said above: pins the reason for this path
+    record = json.loads(json.dumps(scale.backend.serialize()))  # as it would be saved to a file
+    copy = PlrScale(name="copy", size_x=1, size_y=1, size_z=1, backend=ScaleBackend.deserialize(record))
+    assert isinstance(copy.backend, PowderbotScaleBackend) and copy.backend.scale is not scale.backend.scale
+    assert type(copy.backend.scale) is DRIVERS[protocol][0]
+    assert copy.backend.scale.settings == scale.backend.scale.settings
+    await scale.stop()  # one client on the port at a time
+    await copy.setup()
+    try:
+        assert await copy.read_weight() == pytest.approx(1.234)
+    finally:
+        await copy.stop()
+
+
+def test_a_record_without_serial_settings_is_refused_in_one_line() -> None:
+    with pytest.raises(ValueError, match="'sim-scale': its record has no serial settings"):
+        PowderbotScaleBackend.deserialize({"type": "PowderbotScaleBackend", "scale": {"name": "sim-scale"}})
+    with pytest.raises(ValueError, match="bad settings in its record"):
+        PowderbotScaleBackend({"name": "x", "settings": {"driver": "mt-sics", "baudrate": "fast"}})
 
 
 @ALL

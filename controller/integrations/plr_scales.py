@@ -13,18 +13,26 @@ our waits:
   `timeout_s` or the `timeout` given. Our drivers have no immediate tare, so `timeout=0` is refused.
 
 Errors are our drivers' own (`DeviceTimeout`, `ScaleOverload`, …), naming device and port.
+
+`serialize()` records a serial balance's settings (the lab file's `[devices.scale]` table), so
+PyLabRobot's `deserialize()` rebuilds the same driver, on the real clock; a simulated balance has
+no such record (it lives in a simulated lab) and is refused there with a one-line `ValueError`.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any, Literal
 
+from pydantic import TypeAdapter, ValidationError
 from pylabrobot.scales.scale import Scale as PlrScale  # type: ignore[import-untyped]
 from pylabrobot.scales.scale_backend import ScaleBackend  # type: ignore[import-untyped]
 
+from powderbot.drivers.balances import serial_scale
 from powderbot.drivers.errors import DeviceTimeout
 from powderbot.drivers.protocols import Scale, ScaleReading
+from powderbot.drivers.settings import BalanceSettings, FisherbrandSettings, MtSicsSettings, SartoriusSbiSettings
 
 MG_PER_G = 1000.0
 Timeout = Literal["stable"] | float
@@ -49,11 +57,13 @@ class PowderbotScaleBackend(ScaleBackend):
     `last_reading` keeps the full reading (stability, timestamp) behind the last number returned.
     """
 
-    def __init__(self, scale: Scale, *, timeout_s: float = 10.0, manage_connection: bool = True) -> None:
+    def __init__(
+        self, scale: Scale | Mapping[str, Any], *, timeout_s: float = 10.0, manage_connection: bool = True
+    ) -> None:
         super().__init__()
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
-        self.scale = scale
+        self.scale = _scale_from_record(scale) if isinstance(scale, Mapping) else scale
         self.timeout_s = timeout_s
         self.manage_connection = manage_connection
         self.last_reading: ScaleReading | None = None
@@ -98,8 +108,37 @@ class PowderbotScaleBackend(ScaleBackend):
         return reading.mass_mg / MG_PER_G
 
     def serialize(self) -> dict[str, Any]:
-        """PyLabRobot's record of the backend, naming the powderbot device behind it."""
-        return {**super().serialize(), "scale": self.scale.name, "timeout_s": self.timeout_s}
+        """PyLabRobot's record of the backend: enough to rebuild the driver (see the module doc)."""
+        record: dict[str, Any] = {"name": self.scale.name}
+        settings = getattr(self.scale, "settings", None)
+        if isinstance(settings, BalanceSettings):
+            record["settings"] = settings.model_dump(mode="json")
+        return {
+            **super().serialize(),
+            "scale": record,
+            "timeout_s": self.timeout_s,
+            "manage_connection": self.manage_connection,
+        }
+
+
+_SERIAL_SETTINGS: TypeAdapter[SartoriusSbiSettings | FisherbrandSettings | MtSicsSettings] = TypeAdapter(
+    SartoriusSbiSettings | FisherbrandSettings | MtSicsSettings
+)
+
+
+def _scale_from_record(record: Mapping[str, Any]) -> Scale:
+    """The driver a `serialize()` record names; a record without settings cannot be rebuilt."""
+    name = record.get("name")
+    if "settings" not in record:
+        raise ValueError(
+            f"balance {name!r}: its record has no serial settings (a simulated balance), so it cannot be "
+            "rebuilt; pass the Scale itself"
+        )
+    try:
+        settings = _SERIAL_SETTINGS.validate_python(record["settings"])
+    except ValidationError as exc:
+        raise ValueError(f"balance {name!r}: bad settings in its record: {exc.errors()[0]['msg']}") from None
+    return serial_scale(settings, name=str(name) if name is not None else None)
 
 
 def plr_scale(

@@ -5,7 +5,36 @@ bytes; `sartorius.py`, `fisherbrand.py`, `mettler.py` are the drivers over `seri
 line transport; `emulator.py` speaks each protocol on a pty for tests and `powderbot emulate`.
 """
 
-from typing import Literal
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Literal
 
 BalanceProtocol = Literal["sbi", "ohaus", "mtsics"]
 PROTOCOLS: tuple[BalanceProtocol, ...] = ("sbi", "ohaus", "mtsics")  # the line formats the emulator speaks
+
+if TYPE_CHECKING:
+    from powderbot.drivers.protocols import Clock, Scale
+    from powderbot.drivers.settings import FisherbrandSettings, MtSicsSettings, SartoriusSbiSettings
+
+
+def serial_scale(
+    settings: SartoriusSbiSettings | FisherbrandSettings | MtSicsSettings,
+    clock: Clock | None = None,
+    *,
+    name: str | None = None,
+) -> Scale:
+    """The serial balance driver that `settings.driver` names (what a lab file's `[devices.scale]` builds)."""
+    from powderbot.drivers.clock import real_clock
+
+    clock = clock or real_clock()
+    if settings.driver == "sartorius-sbi":
+        from powderbot.drivers.balances.sartorius import SartoriusScale
+
+        return SartoriusScale(settings, clock, name=name)
+    if settings.driver == "fisherbrand":
+        from powderbot.drivers.balances.fisherbrand import FisherbrandScale
+
+        return FisherbrandScale(settings, clock, name=name)
+    from powderbot.drivers.balances.mettler import MettlerScale
+
+    return MettlerScale(settings, clock, name=name)

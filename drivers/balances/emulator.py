@@ -37,12 +37,15 @@ _SBI_FORMAT2 = re.compile(rb"[xf]\d_")  # format-2 commands such as `x1_`, `f3_`
 # M21 unit codes (MT-SICS reference, host unit): the mass units the codec converts
 SICS_UNIT_CODES = {"0": "g", "1": "kg", "3": "mg"}
 _SICS_UNIT_SHIFT = {"g": 0, "kg": 3, "mg": -3}  # decimals relative to grams
-# (level, command) in the order I0 lists them
+# (level, command) in the order I0 lists them. Levels as the MT-SICS reference assigns them:
+# level 0 (every MT-SICS balance) @ I0–I5 S SI SIR Z ZI; level 1 D DW K SR T TA TAC TI; the
+# timed SC/TC/ZC and M21 belong to the higher levels (2 here, as the reference's level-2 table).
 SICS_COMMANDS: tuple[tuple[int, str], ...] = (
-    (0, "I0"), (0, "I1"), (0, "I2"), (0, "I3"), (0, "I4"), (0, "S"), (0, "SI"), (0, "SIR"), (0, "Z"),
-    (0, "@"), (1, "D"), (1, "DW"), (1, "K"), (1, "SR"), (1, "T"), (1, "TA"), (1, "TAC"), (1, "TI"),
-    (1, "ZI"), (2, "M21"),
+    (0, "I0"), (0, "I1"), (0, "I2"), (0, "I3"), (0, "I4"), (0, "I5"), (0, "S"), (0, "SI"), (0, "SIR"),
+    (0, "Z"), (0, "ZI"), (0, "@"), (1, "D"), (1, "DW"), (1, "K"), (1, "SR"), (1, "T"), (1, "TA"),
+    (1, "TAC"), (1, "TI"), (2, "M21"), (2, "SC"), (2, "TC"), (2, "ZC"),
 )
+SICS_TIMEOUT_MAX_MS = 65535  # SC/TC/ZC take a timeout in ms; the reference's range is 0…65535
 
 
 def _split_lines(buffer: bytes) -> tuple[list[str], bytes]:
@@ -116,6 +119,7 @@ class BalanceEmulator:
         model: str = "EMULATED-BALANCE",
         serial_number: str = "0012345678",
         firmware: str = "01-02-03",
+        software_id: str = "12121306C",
         capacity_g: float = 220.0,
         zero_range_pct: float = 2.0,
         faults: FaultsConfig | None = None,
@@ -133,6 +137,7 @@ class BalanceEmulator:
         self.sbi_ident = sbi_ident  # 22-character lines (with `N     `) rather than 16
         self.question_mark = question_mark  # SBI firmware that prefixes unstable lines with `?`
         self.model, self.serial_number, self.firmware = model, serial_number, firmware
+        self.software_id = software_id  # MT-SICS `I5`: the software identification (material) number
 
         self.stable = True
         self.auto_print = False
@@ -423,8 +428,11 @@ class BalanceEmulator:
         elif ident == "I2" and not args:
             capacity = f"{self.capacity_g:.{max(0, self._sics_decimals('g'))}f}"
             self._emit(reply("I2", "A", f"{self.model} {capacity} g"))
-        elif ident in ("I3", "I4") and not args:
-            self._emit(reply(ident, "A", self.firmware if ident == "I3" else self.serial_number))
+        elif ident in ("I3", "I4", "I5") and not args:
+            text = {"I3": self.firmware, "I4": self.serial_number, "I5": self.software_id}[ident]
+            self._emit(reply(ident, "A", text))
+        elif ident in ("SC", "TC", "ZC"):
+            await self._sics_timed(ident, args)
         elif ident == "D":
             text = rest.strip()
             ok = len(text) >= 2 and text[0] == text[-1] == '"'
@@ -446,8 +454,13 @@ class BalanceEmulator:
         else:
             self._emit(b"ES" + mtsics.CRLF)
 
-    async def _sics_wait_stable(self, ident: str) -> bool:
-        """Wait up to `stable_wait_s` for stability; on overload or timeout answer for `ident`, False."""
+    async def _sics_wait_stable(self, ident: str, wait_s: float | None = None, *, timed: bool = False) -> bool:
+        """Wait up to `wait_s` (default `stable_wait_s`) for stability; on overload answer for `ident`.
+
+        Returns True once stable. At the timeout a plain command answers `I` and returns False; a
+        timed one (`timed`, SC/TC/ZC) returns False without answering: it then acts on the dynamic value.
+        """
+        limit_s = self.stable_wait_s if wait_s is None else wait_s
         started = self.clock.now()
         while True:
             if self.fault_line is None and (self.is_overloaded() or self.underload):
@@ -455,10 +468,43 @@ class BalanceEmulator:
                 return False
             if self.is_stable():
                 return True
-            if self.clock.now() - started > self.stable_wait_s:
-                self._emit(mtsics.format_reply(ident, "I"))
+            if self.clock.now() - started >= limit_s:
+                if not timed:
+                    self._emit(mtsics.format_reply(ident, "I"))
                 return False
             await self.clock.sleep(min(0.02, self.print_interval_s))
+
+    async def _sics_timed(self, ident: str, args: list[str]) -> None:
+        """SC/TC/ZC [t]: as S/T/Z, but after `t` ms without stability act on the dynamic value.
+
+        The reference: `SC S|D value unit` (a stable or, after the timeout, a dynamic weight), `TC S|D
+        value unit` (the tare taken), `ZC A` (zeroed); `+`/`-` beyond the range; `L` for a bad `t`.
+        Without `t` the balance's own stability timeout applies.
+        """
+        if len(args) > 1 or (args and not (args[0].isdigit() and int(args[0]) <= SICS_TIMEOUT_MAX_MS)):
+            self._emit(mtsics.format_reply(ident, "L"))
+            return
+        wait_s = int(args[0]) / 1000.0 if args else self.stable_wait_s
+        stable = await self._sics_wait_stable(ident, wait_s, timed=True)
+        if not stable and self.fault_line is None and (self.is_overloaded() or self.underload):
+            return  # `+`/`-` answered while waiting
+        if self.fault_line is not None:
+            self._emit(self._sics_line())
+        elif ident == "SC":
+            self._emit(self._sics_weight(self.net_mg, command="SC", stable=stable))
+        elif ident == "TC":
+            if self.gross_mg < 0:
+                self._emit(mtsics.format_reply("TC", "-"))
+                return
+            self.tare_mg = self.gross_mg
+            self._emit(self._sics_weight(self.tare_mg, command="TC", stable=stable))
+        else:
+            limit_mg = self.capacity_g * 1000.0 * self.zero_range_pct / 100.0
+            if abs(self.mass_mg) > limit_mg:
+                self._emit(mtsics.format_reply("ZC", "+" if self.mass_mg > 0 else "-"))
+                return
+            self.zero_mg, self.tare_mg = self.mass_mg, 0.0
+            self._emit(mtsics.format_reply("ZC", "A"))
 
     def _sics_weight(self, mass_mg: float, *, command: str = "S", stable: bool = True) -> bytes:
         return mtsics.format_weight(
