@@ -178,14 +178,30 @@ def test_every_operation_has_an_operation_id_and_typed_responses(spec: dict[str,
         for method, op in item.items():
             ids.append(op["operationId"])
             for code, response in op["responses"].items():
-                (media, content), = response["content"].items()
-                schema = content["schema"]
-                assert schema != {"type": "object"}, f"{method} {path} {code} is an untyped object"
-                if media == "application/json":
-                    assert "$ref" in schema, f"{method} {path} {code}"
-                if int(code) >= 400:
-                    assert media == "application/problem+json"
+                for media, content in response["content"].items():
+                    schema = content["schema"]
+                    assert schema != {"type": "object"}, f"{method} {path} {code} is an untyped object"
+                    if media == "application/json":
+                        assert "$ref" in schema, f"{method} {path} {code}"
+                    if int(code) >= 400:
+                        assert media == "application/problem+json"
     assert len(ids) == len(set(ids)) >= 17
+
+
+def test_each_web_file_is_served_in_the_media_type_the_document_lists(url: str, spec: dict[str, Any]) -> None:
+    op = spec["paths"]["/web/{name}"]["get"]
+    names = op["parameters"][0]["schema"]["enum"]
+    documented = set(op["responses"]["200"]["content"])
+    served = set()
+    for name in names:
+        status, headers, body = raw(url, "GET", f"/web/{name}")
+        media = headers["content-type"].split(";")[0]
+        assert status == 200 and body and media in documented, (name, headers["content-type"])
+        served.add(media)
+    assert served == documented == {"text/html", "text/javascript", "text/css", "image/svg+xml"}
+    # A daemon without a token asks for none, and documents no 401.
+    assert "security" not in spec and "securitySchemes" not in spec["components"]
+    assert not any("401" in o["responses"] for item in spec["paths"].values() for o in item.values())
 
 
 def test_responses_match_their_schemas_and_state_has_no_undeclared_field(url: str, spec: dict[str, Any]) -> None:

@@ -435,6 +435,7 @@ async def test_every_request_needs_the_token_when_one_is_set(
         for path in ("/state", "/openapi.json", "/events"):
             async with http.get(f"{token_daemon.url}{path}", headers=headers) as resp:
                 assert resp.status == 401 and (await resp.json())["field"] == "Authorization"
+                assert resp.headers["WWW-Authenticate"].startswith("Bearer")
     assert (await get(http, token_daemon, "/state"))["state"] == "idle"
 
 

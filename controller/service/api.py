@@ -163,6 +163,7 @@ class ApiError(Exception):
         *,
         slug: str | None = None,
         title: str | None = None,
+        headers: dict[str, str] | None = None,
     ):
         super().__init__(message)
         self.status = status
@@ -171,6 +172,7 @@ class ApiError(Exception):
         self.errors = errors or [{"field": field, "message": message}]
         self.slug = slug
         self.title = title
+        self.headers = headers
 
 
 def problem(
@@ -221,7 +223,14 @@ async def errors_middleware(request: web.Request, handler: Handler) -> web.Strea
         return await handler(request)
     except ApiError as exc:
         return error_response(
-            exc.status, exc.message, exc.field, exc.errors, slug=exc.slug, title=exc.title, instance=request.path
+            exc.status,
+            exc.message,
+            exc.field,
+            exc.errors,
+            exc.headers,
+            slug=exc.slug,
+            title=exc.title,
+            instance=request.path,
         )
     except web.HTTPRequestEntityTooLarge as exc:
         limit = request.app[BODY_LIMIT]
@@ -254,7 +263,13 @@ def auth_middleware(token: str | None) -> Callable[..., Awaitable[web.StreamResp
         if expected is not None and not _is_public(request):
             given = request.headers.get("Authorization", "").encode("utf-8", "surrogateescape")
             if not hmac.compare_digest(given, expected):
-                raise ApiError(401, "missing or wrong bearer token (Authorization: Bearer <token>)", "Authorization")
+                # RFC 9110 §11.6.1: a 401 names the scheme the client must use.
+                raise ApiError(
+                    401,
+                    "missing or wrong bearer token (Authorization: Bearer <token>)",
+                    "Authorization",
+                    headers={"WWW-Authenticate": 'Bearer realm="powderbot"'},
+                )
         return await handler(request)
 
     return check
@@ -586,7 +601,12 @@ async def job_plot(request: web.Request) -> web.Response:
     return web.Response(body=png, content_type="image/png", headers={"Cache-Control": "no-store"})
 
 
-WEB_FILES = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css"}
+WEB_FILES = {
+    "index.html": "text/html",
+    "app.js": "text/javascript",
+    "style.css": "text/css",
+    "favicon.svg": "image/svg+xml",
+}
 WEB_HEADERS = {
     # The page loads only its own files and talks only to this daemon; no one may frame its buttons.
     "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; frame-ancestors 'none'; "
@@ -629,16 +649,27 @@ def _sse(kind: str, data: dict[str, Any], seq: int | None = None) -> bytes:
 
 
 def last_event_id(request: web.Request) -> int | None:
-    """The `Last-Event-ID` header a reconnecting EventSource sends (or `?after=`), validated."""
-    text = request.headers.get("Last-Event-ID", request.query.get("after"))
+    """The `Last-Event-ID` header a reconnecting EventSource sends (or `?after=`), validated.
+
+    Both are checked when both are given (the header wins): a bad `after` is never ignored."""
+    given = [
+        v
+        for v in (_event_seq("after", request.query.get("after")),
+                  _event_seq("Last-Event-ID", request.headers.get("Last-Event-ID")))
+        if v is not None
+    ]
+    return given[-1] if given else None
+
+
+def _event_seq(name: str, text: str | None) -> int | None:
     if text is None or text == "":
         return None
     try:
         value = int(text)
     except ValueError:
-        raise ApiError(422, f"Last-Event-ID must be an event seq (an integer), got {text!r}", "Last-Event-ID") from None
+        raise ApiError(422, f"{name} must be an event seq (an integer), got {text!r}", name) from None
     if value < 0:
-        raise ApiError(422, f"Last-Event-ID must be ≥ 0, got {value}", "Last-Event-ID")
+        raise ApiError(422, f"{name} must be ≥ 0, got {value}", name)
     return value
 
 
@@ -707,7 +738,7 @@ def build_app(
     daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor
 ) -> web.Application:
     """The aiohttp application; the server calls `app[GUARD].bind(host, port)` once it listens."""
-    spec = openapi()
+    spec = openapi(secured=token is not None)
     app = web.Application(
         middlewares=[errors_middleware, guard_middleware, auth_middleware(token), query_middleware(query_names(spec))],
         client_max_size=max_body_bytes,
@@ -788,6 +819,15 @@ def _object(required: list[str], properties: dict[str, Any], *, closed: bool = T
 
 
 NUMBER_OR_NULL = {"type": ["number", "null"]}
+SSE_EVENT = {  # one server-sent event as SSE parsers (and schemathesis) see it; `data` is JSON
+    "type": "object",
+    "required": ["event", "data"],
+    "properties": {
+        "event": {"type": "string", "description": "the kind: state, transition, scale_reading, …, closing"},
+        "id": {"type": "string", "pattern": "^[0-9]+$", "description": "the event's seq (not on state and closing)"},
+        "data": {"type": "string", "contentMediaType": "application/json"},
+    },
+}
 STRING_OR_NULL = {"type": ["string", "null"]}
 
 
@@ -985,13 +1025,26 @@ def _query(name: str, schema: dict[str, Any], description: str = "") -> dict[str
     return {"name": name, "in": "query", "required": False, "schema": schema, "description": description}
 
 
-def openapi() -> dict[str, Any]:
-    """The OpenAPI 3.1 document of this API (request schemas generated from the pydantic models)."""
+def _links(*operations: str) -> dict[str, Any]:
+    """OpenAPI links from an answer carrying a job's `id` to the operations on that job (stateful tests)."""
+    return {op: {"operationId": op, "parameters": {"id": "$response.body#/id"}} for op in operations}
+
+
+def openapi(*, secured: bool = True) -> dict[str, Any]:
+    """The OpenAPI 3.1 document of this API (request schemas generated from the pydantic models).
+
+    `secured`: the daemon has a token. Only then does the document require a bearer token and
+    list 401 answers; a daemon without one answers every request without credentials.
+    """
     job_id = {"name": "id", "in": "path", "required": True, "schema": {"type": "string"}}
     paging = [
         _query("status", {"enum": list(STATUSES)}),
         _query("limit", {"type": "integer", "minimum": 1, "maximum": 1000}, "page size (default 200)"),
-        _query("cursor", {"type": "string"}, "the `next` of the previous page"),
+        _query(
+            "cursor",
+            {"type": "string", "minLength": 1, "pattern": "^[A-Za-z0-9_-]+$"},
+            "the `next` of the previous page (opaque; omit it for the first page)",
+        ),
         _query("order", {"enum": ["asc", "desc"]}, "submission order (default asc); desc: newest first"),
     ]
     event_paging = [
@@ -1008,14 +1061,24 @@ def openapi() -> dict[str, Any]:
     created_headers = {"Location": {"schema": {"type": "string"}}}
     submit_responses = _responses(201, _ref("JobCreated"), "queued", 400, 413, 415)
     submit_responses["201"]["headers"] = created_headers
+    job_operations = ("getJob", "getJobEvents", "getJobPlot", "cancelJob")
+    submit_responses["201"]["links"] = _links(*job_operations)
     submit_responses["200"] = {
         "description": "the job an earlier request with this Idempotency-Key and body created",
         "headers": {**created_headers, "Idempotent-Replayed": {"schema": {"const": "true"}}},
         "content": {"application/json": {"schema": _ref("JobCreated")}},
+        "links": _links(*job_operations),
     }
     list_responses = _responses(200, _ref("JobPage"), "a page of jobs")
     list_responses["200"]["headers"] = {"Link": {"schema": {"type": "string"}, "description": 'rel="next"'}}
     svg = {"type": "string"}
+    cancel_responses = _responses(200, _ref("Job"), "cancelled", 404, 409, 415)
+    cancel_responses["200"]["links"] = _links("getJob", "getJobEvents", "getJobPlot")
+    web_asset_ok = {
+        "description": "the file, in its own media type (the script, the style sheet, the icon)",
+        "content": {media: {"schema": {"type": "string"}} for media in sorted(set(WEB_FILES.values()))},
+    }
+    web_asset_responses = {**_responses(200, svg, "", 404), "200": web_asset_ok}
     paths = {
         "/jobs": {
             "post": {
@@ -1066,7 +1129,7 @@ def openapi() -> dict[str, Any]:
                 "operationId": "cancelJob",
                 "summary": "cancel a queued job",
                 "parameters": [job_id],
-                "responses": _responses(200, _ref("Job"), "cancelled", 404, 409, 415),
+                "responses": cancel_responses,
             }
         },
         "/abort": {
@@ -1120,9 +1183,14 @@ def openapi() -> dict[str, Any]:
                 "parameters": [
                     _query("job", {"type": "string"}),
                     _query("after", {"type": "integer", "minimum": 0}),
-                    {"name": "Last-Event-ID", "in": "header", "required": False, "schema": {"type": "integer"}},
+                    {
+                        "name": "Last-Event-ID",
+                        "in": "header",
+                        "required": False,
+                        "schema": {"type": "integer", "minimum": 0},
+                    },
                 ],
-                "responses": _responses(200, {"type": "string"}, "the event stream", media="text/event-stream"),
+                "responses": _responses(200, SSE_EVENT, "the event stream, one event each", media="text/event-stream"),
             }
         },
         "/metrics": {
@@ -1157,20 +1225,31 @@ def openapi() -> dict[str, Any]:
         "/web/{name}": {
             "get": {
                 "operationId": "getWebAsset",
-                "summary": "the web view's script and style sheet",
+                "summary": "the web view's script, style sheet and icon",
                 "security": [],
                 "parameters": [{"name": "name", "in": "path", "required": True, "schema": {"enum": list(WEB_FILES)}}],
-                "responses": _responses(200, {"type": "string"}, "file", 404, media="text/plain"),
+                "responses": web_asset_responses,
             }
         },
     }
-    return {
+    for item in paths.values():
+        for op in item.values():
+            public = op.get("security") == []
+            if not secured or public:  # nothing here can answer 401
+                op["responses"].pop("401", None)
+                if not secured:
+                    op.pop("security", None)
+            elif "401" in op["responses"]:
+                op["responses"]["401"]["headers"] = {
+                    "WWW-Authenticate": {"required": True, "schema": {"type": "string", "pattern": "^Bearer"}}
+                }
+    document: dict[str, Any] = {
         "openapi": "3.1.0",
         "info": {"title": "powderbot daemon", "version": "2", "description": __doc__.strip().splitlines()[0]},
-        "components": {
-            "schemas": schemas(),
-            "securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}},
-        },
-        "security": [{"bearer": []}],
+        "components": {"schemas": schemas()},
         "paths": paths,
     }
+    if secured:
+        document["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+        document["security"] = [{"bearer": []}]
+    return document

@@ -1,0 +1,64 @@
+"""The daemon's API against its own OpenAPI document with schemathesis, as a user of it would run it:
+`schemathesis run --checks all` with every phase (examples, coverage, fuzzing, stateful), against
+a daemon subprocess on the simulated lab, once without a token and once with one.
+
+Bounded in examples (`--max-examples`), not in time; the seed is fixed so a failure reproduces.
+`tests/schemathesis.toml` says which operations may answer 422 to schema-valid data, and why.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from lab_processes import daemon
+
+from powderbot.controller.service.client import Client, DaemonError
+
+TOKEN = "schemathesis-token-0123456789"
+CONFIG = Path(__file__).with_name("schemathesis.toml")
+MAX_EXAMPLES = 10
+SEED = 1
+
+
+def run_schemathesis(url: str, tmp: Path, token: str | None) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG), "run", f"{url}/openapi.json"]
+    cmd += ["--checks", "all", "--phases", "examples,coverage,fuzzing,stateful"]
+    cmd += ["--max-examples", str(MAX_EXAMPLES), "--seed", str(SEED), "--workers", "1"]
+    cmd += ["--generation-database", "none", "--no-color", "--report-dir", str(tmp / "report")]
+    if token is not None:
+        cmd += ["--header", f"Authorization: Bearer {token}"]
+    # A hang of the daemon would show here; the bound on the work is --max-examples.
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp)
+
+
+def summary(out: str) -> str:
+    return out[out.find("=== SUMMARY"):] if "=== SUMMARY" in out else out[-6000:]
+
+
+@pytest.mark.timeout(900)  # the run is bounded by --max-examples; two shared cores make it slow
+@pytest.mark.parametrize("token", [None, TOKEN], ids=["no-token", "token"])
+def test_schemathesis_all_checks_every_phase_is_green(tmp_path: Path, token: str | None) -> None:
+    extra = ("--token", token) if token else ()
+    with daemon(tmp_path, speedup=50.0, extra=extra) as url:
+        spec = Client(url, token).openapi()
+        # The document says what this daemon does: a bearer token only when it has one.
+        assert ("security" in spec) == (token is not None)
+        assert ("securitySchemes" in spec["components"]) == (token is not None)
+        assert all(("401" in op["responses"]) == (token is not None and op.get("security") != [])
+                   for item in spec["paths"].values() for op in item.values())
+        if token is not None:
+            with pytest.raises(DaemonError) as refused:
+                Client(url).state()
+            assert refused.value.status == 401
+        result = run_schemathesis(url, tmp_path, token)
+        Client(url, token).state()  # the daemon still answers after the run
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, summary(out)
+    assert "✅ Stateful" in out and "✅ Fuzzing" in out and "✅ Coverage" in out, summary(out)
+    assert " passed" in out and "failed" not in summary(out), summary(out)
+    # The stateful phase reached jobs through the links (not only 404s on made-up ids).
+    covered = next(line for line in out.splitlines() if "API Links:" in line)
+    assert int(covered.split(":")[1].split("covered")[0]) > 0, covered
