@@ -1079,7 +1079,7 @@ def openapi(*, secured: bool = True) -> dict[str, Any]:
         "content": {media: {"schema": {"type": "string"}} for media in sorted(set(WEB_FILES.values()))},
     }
     web_asset_responses = {**_responses(200, svg, "", 404), "200": web_asset_ok}
-    paths = {
+    paths: dict[str, dict[str, dict[str, Any]]] = {
         "/jobs": {
             "post": {
                 "operationId": "submitJob",
