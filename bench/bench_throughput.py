@@ -21,13 +21,13 @@ from collections import defaultdict
 from typing import Any
 
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, ThroughputConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.controller.scoop_memory import learned_start
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import builtin_library
 

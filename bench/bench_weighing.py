@@ -11,12 +11,12 @@ import asyncio
 import time
 
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import FastForwardLoop, LoopClock, run_fast
 from powderbot.drivers.lab.materials import builtin_library
 

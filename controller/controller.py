@@ -19,6 +19,7 @@ import structlog
 from transitions.core import EventData
 
 from powderbot.controller.audio_settle import StepListener
+from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.manipulation import Manipulator
@@ -32,7 +33,6 @@ from powderbot.controller.scoop_loop import (
     initial_params,
     is_most_aggressive,
 )
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.protocols import DynamicsFactor, ScaleReading, ToolPose, Waypoint

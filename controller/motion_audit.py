@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from powderbot.controller.service.events import EventBus
+from powderbot.controller.events import EventBus
 from powderbot.drivers.protocols import Arm, ArmState, DynamicsFactor, Waypoint
 
 

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from powderbot.drivers.errors import SafetyViolation
-from powderbot.drivers.franka.kinematics import (
+from powderbot.drivers.kinematics import (
     Fr3Kinematics,
     JointVector,
     matrix_to_pose,

@@ -19,8 +19,8 @@ import jsonschema_rs
 import pytest
 from lab_processes import daemon
 
-from powderbot.controller.integrations.daemon_jobs import JobRefused, submit
 from powderbot.controller.service.client import AsyncClient, Client, DaemonError
+from powderbot.controller.service.integrations.daemon_jobs import JobRefused, submit
 
 PROBLEM_KEYS = {"type", "title", "status", "detail", "field", "errors"}
 

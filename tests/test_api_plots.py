@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from powderbot.controller.experiments.end_to_end import plot_end_to_end
-from powderbot.controller.experiments.grid import SWEEPS, plot_grid
-from powderbot.controller.experiments.plots import clipped_sd
-from powderbot.controller.experiments.threshold import MIN_MASS_MG
+from powderbot.controller.plots import clipped_sd
+from powderbot.controller.research.experiments.end_to_end import plot_end_to_end
+from powderbot.controller.research.experiments.grid import SWEEPS, plot_grid
+from powderbot.controller.research.experiments.threshold import MIN_MASS_MG
 from powderbot.controller.service.job_plot import mass_trace, plot_png
 
 EVENTS = [

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from powderbot.controller.cli.main import main
+from powderbot.controller.research.training.audio import evaluate
+from powderbot.controller.research.training.audio.dataset import AudioDataset
+from powderbot.controller.research.training.audio.train import TrainConfig
 from powderbot.models.audio import features as F
-from powderbot.models.training.audio import evaluate
-from powderbot.models.training.audio.dataset import AudioDataset
-from powderbot.models.training.audio.train import TrainConfig
 
 
 def _dataset(n_per_powder: int = 40, frames: int = 6, powders: int = 2) -> AudioDataset:

@@ -11,11 +11,11 @@ import pytest
 
 from powderbot.controller.audio_settle import StepListener
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, default_lab_text, load_lab, parse_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import ScriptedPolicy, load_policy
 from powderbot.controller.results import JobRequest
-from powderbot.controller.service.events import EventBus
 from powderbot.controller.sessions.record import start_recording
 from powderbot.controller.sessions.replay import replay_session
 from powderbot.drivers.clock import LoopClock, run_fast

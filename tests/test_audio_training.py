@@ -10,8 +10,8 @@ import pytest
 torch = pytest.importorskip("torch", reason="training needs the `train` extra (torch); CI installs only `test`")
 pytest.importorskip("onnx", reason="export needs onnx")
 
+from powderbot.controller.research.training.audio.train import TrainConfig, export, fit  # noqa: E402
 from powderbot.models.audio.runtime import StreamingEstimator  # noqa: E402
-from powderbot.models.training.audio.train import TrainConfig, export, fit  # noqa: E402
 
 
 def _data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

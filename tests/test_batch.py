@@ -9,11 +9,11 @@ import sys
 import pytest
 
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRejected, JobRequest
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
 

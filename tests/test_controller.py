@@ -7,11 +7,11 @@ import asyncio
 import pytest
 
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
-from powderbot.controller.service.events import EventBus
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.devices import Devices

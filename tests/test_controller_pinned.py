@@ -17,11 +17,11 @@ import pytest
 
 from powderbot.controller import controller as controller_module
 from powderbot.controller.controller import BatchResult, RetreatIncomplete, WeighingController, validate_request
+from powderbot.controller.events import Event, EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSample
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_loop import ScoopParams, ScoopVerdict
-from powderbot.controller.service.events import Event, EventBus
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.protocols import (

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from powderbot.controller.experiments.dem import compare
+from powderbot.controller.research.experiments.dem import compare
 from powderbot.drivers.sim import physics
 
 

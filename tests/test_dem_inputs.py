@@ -15,19 +15,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import powderbot.controller.experiments as _experiments
+import powderbot.controller.research.experiments as _experiments
 
 # An editable install built as a link tree may predate some of these modules; find them in the source.
-_DEM = Path(__file__).resolve().parents[1] / "controller" / "experiments" / "dem"
+_DEM = Path(__file__).resolve().parents[1] / "controller" / "research" / "experiments" / "dem"
 if str(_DEM.parent) not in _experiments.__path__:
     _experiments.__path__.append(str(_DEM.parent))
-import powderbot.controller.experiments.dem as _dem  # noqa: E402
+import powderbot.controller.research.experiments.dem as _dem  # noqa: E402
 
 if str(_DEM) not in _dem.__path__:
     _dem.__path__.append(str(_DEM))
 
-from powderbot.controller.experiments.dem import calibrate, cli, jobs, mesh, paths, runner, sweep, templates  # noqa: E402
 from powderbot.controller.motions import scoop_path  # noqa: E402
+from powderbot.controller.research.experiments.dem import calibrate, cli, jobs, mesh, paths, runner, sweep, templates  # noqa: E402
 
 P = templates.DemParams(particle_density_kg_m3=2500.0, friction=0.8, rolling_friction=0.3)
 PC = templates.DemParams(particle_density_kg_m3=1000.0, rolling_friction=0.3, cohesion_j_m3=9000.0)
@@ -147,7 +147,7 @@ def test_fig3_grid_is_the_papers_one_factor_grid():
 
 
 def test_resolution_jobs_scale_every_radius_and_only_the_radius():
-    data = Path(_dem.__file__).resolve().parents[3] / "drivers" / "sim" / "dem_data"
+    data = Path(_dem.__file__).resolve().parents[4] / "drivers" / "sim" / "dem_data"
     base = calibrate.load_calibration(data)["SiO2"]
     jobs_ = cli.resolution_jobs(data, (0.7, 0.5), ["SiO2"])
     assert [j.key for j in jobs_] == ["scoop|SiO2|p40|d15|l25|s0|r0.7", "scoop|SiO2|p40|d15|l25|s0|r0.5"]

@@ -7,7 +7,7 @@ import asyncio
 import threading
 from pathlib import Path
 
-from powderbot.controller.service.events import Event, EventBus
+from powderbot.controller.events import Event, EventBus
 from powderbot.controller.service.store import JobStore
 
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 import pytest
 
 from powderbot.controller.cli.main import main
-from powderbot.controller.experiments import session
-from powderbot.controller.experiments.report import session_section
-from powderbot.controller.experiments.tables import read_csv
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import SimStock
+from powderbot.controller.research.experiments import session
+from powderbot.controller.research.experiments.report import session_section
+from powderbot.controller.research.experiments.tables import read_csv
 from powderbot.drivers.lab.materials import builtin_library
 
 LAB = load_lab()

@@ -8,13 +8,13 @@ from pathlib import Path
 import pytest
 
 from powderbot.controller.cli.main import build_parser
-from powderbot.controller.experiments import end_to_end, grid, lighting
-from powderbot.controller.experiments.runner import task_seed
-from powderbot.controller.experiments.tables import read_csv
-from powderbot.controller.experiments.threshold import NoFeasibleThreshold, choose_t_empty
-from powderbot.controller.experiments.trials import DeviceScoopSource
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
+from powderbot.controller.research.experiments import end_to_end, grid, lighting
+from powderbot.controller.research.experiments.runner import task_seed
+from powderbot.controller.research.experiments.tables import read_csv
+from powderbot.controller.research.experiments.threshold import NoFeasibleThreshold, choose_t_empty
+from powderbot.controller.research.experiments.trials import DeviceScoopSource
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import library_with
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from powderbot.drivers.errors import SafetyViolation
-from powderbot.drivers.franka.kinematics import (
+from powderbot.drivers.kinematics import (
     READY_Q,
     Fr3Kinematics,
     matrix_to_pose,

@@ -3,10 +3,11 @@
     controller  →  statecharts  →  models  →  drivers        (an arrow: "may import")
 
 drivers/ imports no other first-party room; the runtime models import only drivers; statecharts
-import only drivers and models; `models/training/` is the one stated exception (it trains over the
-controller's own scoop loop and modes). And the controller's decision-making modules and the
-runtime models must not reach into the simulated lab's hidden state: only the places that *build*
-a simulated lab, or that run simulator experiments and training, may import `powderbot.drivers.sim`.
+import only drivers and models (training, which runs over the controller's own scoop loop and
+modes, lives in `controller/research/training/`, so no room imports upward). And the controller's
+decision-making modules and the runtime models must not reach into the simulated lab's hidden
+state: only the places that *build* a simulated lab, or that run simulator experiments and
+training, may import `powderbot.drivers.sim`.
 """
 
 from __future__ import annotations
@@ -17,14 +18,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOMS = ("controller", "statecharts", "models", "drivers")  # top to bottom
-MAY_IMPORT_UPWARD_UNDER = ("models/training/",)
+MAY_IMPORT_UPWARD_UNDER: tuple[str, ...] = ()
 MAY_IMPORT_SIM = {
     "controller/lab/devices.py",  # builds the simulated devices from the lab file
     "controller/cli/sim.py",  # `powderbot sim …`, a simulator exploration tool
     "controller/cli/camera.py",  # `record-frames --source sim`
     "controller/lab/surface.py",  # the scoop planner's height map: the simulated bed's rendered depth
 }
-MAY_IMPORT_SIM_UNDER = ("controller/experiments/", "models/training/")
+MAY_IMPORT_SIM_UNDER = ("controller/research/experiments/", "controller/research/training/")
 
 
 def _imports(path: Path) -> set[str]:
@@ -84,7 +85,7 @@ def test_runtime_models_do_not_import_torch() -> None:
     offenders = [
         p.relative_to(ROOT).as_posix()
         for p in _python_files(*ROOMS)
-        if "models/training/" not in p.as_posix() and any(n.split(".")[0] == "torch" for n in _imports(p))
+        if "controller/research/training/" not in p.as_posix() and any(n.split(".")[0] == "torch" for n in _imports(p))
     ]
     assert offenders == []
 

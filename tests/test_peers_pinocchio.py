@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from powderbot.drivers.franka.kinematics import (
+from powderbot.drivers.kinematics import (
     DQ_MAX_RAD_S,
     Q_MAX,
     Q_MIN,

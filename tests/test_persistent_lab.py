@@ -10,13 +10,13 @@ import pytest
 from aiohttp.test_utils import TestClient, TestServer
 
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest
 from powderbot.controller.service.api import build_app
 from powderbot.controller.service.daemon import Daemon
-from powderbot.controller.service.events import EventBus
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock

@@ -17,10 +17,10 @@ from functools import cache
 import numpy as np
 import pytest
 
+from powderbot.controller.research.training.evaluate import EvalSummary, evaluate
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.models.baseline_policy import ProportionalBaseline
 from powderbot.models.policy import FlipPolicy
-from powderbot.models.training.evaluate import EvalSummary, evaluate
 
 EPISODES = 50  # the same episodes as the table in docs/policy.md
 SEED = 0

@@ -13,12 +13,12 @@ import pytest
 
 from powderbot.controller.cli import policy as policy_cli
 from powderbot.controller.cli.main import build_parser, main
+from powderbot.controller.research.training import worlds
+from powderbot.controller.research.training.env import FlipDispenseEnv
+from powderbot.controller.research.training.report import world_mae
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.models.policy import FlipPolicy
-from powderbot.models.training import worlds
-from powderbot.models.training.env import FlipDispenseEnv
-from powderbot.models.training.report import world_mae
 
 
 def _args(*argv: str):  # noqa: ANN202 - argparse.Namespace

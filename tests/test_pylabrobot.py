@@ -20,9 +20,9 @@ from pylabrobot.machines.backend import MachineBackend
 from pylabrobot.powder_dispensing import PowderDispenser
 from pylabrobot.resources import Powder, cor_96_wellplate_360uL_Fb
 
-from powderbot.controller.integrations.daemon_jobs import JobRefused
-from powderbot.controller.integrations.pylabrobot_backend import DispenseFailed, PowderbotDispenserBackend
 from powderbot.controller.service.client import DaemonUnavailable
+from powderbot.controller.service.integrations.daemon_jobs import JobRefused
+from powderbot.controller.service.integrations.pylabrobot_backend import DispenseFailed, PowderbotDispenserBackend
 
 WAIT_S = 60.0
 SEED = 1  # the simulated world of every job: reproducible doses

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from powderbot.drivers.errors import SafetyViolation
-from powderbot.drivers.franka.kinematics import READY_Q, Fr3Kinematics, matrix_to_pose, pose_to_matrix
+from powderbot.drivers.kinematics import READY_Q, Fr3Kinematics, matrix_to_pose, pose_to_matrix
 from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ToolPose, Waypoint
 from powderbot.drivers.safety import PathViolation, check_path, format_pose, zone_violation

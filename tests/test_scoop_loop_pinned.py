@@ -8,6 +8,7 @@ import pytest
 
 from powderbot.controller import controller as controller_module
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement
 from powderbot.controller.lab.config import LabConfig, ScoopConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
@@ -21,7 +22,6 @@ from powderbot.controller.scoop_loop import (
     initial_params,
     is_most_aggressive,
 )
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
 

@@ -13,6 +13,7 @@ import pytest
 from powderbot.controller import motions
 from powderbot.controller.cli.main import main
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, default_lab_text, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.surface import bed_surface
@@ -20,7 +21,6 @@ from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, Outcome
 from powderbot.controller.scoop_loop import ScoopVerdict
 from powderbot.controller.scoop_planner import ScoopPlanner, constraints_for, onnx_predictor
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import builtin_library

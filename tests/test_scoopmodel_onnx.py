@@ -11,10 +11,10 @@ torch = pytest.importorskip("torch", reason="torch is the optional `train` extra
 
 
 def test_onnx_export_matches_torch(tmp_path: Path) -> None:
+    from powderbot.controller.research.training.scoopmodel.net import ScoopNet
+    from powderbot.controller.research.training.scoopmodel.train import export_onnx
     from powderbot.models.scoopmodel.features import ACTION_DIM, MAP_COLS, MAP_ROWS
     from powderbot.models.scoopmodel.runtime import ScoopModel
-    from powderbot.models.training.scoopmodel.net import ScoopNet
-    from powderbot.models.training.scoopmodel.train import export_onnx
 
     torch.manual_seed(0)
     net = ScoopNet()

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from powderbot.controller import motions
-from powderbot.controller.experiments.grid import CENTRE, SWEEPS, lab_for_length
 from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.research.experiments.grid import CENTRE, SWEEPS, lab_for_length
 from powderbot.drivers.lab.materials import Material, library_with
 from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.world import Place, PowderWorld

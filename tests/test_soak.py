@@ -9,7 +9,7 @@ import pytest
 
 from powderbot.controller.cli.main import main
 from powderbot.controller.lab.config import load_lab
-from powderbot.controller.service.soak import SoakReport, _audit, run_soak, table
+from powderbot.controller.research.soak import SoakReport, _audit, run_soak, table
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.faults import parse_faults
 from powderbot.drivers.lab.materials import builtin_library

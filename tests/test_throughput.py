@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from powderbot.controller.controller import WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillSampler, image_shift_px
 from powderbot.controller.lab.config import LabConfig, ScoopConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
@@ -14,9 +15,8 @@ from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.controller.scoop_loop import ScoopParams
 from powderbot.controller.scoop_memory import learned_start
-from powderbot.controller.service.events import EventBus
 from powderbot.drivers.clock import LoopClock
-from powderbot.drivers.franka.kinematics import DQ_MAX_RAD_S
+from powderbot.drivers.kinematics import DQ_MAX_RAD_S
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import arm as sim_arm
 from powderbot.drivers.sim import world as sim_world

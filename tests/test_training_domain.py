@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from powderbot.controller.lab.config import ScoopConfig, VelocityConfig
+from powderbot.controller.research.training import domain, worlds
+from powderbot.controller.research.training.evaluate import episode_velocity
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
-from powderbot.models.training import domain, worlds
-from powderbot.models.training.evaluate import episode_velocity
 
 LIBRARY = builtin_library()
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from powderbot.controller.research.training.env import FlipDispenseEnv
 from powderbot.models import flip_actions as fa
-from powderbot.models.training.env import FlipDispenseEnv
 
 
 def test_memory_observation_carries_the_previous_observation_and_action() -> None:

@@ -14,10 +14,10 @@ import pytest
 pytest.importorskip("sb3_contrib")
 pytest.importorskip("onnx")
 
+from powderbot.controller.research.training.export import export_run  # noqa: E402
+from powderbot.controller.research.training.train import TrainConfig, train  # noqa: E402
 from powderbot.models import flip_actions as fa  # noqa: E402
 from powderbot.models.policy import FlipPolicy  # noqa: E402
-from powderbot.models.training.export import export_run  # noqa: E402
-from powderbot.models.training.train import TrainConfig, train  # noqa: E402
 
 
 @pytest.fixture(scope="module")

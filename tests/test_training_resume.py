@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from powderbot.models.training.train import REPLAY_BUFFER_FILE, TrainConfig, _restore_replay_buffer, train  # noqa: E402
+from powderbot.controller.research.training.train import REPLAY_BUFFER_FILE, TrainConfig, _restore_replay_buffer, train  # noqa: E402
 
 TINY = dict(total_timesteps=150, learning_starts=50, batch_size=16, net_arch=[8], randomise=("balance",))
 

@@ -8,12 +8,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from powderbot.controller.research.training import domain, worlds
+from powderbot.controller.research.training.episode import DispenseEpisode
+from powderbot.controller.research.training.evaluate import evaluate
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.settings import SimScaleSettings
 from powderbot.drivers.sim import physics
-from powderbot.models.training import domain, worlds
-from powderbot.models.training.episode import DispenseEpisode
-from powderbot.models.training.evaluate import evaluate
 
 LIBRARY = builtin_library()
 

@@ -32,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--heldout-out",
         type=Path,
         default=DEFAULT_HELDOUT,
-        help="clips of the held-out TOML powders (models/training/audio/heldout_powders.toml)",
+        help="clips of the held-out TOML powders (controller/research/training/audio/heldout_powders.toml)",
     )
     ds.set_defaults(func=_run_dataset)
 
@@ -93,8 +93,8 @@ def _log(message: str) -> None:
 
 
 def _run_dataset(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.training.audio import dataset
     from powderbot.drivers.lab.materials import library_with, load_materials_file
-    from powderbot.models.training.audio import dataset
 
     library = library_with(args.materials)
     dataset.generate([library.get(n) for n in library.names()], args.clips_per_powder, args.seed, args.out)
@@ -115,9 +115,9 @@ def _need_dataset(path: Path) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from powderbot.models.training.audio.dataset import AudioDataset
-    from powderbot.models.training.audio.evaluate import EMPTY_MG, rmse, split
-    from powderbot.models.training.audio.train import MODELS, TrainConfig, export, fit
+    from powderbot.controller.research.training.audio.dataset import AudioDataset
+    from powderbot.controller.research.training.audio.evaluate import EMPTY_MG, rmse, split
+    from powderbot.controller.research.training.audio.train import MODELS, TrainConfig, export, fit
 
     _need_dataset(args.data)
     ds = AudioDataset.load(args.data)
@@ -143,9 +143,9 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
-    from powderbot.models.training.audio import evaluate, figures
-    from powderbot.models.training.audio.dataset import AudioDataset
-    from powderbot.models.training.audio.train import MODELS, TrainConfig, export
+    from powderbot.controller.research.training.audio import evaluate, figures
+    from powderbot.controller.research.training.audio.dataset import AudioDataset
+    from powderbot.controller.research.training.audio.train import MODELS, TrainConfig, export
 
     _need_dataset(args.data)
     ds = AudioDataset.load(args.data)
@@ -182,7 +182,7 @@ def _run_eval(args: argparse.Namespace) -> int:
 
 def _run_pour(args: argparse.Namespace) -> int:
 
-    from powderbot.controller.experiments import audio_pour
+    from powderbot.controller.research.experiments import audio_pour
     from powderbot.drivers.lab.materials import builtin_library
     from powderbot.models.audio.runtime import StreamingEstimator, shipped_model_path
 
@@ -193,7 +193,7 @@ def _run_pour(args: argparse.Namespace) -> int:
                             min_target_mg=args.min_target_mg)
     summary = audio_pour.summarise(trials)
     if args.figure is not None:
-        from powderbot.models.training.audio import figures
+        from powderbot.controller.research.training.audio import figures
 
         figures.pour_to_mass(trials, args.figure)
     if args.json:

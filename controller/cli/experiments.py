@@ -24,7 +24,7 @@ EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "ses
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from powderbot.controller.experiments import default_workers
+    from powderbot.controller.research.experiments import default_workers
 
     cal = subparsers.add_parser("calibrate", help="calibrate the fill thresholds (Section 3.3)")
     cal_sub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT", required=True)
@@ -85,8 +85,8 @@ def _common(p: argparse.ArgumentParser, workers: int, out: str) -> None:
 
 
 def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[LabConfig, list[Material]]:
-    from powderbot.controller.experiments.runner import quiet_logging
     from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.research.experiments.runner import quiet_logging
     from powderbot.drivers.lab.materials import library_with
 
     quiet_logging()
@@ -104,7 +104,7 @@ def _setup(args: argparse.Namespace, *, simulated_only: bool = True) -> tuple[La
 
 
 def _run_calibrate_fill(args: argparse.Namespace) -> int:
-    from powderbot.controller.experiments import calibration
+    from powderbot.controller.research.experiments import calibration
 
     lab, materials = _setup(args, simulated_only=False)
     if lab.is_simulated:
@@ -131,9 +131,9 @@ def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argp
     """The same trials on the robot: the operator puts each powder's container in its holder."""
     import asyncio
 
-    from powderbot.controller.experiments.calibration import PITCHES_DEG, collect_trials
-    from powderbot.controller.experiments.trials import DeviceScoopSource
     from powderbot.controller.lab.devices import build_devices
+    from powderbot.controller.research.experiments.calibration import PITCHES_DEG, collect_trials
+    from powderbot.controller.research.experiments.trials import DeviceScoopSource
     from powderbot.drivers.clock import real_clock
 
     rows: list[dict] = []
@@ -163,7 +163,7 @@ def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argp
 
 
 def _run_calibrate_lighting(args: argparse.Namespace) -> int:
-    from powderbot.controller.experiments import lighting
+    from powderbot.controller.research.experiments import lighting
 
     lab, materials = _setup(args)
     result, paths = lighting.run_lighting(
@@ -181,7 +181,7 @@ def _run_calibrate_lighting(args: argparse.Namespace) -> int:
 
 
 def _run_experiment(args: argparse.Namespace) -> int:
-    from powderbot.controller.experiments import calibration, end_to_end, grid, lighting, report
+    from powderbot.controller.research.experiments import calibration, end_to_end, grid, lighting, report
 
     lab, materials = _setup(args)
     progress, common = not args.quiet, {"seed": args.seed, "workers": args.workers}
@@ -290,7 +290,7 @@ def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Mater
 
 def _session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]) -> list[Path]:
     """`session.run_session` with the command line's options; returns the files it wrote."""
-    from powderbot.controller.experiments import session
+    from powderbot.controller.research.experiments import session
 
     _, paths = session.run_session(
         lab,

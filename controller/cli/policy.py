@@ -21,7 +21,7 @@ RANDOMISE_HELP = (
     "uncertain constants: hysteresis, flow unit, shake release, overrun, bowl hold, lump roll-off, packing), "
     "balance (which of the lab's balances reads: 0.1 or 1 mg) and sensor (that balance's draft noise, zero "
     "offset and settle lag), or all, or none (default none: the nominal world). The powder itself (AoR, "
-    "density, size) is always drawn. Ranges and their reasons: models/training/worlds.py, docs/policy.md"
+    "density, size) is always drawn. Ranges and their reasons: controller/research/training/worlds.py, docs/policy.md"
 )
 HELD_OUT_SEED_HELP = (
     "also judge the policy in a world drawn from this seed beyond the training ranges (every parameter of "
@@ -31,7 +31,7 @@ HELD_OUT_SEED_HELP = (
 
 def randomise_option(text: str) -> frozenset[str]:
     """--randomise as categories; a bad name is a ConfigError (one line, exit 2), checked when the command runs."""
-    from powderbot.models.training.worlds import parse_categories
+    from powderbot.controller.research.training.worlds import parse_categories
 
     try:
         return parse_categories(text)
@@ -156,7 +156,7 @@ def _run_train(args: argparse.Namespace) -> int:
     randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
     eval_episodes = count_option("--eval-episodes", args.eval_episodes, 0)
     try:
-        from powderbot.models.training.train import TrainConfig, train
+        from powderbot.controller.research.training.train import TrainConfig, train
     except ImportError as exc:
         raise ConfigError(f"training needs the 'train' extra (pip install 'powderbot[train]'): {exc}") from None
     command = "powderbot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -174,8 +174,8 @@ def _run_train(args: argparse.Namespace) -> int:
     run_dir = train(config, args.runs_dir, command)
     print(f"run directory: {run_dir}")
     if eval_episodes > 0:
-        from powderbot.models.training.export import export_run
-        from powderbot.models.training.generalisation import generalisation, held_out_worlds, text_table
+        from powderbot.controller.research.training.export import export_run
+        from powderbot.controller.research.training.generalisation import generalisation, held_out_worlds, text_table
 
         onnx = run_dir / "flip.onnx"
         export_run(run_dir, onnx)
@@ -188,8 +188,8 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def _run_held_out(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.training.generalisation import generalisation, held_out_worlds, text_table
     from powderbot.drivers.lab.materials import library_with
-    from powderbot.models.training.generalisation import generalisation, held_out_worlds, text_table
 
     randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
     episodes = count_option("--episodes", args.episodes, 1)
@@ -207,7 +207,7 @@ def _run_held_out(args: argparse.Namespace) -> int:
 
 def _run_export(args: argparse.Namespace) -> int:
     try:
-        from powderbot.models.training.export import export_run
+        from powderbot.controller.research.training.export import export_run
     except ImportError as exc:
         raise ConfigError(f"export needs the 'train' extra (pip install 'powderbot[train]'): {exc}") from None
     if not (args.run_dir / "model.zip").is_file():
@@ -218,10 +218,10 @@ def _run_export(args: argparse.Namespace) -> int:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.training.evaluate import evaluate
     from powderbot.drivers.lab.materials import library_with
     from powderbot.models.baseline_policy import ProportionalBaseline
     from powderbot.models.policy import FlipPolicy
-    from powderbot.models.training.evaluate import evaluate
 
     if args.episodes < 1 or args.target_mg <= 0:
         raise ConfigError("--episodes must be ≥ 1 and --target-mg > 0")

@@ -64,8 +64,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _setup(args: argparse.Namespace):  # noqa: ANN202
-    from powderbot.controller.experiments.grid import SWEEPS
     from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.research.experiments.grid import SWEEPS
     from powderbot.drivers.lab.materials import library_with
     from powderbot.models.scoopmodel.planner import ActionRanges
 
@@ -98,7 +98,7 @@ def _print(result: object, as_json: bool) -> None:
 
 
 def _run_data(args: argparse.Namespace) -> int:
-    from powderbot.models.training.scoopmodel.pipeline import make_data
+    from powderbot.controller.research.training.scoopmodel.pipeline import make_data
 
     ranges, materials = _setup(args)
     _print(make_data(list(materials.values()), args.per_material, args.seed, ranges, args.out), args.json)
@@ -112,8 +112,8 @@ def _run_train(args: argparse.Namespace) -> int:
     if importlib.util.find_spec("torch") is None:
         print("powderbot: error: scoopmodel train needs the `train` extra (pip install '.[train]')", file=sys.stderr)
         return 2
-    from powderbot.models.training.scoopmodel.pipeline import learning_curve, train_and_export
-    from powderbot.models.training.scoopmodel.train import TrainConfig
+    from powderbot.controller.research.training.scoopmodel.pipeline import learning_curve, train_and_export
+    from powderbot.controller.research.training.scoopmodel.train import TrainConfig
 
     _, materials = _setup(args)
     config = TrainConfig(epochs=args.epochs, seed=args.seed)
@@ -128,7 +128,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
-    from powderbot.models.training.scoopmodel.pipeline import evaluate_all
+    from powderbot.controller.research.training.scoopmodel.pipeline import evaluate_all
 
     _need_file(args.data, "--data", "data")
     _need_file(args.model, "--model", "train")
@@ -146,8 +146,8 @@ def _run_eval(args: argparse.Namespace) -> int:
 
 
 def _run_jobs(args: argparse.Namespace) -> int:
-    from powderbot.controller.experiments.scoop_planner_jobs import run_jobs
     from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.research.experiments.scoop_planner_jobs import run_jobs
     from powderbot.drivers.errors import ConfigError
 
     if args.seeds < 1:

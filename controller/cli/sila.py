@@ -53,7 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from powderbot.controller.integrations.sila_server import build_server
+    from powderbot.controller.service.integrations.sila_server import build_server
     from powderbot.drivers.lab.materials import library_with
 
     if (args.cert is None) != (args.key is None):

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from powderbot.controller.cli.arg_types import seed_int
-from powderbot.controller.experiments.dem.cli import register_dem_commands
+from powderbot.controller.research.experiments.dem.cli import register_dem_commands
 from powderbot.drivers.errors import ConfigError
 
 
@@ -60,8 +60,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _run_scoop(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from powderbot.controller.experiments.rig import SimScoopRig
     from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.research.experiments.rig import SimScoopRig
     from powderbot.drivers.clock import run_fast
     from powderbot.drivers.lab.materials import library_with
 
@@ -114,8 +114,8 @@ def _parse_actions(text: str) -> list[tuple[float, float]]:
 def _run_pour(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from powderbot.controller.experiments.rig import SimScoopRig
     from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.research.experiments.rig import SimScoopRig
     from powderbot.drivers.clock import run_fast
     from powderbot.drivers.lab.materials import library_with
     from powderbot.drivers.sim.physics import DispenseModel
@@ -160,8 +160,8 @@ def _run_pour(args: argparse.Namespace) -> int:
 
 
 def _run_grid(args: argparse.Namespace) -> int:
-    from powderbot.controller.experiments.grid import run_grid_search
     from powderbot.controller.lab.config import load_lab
+    from powderbot.controller.research.experiments.grid import run_grid_search
     from powderbot.drivers.lab.materials import library_with
 
     lab = load_lab(args.lab)

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     from powderbot.controller.lab.config import load_lab
     from powderbot.controller.lab.logs import configure_logging
-    from powderbot.controller.service.soak import run_soak, table
+    from powderbot.controller.research.soak import run_soak, table
     from powderbot.drivers.faults import parse_faults
     from powderbot.drivers.lab.materials import library_with
 

@@ -14,8 +14,8 @@ from powderbot.controller.results import Outcome
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.controller.events import Event, EventBus
     from powderbot.controller.results import JobRequest, JobResult
-    from powderbot.controller.service.events import Event, EventBus
     from powderbot.controller.service.store import JobStore
 
 
@@ -164,10 +164,10 @@ async def _weigh(
     import asyncio
 
     from powderbot.controller.controller import WeighingController
+    from powderbot.controller.events import EventBus
     from powderbot.controller.lab.devices import build_devices
     from powderbot.controller.policies import load_policy
     from powderbot.controller.scoop_memory import learned_start
-    from powderbot.controller.service.events import EventBus
     from powderbot.controller.service.job_run import power_on_failure, record_outcome
     from powderbot.controller.sessions.record import start_recording
     from powderbot.drivers.clock import LoopClock

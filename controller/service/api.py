@@ -28,11 +28,11 @@ import structlog
 from aiohttp import web
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from powderbot.controller.events import Event
 from powderbot.controller.modes import Mode
 from powderbot.controller.results import JobRejected, JobRequest, Outcome
 from powderbot.controller.service.batch import VIAL_STATUSES, BatchRequest, VialSpec
 from powderbot.controller.service.daemon import Conflict, Daemon, JobNotFound
-from powderbot.controller.service.events import Event
 from powderbot.controller.service.job_plot import plot_png
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import STATUSES, JobStore

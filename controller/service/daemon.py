@@ -27,13 +27,13 @@ from typing import Any, Protocol, TypeVar
 import structlog
 
 from powderbot.controller.controller import DispensePolicy, WeighingController, validate_request
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_planner import ScoopPlanner, build_scoop_planner, check_planner_setup
 from powderbot.controller.service.batch import BatchRequest, is_batch, rack_lab, validate_batch, vial_summaries
-from powderbot.controller.service.events import EventBus
 from powderbot.controller.service.job_run import BatchEnd, finish_batch, power_on_failure, record_outcome
 from powderbot.controller.service.recovery import interrupted_batch, interrupted_result
 from powderbot.controller.service.standby import StandbyCell

@@ -10,7 +10,7 @@ import io
 from collections.abc import Iterable
 from typing import Any
 
-from powderbot.controller.experiments.plots import DPI, pyplot
+from powderbot.controller.plots import DPI, pyplot
 
 
 def mass_trace(events: Iterable[dict[str, Any]]) -> list[tuple[float, float]]:

@@ -13,8 +13,8 @@ from typing import Any
 
 from transitions.core import EventData
 
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
-from powderbot.controller.service.events import EventBus
 from powderbot.statecharts.factory import build_machine
 
 

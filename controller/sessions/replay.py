@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 from powderbot.controller.controller import DispensePolicy, WeighingController
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.policies import SCRIPTED, ScriptedPolicy, load_policy
 from powderbot.controller.results import JobRequest, JobResult
-from powderbot.controller.service.events import EventBus
 from powderbot.controller.sessions.record import policy_file, sha256_of
 from powderbot.drivers.clock import FastForwardLoop, LoopClock, run_fast
 from powderbot.drivers.replay import codec

@@ -29,7 +29,7 @@ from powderbot.drivers.errors import (
     DeviceTimeout,
     SafetyViolation,
 )
-from powderbot.drivers.franka.kinematics import Fr3Kinematics, matrix_to_pose, pose_to_matrix, tool_transform
+from powderbot.drivers.kinematics import Fr3Kinematics, matrix_to_pose, pose_to_matrix, tool_transform
 from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ArmState, DynamicsFactor, ToolPose, Waypoint
 from powderbot.drivers.safety import check_path

@@ -179,7 +179,7 @@ class LabLayout(Strict):
 
 def location_problems(layout: LabLayout) -> list[str]:
     """What is wrong with the registered locations: outside the safe zone, or out of reach."""
-    from powderbot.drivers.franka.kinematics import READY_Q, Fr3Kinematics, tool_transform
+    from powderbot.drivers.kinematics import READY_Q, Fr3Kinematics, tool_transform
     from powderbot.drivers.settings import FrankyArmSettings
 
     zone = layout.safe_zone

@@ -10,7 +10,7 @@ import numpy as np
 
 from powderbot.drivers.clock import FastForwardLoop
 from powderbot.drivers.errors import DeviceNotConnected
-from powderbot.drivers.franka.kinematics import DQ_MAX_RAD_S, READY_Q, Fr3Kinematics
+from powderbot.drivers.kinematics import DQ_MAX_RAD_S, READY_Q, Fr3Kinematics
 from powderbot.drivers.lab.geometry import SafeZone
 from powderbot.drivers.protocols import ArmState, Clock, DynamicsFactor, ToolPose, Waypoint
 from powderbot.drivers.safety import PathViolation, check_path, zone_violation

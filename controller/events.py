@@ -1,0 +1,117 @@
+"""One place every controller event goes through: structlog, the job store, and live subscribers.
+
+Every transition, scoop attempt, fill sample, dispense step and scale reading is an event with the
+job id; the daemon's server-sent-events stream is just another subscriber.
+
+With a store, subscribers get an event only once it is in the store's file: a client never sees an
+event (or an event seq) that a killed daemon could forget, and a watcher that resumes after the
+last seq it saw misses nothing the restarted daemon numbers anew. While the store cannot write
+(a full disk) events go out at once, since memory is then their only record anyway.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import structlog
+
+log = structlog.get_logger("powderbot.events")
+
+
+class EventStore(Protocol):
+    """What the bus needs of a job store (the service's `JobStore`): numbered appends and word of
+    which are in the file. A protocol, so that the procedure's events do not import the service."""
+
+    failure: str | None
+    on_events_written: Callable[[int], None] | None
+
+    def append_event(self, job_id: str | None, kind: str, data: dict[str, Any]) -> int: ...
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str
+    job_id: str | None
+    data: dict[str, Any]
+    at: float = field(default_factory=time.time)
+    seq: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"seq": self.seq, "at": self.at, "kind": self.kind, "job_id": self.job_id, "data": self.data}
+
+
+class EventBus:
+    """Fan-out of controller events. Subscribers get bounded queues; a slow one loses old events."""
+
+    def __init__(self, store: EventStore | None = None, *, log_events: bool = True, queue_size: int = 1000) -> None:
+        self.store = store
+        self.log_events = log_events
+        self.queue_size = queue_size
+        self.job_id: str | None = None
+        self._subscribers: set[asyncio.Queue[Event]] = set()
+        self._seq = 0
+        self._unpublished: deque[Event] = deque()  # emitted, not yet in the store's file
+        self._durable_seq = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: int | None = None
+        if store is not None:
+            store.on_events_written = self._written
+
+    def emit(self, kind: str, **data: Any) -> Event:
+        if self._loop is None:
+            self._bind_loop()
+        seq = self._seq + 1
+        if self.store is not None:
+            seq = self.store.append_event(self.job_id, kind, data)
+        self._seq = seq
+        event = Event(kind, self.job_id, data, seq=seq)
+        if self.log_events:
+            log.info(kind, job_id=self.job_id, **data)
+        self._unpublished.append(event)
+        if self.store is None or self.store.failure is not None:
+            self._durable_seq = seq
+        self._publish_durable()
+        return event
+
+    def _bind_loop(self) -> None:
+        try:
+            self._loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return  # emitted outside a loop (a synchronous caller): events are published inline
+        self._loop_thread = threading.get_ident()
+
+    def _written(self, seq: int) -> None:
+        """The store's callback (its writer thread, or inline): events up to `seq` are in the file."""
+        if self._loop is None or threading.get_ident() == self._loop_thread:
+            self._mark_durable(seq)
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._mark_durable, seq)
+        except RuntimeError:
+            pass  # the loop is closed: no subscriber is left to tell
+
+    def _mark_durable(self, seq: int) -> None:
+        self._durable_seq = max(self._durable_seq, seq)
+        self._publish_durable()
+
+    def _publish_durable(self) -> None:
+        while self._unpublished and self._unpublished[0].seq <= self._durable_seq:
+            event = self._unpublished.popleft()
+            for queue in list(self._subscribers):
+                if queue.full():
+                    queue.get_nowait()
+                queue.put_nowait(event)
+
+    def subscribe(self) -> asyncio.Queue[Event]:
+        queue: asyncio.Queue[Event] = asyncio.Queue(self.queue_size)
+        self._subscribers.add(queue)
+        return queue
+
+    def unsubscribe(self, queue: asyncio.Queue[Event]) -> None:
+        self._subscribers.discard(queue)

@@ -1,0 +1,224 @@
+"""`powderbot sim dem sweep|calibrate`: the command-line face of the DEM pipeline.
+
+`register_dem_commands(subparsers)` adds a `dem` command to an argparse subparsers object (the
+main CLI wires it under `sim`); `main()` serves `launch.py` before that wiring exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from powderbot.controller.research.experiments.dem import CENTRE, DEPTHS_MM, LENGTHS_MM, PITCHES_DEG
+
+DEFAULT_DATA = Path("drivers/sim/dem_data")
+
+
+def fig3_settings() -> list[tuple[float, float, float]]:
+    """The one-factor grid of Section 3.2: pitch first, then depth, then length; centre once."""
+    out: list[tuple[float, float, float]] = []
+    for s in ([(p, CENTRE[1], CENTRE[2]) for p in PITCHES_DEG] + [(CENTRE[0], d, CENTRE[2]) for d in DEPTHS_MM]
+              + [(CENTRE[0], CENTRE[1], L) for L in LENGTHS_MM]):
+        if s not in out:
+            out.append(s)
+    return out
+
+
+def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None = None) -> list:
+    """Jobs ordered so that partial data is useful: factor by factor (pitch, depth, length), each
+    with all its seeds (the pitch trend needs them), setting by setting, all powders."""
+    from powderbot.controller.research.experiments.dem import calibrate, jobs
+
+    cal = calibrate.load_calibration(data_dir)
+    names = [n for n in cal if powders is None or n in powders]
+    geom = jobs.lab_geometry()
+    out = []
+    settings = fig3_settings()
+    groups = [settings[:5], settings[5:9], settings[9:]]  # pitch; depth (centre done); length
+    for group in groups:
+        for seed in seeds:
+            for pitch, depth, length in group:
+                for name in names:
+                    out.append(_scoop_job(jobs.ScoopSpec(name, pitch, depth, length, seed), cal[name], geom))
+    return out
+
+
+def export_csv(data_dir: Path) -> Path:
+    """scoop.csv: one row per scoop run (the JSONL keeps the episodes and the full DEM parameters)."""
+    import csv
+
+    from powderbot.controller.research.experiments.dem import sweep
+
+    out = data_dir / "scoop.csv"
+    cols = ["powder", "seed", "pitch_deg", "depth_mm", "length_mm", "ok", "scooped_mg", "scooped_spheres",
+            "carried_mg", "released_total_mg", "bed_bulk_density_g_cm3", "n_particles", "wall_s", "input_sha256"]
+    with out.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for r in sweep.read_records(data_dir / "scoop.jsonl"):
+            res: dict[str, Any] = r.get("result") or {}  # type: ignore[assignment]
+            s: dict[str, Any] = r["settings"]  # type: ignore[assignment]
+            acts = res.get("actions") or []
+            released = round(sum(a["released_mg"] for a in acts), 3) if acts else ""
+            w.writerow([r["powder"], r["seed"], s["pitch_deg"], s["depth_mm"], s["length_mm"], r["ok"],
+                        res.get("scooped_mg", ""), res.get("scooped_spheres", ""), res.get("carried_mg", ""),
+                        released, res.get("bed_bulk_density_g_cm3", ""),
+                        res.get("n_particles", ""), r["wall_s"], r["input_sha256"]])
+    return out
+
+
+def _scoop_job(spec: Any, p: Any, geom: Any) -> Any:
+    from powderbot.controller.research.experiments.dem import jobs, sweep
+
+    def build() -> Any:
+        files, meta = jobs.build_scoop(spec, p, geom)
+        return files, lambda d: jobs.reduce_scoop(d, meta)
+
+    settings = {"pitch_deg": spec.pitch_deg, "depth_mm": spec.depth_mm, "length_mm": spec.length_mm,
+                "v_max_m_s": jobs.V_MAX_M_S,
+                "episode_actions": [a.__dict__ for a in jobs.episode_actions(spec.key())] if spec.episode else []}
+    return sweep.Job(spec.key(), "scoop", spec.powder, spec.seed, p, settings, build)
+
+
+RESOLUTION_SCALES = (0.7, 0.5)  # sphere radius relative to the calibrated 0.7–0.9 mm
+
+
+def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0) -> list:
+    """The centre scoop (θ 40°, D 15, L 25 mm) with every sphere radius scaled, no episode.
+
+    Why: at the calibrated size a 5.5 mm-wide bowl holds three spheres across, so the scooped mass
+    may be an artefact of the coarse-graining. Rerunning one setting with finer spheres shows whether
+    the DEM's level converges, and so which of its numbers the reduced-order model may adopt. The
+    friction knobs are kept (rolling friction sets the heap angle nearly independent of size); SJKR
+    cohesion does not transfer across sizes, so only cohesionless powders are meaningful here.
+    """
+    from dataclasses import replace
+
+    from powderbot.controller.research.experiments.dem import calibrate, jobs
+
+    cal = calibrate.load_calibration(data_dir)
+    geom = jobs.lab_geometry()
+    out = []
+    for name in powders:
+        if name not in cal:
+            raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
+                             f"(calibrated: {', '.join(sorted(cal))})")
+        for scale in scales:
+            p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
+            spec = jobs.ScoopSpec(name, *CENTRE, seed, episode=False)
+            job = _scoop_job(spec, p, geom)
+            job.key = f"{spec.key()}|r{scale:g}"
+            job.settings["radius_scale"] = scale
+            out.append(job)
+    return out
+
+
+def _cmd_resolution(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.experiments.dem import sweep
+
+    data = Path(args.data)
+    jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"])
+    for rec in sweep.run_sweep(jobs_, data / "resolution.jsonl", workers=args.workers, timeout_s=args.timeout):
+        res: dict[str, Any] = rec.get("result") or {}  # type: ignore[assignment]
+        print(f"{rec['key']}: ok={rec['ok']} scooped {res.get('scooped_mg')} mg in {res.get('scooped_spheres')} "
+              f"spheres, bed {res.get('bed_bulk_density_g_cm3')} g/cm³, {rec['wall_s']} s {rec.get('error') or ''}")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.experiments.dem import calibrate
+
+    result = calibrate.calibrate(Path(args.data), workers=args.workers, timeout_s=args.timeout)
+    for name, e in result.items():
+        print(f"{name:10s} angle {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}°; "
+              f"bulk {e['target_bulk_density_g_cm3']} -> {e.get('achieved_bed_bulk_density_g_cm3')} g/cm³; "
+              f"mu_r {e['rolling_friction']}, cohesion {e['dem']['cohesion_j_m3']} J/m³")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.experiments.dem import sweep
+
+    data = Path(args.data)
+    seeds = tuple(range(args.seeds))
+    job_list = scoop_jobs(data, seeds, args.powder or None)
+    committer = None
+    if args.commit_every > 0:
+        repo = Path(args.repo).resolve()
+        committer = sweep.GitCommitter(repo, [str(data)], args.commit_every,
+                                       "DEM sweep: scoop/tilt-shake records as they arrive (issue 14)")
+
+    def on_record(rec: dict[str, object]) -> None:
+        if committer is not None:
+            export_csv(data)
+            committer.maybe()
+
+    sweep.run_sweep(job_list, data / "scoop.jsonl", workers=args.workers, timeout_s=args.timeout,
+                    on_record=on_record)
+    export_csv(data)
+    if committer:
+        committer.maybe(force=True)
+    return 0
+
+
+def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Add `dem calibrate` and `dem sweep` (resumable; skips runs already in the data files)."""
+    dem = subparsers.add_parser("dem", help="offline LIGGGHTS DEM: calibration and scoop/tilt-shake sweep")
+    sub = dem.add_subparsers(dest="dem_command", required=True)
+    for name, fn, helptext in (("calibrate", _cmd_calibrate, "heap-test calibration per powder"),
+                               ("sweep", _cmd_sweep, "Fig. 3 one-factor scoop grid + tilt/shake episodes")):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
+        p.add_argument("--workers", type=int, default=2, help="concurrent liggghts ranks (at most 2)")
+        p.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
+        p.set_defaults(func=fn)
+        if name == "sweep":
+            p.add_argument("--seeds", type=int, default=2, help="bed packings per setting")
+            p.add_argument("--powder", action="append", help="only these powders (repeatable)")
+            p.add_argument("--commit-every", type=float, default=0.0,
+                           help="git-commit the data folder every N seconds (0 = never)")
+            p.add_argument("--repo", default=".", help="repository to commit in")
+    res = sub.add_parser("resolution", help="the centre scoop with finer spheres: does the DEM's mass converge?")
+    res.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
+    res.add_argument("--workers", type=int, default=1, help="concurrent liggghts ranks (at most 2)")
+    res.add_argument("--timeout", type=float, default=5400.0, help="seconds per run")
+    res.add_argument("--scale", type=float, action="append", help="radius scale (repeatable; default 0.7, 0.5)")
+    res.add_argument("--powder", action="append", help="powders (repeatable; default SiO2, the cohesionless one)")
+    res.set_defaults(func=_cmd_resolution)
+    compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
+    compare.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the records")
+    compare.set_defaults(func=_cmd_compare)
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.experiments.dem import compare
+
+    rows = compare.residuals(Path(args.data) / "scoop.csv")
+    print(compare.factor_markdown(compare.by_factor(rows)))
+    print(compare.markdown(rows))
+    print(compare.release_markdown(compare.release_residuals(Path(args.data) / "scoop.jsonl")), end="")
+    return 0
+
+
+def _stop_on_signal() -> None:
+    """SIGTERM/SIGINT: kill our own LIGGGHTS ranks before exiting (worker threads cannot)."""
+    import os
+    import signal
+
+    from powderbot.controller.research.experiments.dem import runner
+
+    def handler(signum: int, frame: object) -> None:
+        runner.stop_all()
+        os._exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def main(argv: list[str] | None = None) -> int:
+    _stop_on_signal()
+    parser = argparse.ArgumentParser(prog="powderbot-dem")
+    register_dem_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["dem", *(argv if argv is not None else __import__("sys").argv[1:])])
+    return int(args.func(args))

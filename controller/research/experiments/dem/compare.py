@@ -1,0 +1,239 @@
+"""DEM scoop records against the reduced-order scoop model: the residual tables of docs/simulation.md.
+
+Two of the model's constants are fitted to these records (`physics.PITCH_SHEDDING_*` on every
+powder's pitch grid, `physics.CARRY_FACTOR` on SiO₂ alone); the tables show what is left, per
+powder and setting and per powder and factor, so a reader can see where the model and the DEM part.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from powderbot.controller.research.experiments.dem import CENTRE
+from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.sim import physics
+
+SCOOP_START_ABOVE_SURFACE_MM = 3.0  # point A of eqn (1) sits 3 mm above the bed (as in the sim lab)
+
+
+@dataclass(frozen=True)
+class Residual:
+    powder: str
+    pitch_deg: float
+    depth_mm: float
+    length_mm: float
+    runs: int
+    dem_mg: float  # mean over the bed packings (seeds)
+    dem_sd_mg: float
+    model_mg: float  # the reduced-order model's mean scooped mass for the same stroke
+
+    @property
+    def residual_mg(self) -> float:
+        return self.model_mg - self.dem_mg
+
+
+def stroke_for(depth_mm: float, length_mm: float, pitch_deg: float) -> physics.StrokeGeometry:
+    """The eqn (1) stroke relative to the surface: it dips D − 3 mm under it along a chord L·√(1 − 3/D)."""
+    penetration = depth_mm - SCOOP_START_ABOVE_SURFACE_MM
+    chord = length_mm * math.sqrt(max(0.0, 1.0 - SCOOP_START_ABOVE_SURFACE_MM / depth_mm))
+    return physics.StrokeGeometry(pitch_deg, penetration, chord)
+
+
+def model_mass_mg(powder: str, pitch_deg: float, depth_mm: float, length_mm: float) -> float:
+    material = builtin_library().get(powder)
+    volume = physics.expected_scoop_volume_mm3(material, stroke_for(depth_mm, length_mm, pitch_deg))
+    return volume * physics.PACKING_MEAN * material.density_mg_per_mm3
+
+
+def residuals(scoop_csv: Path) -> list[Residual]:
+    """One row per (powder, θ, D, L) with at least one successful DEM run."""
+    groups: dict[tuple[str, float, float, float], list[float]] = {}
+    with scoop_csv.open() as fh:
+        for row in csv.DictReader(fh):
+            if row["ok"] != "True":
+                continue
+            key = (row["powder"], float(row["pitch_deg"]), float(row["depth_mm"]), float(row["length_mm"]))
+            groups.setdefault(key, []).append(float(row["scooped_mg"]))
+    out = []
+    for (powder, pitch, depth, length), masses in sorted(groups.items()):
+        sd = statistics.stdev(masses) if len(masses) > 1 else float("nan")
+        out.append(
+            Residual(powder, pitch, depth, length, len(masses), statistics.fmean(masses), sd,
+                     model_mass_mg(powder, pitch, depth, length))
+        )
+    return out
+
+
+def pitch_grid(rows: list[Residual], powder: str) -> list[Residual]:
+    """The powder's pitch factor (D = 15, L = 25 mm), the one every seed of the sweep has covered."""
+    return [r for r in rows if r.powder == powder and _on_factor(r, "pitch")]
+
+
+def fit_pitch_shedding(rows: list[Residual]) -> tuple[float, float]:
+    """(σ at AoR 0, drop per degree of AoR) of `physics.pitch_shedding_per_deg`: per powder, the DEM's
+    least-squares loss per degree above 20° relative to its 20° intercept; then a line over AoR."""
+    lib = builtin_library()
+    aors, rel = [], []
+    for powder in sorted({r.powder for r in rows}):
+        grid = pitch_grid(rows, powder)
+        if len({r.pitch_deg for r in grid}) < 2:
+            continue
+        xs, ys = [r.pitch_deg - physics.PITCH_SHEDDING_FROM_DEG for r in grid], [r.dem_mg for r in grid]
+        slope = _slope(xs, ys)
+        intercept = statistics.fmean(ys) - slope * statistics.fmean(xs)
+        aors.append(lib.get(powder).angle_of_repose_deg)
+        rel.append(-slope / intercept)
+    drop = -_slope(aors, rel)
+    return statistics.fmean(rel) + drop * statistics.fmean(aors), drop
+
+
+def fit_carry_factor(rows: list[Residual], powder: str = "SiO2") -> float:
+    """`physics.CARRY_FACTOR`: the least-squares scale of the model's pitch grid onto the DEM's, for
+    the powder whose DEM mass is size-converged (SiO₂; `powderbot sim dem resolution`)."""
+    grid = pitch_grid(rows, powder)
+    unit = [r.model_mg / physics.CARRY_FACTOR for r in grid]
+    return sum(u * r.dem_mg for u, r in zip(unit, grid, strict=True)) / sum(u * u for u in unit)
+
+
+FACTORS = ("pitch", "depth", "length")
+
+
+@dataclass(frozen=True)
+class FactorSummary:
+    """One powder along one factor of the one-factor grid (the centre belongs to every factor)."""
+
+    powder: str
+    factor: str
+    settings: int
+    mean_residual_pct: float  # mean of (model − DEM) / DEM
+    max_abs_residual_pct: float
+    dem_slope: float  # least-squares mg per unit of the factor (° or mm); nan with fewer than 2 levels
+    model_slope: float
+
+
+def _level(r: Residual, factor: str) -> float:
+    return {"pitch": r.pitch_deg, "depth": r.depth_mm, "length": r.length_mm}[factor]
+
+
+def _on_factor(r: Residual, factor: str) -> bool:
+    others = [(v, c) for f, v, c in zip(FACTORS, (r.pitch_deg, r.depth_mm, r.length_mm), CENTRE, strict=True)
+              if f != factor]
+    return all(abs(v - c) < 1e-9 for v, c in others)
+
+
+def _slope(xs: list[float], ys: list[float]) -> float:
+    if len(set(xs)) < 2:
+        return float("nan")
+    mx, my = statistics.fmean(xs), statistics.fmean(ys)
+    return sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
+
+
+def by_factor(rows: list[Residual]) -> list[FactorSummary]:
+    """Per powder and factor: the residual in % of the DEM mass and both slopes along the factor."""
+    out = []
+    for powder in sorted({r.powder for r in rows}):
+        for factor in FACTORS:
+            sel = [r for r in rows if r.powder == powder and _on_factor(r, factor)]
+            if not sel:
+                continue
+            pct = [100.0 * r.residual_mg / r.dem_mg for r in sel]
+            xs = [_level(r, factor) for r in sel]
+            out.append(FactorSummary(powder, factor, len(sel), statistics.fmean(pct), max(abs(v) for v in pct),
+                                     _slope(xs, [r.dem_mg for r in sel]), _slope(xs, [r.model_mg for r in sel])))
+    return out
+
+
+def _slope_text(v: float, factor: str) -> str:
+    return "–" if math.isnan(v) else f"{v:+.2f} {'mg/°' if factor == 'pitch' else 'mg/mm'}"
+
+
+def factor_markdown(rows: list[FactorSummary]) -> str:
+    lines = [
+        "| powder | factor | settings | mean (model − DEM)/DEM | max abs | DEM slope | model slope |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r.powder} | {r.factor} | {r.settings} | {r.mean_residual_pct:+.0f} % "
+                     f"| {r.max_abs_residual_pct:.0f} % | {_slope_text(r.dem_slope, r.factor)} "
+                     f"| {_slope_text(r.model_slope, r.factor)} |")
+    return "\n".join(lines) + "\n"
+
+
+def markdown(rows: list[Residual]) -> str:
+    lines = [
+        "| powder | θ (°) | D (mm) | L (mm) | DEM runs | DEM mg (mean ± sd) | model mg | model − DEM |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        sd = "" if math.isnan(r.dem_sd_mg) else f" ± {r.dem_sd_mg:.0f}"
+        lines.append(
+            f"| {r.powder} | {r.pitch_deg:g} | {r.depth_mm:g} | {r.length_mm:g} | {r.runs} | {r.dem_mg:.0f}{sd} "
+            f"| {r.model_mg:.1f} | {r.residual_mg:+.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+EPISODE_VELOCITY = 0.25  # the DEM's tilt/shake speeds are the authors' default profile's (templates.DispenseSetup)
+
+
+@dataclass(frozen=True)
+class ReleaseResidual:
+    """One powder's tilt/shake episodes: the share of the scooped load released, DEM against model."""
+
+    powder: str
+    episodes: int
+    load_mg: float  # mean scooped mass the episodes started from
+    final_pitch_deg: float
+    dem_released_pct: float
+    model_released_pct: float
+
+
+def model_release_mg(powder: str, load_mg: float, actions: list[dict[str, float]], seeds: int = 20) -> float:
+    """Mean mass the reduced-order dispensing model releases for the DEM's own action sequence,
+    starting from the DEM's scooped mass at the episode's start pitch (10°)."""
+    material = builtin_library().get(powder)
+    out = []
+    for seed in range(seeds):
+        model = physics.DispenseModel(material, physics.SpoonLoad(load_mg / material.density_mg_per_mm3), 10.0,
+                                      np.random.default_rng(seed))
+        v = EPISODE_VELOCITY
+        out.append(sum(model.tilt_to(a["pitch_deg"], v) + model.shake(a["shake_mm"], v) for a in actions))
+    return statistics.fmean(out)
+
+
+def release_residuals(scoop_jsonl: Path) -> list[ReleaseResidual]:
+    """Per powder, over every successful scoop run that carried a tilt/shake episode."""
+    per: dict[str, list[tuple[float, float, float, float]]] = {}
+    for line in scoop_jsonl.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        res = rec.get("result") or {}
+        acts = res.get("actions") or []
+        if not rec.get("ok") or not acts or not res.get("scooped_mg"):
+            continue
+        load = float(res["scooped_mg"])
+        dem = sum(float(a["released_mg"]) for a in acts)
+        model = model_release_mg(rec["powder"], load, acts)
+        row = (load, 100.0 * dem / load, 100.0 * model / load, float(acts[-1]["pitch_deg"]))
+        per.setdefault(rec["powder"], []).append(row)
+    return [ReleaseResidual(p, len(v), statistics.fmean(x[0] for x in v), statistics.fmean(x[3] for x in v),
+                            statistics.fmean(x[1] for x in v), statistics.fmean(x[2] for x in v))
+            for p, v in sorted(per.items())]
+
+
+def release_markdown(rows: list[ReleaseResidual]) -> str:
+    lines = ["| powder | episodes | load mg | final pitch | DEM released | model released |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.powder} | {r.episodes} | {r.load_mg:.0f} | {r.final_pitch_deg:.0f}° "
+                     f"| {r.dem_released_pct:.0f} % | {r.model_released_pct:.0f} % |")
+    return "\n".join(lines) + "\n"
