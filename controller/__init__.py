@@ -1,2 +1,2 @@
-"""Orchestration: the controller object the statechart drives, the scoop and dispense loops,
-the fill sampler, motions, configuration, the job store, the daemon and the CLI."""
+"""The procedure (the controller object the statechart drives, the scoop and dispense loops, the fill
+sampler, motions, configuration, events) and, above it, sessions, the service, research and the CLI."""
