@@ -20,6 +20,7 @@ demo: venv
 
 test: venv
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/mypy $(addprefix -p powderbot.,$(ROOMS))
 	$(BIN)/python -m pytest -q
 

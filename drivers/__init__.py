@@ -6,5 +6,5 @@ recording and replay), `lab/` (the lab's physical layout and powders as plain re
 pure functions (bytes in, typed values out), tested with vectors from the manuals.
 
 drivers/ imports nothing from `powderbot.models`, `powderbot.statecharts` or `powderbot.controller`
-(tests/test_layering.py enforces it).
+(the `rooms` import contract in pyproject.toml enforces it).
 """
