@@ -349,7 +349,13 @@ class WeighingController:
         batch: list[JobRequest] = event.kwargs.get("batch") or [request]
         self._queue, self._done, self._spoon = list(batch[1:]), [], _Spoon()
         self.events.job_id = request.id
-        self._emit("job_started", material=request.material, target_mg=request.target_mg, mode=mode.value)
+        self._emit(
+            "job_started",
+            material=request.material,
+            target_mg=request.target_mg,
+            tolerance_mg=tolerance,
+            mode=mode.value,
+        )
 
     async def raise_aggression(self, event: EventData) -> None:
         self._adjust()
@@ -800,7 +806,13 @@ class WeighingController:
         )
         self._start_goal(self.job)
         self.events.job_id = request.id
-        self._emit("job_started", material=request.material, target_mg=request.target_mg, vial=previous.vial + 1)
+        self._emit(
+            "job_started",
+            material=request.material,
+            target_mg=request.target_mg,
+            tolerance_mg=result.tolerance_mg,
+            vial=previous.vial + 1,
+        )
 
     async def do_unload(self, event: EventData) -> None:
         """Stage 6: spatula and container back to their holders, robot home."""

@@ -610,7 +610,10 @@ async def test_the_dispense_loop_stops_within_the_error_threshold_and_on_an_over
 async def test_a_finished_job_emits_its_result_then_complete(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
     result = await cell.run(JobRequest("sugar", 15.0, id="jobx"))
-    assert cell.bus.of("job_started") == [{"material": "sugar", "target_mg": 15.0, "mode": "adaptive-dual"}]
+    assert cell.bus.of("job_started") == [
+        {"material": "sugar", "target_mg": 15.0, "tolerance_mg": result.tolerance_mg, "mode": "adaptive-dual"}
+    ]
+    assert result.tolerance_mg == LAB.dispense.tolerance_mg  # the lab's, the request giving none
     assert cell.bus.of("job_result") == [
         {
             "outcome": "ok",
@@ -1041,8 +1044,8 @@ async def test_a_batch_doses_each_vial_in_rack_order_with_one_scoop_and_one_trip
     assert cell.bench.grips == 3  # container, tool, container back: once each
     assert [e["vial"] for e in cell.bus.of("job_result")] == [0, 1, 2]
     assert cell.bus.of("job_started")[1:] == [
-        {"material": "sugar", "target_mg": 10.0, "vial": 1},
-        {"material": "sugar", "target_mg": 10.0, "vial": 2},
+        {"material": "sugar", "target_mg": 10.0, "tolerance_mg": LAB.dispense.tolerance_mg, "vial": 1},
+        {"material": "sugar", "target_mg": 10.0, "tolerance_mg": LAB.dispense.tolerance_mg, "vial": 2},
     ]
     assert [e.job_id for e in cell.bus.log if e.kind == "job_result"] == ["v0", "v1", "v2"]
     tares = [c for c in cell.bench.calls if c[0] == "scale.tare"]
