@@ -4,6 +4,7 @@ decision, or a damaged session, fails with a message that says where."""
 from __future__ import annotations
 
 import asyncio
+import importlib
 import json
 import shutil
 from pathlib import Path
@@ -31,6 +32,7 @@ from powderbot.drivers.protocols import ArmState, Frame, GripperObject, GripperS
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import first_difference
 from powderbot.drivers.replay.frames import FrameReader, FrameWriter
+from powderbot.drivers.replay.kinds import DEVICE_KINDS, UNREGISTERED, known_kind
 from powderbot.drivers.replay.recorder import wrap_for_recording
 from powderbot.drivers.replay.replay import ReplayDivergence
 from powderbot.drivers.replay.session import Session, SessionError
@@ -254,6 +256,29 @@ def test_unfinished_or_foreign_manifest_is_refused(tmp_path: Path) -> None:
         Session.load(folder)
 
 
+def test_device_kinds_come_from_the_registry(tmp_path: Path) -> None:
+    folder = copy_session("sugar_ok", tmp_path)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    legacy = json.loads(json.dumps(manifest))  # before the registry a manifest named the driver class
+    legacy["devices"]["arm"] = {"name": "sim arm", "driver": "powderbot.drivers.sim.arm.SimArm"}
+    (folder / "manifest.json").write_text(json.dumps(legacy))
+    assert Session.load(folder).device_names["arm"] == "sim arm"
+    for role, entry in [("arm", {"kind": "laser-arm"}), ("camera", {"driver": "os.system"})]:
+        bad = json.loads(json.dumps(manifest))
+        bad["devices"][role] = {"name": "x", **entry}
+        (folder / "manifest.json").write_text(json.dumps(bad))
+        with pytest.raises(SessionError, match=f"unknown {role} kind .*known: .*sim-arm"):
+            Session.load(folder)
+    assert known_kind("scale", UNREGISTERED) == UNREGISTERED  # a driver of the user's own still replays
+
+
+def test_every_registered_kind_names_a_driver_class() -> None:
+    for kind, path in DEVICE_KINDS.items():
+        module, _, name = path.rpartition(".")
+        cls = getattr(importlib.import_module(module), name)
+        assert isinstance(cls, type) and known_kind("arm", path) == kind
+
+
 def test_tampered_embedded_policy_is_refused(tmp_path: Path) -> None:
     folder = copy_session("scale_fault", tmp_path)
     with (folder / "policy.onnx").open("ab") as f:
@@ -305,6 +330,9 @@ async def test_recording_writes_one_record_per_call_with_clock_times(tmp_path: P
     assert manifest["complete"] and manifest["calls"] == len(lines)
     assert manifest["material"]["name"] == "NaCl" and manifest["target_mg"] == 20.0
     assert {"numpy", "onnxruntime", "pyrealsense2"} <= manifest["libraries"].keys()
+    kinds = {role: device["kind"] for role, device in manifest["devices"].items()}
+    assert kinds["arm"] == "sim-arm" and kinds["scale"] == "plausible-scale"  # the plausibility guard wraps it
+    assert set(kinds.values()) <= DEVICE_KINDS.keys()
 
 
 async def test_recording_refuses_a_folder_that_holds_a_session(tmp_path: Path) -> None:
@@ -345,7 +373,7 @@ def test_codec_round_trips_protocol_values() -> None:
         assert codec.decode(json.loads(text)) == value
 
 
-def test_codec_rebuilds_recorded_errors_with_their_type_and_message() -> None:
+def test_codec_rebuilds_recorded_errors_with_their_type_and_message(monkeypatch: pytest.MonkeyPatch) -> None:
     timeout = DeviceTimeout("sim scale", "no reply to print within 2.0 s")
     again = codec.decode_error(codec.encode_error(timeout))
     assert type(again) is DeviceTimeout and str(again) == str(timeout) and again.device == "sim scale"
@@ -353,6 +381,14 @@ def test_codec_rebuilds_recorded_errors_with_their_type_and_message() -> None:
     assert type(codec.decode_error(codec.encode_error(violation))) is PathViolation
     foreign = codec.decode_error({"type": "Boom", "module": "elsewhere", "message": "x", "device": "cam"})
     assert type(foreign) is DeviceError and "Boom" in str(foreign)
+    imported: list[str] = []
+    real_import = importlib.import_module
+    monkeypatch.setattr(importlib, "import_module", lambda name: imported.append(name) or real_import(name))
+    unlisted = "powderbot.controller.research.soak"  # a real module, but not one errors come from
+    rebuilt = codec.decode_error({"type": "SoakFailed", "module": unlisted, "message": "x", "device": "scale"})
+    assert type(rebuilt) is DeviceError and unlisted not in imported  # named, never imported
+    codec.decode_error(codec.encode_error(timeout))
+    assert imported == ["powderbot.drivers.errors"]  # a registered error module is
 
 
 def test_frames_keep_only_regions_and_rebuild_full_size(tmp_path: Path) -> None:

@@ -10,8 +10,6 @@ session's frame store (`{"type": "Frame", "frame": k, …}`), never as pixels. F
 from __future__ import annotations
 
 import base64
-import builtins
-import importlib
 import math
 from collections.abc import Callable
 from dataclasses import fields, is_dataclass
@@ -32,6 +30,7 @@ from powderbot.drivers.protocols import (
     ToolPose,
     Waypoint,
 )
+from powderbot.drivers.replay.kinds import error_class
 
 JSON = Any  # a value json.dumps accepts
 
@@ -155,10 +154,11 @@ def encode_error(exc: BaseException) -> dict[str, JSON]:
 def decode_error(data: dict[str, JSON]) -> BaseException:
     """An exception of the recorded type whose `str()` is the recorded message.
 
-    Only powderbot's own classes and builtins are rebuilt; anything else comes back as a
-    `DeviceError` with the original type name in its message, so a session never imports code.
+    Only the classes `kinds.error_class` knows are rebuilt (builtins, asyncio's, the drivers'
+    errors); anything else comes back as a `DeviceError` with the original type name in its
+    message, so a session never imports code.
     """
-    cls = _error_class(str(data.get("module", "")), str(data.get("type", "")))
+    cls = error_class(str(data.get("module", "")), str(data.get("type", "")))
     message = str(data.get("message", ""))
     if cls is None:
         device = str(data.get("device", "replay"))
@@ -169,17 +169,3 @@ def decode_error(data: dict[str, JSON]) -> BaseException:
         exc.device = str(data.get("device", ""))
         exc.detail = str(data.get("detail", message))
     return exc
-
-
-def _error_class(module: str, name: str) -> type[BaseException] | None:
-    if module == "builtins" or module.startswith("asyncio"):
-        source: Any = builtins if module == "builtins" else importlib.import_module("asyncio")
-    elif module.startswith("powderbot."):
-        try:
-            source = importlib.import_module(module)
-        except ImportError:
-            return None
-    else:
-        return None
-    cls = getattr(source, name, None)
-    return cls if isinstance(cls, type) and issubclass(cls, BaseException) else None

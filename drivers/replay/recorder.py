@@ -25,6 +25,7 @@ from powderbot.drivers.devices import Devices
 from powderbot.drivers.protocols import Clock, Frame
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.frames import FrameFormat, FrameWriter, Region
+from powderbot.drivers.replay.kinds import kind_of
 from powderbot.drivers.replay.session import RESULT, CallRecord, SessionWriter
 from powderbot.drivers.replay.surface import ArmCalls, CameraCalls, GripperCalls, MicrophoneCalls, ScaleCalls
 
@@ -174,7 +175,7 @@ def environment(devices: Devices) -> dict[str, Any]:
         "platform": platform.platform(),
         "libraries": {name: _version(name) for name in LIBRARIES},
         "devices": {
-            role: {"name": device.name, "driver": f"{type(device).__module__}.{type(device).__qualname__}"}
+            role: {"name": device.name, "kind": kind_of(device)}
             | ({"readability_mg": devices.scale.readability_mg} if role == "scale" else {})
             for role, device in zip(("arm", "gripper", "scale", "camera"), devices.all(), strict=True)
         }
@@ -191,8 +192,7 @@ def _microphone_entry(devices: Devices) -> dict[str, Any]:
     mic = devices.microphone
     if mic is None:
         return {}
-    driver = f"{type(mic).__module__}.{type(mic).__qualname__}"
-    return {"microphone": {"name": mic.name, "driver": driver, "sample_rate_hz": mic.sample_rate_hz}}
+    return {"microphone": {"name": mic.name, "kind": kind_of(mic), "sample_rate_hz": mic.sample_rate_hz}}
 
 
 def _on_simulated_time() -> bool:

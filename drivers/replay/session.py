@@ -20,6 +20,7 @@ from typing import IO, Any
 
 from powderbot.drivers.errors import PowderbotError
 from powderbot.drivers.replay.frames import FrameReader, FrameStoreError
+from powderbot.drivers.replay.kinds import UNREGISTERED, UnknownKind, known_kind
 
 FORMAT = "powderbot-session"
 FORMAT_VERSION = 1
@@ -169,7 +170,22 @@ def _read_manifest(path: Path) -> dict[str, Any]:
     for key in ("lab", "request"):
         if not isinstance(manifest.get(key), dict):
             raise SessionError(f"{path}: missing the {key!r} object")
+    _check_device_kinds(path, manifest.get("devices", {}))
     return manifest
+
+
+def _check_device_kinds(path: Path, devices: Any) -> None:
+    """Each device's kind must be a registered one (`kinds.DEVICE_KINDS`); none is imported."""
+    if not isinstance(devices, dict):
+        raise SessionError(f"{path}: 'devices' must be an object of roles")
+    for role, entry in devices.items():
+        if not isinstance(entry, dict):
+            raise SessionError(f"{path}: devices.{role} must be an object")
+        name = entry.get("kind", entry.get("driver", UNREGISTERED))  # "driver": a class path, before kinds
+        try:
+            known_kind(str(role), str(name))
+        except UnknownKind as exc:
+            raise SessionError(f"{path}: {exc}") from None
 
 
 def _read_calls(path: Path) -> list[CallRecord]:
