@@ -6,31 +6,17 @@ moved while the cell was held" something the job store (and a test) can check.
 
 from __future__ import annotations
 
-from typing import Any
-
 from powderbot.controller.events import EventBus
+from powderbot.drivers.forwarding import ForwardingArm
 from powderbot.drivers.protocols import Arm, ArmState, DynamicsFactor, Waypoint
 
 
-class AuditedArm:
+class AuditedArm(ForwardingArm):
     """An `Arm` that emits `arm_motion` on the bus before each path or shake it passes on."""
 
     def __init__(self, arm: Arm, events: EventBus) -> None:
-        self._arm = arm
+        super().__init__(arm)
         self._events = events
-        self.name = arm.name
-
-    def __getattr__(self, name: str) -> Any:  # driver extras (the sim arm's path_log, …)
-        return getattr(self._arm, name)
-
-    async def connect(self) -> None:
-        await self._arm.connect()
-
-    async def close(self) -> None:
-        await self._arm.close()
-
-    async def state(self) -> ArmState:
-        return await self._arm.state()
 
     async def move_path(
         self, waypoints: list[Waypoint], dynamics: DynamicsFactor, stiffness: tuple[float, ...] | None = None
@@ -43,14 +29,8 @@ class AuditedArm:
             to_m=None if end is None else [round(v, 4) for v in end.position()],
             pitch_deg=None if end is None else round(end.pitch_deg, 2),
         )
-        return await self._arm.move_path(waypoints, dynamics, stiffness)
+        return await self.inner.move_path(waypoints, dynamics, stiffness)
 
     async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
         self._events.emit("arm_motion", motion="shake", amplitude_mm=round(amplitude_m * 1000.0, 3), cycles=cycles)
-        return await self._arm.shake(amplitude_m, dynamics, cycles)
-
-    async def stop(self) -> None:
-        await self._arm.stop()
-
-    async def recover(self) -> None:
-        await self._arm.recover()
+        return await self.inner.shake(amplitude_m, dynamics, cycles)

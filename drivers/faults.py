@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import ConfigError, DeviceFault, DeviceTimeout, ProtocolError, format_validation_error
+from powderbot.drivers.forwarding import ForwardingArm, ForwardingCamera, ForwardingGripper, ForwardingScale
 from powderbot.drivers.protocols import (
     Arm,
     ArmState,
@@ -143,25 +144,14 @@ class _Dice:
         return hit
 
 
-class FaultyScale:
+class FaultyScale(ForwardingScale):
     """A `Scale` that goes silent, garbles, reads NaN, never settles or glitches at the chosen rates."""
 
     def __init__(self, scale: Scale, clock: Clock, dice: _Dice) -> None:
-        self._scale = scale
+        super().__init__(scale)
         self._clock = clock
         self._dice = dice
-        self.name = scale.name
-        self.readability_mg = scale.readability_mg
         self.silent = False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._scale, name)
-
-    async def connect(self) -> None:
-        await self._scale.connect()
-
-    async def close(self) -> None:
-        await self._scale.close()
 
     async def _before(self, what: str, timeout_s: float) -> None:
         if self.silent or self._dice.roll("scale_silent"):
@@ -180,40 +170,30 @@ class FaultyScale:
 
     async def read(self) -> ScaleReading:
         await self._before("print", 2.0)
-        return self._after(await self._scale.read())
+        return self._after(await self.inner.read())
 
     async def read_stable(self, timeout_s: float = 10.0) -> ScaleReading:
         await self._before("stable print", 2.0)
         if self._dice.roll("scale_unsettled"):
             await self._clock.sleep(timeout_s)
             raise DeviceTimeout(self.name, f"no stable reading within {timeout_s:.1f} s (injected: never settles)")
-        return self._after(await self._scale.read_stable(timeout_s))
+        return self._after(await self.inner.read_stable(timeout_s))
 
     async def tare(self, timeout_s: float = 10.0) -> ScaleReading:
         await self._before("tare", 2.0)
-        return await self._scale.tare(timeout_s)
+        return await self.inner.tare(timeout_s)
 
     async def zero(self, timeout_s: float = 10.0) -> ScaleReading:
         await self._before("zero", 2.0)
-        return await self._scale.zero(timeout_s)
+        return await self.inner.zero(timeout_s)
 
 
-class FaultyGripper:
+class FaultyGripper(ForwardingGripper):
     """A `Gripper` whose commands report a fault (gFLT) at the chosen rate."""
 
     def __init__(self, gripper: Gripper, dice: _Dice) -> None:
-        self._gripper = gripper
+        super().__init__(gripper)
         self._dice = dice
-        self.name = gripper.name
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._gripper, name)
-
-    async def connect(self) -> None:
-        await self._gripper.connect()
-
-    async def close(self) -> None:
-        await self._gripper.close()
 
     def _check(self, what: str) -> None:
         if self._dice.roll("gripper_fault"):
@@ -221,42 +201,26 @@ class FaultyGripper:
 
     async def activate(self) -> GripperStatus:
         self._check("activate")
-        return await self._gripper.activate()
+        return await self.inner.activate()
 
     async def open(self, speed: int = 255, force: int = 128) -> GripperStatus:
         self._check("open")
-        return await self._gripper.open(speed, force)
+        return await self.inner.open(speed, force)
 
     async def grip(self, speed: int = 255, force: int = 128) -> GripperStatus:
         self._check("grip")
-        return await self._gripper.grip(speed, force)
-
-    async def status(self) -> GripperStatus:
-        return await self._gripper.status()
+        return await self.inner.grip(speed, force)
 
 
-class FaultyArm:
+class FaultyArm(ForwardingArm):
     """An `Arm` that stops partway with a reflex or control error at the chosen rates.
 
     The motion runs up to a random waypoint (inside the path already checked), then the error is
     raised, as libfranka reports a `cartesian_reflex` or a `communication_constraints_violation`."""
 
     def __init__(self, arm: Arm, dice: _Dice) -> None:
-        self._arm = arm
+        super().__init__(arm)
         self._dice = dice
-        self.name = arm.name
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._arm, name)
-
-    async def connect(self) -> None:
-        await self._arm.connect()
-
-    async def close(self) -> None:
-        await self._arm.close()
-
-    async def state(self) -> ArmState:
-        return await self._arm.state()
 
     def _error(self) -> str | None:
         if self._dice.roll("arm_reflex"):
@@ -270,43 +234,27 @@ class FaultyArm:
     ) -> ArmState:
         error = self._error()
         if error is None:
-            return await self._arm.move_path(waypoints, dynamics, stiffness)
+            return await self.inner.move_path(waypoints, dynamics, stiffness)
         part = waypoints[: max(1, self._dice.rng.randrange(len(waypoints)))] if waypoints else waypoints
         if part:
-            await self._arm.move_path(part, dynamics, stiffness)
+            await self.inner.move_path(part, dynamics, stiffness)
         raise DeviceFault(self.name, error)
 
     async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
         error = self._error()
         if error is not None:
             raise DeviceFault(self.name, error)
-        return await self._arm.shake(amplitude_m, dynamics, cycles)
-
-    async def stop(self) -> None:
-        await self._arm.stop()
-
-    async def recover(self) -> None:
-        await self._arm.recover()
+        return await self.inner.shake(amplitude_m, dynamics, cycles)
 
 
-class FaultyCamera:
+class FaultyCamera(ForwardingCamera):
     """A `Camera` that stalls (no more frames) or drops a frame at the chosen rates."""
 
     def __init__(self, camera: Camera, clock: Clock, dice: _Dice) -> None:
-        self._camera = camera
+        super().__init__(camera)
         self._clock = clock
         self._dice = dice
-        self.name = camera.name
         self.stalled = False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._camera, name)
-
-    async def connect(self) -> None:
-        await self._camera.connect()
-
-    async def close(self) -> None:
-        await self._camera.close()
 
     async def frame(self, timeout_s: float = 1.0) -> Frame:
         if self.stalled or self._dice.roll("camera_stall"):
@@ -316,29 +264,18 @@ class FaultyCamera:
         if self._dice.roll("camera_drop"):
             await self._clock.sleep(timeout_s)
             raise DeviceTimeout(self.name, f"frame dropped: none within {timeout_s:.1f} s (injected)")
-        return await self._camera.frame(timeout_s)
+        return await self.inner.frame(timeout_s)
 
 
-class PlausibleScale:
+class PlausibleScale(ForwardingScale):
     """The guard on every scale: a NaN reading, a reading above what the spoon can hold, or one
     below zero by more than `negative_mg`, is a `DeviceFault` (a glitch), never a weight."""
 
     def __init__(self, scale: Scale, max_mg: float, negative_mg: float) -> None:
-        self._scale = scale
-        self.name = scale.name
-        self.readability_mg = scale.readability_mg
+        super().__init__(scale)
         self.max_mg = max_mg
         self.negative_mg = negative_mg
         self._tared = False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._scale, name)
-
-    async def connect(self) -> None:
-        await self._scale.connect()
-
-    async def close(self) -> None:
-        await self._scale.close()
 
     def _check(self, reading: ScaleReading) -> ScaleReading:
         mass = reading.mass_mg
@@ -357,18 +294,18 @@ class PlausibleScale:
         return reading
 
     async def read(self) -> ScaleReading:
-        return self._check(await self._scale.read())
+        return self._check(await self.inner.read())
 
     async def read_stable(self, timeout_s: float = 10.0) -> ScaleReading:
-        return self._check(await self._scale.read_stable(timeout_s))
+        return self._check(await self.inner.read_stable(timeout_s))
 
     async def tare(self, timeout_s: float = 10.0) -> ScaleReading:
-        reading = await self._scale.tare(timeout_s)
+        reading = await self.inner.tare(timeout_s)
         self._tared = True
         return self._check(reading)
 
     async def zero(self, timeout_s: float = 10.0) -> ScaleReading:
-        reading = await self._scale.zero(timeout_s)
+        reading = await self.inner.zero(timeout_s)
         self._tared = True
         return self._check(reading)
 

@@ -56,3 +56,16 @@ def test_a_right_call_passes(tmp_path: Path) -> None:
         "p: ScoopParams = corrected(ScoopParams(40.0, 15.0), ScoopVerdict.UNDER, ScoopConfig())\n",
     )
     assert "Success: no issues found" in out, out
+
+
+def test_a_wrapped_device_is_typed_as_its_protocol_not_any(tmp_path: Path) -> None:
+    """The forwarding bases type every protocol call; a driver's extras are not reachable by accident."""
+    out = mypy_errors(
+        tmp_path,
+        "from powderbot.drivers.faults import FaultyArm, PlausibleScale\n"
+        "async def f(arm: FaultyArm, scale: PlausibleScale) -> None:\n"
+        "    arm.path_log\n"
+        "    await scale.read_stable('10')\n",
+    )
+    assert '"FaultyArm" has no attribute "path_log"' in out, out
+    assert 'Argument 1 to "read_stable" of "PlausibleScale" has incompatible type "str"' in out, out

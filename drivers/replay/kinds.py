@@ -30,6 +30,7 @@ DEVICE_KINDS: dict[str, str] = {  # kind -> the driver class that records as tha
     "faulty-gripper": "powderbot.drivers.faults.FaultyGripper",
     "faulty-arm": "powderbot.drivers.faults.FaultyArm",
     "faulty-camera": "powderbot.drivers.faults.FaultyCamera",
+    "audited-arm": "powderbot.controller.motion_audit.AuditedArm",  # the daemon's record of every motion
     "replay-arm": "powderbot.drivers.replay.replay.ReplayArm",
     "replay-gripper": "powderbot.drivers.replay.replay.ReplayGripper",
     "replay-scale": "powderbot.drivers.replay.replay.ReplayScale",
