@@ -38,6 +38,7 @@ from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.protocols import DynamicsFactor, ScaleReading, ToolPose, Waypoint
 from powderbot.models.flip_actions import apply_incline, is_done
 from powderbot.statecharts.factory import build_machine
+from powderbot.statecharts.model import WeighingEvent, WeighingModel
 
 if TYPE_CHECKING:
     from powderbot.controller.scoop_planner import PlannedStroke, ScoopPlanner
@@ -168,7 +169,8 @@ class WeighingController:
         self.clock = devices.clock
         self.hands = Manipulator(lab, devices.arm, devices.gripper)
         speedup = getattr(self.clock, "speedup", 1.0)
-        self.machine = build_machine(self, lab.watchdogs.model_dump(), time_scale=1.0 / speedup)
+        model: WeighingModel = self  # the type check: the controller has every callback the chart names
+        self.machine = build_machine(model, lab.watchdogs.model_dump(), time_scale=1.0 / speedup)
         self.job: _JobState | None = None
         self.holding_tool = False
         self.container_at_station = False
@@ -183,7 +185,7 @@ class WeighingController:
     # --- public API ---------------------------------------------------------------------------
     async def power_on_if_needed(self) -> None:
         if self.state == "off":
-            await self.fire("power_on")
+            await self.fire(WeighingEvent.POWER_ON)
             await self.machine.wait_for("idle", "held")
 
     async def run_job(
@@ -199,7 +201,7 @@ class WeighingController:
         if self.state != "idle":
             raise RuntimeError(f"controller is {self.state}, not idle: clear it before starting a job")
         self.last_result = None
-        await self.fire("start", job=request, mode=mode or Mode.parse(request.mode), start=start)
+        await self.fire(WeighingEvent.START, job=request, mode=mode or Mode.parse(request.mode), start=start)
         if self.job is None and self.last_result is None:  # begin_job failed: the job never started
             raise RuntimeError(f"job {request.id} did not start (controller is {self.state})")
         await self.machine.wait_for(*FINAL_STATES)
@@ -222,7 +224,8 @@ class WeighingController:
             raise RuntimeError(f"controller is {self.state}, not idle: clear it before starting a job")
         self.last_result = self.last_batch = None
         first = requests[0]
-        await self.fire("start", job=first, mode=mode or Mode.parse(first.mode), start=start, batch=requests)
+        mode = mode or Mode.parse(first.mode)
+        await self.fire(WeighingEvent.START, job=first, mode=mode, start=start, batch=requests)
         if self.job is None and self.last_result is None:
             raise RuntimeError(f"job {first.id} did not start (controller is {self.state})")
         await self.machine.wait_for(*FINAL_STATES)
@@ -254,14 +257,14 @@ class WeighingController:
     async def abort_job(self) -> None:
         """Stop the job now: cancels the running stage, retreats safely, records `aborted`."""
         if self.state.startswith("execute"):
-            await self.fire("abort")
+            await self.fire(WeighingEvent.ABORT)
 
     async def clear_hold(self) -> None:
         """Operator acknowledgement: leave `held` for `idle`."""
         if self.state == "held":
-            await self.fire("clear")
+            await self.fire(WeighingEvent.CLEAR)
 
-    async def fire(self, event: str, **kwargs: Any) -> None:
+    async def fire(self, event: WeighingEvent, **kwargs: Any) -> None:
         """Send an event to the statechart (`trigger` is bound onto this model by transitions)."""
         await self.trigger(event, **kwargs)  # type: ignore[attr-defined]
 

@@ -45,6 +45,7 @@ from powderbot.drivers.errors import ConfigError, PowderbotError
 from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
 from powderbot.drivers.protocols import Clock
+from powderbot.statecharts.model import WeighingEvent
 
 log = structlog.get_logger("powderbot.daemon")
 
@@ -68,7 +69,7 @@ class Cell(Protocol):
 
     @property
     def state(self) -> str: ...
-    async def fire(self, event: str, **kwargs: Any) -> None: ...
+    async def fire(self, event: WeighingEvent, **kwargs: Any) -> None: ...
 
 
 class Daemon:
@@ -136,14 +137,13 @@ class Daemon:
         self.store.start_writer()
         self._persisted_hold = await self._db(self.store.held_reason)
         interrupted = self._recover()  # its writes go to the background writer
-        await self.cell.fire("power_on")
+        await self.cell.fire(WeighingEvent.POWER_ON)
         if interrupted:
             ids = ", ".join(interrupted)
-            await self.cell.fire(
-                "hold", reason=f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
-            )
+            reason = f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
+            await self.cell.fire(WeighingEvent.HOLD, reason=reason)
         elif self._persisted_hold is not None:
-            await self.cell.fire("hold", reason=self._persisted_hold)
+            await self.cell.fire(WeighingEvent.HOLD, reason=self._persisted_hold)
         self._sync_hold()
         if self.store.failure is not None:
             self._store_failed(self.store.failure)
@@ -190,7 +190,7 @@ class Daemon:
 
     async def _hold_now(self, reason: str) -> None:
         if self.cell.state == "idle":
-            await self.cell.fire("hold", reason=reason)
+            await self.cell.fire(WeighingEvent.HOLD, reason=reason)
             self._sync_hold()
 
     def _spawn(self, coro: Any) -> None:
@@ -308,7 +308,7 @@ class Daemon:
         if self.current_job is not None:
             self.hold_pending = reason
         elif self.cell.state == "idle":
-            await self.cell.fire("hold", reason=reason)
+            await self.cell.fire(WeighingEvent.HOLD, reason=reason)
             self._sync_hold()
         else:
             raise Conflict(f"the cell is {self.cell.state}; hold applies to an idle cell or a running queue")
@@ -321,7 +321,7 @@ class Daemon:
                 raise Conflict(f"still held: {self.store.failure}; free space (or release the database), then resume")
         self.hold_pending = None
         if self.cell.state == "held":
-            await self.cell.fire("resume")
+            await self.cell.fire(WeighingEvent.RESUME)
         self._sync_hold()
         self._wake.set()
         return self.snapshot()
@@ -380,7 +380,7 @@ class Daemon:
             while not self._stopping:
                 if self.hold_pending is not None and self.cell.state == "idle":
                     reason, self.hold_pending = self.hold_pending, None
-                    await self.cell.fire("hold", reason=reason)
+                    await self.cell.fire(WeighingEvent.HOLD, reason=reason)
                     self._sync_hold()
                 if self.cell.state != "idle":
                     break
