@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
@@ -67,8 +68,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"powderbot sila: warning: {exc}", file=sys.stderr)
     server = build_server(client, library_with(args.materials).names(), name=args.name, uuid=args.uuid, seed=args.seed)
     discovery = not args.no_discovery
+    # sila2 passes the port on to gRPC and to the discovery announcement but never says which port
+    # gRPC bound, so --port 0 is resolved here: the readiness line and discovery give the real one.
+    port = args.port or _free_port(args.host)
     if args.insecure:
-        server.start_insecure(args.host, args.port, enable_discovery=discovery)
+        server.start_insecure(args.host, port, enable_discovery=discovery)
     else:
         if args.cert is not None:
             key, cert = args.key.read_bytes(), args.cert.read_bytes()
@@ -80,15 +84,24 @@ def _run(args: argparse.Namespace) -> int:
                 args.ca_file.write_bytes(cert)
         # Discovery carries the CA of a self-signed certificate, so a discovering client trusts it.
         ca = None if args.cert is not None or not discovery else cert
-        server.start(
-            args.host, args.port, private_key=key, cert_chain=cert, ca_for_discovery=ca, enable_discovery=discovery
-        )
+        server.start(args.host, port, private_key=key, cert_chain=cert, ca_for_discovery=ca, enable_discovery=discovery)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"powderbot sila listening on {args.host}:{args.port} (daemon {args.url})", flush=True)
+    print(f"powderbot sila listening on {args.host}:{port} (daemon {args.url})", flush=True)
     try:
         stop.wait()
     finally:
         server.stop(grace_period=2.0)
     return EXIT_OK
+
+
+def _free_port(host: str) -> int:
+    """A port free on `host` now (the OS's pick), for --port 0."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            sock.bind((host, 0))
+            return int(sock.getsockname()[1])
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on {host}: {exc.strerror or exc}") from None

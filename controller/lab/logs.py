@@ -67,7 +67,9 @@ def _console_formatter(shared: list[structlog.typing.Processor]) -> logging.Form
     return structlog.stdlib.ProcessorFormatter(
         processors=[
             structlog.stdlib.ProcessorFormatter.remove_processors_meta,
-            structlog.dev.ConsoleRenderer(colors=False),
+            # Plain tracebacks: rich's (the default when rich is installed) prints every frame's
+            # locals, a token could be one, and rendering them takes most of a second.
+            structlog.dev.ConsoleRenderer(colors=False, exception_formatter=structlog.dev.plain_traceback),
         ],
         foreign_pre_chain=shared,
     )

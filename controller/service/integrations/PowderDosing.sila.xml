@@ -290,6 +290,15 @@
           </DataType>
         </Element>
         <Element>
+          <Identifier>HoldPending</Identifier>
+          <DisplayName>Hold Pending</DisplayName>
+          <Description>Whether a hold was asked for while a job runs: the cell holds when that job ends (a hold
+            never interrupts motion).</Description>
+          <DataType>
+            <Basic>Boolean</Basic>
+          </DataType>
+        </Element>
+        <Element>
           <Identifier>CurrentJob</Identifier>
           <DisplayName>Current Job</DisplayName>
           <Description>The running job's id (empty if none).</Description>

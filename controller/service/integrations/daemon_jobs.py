@@ -28,11 +28,29 @@ class JobRefused(PowderbotError):
 
 @dataclass(frozen=True)
 class Progress:
-    """Where a job stands: its stage, the latest balance reading and, while dispensing, reading/target."""
+    """Where a job stands: its stage, the latest balance reading, reading/target once it dispenses,
+    and `overall` (0–1): the stages before dispensing, then the dispensed mass, then the unload."""
 
     stage: str
     mass_mg: float | None
     fraction: float | None
+    overall: float = 0.0
+
+
+# Where each stage starts on the whole job's 0–1 progress. Dispensing spans DISPENSE_SPAN, moved
+# along it by the dispensed mass (reading/target), since that is what the job is for.
+STAGE_PROGRESS = (
+    ("running", 0.02),
+    ("execute_loadContainer", 0.05),
+    ("execute_graspTool", 0.10),
+    ("execute_scoopLoop", 0.15),
+    ("execute_transfer", 0.25),
+    ("execute_dispense", 0.30),
+    ("execute_nextVial", 0.30),
+    ("execute_unload", 0.95),
+    ("complete", 1.0),
+)
+DISPENSE_SPAN = (0.30, 0.90)
 
 
 @dataclass(frozen=True)
@@ -87,6 +105,8 @@ def follow(
     job_id: str,
     on_progress: Callable[[Progress], None] | None = None,
     reconnect_s: float = RECONNECT_S,
+    *,
+    target_mg: float | None = None,
 ) -> JobEnd:
     """Follow a job on the daemon's event stream until it ends; returns the stored end.
 
@@ -94,7 +114,7 @@ def follow(
     brief network loss or daemon restart does not lose the job. A daemon that shuts down before the
     job finished raises DaemonUnavailable.
     """
-    tracker = _Tracker(on_progress)
+    tracker = _Tracker(on_progress, target_mg)
     last_seq: int | None = None
     connected, deadline = False, 0.0
     while True:
@@ -122,26 +142,47 @@ def follow(
 
 
 class _Tracker:
-    """Turns the job's events into Progress updates: stage from transitions, mass from readings."""
+    """Turns the job's events into Progress updates: stage from transitions, mass from readings.
 
-    def __init__(self, on_progress: Callable[[Progress], None] | None) -> None:
+    `overall` never goes back: a batch's next vial, or a reading that dips, keeps what was shown."""
+
+    def __init__(self, on_progress: Callable[[Progress], None] | None, target_mg: float | None = None) -> None:
         self.on_progress = on_progress
+        self.target_mg = target_mg
         self.stage = "queued"
         self.mass_mg: float | None = None
         self.fraction: float | None = None
+        self.overall = 0.0
 
     def update(self, kind: str, data: dict[str, Any]) -> None:
         if kind == "job_status":
             self.stage = str(data.get("status", self.stage))
         elif kind == "transition" and data.get("state"):
             self.stage = str(data["state"])
+        elif kind == "job_started" and data.get("target_mg"):
+            self.target_mg = float(data["target_mg"])  # a batch's vial: its own target
         elif kind == "scale_reading" and data.get("mass_mg") is not None:
             self.mass_mg = float(data["mass_mg"])
+            self._fraction(self.target_mg)
         elif kind == "dispense_step":
             self.mass_mg = float(data["reading_mg"])
-            target = self.mass_mg - float(data["error_mg"])
-            self.fraction = None if target <= 0 else max(0.0, min(1.0, self.mass_mg / target))
+            self._fraction(self.mass_mg - float(data["error_mg"]))
         else:
             return
+        self.overall = max(self.overall, self._overall())
         if self.on_progress is not None:
-            self.on_progress(Progress(self.stage, self.mass_mg, self.fraction))
+            self.on_progress(Progress(self.stage, self.mass_mg, self.fraction, self.overall))
+
+    def _fraction(self, target: float | None) -> None:
+        if target is not None and target > 0 and self.mass_mg is not None:
+            self.fraction = max(0.0, min(1.0, self.mass_mg / target))
+
+    def _overall(self) -> float:
+        if self.stage.startswith("execute_dispense"):
+            lo, hi = DISPENSE_SPAN
+            return lo + (hi - lo) * (self.fraction or 0.0)
+        at = 0.0
+        for prefix, start in STAGE_PROGRESS:
+            if self.stage.startswith(prefix):
+                at = start
+        return at

@@ -8,6 +8,7 @@ the single source of truth; the server keeps no job state of its own.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,7 @@ class PowderDosingImpl(FeatureImplementationBase):
             "State": str(state["state"]),
             "Held": bool(state["held"]),
             "HeldReason": str(state.get("held_reason") or ""),
+            "HoldPending": bool(state.get("hold_pending")),
             "CurrentJob": str(state.get("current_job") or ""),
             "QueuedJobs": int(state.get("queued") or 0),
         }
@@ -100,6 +102,9 @@ class PowderDosingImpl(FeatureImplementationBase):
         instance: ObservableCommandInstanceWithIntermediateResponses[Any],
     ) -> dict[str, Any]:
         """Queue the job, relay its progress as intermediate responses, return how it ended."""
+        # sila2 logs an observable command's error on a logger of its own per execution.
+        command = PowderDosingFeature._observable_commands["DispensePowder"].fully_qualified_identifier
+        _one_line(logging.getLogger(f"observable-command-manager-{command}-{instance.execution_uuid}"), drop=True)
         try:
             job_id = submit(
                 self.client,
@@ -120,12 +125,11 @@ class PowderDosingImpl(FeatureImplementationBase):
         def relay(progress: Progress) -> None:
             if progress.stage != "queued":
                 instance.begin_execution()
-            if progress.fraction is not None:
-                instance.progress = progress.fraction  # type: ignore[misc]  # sila2 declares its setter oddly
+            instance.progress = progress.overall  # type: ignore[misc]  # sila2 declares its setter oddly
             instance.send_intermediate_response({"Stage": progress.stage, "CurrentMass": progress.mass_mg or 0.0})
 
         try:
-            end = follow(self.client, job_id, relay)
+            end = follow(self.client, job_id, relay, target_mg=TargetMass)
         except DaemonUnavailable as exc:
             raise DaemonUnreachable(f"lost the daemon while job {job_id} ran: {exc}") from None
         if end.outcome not in OUTCOMES:
@@ -150,6 +154,29 @@ class PowderDosingImpl(FeatureImplementationBase):
         return data
 
 
+class OneLineDefinedErrors(logging.Filter):
+    """sila2 logs every error a command raises with its traceback (`logger.exception`). A defined
+    execution error is an answer the feature declares, not a fault: one line, no traceback (whose
+    rendering took most of a second). Other errors keep theirs.
+
+    `drop`: say nothing of defined errors here (an observable command's error is logged both when
+    its execution ends and when the client asks for its result; the second one stays)."""
+
+    def __init__(self, drop: bool = False) -> None:
+        super().__init__()
+        self.drop = drop
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, DefinedExecutionError):
+            if self.drop:
+                return False
+            record.msg, record.args = "defined execution error %s: %s", (exc.identifier, " ".join(exc.message.split()))
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
 def build_server(
     client: Client, materials: list[str], *, name: str = "powderbot", uuid: str | None = None, seed: int | None = None
 ) -> SilaServer:
@@ -165,4 +192,10 @@ def build_server(
         server_uuid=uuid,
     )
     server.set_feature_implementation(PowderDosingFeature, PowderDosingImpl(server, client, materials, seed))
+    _one_line(logging.getLogger(PowderDosingFeature._identifier))  # the logger sila2's servicer uses
     return server
+
+
+def _one_line(logger: logging.Logger, drop: bool = False) -> None:
+    if not any(isinstance(f, OneLineDefinedErrors) for f in logger.filters):
+        logger.addFilter(OneLineDefinedErrors(drop))
