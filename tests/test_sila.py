@@ -58,7 +58,9 @@ def sila_args(daemon_url: str, port: int, *extra: str) -> list[str]:
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     tmp = tmp_path_factory.mktemp("sila")
-    with daemon(tmp) as url:
+    # Speedup 25, not the fixture's 100: robot-time watchdogs run on the scaled wall clock, and on
+    # a loaded machine a scoop loop's CPU time at 100x passed the 900 s scoop watchdog.
+    with daemon(tmp, speedup=25.0) as url:
         ca = tmp / "ca.pem"
         with powderbot_process(  # --port 0: the readiness line names the port it bound
             sila_args(url, 0, "--ca-file", str(ca), "--seed", "1"), tmp / "sila.txt", "sila listening"
