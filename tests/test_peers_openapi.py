@@ -108,3 +108,21 @@ def test_generation_names_the_image_responses_it_drops(tmp_path: Path) -> None:
     )
     assert done.returncode == 0
     assert "image/svg+xml" in done.stdout + done.stderr
+
+
+def test_the_pictures_come_through_the_generated_client_by_the_documented_raw_call(
+    generated: ModuleType, url: str
+) -> None:
+    """docs/daemon.md: the generated operations drop PNG and SVG, but their raw answer keeps the bytes."""
+    models = importlib.import_module("pbclient.models")
+    client = generated.Client(base_url=url)
+    with client:
+        job_id = _op(generated, "submit_job").sync(
+            client=client, body=models.JobSubmission(material="sugar", target_mg=10.0)
+        ).id
+        answer = _op(generated, "get_job_plot").sync_detailed(job_id, client=client)
+        assert answer.status_code == 200 and answer.parsed is None
+        assert answer.content.startswith(b"\x89PNG\r\n\x1a\n")
+        svg = client.get_httpx_client().get("/statechart.svg")
+        assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml") and "<svg" in svg.text
+        _op(generated, "cancel_job").sync_detailed(job_id, client=client)  # if still queued; it may have run
