@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from powderbot.controller.cli.arg_types import seed_int
+from powderbot.controller.cli.arg_types import finite_float, seed_int
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -20,7 +20,8 @@ if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command impo
     from powderbot.drivers.lab.materials import Material
 
 
-EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "session", "all")
+EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "session", "robustness", "all")
+ROBUSTNESS_ONLY = ("json", "worlds", "fills")  # options no other experiment reads
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -54,9 +55,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     exp.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: all)")
     exp.add_argument(
-        "--target-mg", type=float, nargs="+", default=[15.0, 20.0], help="session: targets in turn (default 15 20)"
+        "--target-mg",
+        type=finite_float,
+        nargs="+",
+        default=[15.0, 20.0],
+        help="session: targets in turn; robustness: the targets of the grid (default 15 20)",
     )
-    exp.add_argument("--mode", default="adaptive-dual", help="session: weighing mode (default adaptive-dual)")
+    exp.add_argument(
+        "--mode", default="adaptive-dual", help="session and robustness: weighing mode (default adaptive-dual)"
+    )
     exp.add_argument(
         "--container-g",
         type=float,
@@ -66,6 +73,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     exp.add_argument(
         "--refill", action="store_true", help="session: the operator refills a container after a depleted job"
     )
+    exp.add_argument(
+        "--worlds",
+        default=None,
+        help="robustness: all (default) or a comma-separated list of nominal, light-loads, heavy-loads, "
+        "strong-release, weak-release",
+    )
+    exp.add_argument(
+        "--fills",
+        default=None,
+        help="robustness: container fills at the start, full or a percentage of full (default full,30)",
+    )
+    exp.add_argument("--json", action="store_true", default=None, help="robustness: print the result as JSON")
     exp.add_argument(
         "--results",
         type=Path,
@@ -183,6 +202,11 @@ def _run_calibrate_lighting(args: argparse.Namespace) -> int:
 def _run_experiment(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments import calibration, end_to_end, grid, lighting, report
 
+    if args.which == "robustness":
+        return _run_robustness(args)
+    given = [f"--{name}" for name in ROBUSTNESS_ONLY if getattr(args, name) is not None]
+    if given:
+        raise ConfigError(f"{', '.join(given)}: for 'experiment robustness' only, not {args.which}")
     lab, materials = _setup(args)
     progress, common = not args.quiet, {"seed": args.seed, "workers": args.workers}
     wall: dict[str, float] = {}
@@ -279,6 +303,69 @@ def _run_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_robustness(args: argparse.Namespace) -> int:
+    """The Tables 2–3 grid on every world × fill: a table (or `--json`) on stdout, the jobs' CSV in --out."""
+    import json
+
+    from powderbot.controller.research.experiments import robustness
+    from powderbot.controller.research.experiments.tables import write_csv
+    from powderbot.controller.service.store import json_safe
+
+    try:
+        worlds = robustness.parse_worlds(args.worlds or "all")
+    except ValueError as exc:
+        raise ConfigError(f"--worlds: {exc}") from None
+    try:
+        fills = robustness.parse_fills(args.fills or "full,30")
+    except ValueError as exc:
+        raise ConfigError(f"--fills: {exc}") from None
+    if args.runs < 1:
+        raise ConfigError(f"--runs must be ≥ 1, got {args.runs}")
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be ≥ 1, got {args.workers}")
+    _check_targets_and_mode(args)
+    lab, materials = _setup(args)
+    tasks = robustness.build_tasks(
+        lab,
+        materials,
+        worlds,
+        fills,
+        targets=args.target_mg,
+        runs=args.runs,
+        seed=args.seed,
+        mode=args.mode,
+        policy=args.policy,
+        lab_dir=None if args.lab is None else args.lab.resolve().parent,
+    )
+    started = time.perf_counter()
+    rows = robustness.run_robustness(tasks, workers=args.workers, progress=not args.quiet)
+    wall = time.perf_counter() - started
+    cells = robustness.summarise(rows)
+    csv_path = write_csv(args.out / "robustness" / "robustness.csv", rows)
+    if args.json:
+        report = robustness.report_json(cells, tasks, seed=args.seed, runs=args.runs, planner=lab.scoop.planner)
+        print(json.dumps(json_safe(report), allow_nan=False))
+    else:
+        print(
+            f"{len(rows)} weighings ({args.mode}, planner {lab.scoop.planner}, policy {tasks[0].policy}), "
+            f"seed {args.seed}, {args.runs} run(s) per powder and target"
+        )
+        print(robustness.table_markdown(cells), end="")
+    print(f"{csv_path}\nwall time: {wall:.0f} s ({wall / len(rows):.1f} s per weighing)", file=sys.stderr)
+    return 0
+
+
+def _check_targets_and_mode(args: argparse.Namespace) -> None:
+    """--target-mg and --mode, checked before any job runs (one line, exit 2)."""
+    from powderbot.controller.modes import Mode
+
+    if any(t <= 0 for t in args.target_mg):
+        raise ConfigError(f"--target-mg must be > 0, got {' '.join(f'{t:g}' for t in args.target_mg)}")
+    modes = [m.value for m in Mode]
+    if args.mode not in modes:
+        raise ConfigError(f"--mode {args.mode!r}: expected one of {', '.join(modes)}")
+
+
 def _run_session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]) -> int:
     """One persistent simulated lab (`SimStock`) for the run: containers deplete, seeds recorded per job."""
     _check_session_options(args)
@@ -309,17 +396,11 @@ def _session(args: argparse.Namespace, lab: LabConfig, materials: list[Material]
 
 def _check_session_options(args: argparse.Namespace) -> None:
     """The session's options, checked before any job runs (one line, exit 2)."""
-    from powderbot.controller.modes import Mode
-
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be ≥ 1, got {args.jobs}")
-    if any(t <= 0 for t in args.target_mg):
-        raise ConfigError(f"--target-mg must be > 0, got {' '.join(f'{t:g}' for t in args.target_mg)}")
     if args.container_g is not None and args.container_g <= 0:
         raise ConfigError(f"--container-g must be > 0, got {args.container_g:g}")
-    modes = [m.value for m in Mode]
-    if args.mode not in modes:
-        raise ConfigError(f"--mode {args.mode!r}: expected one of {', '.join(modes)}")
+    _check_targets_and_mode(args)
 
 
 def _gather_figures(out: Path) -> None:

@@ -18,6 +18,7 @@ from powderbot.drivers.settings import (
     RobotiqRtuSettings,
     SimMicrophoneSettings,
 )
+from powderbot.drivers.sim import physics
 from powderbot.drivers.sim.lab import SimLab, SimStock, build_sim_lab
 
 __all__ = ["SimStock", "build_devices"]  # SimStock: the daemon's simulated lab across jobs
@@ -36,12 +37,14 @@ def build_devices(
     container_mass_g: float | None = None,
     lux: float | None = None,
     faults: FaultsConfig | None = None,
+    physics_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
 ) -> Devices:
     """Devices per `[devices]`; any `sim` device shares one simulated world of `material`.
 
     `container_mass_g` starts the simulated container there (a `SimStock`'s, across jobs).
     `faults` (default: the lab file's `[faults]`) wraps the devices to fail at its rates, seeded
     by the job's seed; every scale reading passes the plausibility guard (`PlausibleScale`).
+    `physics_params`: the simulated world's uncertain constants (nominal, or a held-out world).
     The caller picks the clock: `LoopClock` on a `FastForwardLoop` for a simulated lab in tests
     and the CLI, a real-time clock whenever a real device is configured.
     """
@@ -53,6 +56,7 @@ def build_devices(
         fill_height_mm=fill_height_mm,
         container_mass_g=container_mass_g,
         lux=lux,
+        physics_params=physics_params,
     )
     d = lab.devices
     arm: Arm = sim.arm if d.arm.driver == "sim" else _real_arm(lab, clock)
