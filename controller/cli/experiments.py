@@ -41,9 +41,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     light.set_defaults(func=_run_calibrate_lighting)
 
     exp = subparsers.add_parser("experiment", help="reproduce the paper's experiments on the simulated lab")
-    exp.add_argument("which", choices=EXPERIMENTS, help="which experiment ('all': every one, plus docs/results.md)")
+    exp.add_argument(
+        "which", choices=EXPERIMENTS, help="which experiment ('all': every one but robustness, plus docs/results.md)"
+    )
     _common(exp, default_workers(), "out/experiments")
-    exp.add_argument("--runs", type=int, default=10, help="end-to-end runs per cell (default 10)")
+    exp.add_argument("--runs", type=int, default=10, help="end-to-end and robustness runs per cell (default 10)")
     exp.add_argument("--trials", type=int, default=5, help="grid/calibration trials per level (default 5)")
     exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
     exp.add_argument(

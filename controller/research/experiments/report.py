@@ -12,6 +12,7 @@ from powderbot.controller.research.experiments import paper
 from powderbot.controller.research.experiments.calibration import CalibrationResult
 from powderbot.controller.research.experiments.end_to_end import method_overview, tables_markdown
 from powderbot.controller.research.experiments.lighting import lighting_markdown
+from powderbot.controller.research.experiments.robustness import ROBUSTNESS_NOTE
 from powderbot.controller.research.experiments.tables import markdown_table
 
 FIGURES = ("grid.png", "fill_calibration.png", "lighting_confusion.png", "end_to_end.png")
@@ -141,7 +142,8 @@ Raw CSV, per-experiment summaries and figures: `{results.out_dir}`.
 
 ![end-to-end]({links.get("end_to_end.png", "")})
 {tables_markdown(results.jobs)}
-{session}## Wall time ({results.workers} worker processes)
+{session}{ROBUSTNESS_NOTE}
+## Wall time ({results.workers} worker processes)
 
 {walls}"""
     path.write_text(text)

@@ -336,7 +336,8 @@ ROBUSTNESS_NOTE = """## Robustness: held-out worlds and emptying containers
 
 `powderbot experiment robustness` runs the Tables 2–3 grid (the seven powders × 15 and 20 mg ×
 `--runs`, default 10; adaptive-dual with the lab file's scoop planner and dispensing policy) as whole
-weighings through the controller on the simulated lab, on each world and each container fill:
+weighings through the controller on the simulated lab, on each world and each container fill (it is
+not part of `experiment all`):
 
     powderbot experiment robustness [--json] [--runs N] [--worlds nominal,light-loads,...]
         [--fills full,30] [--powders ...] [--target-mg 15 20] [--seed S] [--workers K]
