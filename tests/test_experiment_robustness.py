@@ -17,7 +17,7 @@ from powderbot.controller.research.experiments import robustness
 from powderbot.controller.research.experiments.tables import read_csv
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.drivers.lab.materials import library_with
-from powderbot.drivers.sim.world import full_container_mass_g
+from powderbot.drivers.sim.world import WorldEvent, full_container_mass_g
 
 LIBRARY = library_with(None)
 TOP_KEYS = {
@@ -172,3 +172,21 @@ def test_robustness_options_are_refused_by_the_other_experiments(
 ) -> None:
     code, _, err = run_cli(["experiment", "grid-search", "--worlds", "nominal", "--out", str(tmp_path)], capsys)
     assert code == 2 and err.count("\n") == 1 and "--worlds" in err, err
+
+
+def test_the_load_handed_over_is_the_last_stroke_less_what_fell_elsewhere_before_the_vial() -> None:
+    def event(kind: str, **detail: float | str) -> WorldEvent:
+        return WorldEvent(kind, 0.0, dict(detail))
+
+    log = [
+        event("scoop", mass_mg=180.0),
+        event("tilt", released_mg=20.0, into="container"),  # a rejected load, dumped back
+        event("scoop", mass_mg=90.0),
+        event("tilt", released_mg=4.0, into="container"),
+        event("shake", released_mg=1.5, into="spilled"),
+        event("shake", released_mg=3.0, into="vial"),
+        event("shake", released_mg=9.0, into="container"),  # after dispensing began: not counted
+    ]
+    assert robustness.handed_over_mg(log) == pytest.approx(84.5)
+    assert robustness.handed_over_mg(log[:2]) == pytest.approx(160.0)
+    assert robustness.handed_over_mg([]) is None

@@ -7,8 +7,8 @@ full or at a share of `full_container_mass_g`. Seeds depend on (powder, target, 
 world and every fill meets the same draws (a paired comparison), and the numbers do not depend on
 the number of workers.
 
-Only this harness reads the simulated world (the load on the spatula when dispensing begins);
-the controller sees the devices alone.
+Only this harness reads the simulated world (the load on the spatula when dispensing begins,
+from the world's log); the controller sees the devices alone.
 """
 
 from __future__ import annotations
@@ -29,11 +29,11 @@ from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_planner import build_scoop_planner
-from powderbot.controller.events import Event, EventBus
+from powderbot.controller.events import EventBus
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.sim import physics
-from powderbot.drivers.sim.world import PowderWorld, full_container_mass_g
+from powderbot.drivers.sim.world import WorldEvent, full_container_mass_g
 
 TARGETS_MG = (15.0, 20.0)  # Tables 2 and 3
 RUNS = 10
@@ -145,23 +145,20 @@ def build_tasks(
     ]
 
 
-class _HandOffBus(EventBus):
-    """The job's event bus, noting the spatula's true load when the dispensing tare is read.
+def handed_over_mg(events: Sequence[WorldEvent]) -> float | None:
+    """The spatula's true load when the first powder reached the vial: the last stroke's mass, less
+    what fell elsewhere since (back into the container, or spilled). None before any stroke.
 
-    That reading (`scale_reading`, why `tare`) is emitted over the vial just before the first
-    dispensing move: the load the scoop loop hands to the policy. The harness reads the world here;
-    the controller never does.
-    """
-
-    def __init__(self, world: PowderWorld | None) -> None:
-        super().__init__(None, log_events=False)
-        self.world = world
-        self.load_mg: float | None = None
-
-    def emit(self, kind: str, **data: Any) -> Event:
-        if kind == "scale_reading" and data.get("why") == "tare" and self.load_mg is None and self.world is not None:
-            self.load_mg = self.world.spoon.mass_mg(self.world.material)
-        return super().emit(kind, **data)
+    Read from the simulated world's own log by this harness; the controller never sees it."""
+    load: float | None = None
+    for event in events:
+        if event.kind == "scoop":
+            load = float(event.detail["mass_mg"])
+        elif load is not None and "released_mg" in event.detail:
+            if event.detail["into"] == "vial":
+                return load
+            load -= float(event.detail["released_mg"])
+    return load
 
 
 def _policy(spec: str, lab_dir: Path | None):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
@@ -183,10 +180,11 @@ async def _weigh(task: RobustTask) -> tuple[JobResult, float | None, float | Non
         container_mass_g=None if task.fill == 1.0 else container_g,
         physics_params=task.world.params,
     )
-    world = devices.sim.world if devices.sim is not None else None
-    if world is not None:
-        container_g = world.container_mass_mg / 1000.0
-    events = _HandOffBus(world)
+    if devices.sim is None:
+        raise ValueError("the robustness experiment runs on the simulated lab only (all [devices] 'sim')")
+    world = devices.sim.world
+    container_g = world.container_mass_mg / 1000.0
+    events = EventBus(None, log_events=False)
     planner = build_scoop_planner(lab, material, devices, task.seed, task.lab_dir)
     controller = WeighingController(lab, devices, _policy(task.policy, task.lab_dir), events, scoop_planner=planner)
     request = JobRequest(material=material.name, target_mg=task.target_mg, mode=task.mode, seed=task.seed)
@@ -194,9 +192,10 @@ async def _weigh(task: RobustTask) -> tuple[JobResult, float | None, float | Non
         result = await controller.run_job(request)
     finally:
         await devices.close()
-    scoops = [e for e in world.events if e.kind == "scoop"] if world is not None else []
+    scoops = [e for e in world.events if e.kind == "scoop"]
     scooped = float(scoops[-1].detail["mass_mg"]) if scoops else None
-    return result, events.load_mg, scooped, container_g
+    load = handed_over_mg(world.events) if result.dispense_steps else None
+    return result, load, scooped, container_g
 
 
 def run_job(task: RobustTask) -> dict[str, Any]:
@@ -358,8 +357,9 @@ One row per world × fill:
 | worst powder | the powder with the largest mean absolute error, and that error |
 | within tol. | share of jobs that ended `ok` (within the lab file's tolerance, 2 mg) |
 | scoop attempts | mean scoop attempts per job (accepted or not) |
-| load handed over | mean true load on the spatula as dispensing began, over the jobs that reached it (the harness \
-reads it from the simulated world; the controller never does) |
+| load handed over | mean true load on the spatula as dispensing began (the last stroke's mass less what fell \
+elsewhere before the first powder reached the vial), over the jobs that dispensed; the harness reads it from the \
+simulated world's log, the controller never does |
 | robot s/dose | mean simulated robot time per job, from start to unload |
 | ok / out of tol. / depleted / fault | how the jobs ended |
 
