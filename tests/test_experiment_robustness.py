@@ -190,3 +190,35 @@ def test_the_load_handed_over_is_the_last_stroke_less_what_fell_elsewhere_before
     assert robustness.handed_over_mg(log) == pytest.approx(84.5)
     assert robustness.handed_over_mg(log[:2]) == pytest.approx(160.0)
     assert robustness.handed_over_mg([]) is None
+
+
+def test_a_cell_summarises_its_world_and_fill() -> None:
+    def row(world: str, powder: str, error: float, outcome: str, load: float | None) -> dict:
+        return {
+            "world": world,
+            "fill": "full",
+            "powder": powder,
+            "abs_error_mg": error,
+            "outcome": outcome,
+            "load_mg": load,
+            "scoop_attempts": 2,
+            "robot_time_s": 50.0,
+        }
+
+    rows = [
+        row("nominal", "sugar", 0.5, "ok", 80.0),
+        row("nominal", "sugar", 1.5, "ok", 120.0),
+        row("nominal", "flour", 15.0, "depleted", None),
+        row("nominal", "flour", 3.0, "out_of_tolerance", 200.0),
+        row("heavy-loads", "sugar", 1.0, "ok", 150.0),
+    ]
+    nominal, heavy = robustness.summarise(rows)
+    assert (nominal["world"], nominal["jobs"], heavy["jobs"]) == ("nominal", 4, 1)
+    assert nominal["mae_mg"] == pytest.approx(5.0)
+    assert (nominal["worst_powder"], nominal["worst_powder_mae_mg"]) == ("flour", pytest.approx(9.0))
+    assert nominal["within_tolerance"] == 0.5
+    assert nominal["load_mg"] == pytest.approx(400.0 / 3) and nominal["dispensed_jobs"] == 3
+    assert nominal["outcomes"] == {"ok": 2, "out_of_tolerance": 1, "depleted": 1, "aborted": 0, "fault": 0}
+    table = robustness.table_markdown([nominal, heavy]).splitlines()
+    assert len(table) == 4 and table[2].startswith("| nominal | full | 4 | 5.00 | flour 9.00 | 50 % |")
+    assert table[2].endswith("| 2 / 1 / 1 / 0 |")
