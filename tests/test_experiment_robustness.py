@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from powderbot.controller.cli.main import main
+from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.research.experiments import robustness
 from powderbot.controller.research.experiments.tables import read_csv
-from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.drivers.lab.materials import library_with
 from powderbot.drivers.sim.world import WorldEvent, full_container_mass_g
 

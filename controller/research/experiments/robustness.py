@@ -22,14 +22,14 @@ from typing import Any
 import numpy as np
 
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.research.experiments.runner import run_tasks, task_seed
-from powderbot.controller.research.experiments.tables import markdown_table
+from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
+from powderbot.controller.research.experiments.runner import run_tasks, task_seed
+from powderbot.controller.research.experiments.tables import markdown_table
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_planner import build_scoop_planner
-from powderbot.controller.events import EventBus
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.sim import physics
