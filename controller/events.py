@@ -7,6 +7,9 @@ With a store, subscribers get an event only once it is in the store's file: a cl
 event (or an event seq) that a killed daemon could forget, and a watcher that resumes after the
 last seq it saw misses nothing the restarted daemon numbers anew. While the store cannot write
 (a full disk) events go out at once, since memory is then their only record anyway.
+
+Events may be emitted from any thread (the daemon runs each simulated job on its own loop in a
+worker thread); subscribers are served on the bus's home loop only, in sequence order.
 """
 
 from __future__ import annotations
@@ -60,49 +63,66 @@ class EventBus:
         self._durable_seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
+        # A seq and its place in `_unpublished` are taken together (reentrant: a store without a
+        # writer thread reports the write inline, from inside `emit_for`).
+        self._lock = threading.RLock()
         if store is not None:
             store.on_events_written = self._written
 
     def emit(self, kind: str, **data: Any) -> Event:
+        """An event for the bus's current job (`job_id`)."""
+        return self.emit_for(self.job_id, kind, **data)
+
+    def emit_for(self, job_id: str | None, kind: str, **data: Any) -> Event:
+        """An event for `job_id`, from any thread, leaving the bus's current job as it is."""
         if self._loop is None:
-            self._bind_loop()
-        seq = self._seq + 1
-        if self.store is not None:
-            seq = self.store.append_event(self.job_id, kind, data)
-        self._seq = seq
-        event = Event(kind, self.job_id, data, seq=seq)
+            self.bind_loop()
+        with self._lock:
+            seq = self._seq + 1
+            if self.store is not None:
+                seq = self.store.append_event(job_id, kind, data)
+            self._seq = seq
+            event = Event(kind, job_id, data, seq=seq)
+            self._unpublished.append(event)
+            if self.store is None or self.store.failure is not None:
+                self._durable_seq = max(self._durable_seq, seq)
         if self.log_events:
-            log.info(kind, job_id=self.job_id, **data)
-        self._unpublished.append(event)
-        if self.store is None or self.store.failure is not None:
-            self._durable_seq = seq
-        self._publish_durable()
+            log.info(kind, job_id=job_id, **data)
+        self._on_home(self._publish_durable)
         return event
 
-    def _bind_loop(self) -> None:
+    def bind_loop(self) -> None:
+        """Serve subscribers on the running loop (by default the loop of the first emit)."""
         try:
             self._loop = asyncio.get_running_loop()
         except RuntimeError:
             return  # emitted outside a loop (a synchronous caller): events are published inline
         self._loop_thread = threading.get_ident()
 
-    def _written(self, seq: int) -> None:
-        """The store's callback (its writer thread, or inline): events up to `seq` are in the file."""
+    def _on_home(self, fn: Any, *args: Any) -> None:
+        """Call `fn` on the home loop: now when already there, else soon (from another thread)."""
         if self._loop is None or threading.get_ident() == self._loop_thread:
-            self._mark_durable(seq)
+            fn(*args)
             return
         try:
-            self._loop.call_soon_threadsafe(self._mark_durable, seq)
+            self._loop.call_soon_threadsafe(fn, *args)
         except RuntimeError:
             pass  # the loop is closed: no subscriber is left to tell
+
+    def _written(self, seq: int) -> None:
+        """The store's callback (its writer thread, or inline): events up to `seq` are in the file."""
+        self._on_home(self._mark_durable, seq)
 
     def _mark_durable(self, seq: int) -> None:
         self._durable_seq = max(self._durable_seq, seq)
         self._publish_durable()
 
     def _publish_durable(self) -> None:
-        while self._unpublished and self._unpublished[0].seq <= self._durable_seq:
-            event = self._unpublished.popleft()
+        while True:
+            with self._lock:
+                if not self._unpublished or self._unpublished[0].seq > self._durable_seq:
+                    return
+                event = self._unpublished.popleft()
             for queue in list(self._subscribers):
                 if queue.full():
                     queue.get_nowait()

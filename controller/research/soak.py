@@ -1,6 +1,6 @@
 """A soak: the real daemon and its HTTP API, many jobs, injected faults, and an audit of what happened.
 
-`run_soak` starts a `Daemon` on a temporary job store with a simulated lab on a fast `ScaledClock`,
+`run_soak` starts a `Daemon` on a temporary job store with a simulated lab on simulated time (`SimulatedTime`),
 serves the HTTP API on a loopback port, and acts as an operator would over HTTP only: submits the
 jobs, and whenever the cell is held, refills a depleted container (`POST /refill`) and resumes
 (`POST /resume`). When every job has ended it reads the store back and reports jobs started, jobs
@@ -29,7 +29,7 @@ from powderbot.controller.service.api import GUARD, build_app
 from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
-from powderbot.drivers.clock import ScaledClock
+from powderbot.drivers.clock import SimulatedTime
 from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
 
@@ -85,7 +85,7 @@ async def run_soak(
         db = Path(tmp.name) / "soak.sqlite"
     store = JobStore(db, synchronous="NORMAL")
     lab = lab.model_copy(update={"sim": lab.sim.model_copy(update={"seed": seed})})
-    daemon = Daemon(lab, store, library, load_policy(lab.dispense.policy_model), ScaledClock(speedup), faults=faults)
+    daemon = Daemon(lab, store, library, load_policy(lab.dispense.policy_model), SimulatedTime(speedup), faults=faults)
     report = SoakReport()
     rng = random.Random(seed)
     materials = library.names()

@@ -18,9 +18,10 @@ the first job a `StandbyCell` runs the same chart. A job starts only from `idle`
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Coroutine
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -39,11 +40,11 @@ from powderbot.controller.service.recovery import interrupted_batch, interrupted
 from powderbot.controller.service.standby import StandbyCell
 from powderbot.controller.service.store import JobStore
 from powderbot.controller.sessions.record import start_recording
-from powderbot.drivers.clock import FastForwardLoop
+from powderbot.drivers.clock import FastForwardLoop, LoopClock, SimulatedTime
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import ConfigError, PowderbotError
 from powderbot.drivers.faults import FaultsConfig
-from powderbot.drivers.lab.materials import MaterialLibrary
+from powderbot.drivers.lab.materials import Material, MaterialLibrary
 from powderbot.drivers.protocols import Clock
 from powderbot.statecharts.model import WeighingEvent
 
@@ -60,6 +61,14 @@ class JobNotFound(PowderbotError):
 
 class Conflict(PowderbotError):
     """The request is valid but not in the daemon's current state (cancel a running job, …)."""
+
+
+@dataclass
+class _JobRun:
+    """What a running job has made that its end must see to, whichever thread it ran on."""
+
+    world: Any = None  # the simulated world, until the stock keeps what was taken out of it
+    controller: WeighingController | None = None
 
 
 class Cell(Protocol):
@@ -81,7 +90,7 @@ class Daemon:
         store: JobStore,
         library: MaterialLibrary,
         policy: DispensePolicy,
-        clock: Clock,
+        clock: Clock | SimulatedTime,
         *,
         record_dir: Path | None = None,
         lab_dir: Path | None = None,
@@ -120,6 +129,14 @@ class Daemon:
         self._db_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jobstore")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        # Simulated time: each job on its own FastForwardLoop paced at this many robot s per wall s.
+        self._pace: float | None = None
+        if isinstance(clock, SimulatedTime):
+            if not lab.is_simulated:
+                raise ConfigError("simulated time needs a fully simulated lab: real devices run in real time")
+            self._pace = clock.speedup
+        self._job_loop: asyncio.AbstractEventLoop | None = None  # the running job's loop (simulated time)
+        self._start_lock = threading.Lock()  # the hand-over from building a job's devices to running it
 
     # --- lifecycle -----------------------------------------------------------------------------
     async def start(self, *, take_jobs: bool = True) -> None:
@@ -129,6 +146,7 @@ class Daemon:
         is bound, so a daemon that cannot listen never claims a queued job."""
         self._loop = asyncio.get_running_loop()
         loop = self._loop
+        self.events.bind_loop()  # subscribers are served here, whichever thread a job emits from
 
         def on_failure(message: str) -> None:  # from the store's writer thread
             loop.call_soon_threadsafe(self._store_failed, message)
@@ -189,7 +207,7 @@ class Daemon:
             self._spawn(self._hold_now(reason))
 
     async def _hold_now(self, reason: str) -> None:
-        if self.cell.state == "idle":
+        if self.cell.state == "idle" and self.current_job is None:
             await self.cell.fire(WeighingEvent.HOLD, reason=reason)
             self._sync_hold()
 
@@ -320,6 +338,9 @@ class Daemon:
             if not await self._db(self.store.retry):
                 raise Conflict(f"still held: {self.store.failure}; free space (or release the database), then resume")
         self.hold_pending = None
+        task = self._job_task
+        if self._pace is not None and self.cell.state == "held" and task is not None and not task.done():
+            await asyncio.wait({task})  # the job's controller is held on the job's loop: resume its successor
         if self.cell.state == "held":
             await self.cell.fire(WeighingEvent.RESUME)
         self._sync_hold()
@@ -412,13 +433,15 @@ class Daemon:
         return next((j for j in queued if j["request"].get("remainder_of")), queued[0] if queued else None)
 
     async def _run_job(self, job: dict[str, Any]) -> None:
-        """Run a job `_run_queue` has claimed (the store already says `running`)."""
+        """Run a job `_run_queue` has claimed (the store already says `running`).
+
+        On simulated time (`SimulatedTime`) the job runs on its own paced `FastForwardLoop` in a
+        worker thread: its robot time is that loop's, which the simulated devices' computing never
+        advances, while this loop keeps serving the API in real time."""
         batch = BatchRequest.from_row(job["request"]) if is_batch(job["request"]) else None
         request = batch.vial_requests()[0] if batch is not None else JobRequest(**job["request"])
         status, note = "failed", None
-        results: list[JobResult] = []
-        devices = None
-        world = None
+        run = _JobRun()
         try:
             material = self.library.get(request.material)
             self._job_material = material.name
@@ -428,50 +451,100 @@ class Daemon:
                 container_g = self.stock.container_mass_g(material)
                 self.store.record_sim(request.id, {"seed": seed, "container_mass_g": container_g})  # queued write
                 self._emit_for(request.id, "sim_world", seed=seed, container_mass_g=container_g)
-
-            def build() -> tuple[Devices, ScoopPlanner | None]:
-                built = build_devices(self.lab, material, self.clock, seed=seed, container_mass_g=container_g)
-                if built.sim is not None:  # the camera-noise bank (~0.3 s of CPU), not in power_on
-                    built.sim.camera.prepare()
-                return built, build_scoop_planner(self.lab, material, built, seed, self.lab_dir)
-
-            # Building the devices (a simulated world, its camera-noise bank) and loading the scoop
-            # model is CPU work: off the loop.
-            devices, planner = await asyncio.to_thread(build)
-            world = devices.sim.world if devices.sim is not None and self.stock is not None else None
-            if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
-                status, note = self._aborted_before_start(request, batch)
-                return
-            if self.record_dir is not None and batch is None:  # a batch is never recorded (see submit)
-                devices = start_recording(
-                    devices,
-                    self.record_dir / request.id,
-                    self.lab,
-                    material,
-                    request,
-                    self.lab.dispense.policy_model,
-                    self.lab_dir,
-                    embed_policy=True,
-                )
-            devices.arm = AuditedArm(devices.arm, self.events)
-            # No await from here into run_job: an abort from now on reaches the controller.
+            drive = self._drive(request, batch, material, seed, container_g, run)
+            if self._pace is None:
+                status, note = await drive
+            else:
+                status, note = await asyncio.to_thread(self._drive_in_thread, drive)
+        except Exception as exc:  # the job could not run (devices would not connect, …): record why
+            note = f"{type(exc).__name__}: {exc}"
+            log.exception("job_failed_to_run", job_id=request.id)
+        finally:
+            if run.world is not None and self.stock is not None:  # what was taken out stays out, whatever the outcome
+                self.stock.keep(run.world)
             self._starting = False
-            lab = self.lab if batch is None else rack_lab(self.lab, batch)
-            self.controller = WeighingController(lab, devices, self.policy, self.events, scoop_planner=planner)
-            self.cell = self.controller
-            await self.controller.power_on_if_needed()
-            if self.controller.state != "idle":  # a device failed at power-on: the cell is held with its error
-                result = power_on_failure(request, self.lab, self.controller.held_reason)
+            self._job_material = None
+            if self._pace is not None and run.controller is not None:
+                self.cell = StandbyCell.after(self.lab, self.events, run.controller, request.id)
+            self._sync_hold()  # before the status: a crash between them must not lose the hold
+            self.store.set_status(request.id, status, note=note)
+            self._emit_for(request.id, "job_status", status=status, note=note)
+            self.controller = None
+            self.current_job = None
+            self.abort_requested = False
+
+    def _drive_in_thread(self, drive: Coroutine[Any, Any, T]) -> T:
+        """Run `drive` to its end on a fresh paced FastForwardLoop (this is the job's thread)."""
+        loop = FastForwardLoop(self._pace)
+        try:
+            with asyncio.Runner(loop_factory=lambda: loop) as runner:
+                self._job_loop = loop
+                return runner.run(drive)
+        finally:
+            self._job_loop = None
+
+    async def _drive(
+        self,
+        request: JobRequest,
+        batch: BatchRequest | None,
+        material: Material,
+        seed: int | None,
+        container_g: float | None,
+        run: _JobRun,
+    ) -> tuple[str, str | None]:
+        """Build the job's devices, run it, record its outcome; (status, note). On the job's loop."""
+        threaded = self._pace is not None
+        status: str = "failed"
+        note: str | None = None
+        devices: Devices | None = None
+        clock: Clock = LoopClock() if threaded else self.clock  # type: ignore[assignment]
+
+        def build() -> tuple[Devices, ScoopPlanner | None]:
+            built = build_devices(self.lab, material, clock, seed=seed, container_mass_g=container_g)
+            if built.sim is not None:  # the camera-noise bank (~0.3 s of CPU), not in power_on
+                built.sim.camera.prepare()
+            return built, build_scoop_planner(self.lab, material, built, seed, self.lab_dir)
+
+        try:
+            # Building the devices (a simulated world, its camera-noise bank) and loading the scoop
+            # model is CPU work: off the API's loop (the job's own thread already is).
+            devices, planner = build() if threaded else await asyncio.to_thread(build)
+            run.world = devices.sim.world if devices.sim is not None and self.stock is not None else None
+            with self._start_lock:  # an abort from another thread sees either the flag or the controller
+                if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
+                    return self._aborted_before_start(request, batch)
+                if self.record_dir is not None and batch is None:  # a batch is never recorded (see submit)
+                    devices = start_recording(
+                        devices,
+                        self.record_dir / request.id,
+                        self.lab,
+                        material,
+                        request,
+                        self.lab.dispense.policy_model,
+                        self.lab_dir,
+                        embed_policy=True,
+                    )
+                devices.arm = AuditedArm(devices.arm, self.events)
+                # No await from here into run_job: an abort from now on reaches the controller.
+                self._starting = False
+                lab = self.lab if batch is None else rack_lab(self.lab, batch)
+                controller = WeighingController(lab, devices, self.policy, self.events, scoop_planner=planner)
+                self.controller = run.controller = controller
+                self.cell = controller
+            await controller.power_on_if_needed()
+            results: list[JobResult] = []
+            if controller.state != "idle":  # a device failed at power-on: the cell is held with its error
+                result = power_on_failure(request, self.lab, controller.held_reason)
                 self._emit_for(request.id, "job_result", outcome=result.outcome.value, reason=result.reason)
                 results = [result]
             elif batch is not None:
-                results = (await self.controller.run_batch(batch.vial_requests())).results
+                results = (await controller.run_batch(batch.vial_requests())).results
                 result = results[-1]
             else:
-                result = await self.controller.run_job(request)
-            if world is not None and self.stock is not None:
-                self.stock.keep(world)  # what was taken out stays out, whatever the outcome
-                world = None
+                result = await controller.run_job(request)
+            if run.world is not None and self.stock is not None:
+                self.stock.keep(run.world)  # what was taken out stays out, whatever the outcome
+                run.world = None
             end: BatchEnd | None = None
             if batch is not None:
                 end = self._finish_batch(batch, results)
@@ -485,22 +558,10 @@ class Daemon:
             if end is not None and end.remainder is not None:
                 queued = f"{len(end.remainder.vials)} vial(s) queued as job {end.remainder.id}"
                 note = f"{note}; {queued}" if note else queued
-        except Exception as exc:  # the job could not run (devices would not connect, …): record why
-            note = f"{type(exc).__name__}: {exc}"
-            log.exception("job_failed_to_run", job_id=request.id)
+            return status, note
         finally:
-            if world is not None and self.stock is not None:  # the job failed after powder moved
-                self.stock.keep(world)
-            self._starting = False
-            self._job_material = None
             if devices is not None:
                 await devices.close()
-            self._sync_hold()  # before the status: a crash between them must not lose the hold
-            self.store.set_status(request.id, status, note=note)
-            self._emit_for(request.id, "job_status", status=status, note=note)
-            self.controller = None
-            self.current_job = None
-            self.abort_requested = False
 
     def _finish_batch(self, batch: BatchRequest, results: list[JobResult]) -> BatchEnd:
         """Record a batch's vials; what it left (a depletion, fault or shutdown) is queued again,
@@ -556,26 +617,42 @@ class Daemon:
         return "aborted", note
 
     async def _abort_current(self) -> str:
-        controller, job_id = self.controller, self.current_job
-        if job_id is None:
-            raise Conflict("no job is running")
-        if controller is None:
-            if not self._starting:
-                raise Conflict(f"job {job_id} is already ending")
-            self.abort_requested = True  # still building its devices: it ends before anything moves
-            return job_id
+        with self._start_lock:  # against the job's thread handing over from building to running
+            controller, job_id = self.controller, self.current_job
+            if job_id is None:
+                raise Conflict("no job is running")
+            if controller is None:
+                if not self._starting:
+                    raise Conflict(f"job {job_id} is already ending")
+                self.abort_requested = True  # still building its devices: it ends before anything moves
+                return job_id
         if controller.job is None and controller.last_result is None:
             # run_job has not started the job yet (power-on): wait for it to reach execute
-            await asyncio.wait_for(controller.machine.wait_for("execute", "held"), START_WAIT_WALL_S)
+            await asyncio.wait_for(self._on_job_loop(controller.machine.wait_for("execute", "held")), START_WAIT_WALL_S)
         if not controller.state.startswith("execute"):
             raise Conflict(f"job {job_id} is already ending ({controller.state})")
-        await controller.abort_job()
+        await self._on_job_loop(controller.abort_job())
         return job_id
 
-    def _emit_for(self, job_id: str | None, kind: str, **data: Any) -> None:
-        """Emit an event for `job_id` whatever job the controller is on (emit is synchronous)."""
-        saved, self.events.job_id = self.events.job_id, job_id
+    async def _on_job_loop(self, coro: Coroutine[Any, Any, T]) -> T:
+        """Await `coro` on the running job's loop (its own thread on simulated time, else this one)."""
+        if self._pace is None:
+            return await coro
+        loop, task = self._job_loop, self._job_task
         try:
-            self.events.emit(kind, **data)
-        finally:
-            self.events.job_id = saved
+            if loop is None or task is None:
+                raise RuntimeError("no job loop")
+            future = asyncio.wrap_future(asyncio.run_coroutine_threadsafe(coro, loop))
+        except RuntimeError:  # the job's loop has closed: the job is ending
+            coro.close()
+            raise Conflict(f"job {self.current_job} is already ending") from None
+        waiters: set[asyncio.Future[Any]] = {future, task}
+        await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        if not future.done():
+            future.cancel()
+            raise Conflict(f"job {self.current_job} is already ending")
+        return future.result()
+
+    def _emit_for(self, job_id: str | None, kind: str, **data: Any) -> None:
+        """Emit an event for `job_id` whatever job the controller is on (from any thread)."""
+        self.events.emit_for(job_id, kind, **data)

@@ -25,7 +25,7 @@ from powderbot.controller.service.api import CLOSING, GUARD, build_app
 from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
-from powderbot.drivers.clock import ScaledClock
+from powderbot.drivers.clock import ScaledClock, SimulatedTime
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
@@ -95,7 +95,7 @@ async def serve(options: ServeOptions) -> int:
         store,
         options.library,
         load_policy(lab.dispense.policy_model, options.lab_dir),
-        ScaledClock(options.speedup),
+        SimulatedTime(options.speedup) if lab.is_simulated else ScaledClock(options.speedup),
         record_dir=options.record_dir,
         lab_dir=options.lab_dir,
         faults=options.faults,

@@ -28,6 +28,20 @@ class StandbyCell:
         self.held_reason = ""
         self.machine = build_machine(self, lab.watchdogs.model_dump())
 
+    @classmethod
+    def after(cls, lab: LabConfig, events: EventBus, cell: Any, job_id: str) -> StandbyCell:
+        """The cell as the job's controller `cell` left it (idle, or held with its reason): the
+        daemon's successor to a controller whose loop has ended (a job on simulated time)."""
+        standby = cls(lab, events)
+        if cell.state == "idle":
+            standby.machine.set_state("idle")
+        else:
+            standby.machine.set_state("held")
+            standby.held_reason = (
+                cell.held_reason if cell.state == "held" else f"job {job_id} ended in {cell.state}: make the cell safe"
+            ) or "held"
+        return standby
+
     async def fire(self, event: str, **kwargs: Any) -> None:
         await self.trigger(event, **kwargs)  # type: ignore[attr-defined]  # added by transitions
 

@@ -1,0 +1,158 @@
+"""The daemon's simulated jobs run on robot time that the machine's load cannot touch (ADR 0013).
+
+Each verdict compares what two runs recorded (events, numbers, outcome), never how long anything
+took: the same seeded job gives the same record with a CPU-burning neighbour thread and process
+beside it as on its own, at any pace, and the same numbers as `powderbot weigh` on that seed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import multiprocessing
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from powderbot.controller.cli.main import main as cli_main
+from powderbot.controller.lab.config import load_lab
+from powderbot.controller.policies import load_policy
+from powderbot.controller.results import JobRequest
+from powderbot.controller.service.daemon import Daemon
+from powderbot.controller.service.store import JobStore
+from powderbot.drivers.clock import FastForwardLoop, SimulatedTime, run_fast
+from powderbot.drivers.errors import ConfigError
+from powderbot.drivers.lab.materials import builtin_library
+
+LAB = load_lab()
+LIBRARY = builtin_library()
+POLICY = load_policy(LAB.dispense.policy_model)
+FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
+HANG_S = 900.0  # only a hung job ends a test here: no verdict depends on how long a job took
+
+
+def _spin(stop: Any) -> None:
+    while not stop.is_set():
+        sum(i * i for i in range(2000))
+
+
+@contextmanager
+def _busy_neighbours() -> Iterator[None]:
+    """A thread that competes for the interpreter and a process that competes for the CPU."""
+    stop_thread = threading.Event()
+    stop_process = multiprocessing.get_context("spawn").Event()
+    thread = threading.Thread(target=_spin, args=(stop_thread,), daemon=True)
+    process = multiprocessing.get_context("spawn").Process(target=_spin, args=(stop_process,), daemon=True)
+    thread.start()
+    process.start()
+    try:
+        yield
+    finally:
+        stop_thread.set()
+        stop_process.set()
+        thread.join()
+        process.join(30)
+        if process.is_alive():
+            process.kill()
+
+
+def _record(store: JobStore, job_id: str) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
+    """What a job left in the store, without the wall-clock stamps: its events and its result
+    (with the simulated world it ran in)."""
+    events = [(e["kind"], e["data"]) for e in store.events(job_id)]
+    job = store.get(job_id)
+    assert job is not None
+    return events, {**job["result"], "sim": job["sim"]}
+
+
+async def _daemon_job(speedup: float, seed: int) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
+    store = JobStore(":memory:")
+    daemon = Daemon(LAB, store, LIBRARY, POLICY, SimulatedTime(speedup))
+    await daemon.start()
+    try:
+        job_id = daemon.submit(JobRequest("sugar", 15.0, seed=seed, id=f"seed-{seed}"))["id"]
+        async with asyncio.timeout(HANG_S):
+            while (store.get(job_id) or {}).get("status") not in FINISHED:
+                await asyncio.sleep(0.05)
+        return _record(store, job_id)
+    finally:
+        await daemon.stop()
+        store.close()
+
+
+def test_a_simulated_job_records_the_same_events_and_numbers_beside_busy_neighbours() -> None:
+    alone = asyncio.run(_daemon_job(10_000.0, seed=3))
+    with _busy_neighbours():
+        loaded = asyncio.run(_daemon_job(10_000.0, seed=3))
+    assert alone[1]["outcome"] in ("ok", "out_of_tolerance")  # a weighing, not a watchdog's fault
+    assert loaded[1] == alone[1]
+    assert loaded[0] == alone[0]
+
+
+def test_the_pace_changes_no_event_of_a_simulated_job() -> None:
+    fast = asyncio.run(_daemon_job(10_000.0, seed=5))
+    paced = asyncio.run(_daemon_job(400.0, seed=5))
+    assert paced == fast
+
+
+def test_a_daemon_job_and_weigh_on_the_same_seed_and_container_agree(tmp_path: Path, capsys: Any) -> None:
+    _, daemon_result = asyncio.run(_daemon_job(10_000.0, seed=11))
+    assert daemon_result["sim"]["seed"] == 11
+    code = cli_main(
+        [
+            "weigh",
+            "--material",
+            "sugar",
+            "--target-mg",
+            "15",
+            "--seed",
+            "11",
+            "--container-mass-g",
+            repr(daemon_result["sim"]["container_mass_g"]),
+            "--db",
+            str(tmp_path / "weigh.sqlite"),
+            "--json",
+            "--quiet",
+        ]
+    )
+    weighed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0 and daemon_result["outcome"] == "ok"
+    assert weighed["scoop_attempts"] == daemon_result["scoop_attempts"]
+    assert weighed["dispense_steps"] == daemon_result["dispense_steps"]
+    assert weighed["final_mg"] == daemon_result["final_mg"]
+    assert weighed["outcome"] == daemon_result["outcome"]
+    assert weighed["total_s"] == daemon_result["total_s"]
+
+
+def test_a_paced_loop_moves_robot_time_only_from_timer_to_timer() -> None:
+    """Computing between two sleeps takes no robot time, paced or not."""
+
+    async def job() -> list[float]:
+        loop = asyncio.get_running_loop()
+        stamps = []
+        for _ in range(5):
+            sum(i * i for i in range(200_000))  # the simulator's computing
+            stamps.append(loop.time())
+            await asyncio.sleep(0.25)
+        return stamps
+
+    expected = [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert run_fast(job()) == pytest.approx(expected, abs=1e-12)
+    assert run_fast(job(), pace=50.0) == pytest.approx(expected, abs=1e-12)
+
+
+def test_simulated_time_wants_a_positive_pace_and_a_simulated_lab() -> None:
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="positive"):
+            SimulatedTime(bad)
+        with pytest.raises(ValueError, match="positive"):
+            FastForwardLoop(bad)
+    real = LAB.model_copy(
+        update={"devices": LAB.devices.model_copy(update={"arm": LAB.devices.arm.model_copy(update={"driver": "franky"})})}
+    )
+    with pytest.raises(ConfigError, match="^simulated time needs a fully simulated lab"):
+        Daemon(real, JobStore(":memory:"), LIBRARY, POLICY, SimulatedTime(10.0))
