@@ -19,7 +19,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import structlog
@@ -32,7 +32,7 @@ class EventStore(Protocol):
     which are in the file. A protocol, so that the procedure's events do not import the service."""
 
     failure: str | None
-    on_events_written: Callable[[int], None] | None
+    on_events_written: Callable[[int, dict[int, int]], None] | None
 
     def append_event(self, job_id: str | None, kind: str, data: dict[str, Any]) -> int: ...
 
@@ -61,6 +61,7 @@ class EventBus:
         self._seq = 0
         self._unpublished: deque[Event] = deque()  # emitted, not yet in the store's file
         self._durable_seq = 0
+        self._renumbered: dict[int, int] = {}  # written events' seqs in the file, where they moved
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
         # A seq and its place in `_unpublished` are taken together (reentrant: a store without a
@@ -109,12 +110,15 @@ class EventBus:
         except RuntimeError:
             pass  # the loop is closed: no subscriber is left to tell
 
-    def _written(self, seq: int) -> None:
-        """The store's callback (its writer thread, or inline): events up to `seq` are in the file."""
-        self._on_home(self._mark_durable, seq)
+    def _written(self, seq: int, renumbered: dict[int, int] | None = None) -> None:
+        """The store's callback (its writer thread, or inline): events up to `seq` are in the file,
+        those in `renumbered` under another seq (another process wrote to the file meanwhile)."""
+        self._on_home(self._mark_durable, seq, renumbered or {})
 
-    def _mark_durable(self, seq: int) -> None:
-        self._durable_seq = max(self._durable_seq, seq)
+    def _mark_durable(self, seq: int, renumbered: dict[int, int] | None = None) -> None:
+        with self._lock:
+            self._renumbered.update(renumbered or {})
+            self._durable_seq = max(self._durable_seq, seq)
         self._publish_durable()
 
     def _publish_durable(self) -> None:
@@ -123,6 +127,9 @@ class EventBus:
                 if not self._unpublished or self._unpublished[0].seq > self._durable_seq:
                     return
                 event = self._unpublished.popleft()
+                final = self._renumbered.pop(event.seq, None)
+            if final is not None:  # the store filed it under another seq: subscribers see that one
+                event = replace(event, seq=final)
             for queue in list(self._subscribers):
                 if queue.full():
                     queue.get_nowait()

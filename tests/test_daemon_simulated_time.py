@@ -76,7 +76,9 @@ async def _daemon_job(speedup: float, seed: int) -> tuple[list[tuple[str, Any]],
     try:
         job_id = daemon.submit(JobRequest("sugar", 15.0, seed=seed, id=f"seed-{seed}"))["id"]
         async with asyncio.timeout(HANG_S):
-            while (store.get(job_id) or {}).get("status") not in FINISHED:
+            while True:
+                if (store.get(job_id) or {}).get("status") in FINISHED:
+                    break
                 await asyncio.sleep(0.05)
         return _record(store, job_id)
     finally:
@@ -152,7 +154,9 @@ def test_simulated_time_wants_a_positive_pace_and_a_simulated_lab() -> None:
         with pytest.raises(ValueError, match="positive"):
             FastForwardLoop(bad)
     real = LAB.model_copy(
-        update={"devices": LAB.devices.model_copy(update={"arm": LAB.devices.arm.model_copy(update={"driver": "franky"})})}
+        update={
+            "devices": LAB.devices.model_copy(update={"arm": LAB.devices.arm.model_copy(update={"driver": "franky"})})
+        }
     )
     with pytest.raises(ConfigError, match="^simulated time needs a fully simulated lab"):
         Daemon(real, JobStore(":memory:"), LIBRARY, POLICY, SimulatedTime(10.0))

@@ -388,7 +388,7 @@ def test_a_write_that_fails_keeps_every_pending_write_in_order_readable_and_call
     calls: list[str] = []
     written: list[int] = []
     store.on_failure = calls.append
-    store.on_events_written = written.append
+    store.on_events_written = lambda seq, renumbered: written.append(seq)
     assert store.failure is None
     _add(store, "a")
     first = store.append_event("a", "start", {"n": 0})
@@ -665,7 +665,7 @@ def test_with_the_writer_events_are_written_off_the_callers_thread_and_drain_wai
     store.start_writer()
     store.start_writer()  # a second start does not start a second thread
     written: list[int] = []
-    store.on_events_written = written.append
+    store.on_events_written = lambda seq, renumbered: written.append(seq)
     seq = store.append_event(None, "tick", {"n": 1})  # returns while the disk is still busy
     assert store.events_after(0)[0]["seq"] == seq  # readable at once
     assert store.drain(timeout_s=0.05) is False  # the writer cannot finish in time

@@ -19,10 +19,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser(
         "soak",
         help="run many jobs through the daemon with injected faults and audit the store",
-        description="Runs the daemon in process on the simulated lab (scaled clock) behind its HTTP API, "
-        "submits --jobs jobs over HTTP, refills and resumes whenever the cell is held, then reports jobs "
-        "started, recorded outcomes, lost records, motions outside the safe zone and while held. "
-        "Exit 0 when nothing was lost, left the zone or moved while held.",
+        description="Runs the daemon in process on the simulated lab (simulated time) behind its HTTP API, "
+        "submits --jobs jobs over HTTP, refills and resumes whenever the cell is held, then audits the store: "
+        "recorded outcomes and lost records, one terminal status per job, finite numbers, ok only within "
+        "tolerance, motions outside the safe zone and while held, events missing or renumbered across "
+        "restarts, and faults by cause. Exit 0 only when the audit is clean and every fault was injected.",
     )
     p.add_argument("--jobs", type=positive_int, default=100, help="jobs to run (default 100)")
     p.add_argument(
@@ -34,6 +35,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument(
         "--time-limit-s", type=finite_float, default=None, help="stop submitting after this many wall seconds"
+    )
+    p.add_argument(
+        "--restarts",
+        type=int,
+        default=0,
+        help="shut the daemon down and start it again on the same store this many times (default 0)",
     )
     p.add_argument("--lab", type=Path, default=None, help="lab file (must be fully simulated)")
     p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
@@ -59,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{lab.source}: a soak runs on the simulated lab only; every [devices] driver must be sim")
     if not 0 < args.speedup <= 100_000:
         raise ConfigError(f"--speedup must be in (0, 100000], got {args.speedup}")
+    if not 0 <= args.restarts < args.jobs:
+        raise ConfigError(f"--restarts must be in [0, --jobs), got {args.restarts}")
     faults = parse_faults(args.faults, seed=args.seed)
     report = asyncio.run(
         run_soak(
@@ -70,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             db=args.db,
             time_limit_s=args.time_limit_s,
+            restarts=args.restarts,
         )
     )
     if args.json:
@@ -78,4 +88,6 @@ def run(args: argparse.Namespace) -> int:
         print(table(report))
         for line in report.lost[:20]:
             print(f"  lost: {line}")
+        for line in report.problems[:20]:
+            print(f"  audit: {line}")
     return EXIT_OK if report.ok else EXIT_FAILED

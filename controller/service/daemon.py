@@ -21,7 +21,7 @@ import asyncio
 import threading
 from collections.abc import Callable, Coroutine
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -69,6 +69,7 @@ class _JobRun:
 
     world: Any = None  # the simulated world, until the stock keeps what was taken out of it
     controller: WeighingController | None = None
+    injected: list[str] = field(default_factory=list)  # the faults injected into the job's devices
 
 
 class Cell(Protocol):
@@ -158,8 +159,10 @@ class Daemon:
         await self.cell.fire(WeighingEvent.POWER_ON)
         if interrupted:
             ids = ", ".join(interrupted)
-            reason = f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
-            await self.cell.fire(WeighingEvent.HOLD, reason=reason)
+            crash = f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
+            # An operator's hold (asked for before the crash) keeps its reason; the crash adds its own.
+            earlier = self._persisted_hold
+            await self.cell.fire(WeighingEvent.HOLD, reason=f"{earlier}; {crash}" if earlier and earlier != "held" else crash)
         elif self._persisted_hold is not None:
             await self.cell.fire(WeighingEvent.HOLD, reason=self._persisted_hold)
         self._sync_hold()
@@ -188,8 +191,14 @@ class Daemon:
         return await loop.run_in_executor(self._db_pool, fn, *args)
 
     def _sync_hold(self) -> None:
-        """Persist the cell's hold (or its absence) whenever it changed: a restart comes back held."""
-        reason = (self.cell.held_reason or "held") if self.cell.state == "held" else None
+        """Persist the cell's hold (or its absence) whenever it changed: a restart comes back held.
+
+        A hold asked for while a job runs is persisted at once, so that it survives a shutdown
+        (the job is aborted) or a crash (the job is interrupted) before the job ends."""
+        if self.cell.state == "held":
+            reason: str | None = self.cell.held_reason or "held"
+        else:
+            reason = self.hold_pending
         if reason != self._persisted_hold:
             self.store.set_hold(reason)
             self._persisted_hold = reason
@@ -325,6 +334,7 @@ class Daemon:
             return self.snapshot()
         if self.current_job is not None:
             self.hold_pending = reason
+            self._sync_hold()
         elif self.cell.state == "idle":
             await self.cell.fire(WeighingEvent.HOLD, reason=reason)
             self._sync_hold()
@@ -509,6 +519,7 @@ class Daemon:
             # Building the devices (a simulated world, its camera-noise bank) and loading the scoop
             # model is CPU work: off the API's loop (the job's own thread already is).
             devices, planner = build() if threaded else await asyncio.to_thread(build)
+            run.injected = devices.injected_faults  # appended to as the job runs (drivers/faults.py)
             run.world = devices.sim.world if devices.sim is not None and self.stock is not None else None
             with self._start_lock:  # an abort from another thread sees either the flag or the controller
                 if self.abort_requested:  # the last await before run_job: honour an abort that came meanwhile
@@ -560,6 +571,8 @@ class Daemon:
                 note = f"{note}; {queued}" if note else queued
             return status, note
         finally:
+            if run.injected:  # what the fault option did to this job, for the soak's audit and the operator
+                self._emit_for(request.id, "faults_injected", kinds=list(run.injected))
             if devices is not None:
                 await devices.close()
 

@@ -36,6 +36,7 @@ JobRow = dict[str, Any]
 
 STATUSES = ("queued", "running", "done", "failed", "aborted", "cancelled", "interrupted")
 RETRY_EVERY_S = 2.0  # the background writer's retry period after a failed write
+CLOSE_LOCKED_WAIT_S = 60.0  # how long close() waits for another process to release the file
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -157,8 +158,10 @@ class JobStore:
         self._cell: dict[str, str | None] = {}  # cell keys with a pending write
         self.failure: str | None = None  # why the last write failed; None once everything is written
         self.on_failure: Callable[[str], None] | None = None  # called (any thread) when writes start failing
-        # Called (any thread) after each commit with the highest event seq now in the file.
-        self.on_events_written: Callable[[int], None] | None = None
+        # Called (any thread) after each commit with the highest event seq now in the file, as
+        # `append_event` gave it, and {that seq: the seq in the file} for events another process's
+        # writes moved on (see `_event_seqs`).
+        self.on_events_written: Callable[[int, dict[int, int]], None] | None = None
         self.fault_hook: Callable[[], None] | None = None  # tests: raise from here to fail a write
         self._write_lock = threading.RLock()  # one flush at a time on the write connection
         self._writer: threading.Thread | None = None
@@ -212,8 +215,12 @@ class JobStore:
                     self.fault_hook()
                 self._db.execute("BEGIN IMMEDIATE")
                 try:
+                    renumbered, next_seq = self._event_seqs(batch)
                     for write in batch:
-                        self._db.execute(write.sql, write.params)
+                        params = write.params
+                        if write.event is not None and write.event["seq"] in renumbered:
+                            params = (renumbered[write.event["seq"]], *params[1:])
+                        self._db.execute(write.sql, params)
                     self._db.execute("COMMIT")
                 except BaseException:
                     if self._db.in_transaction:  # SQLITE_FULL has already rolled it back
@@ -232,10 +239,25 @@ class JobStore:
                     if write.cell is not None and self._cell.get(write.cell[0], "") == write.cell[1]:
                         self._cell.pop(write.cell[0], None)
                 self.failure = None
+                self._next_event_seq = max(self._next_event_seq, next_seq)
             written = [w.event["seq"] for w in batch if w.event is not None]
             if written and self.on_events_written is not None:
-                self.on_events_written(max(written))
+                self.on_events_written(max(written), renumbered)
             return True
+
+    def _event_seqs(self, batch: list[_Write]) -> tuple[dict[int, int], int]:
+        """The batch's events' seqs in the file, allocated here, inside the write transaction.
+
+        Another process on the same file (a `weigh` beside the daemon) may have written events
+        since this store numbered its own: they then follow the file's last event, in the order
+        they were emitted. Returns {provisional seq: seq in the file} for those that moved, and
+        the seq after the last."""
+        events = [w.event["seq"] for w in batch if w.event is not None]
+        if not events:
+            return {}, 0
+        top = int(self._db.execute("SELECT COALESCE(MAX(seq), 0) FROM events").fetchone()[0])
+        renumbered = {seq: top + 1 + i for i, seq in enumerate(events) if seq != top + 1 + i}
+        return renumbered, top + 1 + len(events)
 
     def _failed(self, exc: Exception) -> None:
         with self._lock:
@@ -269,15 +291,20 @@ class JobStore:
         """Writes held in memory, not yet in the file."""
         return len(self._pending)
 
-    def close(self) -> None:
-        """Write what is pending (best effort), stop the writer, close the file."""
+    def close(self, locked_wait_s: float = CLOSE_LOCKED_WAIT_S) -> None:
+        """Write what is pending, stop the writer, close the file.
+
+        A file another process holds locked is retried for up to `locked_wait_s` (wall time) before
+        what is pending is given up; any other failure gives up at once."""
         with self._lock:
             self._closing = True
             self._wake.notify_all()
         self._retry.set()
         if self._writer is not None:
             self._writer.join(timeout=10.0)
-        self._flush()
+        deadline = time.monotonic() + locked_wait_s
+        while not self._flush() and "locked" in (self.failure or "") and time.monotonic() < deadline:
+            time.sleep(0.05)
         if self._read is not self._db:
             self._read.close()
         self._db.close()
@@ -446,7 +473,10 @@ class JobStore:
 
     # --- events --------------------------------------------------------------------------------
     def append_event(self, job_id: str | None, kind: str, data: dict[str, Any]) -> int:
-        """Store an event and return its sequence number (written now, or by the background writer)."""
+        """Store an event and return its sequence number (written now, or by the background writer).
+
+        The number is the file's next unless another process writes events to the same file
+        meanwhile; the write then gives the event the next free number (`on_events_written`)."""
         with self._lock:
             seq, self._next_event_seq = self._next_event_seq, self._next_event_seq + 1
             at = time.time()
