@@ -90,7 +90,8 @@ def test_the_audit_fails_ok_beyond_tolerance_a_non_finite_number_a_second_termin
     store._db.execute("DELETE FROM events WHERE seq = 2")  # an event lost
     again = SoakReport()
     _audit(store, load_lab(), again)
-    assert again.event_seq_errors == 1 and "event 3 follows event 1: numbered out of order or one is missing" in again.problems
+    gap = "event 3 follows event 1: numbered out of order or one is missing"
+    assert again.event_seq_errors == 1 and gap in again.problems
 
 
 def test_a_batchs_vials_are_audited_one_by_one() -> None:

@@ -7,8 +7,8 @@ import asyncio
 import multiprocessing
 from pathlib import Path
 
+from powderbot.controller.events import EventBus
 from powderbot.controller.results import JobRequest
-from powderbot.controller.service.events import EventBus
 from powderbot.controller.service.store import JobStore
 
 JOBS, EVENTS = 8, 25
