@@ -31,6 +31,7 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.policies import load_policy
 from powderbot.controller.service.api import GUARD, build_app
 from powderbot.controller.service.daemon import Daemon
+from powderbot.controller.service.limits import GuardedRunner
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import SimulatedTime
@@ -132,7 +133,7 @@ async def run_soak(
             daemon = Daemon(lab, store, library, policy, SimulatedTime(speedup), faults=faults)
             await daemon.start()
             app = build_app(daemon, token=None, max_body_bytes=lab.daemon.max_body_bytes, lag=LoopLagMonitor())
-            runner = web.AppRunner(app, access_log=None, handle_signals=False)
+            runner = GuardedRunner(app, access_log=None, handle_signals=False)
             await runner.setup()
             try:
                 site = web.TCPSite(runner, "127.0.0.1", 0)

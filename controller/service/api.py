@@ -19,6 +19,7 @@ import hmac
 import ipaddress
 import json
 import re
+import sqlite3
 from collections.abc import Awaitable, Callable
 from importlib import resources
 from typing import Any, Literal, TypeVar
@@ -34,6 +35,7 @@ from powderbot.controller.results import JobRejected, JobRequest, Outcome
 from powderbot.controller.service.batch import VIAL_STATUSES, BatchRequest, VialSpec
 from powderbot.controller.service.daemon import Conflict, Daemon, JobNotFound
 from powderbot.controller.service.job_plot import plot_png
+from powderbot.controller.service.limits import BODY_TIMEOUT_S, connection_middleware
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import STATUSES, JobStore
 from powderbot.statecharts.diagram import render
@@ -106,6 +108,12 @@ class BatchSubmission(BaseModel):
         )
 
 
+class ResumeRequest(BaseModel):
+    """`POST /resume` takes no fields: an empty object (or no body)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
 class HoldRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
@@ -130,6 +138,7 @@ PROBLEM_SLUGS = {
     403: "forbidden",
     404: "not-found",
     405: "method-not-allowed",
+    408: "request-timeout",
     409: "conflict",
     413: "body-too-large",
     415: "unsupported-media-type",
@@ -142,6 +151,7 @@ PROBLEM_TITLES = {
     403: "Cross-site request refused",
     404: "Not found",
     405: "Method not allowed",
+    408: "Request not sent in time",
     409: "Not possible in the current state",
     413: "Request body too large",
     415: "Request body must be JSON",
@@ -222,7 +232,7 @@ async def errors_middleware(request: web.Request, handler: Handler) -> web.Strea
     try:
         return await handler(request)
     except ApiError as exc:
-        return error_response(
+        response = error_response(
             exc.status,
             exc.message,
             exc.field,
@@ -232,6 +242,9 @@ async def errors_middleware(request: web.Request, handler: Handler) -> web.Strea
             title=exc.title,
             instance=request.path,
         )
+        if exc.headers is not None and exc.headers.get("Connection") == "close":
+            response.force_close()  # the body was not read (too large, or too slow): no lingering for it
+        return response
     except web.HTTPRequestEntityTooLarge as exc:
         limit = request.app[BODY_LIMIT]
         return error_response(exc.status, f"request body too large: the limit is {limit} bytes", instance=request.path)
@@ -242,6 +255,9 @@ async def errors_middleware(request: web.Request, handler: Handler) -> web.Strea
         return error_response(
             exc.status, f"{exc.reason}: {request.method} {request.path}", headers=allow, instance=request.path
         )
+    except sqlite3.DatabaseError as exc:  # locked by another process, full, read-only, a corrupt page
+        message = request.app[DAEMON].store_unusable(exc)
+        return error_response(409, message, instance=request.path)
     except Exception:
         log.exception("api_internal_error", method=request.method, path=request.path)
         return error_response(500, "internal server error (details are in the daemon's log)", instance=request.path)
@@ -339,6 +355,9 @@ async def guard_middleware(request: web.Request, handler: Handler) -> web.Stream
     * a body must be `application/json`: a `text/plain` POST never reaches a handler (an empty
       body's Content-Type does not matter: some clients label nothing `application/octet-stream`).
     """
+    limit = request.app[BODY_LIMIT]
+    if request.content_length is not None and request.content_length > limit:  # before a byte of it is read
+        raise ApiError(413, f"request body too large: the limit is {limit} bytes", headers={"Connection": "close"})
     guard = request.app[GUARD]
     host = request.headers.get("Host", "")
     if not guard.host_ok(host):
@@ -381,20 +400,45 @@ def query_middleware(allowed: dict[tuple[str, str], frozenset[str]]) -> Callable
 
 
 # --- request parsing -------------------------------------------------------------------------------
+MAX_JSON_DEPTH = 32  # no request of the API nests deeper than a few levels
+MAX_SEQ = 2**63 - 1  # SQLite's largest integer: no cursor or event seq beyond it
+
+
+def _depth(value: Any) -> int:
+    """How deeply `value` nests lists and objects (iteratively: a deep body cannot blow the stack)."""
+    deepest, todo = 0, [(value, 1)]
+    while todo:
+        item, level = todo.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, level)
+            if level <= MAX_JSON_DEPTH:
+                todo.extend((v, level + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return deepest
+
+
 def _reject_constant(name: str) -> None:
     raise ValueError(f"{name} is not valid JSON")
 
 
 async def json_body(request: web.Request, *, required: bool = True) -> dict[str, Any]:
-    raw = await request.read()
+    try:
+        async with asyncio.timeout(BODY_TIMEOUT_S):  # wall time: a body sent byte by byte holds nothing
+            raw = await request.read()
+    except TimeoutError:
+        late = f"request body not sent within {BODY_TIMEOUT_S:g} s"
+        raise ApiError(408, late, headers={"Connection": "close"}) from None
     if not raw.strip():
         if required:
             raise ApiError(400, "request body must be a JSON object")
         return {}
     try:
         body = json.loads(raw, parse_constant=_reject_constant)
+    except RecursionError:
+        raise ApiError(400, f"malformed JSON: nested deeper than {MAX_JSON_DEPTH} levels") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise ApiError(400, f"malformed JSON: {exc}") from None
+    if _depth(body) > MAX_JSON_DEPTH:
+        raise ApiError(400, f"malformed JSON: nested deeper than {MAX_JSON_DEPTH} levels")
     if not isinstance(body, dict):
         raise ApiError(400, f"request body must be a JSON object, got {type(body).__name__}")
     return body
@@ -469,6 +513,8 @@ async def submit_job(request: web.Request) -> web.Response:
         job = daemon.submit(submitted)
     except JobRejected as exc:
         raise ApiError(422, str(exc), exc.field) from None
+    except Conflict as exc:  # the store cannot be written: nothing is accepted until it can
+        raise ApiError(409, str(exc)) from None
     if key is not None:
         daemon.store.set_idempotency(job["id"], key, digest)
     return web.json_response(
@@ -487,7 +533,7 @@ def decode_cursor(text: str, order: str, status: str | None) -> int:
     try:
         data = json.loads(base64.urlsafe_b64decode(text + "=" * (-len(text) % 4)))
         seq = data["after"]
-        ok = data.get("v") == 1 and isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0
+        ok = data.get("v") == 1 and isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= MAX_SEQ
     except (ValueError, TypeError, KeyError, binascii.Error):
         ok = False
     if not ok:
@@ -564,8 +610,11 @@ async def hold(request: web.Request) -> web.Response:
 
 
 async def resume(request: web.Request) -> web.Response:
-    await json_body(request, required=False)
-    return web.json_response(await request.app[DAEMON].resume())
+    validated(ResumeRequest, await json_body(request, required=False))  # unknown keys are refused
+    try:
+        return web.json_response(await request.app[DAEMON].resume())
+    except Conflict as exc:
+        raise ApiError(409, str(exc)) from None
 
 
 async def refill(request: web.Request) -> web.Response:
@@ -668,8 +717,8 @@ def _event_seq(name: str, text: str | None) -> int | None:
         value = int(text)
     except ValueError:
         raise ApiError(422, f"{name} must be an event seq (an integer), got {text!r}", name) from None
-    if value < 0:
-        raise ApiError(422, f"{name} must be ≥ 0, got {value}", name)
+    if not 0 <= value <= MAX_SEQ:
+        raise ApiError(422, f"{name} must be an event seq in [0, {MAX_SEQ}], got {value}", name)
     return value
 
 
@@ -740,7 +789,13 @@ def build_app(
     """The aiohttp application; the server calls `app[GUARD].bind(host, port)` once it listens."""
     spec = openapi(secured=token is not None)
     app = web.Application(
-        middlewares=[errors_middleware, guard_middleware, auth_middleware(token), query_middleware(query_names(spec))],
+        middlewares=[
+            connection_middleware,
+            errors_middleware,
+            guard_middleware,
+            auth_middleware(token),
+            query_middleware(query_names(spec)),
+        ],
         client_max_size=max_body_bytes,
     )
     app[DAEMON] = daemon

@@ -215,6 +215,15 @@ class Daemon:
         else:
             self._spawn(self._hold_now(reason))
 
+    def store_unusable(self, exc: Exception) -> str:
+        """A request found the job store unusable (SQLite raised: locked, full, read-only, corrupt):
+        alert and hold as for a failed write; returns the one-line answer for the client (409)."""
+        message = f"the job store {self.store.path} cannot be used ({exc})"
+        if self.store.failure is None:
+            self.store.failure = message
+            self._store_failed(message)
+        return f"{message}: free space, release or repair the database, then resume"
+
     async def _hold_now(self, reason: str) -> None:
         if self.cell.state == "idle" and self.current_job is None:
             await self.cell.fire(WeighingEvent.HOLD, reason=reason)
@@ -448,9 +457,18 @@ class Daemon:
         On simulated time (`SimulatedTime`) the job runs on its own paced `FastForwardLoop` in a
         worker thread: its robot time is that loop's, which the simulated devices' computing never
         advances, while this loop keeps serving the API in real time."""
-        batch = BatchRequest.from_row(job["request"]) if is_batch(job["request"]) else None
-        request = batch.vial_requests()[0] if batch is not None else JobRequest(**job["request"])
-        status, note = "failed", None
+        try:
+            batch = BatchRequest.from_row(job["request"]) if is_batch(job["request"]) else None
+            request = batch.vial_requests()[0] if batch is not None else JobRequest(**job["request"])
+        except (TypeError, ValueError, KeyError) as exc:  # a stored request this daemon cannot read
+            unreadable = f"the stored request cannot be read ({type(exc).__name__}: {exc}); nothing moved"
+            log.error("job_request_unreadable", job_id=job["id"], error=str(exc))
+            self.store.set_status(job["id"], "failed", note=unreadable)
+            self._emit_for(job["id"], "job_status", status="failed", note=unreadable)
+            self.current_job = None
+            return
+        status: str = "failed"
+        note: str | None = None
         run = _JobRun()
         try:
             material = self.library.get(request.material)

@@ -23,6 +23,7 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.policies import load_policy
 from powderbot.controller.service.api import CLOSING, GUARD, build_app
 from powderbot.controller.service.daemon import Daemon
+from powderbot.controller.service.limits import GuardedRunner
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import ScaledClock, SimulatedTime
@@ -106,7 +107,7 @@ async def serve(options: ServeOptions) -> int:
         loop.add_signal_handler(sig, stop.set)
     await daemon.start(take_jobs=False)  # the queue starts only once the port is ours
     app = build_app(daemon, token=options.token, max_body_bytes=lab.daemon.max_body_bytes, lag=lag)
-    runner = web.AppRunner(app, access_log=None, handle_signals=False)
+    runner = GuardedRunner(app, access_log=None, handle_signals=False)
     await runner.setup()
     try:
         try:

@@ -130,10 +130,8 @@ class JobStore:
                 if self.path.is_dir():
                     raise ConfigError(f"{self.path}: the job store path is a directory, not an SQLite file")
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False, timeout=timeout_s)
-            self._db.row_factory = sqlite3.Row
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute(f"PRAGMA synchronous={synchronous}")
+            self._synchronous, self._timeout_s = synchronous, timeout_s
+            self._db = self._connect_writer()
             self._db.executescript(_SCHEMA)
             columns = {row["name"] for row in self._db.execute("PRAGMA table_info(jobs)")}
             if "sim" not in columns:  # a store from before the simulated lab's record (seed, container)
@@ -145,6 +143,7 @@ class JobStore:
                     str(path), isolation_level=None, check_same_thread=False, timeout=timeout_s
                 )
                 self._read.row_factory = sqlite3.Row
+                self._read.text_factory = _text
             self._next_event_seq = int(self._read.execute("SELECT COALESCE(MAX(seq), 0) FROM events").fetchone()[0]) + 1
             self._next_job_seq = int(self._read.execute("SELECT COALESCE(MAX(seq), 0) FROM jobs").fetchone()[0]) + 1
         except sqlite3.DatabaseError as exc:
@@ -266,8 +265,29 @@ class JobStore:
         if first and self.on_failure is not None:
             self.on_failure(self.failure)
 
+    def _connect_writer(self) -> sqlite3.Connection:
+        db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False, timeout=self._timeout_s)
+        db.row_factory = sqlite3.Row
+        db.text_factory = _text
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute(f"PRAGMA synchronous={self._synchronous}")
+        return db
+
     def retry(self) -> bool:
-        """Write what is pending now (after space was freed); True when nothing is left pending."""
+        """Write what is pending now (after space was freed); True when nothing is left pending.
+
+        After a failure the write connection is opened again first: one opened on a read-only
+        file stays read-only after the file is made writable."""
+        if self.failure is not None and str(self.path) != ":memory:":
+            with self._write_lock:
+                try:
+                    fresh = self._connect_writer()
+                except sqlite3.DatabaseError as exc:
+                    self._failed(exc)
+                    return False
+                old, self._db = self._db, fresh
+                if self._read is not old:
+                    old.close()
         ok = self._flush()
         self._retry.set()
         return ok
@@ -577,11 +597,25 @@ def _public(row: JobRow) -> JobRow:
     return row
 
 
+def _text(raw: bytes) -> str:
+    """TEXT as SQLite holds it: bytes that are not UTF-8 (a damaged file) read, not raise."""
+    return raw.decode("utf-8", "replace")
+
+
+def _request(text: str) -> dict[str, Any]:
+    """A stored request; one that is not a JSON object (a damaged row) says so instead of raising."""
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    return value if isinstance(value, dict) else {"unreadable": text[:200]}
+
+
 def _job_row(row: sqlite3.Row) -> dict[str, Any]:
     return {
         "seq": row["seq"],
         "id": row["id"],
-        "request": json.loads(row["request"]),
+        "request": _request(row["request"]),
         "status": row["status"],
         "created_at": row["created_at"],
         "started_at": row["started_at"],
