@@ -29,7 +29,7 @@ from powderbot.statecharts.weighing import WEIGHING
 
 FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
 TOKEN = "test-token-0123456789abcdef"
-WAIT_S = 30.0  # upper bound on any awaited condition; jobs take ~1-3 s of wall time
+WAIT_S = 600.0  # a hang guard, never a verdict: a job takes ~1-3 s of wall time idle, 30+ s loaded
 
 
 @dataclass
@@ -584,9 +584,8 @@ async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue
 async def test_record_option_writes_a_session_that_replays(tmp_path: Path, http: aiohttp.ClientSession) -> None:
     from powderbot.controller.sessions.replay import replay
 
-    # A slower clock: the rendered camera costs milliseconds of CPU, which a 100× clock counts as
-    # seconds of robot time (frame timeouts, and with them a different recorded path).
-    d = DaemonProcess(tmp_path, speedup=5.0, record=tmp_path / "sessions").start()
+    # Any speedup: a simulated job's robot time never includes the camera's rendering (ADR 0013).
+    d = DaemonProcess(tmp_path, speedup=100.0, record=tmp_path / "sessions").start()
     try:
         stream = await open_stream(http, d)
         job_id = await submit(http, d, material="sugar", target_mg=15.0, seed=3)

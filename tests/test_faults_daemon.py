@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import sqlite3
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -170,13 +171,25 @@ def test_event_writes_never_wait_for_a_locked_database(tmp_path: Path) -> None:
     assert store.drain()
     other = sqlite3.connect(db, isolation_level=None, timeout=0)
     other.execute("BEGIN EXCLUSIVE")
-    started = time.monotonic()
+    writes: list[int] = []  # the threads that ran a statement on the write connection
+    connection = store._db
+
+    class Watched:
+        def execute(self, *args: object) -> object:
+            writes.append(threading.get_ident())
+            return connection.execute(*args)  # type: ignore[arg-type]
+
+        def __getattr__(self, name: str) -> object:
+            return getattr(connection, name)
+
+    store._db = Watched()  # type: ignore[assignment]
     for i in range(50):
         store.append_event("j", "scale_reading", {"mass_mg": float(i)})
         store.set_status("j", "running")
         assert store.get("j")["status"] == "running"  # type: ignore[index]
     assert len(store.events("j")) == 50  # readable while still pending
-    assert time.monotonic() - started < 1.0
+    assert threading.get_ident() not in writes  # the caller never touched the locked file
+    store._db = connection
     other.execute("COMMIT")
     other.close()
     assert store.drain(15.0)

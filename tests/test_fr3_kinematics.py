@@ -103,10 +103,10 @@ def test_ik_of_a_workspace_pose_is_fast(kin: Fr3Kinematics) -> None:
     pose = ToolPose(0.45, -0.05, 0.2, 0.0, 25.0, 0.0)
     seed = kin.inverse(ToolPose(0.45, 0.0, 0.25), READY_Q)
     assert seed is not None
-    start = time.perf_counter()
+    start = time.thread_time()  # this thread's CPU, which a busy neighbour does not inflate
     for _ in range(50):
         assert kin.inverse(pose, seed) is not None
-    assert (time.perf_counter() - start) / 50 < 0.005  # ~0.5 ms here; loose for slow CI
+    assert (time.thread_time() - start) / 50 < 0.005  # ~0.5 ms here; loose for slow CI
 
 
 def test_unreachable_target_is_rejected(kin: Fr3Kinematics) -> None:

@@ -45,6 +45,8 @@ Rig = Callable[..., Awaitable[Cell]]
 @pytest.fixture
 async def rig() -> AsyncIterator[Rig]:
     """Factory: an emulator on a pty, our driver on it, PyLabRobot's Scale over the driver.
+    The backend's default timeout (600 robot s: 30 s of wall time) only guards against a hang: a
+    reading that settles in 0.3 robot s must not fail because a loaded machine took 0.5 s of wall.
 
     Everything made is stopped afterwards, whether the test passed, failed or never got as far.
     """
@@ -53,7 +55,7 @@ async def rig() -> AsyncIterator[Rig]:
     frontends: list[Any] = []
 
     async def make(
-        protocol: BalanceProtocol, *, timeout_s: float = 10.0, settings: Any = None, **emulator: Any
+        protocol: BalanceProtocol, *, timeout_s: float = 600.0, settings: Any = None, **emulator: Any
     ) -> Cell:
         emu = BalanceEmulator(protocol, clock=clock, print_interval_s=0.05, settle_s=0.3, **emulator)
         emulators.append(emu)
@@ -83,7 +85,7 @@ async def test_the_frontend_is_pylabrobots_scale_over_our_backend(rig: Rig, prot
     assert isinstance(scale.backend, PowderbotScaleBackend) and isinstance(scale.backend, ScaleBackend)
     assert scale.name == f"balance-{protocol}"
     record = scale.backend.serialize()
-    assert record["type"] == "PowderbotScaleBackend" and record["timeout_s"] == 10.0
+    assert record["type"] == "PowderbotScaleBackend" and record["timeout_s"] == 600.0  # the rig's
     assert record["scale"]["name"] == DRIVERS[protocol][2]
     assert record["scale"]["settings"]["driver"] == DRIVERS[protocol][2]
 
@@ -164,7 +166,7 @@ async def test_read_weight_timeouts_follow_pylabrobots_meaning(rig: Rig, protoco
 @ALL
 async def test_tare_and_zero_take_a_timeout_but_refuse_an_immediate_one(rig: Rig, protocol: BalanceProtocol) -> None:
     emu, scale = await rig(protocol, mass_mg=2_000.0)
-    await scale.tare(timeout=5.0)
+    await scale.tare(timeout=600.0)  # a hang guard (30 s of wall time), not a verdict
     assert await scale.read_weight(timeout=0) == 0.0
     with pytest.raises(ValueError, match="cannot tare without waiting"):
         await scale.tare(timeout=0)

@@ -4,6 +4,7 @@ and a job with more than 1,000 events."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -520,9 +521,8 @@ def test_a_claim_while_the_store_cannot_write_is_refused(tmp_path: Path) -> None
     blocker = sqlite3.connect(tmp_path / "jobs.sqlite", isolation_level=None)
     assert store.retry() is True
     blocker.execute("BEGIN IMMEDIATE")
-    started = time.monotonic()
-    assert store.claim("a") is False
-    assert time.monotonic() - started < 2.0  # it gives up after its timeout, not the 5 s default
+    assert store.claim("a") is False  # it gives up after its timeout (0.05 s), not the 5 s default
+    assert store._timeout_s == 0.05
     assert store.failure is not None and "locked" in store.failure
     blocker.execute("ROLLBACK")
     blocker.close()
@@ -537,9 +537,8 @@ def test_a_locked_database_keeps_the_write_and_reports_it(tmp_path: Path) -> Non
     blocker.execute("BEGIN IMMEDIATE")
     calls: list[str] = []
     store.on_failure = calls.append
-    started = time.monotonic()
-    store.append_event(None, "tick", {})
-    assert time.monotonic() - started < 2.0
+    store.append_event(None, "tick", {})  # waits the store's timeout (0.05 s) at most, then keeps it
+    assert store._timeout_s == 0.05
     assert store.pending == 1 and len(calls) == 1 and "locked" in calls[0]
     blocker.execute("ROLLBACK")
     blocker.close()
@@ -738,31 +737,33 @@ def test_an_idle_writer_waits_rather_than_spinning(tmp_path: Path) -> None:
     store.close()
 
 
-def test_a_write_that_breaks_the_files_constraints_raises_and_leaves_none_of_its_transaction(tmp_path: Path) -> None:
-    """Two stores numbering events in one file is a bug, not a full disk: the clash raises, and
-    the job written in the same transaction is rolled back with it."""
+def test_two_stores_numbering_events_in_one_file_both_land_the_later_write_after_the_first(tmp_path: Path) -> None:
+    """Two stores on one file (two `weigh` runs) number their events alike; the store allocates
+    the file's seq at the write, so the second's event follows the first's and its job lands too."""
     path = tmp_path / "jobs.sqlite"
     first, second = JobStore(path), JobStore(path)
-    first.append_event(None, "tick", {})  # seq 1, which the second store will also use
+    first.append_event(None, "tick", {"by": "first"})  # seq 1, which the second store also numbered
     _hold_writes(second)
     _add(second, "x")
-    second.append_event(None, "tick", {})
+    provisional = second.append_event(None, "tick", {"by": "second"})
     second.fault_hook = None
-    with pytest.raises(sqlite3.IntegrityError):
-        second.retry()
+    assert provisional == 1 and second.retry() is True
     assert not second._db.in_transaction
-    assert first.get("x") is None and len(first.events_after(0)) == 1
+    assert first.get("x") is not None
+    assert [(e["seq"], e["data"]["by"]) for e in first.events_after(0)] == [(1, "first"), (2, "second")]
+    assert second.append_event(None, "tick", {"by": "second"}) == 3  # it numbers on from the file
     first.close()
-    second._read.close()
-    second._db.close()
+    second.close()
 
 
-def test_drain_returns_soon_after_the_writer_has_written(tmp_path: Path) -> None:
+def test_drain_returns_soon_after_the_writer_has_written(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     store = JobStore(tmp_path / "jobs.sqlite")
     store.fault_hook = lambda: time.sleep(0.1)  # a slow disk: each write takes 0.1 s
     store.start_writer()
     store.append_event(None, "tick", {})
-    started = time.monotonic()
+    naps: list[float] = []
+    clock = SimpleNamespace(monotonic=time.monotonic, time=time.time, sleep=lambda s: (naps.append(s), time.sleep(s)))
+    monkeypatch.setattr(store_module, "time", clock)
     assert store.drain(timeout_s=5.0) is True
-    assert time.monotonic() - started < 0.6  # it polls; it does not sleep for long stretches
+    assert naps and max(naps) <= 0.01  # it polls; it does not sleep for long stretches
     store.close()

@@ -276,9 +276,9 @@ class JobStore:
     def retry(self) -> bool:
         """Write what is pending now (after space was freed); True when nothing is left pending.
 
-        After a failure the write connection is opened again first: one opened on a read-only
-        file stays read-only after the file is made writable."""
-        if self.failure is not None and str(self.path) != ":memory:":
+        After a read-only failure the write connection is opened again first: one opened on a
+        read-only file stays read-only after the file is made writable."""
+        if self.failure is not None and "readonly" in self.failure and str(self.path) != ":memory:":
             with self._write_lock:
                 try:
                     fresh = self._connect_writer()
