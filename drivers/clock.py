@@ -7,7 +7,7 @@
 - `SimulatedTime` is what the daemon is given for a simulated lab: each job runs on its own
   `FastForwardLoop` in a worker thread, paced so that robot time runs at most `speedup` times the
   wall clock. The devices' computing (rendering, physics, IK) costs no robot time, watchdogs run in
-  robot time, and the HTTP API keeps real time on the daemon's own loop (ADR 0013).
+  robot time, and the HTTP API keeps real time on the daemon's own loop (ADR 0014).
 - `ScaledClock` runs robot time a fixed factor faster than the wall clock: real devices (1.0) and
   the doctor's checks. Computing counts as robot time on it, so it is not for simulated jobs.
 """

@@ -584,7 +584,7 @@ async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue
 async def test_record_option_writes_a_session_that_replays(tmp_path: Path, http: aiohttp.ClientSession) -> None:
     from powderbot.controller.sessions.replay import replay
 
-    # Any speedup: a simulated job's robot time never includes the camera's rendering (ADR 0013).
+    # Any speedup: a simulated job's robot time never includes the camera's rendering (ADR 0014).
     d = DaemonProcess(tmp_path, speedup=100.0, record=tmp_path / "sessions").start()
     try:
         stream = await open_stream(http, d)

@@ -1,4 +1,4 @@
-"""The daemon's simulated jobs run on robot time that the machine's load cannot touch (ADR 0013).
+"""The daemon's simulated jobs run on robot time that the machine's load cannot touch (ADR 0014).
 
 Each verdict compares what two runs recorded (events, numbers, outcome), never how long anything
 took: the same seeded job gives the same record with a CPU-burning neighbour thread and process

@@ -162,7 +162,8 @@ class Daemon:
             crash = f"job {ids} was interrupted by a daemon crash: make the cell safe, then resume"
             # An operator's hold (asked for before the crash) keeps its reason; the crash adds its own.
             earlier = self._persisted_hold
-            await self.cell.fire(WeighingEvent.HOLD, reason=f"{earlier}; {crash}" if earlier and earlier != "held" else crash)
+            reason = f"{earlier}; {crash}" if earlier and earlier != "held" else crash
+            await self.cell.fire(WeighingEvent.HOLD, reason=reason)
         elif self._persisted_hold is not None:
             await self.cell.fire(WeighingEvent.HOLD, reason=self._persisted_hold)
         self._sync_hold()

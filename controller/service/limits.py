@@ -5,7 +5,7 @@ number of connections. `GuardedRunner` is an `AppRunner` whose connections are b
 `max_connections` at once (one more is closed at once), and a request head (request line and
 headers) must arrive within `head_timeout_s` of the connection opening or of the previous
 response. The body's bound (`BODY_TIMEOUT_S`) is applied where the API reads a body. All in wall
-time: these protect the server, whose loop keeps real time (ADR 0013).
+time: these protect the server, whose loop keeps real time (ADR 0014).
 """
 
 from __future__ import annotations
