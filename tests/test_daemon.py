@@ -28,6 +28,9 @@ from powderbot.drivers.errors import ConfigError
 from powderbot.statecharts.weighing import WEIGHING
 
 FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
+# A hang guard, not a verdict: every job here computes its whole weighing (its robot time costs
+# no CPU, but its CPU costs wall time), which on a loaded two-core machine is minutes per test.
+pytestmark = pytest.mark.timeout(900)
 TOKEN = "test-token-0123456789abcdef"
 WAIT_S = 600.0  # a hang guard, never a verdict: a job takes ~1-3 s of wall time idle, 30+ s loaded
 
