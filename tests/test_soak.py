@@ -15,6 +15,7 @@ from powderbot.drivers.faults import parse_faults
 from powderbot.drivers.lab.materials import builtin_library
 
 
+@pytest.mark.timeout(900)  # a hang guard: twenty whole weighings take minutes on a loaded machine
 async def test_twenty_jobs_with_random_faults_lose_nothing_and_never_move_while_held() -> None:
     report = await run_soak(load_lab(), builtin_library(), 20, parse_faults("random", seed=1), speedup=1000.0, seed=1)
     assert report.jobs_submitted == report.jobs_started == 20
@@ -104,6 +105,7 @@ def test_a_batchs_vials_are_audited_one_by_one() -> None:
     assert report.ok_out_of_tolerance == 1 and report.non_finite_numbers == 0
 
 
+@pytest.mark.timeout(900)
 async def test_a_soak_with_restarts_loses_and_renumbers_no_event() -> None:
     report = await run_soak(load_lab(), builtin_library(), 6, parse_faults("none"), speedup=2000.0, seed=2, restarts=2)
     assert report.restarts == 2 and report.jobs_submitted == 6
