@@ -5,6 +5,7 @@ and POWDERBOT_RUN_DEM=1 (a few hundred spheres, seconds); CI never runs a sweep.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -158,6 +159,17 @@ def test_resolution_jobs_scale_every_radius_and_only_the_radius():
     assert jobs_[0].sha256() != jobs_[1].sha256()
     with pytest.raises(SystemExit, match="no calibration for powder 'talc'"):
         cli.resolution_jobs(data, (0.5,), ["talc"])
+
+
+def test_resolution_jobs_run_the_chosen_grid_settings():
+    data = Path(_dem.__file__).resolve().parents[3] / "drivers" / "sim" / "dem_data"
+    jobs_ = cli.resolution_jobs(data, (0.35,), ["SiO2"], settings=((20.0, 15.0, 25.0), (40.0, 13.0, 25.0)))
+    assert [j.key for j in jobs_] == ["scoop|SiO2|p20|d15|l25|s0|r0.35", "scoop|SiO2|p40|d13|l25|s0|r0.35"]
+    assert [(j.settings["pitch_deg"], j.settings["depth_mm"]) for j in jobs_] == [(20.0, 15.0), (40.0, 13.0)]
+    assert cli.parse_setting("60,15,25") == (60.0, 15.0, 25.0)
+    for bad in ("40,15", "40,x,25", "95,15,25"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            cli.parse_setting(bad)
 
 
 def test_the_dem_spatula_is_the_sim_labs_spatula():

@@ -84,14 +84,16 @@ def _scoop_job(spec: Any, p: Any, geom: Any) -> Any:
 RESOLUTION_SCALES = (0.7, 0.5)  # sphere radius relative to the calibrated 0.7–0.9 mm
 
 
-def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0) -> list:
-    """The centre scoop (θ 40°, D 15, L 25 mm) with every sphere radius scaled, no episode.
+def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0,
+                    settings: tuple[tuple[float, float, float], ...] = (CENTRE,)) -> list:
+    """One-factor grid settings (θ, D, L; the centre by default) with every sphere radius scaled, no episode.
 
     Why: at the calibrated size a 5.5 mm-wide bowl holds three spheres across, so the scooped mass
     may be an artefact of the coarse-graining. Rerunning one setting with finer spheres shows whether
     the DEM's level converges, and so which of its numbers the reduced-order model may adopt. The
     friction knobs are kept (rolling friction sets the heap angle nearly independent of size); SJKR
-    cohesion does not transfer across sizes, so only cohesionless powders are meaningful here.
+    cohesion does not transfer across sizes, so only cohesionless powders are meaningful here. The
+    grid's ends (θ 20°/60°, D 13/17 mm) show whether the model's pitch and depth trends survive too.
     """
     from dataclasses import replace
 
@@ -104,21 +106,35 @@ def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str
         if name not in cal:
             raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
                              f"(calibrated: {', '.join(sorted(cal))})")
-        for scale in scales:
-            p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
-            spec = jobs.ScoopSpec(name, *CENTRE, seed, episode=False)
-            job = _scoop_job(spec, p, geom)
-            job.key = f"{spec.key()}|r{scale:g}"
-            job.settings["radius_scale"] = scale
-            out.append(job)
+        for setting in settings:
+            for scale in scales:
+                p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
+                spec = jobs.ScoopSpec(name, *setting, seed, episode=False)
+                job = _scoop_job(spec, p, geom)
+                job.key = f"{spec.key()}|r{scale:g}"
+                job.settings["radius_scale"] = scale
+                out.append(job)
     return out
+
+
+def parse_setting(text: str) -> tuple[float, float, float]:
+    """'θ,D,L' (degrees, mm, mm) as given to `--at`; one clear error otherwise."""
+    parts = text.split(",")
+    try:
+        pitch, depth, length = (float(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected PITCH,DEPTH,LENGTH (e.g. 40,15,25), got {text!r}") from None
+    if not (0.0 < pitch < 90.0 and 3.0 < depth <= 40.0 and 0.0 < length <= 60.0):
+        raise argparse.ArgumentTypeError(f"setting {text!r} outside 0 < θ < 90°, 3 < D ≤ 40 mm, 0 < L ≤ 60 mm")
+    return pitch, depth, length
 
 
 def _cmd_resolution(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import sweep
 
     data = Path(args.data)
-    jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"])
+    jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"],
+                            settings=tuple(args.at or [CENTRE]))
     for rec in sweep.run_sweep(jobs_, data / "resolution.jsonl", workers=args.workers, timeout_s=args.timeout):
         res: dict[str, Any] = rec.get("result") or {}  # type: ignore[assignment]
         print(f"{rec['key']}: ok={rec['ok']} scooped {res.get('scooped_mg')} mg in {res.get('scooped_spheres')} "
@@ -179,12 +195,14 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--commit-every", type=float, default=0.0,
                            help="git-commit the data folder every N seconds (0 = never)")
             p.add_argument("--repo", default=".", help="repository to commit in")
-    res = sub.add_parser("resolution", help="the centre scoop with finer spheres: does the DEM's mass converge?")
+    res = sub.add_parser("resolution", help="a grid setting with finer spheres: does the mass converge?")
     res.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
     res.add_argument("--workers", type=int, default=1, help="concurrent liggghts ranks (at most 2)")
     res.add_argument("--timeout", type=float, default=5400.0, help="seconds per run")
     res.add_argument("--scale", type=float, action="append", help="radius scale (repeatable; default 0.7, 0.5)")
     res.add_argument("--powder", action="append", help="powders (repeatable; default SiO2, the cohesionless one)")
+    res.add_argument("--at", type=parse_setting, action="append", metavar="PITCH,DEPTH,LENGTH",
+                     help="grid setting in °, mm, mm (repeatable; default the centre 40,15,25)")
     res.set_defaults(func=_cmd_resolution)
     compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
     compare.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the records")
