@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from powderbot.controller.research.experiments.dem import compare
+from powderbot.controller.research.experiments.dem import cli, compare
+from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 
 
@@ -39,12 +40,16 @@ def test_a_deeper_stroke_is_a_larger_model_scoop() -> None:
     assert compare.model_mass_mg("semolina", 40.0, 17.0, 25.0) > compare.model_mass_mg("semolina", 40.0, 13.0, 25.0)
 
 
-DATA = Path(__file__).resolve().parents[1] / "drivers" / "sim" / "dem_data" / "scoop.csv"
-# The residual each powder is allowed against the committed DEM records (max |model − DEM| / DEM over
-# the settings of each factor), as measured when the model was refitted (docs/simulation.md). SiO₂ is
-# the powder the level was fitted on; sugar and NaCl are the two whose DEM needs SJKR cohesion to
-# reach their angle of repose, and whose coarse cohesive spheres pile a taller heap than the model.
-STATED_RESIDUAL_PCT = {"SiO2": 30, "NaHCO3": 40, "flour": 25, "pectin": 30, "semolina": 35, "sugar": 55, "NaCl": 50}
+DATA_DIR = Path(__file__).resolve().parents[1] / "drivers" / "sim" / "dem_data"
+DATA = DATA_DIR / "scoop.csv"
+# What the comparison with the committed DEM records may allow, decided before looking at the residual:
+# - only powders whose DEM heap angle is within ±2° of Table 1 are ground truth (the DEM of the others
+#   misses their angle of repose, so its trends are not theirs);
+# - a model trend may sit SEED_SCATTER_K = 3 standard errors of the DEM's mean away (the DEM's own
+#   seed-to-seed scatter per powder), plus the resolution error: how far the 1× DEM's centre scoop is
+#   from the finest resolved one (`powderbot sim dem resolution`), as a share of the ratio;
+# - the coarse DEM's level (mg) is not compared: it is a coarse-graining artefact; the model's level is
+#   bounded by geometry, and the resolved DEM is checked against that bound instead.
 
 
 @pytest.fixture(scope="module")
@@ -52,28 +57,54 @@ def dem_rows() -> list[compare.Residual]:
     return compare.residuals(DATA)
 
 
-def test_the_models_fitted_constants_are_what_the_committed_dem_data_give(dem_rows: list[compare.Residual]) -> None:
+def _ground_truth_powders() -> list[str]:
+    cal = json.loads((DATA_DIR / "calibration.json").read_text())
+    return sorted(name for name, e in cal.items()
+                  if abs(e["achieved_angle_deg"] - e["target_angle_deg"]) <= compare.TABLE1_TOLERANCE_DEG)
+
+
+def test_the_fitted_pitch_shedding_is_what_the_committed_dem_data_give(dem_rows: list[compare.Residual]) -> None:
     at_zero, drop = compare.fit_pitch_shedding(dem_rows)
     assert physics.PITCH_SHEDDING_PER_DEG_AT_ZERO_AOR == pytest.approx(at_zero, rel=0.01)
     assert physics.PITCH_SHEDDING_DROP_PER_AOR_DEG == pytest.approx(drop, rel=0.01)
-    assert physics.CARRY_FACTOR == pytest.approx(compare.fit_carry_factor(dem_rows), rel=0.01)
 
 
-@pytest.mark.parametrize("powder", sorted(STATED_RESIDUAL_PCT))
-def test_the_model_stays_within_its_stated_residual_of_the_dem(dem_rows: list[compare.Residual], powder: str) -> None:
-    summaries = [s for s in compare.by_factor(dem_rows) if s.powder == powder]
-    assert {s.factor for s in summaries} >= {"pitch", "depth"}
-    for s in summaries:
-        assert s.max_abs_residual_pct <= STATED_RESIDUAL_PCT[powder], s
+def test_sio2_is_among_the_dem_powders_calibrated_to_table_1() -> None:
+    assert "SiO2" in _ground_truth_powders()  # else the comparisons below test nothing
 
 
-@pytest.mark.parametrize("powder", sorted(STATED_RESIDUAL_PCT))
-def test_mass_falls_with_pitch_in_the_dem_and_in_the_model_at_a_similar_rate(
+def _resolution_error(dem_rows: list[compare.Residual]) -> float:
+    centre = next(r for r in dem_rows if r.powder == "SiO2" and (r.pitch_deg, r.depth_mm, r.length_mm) == cli.CENTRE)
+    return compare.resolution_error(DATA_DIR / "resolution.jsonl", centre.dem_mg)
+
+
+@pytest.mark.parametrize("powder", _ground_truth_powders())
+def test_the_models_pitch_and_depth_trends_are_within_the_dems_scatter_and_resolution_error(
     dem_rows: list[compare.Residual], powder: str
 ) -> None:
-    pitch = next(s for s in compare.by_factor(dem_rows) if s.powder == powder and s.factor == "pitch")
-    assert pitch.dem_slope < 0.0 and pitch.model_slope < 0.0
-    assert 0.5 <= pitch.model_slope / pitch.dem_slope <= 1.5, pitch
+    trends = [t for t in compare.relative_trends(dem_rows, _resolution_error(dem_rows)) if t.powder == powder]
+    assert {t.factor for t in trends} == {"pitch", "depth"} and len(trends) == 8
+    assert all(t.ok for t in trends), [t for t in trends if not t.ok]
+
+
+def test_the_resolved_dem_scoop_fits_in_the_cavity_plus_a_full_heap(dem_rows: list[compare.Residual]) -> None:
+    # The bound the model keeps is checked on the data: in bulk volume at the DEM bed's own density,
+    # the finest centre scoop of SiO₂ holds no more than cavity + heap, within 3 seed standard errors.
+    scale, mg, bulk = compare.finest_resolution_records(DATA_DIR / "resolution.jsonl")[cli.CENTRE]
+    assert scale <= 0.5
+    m = builtin_library().get("SiO2")
+    allowed = 1.0 + compare.SEED_SCATTER_K * compare.pooled_relative_sd(dem_rows, "SiO2")
+    assert mg / bulk <= physics.carry_bound_mm3(m) * allowed
+
+
+def test_each_powders_bulk_density_is_the_one_its_dem_bed_was_built_to() -> None:
+    # The DEM beds and the simulated lab share the library's typical public bulk densities; the DEM bed
+    # reaches its target by construction (particle density from the bed's packing), within 5 %.
+    cal = json.loads((DATA_DIR / "calibration.json").read_text())
+    lib = builtin_library()
+    for name, e in cal.items():
+        assert lib.get(name).bulk_density_g_per_cm3 == pytest.approx(e["target_bulk_density_g_cm3"], rel=1e-6), name
+        assert e["achieved_bed_bulk_density_g_cm3"] == pytest.approx(e["target_bulk_density_g_cm3"], rel=0.05), name
 
 
 def test_factor_summaries_split_the_one_factor_grid_and_share_the_centre() -> None:

@@ -95,7 +95,8 @@ def material_from_spec(spec: MaterialSpec) -> Material:
     - start/stop hysteresis δθ = 2° + 8°·c (2–5° free-flowing, up to 10° cohesive);
     - agglomerate diameter 0.3 mm + 2.2 mm·c² (≈2 mm for flour, a grain's size for sand);
     - scoop-scale lumps of diameter 1.5 mm + 2.5 mm·c, at a rate 3·max(0, c − 0.45) per scoop;
-    - no stroke-length shedding unless measured (`stroke_shedding_per_mm`, fraction lost per mm).
+    - no stroke-length shedding unless measured on the user's own powder (`stroke_shedding_per_mm`,
+      fraction lost per mm; no built-in powder sets it: the paper's results are never a target).
     """
     c = spec.cohesion if spec.cohesion is not None else derived_cohesion(spec.angle_of_repose_deg)
     hex_rgb = spec.color.lstrip("#")
@@ -153,8 +154,6 @@ _BUILTIN: list[dict[str, object]] = [
         particle_size_um=290,
         color="#e8c872",
     ),
-    # Section 3.2: the only powder whose scooped mass fell with stroke length (13.8 mg over
-    # L = 21→29 mm); the shedding rate reproduces that measurement.
     dict(
         name="NaHCO3",
         aliases=["bicarbonate", "baking_soda", "sodium_bicarbonate"],
@@ -162,7 +161,6 @@ _BUILTIN: list[dict[str, object]] = [
         bulk_density_g_per_cm3=0.78,
         particle_size_um=100,
         color="#f7f7f5",
-        stroke_shedding_per_mm=0.04,
     ),
     dict(
         name="pectin",

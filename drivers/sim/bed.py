@@ -197,8 +197,8 @@ class Bed:
         mean = max(material.lump_mass_mg, 1e-9)
         mu = math.log(mean) - physics.LUMP_SIZE_SIGMA**2 / 2.0
         lumps = [float(m) for m in rng.lognormal(mu, physics.LUMP_SIZE_SIGMA, size=n_lumps)]
-        # Lumps are bed powder too: never take more than was swept.
-        room = region.swept_volume_mm3 - powder
+        # Lumps are bed powder too: never take more than was swept, nor more than the blade holds.
+        room = min(region.swept_volume_mm3, physics.carry_bound_mm3(material, params)) - powder
         kept: list[float] = []
         for m in lumps:
             v = m / material.density_mg_per_mm3

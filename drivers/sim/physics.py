@@ -3,8 +3,9 @@
 A particle simulation is far too slow to train or evaluate a policy on two CPU cores
 (shared/reference/powder-physics.md), so the lab runs on these closed-form models instead:
 
-- scooping: the blade keeps what its bowl and heap can hold at the stroke's pitch, scaled by how
-  deep it went, with random packing and, for cohesive powders, lumps;
+- scooping: the blade keeps what its cavity and heap can hold at the stroke's pitch and depth, never
+  more than the cavity plus a full heap at the powder's heap angle, with random packing and, for
+  cohesive powders, lumps;
 - dispensing: start/stop hysteresis around the angle of repose, avalanches when tilting,
   shake-driven release near the angle of repose, granular quanta and falling lumps, and a speed
   (dynamics factor) that makes free-flowing powders overrun.
@@ -32,18 +33,20 @@ BLADE_WIDTH_MM = spatula.OUTER_WIDTH_MM
 COHESIVE_HEAP_EXTRA_DEG = 8.0
 # Depth below the surface at the central scoop (D = 15 mm from a point A 3 mm above the surface).
 REFERENCE_PENETRATION_MM = 12.0
-PENETRATION_EXPONENT = 0.8  # assumption: the DEM's depth factor is within its granularity (simulation.md)
 REFERENCE_CHORD_MM = 22.4  # submerged chord of the central stroke (L = 25 mm)
+# The geometric bound (docs/simulation.md, Scooping): a blade leaves the bed with at most its cavity
+# plus a heap on its outline at the heap angle φ. A flat stroke deep enough fills it to the bound
+# (CARRY_FILL = 1, geometry); a shallower one loads a lower heap, (d / DEPTH_FULL_HEAP_MM)^p of it.
+CARRY_FILL = 1.0  # geometry: the most a level blade carries is its cavity plus a full heap
+DEPTH_FULL_HEAP_MM = 14.0  # assumption (range 10–20 mm): penetration that loads a full heap
+PENETRATION_EXPONENT = 0.8  # assumption (range 0.3–1.5): the DEM's depth trend is within its granularity
 # DEM fits (drivers/sim/dem_data/scoop.csv, `powderbot sim dem compare`; docs/simulation.md, Scooping):
-# - the share of the load lost per degree of pitch above 20° falls linearly with the angle of
-#   repose (least squares over the seven powders' θ grids, both seeds; residuals ≤ 0.22 %/°);
+# the share of the load lost per degree of pitch above 20° falls linearly with the angle of repose
+# (least squares over the seven powders' θ grids, both seeds, each relative to its own 20° load, so the
+# fit holds whatever the DEM's level; residuals ≤ 0.22 %/°).
 PITCH_SHEDDING_PER_DEG_AT_ZERO_AOR = 0.01746  # compare.fit_pitch_shedding
 PITCH_SHEDDING_DROP_PER_AOR_DEG = 0.000248
-PITCH_SHEDDING_FROM_DEG = 20.0  # the paper's lowest pitch: a flatter stroke keeps everything
-# - what a blade carries out of the bed relative to cavity + repose heap (packing included), fitted
-#   on SiO2 only: the one cohesionless powder, whose DEM mass is size-converged (−9 % and −11 % at
-#   0.7× and 0.5× the sphere radius); the cohesive powders' DEM levels rest on a coarse-size SJKR cohesion.
-CARRY_FACTOR = 1.83  # compare.fit_carry_factor
+PITCH_SHEDDING_FROM_DEG = 20.0  # the grid's lowest pitch: a flatter stroke keeps everything
 # Packing of the retained powder (powder-physics: η ≈ 0.6–1.0).
 PACKING_MEAN, PACKING_SD = 0.82, 0.08
 LUMP_SIZE_SIGMA = 0.5  # log-normal spread of lump masses
@@ -161,17 +164,32 @@ def pitch_retention(material: Material, pitch_deg: float) -> float:
     return min(1.0, max(0.0, 1.0 - lost))
 
 
+def carry_bound_mm3(material: Material, params: DispenseParams = DEFAULT_DISPENSE_PARAMS) -> float:
+    """The most a blade can hold level: its cavity plus a heap on its outline at the heap angle φ.
+
+    No stroke carries more (`holding_volume_mm3`, `scoop`), and a level spoon holds exactly this
+    (`dispense_capacity_mm3`). `params.carry_scale` scales it for a held-out world.
+    """
+    return params.carry_scale * (bowl_volume_mm3() + heap_volume_mm3(heap_angle_deg(material)))
+
+
+def heap_share(penetration_mm: float) -> float:
+    """Share of the full heap a stroke this deep loads: (d / d_full)^p, at most 1 (an assumption)."""
+    if penetration_mm <= 0.0:
+        return 0.0
+    return min(1.0, (penetration_mm / DEPTH_FULL_HEAP_MM) ** PENETRATION_EXPONENT)
+
+
 def holding_volume_mm3(
     material: Material, stroke: StrokeGeometry, params: DispenseParams = DEFAULT_DISPENSE_PARAMS
 ) -> float:
-    """What the blade can carry out of the bed at this pitch and depth.
+    """What the blade can carry out of the bed at this pitch and depth: at most `carry_bound_mm3`.
 
-    Cavity plus the heap standing on the outline at the heap angle φ (a deeper stroke loads a taller
-    heap), times what the DEM says a blade carries relative to that, times the pitch retention.
+    Cavity plus the share of the heap this depth loads (a deeper stroke loads a taller heap, up to
+    the full one at φ), times the fill a flat stroke reaches (1: geometry), times the pitch retention.
     """
-    depth_factor = (max(stroke.penetration_mm, 0.0) / REFERENCE_PENETRATION_MM) ** PENETRATION_EXPONENT
-    level = bowl_volume_mm3() + heap_volume_mm3(heap_angle_deg(material)) * depth_factor
-    return CARRY_FACTOR * params.carry_scale * level * pitch_retention(material, stroke.pitch_deg)
+    level = bowl_volume_mm3() + heap_volume_mm3(heap_angle_deg(material)) * heap_share(stroke.penetration_mm)
+    return CARRY_FILL * params.carry_scale * level * pitch_retention(material, stroke.pitch_deg)
 
 
 def heap_retained_fraction(material: Material, tilt_deg: float) -> float:
@@ -215,12 +233,22 @@ def scoop(
     rng: np.random.Generator,
     params: DispenseParams = DEFAULT_DISPENSE_PARAMS,
 ) -> SpoonLoad:
-    """One stochastic scoop: packing noise on the retained volume, Poisson lumps of log-normal mass."""
+    """One stochastic scoop: packing noise on the retained volume, Poisson lumps of log-normal mass.
+
+    Lumps sit on the blade too: one that would take the load past `carry_bound_mm3` is not carried.
+    """
     volume = expected_scoop_volume_mm3(material, stroke, params)
     packing = float(np.clip(rng.normal(params.packing_mean, params.packing_sd), 0.6, 1.0))
+    powder = volume * packing
     n_lumps = int(rng.poisson(expected_lump_count(material, stroke)))
-    lumps = [float(m) for m in _lognormal(rng, material.lump_mass_mg, LUMP_SIZE_SIGMA, n_lumps)]
-    return SpoonLoad(powder_mm3=volume * packing, lumps_mg=lumps)
+    room = carry_bound_mm3(material, params) - powder
+    lumps = []
+    for m in _lognormal(rng, material.lump_mass_mg, LUMP_SIZE_SIGMA, n_lumps):
+        v = float(m) / material.density_mg_per_mm3
+        if v <= room:
+            lumps.append(float(m))
+            room -= v
+    return SpoonLoad(powder_mm3=powder, lumps_mg=lumps)
 
 
 def _lognormal(rng: np.random.Generator, mean: float, sigma: float, n: int) -> np.ndarray:
@@ -246,7 +274,7 @@ def dispense_capacity_mm3(
 ) -> float:
     """Bulk volume the spoon retains at a tip-down tilt β: what stands above the cavity plus the cavity's layer.
 
-    Level, the spoon holds what it carries out of the bed, κ·(cavity + heap) (`CARRY_FACTOR`): the
+    Level, the spoon holds the most any stroke carries out of the bed (`carry_bound_mm3`): the
     DEM's spoon keeps its load through the first small tilts of its tilt/shake episodes. Everything
     above the cavity sheds as a heap does (`heap_retained_fraction`, gone once β reaches φ); the
     cavity itself never holds more than its geometry and drains as tan β approaches tan of the
@@ -254,7 +282,7 @@ def dispense_capacity_mm3(
     """
     beta = math.radians(max(0.0, min(tilt_deg, 89.0)))
     cavity = bowl_volume_mm3()
-    level = CARRY_FACTOR * params.carry_scale * (cavity + heap_volume_mm3(heap_angle_deg(material)))
+    level = carry_bound_mm3(material, params)
     above = max(0.0, level - cavity)
     bowl_angle = math.radians(min(material.angle_of_repose_deg + params.bowl_hold_extra_deg, 89.0))
     in_cavity = cavity * max(0.0, 1.0 - math.tan(beta) / math.tan(bowl_angle))

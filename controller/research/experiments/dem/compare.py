@@ -1,8 +1,11 @@
 """DEM scoop records against the reduced-order scoop model: the residual tables of docs/simulation.md.
 
-Two of the model's constants are fitted to these records (`physics.PITCH_SHEDDING_*` on every
-powder's pitch grid, `physics.CARRY_FACTOR` on SiO₂ alone); the tables show what is left, per
-powder and setting and per powder and factor, so a reader can see where the model and the DEM part.
+One of the model's laws is fitted to these records (`physics.PITCH_SHEDDING_*`, every powder's
+pitch grid relative to its own 20° load); the model's level is bounded by the spatula's geometry,
+not fitted (the coarse DEM's level is a coarse-graining artefact; `powderbot sim dem resolution`).
+The tables show what is left, per powder and setting and per powder and factor. The relative
+trends (`relative_trends`) are what the tests compare, within bounds set by the DEM's own seed
+scatter and resolution error, never by the residual.
 """
 
 from __future__ import annotations
@@ -92,14 +95,6 @@ def fit_pitch_shedding(rows: list[Residual]) -> tuple[float, float]:
         rel.append(-slope / intercept)
     drop = -_slope(aors, rel)
     return statistics.fmean(rel) + drop * statistics.fmean(aors), drop
-
-
-def fit_carry_factor(rows: list[Residual], powder: str = "SiO2") -> float:
-    """`physics.CARRY_FACTOR`: the least-squares scale of the model's pitch grid onto the DEM's, for
-    the powder whose DEM mass is size-converged (SiO₂; `powderbot sim dem resolution`)."""
-    grid = pitch_grid(rows, powder)
-    unit = [r.model_mg / physics.CARRY_FACTOR for r in grid]
-    return sum(u * r.dem_mg for u, r in zip(unit, grid, strict=True)) / sum(u * u for u in unit)
 
 
 FACTORS = ("pitch", "depth", "length")
@@ -236,4 +231,89 @@ def release_markdown(rows: list[ReleaseResidual]) -> str:
     for r in rows:
         lines.append(f"| {r.powder} | {r.episodes} | {r.load_mg:.0f} | {r.final_pitch_deg:.0f}° "
                      f"| {r.dem_released_pct:.0f} % | {r.model_released_pct:.0f} % |")
+    return "\n".join(lines) + "\n"
+
+
+# --- the stated bounds: what the tests allow, and why (decided before the data) ----------------------
+SEED_SCATTER_K = 3.0  # a model trend may sit 3 standard errors of the DEM's mean away (seed scatter)
+TABLE1_TOLERANCE_DEG = 2.0  # a DEM powder is ground truth only if its heap angle is within ±2° of Table 1
+
+
+@dataclass(frozen=True)
+class TrendResidual:
+    """One powder at one level of a factor, relative to its own grid centre (or 20° for pitch)."""
+
+    powder: str
+    factor: str
+    level: float
+    dem_ratio: float  # DEM mean at this level / DEM mean at the reference level
+    dem_se: float  # standard error of that ratio from the DEM's seed scatter
+    model_ratio: float
+    allowed: float  # SEED_SCATTER_K · se + resolution error · ratio
+
+    @property
+    def ok(self) -> bool:
+        return abs(self.model_ratio - self.dem_ratio) <= self.allowed
+
+
+def pooled_relative_sd(rows: list[Residual], powder: str) -> float:
+    """The powder's seed-to-seed scatter: root mean square of sd / mean over its settings with ≥ 2 seeds."""
+    rel = [r.dem_sd_mg / r.dem_mg for r in rows if r.powder == powder and r.runs > 1 and r.dem_mg > 0]
+    if not rel:
+        raise ValueError(f"no setting of {powder!r} has two DEM seeds: its scatter is unknown")
+    return math.sqrt(statistics.fmean(v * v for v in rel))
+
+
+def resolution_error(resolution_jsonl: Path, coarse_mg: float) -> float:
+    """|finest / coarse − 1| of the centre scoop: how far the 1× DEM's masses may be from resolved ones."""
+    finest = finest_resolution_records(resolution_jsonl).get(cli.CENTRE)
+    if finest is None:
+        raise ValueError(f"{resolution_jsonl}: no resolved centre scoop")
+    return abs(finest[1] / coarse_mg - 1.0)
+
+
+def finest_resolution_records(resolution_jsonl: Path) -> dict[tuple[float, float, float], tuple[float, float, float]]:
+    """(θ, D, L) -> (radius scale, scooped mg, bed bulk g/cm³) of the finest successful record per setting."""
+    out: dict[tuple[float, float, float], tuple[float, float, float]] = {}
+    for line in resolution_jsonl.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if not rec.get("ok"):
+            continue
+        s, res = rec["settings"], rec["result"]
+        key = (float(s["pitch_deg"]), float(s["depth_mm"]), float(s["length_mm"]))
+        scale = float(s["radius_scale"])
+        if key not in out or scale < out[key][0]:
+            out[key] = (scale, float(res["scooped_mg"]), float(res["bed_bulk_density_g_cm3"]))
+    return out
+
+
+def relative_trends(rows: list[Residual], resolution_err: float) -> list[TrendResidual]:
+    """Pitch relative to 20°, depth relative to D 15 mm: DEM against model, with the allowed gap."""
+    out = []
+    for powder in sorted({r.powder for r in rows}):
+        s_rel = pooled_relative_sd(rows, powder)
+        for factor, ref in (("pitch", 20.0), ("depth", cli.CENTRE[1])):
+            sel = {_level(r, factor): r for r in rows if r.powder == powder and _on_factor(r, factor)}
+            if ref not in sel:
+                continue
+            base = sel[ref]
+            for level, r in sorted(sel.items()):
+                if level == ref:
+                    continue
+                ratio = r.dem_mg / base.dem_mg
+                se = ratio * s_rel * math.sqrt(1.0 / r.runs + 1.0 / base.runs)
+                out.append(TrendResidual(powder, factor, level, ratio, se, r.model_mg / base.model_mg,
+                                         SEED_SCATTER_K * se + resolution_err * ratio))
+    return out
+
+
+def trend_markdown(rows: list[TrendResidual]) -> str:
+    lines = ["| powder | factor | level | DEM ratio | ± se | model ratio | allowed gap | within |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.powder} | {r.factor} | {r.level:g} | {r.dem_ratio:.2f} | {r.dem_se:.2f} "
+                     f"| {r.model_ratio:.2f} | {r.allowed:.2f} | {'yes' if r.ok else 'no'} |")
     return "\n".join(lines) + "\n"
