@@ -1,5 +1,6 @@
 """Per-powder DEM calibration on physical measurements only: the heap (lifted-tube) test against
-Table 1's angle of repose, and the packing against the bulk density. Never on Tables 2–3 or Fig. 5.
+Table 1's angle of repose, and the packing against the bulk density (a typical public value from
+the material library, not a measurement of the paper). Never on Figs. 3–5 or Tables 2–3.
 
 Knobs and why: sliding friction is held at a typical value for angular grains (0.8) and varied only
 for the sensitivity; rolling friction (a proxy for grain shape) sets the angle of free-flowing

@@ -212,8 +212,14 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
 def _cmd_compare(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import compare
 
-    rows = compare.residuals(Path(args.data) / "scoop.csv")
+    data = Path(args.data)
+    rows = compare.residuals(data / "scoop.csv")
     print(compare.factor_markdown(compare.by_factor(rows)))
+    centre = [r for r in rows if r.powder == "SiO2" and (r.pitch_deg, r.depth_mm, r.length_mm) == CENTRE]
+    if centre and (data / "resolution.jsonl").exists():
+        err = compare.resolution_error(data / "resolution.jsonl", centre[0].dem_mg)
+        print(f"Relative trends (resolution error {100.0 * err:.1f} %, {compare.SEED_SCATTER_K:g} seed standard errors):\n")
+        print(compare.trend_markdown(compare.relative_trends(rows, err)))
     print(compare.markdown(rows))
     print(compare.release_markdown(compare.release_residuals(Path(args.data) / "scoop.jsonl")), end="")
     return 0

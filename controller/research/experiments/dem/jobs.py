@@ -1,7 +1,7 @@
 """Concrete DEM jobs (heap test, scoop + tilt/shake episode): their inputs, and what a record keeps.
 
-Inputs are read, not hard-coded: powders from the material library (Table 1 angle of repose and
-bulk density), container and point A from the lab file; the fallbacks below name their source.
+Inputs are read, not hard-coded: powders from the material library (Table 1's angle of repose, and
+a typical public bulk density: the paper does not give one), container and point A from the lab file; the fallbacks below name their source.
 """
 
 from __future__ import annotations
@@ -189,7 +189,7 @@ def stroke_duration_s(spec: ScoopSpec, geom: paths.ScoopGeometry) -> float:
 
 
 def bed_job(p: templates.DemParams, seed: int, geom: paths.ScoopGeometry) -> runner.JobFiles:
-    """The scoop's bed alone: its packing sets the particle density for Table 1's bulk density."""
+    """The scoop's bed alone: its packing sets the particle density for the library's bulk density."""
     bed = bed_setup(geom)
     return runner.JobFiles(templates.header(p, bed.domain) + templates.bed_input(p, seed, bed))
 
