@@ -145,7 +145,7 @@ def _cmd_resolution(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import calibrate
 
-    result = calibrate.calibrate(Path(args.data), workers=args.workers, timeout_s=args.timeout)
+    result = calibrate.calibrate(Path(args.data), workers=args.workers or 2, timeout_s=args.timeout)
     for name, e in result.items():
         print(f"{name:10s} angle {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}°; "
               f"bulk {e['target_bulk_density_g_cm3']} -> {e.get('achieved_bed_bulk_density_g_cm3')} g/cm³; "
@@ -170,12 +170,37 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             export_csv(data)
             committer.maybe()
 
-    sweep.run_sweep(job_list, data / "scoop.jsonl", workers=args.workers, timeout_s=args.timeout,
-                    on_record=on_record)
+    if args.ray is not None:
+        from powderbot.controller.experiments.dem import ray_sweep
+
+        ray_sweep.run_sweep_ray(job_list, data / "scoop.jsonl", address=args.ray or None,
+                                num_cpus=None if args.ray else args.workers, timeout_s=args.timeout,
+                                max_retries=args.retries, on_record=on_record)
+    else:
+        sweep.run_sweep(job_list, data / "scoop.jsonl", workers=args.workers or sweep.MAX_WORKERS,
+                        timeout_s=args.timeout, on_record=on_record)
     export_csv(data)
     if committer:
         committer.maybe(force=True)
     return 0
+
+
+def _whole_number(text: str, least: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"must be at least {least}, got {value}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    return _whole_number(text, 1)
+
+
+def _non_negative_int(text: str) -> int:
+    return _whole_number(text, 0)
 
 
 def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -186,7 +211,8 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
                                ("sweep", _cmd_sweep, "Fig. 3 one-factor scoop grid + tilt/shake episodes")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
-        p.add_argument("--workers", type=int, default=2, help="concurrent liggghts ranks (at most 2)")
+        p.add_argument("--workers", type=_positive_int, default=None,
+                       help="concurrent liggghts ranks (default and most 2; with --ray, default all cores)")
         p.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
         p.set_defaults(func=fn)
         if name == "sweep":
@@ -195,6 +221,11 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--commit-every", type=float, default=0.0,
                            help="git-commit the data folder every N seconds (0 = never)")
             p.add_argument("--repo", default=".", help="repository to commit in")
+            p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                           help="run on Ray: alone, a local Ray with --workers CPUs; with an address "
+                                "('auto', 'ray://host:10001'), that cluster (needs the 'ray' extra)")
+            p.add_argument("--retries", type=_non_negative_int, default=2,
+                           help="with --ray: times a run whose worker died is retried (default 2)")
     res = sub.add_parser("resolution", help="a grid setting with finer spheres: does the mass converge?")
     res.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
     res.add_argument("--workers", type=int, default=1, help="concurrent liggghts ranks (at most 2)")
@@ -218,7 +249,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     centre = [r for r in rows if r.powder == "SiO2" and (r.pitch_deg, r.depth_mm, r.length_mm) == CENTRE]
     if centre and (data / "resolution.jsonl").exists():
         err = compare.resolution_error(data / "resolution.jsonl", centre[0].dem_mg)
-        print(f"Relative trends (resolution error {100.0 * err:.1f} %, {compare.SEED_SCATTER_K:g} seed standard errors):\n")
+        print(f"Relative trends (resolution error {100.0 * err:.1f} %, "
+              f"{compare.SEED_SCATTER_K:g} seed standard errors):\n")
         print(compare.trend_markdown(compare.relative_trends(rows, err)))
     print(compare.markdown(rows))
     print(compare.release_markdown(compare.release_residuals(Path(args.data) / "scoop.jsonl")), end="")

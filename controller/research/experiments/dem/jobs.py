@@ -1,7 +1,8 @@
 """Concrete DEM jobs (heap test, scoop + tilt/shake episode): their inputs, and what a record keeps.
 
 Inputs are read, not hard-coded: powders from the material library (Table 1's angle of repose, and
-a typical public bulk density: the paper does not give one), container and point A from the lab file; the fallbacks below name their source.
+a typical public bulk density: the paper does not give one), container and point A from the lab
+file; the fallbacks below name their source.
 """
 
 from __future__ import annotations

@@ -84,6 +84,16 @@ def read_records(path: Path) -> list[dict[str, object]]:
     return out
 
 
+def pending_jobs(jobs: Iterable[Job], out: Path) -> list[Job]:
+    """The jobs whose key and input hash have no successful line in `out` yet (a torn last line is closed)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and out.stat().st_size and not out.read_bytes().endswith(b"\n"):
+        with out.open("a") as fh:  # close a line torn by an interrupted write
+            fh.write("\n")
+    have = done_keys(out)
+    return [j for j in jobs if (j.key, j.sha256()) not in have]
+
+
 def make_record(job: Job, outcome: dict[str, object], version: str) -> dict[str, object]:
     return {
         "key": job.key, "kind": job.kind, "powder": job.powder, "seed": job.seed, "settings": job.settings,
@@ -98,12 +108,7 @@ def run_sweep(jobs: Iterable[Job], out: Path, run: Runner = liggghts_runner, wor
               on_record: Callable[[dict[str, object]], None] | None = None) -> list[dict[str, object]]:
     """Run what is not yet in `out`, appending one line per finished run (flushed at once)."""
     workers = max(1, min(workers, MAX_WORKERS))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists() and out.stat().st_size and not out.read_bytes().endswith(b"\n"):
-        with out.open("a") as fh:  # close a line torn by an interrupted write
-            fh.write("\n")
-    have = done_keys(out)
-    todo = [j for j in jobs if (j.key, j.sha256()) not in have]
+    todo = pending_jobs(jobs, out)
     version = version if version is not None else runner.liggghts_version()
     lock = threading.Lock()
     records: list[dict[str, object]] = []
