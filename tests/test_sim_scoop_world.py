@@ -75,21 +75,21 @@ def test_scooped_mass_falls_with_pitch(lab: LabConfig, powder: str) -> None:
 
 @pytest.mark.parametrize("powder", POWDERS)
 def test_no_world_scoop_exceeds_the_cavity_plus_a_full_heap(lab: LabConfig, powder: str) -> None:
+    # Geometry (docs/simulation.md, the bound): the grid's fullest stroke (θ 20°, D 17 mm), lumps included.
     material = LIBRARY.get(powder)
     bound_mg = physics.carry_bound_mm3(material) * material.density_mg_per_mm3
-    for pitch in SWEEPS["pitch_deg"][:1]:
-        for depth in SWEEPS["depth_mm"][-1:]:
-            masses = [m for m, _, _ in scoops(lab, material, pitch, depth, CENTRE["length_mm"], n=10)]
-            assert max(masses) <= bound_mg * (1.0 + 1e-9), (pitch, depth, max(masses), bound_mg)
+    pitch, depth = min(SWEEPS["pitch_deg"]), max(SWEEPS["depth_mm"])
+    masses = [m for m, _, _ in scoops(lab, material, pitch, depth, CENTRE["length_mm"], n=10)]
+    assert max(masses) <= bound_mg * (1.0 + 1e-9), (max(masses), bound_mg)
 
 
-def _troubled_share(lab: LabConfig, powder: str, overload: bool) -> float:
+def _share_with_lumps(lab: LabConfig, powder: str) -> float:
     centre = scoops(lab, LIBRARY.get(powder), CENTRE["pitch_deg"], CENTRE["depth_mm"], CENTRE["length_mm"])
-    return float(np.mean([(fill > lab.scoop.t_clumps) if overload else (lumps > 0) for _, fill, lumps in centre]))
+    return float(np.mean([lumps > 0 for _, _, lumps in centre]))
 
 
 def test_cohesive_powders_take_clumps_and_free_flowing_ones_do_not(lab: LabConfig) -> None:
     # The lump rate 3·max(0, c − 0.45) of drivers/lab/materials.py: zero for free-flowing powders.
-    worst_free = max(_troubled_share(lab, p, overload=False) for p in FREE_FLOWING)
+    worst_free = max(_share_with_lumps(lab, p) for p in FREE_FLOWING)
     for powder in COHESIVE:
-        assert _troubled_share(lab, powder, overload=False) > worst_free, powder
+        assert _share_with_lumps(lab, powder) > worst_free, powder

@@ -71,11 +71,15 @@ def test_each_dispense_param_reaches_the_physics() -> None:
         for p in (physics.DispenseParams(speed_overrun_gain=0.0), physics.DispenseParams(speed_overrun_gain=2.0))
     ]
     assert fast[1] > fast[0] * 1.2  # … but the gain drives it at the fast profile
-    # A larger hysteresis holds the avalanche back: salt at 31° holds 144 mm³, starts above 176 mm³
-    # (nominal 4.9° of hysteresis) or above 228 mm³ (3×), so a 200 mm³ load only avalanches nominally.
+    # A larger hysteresis holds the avalanche back: salt tilted to 31° starts to flow only above what
+    # the blade holds at 31° − δθ, so a load between that (nominal δθ) and the same at 3·δθ only
+    # avalanches nominally.
+    salt = LIBRARY.get("NaCl")
+    starts = [physics.dispense_capacity_mm3(salt, 31.0 - k * salt.hysteresis_deg) for k in (1.0, 3.0)]
+    assert starts[0] < starts[1]
     step = [
         physics.DispenseModel(
-            LIBRARY.get("NaCl"), physics.SpoonLoad(200.0, []), 28.0, np.random.default_rng(2), p
+            salt, physics.SpoonLoad(sum(starts) / 2.0, []), 28.0, np.random.default_rng(2), p
         ).tilt_to(31.0, 0.25)
         for p in (physics.DispenseParams(), physics.DispenseParams(hysteresis_scale=3.0))
     ]
