@@ -69,7 +69,7 @@ class DispenseParams:
     """The dispensing physics' uncertain constants, in one record the world and training share.
 
     The defaults are the module constants above (today's behaviour). Training's domain
-    randomisation (`models/training/worlds.py`) draws other values within physical ranges; the
+    randomisation (`controller/research/training/worlds.py`) draws other values within physical ranges; the
     per-powder hysteresis and flow unit are scaled, so a randomised world keeps each powder's order.
     """
 

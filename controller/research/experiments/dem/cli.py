@@ -171,7 +171,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             committer.maybe()
 
     if args.ray is not None:
-        from powderbot.controller.experiments.dem import ray_sweep
+        from powderbot.controller.research.experiments.dem import ray_sweep
 
         ray_sweep.run_sweep_ray(job_list, data / "scoop.jsonl", address=args.ray or None,
                                 num_cpus=None if args.ray else args.workers, timeout_s=args.timeout,

@@ -266,7 +266,7 @@ def pooled_relative_sd(rows: list[Residual], powder: str) -> float:
 
 def resolution_error(resolution_jsonl: Path, coarse_mg: float) -> float:
     """|finest / coarse − 1| of the centre scoop: how far the 1× DEM's masses may be from resolved ones."""
-    finest = finest_resolution_records(resolution_jsonl).get(cli.CENTRE)
+    finest = finest_resolution_records(resolution_jsonl).get(CENTRE)
     if finest is None:
         raise ValueError(f"{resolution_jsonl}: no resolved centre scoop")
     return abs(finest[1] / coarse_mg - 1.0)
@@ -295,7 +295,7 @@ def relative_trends(rows: list[Residual], resolution_err: float) -> list[TrendRe
     out = []
     for powder in sorted({r.powder for r in rows}):
         s_rel = pooled_relative_sd(rows, powder)
-        for factor, ref in (("pitch", 20.0), ("depth", cli.CENTRE[1])):
+        for factor, ref in (("pitch", 20.0), ("depth", CENTRE[1])):
             sel = {_level(r, factor): r for r in rows if r.powder == powder and _on_factor(r, factor)}
             if ref not in sel:
                 continue
