@@ -162,7 +162,7 @@ def test_resolution_jobs_scale_every_radius_and_only_the_radius():
 
 
 def test_resolution_jobs_run_the_chosen_grid_settings():
-    data = Path(_dem.__file__).resolve().parents[3] / "drivers" / "sim" / "dem_data"
+    data = Path(_dem.__file__).resolve().parents[4] / "drivers" / "sim" / "dem_data"
     jobs_ = cli.resolution_jobs(data, (0.35,), ["SiO2"], settings=((20.0, 15.0, 25.0), (40.0, 13.0, 25.0)))
     assert [j.key for j in jobs_] == ["scoop|SiO2|p20|d15|l25|s0|r0.35", "scoop|SiO2|p40|d13|l25|s0|r0.35"]
     assert [(j.settings["pitch_deg"], j.settings["depth_mm"]) for j in jobs_] == [(20.0, 15.0), (40.0, 13.0)]
