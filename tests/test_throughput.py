@@ -144,7 +144,11 @@ async def test_warm_start_skips_the_corrections_the_initial_scoop_needs() -> Non
         accepted.pitch_deg,
         accepted.depth_mm,
     )
-    assert len(warm.scoop_attempts) < len(cold.scoop_attempts)
+    # It skips the corrections: none of the cold start's rejected settings is tried again. (Whether the
+    # hint is then accepted at once is a draw: on the bounded scoop model sugar's fill at 35° sits
+    # within a few points of t_empty, so "fewer attempts" is not a property of the warm start.)
+    rejected = {(a.pitch_deg, a.depth_mm) for a in cold.scoop_attempts if a.verdict != "accepted"}
+    assert not rejected & {(a.pitch_deg, a.depth_mm) for a in warm.scoop_attempts}
     # The baseline ignores the hint.
     base = await _dose(LAB.baseline(), "sugar", start=ScoopParams(accepted.pitch_deg, accepted.depth_mm))
     assert base.scoop_attempts[0].pitch_deg == LAB.scoop.pitch_init_deg
