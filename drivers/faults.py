@@ -46,7 +46,7 @@ class FaultsConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, lt=2**32)
     scale_silent: float = RATE
     scale_garbled: float = RATE
     scale_nan: float = RATE
@@ -104,6 +104,7 @@ def parse_faults(text: str, seed: int = 0) -> FaultsConfig:
     if text in ("", "none", "off"):
         return FaultsConfig(seed=seed)
     values: dict[str, Any] = {"seed": seed}
+    given: set[str] = set()
     for part in text.split(","):
         part = part.strip()
         if part == "random":
@@ -115,6 +116,9 @@ def parse_faults(text: str, seed: int = 0) -> FaultsConfig:
             raise ConfigError(f"--faults: expected none, random or kind=rate, got {part!r}")
         if key not in (*KINDS, "seed", "glitch_mg"):
             raise ConfigError(f"--faults: unknown fault kind {key!r}; kinds: {', '.join(KINDS)}")
+        if key in given:  # `scale_nan=0.1,scale_nan=0.9`: which one was meant?
+            raise ConfigError(f"--faults: {key} is given twice")
+        given.add(key)
         try:
             number = float(raw) if key != "seed" else int(raw)
         except ValueError:

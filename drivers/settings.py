@@ -11,6 +11,10 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
+TcpMetres = Annotated[float, Field(ge=-0.5, le=0.5)]  # a tool longer than 0.5 m is a unit mistake
+LabMetres = Annotated[float, Field(ge=-5.0, le=5.0)]  # as the lab file's poses
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -23,14 +27,14 @@ class FrankyArmSettings(_Strict):
     driver: Literal["franky"]
     hostname: str = "172.16.0.2"
     realtime: bool = True  # False for franky-sim (RealtimeConfig.Ignore)
-    motion_timeout_s: float = Field(default=60.0, gt=0)
-    connect_timeout_s: float = Field(default=10.0, gt=0)
+    motion_timeout_s: float = Field(default=60.0, gt=0, le=3600)
+    connect_timeout_s: float = Field(default=10.0, gt=0, le=600)
     # Flange → spatula TCP: offset in flange coordinates and turn about flange z (fr3_kinematics).
-    tcp_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.10)
-    tcp_flange_yaw_deg: float = -45.0
+    tcp_offset_m: tuple[TcpMetres, TcpMetres, TcpMetres] = (0.0, 0.0, 0.10)
+    tcp_flange_yaw_deg: float = Field(default=-45.0, ge=-360, le=360)
     # Cartesian impedance (stiffness) only acts when the robot's internal controller runs in this mode.
     controller_mode: Literal["cartesian_impedance", "joint_impedance"] = "cartesian_impedance"
-    arrival_tolerance_m: float = Field(default=0.005, gt=0)  # a finished motion must end this close
+    arrival_tolerance_m: float = Field(default=0.005, gt=0, le=0.1)  # a finished motion must end this close
 
 
 class SimGripperSettings(_Strict):
@@ -40,11 +44,11 @@ class SimGripperSettings(_Strict):
 class RobotiqRtuSettings(_Strict):
     driver: Literal["robotiq-rtu"]
     port: str = "/dev/ttyUSB0"
-    baudrate: int = 115200
+    baudrate: int = Field(default=115200, ge=300, le=4_000_000)
     device_id: int = Field(default=9, ge=0, le=247)
-    timeout_s: float = Field(default=1.0, gt=0)
-    activation_timeout_s: float = Field(default=10.0, gt=0)
-    motion_timeout_s: float = Field(default=5.0, gt=0)
+    timeout_s: float = Field(default=1.0, gt=0, le=600)
+    activation_timeout_s: float = Field(default=10.0, gt=0, le=600)
+    motion_timeout_s: float = Field(default=5.0, gt=0, le=600)
 
 
 # The simulated balances, per model. hardware.md gives protocols but no performance figures, so
@@ -96,20 +100,20 @@ class SimScaleSettings(_Strict):
 
     driver: Literal["sim"] = "sim"
     model: Literal["entris-ii", "fisherbrand"] = "entris-ii"
-    readability_mg: float = Field(default=_ENTRIS["readability_mg"], gt=0)
-    repeatability_mg: float = Field(default=_ENTRIS["repeatability_mg"], ge=0)  # σ of the settled value
-    settle_time_s: float = Field(default=_ENTRIS["settle_time_s"], ge=0)  # a step within 0.5 % after this
-    noise_mg: float = Field(default=_ENTRIS["noise_mg"], ge=0)  # draft noise σ
-    noise_tau_s: float = Field(default=_ENTRIS["noise_tau_s"], gt=0)
-    drift_mg: float = Field(default=_ENTRIS["drift_mg"], ge=0)  # stationary σ of the zero drift
-    drift_tau_s: float = Field(default=_ENTRIS["drift_tau_s"], gt=0)
-    vibration_mg: float = Field(default=_ENTRIS["vibration_mg"], ge=0)
-    shake_vibration_mg: float = Field(default=_ENTRIS["shake_vibration_mg"], ge=0)
-    vibration_tau_s: float = Field(default=_ENTRIS["vibration_tau_s"], gt=0)
-    vibration_range_m: float = Field(default=_ENTRIS["vibration_range_m"], gt=0)
-    stability_window_s: float = Field(default=_ENTRIS["stability_window_s"], gt=0)
-    stability_range_mg: float = Field(default=_ENTRIS["stability_range_mg"], gt=0)
-    sample_interval_s: float = Field(default=_ENTRIS["sample_interval_s"], gt=0)
+    readability_mg: float = Field(default=_ENTRIS["readability_mg"], gt=0, le=1000)
+    repeatability_mg: float = Field(default=_ENTRIS["repeatability_mg"], ge=0, le=1000)  # σ of the settled value
+    settle_time_s: float = Field(default=_ENTRIS["settle_time_s"], ge=0, le=600)  # a step within 0.5 % after this
+    noise_mg: float = Field(default=_ENTRIS["noise_mg"], ge=0, le=1000)  # draft noise σ
+    noise_tau_s: float = Field(default=_ENTRIS["noise_tau_s"], gt=0, le=3600)
+    drift_mg: float = Field(default=_ENTRIS["drift_mg"], ge=0, le=1000)  # stationary σ of the zero drift
+    drift_tau_s: float = Field(default=_ENTRIS["drift_tau_s"], gt=0, le=86_400)
+    vibration_mg: float = Field(default=_ENTRIS["vibration_mg"], ge=0, le=1000)
+    shake_vibration_mg: float = Field(default=_ENTRIS["shake_vibration_mg"], ge=0, le=1000)
+    vibration_tau_s: float = Field(default=_ENTRIS["vibration_tau_s"], gt=0, le=600)
+    vibration_range_m: float = Field(default=_ENTRIS["vibration_range_m"], gt=0, le=5)
+    stability_window_s: float = Field(default=_ENTRIS["stability_window_s"], gt=0, le=60)
+    stability_range_mg: float = Field(default=_ENTRIS["stability_range_mg"], gt=0, le=1000)
+    sample_interval_s: float = Field(default=_ENTRIS["sample_interval_s"], gt=0, le=10)
 
     @model_validator(mode="before")
     @classmethod
@@ -123,24 +127,24 @@ class SimScaleSettings(_Strict):
 
 class SerialSettings(_Strict):
     port: str = "/dev/ttyUSB0"  # a device path, a pty, or a pyserial URL such as socket://host:port
-    baudrate: int = 9600
+    baudrate: int = Field(default=9600, ge=300, le=4_000_000)
     bytesize: Literal[7, 8] = 8
     parity: Literal["N", "E", "O"] = "O"
     stopbits: Literal[1, 2] = 1
     rtscts: bool = False
-    timeout_s: float = Field(default=2.0, gt=0)  # per reply line
-    reconnect_attempts: int = Field(default=3, ge=0)  # reopen the port this often after an I/O error
-    reconnect_delay_s: float = Field(default=0.5, ge=0)  # wait before each reopen
+    timeout_s: float = Field(default=2.0, gt=0, le=600)  # per reply line
+    reconnect_attempts: int = Field(default=3, ge=0, le=100)  # reopen the port this often after an I/O error
+    reconnect_delay_s: float = Field(default=0.5, ge=0, le=60)  # wait before each reopen
 
 
 class BalanceSettings(SerialSettings):
     """What every serial balance driver shares on top of the port settings."""
 
-    readability_mg: float = Field(default=1.0, gt=0)
-    poll_interval_s: float = Field(default=0.1, gt=0)  # between reads while waiting for stability
+    readability_mg: float = Field(default=1.0, gt=0, le=1000)
+    poll_interval_s: float = Field(default=0.1, gt=0, le=60)  # between reads while waiting for stability
     # after tare/zero a stable reading within this of 0 ends the wait; None: 2 × readability_mg
-    zero_tolerance_mg: float | None = Field(default=None, gt=0)
-    stream_timeout_s: float = Field(default=5.0, gt=0)  # longest gap between auto-print lines
+    zero_tolerance_mg: float | None = Field(default=None, gt=0, le=10_000)
+    stream_timeout_s: float = Field(default=5.0, gt=0, le=600)  # longest gap between auto-print lines
 
     def zero_band_mg(self) -> float:
         return self.zero_tolerance_mg if self.zero_tolerance_mg is not None else 2 * self.readability_mg
@@ -181,25 +185,25 @@ class SimCameraSettings(_Strict):
     """
 
     driver: Literal["sim"] = "sim"
-    lux: float = Field(default=130.0, gt=0)
-    fps: float = Field(default=30.0, gt=0)
-    position_m: tuple[float, float, float] = (0.5125, -0.0606, 0.145)
-    look_at_m: tuple[float, float, float] = (0.5125, 0.0, 0.110)  # the lifted blade (L = 25 mm)
-    fx_px: float = Field(default=450.0, gt=0)
-    fy_px: float = Field(default=433.0, gt=0)
-    cx_px: float = 320.0
-    cy_px: float = 240.0
-    exposure_max_ms: float = Field(default=33.0, gt=0)  # one frame period at 30 fps
-    gain_max: float = Field(default=15.5, ge=1.0)  # D405 colour gain 16–248 (×1–×15.5)
+    lux: float = Field(default=130.0, ge=1, le=200_000)  # 1 lx (a dark room) … 200 klx (beyond sunlight)
+    fps: float = Field(default=30.0, gt=0, le=300)
+    position_m: tuple[LabMetres, LabMetres, LabMetres] = (0.5125, -0.0606, 0.145)
+    look_at_m: tuple[LabMetres, LabMetres, LabMetres] = (0.5125, 0.0, 0.110)  # the lifted blade (L = 25 mm)
+    fx_px: float = Field(default=450.0, gt=0, le=100_000)
+    fy_px: float = Field(default=433.0, gt=0, le=100_000)
+    cx_px: float = Field(default=320.0, ge=0, le=10_000)
+    cy_px: float = Field(default=240.0, ge=0, le=10_000)
+    exposure_max_ms: float = Field(default=33.0, gt=0, le=10_000)  # one frame period at 30 fps
+    gain_max: float = Field(default=15.5, ge=1.0, le=1000)  # D405 colour gain 16–248 (×1–×15.5)
 
 
 class RealSenseSettings(_Strict):
     driver: Literal["realsense"]
     serial: str | None = None  # live device by serial number
     playback_file: str | None = None  # or a .db3 recording
-    width: int = 640
-    height: int = 480
-    fps: int = 30
+    width: int = Field(default=640, gt=0, le=10_000)
+    height: int = Field(default=480, gt=0, le=10_000)
+    fps: int = Field(default=30, gt=0, le=300)
     align_depth: bool = False
 
 
@@ -218,7 +222,7 @@ class SimMicrophoneSettings(_Strict):
     driver: Literal["sim"] = "sim"
     sample_rate_hz: int = Field(default=25600, ge=8000, le=192000)  # the audio models' rate (models/audio/features.py)
     gain_db: float = Field(default=0.0, ge=-40.0, le=60.0)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, lt=2**32)
 
 
 class SoundDeviceMicrophoneSettings(_Strict):
@@ -228,9 +232,9 @@ class SoundDeviceMicrophoneSettings(_Strict):
     device: str | int | None = None  # PortAudio device name or index; None: the system default input
     sample_rate_hz: int = Field(default=25600, ge=8000, le=192000)  # the audio models' rate (models/audio/features.py)
     gain_db: float = Field(default=0.0, ge=-40.0, le=60.0)  # digital gain applied to every sample
-    channel: int = Field(default=0, ge=0)  # which input channel carries the contact microphone
-    block_size: int = Field(default=512, ge=16)  # frames per PortAudio callback
-    buffer_s: float = Field(default=10.0, gt=0)  # audio kept when the controller reads late
+    channel: int = Field(default=0, ge=0, le=255)  # which input channel carries the contact microphone
+    block_size: int = Field(default=512, ge=16, le=1 << 20)  # frames per PortAudio callback
+    buffer_s: float = Field(default=10.0, gt=0, le=3600)  # audio kept when the controller reads late
 
 
 MicrophoneSettings = Annotated[

@@ -13,7 +13,8 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from powderbot.controller.cli.arg_types import positive_int, seed_int
+from powderbot.controller.cli.arg_types import positive_int
+from powderbot.controller.cli.common import integer, json_parent, materials_parent, number, seed_parent, use
 
 DEFAULT_DATA = Path("runs/audio/dataset.npz")
 DEFAULT_HELDOUT = Path("runs/audio/heldout.npz")
@@ -24,9 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = audio.add_subparsers(dest="audio_command", metavar="AUDIO_COMMAND", required=True)
 
     ds = sub.add_parser("dataset", help="simulate pours and dosing steps heard by the simulated microphone")
-    ds.add_argument("--clips-per-powder", type=int, default=400)
-    ds.add_argument("--seed", type=seed_int, default=0)
-    ds.add_argument("--materials", type=Path, default=None, help="TOML with extra [[material]] tables")
+    ds.add_argument("--clips-per-powder", type=integer(1, 1_000_000), default=400)
+    use(ds, seed_parent(0))
+    use(ds, materials_parent(help='TOML with extra [[material]] tables'))
     ds.add_argument("--out", type=Path, default=DEFAULT_DATA)
     ds.add_argument(
         "--heldout-out",
@@ -40,11 +41,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--data", type=Path, default=DEFAULT_DATA)
     tr.add_argument("--model", action="append", default=None, help="ridge, sum_ridge, cnn, lstm, gru, sumfc, sumgru")
     tr.add_argument("--out-dir", type=Path, default=Path("runs/audio/models"))
-    tr.add_argument("--epochs", type=int, default=60)
-    tr.add_argument("--lr", type=float, default=3e-3)
-    tr.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per network")
-    tr.add_argument("--seed", type=seed_int, default=0)
-    tr.add_argument("--json", action="store_true")
+    tr.add_argument("--epochs", type=integer(1, 100_000), default=60)
+    tr.add_argument("--lr", type=number(0, 10, lo_open=True), default=3e-3)
+    tr.add_argument(
+        "--max-seconds", type=number(0, 1e6, lo_open=True), default=300.0, help="wall-clock cap per network"
+    )
+    use(tr, seed_parent(0))
+    use(tr, json_parent())
     tr.set_defaults(func=_run_train)
 
     ev = sub.add_parser("eval", help="the thesis's evaluation: per powder, level-out, material-out, learning curve")
@@ -66,25 +69,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="training clips per learning-curve point (repeatable; default: 125, 500, 1000)",
     )
-    ev.add_argument("--epochs", type=int, default=60, help="epochs of the main models")
-    ev.add_argument("--max-seconds", type=float, default=300.0, help="wall-clock cap per main network")
-    ev.add_argument("--side-epochs", type=int, default=15, help="epochs in the cross-validation protocols")
-    ev.add_argument("--side-seconds", type=float, default=60.0, help="wall-clock cap per side-protocol network")
-    ev.add_argument("--seed", type=seed_int, default=0)
+    ev.add_argument("--epochs", type=integer(1, 100_000), default=60, help="epochs of the main models")
+    ev.add_argument(
+        "--max-seconds", type=number(0, 1e6, lo_open=True), default=300.0, help="wall-clock cap per main network"
+    )
+    ev.add_argument(
+        "--side-epochs", type=integer(1, 100_000), default=15, help="epochs in the cross-validation protocols"
+    )
+    ev.add_argument(
+        "--side-seconds", type=number(0, 1e6, lo_open=True), default=60.0,
+        help="wall-clock cap per side-protocol network",
+    )
+    use(ev, seed_parent(0))
     ev.add_argument("--out-dir", type=Path, default=Path("runs/audio/eval"))
     ev.add_argument("--figures", type=Path, default=None, help="write audio_*.png here (docs/results)")
-    ev.add_argument("--json", action="store_true", help="print the report (one rmse_mg per model) as JSON")
+    use(ev, json_parent(help='print the report (one rmse_mg per model) as JSON'))
     ev.set_defaults(func=_run_eval)
 
     po = sub.add_parser("pour", help="pour to commanded masses, stopping on the audio estimate (Fig. 3.11)")
     po.add_argument("--model", type=Path, default=None, help="a step ONNX (default: the shipped SumGRU)")
     po.add_argument("--material", action="append", default=None)
-    po.add_argument("--trials", type=int, default=30)
-    po.add_argument("--min-target-mg", type=float, default=1.0)
-    po.add_argument("--max-target-mg", type=float, default=40.0)
-    po.add_argument("--seed", type=seed_int, default=0)
+    po.add_argument("--trials", type=integer(1, 100_000), default=30)
+    po.add_argument("--min-target-mg", type=number(0, 1000, lo_open=True), default=1.0)
+    po.add_argument("--max-target-mg", type=number(0, 1000, lo_open=True), default=40.0)
+    use(po, seed_parent(0))
     po.add_argument("--figure", type=Path, default=None)
-    po.add_argument("--json", action="store_true")
+    use(po, json_parent())
     po.set_defaults(func=_run_pour)
 
 
@@ -181,7 +191,14 @@ def _run_eval(args: argparse.Namespace) -> int:
 
 
 def _run_pour(args: argparse.Namespace) -> int:
+    if args.min_target_mg >= args.max_target_mg:
+        from powderbot.drivers.errors import ConfigError
 
+        raise ConfigError(f"--min-target-mg ({args.min_target_mg:g}) must be below --max-target-mg ({args.max_target_mg:g})")
+    if args.model is not None and not args.model.is_file():
+        from powderbot.drivers.errors import ConfigError
+
+        raise ConfigError(f"--model {args.model}: no such file")
     from powderbot.controller.research.experiments import audio_pour
     from powderbot.drivers.lab.materials import builtin_library
     from powderbot.models.audio.runtime import StreamingEstimator, shipped_model_path

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from powderbot.controller.cli.common import from_schema, input_file, integer, lab_parent, use
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -31,9 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "plays back like a D405 recording (for replay tests and for checking the fill estimate).",
     )
     record.add_argument("out", type=Path, metavar="OUT.db3", help="the recording to write")
-    record.add_argument(
-        "--frames",
-        type=int,
+    record.add_argument("--frames",
+        type=integer(1, 100_000),
         metavar="N",
         help=f"how many frames (sim: {DEFAULT_SIM_FRAMES}; folder: all PNGs)",
     )
@@ -43,10 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="sim|IMAGE_DIR",
         help="'sim' for the simulated camera, or a folder of PNG frames in name order",
     )
-    record.add_argument("--fps", type=int, default=30, help="frame rate stored in the recording")
-    record.add_argument("--lab", type=Path, metavar="FILE", help="lab file (default: the simulated lab)")
+    record.add_argument("--fps", type=integer(1, 300), default=30, help="frame rate stored in the recording")
+    use(record, lab_parent(help='lab file (default: the simulated lab)'))
     record.add_argument("--material", default=DEFAULT_MATERIAL, metavar="M", help="powder in the simulated container")
-    record.add_argument("--lux", type=float, metavar="L", help="simulated illuminance (default: the lab's)")
+    record.add_argument(
+        "--lux", type=from_schema("SimCameraSettings", "lux"), metavar="L",
+        help="simulated illuminance (default: the lab's)",
+    )
     record.set_defaults(func=run_record)
 
     play = subparsers.add_parser(
@@ -55,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Play a .db3 (or .bag) recording through the RealSense driver exactly as the "
         "controller would, print what it holds and optionally write every colour frame as a PNG.",
     )
-    play.add_argument("file", type=Path, metavar="FILE.db3", help="the recording to play")
+    play.add_argument("file", type=input_file, metavar="FILE.db3", help="the recording to play")
     play.add_argument("--out", type=Path, metavar="DIR", help="write frame_NNNNNN.png files here")
     play.set_defaults(func=run_play)
 

@@ -17,6 +17,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from powderbot.controller.cli.arg_types import daemon_url, finite_float, port_number, seed_int, token_args
+from powderbot.controller.cli.common import (
+    from_schema,
+    integer,
+    json_parent,
+    lab_parent,
+    materials_parent,
+    number,
+    seed_parent,
+    use,
+)
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
 from powderbot.drivers.errors import ConfigError
 
@@ -47,17 +57,16 @@ def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
         description="Take weighing jobs over HTTP and run them one at a time, in order. Loopback only "
         "unless a token is configured. SIGTERM/SIGINT abort the running job safely and exit 0.",
     )
-    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
-    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    use(p, lab_parent(help='lab file (default: the simulated lab)'))
+    use(p, materials_parent(help='TOML file with extra [[material]] tables'))
     p.add_argument("--host", default=None, help="address to bind (default: [daemon] host, 127.0.0.1)")
     p.add_argument("--port", type=port_number, default=None, help="port (default: [daemon] port, 8765; 0 picks one)")
     p.add_argument("--db", type=Path, default=None, help="job store (default: the lab file's results_db)")
     p.add_argument("--log-file", type=Path, default=None, help="also write JSON-line logs here")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     token_args(p, default=os.environ.get("POWDERBOT_TOKEN") or None, fallback="$POWDERBOT_TOKEN, then [daemon] token")
-    p.add_argument(
-        "--speedup",
-        type=finite_float,
+    p.add_argument("--speedup",
+        type=from_schema("SimConfig", "speedup"),
         default=None,
         help="simulated robot time per wall second (default: [sim] speedup; real devices: 1)",
     )
@@ -121,7 +130,7 @@ def _client_args(p: argparse.ArgumentParser) -> None:
         help=f"daemon URL (default $POWDERBOT_URL or {DEFAULT_URL})",
     )
     token_args(p, default=os.environ.get("POWDERBOT_TOKEN") or None, fallback="$POWDERBOT_TOKEN")
-    p.add_argument("--json", action="store_true", help="print the daemon's JSON answer")
+    use(p, json_parent(help="print the daemon's JSON answer"))
 
 
 def _register_clients(subparsers: argparse._SubParsersAction) -> None:
@@ -130,24 +139,29 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("submit", help="queue a weighing job (or a batch, --vials) on a running daemon")
     p.add_argument("--material", required=True, help="powder name or alias")
     dose = p.add_mutually_exclusive_group(required=True)
-    dose.add_argument("--target-mg", type=finite_float, help="mass to dispense, mg")
+    dose.add_argument("--target-mg", type=number(0, 100_000, lo_open=True), help="mass to dispense, mg")
     dose.add_argument(
         "--vials",
         type=_vial_targets,
         metavar="MG,MG,…",
         help="a batch: these targets (mg) into the rack's vials in order, in one trip",
     )
-    p.add_argument("--tolerance-mg", type=finite_float, default=None, help="accepted |error| (default: lab file)")
+    p.add_argument(
+        "--tolerance-mg", type=from_schema("DispenseConfig", "tolerance_mg"), default=None,
+        help="accepted |error| (default: lab file)",
+    )
     p.add_argument("--mode", default="adaptive-dual", choices=[m.value for m in Mode])
     p.add_argument("--label", default="", help="free text kept with the job")
-    p.add_argument("--seed", type=seed_int, default=None, help="simulated lab seed")
+    use(p, seed_parent(None, help='simulated lab seed'))
     p.add_argument("--wait", action="store_true", help="follow the job until it ends (exit status as `watch`)")
     _client_args(p)
     p.set_defaults(func=_submit)
 
     p = subparsers.add_parser("jobs", help="list the daemon's jobs (the most recent --limit, oldest first)")
     p.add_argument("--status", default=None, help="only jobs with this status")
-    p.add_argument("--limit", type=int, default=50, help="how many of the most recent jobs (default 50; 0: all)")
+    p.add_argument(
+        "--limit", type=integer(0, 100_000), default=50, help="how many of the most recent jobs (default 50; 0: all)"
+    )
     _client_args(p)
     p.set_defaults(func=_jobs)
 
@@ -176,7 +190,10 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("refill", help="tell the daemon a source container was refilled (simulated lab)")
     p.add_argument("--material", required=True, help="powder name or alias")
-    p.add_argument("--mass-g", type=finite_float, default=None, help="grams now in it (default: the lab file's fill)")
+    p.add_argument(
+        "--mass-g", type=from_schema("SimConfig", "container_mass_g"), default=None,
+        help="grams now in it (default: the lab file's fill)",
+    )
     _client_args(p)
     p.set_defaults(func=_refill)
 

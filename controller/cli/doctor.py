@@ -6,9 +6,9 @@ import argparse
 import inspect
 import json
 from dataclasses import asdict, is_dataclass
-from pathlib import Path
 from typing import Any
 
+from powderbot.controller.cli.common import json_parent, lab_parent, use
 from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_OK
 
 
@@ -19,8 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Connect to the arm, gripper, scale, camera and microphone of a lab file and print what each "
         "reports (model, serial, firmware, status). Nothing moves: the gripper is not activated.",
     )
-    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
-    p.add_argument("--json", action="store_true")
+    use(p, lab_parent(help='lab file (default: the simulated lab)'))
+    use(p, json_parent())
     p.set_defaults(func=run)
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from powderbot.controller.cli.arg_types import finite_float, port_number
+from powderbot.controller.cli.arg_types import finite_float, port_number, seed_int
+from powderbot.controller.cli.common import integer
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
     from powderbot.drivers.balances import BalanceProtocol
@@ -56,9 +57,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="a Robotiq 2F-85 speaking Modbus RTU on a pty",
         description="Prints the pty path; point the gripper's `port` at it (driver 'robotiq-rtu').",
     )
-    gripper.add_argument("--device-id", type=int, default=9, help="Modbus device id (default 9)")
-    gripper.add_argument(
-        "--object-position", type=int, default=None, help="gPO at which closing fingers meet an object"
+    gripper.add_argument("--device-id", type=integer(0, 247), default=9, help="Modbus device id (default 9)")
+    gripper.add_argument("--object-position", type=integer(0, 255), default=None,
+    help="gPO at which closing fingers meet an object",
     )
     _fault_options(gripper, "gripper_fault=0.05")
     gripper.set_defaults(func=_run_gripper)
@@ -70,7 +71,7 @@ def _fault_options(parser: argparse.ArgumentParser, example: str) -> None:
         default="none",
         help=f"injected faults, as the lab file's [faults]: none, random or kind=rate,… (e.g. {example})",
     )
-    parser.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (default 0)")
+    parser.add_argument("--fault-seed", type=seed_int, default=0, help="seed of the injected faults (default 0)")
 
 
 def _faults(args: argparse.Namespace) -> FaultsConfig:

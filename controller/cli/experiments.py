@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from powderbot.controller.cli.arg_types import finite_float, seed_int
+from powderbot.controller.cli.common import from_schema, integer, lab_parent, materials_parent, number, seed_parent, use
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -32,12 +32,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fill = cal_sub.add_parser("fill", help="P_fill vs scooped mass over θ = 20…60°, choose t_empty (Fig. 4)")
     _common(fill, default_workers(), "out/calibrate")
     fill.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: all)")
-    fill.add_argument("--trials", type=int, default=5, help="trials per pitch (default 5)")
-    fill.add_argument("--resolution", type=float, default=1.0, help="t_empty search step, %% fill (default 1)")
+    fill.add_argument("--trials", type=integer(1, 10_000), default=5, help="trials per pitch (default 5)")
+    fill.add_argument(
+        "--resolution", type=number(0, 50, lo_open=True), default=1.0, help="t_empty search step, %% fill (default 1)"
+    )
     fill.set_defaults(func=_run_calibrate_fill)
     light = cal_sub.add_parser("lighting", help="scoop detection at 40/130/700 lux, confusion matrices (Fig. 5)")
     _common(light, default_workers(), "out/calibrate")
-    light.add_argument("--t-empty", type=float, default=None, help="threshold, %% fill (default: lab file)")
+    light.add_argument(
+        "--t-empty", type=from_schema("ScoopConfig", "t_empty"), default=None,
+        help="threshold, %% fill (default: lab file)",
+    )
     light.set_defaults(func=_run_calibrate_lighting)
 
     exp = subparsers.add_parser("experiment", help="reproduce the paper's experiments on the simulated lab")
@@ -45,12 +50,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "which", choices=EXPERIMENTS, help="which experiment ('all': every one but robustness, plus docs/results.md)"
     )
     _common(exp, default_workers(), "out/experiments")
-    exp.add_argument("--runs", type=int, default=10, help="end-to-end and robustness runs per cell (default 10)")
-    exp.add_argument("--trials", type=int, default=5, help="grid/calibration trials per level (default 5)")
+    exp.add_argument(
+        "--runs", type=integer(1, 10_000), default=10,
+        help="end-to-end and robustness runs per cell (default 10)",
+    )
+    exp.add_argument(
+        "--trials", type=integer(1, 10_000), default=5,
+        help="grid/calibration trials per level (default 5)",
+    )
     exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
     exp.add_argument(
-        "--jobs",
-        type=int,
+        "--trials", type=integer(1, 10_000), default=5, help="grid/calibration trials per level (default 5)"
+    )
+    exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
+    exp.add_argument("--jobs",
+        type=integer(1, 100_000),
         default=20,
         help="session: jobs in turn on one persistent lab, powders round-robin (default 20); the paper-table "
         "experiments give every job a fresh, full world instead",
@@ -58,7 +72,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     exp.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: all)")
     exp.add_argument(
         "--target-mg",
-        type=finite_float,
+        type=number(0, 100_000, lo_open=True),
         nargs="+",
         default=[15.0, 20.0],
         help="session: targets in turn; robustness: the targets of the grid (default 15 20)",
@@ -68,7 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     exp.add_argument(
         "--container-g",
-        type=float,
+        type=from_schema("SimConfig", "container_mass_g"),
         default=None,
         help="session: grams in each container at the start (default: full), to reach depletion in fewer jobs",
     )
@@ -98,10 +112,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _common(p: argparse.ArgumentParser, workers: int, out: str) -> None:
     p.add_argument("--out", type=Path, default=Path(out), help=f"output folder (default {out})")
-    p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--workers", type=int, default=workers, help=f"worker processes (default {workers})")
-    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
-    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    use(p, seed_parent(0))
+    p.add_argument("--workers", type=integer(1, 256), default=workers, help=f"worker processes (default {workers})")
+    use(p, lab_parent(help='lab file (default: the simulated lab)'))
+    use(p, materials_parent(help='TOML file with extra [[material]] tables'))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from powderbot.controller.cli.common import from_schema, json_parent, lab_parent, use
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -32,9 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("image", type=Path, metavar="IMAGE", help="a colour frame (PNG, JPEG, …)")
     parser.add_argument("--spoon-roi", metavar="X,Y,W,H", help="the spatula's ROI in pixels")
     parser.add_argument("--container-roi", metavar="X,Y,W,H", help="the source container's ROI")
-    parser.add_argument("--tau", type=float, help="LAB colour distance threshold (default: the lab's, 30)")
-    parser.add_argument("--lab", type=Path, metavar="FILE", help="lab file (default: the simulated lab)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    parser.add_argument(
+        "--tau", type=from_schema("FillConfig", "tau_colour"),
+        help="LAB colour distance threshold (default: the lab's, 30)",
+    )
+    use(parser, lab_parent(help='lab file (default: the simulated lab)'))
+    use(parser, json_parent(help='print one JSON object instead of text'))
     parser.add_argument("--overlay", type=Path, metavar="OUT.png", help="write an annotated copy here")
     parser.set_defaults(func=run)
 

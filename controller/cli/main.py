@@ -28,7 +28,8 @@ from powderbot.controller.cli import (
     statechart,
     weigh,
 )
-from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_USAGE
+from powderbot.controller.cli.common import HelpFormatter, finish
+from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
@@ -50,6 +51,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="powderbot",
+        formatter_class=HelpFormatter,
         description=(
             "Weigh out milligrams of powder with a robot arm: adaptive scooping under visual "
             "feedback, then a learned (FLIP) dispensing policy. Without hardware every command runs "
@@ -61,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMANDS:
         module.register(subparsers)
+    finish(parser)  # every command: a description, its defaults shown
     return parser
 
 
@@ -85,6 +88,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("powderbot: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `powderbot jobs | head -1`: the reader left; nothing more to say
+        _silence_stdout()
+        return EXIT_OK
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe, point stdout at /dev/null so the interpreter's final flush cannot fail."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # no real stdout (in-process callers): nothing to redirect
+        pass
 
 
 if __name__ == "__main__":

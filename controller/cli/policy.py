@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from powderbot.controller.cli.arg_types import seed_int
+from powderbot.controller.cli.common import integer, json_parent, materials_parent, number, seed_parent, use
 from powderbot.drivers.errors import ConfigError
 
 RANDOMISE_HELP = (
@@ -72,8 +73,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "is then judged in the training world and in held-out worlds it never saw (--held-out-seed, "
         "--eval-episodes).",
     )
-    train.add_argument("--timesteps", type=int, default=60_000, help="environment steps (default 60000)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument(
+        "--timesteps", type=integer(1, 1_000_000_000), default=60_000, help="environment steps (default 60000)"
+    )
+    use(train, seed_parent(0))
     train.add_argument("--runs-dir", type=Path, default=Path("runs"), help="parent of the run folder")
     train.add_argument(
         "--loads",
@@ -81,9 +84,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="range",
         help="spoon loads: uniform over the accepted fill range (default) or what the scoop loop accepts",
     )
-    train.add_argument(
-        "--dual-share",
-        type=float,
+    train.add_argument("--dual-share",
+        type=number(0, 1),
         default=0.0,
         help="share of episodes dispensed at the speed dual velocity would pick (default 0: random speed)",
     )
@@ -111,10 +113,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     ev = sub.add_parser("eval", help="MAE of the ONNX policy and the scripted baseline on one powder")
     ev.add_argument("--material", required=True, help="powder name or alias")
-    ev.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
-    ev.add_argument("--target-mg", type=float, required=True)
-    ev.add_argument("--episodes", type=int, default=50)
-    ev.add_argument("--seed", type=int, default=0)
+    use(ev, materials_parent(help='TOML file with extra [[material]] tables'))
+    ev.add_argument("--target-mg", type=number(0, 100_000, lo_open=True), required=True)
+    ev.add_argument("--episodes", type=integer(1, 1_000_000), default=50)
+    use(ev, seed_parent(0))
     ev.add_argument(
         "--speed",
         choices=("dual", "slow", "fast", "both"),
@@ -123,7 +125,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "as a weighing does; slow or fast fixes one; both alternates them",
     )
     ev.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped model)")
-    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    use(ev, json_parent(help='print one JSON object'))
     ev.set_defaults(func=_run_eval)
 
     held = sub.add_parser(
@@ -145,16 +147,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     held.add_argument("--no-fixed", action="store_true", help="only the seeded world, not the three fixed ones")
     held.add_argument("--episodes", default="50", help="per powder, world and target (default 50)")
-    held.add_argument("--seed", type=int, default=0, help="the episodes' seed (the same in every world)")
+    use(held, seed_parent(0, help="the episodes' seed (the same in every world)"))
     held.add_argument("--powders", nargs="+", default=None, help="powder names or aliases (default: the built-ins)")
-    held.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
-    held.add_argument("--json", action="store_true", help="print one JSON object")
+    use(held, materials_parent(help='TOML file with extra [[material]] tables'))
+    use(held, json_parent(help='print one JSON object'))
     held.set_defaults(func=_run_held_out)
+
+
+TRAIN_MODULES = ("torch", "stable_baselines3", "sb3_contrib", "gymnasium", "onnx")
+
+
+def _needs_train_extra() -> None:
+    """Before any work: every package of the `train` extra importable (they load lazily, deep inside)."""
+    import importlib.util
+
+    def absent(name: str) -> bool:
+        try:
+            return importlib.util.find_spec(name) is None
+        except (ImportError, ValueError):  # a broken install, or a module blocked in sys.modules
+            return True
+
+    missing = [name for name in TRAIN_MODULES if absent(name)]
+    if missing:
+        raise ConfigError(
+            f"training needs the 'train' extra (pip install 'powderbot[train]'); missing: {', '.join(missing)}"
+        )
 
 
 def _run_train(args: argparse.Namespace) -> int:
     randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
     eval_episodes = count_option("--eval-episodes", args.eval_episodes, 0)
+    _needs_train_extra()
     try:
         from powderbot.controller.research.training.train import TrainConfig, train
     except ImportError as exc:
@@ -206,6 +229,7 @@ def _run_held_out(args: argparse.Namespace) -> int:
 
 
 def _run_export(args: argparse.Namespace) -> int:
+    _needs_train_extra()
     try:
         from powderbot.controller.research.training.export import export_run
     except ImportError as exc:

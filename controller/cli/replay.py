@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from powderbot.controller.cli.common import json_parent, use
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
 from powderbot.drivers.errors import ConfigError
 from powderbot.statecharts.diagram import FORMATS, Format, render
@@ -38,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "controller must issue the recorded commands; prints the timeline, the state trace and the result.",
     )
     p.add_argument("session", type=Path, metavar="DIR", help="session folder")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    use(p, json_parent(help='print one JSON object instead of text'))
     p.add_argument(
         "--diagram",
         type=Path,

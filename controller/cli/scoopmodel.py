@@ -13,17 +13,22 @@ import json
 import sys
 from pathlib import Path
 
+from powderbot.controller.cli.arg_types import seed_int
+from powderbot.controller.cli.common import integer, json_parent, lab_parent, materials_parent, number, seed_parent, use
+
 DEFAULT_DATA = Path("out/scoopmodel/data.npz")
 DEFAULT_MODEL = Path("out/scoopmodel/scoopmodel.onnx")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    sm = subparsers.add_parser("scoopmodel", help="the height-map scoop model: data, train, eval (issue 16)")
+    sm = subparsers.add_parser("scoopmodel", help="the height-map scoop model: data, train, eval (docs/scoopmodel.md)")
     sub = sm.add_subparsers(dest="scoopmodel_command", metavar="SCOOPMODEL_COMMAND", required=True)
 
     data = sub.add_parser("data", help="random strokes on simulated beds in many states (progress bar)")
-    data.add_argument("--per-material", type=int, default=600, help="samples per powder (default 600)")
-    data.add_argument("--seed", type=int, default=16)
+    data.add_argument(
+        "--per-material", type=integer(1, 1_000_000), default=600, help="samples per powder (default 600)"
+    )
+    use(data, seed_parent(16))
     data.add_argument("--out", type=Path, default=DEFAULT_DATA)
     _common(data)
     data.set_defaults(func=_run_data)
@@ -31,8 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train = sub.add_parser("train", help="train the CNN + dense net with torch and export ONNX")
     train.add_argument("--data", type=Path, default=DEFAULT_DATA)
     train.add_argument("--out", type=Path, default=DEFAULT_MODEL)
-    train.add_argument("--epochs", type=int, default=60)
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--epochs", type=integer(1, 100_000), default=60)
+    use(train, seed_parent(0))
     train.add_argument("--learning-curve", type=Path, default=None, help="also train on subsets; write JSON here")
     _common(train)
     train.set_defaults(func=_run_train)
@@ -40,27 +45,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("eval", help="RMSE vs the geometric baseline and planned-scoop error per powder")
     ev.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ev.add_argument("--model", type=Path, default=DEFAULT_MODEL)
-    ev.add_argument("--trials", type=int, default=60, help="planned scoops per powder and predictor (default 60)")
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument(
+        "--trials", type=integer(1, 100_000), default=60, help="planned scoops per powder and predictor (default 60)"
+    )
+    use(ev, seed_parent(0))
     ev.add_argument("--learning-curve", type=Path, default=None, help="JSON written by train --learning-curve")
     ev.add_argument("--figures", type=Path, default=None, help="write scoopmodel_*.png here")
     _common(ev)
     ev.set_defaults(func=_run_eval)
 
     jobs = sub.add_parser("jobs", help="whole weighings: scoop attempts and robot time, CEM planner vs Algorithm 2")
-    jobs.add_argument("--seeds", type=int, default=4, help="jobs per powder and method (default 4)")
-    jobs.add_argument("--first-seed", type=int, default=1, help="seeds first..first+N-1 (default 1)")
-    jobs.add_argument("--target-mg", type=float, default=15.0)
+    jobs.add_argument("--seeds", type=integer(1, 10_000), default=4, help="jobs per powder and method (default 4)")
+    jobs.add_argument("--first-seed", type=seed_int, default=1, help="seeds first..first+N-1 (default 1)")
+    jobs.add_argument("--target-mg", type=number(0, 100_000, lo_open=True), default=15.0)
     jobs.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     _common(jobs)
     jobs.set_defaults(func=_run_jobs)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--lab", type=Path, default=None, help="lab file for the [scoop] ranges (default: the sim lab)")
-    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    use(p, lab_parent(help='lab file for the [scoop] ranges (default: the sim lab)'))
+    use(p, materials_parent(help='TOML file with extra [[material]] tables'))
     p.add_argument("--only", nargs="*", default=None, help="powders to use (default: all in the library)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    use(p, json_parent(help='print the result as JSON'))
 
 
 def _setup(args: argparse.Namespace):  # noqa: ANN202

@@ -13,7 +13,8 @@ import sys
 import threading
 from pathlib import Path
 
-from powderbot.controller.cli.arg_types import daemon_url, port_number, seed_int, token_args
+from powderbot.controller.cli.arg_types import daemon_url, port_number, token_args
+from powderbot.controller.cli.common import materials_parent, seed_parent, use
 from powderbot.controller.cli.exit_codes import EXIT_OK
 from powderbot.controller.service.client import DEFAULT_URL, Client, DaemonUnavailable
 from powderbot.drivers.errors import ConfigError
@@ -39,10 +40,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     token_args(p, default=os.environ.get("POWDERBOT_TOKEN") or None, fallback="$POWDERBOT_TOKEN")
     p.add_argument("--host", default="127.0.0.1", help="address the SiLA server binds (default 127.0.0.1)")
     p.add_argument("--port", type=port_number, default=DEFAULT_PORT, help=f"SiLA server port (default {DEFAULT_PORT})")
-    p.add_argument("--materials", type=Path, default=None, help="the daemon's --materials file, if it has one")
+    use(p, materials_parent(help="the daemon's --materials file, if it has one"))
     p.add_argument("--name", default="powderbot", help="SiLA server name")
-    p.add_argument("--uuid", default=None, help="SiLA server UUID (default: a new one each start)")
-    p.add_argument("--seed", type=seed_int, default=None, help="simulated lab seed for every job (reproducible runs)")
+    p.add_argument("--uuid", type=_uuid, default=None, help="SiLA server UUID (default: a new one each start)")
+    use(p, seed_parent(None, help='simulated lab seed for every job (reproducible runs)'))
     p.add_argument("--cert", type=Path, default=None, help="PEM certificate chain (with --key)")
     p.add_argument("--key", type=Path, default=None, help="PEM private key (with --cert)")
     p.add_argument(
@@ -105,3 +106,13 @@ def _free_port(host: str) -> int:
             return int(sock.getsockname()[1])
     except OSError as exc:
         raise ConfigError(f"cannot listen on {host}: {exc.strerror or exc}") from None
+
+
+def _uuid(text: str) -> str:
+    """An argparse type: a UUID, as SiLA requires of a server's identity."""
+    import uuid
+
+    try:
+        return str(uuid.UUID(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a UUID: {text!r}") from None

@@ -6,7 +6,16 @@ import argparse
 import json
 from pathlib import Path
 
-from powderbot.controller.cli.arg_types import seed_int
+from powderbot.controller.cli.common import (
+    from_schema,
+    integer,
+    json_parent,
+    lab_parent,
+    materials_parent,
+    number,
+    seed_parent,
+    use,
+)
 from powderbot.controller.research.experiments.dem.cli import register_dem_commands
 from powderbot.drivers.errors import ConfigError
 
@@ -18,43 +27,61 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     scoop = sim_sub.add_parser("scoop", help="run N simulated scoops and print masses and fill fractions")
     _common(scoop)
-    scoop.add_argument("--pitch-deg", type=float, default=40.0, help="tool pitch θ (default 40)")
-    scoop.add_argument("--depth-mm", type=float, default=15.0, help="parabola depth D (default 15)")
-    scoop.add_argument("--length-mm", type=float, default=25.0, help="stroke length L (default 25)")
-    scoop.add_argument("--trials", type=int, default=5, help="number of scoops (default 5)")
-    scoop.add_argument("--lux", type=float, default=None, help="illuminance (default: the lab's camera)")
+    scoop.add_argument(
+        "--pitch-deg", type=from_schema("ScoopConfig", "pitch_init_deg"), default=40.0, help="tool pitch θ (default 40)"
+    )
+    scoop.add_argument(
+        "--depth-mm", type=from_schema("ScoopConfig", "depth_init_mm"), default=15.0,
+        help="parabola depth D (default 15)",
+    )
+    scoop.add_argument(
+        "--length-mm", type=from_schema("ScoopConfig", "length_mm"), default=25.0, help="stroke length L (default 25)"
+    )
+    scoop.add_argument("--trials", type=integer(1, 100_000), default=5, help="number of scoops (default 5)")
+    scoop.add_argument(
+        "--lux", type=from_schema("SimCameraSettings", "lux"), default=None,
+        help="illuminance (default: the lab's camera)",
+    )
     scoop.set_defaults(func=_run_scoop)
 
     pour = sim_sub.add_parser(
         "pour", help="scoop once, then apply incline/shake actions over the vial and print the masses"
     )
     _common(pour)
-    pour.add_argument("--pitch-deg", type=float, default=40.0, help="scoop pitch θ (default 40)")
-    pour.add_argument("--depth-mm", type=float, default=15.0)
-    pour.add_argument("--start-pitch-deg", type=float, default=10.0, help="dispensing start pitch (default 10)")
+    pour.add_argument(
+        "--pitch-deg", type=from_schema("ScoopConfig", "pitch_init_deg"), default=40.0,
+        help="scoop pitch θ (default 40)",
+    )
+    pour.add_argument("--depth-mm", type=from_schema("ScoopConfig", "depth_init_mm"), default=15.0)
+    pour.add_argument(
+        "--start-pitch-deg", type=from_schema("DispenseConfig", "pitch_start_deg"), default=10.0,
+        help="dispensing start pitch (default 10)",
+    )
     pour.add_argument(
         "--actions",
         required=True,
         help="semicolon-separated incline_deg,shake_mm pairs, e.g. '3,2;3,5;0,8'",
     )
-    pour.add_argument("--velocity", type=float, default=0.25, help="dynamics factor velocity (default 0.25)")
+    pour.add_argument(
+        "--velocity", type=number(0, 1, lo_open=True), default=0.25, help="dynamics factor velocity (default 0.25)"
+    )
     pour.set_defaults(func=_run_pour)
 
     grid = sim_sub.add_parser("grid", help="scooped mass against θ, D and L per powder (Fig. 3), CSV + PNG")
     grid.add_argument("--out", type=Path, default=Path("out/grid"), help="output folder (default out/grid)")
-    grid.add_argument("--trials", type=int, default=5)
-    grid.add_argument("--seed", type=seed_int, default=0)
-    grid.add_argument("--lab", type=Path, default=None)
-    grid.add_argument("--materials", type=Path, default=None)
+    grid.add_argument("--trials", type=integer(1, 100_000), default=5)
+    use(grid, seed_parent(0))
+    use(grid, lab_parent())
+    use(grid, materials_parent())
     grid.set_defaults(func=_run_grid)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--material", required=True, help="powder name or alias (e.g. flour, NaCl, sand)")
-    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
-    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
-    p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    use(p, materials_parent(help='TOML file with extra [[material]] tables'))
+    use(p, lab_parent(help='lab file (default: the simulated lab)'))
+    use(p, seed_parent(0))
+    use(p, json_parent(help='print one JSON object'))
 
 
 def _run_scoop(args: argparse.Namespace) -> int:

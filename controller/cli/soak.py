@@ -7,7 +7,17 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from powderbot.controller.cli.arg_types import finite_float, positive_int, seed_int
+from powderbot.controller.cli.arg_types import positive_int
+from powderbot.controller.cli.common import (
+    from_schema,
+    integer,
+    json_parent,
+    lab_parent,
+    materials_parent,
+    number,
+    seed_parent,
+    use,
+)
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
 from powderbot.drivers.errors import ConfigError
 
@@ -29,23 +39,23 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument(
         "--faults", default="random", help="none, random, or kind=rate,… (kinds: drivers/faults.py; default random)"
     )
-    p.add_argument("--seed", type=seed_int, default=0, help="seed of the jobs, the lab and the faults")
-    p.add_argument(
-        "--speedup", type=finite_float, default=300.0, help="simulated seconds per wall second (default 300)"
+    use(p, seed_parent(0, help='seed of the jobs, the lab and the faults'))
+    p.add_argument("--speedup", type=from_schema("SimConfig", "speedup"), default=300.0,
+    help="simulated seconds per wall second (default 300)",
     )
-    p.add_argument(
-        "--time-limit-s", type=finite_float, default=None, help="stop submitting after this many wall seconds"
+    p.add_argument("--time-limit-s", type=number(0, 1e7, lo_open=True), default=None,
+    help="stop submitting after this many wall seconds",
     )
     p.add_argument(
         "--restarts",
-        type=int,
+        type=integer(0, 1000),
         default=0,
         help="shut the daemon down and start it again on the same store this many times (default 0)",
     )
-    p.add_argument("--lab", type=Path, default=None, help="lab file (must be fully simulated)")
-    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    use(p, lab_parent(help='lab file (must be fully simulated)'))
+    use(p, materials_parent(help='TOML file with extra [[material]] tables'))
     p.add_argument("--db", type=Path, default=None, help="keep the job store here (default: a temporary file)")
-    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    use(p, json_parent(help='print the report as one JSON object'))
     p.set_defaults(func=run)
 
 

@@ -8,7 +8,16 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from powderbot.controller.cli.arg_types import finite_float, positive_int, seed_int
+from powderbot.controller.cli.arg_types import positive_int
+from powderbot.controller.cli.common import (
+    from_schema,
+    json_parent,
+    lab_parent,
+    materials_parent,
+    number,
+    seed_parent,
+    use,
+)
 from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
 from powderbot.controller.results import Outcome
 from powderbot.drivers.errors import ConfigError
@@ -39,20 +48,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "FLIP dispensing, unload. Exit 0 only when the dose is within tolerance.",
     )
     p.add_argument("--material", required=True, help="powder name or alias (flour, NaCl, sand, …)")
-    p.add_argument("--target-mg", type=finite_float, required=True, help="mass to dispense, mg")
-    p.add_argument("--tolerance-mg", type=finite_float, default=None, help="accepted |error| (default: lab file)")
-    p.add_argument("--lab", type=Path, default=None, help="lab file (default: the simulated lab)")
-    p.add_argument("--materials", type=Path, default=None, help="TOML file with extra [[material]] tables")
+    p.add_argument("--target-mg", type=number(0, 100_000, lo_open=True), required=True, help="mass to dispense, mg")
+    p.add_argument(
+        "--tolerance-mg", type=from_schema("DispenseConfig", "tolerance_mg"), default=None,
+        help="accepted |error| (default: lab file)",
+    )
+    use(p, lab_parent(help='lab file (default: the simulated lab)'))
+    use(p, materials_parent(help='TOML file with extra [[material]] tables'))
     p.add_argument(
         "--mode",
         default="adaptive-dual",
         choices=[m.value for m in Mode],
         help="method of Tables 2–3 (default adaptive-dual)",
     )
-    p.add_argument("--seed", type=seed_int, default=None, help="simulated lab seed (default: lab file)")
-    p.add_argument(
-        "--container-mass-g",
-        type=finite_float,
+    use(p, seed_parent(None, help='simulated lab seed (default: lab file)'))
+    p.add_argument("--container-mass-g",
+        type=from_schema("SimConfig", "container_mass_g"),
         default=None,
         help="simulated container's starting grams (default: full); with --seed, replays a daemon job's `sim`",
     )
@@ -66,7 +77,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--baseline",
         action="store_true",
-        help="turn issue 18's savings off (fixed-gap fill sampling, one velocity, tare at the vial, "
+        help="turn the throughput savings off (fixed-gap fill sampling, one velocity, tare at the vial, "
         "no warm start, no top-up): today's method, for comparison",
     )
     p.add_argument(
@@ -74,7 +85,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         choices=["algorithm2", "cem"],
         help="cem: plan each stroke (start point, θ, D, L) on the bed's height map with the scoop model, "
-        "Algorithm 2's fill check still judging it (issue 16; default: the lab file's [scoop] planner)",
+        "Algorithm 2's fill check still judging it (default: the lab file's [scoop] planner)",
     )
     p.add_argument(
         "--sim-bed",
@@ -82,7 +93,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="simulated lab: keep the bed as a height field the strokes carve (always on with the cem "
         "planner; for Algorithm 2 on the same bed)",
     )
-    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    use(p, json_parent(help='print the result as one JSON object'))
     p.add_argument("--db", type=Path, default=None, help="results database (default: the lab file's)")
     p.add_argument("--quiet", action="store_true", help="no live progress")
     p.add_argument(

@@ -9,7 +9,7 @@ from __future__ import annotations
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
@@ -22,39 +22,41 @@ from powderbot.drivers.protocols import DynamicsFactor
 class FillConfig(Strict):
     """Algorithm 1."""
 
-    tau_colour: float = Field(default=30.0, gt=0)  # Euclidean distance in OpenCV 8-bit LAB
-    update_interval_s: float = Field(default=2.0, gt=0)  # Δt_update
+    tau_colour: float = Field(default=30.0, gt=0, le=442)  # at most √3·255, the LAB cube's diagonal  # Euclidean distance in OpenCV 8-bit LAB
+    update_interval_s: float = Field(default=2.0, gt=0, le=60)  # Δt_update
     samples: int = Field(default=5, ge=1, le=100)  # N
     reduce: Literal["mean", "vote"] = "mean"  # the paper's mean, or the authors' majority vote
-    frame_timeout_s: float = Field(default=2.0, gt=0)
-    max_frame_retries: int = Field(default=3, ge=0)
-    max_reference_spread: float = Field(default=12.0, gt=0)  # container ROI LAB std above this: low confidence
+    frame_timeout_s: float = Field(default=2.0, gt=0, le=60)
+    max_frame_retries: int = Field(default=3, ge=0, le=100)
+    max_reference_spread: float = Field(default=12.0, gt=0, le=255)  # container ROI LAB std above this: low confidence
     # "interval": N samples Δt_update apart (the authors' code); "still": N consecutive camera frames
     # as soon as the blade is seen to be still (its image moves less than still_shift_px between
     # frames for still_frames frames in a row), at most still_timeout_s after the lift.
     sampling: Literal["interval", "still"] = "still"
-    still_shift_px: float = Field(default=1.0, gt=0)
+    still_shift_px: float = Field(default=1.0, gt=0, le=100)
     still_frames: int = Field(default=3, ge=1, le=100)
-    still_timeout_s: float = Field(default=4.0, gt=0)
+    still_timeout_s: float = Field(default=4.0, gt=0, le=600)
 
 
 class ScoopConfig(Strict):
     """Algorithm 2 lines 1–23 and eqn (1)."""
 
-    pitch_init_deg: float = 40.0
-    depth_init_mm: float = 15.0
-    length_mm: float = Field(default=25.0, gt=0)
-    pitch_step_deg: float = Field(default=5.0, gt=0)  # Δθ
-    depth_step_mm: float = Field(default=1.0, gt=0)  # ΔD
-    pitch_min_deg: float = 20.0
-    pitch_max_deg: float = 60.0
-    depth_min_mm: float = 12.0
-    depth_max_mm: float = 18.0
-    t_empty: float = 16.0  # % fill, Section 3.3
-    t_clumps: float = 28.0  # % fill, Section 3.4
+    # A scoop pitch is between flat (0°) and vertical (90°); a depth or length within the spatula's
+    # reach into a container (100 mm); fill thresholds are percentages.
+    pitch_init_deg: float = Field(default=40.0, ge=0, le=90)
+    depth_init_mm: float = Field(default=15.0, gt=0, le=100)
+    length_mm: float = Field(default=25.0, gt=0, le=100)
+    pitch_step_deg: float = Field(default=5.0, gt=0, le=45)  # Δθ
+    depth_step_mm: float = Field(default=1.0, gt=0, le=20)  # ΔD
+    pitch_min_deg: float = Field(default=20.0, ge=0, le=90)
+    pitch_max_deg: float = Field(default=60.0, ge=0, le=90)
+    depth_min_mm: float = Field(default=12.0, gt=0, le=100)
+    depth_max_mm: float = Field(default=18.0, gt=0, le=100)
+    t_empty: float = Field(default=16.0, ge=0, le=100)  # % fill, Section 3.3
+    t_clumps: float = Field(default=28.0, ge=0, le=100)  # % fill, Section 3.4
     waypoints: int = Field(default=100, ge=3, le=2000)  # authors' code
     max_attempts: int = Field(default=20, ge=1, le=1000)
-    lift_mm: float = Field(default=40.0, gt=0)  # lift after the stroke, before measuring
+    lift_mm: float = Field(default=40.0, gt=0, le=500)  # lift after the stroke, before measuring
     # Issue 16: "cem" plans each stroke (start point, θ, D, L) on the bed's height map with the
     # scoop model; Algorithm 2's fill check still judges it (docs/scoopmodel.md).
     planner: Literal["algorithm2", "cem"] = "algorithm2"
@@ -77,13 +79,13 @@ class DispenseConfig(Strict):
     """Algorithm 2 lines 24–34. The action scaling belongs to the trained model (models/flip_actions.py)."""
 
     pitch_start_deg: float = Field(default=10.0, ge=0.0, le=45.0)  # θ_dispensing
-    pitch_min_deg: float = 0.0
-    pitch_max_deg: float = 45.0
+    pitch_min_deg: float = Field(default=0.0, ge=0, le=90)
+    pitch_max_deg: float = Field(default=45.0, ge=0, le=90)
     episode_length: int = Field(default=10, ge=1, le=10_000)  # ε_length
-    error_threshold_mg: float = Field(default=1.0, gt=0)  # E_threshold
-    target_min_mg: float = Field(default=5.0, gt=0)
-    target_max_mg: float = Field(default=50.0, gt=0)
-    tolerance_mg: float = Field(default=2.0, gt=0)  # a job is 'ok' within this
+    error_threshold_mg: float = Field(default=1.0, gt=0, le=1000)  # E_threshold
+    target_min_mg: float = Field(default=5.0, gt=0, le=100_000)
+    target_max_mg: float = Field(default=50.0, gt=0, le=100_000)
+    tolerance_mg: float = Field(default=2.0, gt=0, le=1000)  # a job is 'ok' within this
     settle_timeout_s: float = Field(default=15.0, gt=0, le=3600)
     # A reading above this (the most the spatula can carry, generously) is a glitch, never a weight.
     spoon_capacity_mg: float = Field(default=500.0, gt=0, le=100_000)
@@ -103,14 +105,24 @@ class DispenseConfig(Strict):
     policy_model: str = "builtin:flip_random.onnx"  # or a path, or "scripted:proportional"
 
 
+# A dynamics factor (velocity, acceleration, jerk) is a share of the FR3's limits: in (0, 1].
+Factor = Annotated[float, Field(gt=0, le=1)]
+Dynamics = tuple[Factor, Factor, Factor]
+Stiffness = Annotated[float, Field(ge=0, le=3000)]  # N/m, the FR3's Cartesian impedance limit
+TorsionStiffness = Annotated[float, Field(ge=0, le=300)]  # Nm/rad
+
+
 class VelocityConfig(Strict):
     """Dynamics factors (velocity, acceleration, jerk) of the authors' code."""
 
-    slow: tuple[float, float, float] = (0.25, 0.15, 0.15)
-    fast: tuple[float, float, float] = (0.4, 0.22, 0.35)
-    transfer: tuple[float, float, float] = (0.25, 0.13, 0.05)
-    dual_threshold_pitch_deg: float = 40.0  # slow when the final scoop pitch is below this
-    scoop_stiffness: tuple[float, float, float, float, float, float] = (600, 600, 600, 40, 40, 40)
+    slow: Dynamics = (0.25, 0.15, 0.15)
+    fast: Dynamics = (0.4, 0.22, 0.35)
+    transfer: Dynamics = (0.25, 0.13, 0.05)
+    dual_threshold_pitch_deg: float = Field(default=40.0, ge=0, le=90)  # slow when the final scoop pitch is below this
+    # Cartesian impedance: translational N/m, then rotational Nm/rad, within the FR3's limits
+    scoop_stiffness: tuple[Stiffness, Stiffness, Stiffness, TorsionStiffness, TorsionStiffness, TorsionStiffness] = (
+        600, 600, 600, 40, 40, 40
+    )
 
     @staticmethod
     def factor(values: tuple[float, float, float]) -> DynamicsFactor:
@@ -122,7 +134,7 @@ class ThroughputConfig(Strict):
 
     # Dynamics for moves without a loaded spatula (empty gripper, the container, the empty tool),
     # within the FR3's limits (the simulated arm also caps joint speed at DQ_MAX × velocity).
-    unladen: tuple[float, float, float] | None = (0.7, 0.5, 0.4)
+    unladen: Dynamics | None = (0.7, 0.5, 0.4)
     warm_start: bool = True  # first scoop at this powder's last accepted θ and D (the job store)
     overlap_tare: bool = True  # tare while the loaded spatula travels to the vial
     local_moves: bool = True  # rescoop straight back to point A, vial to vial across the rack (no transit climb)
@@ -241,6 +253,11 @@ class LabConfig(LabLayout):
     def _procedure_fits_the_layout(self) -> LabConfig:
         """Cross-checks between the procedure's parameters and the layout, before any motion."""
         zone, loc, scoop = self.safe_zone, self.locations, self.scoop
+        if scoop.depth_max_mm > self.container.depth_mm:
+            raise ValueError(
+                f"scoop.depth_max_mm ({scoop.depth_max_mm} mm) is deeper than the container "
+                f"(container.depth_mm {self.container.depth_mm} mm)"
+            )
         deepest = loc.scoop_start.z_m - scoop.depth_max_mm / 1000.0
         if deepest < zone.z_min_m:
             raise ValueError(

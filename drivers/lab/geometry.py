@@ -56,7 +56,7 @@ class Locations(Strict):
     scoop_start: PoseConfig  # point A of eqn (1)
     transit_z_m: float = Field(gt=0.0, le=5.0)  # transfers travel at this height between locations
     # Batch jobs: the vials of a rack on the same balance pan, in dosing order (default: `vial` alone).
-    vials: list[PoseConfig] = Field(default_factory=list)
+    vials: list[PoseConfig] = Field(default_factory=list, max_length=96)  # a 96-well plate at most
 
     @model_validator(mode="after")
     def _vials_default(self) -> Locations:
@@ -101,24 +101,27 @@ class SafeZone(Strict):
 class ContainerGeometry(Strict):
     """The source container at the scoop station: a cylinder whose axis passes through its centre."""
 
-    inner_radius_mm: float = Field(default=23.0, gt=0)
-    depth_mm: float = Field(default=40.0, gt=0)
-    bottom_z_m: float = 0.05  # inside floor at the scoop station
+    inner_radius_mm: float = Field(default=23.0, gt=0, le=200)
+    depth_mm: float = Field(default=40.0, gt=0, le=300)
+    bottom_z_m: float = Field(default=0.05, ge=-5.0, le=5.0)  # inside floor at the scoop station
+
+
+MAX_PX = 10_000  # no camera frame the lab uses is wider or taller
 
 
 class Roi(Strict):
-    x: int = Field(ge=0)
-    y: int = Field(ge=0)
-    w: int = Field(gt=0)
-    h: int = Field(gt=0)
+    x: int = Field(ge=0, le=MAX_PX)
+    y: int = Field(ge=0, le=MAX_PX)
+    w: int = Field(gt=0, le=MAX_PX)
+    h: int = Field(gt=0, le=MAX_PX)
 
     def as_tuple(self) -> tuple[int, int, int, int]:
         return (self.x, self.y, self.w, self.h)
 
 
 class CameraConfig(Strict):
-    width_px: int = Field(default=640, gt=0)
-    height_px: int = Field(default=480, gt=0)
+    width_px: int = Field(default=640, gt=0, le=MAX_PX)
+    height_px: int = Field(default=480, gt=0, le=MAX_PX)
     spoon_roi: Roi = Roi(x=175, y=220, w=90, h=55)  # authors' code, 640×480
     container_roi: Roi = Roi(x=340, y=320, w=50, h=35)
 
@@ -147,9 +150,9 @@ class SimConfig(Strict):
     """Only the simulated lab reads this."""
 
     seed: int = Field(default=0, ge=0, lt=2**32)
-    speedup: float = Field(default=50.0, gt=0, le=100_000.0)
-    fill_height_mm: float = Field(default=17.0, ge=0)  # powder surface above the container floor
-    container_mass_g: float | None = Field(default=None, gt=0)  # overrides fill_height_mm
+    speedup: float = Field(default=50.0, ge=0.1, le=100_000.0)  # below 0.1 a job would take days
+    fill_height_mm: float = Field(default=17.0, ge=0, le=300)  # powder surface above the container floor
+    container_mass_g: float | None = Field(default=None, gt=0, le=1000)  # overrides fill_height_mm
 
 
 class LabLayout(Strict):
@@ -169,6 +172,15 @@ class LabLayout(Strict):
         problems = location_problems(self)
         if problems:
             raise ValueError("; ".join(problems))
+        return self
+
+    @model_validator(mode="after")
+    def _powder_fits_its_container(self) -> LabLayout:
+        if self.sim.fill_height_mm > self.container.depth_mm:
+            raise ValueError(
+                f"sim.fill_height_mm ({self.sim.fill_height_mm} mm) is above the container's rim "
+                f"(container.depth_mm {self.container.depth_mm} mm)"
+            )
         return self
 
     @property
@@ -193,7 +205,10 @@ def location_problems(layout: LabLayout) -> list[str]:
     arm = layout.devices.arm
     tcp = tool_transform(arm.tcp_offset_m, arm.tcp_flange_yaw_deg) if isinstance(arm, FrankyArmSettings) else None
     kinematics = Fr3Kinematics(tcp)
-    for name, pose in loc.named().items():
+    named = loc.named()
+    rack = loc.vials if len(loc.vials) != 1 or loc.vials[0] != loc.vial else []  # the default is `vial` itself
+    named.update({f"vials[{i}]": pose for i, pose in enumerate(rack)})
+    for name, pose in named.items():
         p = pose.pose()
         if not zone.contains(p.x_m, p.y_m, p.z_m):
             problems.append(
