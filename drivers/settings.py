@@ -10,7 +10,6 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-
 TcpMetres = Annotated[float, Field(ge=-0.5, le=0.5)]  # a tool longer than 0.5 m is a unit mistake
 LabMetres = Annotated[float, Field(ge=-5.0, le=5.0)]  # as the lab file's poses
 

@@ -194,7 +194,9 @@ def _run_pour(args: argparse.Namespace) -> int:
     if args.min_target_mg >= args.max_target_mg:
         from powderbot.drivers.errors import ConfigError
 
-        raise ConfigError(f"--min-target-mg ({args.min_target_mg:g}) must be below --max-target-mg ({args.max_target_mg:g})")
+        raise ConfigError(
+            f"--min-target-mg ({args.min_target_mg:g}) must be below --max-target-mg ({args.max_target_mg:g})"
+        )
     if args.model is not None and not args.model.is_file():
         from powderbot.drivers.errors import ConfigError
 

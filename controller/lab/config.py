@@ -22,7 +22,7 @@ from powderbot.drivers.protocols import DynamicsFactor
 class FillConfig(Strict):
     """Algorithm 1."""
 
-    tau_colour: float = Field(default=30.0, gt=0, le=442)  # at most √3·255, the LAB cube's diagonal  # Euclidean distance in OpenCV 8-bit LAB
+    tau_colour: float = Field(default=30.0, gt=0, le=442)  # OpenCV 8-bit LAB distance; ≤ √3·255, the cube's diagonal
     update_interval_s: float = Field(default=2.0, gt=0, le=60)  # Δt_update
     samples: int = Field(default=5, ge=1, le=100)  # N
     reduce: Literal["mean", "vote"] = "mean"  # the paper's mean, or the authors' majority vote
