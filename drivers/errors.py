@@ -66,6 +66,14 @@ def format_validation_error(path: Path | str, exc: ValidationError, prefix: str 
         loc = ".".join(str(p) for p in err["loc"])
         field = f"{prefix}.{loc}" if prefix and loc else (prefix or loc)
         got = err.get("input")
-        got_text = "" if isinstance(got, dict) else f" (got {got!r})"
-        lines.append(f"{path}: field '{field}': {err['msg']}{got_text}")
+        got_text = "" if isinstance(got, dict | list) and err["type"] != "too_long" else f" (got {_short(got)})"
+        msg = err["msg"]
+        if err["type"] == "value_error":  # a validator's own sentence: it names its fields
+            msg, got_text = msg.removeprefix("Value error, "), ""
+        lines.append(f"{path}: field '{field}': {msg}{got_text}" if field else f"{path}: {msg}{got_text}")
     return "\n".join(lines)
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else f"{text[:60]}… ({len(value) if hasattr(value, '__len__') else '?'} items)"
