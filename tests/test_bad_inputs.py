@@ -90,6 +90,9 @@ CLI_CASES: list[list[str]] = [
     ["sim", "pour", "--material", "flour", "--actions", "bogus"],
     ["sim", "pour", "--material", "flour", "--actions", ";"],
     ["sim", "grid", "--trials", "0"], ["sim", "grid", "--seed", "-1"], ["sim", "grid", "--lab", "/no/lab.toml"],
+    ["sim", "dem", "sweep", "--workers", "3"], ["sim", "dem", "sweep", "--seeds", "0"],
+    ["sim", "dem", "calibrate", "--timeout", "0"], ["sim", "dem", "resolution", "--scale", "2"],
+    ["sim", "dem", "compare", "--data", "/no/such/folder"], ["sim", "dem", "compare", "--data", _f("folder")],
     # doctor
     ["doctor", "--lab", "/no/lab.toml"], ["doctor", "--lab", _f("notoml.toml")],
     # emulate
@@ -225,6 +228,18 @@ def test_policy_train_without_the_train_extra_is_one_line(
     code, err = run(["policy", "train", "--timesteps", "10"], capsys)
     assert_refused(["policy", "train"], code, err)
     assert "a_module_that_is_not_installed" in err and "'train' extra" in err
+
+
+@pytest.mark.parametrize("command", ["calibrate", "sweep", "resolution"])
+def test_a_dem_run_without_liggghts_is_one_line(
+    command: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from powderbot.controller.research.experiments.dem import runner
+
+    monkeypatch.setattr(runner, "LIGGGHTS", "liggghts-that-is-not-installed")
+    code, err = run(["sim", "dem", command], capsys)
+    assert_refused(["sim", "dem", command], code, err)
+    assert "LIGGGHTS" in err
 
 
 # --- the lab file -----------------------------------------------------------------------------

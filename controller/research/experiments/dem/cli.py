@@ -12,7 +12,65 @@ from typing import Any
 
 from powderbot.controller.research.experiments.dem import CENTRE, DEPTHS_MM, LENGTHS_MM, PITCHES_DEG
 
-DEFAULT_DATA = Path("drivers/sim/dem_data")
+
+def _default_data() -> Path:
+    """The DEM records kept beside the simulated lab (drivers/sim/dem_data), wherever the command runs."""
+    import powderbot.drivers.sim as sim
+
+    return Path(sim.__file__).resolve().parent / "dem_data"
+
+
+DEFAULT_DATA = _default_data()
+
+
+def _data_dir(text: str) -> Path:
+    """An argparse type: an existing folder of DEM records."""
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: no such folder of DEM records")
+    return path
+
+
+def integer(lo: int, hi: int) -> Any:
+    """An argparse type: an integer in [lo, hi] (research sits below the CLI, so not its `common`)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {text}")
+        return value
+
+    return parse
+
+
+def number(lo: float, hi: float, *, lo_open: bool = False) -> Any:
+    """An argparse type: a finite number in [lo, hi], or (lo, hi] with `lo_open`."""
+    import math
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not math.isfinite(value) or value > hi or (value <= lo if lo_open else value < lo):
+            raise argparse.ArgumentTypeError(f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {text}")
+        return value
+
+    return parse
+
+
+def _needs_liggghts() -> None:
+    """Before any job: the LIGGGHTS binary the runs need, on PATH."""
+    import shutil
+
+    from powderbot.controller.research.experiments.dem.runner import LIGGGHTS
+    from powderbot.drivers.errors import ConfigError
+
+    if shutil.which(LIGGGHTS) is None:
+        raise ConfigError(f"the DEM runs need LIGGGHTS: no {LIGGGHTS!r} on PATH (docs/dem.md says how to build it)")
 
 
 def fig3_settings() -> list[tuple[float, float, float]]:
@@ -132,6 +190,7 @@ def parse_setting(text: str) -> tuple[float, float, float]:
 def _cmd_resolution(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import sweep
 
+    _needs_liggghts()
     data = Path(args.data)
     jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"],
                             settings=tuple(args.at or [CENTRE]))
@@ -145,6 +204,7 @@ def _cmd_resolution(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import calibrate
 
+    _needs_liggghts()
     result = calibrate.calibrate(Path(args.data), workers=args.workers or 2, timeout_s=args.timeout)
     for name, e in result.items():
         print(f"{name:10s} angle {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}°; "
@@ -156,6 +216,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import sweep
 
+    if args.ray is None:  # a Ray cluster runs LIGGGHTS on its own workers
+        _needs_liggghts()
     data = Path(args.data)
     seeds = tuple(range(args.seeds))
     job_list = scoop_jobs(data, seeds, args.powder or None)
@@ -163,7 +225,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.commit_every > 0:
         repo = Path(args.repo).resolve()
         committer = sweep.GitCommitter(repo, [str(data)], args.commit_every,
-                                       "DEM sweep: scoop/tilt-shake records as they arrive (issue 14)")
+                                       "DEM sweep: scoop/tilt-shake records as they arrive")
 
     def on_record(rec: dict[str, object]) -> None:
         if committer is not None:
@@ -207,42 +269,49 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add `dem calibrate` and `dem sweep` (resumable; skips runs already in the data files)."""
     dem = subparsers.add_parser("dem", help="offline LIGGGHTS DEM: calibration and scoop/tilt-shake sweep")
     sub = dem.add_subparsers(dest="dem_command", required=True)
+    workers, seconds = integer(1, 2), number(0, 86_400, lo_open=True)
     for name, fn, helptext in (("calibrate", _cmd_calibrate, "heap-test calibration per powder"),
                                ("sweep", _cmd_sweep, "Fig. 3 one-factor scoop grid + tilt/shake episodes")):
         p = sub.add_parser(name, help=helptext)
-        p.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
+        p.add_argument("--data", type=_data_dir, default=DEFAULT_DATA, help="folder of the JSONL records")
         p.add_argument("--workers", type=_positive_int, default=None,
                        help="concurrent liggghts ranks (default and most 2; with --ray, default all cores)")
-        p.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
+        p.add_argument("--timeout", type=seconds, default=600.0, help="seconds per run")
         p.set_defaults(func=fn)
         if name == "sweep":
-            p.add_argument("--seeds", type=int, default=2, help="bed packings per setting")
+            p.add_argument("--seeds", type=integer(1, 100), default=2, help="bed packings per setting")
             p.add_argument("--powder", action="append", help="only these powders (repeatable)")
-            p.add_argument("--commit-every", type=float, default=0.0,
+            p.add_argument("--commit-every", type=number(0, 86_400), default=0.0,
                            help="git-commit the data folder every N seconds (0 = never)")
-            p.add_argument("--repo", default=".", help="repository to commit in")
+            p.add_argument("--repo", type=_data_dir, default=Path("."), help="repository to commit in")
             p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                            help="run on Ray: alone, a local Ray with --workers CPUs; with an address "
                                 "('auto', 'ray://host:10001'), that cluster (needs the 'ray' extra)")
             p.add_argument("--retries", type=_non_negative_int, default=2,
                            help="with --ray: times a run whose worker died is retried (default 2)")
     res = sub.add_parser("resolution", help="a grid setting with finer spheres: does the mass converge?")
-    res.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the JSONL records")
-    res.add_argument("--workers", type=int, default=1, help="concurrent liggghts ranks (at most 2)")
-    res.add_argument("--timeout", type=float, default=5400.0, help="seconds per run")
-    res.add_argument("--scale", type=float, action="append", help="radius scale (repeatable; default 0.7, 0.5)")
+    res.add_argument("--data", type=_data_dir, default=DEFAULT_DATA, help="folder of the JSONL records")
+    res.add_argument("--workers", type=workers, default=1, help="concurrent liggghts ranks (at most 2)")
+    res.add_argument("--timeout", type=seconds, default=5400.0, help="seconds per run")
+    res.add_argument("--scale", type=number(0, 1, lo_open=True), action="append",
+        help="radius scale (repeatable; default 0.7, 0.5)")
     res.add_argument("--powder", action="append", help="powders (repeatable; default SiO2, the cohesionless one)")
     res.add_argument("--at", type=parse_setting, action="append", metavar="PITCH,DEPTH,LENGTH",
                      help="grid setting in °, mm, mm (repeatable; default the centre 40,15,25)")
     res.set_defaults(func=_cmd_resolution)
     compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
-    compare.add_argument("--data", default=str(DEFAULT_DATA), help="folder of the records")
+    compare.add_argument("--data", type=_data_dir, default=DEFAULT_DATA, help="folder of the records")
     compare.set_defaults(func=_cmd_compare)
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments.dem import compare
 
+    for name in ("scoop.csv", "scoop.jsonl"):
+        if not (Path(args.data) / name).is_file():
+            from powderbot.drivers.errors import ConfigError
+
+            raise ConfigError(f"{args.data}: no {name} (run `powderbot sim dem sweep` first)")
     data = Path(args.data)
     rows = compare.residuals(data / "scoop.csv")
     print(compare.factor_markdown(compare.by_factor(rows)))
