@@ -66,8 +66,13 @@ def test_bad_files_exit_2_with_one_line(kind: str, tmp_path: Path, capsys: pytes
             'bulk_density_g_per_cm3 = 0.5\nparticle_size_um = 50\ncolor = "#c8c8c8"\n'
         )
         argv += ["--materials", str(materials)]
-    assert main([*argv, "--db", str(db)]) == 2
+    try:
+        code = main([*argv, "--db", str(db)])
+    except SystemExit as exc:  # a bad --materials file is refused while the command line is parsed
+        code = exc.code
+    assert code == 2
     err = capsys.readouterr().err
-    assert err.startswith("powderbot: error: ") and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("powderbot") and "error: " in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     expected = {"directory": "is a directory", "binary": "not UTF-8", "not-sqlite": "not a usable job store"}
     assert expected.get(kind, "already names the shipped 'flour'") in err

@@ -27,7 +27,7 @@ from powderbot.controller.cli.common import (
     seed_parent,
     use,
 )
-from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
+from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK, job_exit
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -35,13 +35,6 @@ if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command impo
 
 
 FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
-STATUS_EXIT = {
-    "done": EXIT_OK,
-    "failed": EXIT_DEVICE,
-    "interrupted": EXIT_DEVICE,
-    "aborted": EXIT_ABORTED,
-    "cancelled": EXIT_ABORTED,
-}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -377,9 +370,7 @@ def _watch_event(client: Client, args: argparse.Namespace, kind: str, data: dict
 
 def _finished(job: Job) -> int:
     print(_job_text(job))
-    if job["status"] == "done" and job.get("outcome") != "ok":
-        return EXIT_FAILED
-    return STATUS_EXIT.get(job["status"], EXIT_FAILED)
+    return job_exit(job["status"], job.get("outcome"))
 
 
 def watch_line(kind: str, event: dict[str, Any]) -> str | None:

@@ -9,7 +9,7 @@ from dataclasses import asdict, is_dataclass
 from typing import Any
 
 from powderbot.controller.cli.common import json_parent, lab_parent, use
-from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_OK
+from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
             mark = "ok  " if entry["ok"] else "FAIL"
             detail = entry.get("error") or ", ".join(f"{k}={v}" for k, v in entry["info"].items())
             print(f"{mark} {role:10s} {entry['driver']:14s} {detail}")
-    return EXIT_OK if all(e["ok"] for e in report.values()) else EXIT_DEVICE
+    return EXIT_OK if all(e["ok"] for e in report.values()) else EXIT_FAILED  # as the exit-code table says
 
 
 async def _check(lab) -> dict[str, dict[str, Any]]:  # noqa: ANN001

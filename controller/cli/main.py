@@ -1,7 +1,6 @@
 """The `powderbot` command line: one sub-command module per feature, imported and registered here.
 
-Exit codes: 0 success; 1 the job ran but missed its tolerance (or a check failed);
-2 bad usage or configuration; 3 a device fault; 4 aborted or depleted; 130 interrupted.
+Exit codes: the table in `exit_codes.py` (printed at the end of `powderbot --help`).
 """
 
 from __future__ import annotations
@@ -29,7 +28,7 @@ from powderbot.controller.cli import (
     weigh,
 )
 from powderbot.controller.cli.common import HelpFormatter, finish
-from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from powderbot.controller.cli.exit_codes import EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, table_text
 from powderbot.drivers.errors import DeviceError, PowderbotError
 
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
@@ -57,8 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
             "feedback, then a learned (FLIP) dispensing policy. Without hardware every command runs "
             "against the simulated lab."
         ),
-        epilog="Exit codes: 0 ok, 1 out of tolerance/failed check, 2 usage or config error, "
-        "3 device fault, 4 aborted or depleted, 130 interrupted.",
+        epilog=table_text(),
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMANDS:

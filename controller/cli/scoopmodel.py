@@ -1,4 +1,4 @@
-"""`powderbot scoopmodel data|train|eval`: the height-map scoop model of issue 16 (thesis Chapter 2).
+"""`powderbot scoopmodel data|train|eval`: the height-map scoop model (thesis Chapter 2, docs/scoopmodel.md).
 
 `data` samples random strokes on the simulated bed; `train` (extra `train`: torch) fits the
 two-branch net and exports ONNX; `eval` runs the ONNX model (onnxruntime only) against the
@@ -44,7 +44,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     ev = sub.add_parser("eval", help="RMSE vs the geometric baseline and planned-scoop error per powder")
     ev.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    ev.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    ev.add_argument(
+        "--model", type=Path, default=None, help="ONNX model to judge (default: the shipped scoopmodel.onnx)"
+    )
     ev.add_argument(
         "--trials", type=integer(1, 100_000), default=60, help="planned scoops per powder and predictor (default 60)"
     )
@@ -139,6 +141,10 @@ def _run_eval(args: argparse.Namespace) -> int:
 
     _need_file(args.data, "--data", "data")
     _need_file(args.model, "--model", "train")
+    if args.model is None:
+        from powderbot.models.policy import shipped_model_path
+
+        args.model = shipped_model_path("scoopmodel.onnx")
     _need_file(args.learning_curve, "--learning-curve", "train --learning-curve")
     from powderbot.drivers.lab.materials import library_with
 

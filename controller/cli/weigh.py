@@ -18,8 +18,7 @@ from powderbot.controller.cli.common import (
     seed_parent,
     use,
 )
-from powderbot.controller.cli.exit_codes import EXIT_ABORTED, EXIT_DEVICE, EXIT_FAILED, EXIT_OK
-from powderbot.controller.results import Outcome
+from powderbot.controller.cli.exit_codes import OUTCOME_EXIT
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
@@ -28,13 +27,6 @@ if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command impo
     from powderbot.controller.service.store import JobStore
 
 
-OUTCOME_EXIT = {
-    Outcome.OK: EXIT_OK,
-    Outcome.OUT_OF_TOLERANCE: EXIT_FAILED,
-    Outcome.FAULT: EXIT_DEVICE,
-    Outcome.ABORTED: EXIT_ABORTED,
-    Outcome.DEPLETED: EXIT_ABORTED,
-}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -165,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
             _print_result(result)
     if len(results) < len(requests) and not args.json:
         print(f"  {len(requests) - len(results)} vial(s) not started: left queued (see the job store)")
-    return max(OUTCOME_EXIT[r.outcome] for r in results)
+    return max(OUTCOME_EXIT[r.outcome.value] for r in results)
 
 
 async def _weigh(
