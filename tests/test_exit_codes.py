@@ -70,7 +70,8 @@ def test_a_failed_doctor_check_is_1(tmp_path: Path, capsys: pytest.CaptureFixtur
     lab.write_text(
         default_lab_text().replace(
             '[devices.scale]\ndriver = "sim"\nreadability_mg = 0.1',
-            '[devices.scale]\ndriver = "mt-sics"\nport = "/dev/no-such-balance"\ntimeout_s = 0.2\nreconnect_attempts = 0',
+            '[devices.scale]\ndriver = "mt-sics"\nport = "/dev/no-such-balance"\n'
+            "timeout_s = 0.2\nreconnect_attempts = 0",
         )
     )
     assert main(["doctor", "--lab", str(lab)]) == EXIT_FAILED

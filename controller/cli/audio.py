@@ -35,6 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=DEFAULT_HELDOUT,
         help="clips of the held-out TOML powders (controller/research/training/audio/heldout_powders.toml)",
     )
+    ds.add_argument(
+        "--heldout-clips-per-powder",
+        type=integer(1, 1_000_000),
+        default=None,
+        help="clips of each held-out powder (default: half --clips-per-powder, at least 50)",
+    )
     ds.set_defaults(func=_run_dataset)
 
     tr = sub.add_parser("train", help="train estimators on 70%% of each powder and export them for the runtime")
@@ -109,9 +115,8 @@ def _run_dataset(args: argparse.Namespace) -> int:
     library = library_with(args.materials)
     dataset.generate([library.get(n) for n in library.names()], args.clips_per_powder, args.seed, args.out)
     heldout_toml = Path(dataset.__file__).with_name("heldout_powders.toml")
-    dataset.generate(
-        load_materials_file(heldout_toml), max(50, args.clips_per_powder // 2), args.seed + 1, args.heldout_out
-    )
+    heldout = args.heldout_clips_per_powder or max(50, args.clips_per_powder // 2)
+    dataset.generate(load_materials_file(heldout_toml), heldout, args.seed + 1, args.heldout_out)
     print(f"wrote {args.out} and {args.heldout_out}")
     return 0
 

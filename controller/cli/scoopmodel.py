@@ -100,10 +100,10 @@ def _need_file(path: Path | None, option: str, made_by: str) -> None:
 
 
 def _print(result: object, as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(result, indent=2))
-    else:
-        print(json.dumps(result, indent=1)[:4000])
+    from powderbot.controller.service.store import json_safe
+
+    text = json.dumps(json_safe(result), indent=2 if as_json else 1, allow_nan=False)  # JSON has no NaN
+    print(text if as_json else text[:4000])
 
 
 def _run_data(args: argparse.Namespace) -> int:
@@ -154,6 +154,7 @@ def _run_eval(args: argparse.Namespace) -> int:
     report = evaluate_all(
         args.data, args.model, materials, args.trials, args.seed, ranges, args.figures, curve, trained
     )
+    report = {"model": str(args.model), **report}
     _print(report, args.json)
     return 0
 
