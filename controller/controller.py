@@ -254,10 +254,10 @@ class WeighingController:
         """Refuse a job before anything moves: target range, tolerance, mode."""
         validate_request(self.lab, request)
 
-    async def abort_job(self) -> None:
-        """Stop the job now: cancels the running stage, retreats safely, records `aborted`."""
+    async def abort_job(self, reason: str = "aborted by operator") -> None:
+        """Stop the job now: cancels the running stage, retreats safely, records `aborted` with `reason`."""
         if self.state.startswith("execute"):
-            await self.fire(WeighingEvent.ABORT)
+            await self.fire(WeighingEvent.ABORT, reason=reason)
 
     async def clear_hold(self) -> None:
         """Operator acknowledgement: leave `held` for `idle`."""
@@ -423,16 +423,18 @@ class WeighingController:
         self._emit("operator_alert", alert="source_depleted", message=job.result.reason)
 
     async def record_abort(self, event: EventData) -> None:
+        reason = str(event.kwargs.get("reason") or "aborted by operator")  # or the daemon's shutdown
         if self.job is not None:
             self.job.aborted = True
-            self.job.result.reason = "aborted by operator"
-        self._emit("abort_requested")
+            self.job.result.reason = reason
+        self._emit("abort_requested", reason=reason)
 
     async def record_fault(self, event: EventData) -> None:
         error = event.kwargs.get("error")
         reason = f"{type(error).__name__}: {error}" if error is not None else "fault"
         if self.job is not None and isinstance(error, RetreatIncomplete):
-            before = "aborted by operator; " if self.job.aborted else (f"{self.job.fault}; " if self.job.fault else "")
+            aborted = f"{self.job.result.reason or 'aborted by operator'}; "
+            before = aborted if self.job.aborted else (f"{self.job.fault}; " if self.job.fault else "")
             self.job.fault = before + reason
         elif self.job is not None and not self.job.fault:
             self.job.fault = reason

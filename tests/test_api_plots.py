@@ -102,3 +102,43 @@ def test_grid_figure_explains_its_band_and_threshold_line_in_the_legend(
     texts = [t.get_text() for t in legend.get_texts()]
     assert any(f"≥ {MIN_MASS_MG:g} mg" in t for t in texts) and any("lower edge" in t for t in texts)
     assert {"flour", "NaCl"} <= set(texts)
+
+
+BATCH_EVENTS = [
+    {"kind": "job_started", "data": {"target_mg": 10.0, "tolerance_mg": 1.0}},
+    {"kind": "scale_reading", "data": {"mass_mg": 0.0, "stable": True, "why": "tare"}},
+    {"kind": "dispense_step", "data": {"reading_mg": 9.8, "duration_s": 2.0}},
+    {"kind": "job_started", "data": {"target_mg": 20.0, "tolerance_mg": 2.0, "vial": 1}},
+    {"kind": "scale_reading", "data": {"mass_mg": 0.1, "stable": True, "why": "tare"}},
+    {"kind": "dispense_step", "data": {"reading_mg": 12.0, "duration_s": 1.0}},
+    {"kind": "dispense_step", "data": {"reading_mg": 19.5, "duration_s": 1.0}},
+]
+
+
+def test_a_batch_has_one_trace_and_target_per_vial_on_one_time_axis(figures: list[Figure]) -> None:
+    from powderbot.controller.service.job_plot import vial_traces
+
+    first, second = vial_traces(BATCH_EVENTS, 30.0, None)
+    assert (first.vial, first.target_mg, first.tolerance_mg, first.points) == (0, 10.0, 1.0, [(0.0, 0.0), (2.0, 9.8)])
+    assert (second.vial, second.target_mg, second.tolerance_mg) == (1, 20.0, 2.0)
+    assert second.points == [(2.0, 0.1), (3.0, 12.0), (4.0, 19.5)]  # after the first vial, from its own tare
+    job = {"id": "b1", "status": "done", "outcome": "ok", "request": {"material": "flour", "target_mg": 30.0}}
+    plot_png(job, BATCH_EVENTS)
+    (fig,) = figures
+    (ax,) = fig.axes
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["vial 1: target 10 mg", "vial 2: target 20 mg"]  # no summed 30 mg target
+    targets = sorted({float(seg[0][1]) for coll in ax.collections for seg in getattr(coll, "get_segments", list)()})
+    assert targets == [10.0, 20.0]
+    assert "2 vials" in ax.get_title()
+
+
+@pytest.mark.parametrize(
+    "status, words", [("cancelled", "cancelled before it started"), ("queued", "no balance readings yet"),
+                      ("failed", "failed before anything was weighed")],
+)
+def test_an_empty_plot_says_why_by_the_jobs_status(status: str, words: str, figures: list[Figure]) -> None:
+    plot_png({"id": "c1", "status": status, "request": {"material": "flour", "target_mg": 15.0}}, [])
+    (fig,) = figures
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert any(words in t for t in texts), texts

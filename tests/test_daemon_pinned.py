@@ -512,7 +512,8 @@ async def test_a_second_abort_of_a_job_already_retreating_is_a_conflict(bay: Bay
     await bay.daemon.abort()
     with pytest.raises(Conflict, match=f"^job {job_id} is already ending \\(retreat\\)$"):
         await bay.daemon.abort()
-    assert (await bay.finished(job_id))["status"] == "aborted"
+    job = await bay.finished(job_id)
+    assert job["status"] == "aborted" and job["result"]["reason"] == "aborted by operator"
 
 
 async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -529,6 +530,7 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
     job = store.get(job_id)
     assert job is not None and (job["status"], job["outcome"]) == ("aborted", "aborted")
     assert job["note"] == "aborted by daemon shutdown"
+    assert job["result"]["reason"] == "aborted by daemon shutdown"  # the job's own reason too, not the operator
     store.close()
 
 

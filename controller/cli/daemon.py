@@ -166,20 +166,20 @@ def _register_clients(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("cancel", help="cancel a queued job")
     p.add_argument("id")
     _client_args(p)
-    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.cancel(a.id)))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.cancel(a.id), _job_text))
 
     p = subparsers.add_parser("abort", help="abort the running job (the arm retreats)")
     _client_args(p)
-    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.abort()))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.abort(), _abort_text))
 
     p = subparsers.add_parser("hold", help="hold the cell: no job starts until resume")
     p.add_argument("--reason", default="", help="why (shown in the daemon's state)")
     _client_args(p)
-    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.hold(a.reason)))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.hold(a.reason), state_text))
 
     p = subparsers.add_parser("resume", help="leave held and carry on with the queue")
     _client_args(p)
-    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.resume()))
+    p.set_defaults(func=lambda a: _refusable(a, lambda c: c.resume(), state_text))
 
     p = subparsers.add_parser("refill", help="tell the daemon a source container was refilled (simulated lab)")
     p.add_argument("--material", required=True, help="powder name or alias")
@@ -243,12 +243,13 @@ def _jobs(args: argparse.Namespace) -> int:
         if args.limit and len(jobs) >= args.limit:
             break
     jobs.reverse()
-    lines = [f"{'id':<13} {'status':<12} {'material':<10} {'target':>8} {'final':>8}  label"]
+    lines = [f"{'id':<13} {'status':<12} {'outcome':<17} {'material':<10} {'target':>8} {'final':>8}  label"]
     for job in jobs:
         req = job["request"]
         final = "—" if job.get("final_mg") is None else f"{job['final_mg']:.1f}"
+        outcome = job.get("outcome") or "—"  # `done` says the job ran to the end; the outcome says how it went
         lines.append(
-            f"{job['id']:<13} {job['status']:<12} {req['material']:<10} {req['target_mg']:>8g} "
+            f"{job['id']:<13} {job['status']:<12} {outcome:<17} {req['material']:<10} {req['target_mg']:>8g} "
             f"{final:>8}  {req.get('label', '')}"
         )
     _print(args, {"jobs": jobs}, "\n".join(lines))
@@ -279,7 +280,34 @@ def _job_text(job: Job | dict[str, Any]) -> str:
     return text
 
 
-def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int:
+def state_text(state: dict[str, Any]) -> str:
+    """The cell's state for a person: held or not and why, a pending hold, the job, the queue, the stock."""
+    if state.get("held"):
+        head = f"cell held: {state.get('held_reason') or 'no reason given'}"
+    elif state.get("hold_pending"):
+        head = f"hold pending: the cell holds once job {state.get('current_job')} ends"
+    elif state.get("current_job"):
+        head = f"cell running job {state['current_job']} ({state.get('state')})"
+    else:
+        head = f"cell {state.get('state')}"
+    queued = state.get("queued", 0)
+    text = f"{head}; {queued} job{'s' if queued != 1 else ''} queued"
+    stock = state.get("containers_g") or {}
+    if stock:
+        text += "\n  containers: " + ", ".join(
+            f"{name} {grams:.1f} g" if isinstance(grams, int | float) else f"{name} —" for name, grams in stock.items()
+        )
+    return text
+
+
+def _abort_text(data: dict[str, Any]) -> str:
+    job = data.get("aborting")
+    return f"aborting job {job}: the arm retreats; `powderbot watch --job {job}` follows it to the end"
+
+
+def _refusable(
+    args: argparse.Namespace, action: Callable[[Client], Any], text: Callable[[dict[str, Any]], str]
+) -> int:
     """Run one client call; the daemon's 409 (not possible now) is exit 1 with its reason."""
     from powderbot.controller.service.client import DaemonError
 
@@ -290,7 +318,7 @@ def _refusable(args: argparse.Namespace, action: Callable[[Client], Any]) -> int
             raise
         print(f"powderbot: refused: {exc.detail}", file=sys.stderr)
         return EXIT_FAILED
-    _print(args, data, json.dumps(data, indent=2))
+    _print(args, data, text(data))
     return EXIT_OK
 
 

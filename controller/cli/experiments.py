@@ -104,8 +104,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     exp.add_argument(
         "--results",
         type=Path,
-        default=Path("docs/results.md"),
-        help="report written by 'all' (default docs/results.md)",
+        default=None,
+        metavar="FILE",
+        help="report written by 'all' (default: docs/results.md of the source checkout powderbot runs from, "
+        "wherever the command is run; an installed package has none, so give FILE)",
     )
     exp.set_defaults(func=_run_experiment)
 
@@ -215,6 +217,18 @@ def _run_calibrate_lighting(args: argparse.Namespace) -> int:
     return 0
 
 
+def results_file(given: Path | None) -> Path:
+    """Where `experiment all` writes its report: `--results`, else the checkout's docs/results.md."""
+    if given is not None:
+        return given
+    import powderbot.controller as controller
+
+    root = Path(controller.__file__).resolve().parents[1]  # controller/ sits at the checkout's top
+    if (root / "pyproject.toml").is_file() and (root / "docs").is_dir():
+        return root / "docs" / "results.md"
+    raise ConfigError("experiment all: no source checkout to write docs/results.md into: give --results FILE")
+
+
 def _run_experiment(args: argparse.Namespace) -> int:
     from powderbot.controller.research.experiments import calibration, end_to_end, grid, lighting, report
 
@@ -223,6 +237,8 @@ def _run_experiment(args: argparse.Namespace) -> int:
     given = [f"--{name}" for name in ROBUSTNESS_ONLY if getattr(args, name) is not None]
     if given:
         raise ConfigError(f"{', '.join(given)}: for 'experiment robustness' only, not {args.which}")
+    if args.which == "all":
+        args.results = results_file(args.results)  # before hours of work, not after
     lab, materials = _setup(args)
     progress, common = not args.quiet, {"seed": args.seed, "workers": args.workers}
     wall: dict[str, float] = {}

@@ -73,6 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     use(grid, seed_parent(0))
     use(grid, lab_parent())
     use(grid, materials_parent())
+    grid.add_argument("--quiet", action="store_true", help="no progress bar (it goes to stderr)")
     grid.set_defaults(func=_run_grid)
 
 
@@ -193,7 +194,9 @@ def _run_grid(args: argparse.Namespace) -> int:
 
     lab = load_lab(args.lab)
     library = library_with(args.materials)
-    paths = run_grid_search(lab, library.materials, args.out, trials=args.trials, seed=args.seed)
+    paths = run_grid_search(
+        lab, library.materials, args.out, trials=args.trials, seed=args.seed, progress=not args.quiet
+    )
     for p in paths:
         print(p)
     return 0

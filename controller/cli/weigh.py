@@ -287,7 +287,10 @@ def _progress_line(event: Event) -> str | None:
 def _print_result(result: JobResult) -> None:
     final = "—" if result.final_mg is None else f"{result.final_mg:.1f} mg"
     error = "" if result.error_mg is None else f" (error {result.error_mg:+.2f} mg)"
-    print(f"{result.material}: target {result.target_mg:g} mg → {final}{error}: {result.outcome.value}")
+    print(
+        f"{result.material}: target {result.target_mg:g} ± {result.tolerance_mg:g} mg → {final}{error}: "
+        f"{result.outcome.value}"
+    )
     if result.reason:
         print(f"  reason: {result.reason}")
     print(

@@ -663,7 +663,8 @@ class Daemon:
             await asyncio.wait_for(self._on_job_loop(controller.machine.wait_for("execute", "held")), START_WAIT_WALL_S)
         if not controller.state.startswith("execute"):
             raise Conflict(f"job {job_id} is already ending ({controller.state})")
-        await self._on_job_loop(controller.abort_job())
+        reason = "aborted by daemon shutdown" if self._shutdown_abort else "aborted by operator"
+        await self._on_job_loop(controller.abort_job(reason))
         return job_id
 
     async def _on_job_loop(self, coro: Coroutine[Any, Any, T]) -> T:
