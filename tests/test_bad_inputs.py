@@ -90,7 +90,7 @@ CLI_CASES: list[list[str]] = [
     ["sim", "pour", "--material", "flour", "--actions", "bogus"],
     ["sim", "pour", "--material", "flour", "--actions", ";"],
     ["sim", "grid", "--trials", "0"], ["sim", "grid", "--seed", "-1"], ["sim", "grid", "--lab", "/no/lab.toml"],
-    ["sim", "dem", "sweep", "--workers", "3"], ["sim", "dem", "sweep", "--seeds", "0"],
+    ["sim", "dem", "sweep", "--workers", "0"], ["sim", "dem", "sweep", "--seeds", "0"],
     ["sim", "dem", "calibrate", "--timeout", "0"], ["sim", "dem", "resolution", "--scale", "2"],
     ["sim", "dem", "compare", "--data", "/no/such/folder"], ["sim", "dem", "compare", "--data", _f("folder")],
     # doctor

@@ -59,10 +59,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="grid/calibration trials per level (default 5)",
     )
     exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
-    exp.add_argument(
-        "--trials", type=integer(1, 10_000), default=5, help="grid/calibration trials per level (default 5)"
-    )
-    exp.add_argument("--policy", default=None, help="dispensing policy spec (default: the lab file's)")
     exp.add_argument("--jobs",
         type=integer(1, 100_000),
         default=20,
