@@ -22,6 +22,7 @@ from powderbot.controller.audio_settle import StepListener
 from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
 from powderbot.controller.lab.config import LabConfig
+from powderbot.controller.load_aim import AimedBand, aimed_band, classify_load, estimated_mass_mg, load_estimate_mg
 from powderbot.controller.manipulation import Manipulator
 from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Outcome, ScoopAttempt
@@ -32,11 +33,14 @@ from powderbot.controller.scoop_loop import (
     corrected,
     initial_params,
     is_most_aggressive,
+    limit_unders,
 )
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
+from powderbot.drivers.lab.materials import Material, MaterialLibrary, builtin_library
 from powderbot.drivers.protocols import DynamicsFactor, ScaleReading, ToolPose, Waypoint
-from powderbot.models.flip_actions import apply_incline, is_done
+from powderbot.models.flip_actions import DispenseContext, apply_incline, is_done
+from powderbot.models.load_bands import LoadBands
 from powderbot.statecharts.factory import build_machine
 from powderbot.statecharts.model import WeighingEvent, WeighingModel
 
@@ -78,7 +82,7 @@ class RetreatIncomplete(DeviceFault):
 
 
 class DispensePolicy(Protocol):
-    def reset(self) -> None: ...
+    def reset(self, context: DispenseContext | None = None) -> None: ...
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> Any: ...
 
 
@@ -110,6 +114,9 @@ class _JobState:
     need_mg: float = 0.0  # ... and the least a stroke must be predicted to take
     plan: PlannedStroke | None = None  # the stroke last planned (None: Algorithm 2 at point A)
     plan_unreachable: bool = False  # no feasible stroke is predicted to take need_mg: deplete, no stroke
+    band: AimedBand | None = None  # `[scoop] aim = "load"`: the loads this job's scoops aim at
+    mass_estimate_mg: float | None = None  # the last scoop's mass from its fill (None: saturated)
+    at_limit_unders: int = 0  # the planner's largest stroke under-scooping, times in a row
 
 
 @dataclass
@@ -125,6 +132,7 @@ class _Spoon:
     """What the controller knows about the load on the spatula, from its fill and the balance."""
 
     fill: float = 0.0  # P_fill of the accepted scoop now on the blade
+    load_mg: float | None = None  # its estimated mass when accepted (fill, else the planner's prediction)
     dispensed_mg: float = 0.0  # weighed out of it so far
     mg_per_fill: float | None = None  # learned when a scoop ran short: what a % of fill delivers
     flow_pitch_deg: float | None = None  # the steepest pitch at which this load still poured
@@ -153,8 +161,19 @@ class WeighingController:
         policy: DispensePolicy,
         events: EventBus | None = None,
         scoop_planner: ScoopPlanner | None = None,
+        materials: MaterialLibrary | None = None,
+        load_bands: LoadBands | None = None,
     ) -> None:
         self.lab = lab
+        # The powders jobs may name: their table features go to the policy and the load aim.
+        self.materials = materials or builtin_library()
+        # `[scoop] aim = "load"`: the policy's measured error against load (None: aim by fill).
+        if load_bands is None and lab.scoop.aim == "load":
+            from powderbot.controller.policies import load_bands_for
+
+            lab_file = Path(lab.source)
+            load_bands = load_bands_for(lab.scoop.load_bands, policy, lab_file.parent if lab_file.is_file() else None)
+        self.load_bands = load_bands
         self.devices = devices
         self.policy = policy
         self.scoop_planner = scoop_planner  # issue 16: plans each stroke of adaptive modes on the height map
@@ -253,6 +272,16 @@ class WeighingController:
     def validate(self, request: JobRequest) -> None:
         """Refuse a job before anything moves: target range, tolerance, mode."""
         validate_request(self.lab, request)
+        self._material(request)
+
+    def _material(self, request: JobRequest) -> Material:
+        from powderbot.controller.results import JobRejected
+        from powderbot.drivers.errors import ConfigError
+
+        try:
+            return self.materials.get(request.material)
+        except ConfigError as exc:
+            raise JobRejected(str(exc), "material") from None
 
     async def abort_job(self, reason: str = "aborted by operator") -> None:
         """Stop the job now: cancels the running stage, retreats safely, records `aborted` with `reason`."""
@@ -348,6 +377,7 @@ class WeighingController:
         if mode.adaptive and start is not None and self.lab.throughput.warm_start and start.within(self.lab.scoop):
             params = start
         self.job = _JobState(request, mode, result, params, state_entered_s=self.clock.now())
+        self.job.band = self._band(request)
         self._start_goal(self.job)
         batch: list[JobRequest] = event.kwargs.get("batch") or [request]
         self._queue, self._done, self._spoon = list(batch[1:]), [], _Spoon()
@@ -366,9 +396,23 @@ class WeighingController:
     async def lower_aggression(self, event: EventData) -> None:
         self._adjust()
 
+    def _band(self, request: JobRequest) -> AimedBand | None:
+        """The load band of this job's powder and target, when the lab aims by load."""
+        if self.lab.scoop.aim != "load" or self.load_bands is None:
+            return None
+        material = self._material(request)
+        band = self.load_bands.band(material, request.target_mg)
+        aimed = aimed_band(band, request.target_mg, material.bulk_density_g_per_cm3, self.lab.scoop)
+        self._emit("load_band", lo_mg=aimed.lo_mg, hi_mg=aimed.hi_mg, profile=aimed.profile,
+                   expected_error_mg=band.expected_error_mg, curve_of=band.powder)  # fmt: skip
+        return aimed
+
     def _start_goal(self, job: _JobState) -> None:
         if self.scoop_planner is not None and job.mode.adaptive:
-            job.goal_mg = self.scoop_planner.initial_goal_mg(job.request.target_mg)
+            if job.band is not None:
+                job.goal_mg = job.band.middle_mg
+            else:
+                job.goal_mg = self.scoop_planner.initial_goal_mg(job.request.target_mg)
             job.need_mg = job.request.target_mg  # a load short of the dose cannot dose it
 
     def _planning(self) -> bool:
@@ -380,7 +424,12 @@ class WeighingController:
         if self.scoop_planner is not None and self._planning() and job.last_fill is not None:
             # The planner's correction: the fill verdict moves the goal, not θ and D.
             before_goal = job.goal_mg
-            job.goal_mg = self.scoop_planner.corrected_goal_mg(job.goal_mg, job.verdict, job.last_fill.p_fill)
+            if job.band is not None:
+                job.goal_mg = self.scoop_planner.corrected_goal_for_mass(
+                    job.goal_mg, job.verdict, job.mass_estimate_mg, job.band.middle_mg
+                )
+            else:
+                job.goal_mg = self.scoop_planner.corrected_goal_mg(job.goal_mg, job.verdict, job.last_fill.p_fill)
             self._emit(
                 "scoop_correction",
                 verdict=job.verdict.value,
@@ -590,9 +639,19 @@ class WeighingController:
         )
         measurement = await sampler.measure()
         job.last_fill = measurement
-        job.verdict = classify(measurement.p_fill, self.lab.scoop.t_empty, self.lab.scoop.t_clumps)
-        if self._planning():  # the largest stroke the planner found still under-scoops: nothing bigger to try
-            job.exhausted = job.plan is not None and job.plan.at_limit and job.verdict is ScoopVerdict.UNDER
+        density = self._material(job.request).bulk_density_g_per_cm3
+        job.mass_estimate_mg = estimated_mass_mg(measurement.p_fill, density, self.lab.scoop)
+        if job.band is not None and job.mode.adaptive:
+            job.verdict = classify_load(job.mass_estimate_mg, job.band)
+        else:
+            job.verdict = classify(measurement.p_fill, self.lab.scoop.t_empty, self.lab.scoop.t_clumps)
+        if self._planning():
+            # The largest stroke the planner finds still under-scoops, again and again: the bed is spent.
+            # One low reading (a misread fill on a carved bed) is not enough to call the container empty.
+            at_limit = job.plan is not None and job.plan.at_limit
+            job.at_limit_unders, job.exhausted = limit_unders(
+                job.at_limit_unders, at_limit, job.verdict, self.lab.scoop.depletion_confirmations
+            )
         else:
             job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
         attempt = ScoopAttempt(
@@ -610,6 +669,7 @@ class WeighingController:
         self._emit("scoop_attempt", **{k: v for k, v in attempt.__dict__.items() if k != "samples"})
         if self.is_scoop_accepted(event):
             self._spoon.fill, self._spoon.dispensed_mg, self._spoon.flow_pitch_deg = measurement.p_fill, 0.0, None
+            self._spoon.load_mg = self._load_estimate()
             self._durations("scoop_loop")
 
     async def do_transfer(self, event: EventData) -> None:
@@ -633,7 +693,8 @@ class WeighingController:
             await self.hands.move(path, f"across the rack to vial {job.vial + 1}")
         else:
             await self.hands.go_to(target, f"transfer to vial {job.vial + 1}")
-        name, job.dispense_dynamics = dispense_dynamics(job.mode, job.params.pitch_deg, self.lab.velocity)
+        profile = job.band.profile if job.band is not None else None
+        name, job.dispense_dynamics = dispense_dynamics(job.mode, job.params.pitch_deg, self.lab.velocity, profile)
         job.result.dispense_velocity = name
         self._durations("transfer")
 
@@ -655,7 +716,30 @@ class WeighingController:
         vial = self._vial_pose()
         await self.hands.move([Waypoint(vial.with_pitch(d.pitch_start_deg))], "dispense start", job.dispense_dynamics)
         job.pitch_deg = d.pitch_start_deg
-        self.policy.reset()
+        self.policy.reset(self._dispense_context(reading.mass_mg))
+
+    def _load_estimate(self) -> float:
+        """What the accepted scoop carries, as best the controller can tell (mg)."""
+        job = self._job
+        predicted = job.plan.predicted_mg if job.plan is not None else None
+        if job.band is not None:
+            return load_estimate_mg(job.mass_estimate_mg, job.band, predicted)
+        if job.mass_estimate_mg is not None:
+            return job.mass_estimate_mg
+        density = self._material(job.request).bulk_density_g_per_cm3
+        s = self.lab.scoop
+        return predicted if predicted is not None else s.fill_saturation_percent / s.fill_percent_per_mm3 * density
+
+    def _dispense_context(self, start_mg: float) -> DispenseContext:
+        """The policy's view of this episode: the load left on the spoon, the powder, the profile."""
+        job, spoon = self._job, self._spoon
+        carried = spoon.load_mg if spoon.load_mg is not None else self._load_estimate()
+        left = max(0.0, carried - spoon.dispensed_mg)
+        context = DispenseContext.for_material(
+            self._material(job.request), left, job.dispense_dynamics.velocity, start_mg
+        )
+        self._emit("dispense_context", load_mg=left, velocity=context.velocity, start_mg=start_mg)
+        return context
 
     async def do_dispense_step(self, event: EventData) -> None:
         """Lines 28–29: the policy's incline, then its shake, at the job's dispensing velocity."""
@@ -809,6 +893,7 @@ class WeighingController:
             state_entered_s=now,
             vial=previous.vial + 1,
         )
+        self.job.band = self._band(request)
         self._start_goal(self.job)
         self.events.job_id = request.id
         self._emit(

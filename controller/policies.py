@@ -11,6 +11,7 @@ from powderbot.models import flip_actions
 from powderbot.models.baseline_policy import ProportionalBaseline
 
 if TYPE_CHECKING:
+    from powderbot.models.load_bands import LoadBands
     from powderbot.models.policy import FlipPolicy
 
 BUILTIN_PREFIX = "builtin:"
@@ -23,7 +24,7 @@ class ScriptedPolicy:
     def __init__(self) -> None:
         self._baseline = ProportionalBaseline()
 
-    def reset(self) -> None:
+    def reset(self, context: flip_actions.DispenseContext | None = None) -> None:
         return None
 
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> flip_actions.DispenseAction:
@@ -43,6 +44,28 @@ def policy_file(spec: str, lab_dir: Path | None = None) -> Path | None:
         return shipped_model_path(spec.removeprefix(BUILTIN_PREFIX))
     path = Path(spec)
     return lab_dir / path if not path.is_absolute() and lab_dir is not None else path
+
+
+def load_bands_for(
+    spec: str, policy: FlipPolicy | ScriptedPolicy | object, lab_dir: Path | None = None
+) -> LoadBands:
+    """The load-band table `[scoop] load_bands` names, checked against the ONNX policy it was measured on.
+
+    `builtin:NAME` is shipped in powderbot.models; a relative path is relative to the lab file."""
+    from powderbot.models.load_bands import LoadBands
+
+    if spec.startswith(BUILTIN_PREFIX):
+        from powderbot.models.load_bands import shipped_bands_path
+
+        path = shipped_bands_path().with_name(spec.removeprefix(BUILTIN_PREFIX))
+    else:
+        path = Path(spec)
+        path = lab_dir / path if not path.is_absolute() and lab_dir is not None else path
+    bands = LoadBands.load(path)
+    source = getattr(policy, "source", None)
+    if isinstance(source, str):  # an ONNX policy: the table must be its own
+        bands.check_model(Path(source))
+    return bands
 
 
 def load_policy(spec: str, lab_dir: Path | None = None) -> FlipPolicy | ScriptedPolicy:

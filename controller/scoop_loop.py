@@ -59,3 +59,10 @@ def corrected(params: ScoopParams, verdict: ScoopVerdict, config: ScoopConfig) -
 def is_most_aggressive(params: ScoopParams, config: ScoopConfig) -> bool:
     """θ at its minimum and D at its maximum: nothing left to try for an empty scoop."""
     return params.pitch_deg <= config.pitch_min_deg + 1e-9 and params.depth_mm >= config.depth_max_mm - 1e-9
+
+
+def limit_unders(count: int, at_limit: bool, verdict: ScoopVerdict, confirmations: int) -> tuple[int, bool]:
+    """The planner's largest stroke under-scooping, counted in a row: the container is judged empty
+    only after `confirmations` of them, so one misread fill on a carved bed is not a depletion."""
+    count = count + 1 if at_limit and verdict is ScoopVerdict.UNDER else 0
+    return count, count >= confirmations

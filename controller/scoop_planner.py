@@ -124,6 +124,19 @@ class ScoopPlanner:
             return goal_mg * float(np.clip(ratio, 1.0 / step, 1.0 - 1e-3))
         return goal_mg
 
+    def corrected_goal_for_mass(
+        self, goal_mg: float, verdict: ScoopVerdict, mass_mg: float | None, middle_mg: float
+    ) -> float:
+        """Aiming by load: scale the goal by how far the scoop's estimated mass fell from the band's
+        middle (bounded by `[scoop] planner_goal_step_max`); a saturated reading halves it at most."""
+        step = self.lab.scoop.planner_goal_step_max
+        if verdict is ScoopVerdict.ACCEPTED:
+            return goal_mg
+        ratio = 1.0 / step if mass_mg is None else middle_mg / max(mass_mg, 1e-6)
+        if verdict is ScoopVerdict.UNDER:
+            return goal_mg * float(np.clip(ratio, 1.0 + 1e-3, step))
+        return goal_mg * float(np.clip(ratio, 1.0 / step, 1.0 - 1e-3))
+
     async def plan(self, goal_mg: float, need_mg: float) -> PlannedStroke | None:
         """A stroke for `goal_mg` on the bed as it is now, or None when no feasible stroke is
         predicted to take at least `need_mg` (the alert comes before a wasted stroke)."""
@@ -166,17 +179,27 @@ class ScoopPlanner:
                         start.roll_deg, 0.0, start.yaw_deg)  # fmt: skip
 
 
-def check_planner_setup(lab: LabConfig, *, recording: bool) -> None:
-    """Refuse, before any job, a `[scoop] planner = "cem"` this lab cannot run (ConfigError)."""
+def check_planner_setup(lab: LabConfig, *, recording: bool) -> LabConfig:
+    """The lab to run: refuse, before any job, a `[scoop] planner = "cem"` this lab cannot run
+    (ConfigError); a recording session scoops with Algorithm 2 (the planner's height maps are not
+    recorded yet), and says so in the log."""
     if lab.scoop.planner != "cem":
-        return
+        return lab
     if lab.devices.camera.driver != "sim":
         raise ConfigError(
             "[scoop] planner = cem needs the bed's height map: on a real cell that is the D405's depth in "
             "the container frame, and the lab file has no camera pose over the container yet (docs/scoopmodel.md)"
         )
     if recording:
-        raise ConfigError("recording does not record the scoop planner's height maps yet: [scoop] planner = cem")
+        import structlog
+
+        structlog.get_logger("powderbot.scoop_planner").warning(
+            "recording_without_planner",
+            detail="a recorded session does not keep the scoop planner's height maps yet: it scoops with "
+            "Algorithm 2 ([scoop] planner = algorithm2)",
+        )
+        return lab.model_copy(update={"scoop": lab.scoop.model_copy(update={"planner": "algorithm2"})})
+    return lab
 
 
 def build_scoop_planner(

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-OBS_DIM = 3
+OBS_DIM = 8
 ACT_DIM = 2
 # An actor with memory sees [o_t, o_{t−1}, a_{t−1}]: the authors' LSTM branch reads [state, last
 # action]; one step of history is the part of it that says how the powder answered the last action.
@@ -24,6 +25,10 @@ LSTM_MEMORY_KIND = "lstm"
 NO_ACTION = (0.0, -1.0)  # a₁ = 0: no incline, a₂ = −1: no shake; "before the first step"
 MASS_OBS_SCALE = 0.5  # w / 2, masses in mg
 PITCH_OBS_SCALE = 5.0  # 5 · pitch in radians
+LOAD_OBS_SCALE = 0.05  # load / 20: 20–250 mg → 1–12.5, the size of the other inputs
+AOR_OBS_CENTRE_DEG, AOR_OBS_SPAN_DEG = 40.0, 10.0  # (AoR − 40°) / 10°
+SIZE_OBS_LOG10_CENTRE = 2.0  # log10(particle size / µm) − 2
+VELOCITY_OBS_REFERENCE = 0.25  # dynamics factor / the authors' default profile's
 INCLINE_MAX_DEG = 3.0  # a₁ ∈ [−1, 1] → −3° … +3°
 SHAKE_SCALE_M = 1.0 / 65.0  # a₂ ∈ [−1, 1] → ((a₂+1)/2)/65 m
 SHAKE_MIN_MM = 0.9  # shorter shakes are not worth a motion: skipped
@@ -33,12 +38,16 @@ EPISODE_LENGTH = 10
 ERROR_THRESHOLD_MG = 1.0
 REWARD_BONUS = 1.0
 REWARD_GROWTH = 1.1  # ρ of the paper's R·ρ^N
-SCALING_VERSION = "flip-scaling-1"
+SCALING_VERSION = "flip-scaling-2"
 
 # Written into the ONNX metadata and compared on load (strings, as ONNX metadata_props are).
 SCALING_METADATA: dict[str, str] = {
     "flip.scaling_version": SCALING_VERSION,
-    "flip.observation": "[w_current_mg*0.5, pitch_rad*5.0, w_goal_mg*0.5]",
+    "flip.observation": (
+        "[w_current_mg*0.5, pitch_rad*5.0, w_goal_mg*0.5, load_left_mg*0.05, (aor_deg-40)/10, "
+        "bulk_density_g_cm3, log10(particle_size_um)-2, velocity/0.25]; "
+        "load_left_mg = max(0, load_mg - (w_current_mg - start_mg))"
+    ),
     "flip.action": "incline_deg=-3+(a1+1)/2*6; shake_mm=(a2+1)/2/65*1000; a in [-1,1]",
 }
 
@@ -52,13 +61,66 @@ class DispenseAction:
     raw: tuple[float, float]  # (a1, a2) in [−1, 1] as the policy gave them
 
 
-def observation(w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> np.ndarray:
-    """The policy input [w/2, 5·θ(rad), w_goal/2] as float32."""
+class PowderFeatures(Protocol):
+    """The table features of a powder the policy sees (a `Material` has them)."""
+
+    @property
+    def angle_of_repose_deg(self) -> float: ...
+    @property
+    def bulk_density_g_per_cm3(self) -> float: ...
+    @property
+    def particle_size_um(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class DispenseContext:
+    """What the policy knows of an episode beyond the balance: the load it carries and the powder.
+
+    The authors' observation has none of it, so one first action served every load and powder,
+    and a shake, which releases a share of the load, overshot with a large one. `load_mg` is the
+    estimate at the episode's start (the scoop's predicted mass, or what is left of it after
+    earlier episodes); `start_mg` is the balance reading then (0 after a tare, the dose so far when
+    topping up), so what has left the spoon since is `w − start_mg`.
+    """
+
+    load_mg: float
+    angle_of_repose_deg: float
+    bulk_density_g_per_cm3: float
+    particle_size_um: float
+    velocity: float  # the dispensing profile's dynamics factor
+    start_mg: float = 0.0
+
+    def load_left_mg(self, w_current_mg: float) -> float:
+        return max(0.0, self.load_mg - (w_current_mg - self.start_mg))
+
+    @classmethod
+    def for_material(
+        cls, material: PowderFeatures, load_mg: float, velocity: float, start_mg: float = 0.0
+    ) -> DispenseContext:
+        """The context of a powder from the material library (its Table 1 features)."""
+        return cls(
+            load_mg,
+            material.angle_of_repose_deg,
+            material.bulk_density_g_per_cm3,
+            material.particle_size_um,
+            velocity,
+            start_mg,
+        )
+
+
+def observation(w_current_mg: float, pitch_deg: float, w_goal_mg: float, context: DispenseContext) -> np.ndarray:
+    """The policy input (`SCALING_METADATA["flip.observation"]`) as float32."""
+    c = context
     return np.array(
         [
             w_current_mg * MASS_OBS_SCALE,
             math.radians(pitch_deg) * PITCH_OBS_SCALE,
             w_goal_mg * MASS_OBS_SCALE,
+            c.load_left_mg(w_current_mg) * LOAD_OBS_SCALE,
+            (c.angle_of_repose_deg - AOR_OBS_CENTRE_DEG) / AOR_OBS_SPAN_DEG,
+            c.bulk_density_g_per_cm3,
+            math.log10(max(c.particle_size_um, 1e-3)) - SIZE_OBS_LOG10_CENTRE,
+            c.velocity / VELOCITY_OBS_REFERENCE,
         ],
         dtype=np.float32,
     )

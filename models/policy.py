@@ -110,6 +110,7 @@ class FlipPolicy:
         self._obs = np.zeros((1, self.input_dim), dtype=np.float32)
         self._prev_obs: np.ndarray | None = None
         self._prev_action: tuple[float, float] | None = None
+        self._context: fa.DispenseContext | None = None
         self.lstm_hidden_size = (
             _lstm_hidden_size(self.metadata, source) if self.memory == fa.LSTM_MEMORY_KIND else 0
         )
@@ -132,8 +133,10 @@ class FlipPolicy:
             raise PolicyError(f"{target}: not a readable ONNX model ({type(exc).__name__}: {exc})") from None
         return cls(session, str(target))
 
-    def reset(self) -> None:
-        """Start of a dispensing episode: forget the previous observation and action (and zero (h, c))."""
+    def reset(self, context: fa.DispenseContext | None = None) -> None:
+        """Start of a dispensing episode: take its context (load, powder, profile), forget the previous
+        observation and action (and zero (h, c))."""
+        self._context = context
         self._prev_obs = None
         self._prev_action = None
         self._h = np.zeros_like(self._h)
@@ -173,10 +176,13 @@ class FlipPolicy:
 
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> fa.DispenseAction:
         """One step in physical units; NaN/inf inputs raise PolicyError, never give an action."""
-        obs = fa.observation(w_current_mg, pitch_deg, w_goal_mg)
+        if self._context is None:
+            raise PolicyError(f"{self.source}: no dispensing context; call reset(context) at the episode's start")
+        obs = fa.observation(w_current_mg, pitch_deg, w_goal_mg, self._context)
         if not np.isfinite(obs).all():
             raise PolicyError(
-                f"non-finite observation: w={w_current_mg!r} mg, pitch={pitch_deg!r}°, goal={w_goal_mg!r} mg"
+                f"non-finite observation: w={w_current_mg!r} mg, pitch={pitch_deg!r}°, goal={w_goal_mg!r} mg, "
+                f"context {self._context}"
             )
         buf = self._obs
         buf[0, :] = fa.memory_input(obs, self._prev_obs, self._prev_action) if self.memory == fa.MEMORY_KIND else obs

@@ -294,9 +294,9 @@ def test_a_cem_planner_the_daemon_cannot_run_is_refused_before_any_job(tmp_path:
 
     with pytest.raises(ConfigError, match="needs the bed's height map"):
         daemon(LAB.model_copy(update={"scoop": cem, "devices": real_camera}))
-    with pytest.raises(ConfigError, match="recording does not record the scoop planner's height maps"):
-        daemon(LAB.model_copy(update={"scoop": cem}), record_dir=tmp_path)
-    daemon(LAB, record_dir=tmp_path)  # Algorithm 2 records as before
+    recording = daemon(LAB.model_copy(update={"scoop": cem}), record_dir=tmp_path)
+    assert recording.lab.scoop.planner == "algorithm2"  # height maps are not recorded: Algorithm 2 scoops
+    assert daemon(LAB.model_copy(update={"scoop": cem})).lab.scoop.planner == "cem"
 
 
 # --- the daemon on a bench of fakes: jobs in milliseconds, decisions pinned -----------------------------

@@ -181,3 +181,59 @@ def test_the_lab_files_scoop_planner_setting_is_honoured(tmp_path: Path, capsys:
             "--db", str(tmp_path / "r.sqlite")]  # fmt: skip
     assert main(args) == 2 and "fixed stroke" in capsys.readouterr().err  # the lab file asked for the planner
     assert main([*args, "--scoop-planner", "algorithm2", "--quiet"]) in (0, 1)  # the flag overrides it
+
+
+class _ContextRecorder:
+    """The shipped policy, keeping every context the controller hands it."""
+
+    def __init__(self) -> None:
+        self.contexts: list = []
+
+    def reset(self, context: object = None) -> None:
+        self.contexts.append(context)
+        POLICY.reset(context)  # type: ignore[arg-type]
+
+    def act(self, w: float, pitch: float, goal: float) -> object:
+        return POLICY.act(w, pitch, goal)
+
+
+async def test_aiming_by_load_accepts_a_scoop_in_the_band_and_tells_the_policy_what_it_carries() -> None:
+    controller, devices, seen = planned_controller("sugar")
+    recorder = _ContextRecorder()
+    controller.policy = recorder
+    result = await controller.run_job(JobRequest("sugar", 15.0))
+    band = next(d for k, d in seen if k == "load_band")
+    assert band["lo_mg"] >= 15.0 * 1.25 and band["hi_mg"] > band["lo_mg"]
+    accepted = result.scoop_attempts[-1]
+    assert accepted.verdict == "accepted", result.summary()
+    sugar = builtin_library().get("sugar")
+    mass = accepted.p_fill / LAB.scoop.fill_percent_per_mm3 * sugar.bulk_density_g_per_cm3
+    assert band["lo_mg"] <= mass <= band["hi_mg"]
+    context = recorder.contexts[0]
+    assert context.load_mg == pytest.approx(mass)  # nothing dispensed yet: the whole estimate
+    assert context.angle_of_repose_deg == sugar.angle_of_repose_deg
+    assert context.bulk_density_g_per_cm3 == sugar.bulk_density_g_per_cm3
+    assert context.velocity == pytest.approx(LAB.velocity.factor(getattr(LAB.velocity, band["profile"])).velocity)
+    assert result.dispense_velocity == band["profile"]
+    # Every verdict of the loop is the mass rule's (not the global fill band).
+    for a in result.scoop_attempts:
+        m = a.p_fill / LAB.scoop.fill_percent_per_mm3 * sugar.bulk_density_g_per_cm3
+        over = a.p_fill >= LAB.scoop.fill_saturation_percent or m > band["hi_mg"]
+        assert a.verdict == ("under" if m < band["lo_mg"] else "over" if over else "accepted")
+
+
+@pytest.mark.parametrize(
+    ("history", "exhausted"),
+    [(["under"], False), (["under", "under"], False), (["under", "under", "under"], True),
+     (["under", "under", "over", "under", "under"], False), (["under", "accepted", "under"], False)],
+)  # fmt: skip
+def test_depletion_needs_the_planners_largest_stroke_to_under_scoop_again_and_again(
+    history: list[str], exhausted: bool
+) -> None:
+    from powderbot.controller.scoop_loop import limit_unders
+
+    count, done = 0, False
+    for verdict in history:
+        count, done = limit_unders(count, True, ScoopVerdict(verdict), LAB.scoop.depletion_confirmations)
+    assert LAB.scoop.depletion_confirmations == 3 and done is exhausted
+    assert limit_unders(2, False, ScoopVerdict.UNDER, 3) == (0, False)  # a stroke short of the limit: no count

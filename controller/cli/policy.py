@@ -80,9 +80,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--runs-dir", type=Path, default=Path("runs"), help="parent of the run folder")
     train.add_argument(
         "--loads",
-        choices=("range", "scoop-loop"),
+        choices=("range", "scoop-loop", "mass"),
         default="range",
-        help="spoon loads: uniform over the accepted fill range (default) or what the scoop loop accepts",
+        help="spoon loads: uniform over the accepted fill range (default), what Algorithm 2's scoop loop accepts, "
+        "or any mass from a near-empty spoon to an over-scoop (mass: 15–300 mg, with the controller's "
+        "load estimate off by up to 40 %%)",
     )
     train.add_argument("--dual-share",
         type=number(0, 1),
@@ -110,6 +112,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     export.add_argument("--out", type=Path, default=Path("models/flip_random.onnx"))
     export.set_defaults(func=_run_export)
+
+    bands = sub.add_parser(
+        "bands",
+        help="measure the policy's error against spoon load: the load bands the scoop loop aims at",
+        description="Run the policy through seeded dispensing episodes at fixed loads (20–230 mg), per built-in "
+        "powder, target (5–50 mg) and profile, and write the table the scoop loop aims by (the band of loads "
+        "the policy doses best from, and the profile to dispense with). The table is stamped with the model's "
+        "SHA-256; the controller refuses a table measured on another model.",
+    )
+    bands.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped model)")
+    bands.add_argument("--out", type=Path, default=None, help="the table (default: next to the shipped model)")
+    bands.add_argument("--episodes", default="20", metavar="N", help="episodes per cell (default 20)")
+    bands.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    bands.add_argument("--plot", type=Path, default=None, help="also draw the error-against-load curves (PNG)")
+    bands.set_defaults(func=_run_bands)
 
     ev = sub.add_parser("eval", help="MAE of the ONNX policy and the scripted baseline on one powder")
     ev.add_argument("--material", required=True, help="powder name or alias")
@@ -225,6 +242,25 @@ def _run_held_out(args: argparse.Namespace) -> int:
     worlds = held_out_worlds(held_out_seed, randomise, fixed=not args.no_fixed)
     result = generalisation(args.model, worlds, episodes=episodes, seed=args.seed, materials=materials)
     print(json.dumps(result, indent=2) if args.json else text_table(result))
+    return 0
+
+
+def _run_bands(args: argparse.Namespace) -> int:
+    from powderbot.models.load_bands import shipped_bands_path
+    from powderbot.models.policy import shipped_model_path
+    from powderbot.controller.research.training import bands
+
+    episodes = count_option("--episodes", args.episodes, 1)
+    model = args.model or shipped_model_path()
+    if not model.is_file():
+        raise ConfigError(f"{model}: no such ONNX file")
+    out = args.out or shipped_bands_path()
+    table = bands.write(bands.measure(model, episodes, args.seed), out)
+    print(bands.text_table(table))
+    print(f"wrote {out}")
+    if args.plot is not None:
+        bands.plot(table, args.plot)
+        print(f"wrote {args.plot}")
     return 0
 
 

@@ -214,15 +214,24 @@ async def _weigh(
     return results
 
 
-def _planner_choice(lab, args: argparse.Namespace) -> str:  # noqa: ANN001
-    return args.scoop_planner or lab.scoop.planner
+def _planner_choice(lab, args: argparse.Namespace, request: JobRequest | None = None) -> str:  # noqa: ANN001
+    """The flag, else the lab's planner; a lab's `cem` leaves fixed modes and recordings to Algorithm 2
+    (a fixed stroke plans nothing, and a session does not record the planner's height maps yet)."""
+    if args.scoop_planner:
+        return str(args.scoop_planner)
+    if lab.scoop.planner == "cem" and request is not None:
+        from powderbot.controller.modes import Mode
+
+        if args.record is not None or not Mode.parse(request.mode).adaptive:
+            return "algorithm2"
+    return str(lab.scoop.planner)
 
 
 def _check_planner(lab, request: JobRequest, args: argparse.Namespace) -> None:  # noqa: ANN001
     """Refuse what the planner cannot do before anything is built or recorded."""
     from powderbot.controller.modes import Mode
 
-    if _planner_choice(lab, args) != "cem":
+    if args.scoop_planner != "cem":
         return
     if not Mode.parse(request.mode).adaptive:
         raise ConfigError(f"--scoop-planner cem plans the adaptive scoop loop; mode {request.mode} has a fixed stroke")
@@ -235,7 +244,7 @@ def _scoop_planner(lab, material, devices, request: JobRequest, args: argparse.N
     bed becomes a carved height field for it (and for `--sim-bed`)."""
     from powderbot.controller.lab.surface import carve_sim_bed
 
-    if _planner_choice(lab, args) != "cem":
+    if _planner_choice(lab, args, request) != "cem":
         if args.sim_bed:
             carve_sim_bed(devices)
         return None

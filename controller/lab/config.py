@@ -63,6 +63,17 @@ class ScoopConfig(Strict):
     planner_model: str = "builtin:scoopmodel.onnx"  # or a path, relative to the lab file
     planner_load_factor: float = Field(default=3.0, ge=1.0, le=20.0)  # first goal: this × the target (measured)
     planner_goal_step_max: float = Field(default=2.0, gt=1.0, le=10.0)  # most a fill verdict changes the goal
+    # What a scoop is judged against. "load": its mass, estimated from the fill and the powder's bulk
+    # density, against the band of loads the dispensing policy doses best from (`load_bands`, measured
+    # per powder and target by `powderbot policy bands`); "fill": the paper's global t_empty/t_clumps.
+    aim: Literal["load", "fill"] = "load"
+    load_bands: str = "builtin:flip_load_bands.json"  # or a path, relative to the lab file
+    # The camera's fill per mm³ of powder on the spoon, and the reading above which it no longer tells
+    # the volume (the heap hides its own growth); `powderbot calibrate fill` measures both.
+    fill_percent_per_mm3: float = Field(default=0.21, gt=0.0, le=10.0)
+    fill_saturation_percent: float = Field(default=27.0, gt=0.0, le=100.0)
+    # The planner's largest stroke still under-scooping this many times in a row: the bed is spent.
+    depletion_confirmations: int = Field(default=3, ge=1, le=100)
 
     @model_validator(mode="after")
     def _limits(self) -> ScoopConfig:

@@ -98,9 +98,8 @@ class Daemon:
         faults: FaultsConfig | None = None,
     ) -> None:
         """`faults` (the daemon's fault option) replaces the lab file's `[faults]` for every job."""
-        self.lab = lab if faults is None else lab.model_copy(update={"faults": faults})
-        lab = self.lab
-        check_planner_setup(lab, recording=record_dir is not None)  # before any job: one clear error
+        lab = lab if faults is None else lab.model_copy(update={"faults": faults})
+        self.lab = lab = check_planner_setup(lab, recording=record_dir is not None)  # before any job
         self.record_dir = record_dir
         self.lab_dir = lab_dir
         self.store = store

@@ -50,8 +50,15 @@ def _policy(spec: str):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
 
 
 async def _weigh(task: JobTask) -> tuple[JobResult, float | None]:
+    from powderbot.controller.modes import Mode
+    from powderbot.controller.scoop_planner import build_scoop_planner
+
     devices = build_devices(task.lab, task.material, LoopClock(), seed=task.seed)
-    controller = WeighingController(task.lab, devices, _policy(task.policy), EventBus(None, log_events=False))
+    # As `powderbot weigh` does: the lab's planner plans the adaptive modes' strokes.
+    planner = build_scoop_planner(task.lab, task.material, devices, task.seed) if Mode(task.mode).adaptive else None
+    controller = WeighingController(
+        task.lab, devices, _policy(task.policy), EventBus(None, log_events=False), scoop_planner=planner
+    )
     request = JobRequest(material=task.material.name, target_mg=task.target_mg, mode=task.mode, seed=task.seed)
     try:
         result = await controller.run_job(request)

@@ -30,7 +30,17 @@ BUILTIN_SHARE = 0.5  # half the episodes use a built-in powder exactly
 SCOOP_START_ABOVE_SURFACE_MM = 3.0  # point A of eqn (1) sits 3 mm above the bed (physics.py)
 MAX_LUMP_REDRAWS = 20
 GOAL_RANGE_MG = (10.0, 20.0)
-LOAD_SOURCES = ("range", "scoop-loop")
+LOAD_SOURCES = ("range", "scoop-loop", "mass")
+# "mass": what a scoop aimed at a load hands over, and beyond: log-uniform over this range, so a policy
+# knows every load from a near-empty spoon to an over-scoop (the true scale of a real spoon is uncertain).
+LOAD_RANGE_MG = (15.0, 300.0)
+LOAD_MARGIN_MG = 5.0  # a load at least this much above the goal (a shorter one cannot dose it)
+# The controller's estimate of the load (fill or height-map prediction) is off by a log-normal factor
+# with this σ, drawn per episode: 0 (exact) to 40 %.
+LOAD_ESTIMATE_SD_RANGE = (0.0, 0.4)
+# Goals: mostly the Tables' 10–25 mg, some across the lab's whole 5–50 mg target range.
+WIDE_GOAL_RANGE_MG = (5.0, 50.0)
+WIDE_GOAL_SHARE = 0.3
 
 
 def volume_for_fill_percent(percent: float) -> float:
@@ -127,6 +137,40 @@ def random_load(
     return LoadDraw(physics.SpoonLoad(powder, lumps), pitch, depth)
 
 
+def mass_load(
+    material: Material,
+    rng: np.random.Generator,
+    goal_mg: float,
+    dispense_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
+) -> LoadDraw:
+    """A load of log-uniform mass in `LOAD_RANGE_MG` (above the goal), lumps from a random stroke."""
+    lo = max(LOAD_RANGE_MG[0], goal_mg + LOAD_MARGIN_MG)
+    hi = max(LOAD_RANGE_MG[1], lo * 1.5)
+    mass = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    pitch = float(rng.uniform(20.0, 60.0))
+    stroke = physics.StrokeGeometry(pitch, float(rng.uniform(2.0, 15.0)), physics.REFERENCE_CHORD_MM)
+    lumps = [m for m in physics.scoop(material, stroke, rng, dispense_params).lumps_mg]
+    kept, room = [], 0.5 * mass  # lumps are at most half of a load
+    for m in lumps:
+        if m <= room:
+            kept.append(m)
+            room -= m
+    powder_mm3 = (mass - sum(kept)) / material.density_mg_per_mm3
+    return LoadDraw(physics.SpoonLoad(powder_mm3, kept), pitch, stroke.penetration_mm + SCOOP_START_ABOVE_SURFACE_MM)
+
+
+def noisy_estimate(true_mg: float, rng: np.random.Generator) -> float:
+    """The controller's load estimate: the truth times a log-normal error of an episode-drawn σ."""
+    sd = float(rng.uniform(*LOAD_ESTIMATE_SD_RANGE))
+    return true_mg * float(math.exp(rng.normal(0.0, sd)))
+
+
+def random_goal(rng: np.random.Generator, goal_range_mg: tuple[float, float]) -> float:
+    """A goal in `goal_range_mg`, or with `WIDE_GOAL_SHARE` anywhere in the lab's target range."""
+    wide = rng.random() < WIDE_GOAL_SHARE
+    return float(rng.uniform(*(WIDE_GOAL_RANGE_MG if wide else goal_range_mg)))
+
+
 def scoop_loop_load(
     material: Material,
     rng: np.random.Generator,
@@ -186,7 +230,12 @@ def new_episode(
     categories = worlds.ALL_CATEGORIES if randomise_world else randomise
     world = worlds.sample_world(rng, categories) if categories else worlds.NOMINAL
     p = world.dispense
-    if load_source == "scoop-loop":
+    estimate: float | None = None
+    if load_source == "mass":
+        goal = random_goal(rng, goal_range_mg)
+        draw = mass_load(material, rng, goal, dispense_params=p)
+        estimate = noisy_estimate(draw.load.mass_mg(material), rng)
+    elif load_source == "scoop-loop":
         draw = scoop_loop_load(material, rng, dispense_params=p)
     else:
         draw = random_load(material, rng, dispense_params=p)
@@ -196,7 +245,16 @@ def new_episode(
         velocity = dual_velocity(draw.scoop_pitch_deg)
     else:
         velocity = random_velocity(rng)
-    goal = float(rng.uniform(*goal_range_mg))
+    if load_source != "mass":
+        goal = float(rng.uniform(*goal_range_mg))
     return DispenseEpisode(
-        material, draw.load, goal, velocity, rng, episode_length=episode_length, params=p, sensor=world.sensor
+        material,
+        draw.load,
+        goal,
+        velocity,
+        rng,
+        episode_length=episode_length,
+        params=p,
+        sensor=world.sensor,
+        load_estimate_mg=estimate,
     )

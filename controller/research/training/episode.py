@@ -48,6 +48,8 @@ class DispenseEpisode:
     episode_length: int = fa.EPISODE_LENGTH
     params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS
     sensor: SensorParams | None = None  # None: the sim balance's readability and noise (`scale`)
+    # What the controller believes the spoon carries (its scoop's predicted mass); None: the truth.
+    load_estimate_mg: float | None = None
 
     def __post_init__(self) -> None:
         if self.sensor is None:
@@ -61,6 +63,8 @@ class DispenseEpisode:
         self.zero_offset_mg = float(self.rng.normal(0.0, sd)) if sd > 0.0 else 0.0
         self.reading_mg = self.read_scale()
         self.steps = 0
+        estimate = self.load.mass_mg(self.material) if self.load_estimate_mg is None else self.load_estimate_mg
+        self.context = fa.DispenseContext.for_material(self.material, estimate, self.velocity)
 
     def read_scale(self) -> float:
         sensor = self.sensor
@@ -71,7 +75,7 @@ class DispenseEpisode:
         return round(round(value / step) * step, 6)
 
     def observation(self) -> np.ndarray:
-        return fa.observation(self.reading_mg, self.pitch_deg, self.goal_mg)
+        return fa.observation(self.reading_mg, self.pitch_deg, self.goal_mg, self.context)
 
     def step(self, a1: float, a2: float) -> StepResult:
         act = fa.to_physical(a1, a2)

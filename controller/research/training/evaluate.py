@@ -46,9 +46,12 @@ class EvalSummary:
         return asdict(self)
 
 
-def run_episode(episode: DispenseEpisode, controller: Controller, reset: Callable[[], None] | None = None) -> None:
+Reset = Callable[[fa.DispenseContext], None]
+
+
+def run_episode(episode: DispenseEpisode, controller: Controller, reset: Reset | None = None) -> None:
     if reset is not None:
-        reset()
+        reset(episode.context)
     done = False
     while not done:
         a1, a2 = controller(episode.reading_mg, episode.pitch_deg, episode.goal_mg)
@@ -73,7 +76,7 @@ def evaluate(
     episodes: int,
     seed: int = 0,
     speed: str = "dual",
-    reset: Callable[[], None] | None = None,
+    reset: Reset | None = None,
     episode_length: int = fa.EPISODE_LENGTH,
     tolerance_mg: float = 2.0,
     world: World = NOMINAL,

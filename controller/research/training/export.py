@@ -39,17 +39,23 @@ def reference_inputs(memory: bool) -> np.ndarray:
     return np.stack(first + later).astype(np.float32)
 
 
+# Contexts of the reference states: (load mg, AoR °, bulk density g/cm³, particle size µm, velocity).
+_SUGAR_FAST = fa.DispenseContext(60.0, 30.93, 0.84, 500.0, 0.4)
+_FLOUR_SLOW = fa.DispenseContext(180.0, 51.21, 0.585, 60.0, 0.25)
+_SAND_FAST = fa.DispenseContext(30.0, 27.69, 1.6, 250.0, 0.4)
+
+
 def reference_observations() -> np.ndarray:
-    """A fixed spread of (w, θ, goal) states across the operating range, in observation units."""
+    """A fixed spread of (w, θ, goal, context) states across the operating range, in observation units."""
     states = [
-        (0.0, 10.0, 15.0),
-        (0.0, 10.0, 20.0),
-        (5.0, 19.0, 15.0),
-        (12.0, 28.0, 15.0),
-        (14.3, 31.0, 15.0),
-        (18.7, 40.0, 20.0),
-        (2.0, 0.0, 10.0),
-        (25.0, 45.0, 20.0),
+        (0.0, 10.0, 15.0, _SUGAR_FAST),
+        (0.0, 10.0, 20.0, _FLOUR_SLOW),
+        (5.0, 19.0, 15.0, _SAND_FAST),
+        (12.0, 28.0, 15.0, _SUGAR_FAST),
+        (14.3, 31.0, 15.0, _FLOUR_SLOW),
+        (18.7, 40.0, 20.0, _SAND_FAST),
+        (2.0, 0.0, 10.0, _FLOUR_SLOW),
+        (25.0, 45.0, 20.0, _SUGAR_FAST),
     ]
     return np.stack([fa.observation(*s) for s in states]).astype(np.float32)
 

@@ -21,6 +21,7 @@ import numpy as np
 from powderbot.controller.research.training.evaluate import Controller, EvalSummary, evaluate
 from powderbot.controller.research.training.worlds import NOMINAL, World, worlds_named
 from powderbot.drivers.lab.materials import Material, builtin_library
+from powderbot.models import flip_actions as fa
 from powderbot.models.baseline_policy import ProportionalBaseline
 from powderbot.models.policy import FlipPolicy
 
@@ -68,7 +69,7 @@ def table(episodes: int, seed: int, model: Path | None, targets: tuple[float, ..
 
 def world_mae(
     controller: Controller,
-    reset: Callable[[], None] | None,
+    reset: Callable[[fa.DispenseContext], None] | None,
     material: Material,
     world: World,
     episodes: int,
@@ -91,7 +92,7 @@ def generalisation(
     targets: tuple[float, ...] = (15.0, 20.0),
 ) -> dict[str, dict[str, dict[str, float]]]:
     """{model label: {powder: {world name: MAE}}}, nominal first; the same episodes for all."""
-    controllers: dict[str, tuple[Controller, Callable[[], None] | None]] = {}
+    controllers: dict[str, tuple[Controller, Callable[[fa.DispenseContext], None] | None]] = {}
     for label, path in models.items():
         policy = FlipPolicy.load(path)
 

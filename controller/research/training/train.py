@@ -296,7 +296,7 @@ def main(argv: list[str] | None = None) -> None:
         help="domain randomisation (controller/research/training/worlds.py): powder,balance,sensor (any subset), "
         "all (the default when given without a value) or none",
     )
-    parser.add_argument("--loads", choices=("range", "scoop-loop"), default="range")
+    parser.add_argument("--loads", choices=("range", "scoop-loop", "mass"), default="range")
     parser.add_argument("--dual-share", type=float, default=0.0)
     parser.add_argument("--memory", action="store_true")
     parser.add_argument("--net-arch", type=int, nargs="+", default=None, help="hidden layers (default 128 128)")

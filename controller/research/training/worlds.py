@@ -100,6 +100,16 @@ DR_RANGES: dict[str, Range] = {
     "packing_mean": Range(
         0.76, 0.88, "retained packing η (powder-physics notes: 0.6–1.0 across scoops); the mean ±0.06"
     ),
+    "carry_scale": Range(
+        0.5,
+        1.25,
+        "what a real spoon carries is uncertain by about 5× (docs/simulation.md); training spans part of it, "
+        "the held-out worlds at 1/3 and 1.5× lie beyond",
+        log=True,
+    ),
+    "release_scale": Range(
+        0.8, 1.2, "the release law is fitted on few coarse DEM episodes; ±20 % in training, ±30 % held out"
+    ),
 }
 # The lab's two balances (drivers/settings.py SIM_SCALE_MODELS), equally likely.
 READABILITIES_MG = (0.1, 1.0)
@@ -248,9 +258,19 @@ def held_out_world(seed: int, randomise: frozenset[str] = ALL_CATEGORIES) -> Wor
     )
 
 
+# The worlds the whole-weighing robustness experiment runs besides the nominal one: loads and
+# release strength beyond the training ranges (DR_RANGES carry_scale 0.5–1.25, release_scale 0.8–1.2).
+LOAD_AND_RELEASE_WORLDS: tuple[World, ...] = (
+    World("light-loads", physics.DispenseParams(carry_scale=1 / 3), description="a spoon carries a third as much"),
+    World("heavy-loads", physics.DispenseParams(carry_scale=1.5), description="a spoon carries 1.5× as much"),
+    World("strong-release", physics.DispenseParams(release_scale=1.3), description="every release 30 % stronger"),
+    World("weak-release", physics.DispenseParams(release_scale=0.7), description="every release 30 % weaker"),
+)
+
 HELD_OUT: dict[str, World] = {
     w.name: w
     for w in (
+        *LOAD_AND_RELEASE_WORLDS,
         World(
             "sticky",
             physics.DispenseParams(hysteresis_scale=1.8, flow_unit_scale=2.5, shake_release_full=0.16),
