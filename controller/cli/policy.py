@@ -246,9 +246,9 @@ def _run_held_out(args: argparse.Namespace) -> int:
 
 
 def _run_bands(args: argparse.Namespace) -> int:
+    from powderbot.controller.research.training import bands
     from powderbot.models.load_bands import shipped_bands_path
     from powderbot.models.policy import shipped_model_path
-    from powderbot.controller.research.training import bands
 
     episodes = count_option("--episodes", args.episodes, 1)
     model = args.model or shipped_model_path()

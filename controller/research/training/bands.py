@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from powderbot.controller.lab.config import VelocityConfig
+from powderbot.controller.research.training.episode import DispenseEpisode
+from powderbot.controller.research.training.evaluate import run_episode
 from powderbot.drivers.lab.materials import Material, builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.models.load_bands import PROFILES, LoadBands, sha256_of
 from powderbot.models.policy import FlipPolicy
-from powderbot.controller.research.training.episode import DispenseEpisode
-from powderbot.controller.research.training.evaluate import run_episode
 
 TARGETS_MG = (5.0, 10.0, 15.0, 20.0, 30.0, 50.0)
 LOADS_MG = (20.0, 30.0, 40.0, 55.0, 70.0, 90.0, 110.0, 140.0, 180.0, 230.0)
