@@ -110,10 +110,51 @@ def _stroke() -> physics.StrokeGeometry:
 def test_nominal_world_is_inside_the_training_ranges_and_every_held_out_world_is_outside() -> None:
     assert worlds.outside_training(worlds.NOMINAL) == []
     assert worlds.NOMINAL.sensor == worlds.SensorParams.from_settings(SimScaleSettings())
-    assert set(worlds.HELD_OUT) == {"sticky", "slippery", "coarse-balance"}
+    assert set(worlds.HELD_OUT) == {
+        "light-loads",
+        "heavy-loads",
+        "strong-release",
+        "weak-release",
+        "sticky",
+        "slippery",
+        "coarse-balance",
+    }
     for world in worlds.HELD_OUT.values():
         assert worlds.outside_training(world), f"{world.name} lies inside the training ranges"
         assert world.description
+
+
+@pytest.mark.parametrize(
+    ("name", "knob", "value"),
+    [
+        ("light-loads", "carry_scale", 1 / 3),
+        ("heavy-loads", "carry_scale", 1.5),
+        ("strong-release", "release_scale", 1.3),
+        ("weak-release", "release_scale", 0.7),
+    ],
+)
+def test_the_load_and_release_worlds_lie_outside_training_by_their_one_knob(name: str, knob: str, value: float) -> None:
+    """Each changes one knob beyond the range the policy trained over and leaves the rest nominal,
+    so its result measures that knob alone."""
+    world = worlds.HELD_OUT[name]
+    assert world in worlds.LOAD_AND_RELEASE_WORLDS
+    assert getattr(world.dispense, knob) == pytest.approx(value)
+    r = worlds.DR_RANGES[knob]
+    assert not r.contains(value) and (value < r.lo or value > r.hi)
+    assert worlds.outside_training(world) == [knob]
+    assert (
+        dataclasses.replace(world.dispense, **{knob: getattr(physics.DispenseParams(), knob)})
+        == physics.DispenseParams()
+    )
+    assert world.sensor == worlds.NOMINAL.sensor
+    assert world.description
+
+
+def test_the_training_ranges_of_load_and_release_span_the_nominal_world() -> None:
+    carry, release = worlds.DR_RANGES["carry_scale"], worlds.DR_RANGES["release_scale"]
+    assert (carry.lo, carry.hi, carry.log) == (0.5, 1.25, True)
+    assert (release.lo, release.hi) == (0.8, 1.2)
+    assert carry.contains(1.0) and release.contains(1.0)
 
 
 def test_sampled_training_worlds_stay_inside_the_ranges_and_cover_both_balances() -> None:
@@ -168,7 +209,17 @@ def test_evaluation_in_a_held_out_world_uses_common_random_numbers() -> None:
 
 
 def test_world_names_parse() -> None:
-    assert [w.name for w in worlds.worlds_named("all")] == ["nominal", "sticky", "slippery", "coarse-balance"]
+    assert [w.name for w in worlds.worlds_named("all")] == [
+        "nominal",
+        "light-loads",
+        "heavy-loads",
+        "strong-release",
+        "weak-release",
+        "sticky",
+        "slippery",
+        "coarse-balance",
+    ]
+    assert [w.name for w in worlds.worlds_named("light-loads,weak-release")] == ["light-loads", "weak-release"]
     assert [w.name for w in worlds.worlds_named("sticky,coarse-balance")] == ["sticky", "coarse-balance"]
     with pytest.raises(ValueError, match="unknown world"):
         worlds.worlds_named("moon")
