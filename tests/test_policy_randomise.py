@@ -149,7 +149,8 @@ def test_the_held_out_eval_reports_training_held_out_and_gap_per_powder(capsys: 
     result = json.loads(capsys.readouterr().out)
     assert result["training_world"]["name"] == "nominal"
     names = [w["name"] for w in result["held_out_worlds"]]
-    assert names == ["sticky", "slippery", "coarse-balance", "held-out-5"]
+    assert names == [*worlds.HELD_OUT, "held-out-5"]
+    assert names[:4] == ["light-loads", "heavy-loads", "strong-release", "weak-release"]
     assert all(w["outside_training"] for w in result["held_out_worlds"])
     assert [p["powder"] for p in result["powders"]] == ["sugar", "flour"]
     for p in result["powders"]:

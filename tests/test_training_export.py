@@ -41,8 +41,13 @@ def lstm_policy(tmp_path_factory: pytest.TempPathFactory) -> FlipPolicy:
     return FlipPolicy.load(out)
 
 
-def _physical(row: np.ndarray) -> tuple[float, float, float]:
-    return float(row[0] / fa.MASS_OBS_SCALE), float(np.degrees(row[1] / fa.PITCH_OBS_SCALE)), float(row[2] / 0.5)
+# One episode: 120 mg of a sugar-like powder at the fast profile, the reading rising towards 15 mg.
+CONTEXT = fa.DispenseContext(120.0, 30.9, 0.84, 500.0, 0.4)
+STEPS = [(0.0, 10.0), (0.0, 13.0), (2.5, 16.0), (6.0, 19.0), (9.5, 22.0), (12.8, 22.0)]
+
+
+def _episode_inputs() -> np.ndarray:
+    return np.stack([fa.observation(w, pitch, 15.0, CONTEXT) for w, pitch in STEPS])
 
 
 def test_lstm_policy_loads_with_its_state_inputs(lstm_policy: FlipPolicy) -> None:
@@ -53,20 +58,23 @@ def test_lstm_policy_loads_with_its_state_inputs(lstm_policy: FlipPolicy) -> Non
 
 
 def test_runtime_carries_the_state_and_reset_zeroes_it(lstm_policy: FlipPolicy) -> None:
-    obs, expected = lstm_policy.reference()  # torch's actions over one episode, state carried
+    obs, expected = lstm_policy.reference()  # torch's actions over the reference rows, state carried
+    assert obs.shape[1] == fa.OBS_DIM
     np.testing.assert_allclose(lstm_policy.raw_actions(obs), expected, atol=1e-5)
-    lstm_policy.reset()
-    first = [lstm_policy.act(*_physical(o)).raw for o in obs]
-    np.testing.assert_allclose(first, expected, atol=1e-5)
+    # raw_actions (now checked against torch) runs rows as one episode from a zero state: act must agree.
+    inputs = _episode_inputs()
+    carried = lstm_policy.raw_actions(inputs)
+    lstm_policy.reset(CONTEXT)
+    first = [lstm_policy.act(w, pitch, 15.0).raw for w, pitch in STEPS]
+    np.testing.assert_allclose(first, carried, atol=1e-5)
     # Without a reset the state runs on, so the same observations give other actions …
-    again = [lstm_policy.act(*_physical(o)).raw for o in obs]
-    assert not np.allclose(again, expected, atol=1e-4)
+    again = [lstm_policy.act(w, pitch, 15.0).raw for w, pitch in STEPS]
+    assert not np.allclose(again, carried, atol=1e-4)
     # … and a reset starts the next dispense from a zero state.
-    lstm_policy.reset()
-    np.testing.assert_allclose(lstm_policy.act(*_physical(obs[0])).raw, expected[0], atol=1e-5)
+    lstm_policy.reset(CONTEXT)
+    np.testing.assert_allclose(lstm_policy.act(*STEPS[0], 15.0).raw, carried[0], atol=1e-5)
     # A stateless evaluation of step k (from zero) differs from the carried one for k > 0.
-    lstm_policy.reset()
-    assert not np.allclose(lstm_policy.raw_actions(obs[3:4])[0], expected[3], atol=1e-4)
+    assert not np.allclose(lstm_policy.raw_actions(inputs[3:4])[0], carried[3], atol=1e-4)
 
 
 def test_recurrent_ppo_refuses_the_one_step_memory_option(tmp_path: Path) -> None:
