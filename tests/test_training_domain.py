@@ -69,8 +69,7 @@ def test_training_episodes_at_full_dual_share_use_the_dual_pairing(monkeypatch: 
         monkeypatch.setattr(domain, "scoop_loop_load", lambda *a, _load=load, **k: _load)
         rng = np.random.default_rng(9)
         speeds = [
-            domain.new_episode(rng, [flour], load_source="scoop-loop", dual_speed_share=1.0).velocity
-            for _ in range(10)
+            domain.new_episode(rng, [flour], load_source="scoop-loop", dual_speed_share=1.0).velocity for _ in range(10)
         ]
         assert np.allclose(speeds, expected), (pitch, speeds)
 
@@ -99,3 +98,75 @@ def test_the_scoop_loop_scoops_with_the_worlds_packing() -> None:
     a = domain.scoop_loop_load(sugar, np.random.default_rng(1), dispense_params=loose)
     b = domain.scoop_loop_load(sugar, np.random.default_rng(1), dispense_params=dense)
     assert (a.scoop_pitch_deg, a.load.powder_mm3) != (b.scoop_pitch_deg, b.load.powder_mm3)
+
+
+def test_the_mass_source_spans_15_to_300_mg_log_uniformly_and_always_above_the_goal() -> None:
+    assert domain.LOAD_RANGE_MG == (15.0, 300.0) and "mass" in domain.LOAD_SOURCES
+    rng = np.random.default_rng(11)
+    for name in ("SiO2", "flour"):
+        material = LIBRARY.get(name)
+        masses = []
+        for goal in (10.0, 15.0, 20.0):
+            for _ in range(150):
+                draw = domain.mass_load(material, rng, goal)
+                mass = draw.load.mass_mg(material)
+                assert max(15.0, goal + domain.LOAD_MARGIN_MG) - 1e-9 <= mass <= 300.0 + 1e-9
+                assert sum(draw.load.lumps_mg) <= 0.5 * mass + 1e-9  # lumps are at most half of a load
+                assert 20.0 <= draw.scoop_pitch_deg <= 60.0
+                masses.append(mass)
+        logs = np.log(masses)
+        # Log-uniform: the whole range is reached, and as many loads lie below the geometric mean as above.
+        assert min(masses) < 30.0 and max(masses) > 250.0, name
+        assert 0.4 < np.mean(logs < np.log(np.sqrt(25.0 * 300.0))) < 0.6, name
+    # A goal near the top of the lab's range still gets a load it can dose.
+    big = domain.mass_load(LIBRARY.get("sugar"), np.random.default_rng(0), 48.0)
+    assert big.load.mass_mg(LIBRARY.get("sugar")) >= 53.0 - 1e-9
+
+
+class _RecordingRng:
+    """Records the arguments of the σ and error draws of `noisy_estimate`."""
+
+    def __init__(self, sd: float) -> None:
+        self.sd = sd
+        self.uniform_args: tuple[float, ...] = ()
+        self.normal_args: tuple[float, ...] = ()
+
+    def uniform(self, lo: float, hi: float) -> float:
+        self.uniform_args = (lo, hi)
+        return self.sd
+
+    def normal(self, mean: float, sd: float) -> float:
+        self.normal_args = (mean, sd)
+        return mean + sd  # one σ high
+
+
+def test_the_load_estimates_error_sd_is_drawn_within_its_range() -> None:
+    assert domain.LOAD_ESTIMATE_SD_RANGE == (0.0, 0.4)
+    fake = _RecordingRng(0.3)
+    estimate = domain.noisy_estimate(100.0, fake)  # type: ignore[arg-type]
+    assert fake.uniform_args == domain.LOAD_ESTIMATE_SD_RANGE
+    assert fake.normal_args == (0.0, 0.3)
+    assert estimate == pytest.approx(100.0 * np.exp(0.3))
+    # Over many episodes: a log-normal factor, unbiased in log, of spread √E[σ²] = 0.4/√3, never exact and never wild.
+    rng = np.random.default_rng(3)
+    ratios = np.log([domain.noisy_estimate(80.0, rng) / 80.0 for _ in range(4000)])
+    hi = domain.LOAD_ESTIMATE_SD_RANGE[1]
+    assert abs(ratios.mean()) < 0.02
+    assert ratios.std() == pytest.approx(hi / np.sqrt(3.0), rel=0.08)
+    assert np.max(np.abs(ratios)) < 5.0 * hi
+
+
+def test_mass_episodes_carry_the_estimate_in_their_context_and_draw_wide_goals_too() -> None:
+    rng = np.random.default_rng(6)
+    episodes = [domain.new_episode(rng, load_source="mass") for _ in range(120)]
+    for e in episodes:
+        true = e.load.mass_mg(e.material)
+        assert true >= e.goal_mg + domain.LOAD_MARGIN_MG - 1e-9
+        assert e.load_estimate_mg is not None and e.context.load_mg == e.load_estimate_mg
+        assert (e.context.start_mg, e.context.velocity) == (0.0, e.velocity)
+        assert domain.WIDE_GOAL_RANGE_MG[0] <= e.goal_mg <= domain.WIDE_GOAL_RANGE_MG[1]
+    narrow = [e for e in episodes if domain.GOAL_RANGE_MG[0] <= e.goal_mg <= domain.GOAL_RANGE_MG[1]]
+    assert 0.5 < len(narrow) / len(episodes) < 0.9  # 70 % from the Tables' range, the rest across 5–50 mg
+    # The other sources hand the policy the true load.
+    plain = domain.new_episode(np.random.default_rng(6))
+    assert plain.load_estimate_mg is None and plain.context.load_mg == plain.load.mass_mg(plain.material)
