@@ -15,7 +15,7 @@ def test_memory_observation_carries_the_previous_observation_and_action() -> Non
     assert env.observation_space.shape == (fa.MEMORY_INPUT_DIM,) == (2 * d + 2,)
     first, _ = env.reset(seed=3)
     np.testing.assert_array_equal(first[d : 2 * d], first[:d])  # no history yet
-    np.testing.assert_array_equal(first[2 * d :], np.float32(fa.NO_ACTION))
+    np.testing.assert_array_equal(first[2 * d :], np.asarray(fa.NO_ACTION, dtype=np.float32))
     action = np.array([0.7, 0.3], dtype=np.float32)
     second, *_ = env.step(action)
     np.testing.assert_array_equal(second[d : 2 * d], first[:d])
