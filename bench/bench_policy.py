@@ -17,6 +17,9 @@ import numpy as np
 from powderbot.models import flip_actions as fa
 from powderbot.models.policy import FlipPolicy, shipped_model_path
 
+# The benchmarked state: 7.3 mg of a 15 mg dose poured from a 120 mg salt-like load at the fast profile.
+CONTEXT = fa.DispenseContext(120.0, 34.0, 1.2, 300.0, 0.4)
+
 
 def percentiles_us(fn: Callable[[], object], steps: int) -> tuple[float, float]:
     for _ in range(min(200, steps)):
@@ -67,6 +70,7 @@ def main() -> None:
     args = parser.parse_args()
     path = args.model or shipped_model_path()
     policy = FlipPolicy.load(path)
+    policy.reset(CONTEXT)
     ort_p50, ort_p99 = percentiles_us(lambda: policy.act(7.3, 19.0, 15.0), args.steps)
     print(f"onnxruntime FlipPolicy.act: p50 {ort_p50:.1f} µs  p99 {ort_p99:.1f} µs  ({args.steps} steps)")
     actor = torch_actor_from_onnx(path)
@@ -75,7 +79,7 @@ def main() -> None:
         return
     import torch
 
-    obs = fa.observation(7.3, 19.0, 15.0)[None, :]
+    obs = fa.observation(7.3, 19.0, 15.0, CONTEXT)[None, :]
     x = torch.from_numpy(obs)
     with torch.no_grad():
         ref = actor(x).numpy()
@@ -83,7 +87,7 @@ def main() -> None:
 
     def torch_step() -> tuple[float, float]:
         with torch.inference_mode():
-            a = actor(torch.from_numpy(fa.observation(7.3, 19.0, 15.0)[None, :]))[0]
+            a = actor(torch.from_numpy(fa.observation(7.3, 19.0, 15.0, CONTEXT)[None, :]))[0]
         return fa.incline_deg(float(a[0])), fa.shake_mm(float(a[1]))
 
     t_p50, t_p99 = percentiles_us(torch_step, args.steps)
