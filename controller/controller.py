@@ -424,10 +424,10 @@ class WeighingController:
         if self.scoop_planner is not None and self._planning() and job.last_fill is not None:
             # The planner's correction: the fill verdict moves the goal, not θ and D.
             before_goal = job.goal_mg
-            if job.band is not None:
-                job.goal_mg = self.scoop_planner.corrected_goal_for_mass(
+            if job.band is not None:  # never aim below the band: a goal short of it cannot be accepted
+                job.goal_mg = max(job.band.lo_mg, self.scoop_planner.corrected_goal_for_mass(
                     job.goal_mg, job.verdict, job.mass_estimate_mg, job.band.middle_mg
-                )
+                ))  # fmt: skip
             else:
                 job.goal_mg = self.scoop_planner.corrected_goal_mg(job.goal_mg, job.verdict, job.last_fill.p_fill)
             self._emit(

@@ -15,6 +15,11 @@ from powderbot.controller.lab.config import ScoopConfig
 from powderbot.controller.scoop_loop import ScoopVerdict
 from powderbot.models.load_bands import LoadBand
 
+MIN_LOAD_PER_DOSE = 1.25  # a load at least this × the dose: some powder always stays on the spoon
+# A band narrower than this (hi / lo) is widened upward: a stroke's mass scatters by about ±20 % (packing
+# and the planner's model), so a narrower band costs attempts for little accuracy.
+MIN_BAND_RATIO = 1.6
+
 
 @dataclass(frozen=True)
 class AimedBand:
@@ -44,14 +49,15 @@ def estimated_mass_mg(p_fill: float, bulk_density_g_per_cm3: float, scoop: Scoop
 
 
 def aimed_band(band: LoadBand, target_mg: float, bulk_density_g_per_cm3: float, scoop: ScoopConfig) -> AimedBand:
-    """The policy's band, its top capped where the camera can still tell the mass.
+    """The policy's band, its top capped where the camera can still tell the mass, at least
+    `MIN_BAND_RATIO` wide.
 
-    A load must also exceed the dose: the band never starts below the target plus the tolerance the
-    spoon keeps back. When the camera cannot see even the band's bottom, a saturated reading is taken
-    as the band's bottom (`classify_load`)."""
+    A load must also exceed the dose: the band never starts below `MIN_LOAD_PER_DOSE` × the target.
+    When the camera cannot see even the band's bottom, a saturated reading is taken as enough
+    (`classify_load`)."""
     top = visible_max_mg(bulk_density_g_per_cm3, scoop)
-    lo = max(band.lo_mg, target_mg * 1.25)
-    hi = max(lo, min(band.hi_mg, top))
+    lo = max(band.lo_mg, target_mg * MIN_LOAD_PER_DOSE)
+    hi = max(lo * MIN_BAND_RATIO, min(band.hi_mg, top))
     return AimedBand(lo, hi, band.profile, top, band)
 
 

@@ -46,6 +46,17 @@ def policy_file(spec: str, lab_dir: Path | None = None) -> Path | None:
     return lab_dir / path if not path.is_absolute() and lab_dir is not None else path
 
 
+def bands_file(spec: str, lab_dir: Path | None = None) -> Path:
+    """The load-band table `[scoop] load_bands` names: `builtin:NAME` beside the shipped models, or a
+    path relative to the lab file."""
+    if spec.startswith(BUILTIN_PREFIX):
+        from powderbot.models.load_bands import shipped_bands_path
+
+        return shipped_bands_path().with_name(spec.removeprefix(BUILTIN_PREFIX))
+    path = Path(spec)
+    return lab_dir / path if not path.is_absolute() and lab_dir is not None else path
+
+
 def load_bands_for(
     spec: str, policy: FlipPolicy | ScriptedPolicy | object, lab_dir: Path | None = None
 ) -> LoadBands:
@@ -54,14 +65,7 @@ def load_bands_for(
     `builtin:NAME` is shipped in powderbot.models; a relative path is relative to the lab file."""
     from powderbot.models.load_bands import LoadBands
 
-    if spec.startswith(BUILTIN_PREFIX):
-        from powderbot.models.load_bands import shipped_bands_path
-
-        path = shipped_bands_path().with_name(spec.removeprefix(BUILTIN_PREFIX))
-    else:
-        path = Path(spec)
-        path = lab_dir / path if not path.is_absolute() and lab_dir is not None else path
-    bands = LoadBands.load(path)
+    bands = LoadBands.load(bands_file(spec, lab_dir))
     source = getattr(policy, "source", None)
     if isinstance(source, str):  # an ONNX policy: the table must be its own
         bands.check_model(Path(source))

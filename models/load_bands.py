@@ -21,7 +21,8 @@ from powderbot.drivers.errors import ConfigError
 from powderbot.models.flip_actions import PowderFeatures
 
 SHIPPED_BANDS = "flip_load_bands.json"
-BAND_SLACK_MG = 0.25  # a load is in the band when its error is within this of the curve's best
+GOOD_ERROR_MG = 1.0  # a load the policy doses within this (mean |error|) is in the band (E_threshold)
+BAND_SLACK_MG = 0.25  # where even the best load is worse: within this of the best ...
 BAND_SLACK_SHARE = 0.15  # ... or within this share of it, whichever is larger
 PROFILES = ("slow", "fast")
 
@@ -116,27 +117,37 @@ class LoadBands:
         return np.array([np.interp(target_mg, self.targets_mg, table[:, j]) for j in range(len(self.loads_mg))])
 
     def band(self, powder: PowderFeatures, target_mg: float, profiles: tuple[str, ...] = PROFILES) -> LoadBand:
-        """The profile with the lowest error, and around its best load the contiguous loads within the slack."""
+        """The widest run of loads the policy doses well from, and the profile that gives it.
+
+        "Well" is within `GOOD_ERROR_MG`, or within the slack of the curve's best where even the best is
+        worse. A wide band is what lets a scoop land in it at the first attempt; between equally wide
+        bands the lower best error wins."""
         curves = self.nearest_powder(powder)
-        best: LoadBand | None = None
+        best: tuple[float, float, LoadBand] | None = None
+        logs = np.log(self.loads_mg)
         for profile in profiles:
             err = self.curve(curves, profile, target_mg)
-            i = int(np.argmin(err))
-            limit = err[i] + max(BAND_SLACK_MG, BAND_SLACK_SHARE * err[i])
-            lo = hi = i
-            while lo > 0 and err[lo - 1] <= limit:
-                lo -= 1
-            while hi < len(err) - 1 and err[hi + 1] <= limit:
-                hi += 1
-            candidate = LoadBand(
-                float(self.loads_mg[lo]), float(self.loads_mg[hi]), profile, float(err[i]), curves.name
-            )
-            if best is None or candidate.expected_error_mg < best.expected_error_mg:
-                best = candidate
+            limit = max(GOOD_ERROR_MG, float(err.min()) + max(BAND_SLACK_MG, BAND_SLACK_SHARE * float(err.min())))
+            good = err <= limit
+            lo = hi = int(np.argmin(err))
+            start = None
+            for j in range(len(err) + 1):  # the widest contiguous run of good loads
+                if j < len(err) and good[j]:
+                    start = j if start is None else start
+                    continue
+                if start is not None and logs[j - 1] - logs[start] > logs[hi] - logs[lo]:
+                    lo, hi = start, j - 1
+                start = None
+            run = err[lo : hi + 1]
+            band = LoadBand(float(self.loads_mg[lo]), float(self.loads_mg[hi]), profile, float(run.min()), curves.name)
+            key = (float(logs[hi] - logs[lo]), -float(run.min()))
+            if best is None or key > best[:2]:
+                best = (*key, band)
         assert best is not None
-        if best.lo_mg == best.hi_mg:  # one grid load: aim ±15 % around it
-            best = LoadBand(best.lo_mg * 0.85, best.hi_mg * 1.15, best.profile, best.expected_error_mg, best.powder)
-        return best
+        band = best[2]
+        if band.lo_mg == band.hi_mg:  # one grid load: aim ±15 % around it
+            band = LoadBand(band.lo_mg * 0.85, band.hi_mg * 1.15, band.profile, band.expected_error_mg, band.powder)
+        return band
 
 
 def shipped_bands_path() -> Path:

@@ -45,6 +45,12 @@ def test_the_band_never_starts_below_the_dose() -> None:
     assert aimed_band(_band(20.0, 90.0), 30.0, 1.0, SCOOP).lo_mg == pytest.approx(37.5)
 
 
+def test_a_narrow_band_is_widened_upward() -> None:
+    aimed = aimed_band(_band(20.0, 23.0), 15.0, 1.0, SCOOP)
+    assert aimed.lo_mg == pytest.approx(18.75 + 1.25) or aimed.lo_mg == pytest.approx(20.0)
+    assert aimed.hi_mg == pytest.approx(aimed.lo_mg * 1.6)
+
+
 @pytest.mark.parametrize(
     ("mass", "verdict"),
     [(39.9, ScoopVerdict.UNDER), (40.0, ScoopVerdict.ACCEPTED), (80.0, ScoopVerdict.ACCEPTED),

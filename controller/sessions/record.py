@@ -14,13 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from powderbot.controller.lab.config import LabConfig
-from powderbot.controller.policies import policy_file
+from powderbot.controller.policies import bands_file, policy_file
 from powderbot.controller.results import JobRequest
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.replay.frames import FrameFormat
 from powderbot.drivers.replay.recorder import RecordingDevices, wrap_for_recording
-from powderbot.drivers.replay.session import POLICY
+from powderbot.drivers.replay.session import LOAD_BANDS, POLICY
 
 SECRET_KEYS = frozenset({"token", "password", "secret", "api_key"})
 
@@ -104,4 +104,7 @@ def start_recording(
         shutil.copyfile(path, Path(session_dir) / POLICY)
         assert recording.session is not None
         recording.session.manifest["policy"]["embedded"] = POLICY
+        if lab.scoop.aim == "load":  # the policy's load bands decide the scoop loop: keep them with it
+            shutil.copyfile(bands_file(lab.scoop.load_bands, lab_dir), Path(session_dir) / LOAD_BANDS)
+            recording.session.manifest["policy"]["load_bands"] = LOAD_BANDS
     return recording

@@ -25,6 +25,7 @@ from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import Difference, first_difference
 from powderbot.drivers.replay.replay import Player, describe_call, replay_devices, summarize
 from powderbot.drivers.replay.session import POLICY, Session, SessionError
+from powderbot.models.load_bands import LoadBands
 
 T = TypeVar("T")
 TIMELINE_EVENTS = ("transition", "scoop_attempt", "dispense_step", "fault", "operator_alert", "retreat")
@@ -85,6 +86,17 @@ def session_lab(session: Session) -> LabConfig:
     return lab
 
 
+def session_bands(session: Session, lab: LabConfig) -> LoadBands | None:
+    """The load bands the session was recorded with (embedded beside its policy), else None: the
+    controller then reads the lab's own table."""
+    name = (session.manifest.get("policy") or {}).get("load_bands")
+    if not name or lab.scoop.aim != "load":
+        return None
+    from powderbot.models.load_bands import LoadBands
+
+    return LoadBands.load(session.path / name)
+
+
 def session_policy(session: Session, spec: str | None = None) -> DispensePolicy:
     """The policy the session was recorded with: its embedded copy, else its spec if the hash matches."""
     if spec is not None:
@@ -133,7 +145,7 @@ async def replay_session(
     timeline: list[TimelineEntry] = []
     before = asyncio.all_tasks()
     collector = asyncio.create_task(_collect(events, clock, timeline))
-    controller = WeighingController(lab, devices, policy, events)
+    controller = WeighingController(lab, devices, policy, events, load_bands=session_bands(session, lab))
     try:
         result = await _unless_diverged(player, controller.run_job(request))
         await _unless_diverged(player, devices.close())

@@ -28,6 +28,7 @@ MANIFEST = "manifest.json"
 CALLS = "calls.jsonl"
 RESULT = "result.json"
 POLICY = "policy.onnx"
+LOAD_BANDS = "load_bands.json"  # the policy's load-band table, kept beside it (aim by load)
 DEVICES = ("arm", "gripper", "scale", "camera", "microphone")  # the microphone only where the lab has one
 _CALL_KEYS = ("seq", "device", "method", "args", "t_start", "t_end")
 
