@@ -121,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
         lab = lab.baseline()
     if args.scoop_planner is not None:
         lab.scoop = lab.scoop.model_copy(update={"planner": args.scoop_planner})
-    material = library_with(args.materials).get(args.material)
+    args.library = library_with(args.materials)
+    material = args.library.get(args.material)
     requests = [
         JobRequest(
             material=material.name,
@@ -192,7 +193,7 @@ async def _weigh(
             frames=args.record_frames,
         )
     planner = _scoop_planner(lab, material, devices, request, args)
-    controller = WeighingController(lab, devices, policy, events, scoop_planner=planner)
+    controller = WeighingController(lab, devices, policy, events, scoop_planner=planner, materials=args.library)
     controller.validate_batch(requests)
     for r in requests:
         store.add(r, status="running" if r is request else "queued")

@@ -557,7 +557,9 @@ class Daemon:
                 # No await from here into run_job: an abort from now on reaches the controller.
                 self._starting = False
                 lab = self.lab if batch is None else rack_lab(self.lab, batch)
-                controller = WeighingController(lab, devices, self.policy, self.events, scoop_planner=planner)
+                controller = WeighingController(
+                    lab, devices, self.policy, self.events, scoop_planner=planner, materials=self.library
+                )
                 self.controller = run.controller = controller
                 self.cell = controller
             await controller.power_on_if_needed()

@@ -21,6 +21,7 @@ from powderbot.controller.policies import SCRIPTED, ScriptedPolicy, load_policy
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.controller.sessions.record import policy_file, sha256_of
 from powderbot.drivers.clock import FastForwardLoop, LoopClock, run_fast
+from powderbot.drivers.lab.materials import Material, MaterialLibrary, builtin_library
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import Difference, first_difference
 from powderbot.drivers.replay.replay import Player, describe_call, replay_devices, summarize
@@ -86,14 +87,25 @@ def session_lab(session: Session) -> LabConfig:
     return lab
 
 
+def session_materials(session: Session) -> MaterialLibrary:
+    """The built-in powders, with the session's own powder as it was recorded (a user's powder too)."""
+    library = builtin_library()
+    recorded = session.manifest.get("material")
+    if isinstance(recorded, dict):
+        try:
+            material = Material(**{**recorded, "aliases": tuple(recorded.get("aliases") or ())})
+        except TypeError as exc:
+            raise SessionError(f"{session.path}: the material in manifest.json is invalid: {exc}") from None
+        library.add(material)
+    return library
+
+
 def session_bands(session: Session, lab: LabConfig) -> LoadBands | None:
     """The load bands the session was recorded with (embedded beside its policy), else None: the
     controller then reads the lab's own table."""
     name = (session.manifest.get("policy") or {}).get("load_bands")
     if not name or lab.scoop.aim != "load":
         return None
-    from powderbot.models.load_bands import LoadBands
-
     return LoadBands.load(session.path / name)
 
 
@@ -145,7 +157,9 @@ async def replay_session(
     timeline: list[TimelineEntry] = []
     before = asyncio.all_tasks()
     collector = asyncio.create_task(_collect(events, clock, timeline))
-    controller = WeighingController(lab, devices, policy, events, load_bands=session_bands(session, lab))
+    controller = WeighingController(
+        lab, devices, policy, events, materials=session_materials(session), load_bands=session_bands(session, lab)
+    )
     try:
         result = await _unless_diverged(player, controller.run_job(request))
         await _unless_diverged(player, devices.close())
