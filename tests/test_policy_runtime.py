@@ -255,3 +255,16 @@ def test_unknown_memory_kind_and_wrong_memory_width_are_refused(tmp_path: Path) 
         FlipPolicy.load(_memory_model(tmp_path, memory="lstm", width=fa.OBS_DIM))
     with pytest.raises(PolicyError, match=r"expected tensor\(float\) \[batch, 18\]"):
         FlipPolicy.load(_memory_model(tmp_path, width=fa.OBS_DIM))
+
+
+def test_the_scripted_policy_takes_a_context_and_ignores_it() -> None:
+    """The baseline has the same interface: the controller resets every policy with its context."""
+    from powderbot.controller.policies import ScriptedPolicy
+
+    scripted = ScriptedPolicy()
+    scripted.reset()
+    a = scripted.act(3.0, 12.0, 15.0)
+    scripted.reset(CONTEXT)
+    assert scripted.act(3.0, 12.0, 15.0) == a
+    scripted.reset(fa.DispenseContext(10.0, 50.0, 0.5, 50.0, 0.1))
+    assert scripted.act(3.0, 12.0, 15.0) == a
