@@ -159,6 +159,33 @@ def mass_load(
     return LoadDraw(physics.SpoonLoad(powder_mm3, kept), pitch, stroke.penetration_mm + SCOOP_START_ABOVE_SURFACE_MM)
 
 
+# What the controller's aimed scoop loop hands over (`controller/load_aim.py`): a load in the band
+# the shipped policy doses best from, which for the built-in powders lies within about 20–110 mg,
+# never below 1.25× the dose; the fill-based mass estimate scatters by about 15 %.
+AIMED_LOAD_RANGE_MG = (20.0, 90.0)
+AIMED_ESTIMATE_SD = 0.15
+
+
+def aimed_load(
+    material: Material,
+    rng: np.random.Generator,
+    target_mg: float,
+    dispense_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
+) -> LoadDraw:
+    """A load the aimed scoop loop would hand over for `target_mg` (log-uniform in the typical band)."""
+    lo = max(AIMED_LOAD_RANGE_MG[0], 1.25 * target_mg)
+    hi = max(AIMED_LOAD_RANGE_MG[1], 1.6 * lo)
+    mass = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    stroke = physics.StrokeGeometry(50.0, 8.0, physics.REFERENCE_CHORD_MM)
+    kept, room = [], 0.5 * mass
+    for m in physics.scoop(material, stroke, rng, dispense_params).lumps_mg:
+        if m <= room:
+            kept.append(m)
+            room -= m
+    load = physics.SpoonLoad((mass - sum(kept)) / material.density_mg_per_mm3, kept)
+    return LoadDraw(load, stroke.pitch_deg, stroke.penetration_mm + SCOOP_START_ABOVE_SURFACE_MM)
+
+
 def noisy_estimate(true_mg: float, rng: np.random.Generator) -> float:
     """The controller's load estimate: the truth times a log-normal error of an episode-drawn σ."""
     sd = float(rng.uniform(*LOAD_ESTIMATE_SD_RANGE))

@@ -1,7 +1,8 @@
 """Run a controller (ONNX policy or scripted baseline) through seeded episodes and summarise the errors.
 
 Uses `DispenseEpisode`, the same stepping code as the training env; numpy only. Every episode
-starts from the load the scoop loop accepts (`domain.scoop_loop_load`). The speed profile is the
+starts from a load the aimed scoop loop hands over (`domain.aimed_load`: log-uniform over the band
+the controller aims at, with its fill-based estimate off by `domain.AIMED_ESTIMATE_SD`). The speed profile is the
 one the controller's dual-velocity rule picks from that scoop's final pitch (`"dual"`, what a
 weighing runs), or fixed slow or fast, or both alternating, to show what each profile alone does.
 A `world` (`worlds.py`) sets the physics constants and the balance; the same seed gives the same
@@ -85,7 +86,9 @@ def evaluate(
     velocity_cfg = VelocityConfig()
     errors, steps, loads, velocities = [], [], [], []
     for i in range(episodes):
-        draw = domain.scoop_loop_load(material, np.random.default_rng([seed, i, 0]), dispense_params=world.dispense)
+        load_rng = np.random.default_rng([seed, i, 0])
+        draw = domain.aimed_load(material, load_rng, target_mg, world.dispense)
+        estimate = draw.load.mass_mg(material) * float(np.exp(load_rng.normal(0.0, domain.AIMED_ESTIMATE_SD)))
         velocity = episode_velocity(speed, i, draw.scoop_pitch_deg, velocity_cfg)
         ep = DispenseEpisode(
             material,
@@ -96,6 +99,7 @@ def evaluate(
             episode_length=episode_length,
             params=world.dispense,
             sensor=world.sensor,
+            load_estimate_mg=estimate,
         )
         run_episode(ep, controller, reset)
         errors.append(ep.error_mg)
