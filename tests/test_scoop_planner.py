@@ -174,13 +174,19 @@ def test_scoopmodel_jobs_compares_the_methods_on_the_same_seed(tmp_path: Path) -
 
 def test_the_lab_files_scoop_planner_setting_is_honoured(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     source = default_lab_text()
-    assert 'planner = "algorithm2"' in source
+    assert 'planner = "cem"' in source  # the simulated lab plans its strokes
     lab_file = tmp_path / "lab.toml"
-    lab_file.write_text(source.replace('planner = "algorithm2"', 'planner = "cem"'), encoding="utf-8")
-    args = ["weigh", "--material", "NaCl", "--target-mg", "20", "--mode", "fixed-high", "--lab", str(lab_file),
+    lab_file.write_text(source.replace('planner = "cem"', 'planner = "algorithm2"'), encoding="utf-8")
+    args = ["weigh", "--material", "NaCl", "--target-mg", "20", "--lab", str(lab_file), "--json", "--quiet",
             "--db", str(tmp_path / "r.sqlite")]  # fmt: skip
-    assert main(args) == 2 and "fixed stroke" in capsys.readouterr().err  # the lab file asked for the planner
-    assert main([*args, "--scoop-planner", "algorithm2", "--quiet"]) in (0, 1)  # the flag overrides it
+    assert main(args) in (0, 1)
+    attempts = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["scoop_attempts"]
+    assert (attempts[0]["pitch_deg"], attempts[0]["depth_mm"]) == (40.0, 15.0)  # Algorithm 2 from point A
+    # A fixed mode on a planning lab scoops its fixed stroke; only the flag insists on the planner.
+    fixed = ["weigh", "--material", "NaCl", "--target-mg", "20", "--mode", "fixed-high", "--quiet",
+             "--db", str(tmp_path / "f.sqlite")]  # fmt: skip
+    assert main(fixed) in (0, 1)
+    assert main([*fixed, "--scoop-planner", "cem"]) == 2 and "fixed stroke" in capsys.readouterr().err
 
 
 class _ContextRecorder:
