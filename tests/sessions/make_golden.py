@@ -24,6 +24,7 @@ from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
+from powderbot.controller.scoop_planner import check_planner_setup
 from powderbot.controller.sessions.record import start_recording
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.devices import Devices
@@ -62,7 +63,8 @@ SCENARIOS = (
 
 async def record(scenario: Scenario, out: Path, policy_spec: str | None = None) -> JobResult:
     """Run one scenario on the simulated lab with recording on; returns the job's result."""
-    lab: LabConfig = load_lab()
+    # A recorded session scoops with Algorithm 2: the planner's height maps are not recorded yet.
+    lab: LabConfig = check_planner_setup(load_lab(), recording=True)
     spec = policy_spec or lab.dispense.policy_model
     material = library_with(None).get(scenario.material)
     request = JobRequest(material.name, scenario.target_mg, seed=scenario.seed, id=f"golden-{scenario.name}")
