@@ -73,20 +73,19 @@ def with_scoop(lab: LabConfig, **changes: float) -> LabConfig:
 # --- the golden sessions ------------------------------------------------------------------------
 
 
-async def test_free_flowing_sugar_over_at_40_is_raised_to_55_and_dispensed_fast() -> None:
+async def test_sugar_at_40_carries_a_load_in_its_band_and_is_dispensed_at_the_bands_profile() -> None:
     report = await replay_session(SESSIONS / "sugar_ok")
-    over = [(40.0, 15.0, "over"), (45.0, 15.0, "over"), (50.0, 15.0, "over")]
-    assert decisions(report) == [*over, (55.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(4) + dispense(4) + END_OK
+    assert decisions(report) == [(40.0, 15.0, "accepted")]  # ~70 mg: inside sugar's band for 20 mg
+    assert report.result.state_trace == START + scoops(1) + dispense(3) + END_OK
     assert report.result.outcome.value == "ok"
-    assert report.result.dispense_velocity == "fast"  # accepted at or above the 40° dual-velocity threshold
-    assert report.result.final_mg == pytest.approx(19.5)
+    assert report.result.dispense_velocity == "fast"  # the band's profile, not Section 3.4's pitch rule
+    assert report.result.final_mg == pytest.approx(19.9)
 
 
-async def test_cohesive_flour_over_scoop_at_40_is_corrected_to_50_and_accepted() -> None:
+async def test_cohesive_flour_over_its_band_at_40_is_corrected_to_50_and_accepted() -> None:
     report = await replay_session(SESSIONS / "flour_over_then_ok")
     assert decisions(report) == [(40.0, 15.0, "over"), (45.0, 15.0, "over"), (50.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(3) + dispense(10) + END_OK
+    assert report.result.state_trace == START + scoops(3) + dispense(2) + END_OK
     assert report.result.outcome.value == "ok"
     assert report.result.dispense_velocity == "fast"
 
@@ -111,9 +110,9 @@ async def test_depleted_container_walks_to_the_most_aggressive_scoop_then_holds(
 
 async def test_scale_fault_mid_dispense_retreats_and_holds_with_the_timeout_as_reason() -> None:
     report = await replay_session(SESSIONS / "scale_fault")
-    over = [(p, 15.0, "over") for p in (40.0, 45.0, 50.0, 55.0)]
-    assert decisions(report) == [*over, (60.0, 15.0, "accepted")]
-    assert report.result.state_trace == START + scoops(5) + dispense(2) + ["retreat", "held"]
+    over = [(p, 15.0, "over") for p in (40.0, 45.0)]
+    assert decisions(report) == [*over, (50.0, 15.0, "accepted")]
+    assert report.result.state_trace == START + scoops(3) + dispense(2) + ["retreat", "held"]
     assert report.result.outcome.value == "fault"
     assert report.result.reason == "DeviceTimeout: sim scale: no reply to print within 2.0 s"
     assert len(report.result.dispense_steps) == 1
