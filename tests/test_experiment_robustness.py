@@ -97,9 +97,12 @@ def test_the_grid_is_worlds_by_fills_by_powders_by_targets_by_runs(lab: LabConfi
 
 @pytest.fixture(scope="module")
 def flour_pair(lab: LabConfig) -> list[robustness.RobustTask]:
-    """Flour at 15 mg from a full container, nominal and light loads, on the same seed."""
+    """Flour at 15 mg from a full container, nominal and light loads, on the same seed, with the fixed
+    stroke (fixed-high): an aimed scoop would make up for the lighter spoon by design."""
     worlds = robustness.parse_worlds("nominal,light-loads")
-    return robustness.build_tasks(lab, [LIBRARY.get("flour")], worlds, [1.0], targets=(15.0,), runs=1, seed=0)
+    return robustness.build_tasks(
+        lab, [LIBRARY.get("flour")], worlds, [1.0], targets=(15.0,), runs=1, seed=0, mode="fixed-high"
+    )
 
 
 @pytest.fixture(scope="module")
