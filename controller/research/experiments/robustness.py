@@ -28,7 +28,6 @@ from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.research.experiments.runner import run_tasks, task_seed
 from powderbot.controller.research.experiments.tables import markdown_table
-from powderbot.controller.research.training.worlds import LOAD_AND_RELEASE_WORLDS
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_planner import build_scoop_planner
 from powderbot.drivers.clock import LoopClock, run_fast
@@ -57,7 +56,10 @@ WORLDS: dict[str, RobustWorld] = {
     w.name: w
     for w in (
         RobustWorld("nominal", physics.DEFAULT_DISPENSE_PARAMS, "today's constants"),
-        *(RobustWorld(w.name, w.dispense, w.description) for w in LOAD_AND_RELEASE_WORLDS),
+        RobustWorld("light-loads", physics.DispenseParams(carry_scale=1 / 3), "a spoon carries a third as much"),
+        RobustWorld("heavy-loads", physics.DispenseParams(carry_scale=1.5), "a spoon carries 1.5× as much"),
+        RobustWorld("strong-release", physics.DispenseParams(release_scale=1.3), "every release 30 % stronger"),
+        RobustWorld("weak-release", physics.DispenseParams(release_scale=0.7), "every release 30 % weaker"),
     )
 }
 OUTCOMES = tuple(o.value for o in Outcome)
