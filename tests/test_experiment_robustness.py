@@ -225,3 +225,11 @@ def test_a_cell_summarises_its_world_and_fill() -> None:
     table = robustness.table_markdown([nominal, heavy]).splitlines()
     assert len(table) == 4 and table[2].startswith("| nominal | full | 4 | 5.00 | flour 9.00 | 50 % |")
     assert table[2].endswith("| 2 / 1 / 1 / 0 |")
+
+
+def test_the_experiments_held_out_worlds_are_trainings() -> None:
+    """Research keeps experiments and training apart, so each names the four worlds; they must agree."""
+    from powderbot.controller.research.training.worlds import LOAD_AND_RELEASE_WORLDS
+
+    ours = {n: w.params for n, w in robustness.WORLDS.items() if n != "nominal"}
+    assert ours == {w.name: w.dispense for w in LOAD_AND_RELEASE_WORLDS}
