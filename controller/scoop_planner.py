@@ -102,6 +102,9 @@ class ScoopPlanner:
             pitch_deg=(s.pitch_min_deg, s.pitch_max_deg),
             depth_mm=(s.depth_min_mm, s.depth_max_mm),
             length_mm=default.length_mm,  # the strokes the model was trained on
+            # A may start up to D_min − 1 mm above the surface, so a stroke can dip a few mm into a
+            # nearly empty container's thin bed (the model was trained to 6 mm; the fill check judges).
+            clearance_mm=(default.clearance_mm[0], max(default.clearance_mm[1], s.depth_min_mm - 1.0)),
         )
 
     def initial_goal_mg(self, target_mg: float) -> float:
