@@ -128,7 +128,7 @@ def _at_most_5_mg(maps: np.ndarray, actions: np.ndarray) -> np.ndarray:
     ("why", "predict", "fill_height_mm"),
     [
         ("no stroke is predicted to take the dose", _at_most_5_mg, None),
-        ("the bed is below the shallowest feasible stroke", None, 5.0),
+        ("the bed is below the shallowest feasible stroke", None, 2.0),
     ],
 )
 async def test_an_unreachable_payload_raises_depletion_without_a_stroke(
