@@ -65,9 +65,7 @@ def test_curve_size_reaches_the_protocol_sorted_and_deduplicated(
 
 @pytest.mark.parametrize("bad", ["0", "-5", "many"])
 def test_curve_size_must_be_a_positive_integer(bad: str, capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["audio", "eval", "--curve-size", bad])
-    assert exc.value.code == 2
+    assert main(["audio", "eval", "--curve-size", bad]) == 2  # bad usage: exit 2, one line
     err = capsys.readouterr().err
     assert "--curve-size" in err and bad in err
 
