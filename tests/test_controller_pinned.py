@@ -35,7 +35,12 @@ from powderbot.drivers.protocols import (
 )
 from powderbot.models.flip_actions import DispenseAction
 
-LAB = load_lab()
+# The paper's procedure (Algorithm 2 from point A, judged by the global fill band): these fakes script
+# the fill readings. The aimed loop of the shipped lab is pinned in test_scoop_planner.py/test_load_aim.py.
+_SHIPPED = load_lab()
+LAB = _SHIPPED.model_copy(
+    update={"scoop": _SHIPPED.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"})}
+)
 SIM_LIMIT_S = (
     3600.0  # simulated seconds: a job that does not end by then is stuck (fails fast, not at pytest's timeout)
 )
@@ -226,9 +231,11 @@ class ScriptedPolicy:
     shake_mm: float = 5.0
     resets: int = 0
     seen: list[tuple[float, float, float]] = field(default_factory=list)
+    contexts: list[object] = field(default_factory=list)
 
-    def reset(self) -> None:
+    def reset(self, context: object = None) -> None:
         self.resets += 1
+        self.contexts.append(context)
 
     def act(self, w_current_mg: float, pitch_deg: float, w_goal_mg: float) -> DispenseAction:
         self.seen.append((w_current_mg, pitch_deg, w_goal_mg))
@@ -352,7 +359,8 @@ def test_a_tolerance_must_be_positive_and_no_larger_than_the_target() -> None:
 def test_an_unknown_mode_is_refused_naming_mode_and_the_known_ones() -> None:
     error = _rejected(JobRequest("sugar", 15.0, mode="turbo"))
     assert error.field == "mode"
-    assert str(error).startswith("unknown mode 'turbo'; expected one of adaptive-dual, adaptive-high")
+    known = "adaptive-dual, adaptive-dual-pitch, adaptive-high"
+    assert str(error).startswith(f"unknown mode 'turbo'; expected one of {known}")
     assert error.__cause__ is None and error.__suppress_context__
 
 
@@ -1272,14 +1280,20 @@ async def test_when_the_planner_finds_no_stroke_the_job_depletes_without_scoopin
     assert not [c for c in cell.bench.calls if c[0] == "move" and c[3]]  # no stroke
 
 
-async def test_an_under_scoop_on_the_planners_largest_stroke_depletes_saying_so(make_cell: Callable[..., Cell]) -> None:
+async def test_under_scoops_on_the_planners_largest_stroke_deplete_once_confirmed_saying_so(
+    make_cell: Callable[..., Cell],
+) -> None:
+    assert LAB.scoop.depletion_confirmations == 3
     planner = ScriptedPlanner([_stroke(at_limit=True)])
     result = await make_cell(fills=[3.0], scoop_planner=planner).run()
-    assert result.outcome is Outcome.DEPLETED and len(result.scoop_attempts) == 1
+    assert result.outcome is Outcome.DEPLETED and len(result.scoop_attempts) == 3  # not after one low reading
     assert result.reason == (
         "source container depleted: under-scoop on the largest stroke the scoop planner finds "
-        "(40.0 mg predicted for a goal of 45.0 mg) after 1 attempts"
+        "(40.0 mg predicted for a goal of 45.0 mg) after 3 attempts"
     )
+    once = LAB.model_copy(update={"scoop": LAB.scoop.model_copy(update={"depletion_confirmations": 1})})
+    first = await make_cell(lab=once, fills=[3.0], scoop_planner=ScriptedPlanner([_stroke(at_limit=True)])).run()
+    assert first.outcome is Outcome.DEPLETED and len(first.scoop_attempts) == 1
 
 
 async def test_the_planners_largest_stroke_is_dispensed_when_its_fill_is_accepted_or_over(
