@@ -24,7 +24,12 @@ from powderbot.drivers.lab.materials import builtin_library
 
 pytestmark = pytest.mark.simtime
 
-LAB = load_lab()
+# The container's persistence across jobs, shown on the paper's procedure (Algorithm 2 from point A,
+# judged by fill): a replay here rebuilds the job without the daemon's scoop planner.
+_SHIPPED = load_lab()
+LAB = _SHIPPED.model_copy(
+    update={"scoop": _SHIPPED.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"})}
+)
 LIBRARY = builtin_library()
 POLICY = load_policy(LAB.dispense.policy_model)
 FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}

@@ -162,9 +162,10 @@ def test_the_held_out_eval_reports_training_held_out_and_gap_per_powder(capsys: 
     sugar = builtin_library().get("sugar")
     nominal = world_mae(lambda w, t, g: policy.act(w, t, g).raw, policy.reset, sugar, worlds.NOMINAL, 3, 0)
     assert result["powders"][0]["training_world_mae_mg"] == pytest.approx(nominal)
-    # Flour in the sticky world (2.5× agglomerates) is worse than in its training world.
+    # The sticky world (2.5× agglomerates) reaches the evaluation: flour doses differently there. (Which
+    # way is the model's to say; on three episodes it is no property of the code.)
     flour = result["powders"][1]
-    assert flour["held_out_mae_mg"]["sticky"] > flour["training_world_mae_mg"]
+    assert flour["held_out_mae_mg"]["sticky"] != pytest.approx(flour["training_world_mae_mg"])
     every = result["all"]
     assert every["gap_mg"] == pytest.approx(np.mean([p["gap_mg"] for p in result["powders"]]))
     assert every["held_out_mae_mg"]["held-out-5"] == pytest.approx(

@@ -22,6 +22,8 @@ from powderbot.drivers.sim import arm as sim_arm
 from powderbot.drivers.sim import world as sim_world
 
 LAB = load_lab()
+# Algorithm 2's warm start, on the paper's procedure (judged by fill): sugar under-scoops at 40° there.
+PAPER = LAB.model_copy(update={"scoop": LAB.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"})})
 
 
 def test_image_shift_measures_a_known_displacement() -> None:
@@ -136,10 +138,10 @@ async def test_a_dose_takes_far_less_robot_time_than_the_baseline_and_still_land
 
 @pytest.mark.simtime
 async def test_warm_start_skips_the_corrections_the_initial_scoop_needs() -> None:
-    cold = await _dose(LAB, "sugar")
+    cold = await _dose(PAPER, "sugar")
     accepted = [a for a in cold.scoop_attempts if a.verdict == "accepted"][-1]
     assert len(cold.scoop_attempts) > 1  # sugar is under-scooped at the initial 40°
-    warm = await _dose(LAB, "sugar", start=ScoopParams(accepted.pitch_deg, accepted.depth_mm))
+    warm = await _dose(PAPER, "sugar", start=ScoopParams(accepted.pitch_deg, accepted.depth_mm))
     assert (warm.scoop_attempts[0].pitch_deg, warm.scoop_attempts[0].depth_mm) == (
         accepted.pitch_deg,
         accepted.depth_mm,

@@ -57,11 +57,9 @@ def test_every_data_file_is_in_package_data() -> None:
 
 
 def _borrowed_site_packages() -> list[str]:
-    """This interpreter's third-party package folders, without any powderbot of its own (editable links)."""
-    return [
-        p for p in sys.path
-        if p.endswith("site-packages") and Path(p).is_dir() and not Path(p).resolve().is_relative_to(ROOT)
-    ]
+    """This interpreter's third-party package folders. A venv inside the checkout (the Makefile's .venv)
+    counts too: its editable powderbot is a .pth there, which a folder borrowed through a .pth never runs."""
+    return [p for p in sys.path if p.endswith("site-packages") and Path(p).is_dir()]
 
 
 @pytest.fixture(scope="module")
