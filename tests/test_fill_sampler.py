@@ -216,7 +216,7 @@ async def test_cancelling_mid_buffer_leaves_no_task_behind():
 async def test_cancelling_during_a_camera_read_leaves_no_task_behind():
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, ["stall"])
-    task = FillSampler(camera, clock, config(frame_timeout_s=100.0), CAMERA).start()
+    task = FillSampler(camera, clock, config(frame_timeout_s=60.0), CAMERA).start()
     await asyncio.wait_for(camera.called.wait(), timeout=5)
     task.cancel()
     with pytest.raises(asyncio.CancelledError):
