@@ -110,7 +110,8 @@ async def test_a_soak_with_restarts_loses_and_renumbers_no_event() -> None:
     report = await run_soak(load_lab(), builtin_library(), 6, parse_faults("none"), speedup=2000.0, seed=2, restarts=2)
     assert report.restarts == 2 and report.jobs_submitted == 6
     assert report.lost_records == 0 and report.event_seq_errors == 0 and report.terminal_status_errors == 0
-    assert report.uninjected_faults == 0 and report.faults_by_cause == {}
+    assert report.uninjected_faults == 0  # a job the soak's own shutdown stopped is the restart's, nothing else
+    assert all(cause.startswith("soak restart: ") for cause in report.faults_by_cause), report.faults_by_cause
     assert report.ok, report.problems
 
 

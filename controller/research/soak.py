@@ -39,6 +39,8 @@ from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
 
 FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
+# How a job the daemon's shutdown stopped ends: with `restarts`, the soak itself caused it.
+RESTART_INTERRUPTION = "interrupted: the daemon stopped"
 POLL_S = 0.05
 
 
@@ -263,7 +265,10 @@ def _audit(store: JobStore, lab: LabConfig, report: SoakReport) -> None:
             report.lost.append(f"{job['id']}: status {job['status']}, note {job['note']!r}")
         result = job["result"] or {}
         if job["outcome"] == "fault":
-            cause, explained = fault_cause(str(result.get("reason", "")), injected_into.get(job["id"], []))
+            reason = str(result.get("reason", ""))
+            cause, explained = fault_cause(reason, injected_into.get(job["id"], []))
+            if not explained and report.restarts and reason.startswith(RESTART_INTERRUPTION):
+                cause, explained = f"soak restart: {cause}", True  # the soak's own shutdown stopped it
             causes[cause] += 1
             if not explained:
                 report.uninjected_faults += 1
