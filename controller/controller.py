@@ -22,7 +22,14 @@ from powderbot.controller.audio_settle import StepListener
 from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
 from powderbot.controller.lab.config import LabConfig
-from powderbot.controller.load_aim import AimedBand, aimed_band, classify_load, estimated_mass_mg, load_estimate_mg
+from powderbot.controller.load_aim import (
+    AimedBand,
+    aimed_band,
+    classify_load,
+    estimated_mass_mg,
+    load_estimate_mg,
+    visible_max_mg,
+)
 from powderbot.controller.manipulation import Manipulator
 from powderbot.controller.modes import Mode, dispense_dynamics
 from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Outcome, ScoopAttempt
@@ -727,8 +734,7 @@ class WeighingController:
         if job.mass_estimate_mg is not None:
             return job.mass_estimate_mg
         density = self._material(job.request).bulk_density_g_per_cm3
-        s = self.lab.scoop
-        return predicted if predicted is not None else s.fill_saturation_percent / s.fill_percent_per_mm3 * density
+        return predicted if predicted is not None else visible_max_mg(density, self.lab.scoop)
 
     def _dispense_context(self, start_mg: float) -> DispenseContext:
         """The policy's view of this episode: the load left on the spoon, the powder, the profile."""

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from powderbot.controller.lab.config import VelocityConfig
+from powderbot.controller.research.training.domain import lumps_within
 from powderbot.controller.research.training.episode import DispenseEpisode
 from powderbot.controller.research.training.evaluate import run_episode
 from powderbot.drivers.lab.materials import Material, builtin_library
@@ -30,11 +31,7 @@ TYPICAL_STROKE = physics.StrokeGeometry(50.0, 8.0, physics.REFERENCE_CHORD_MM)  
 
 def fixed_load(material: Material, mass_mg: float, rng: np.random.Generator) -> physics.SpoonLoad:
     """`mass_mg` on the spoon, with the lumps a typical aimed stroke catches (at most half the load)."""
-    kept, room = [], 0.5 * mass_mg
-    for m in physics.scoop(material, TYPICAL_STROKE, rng).lumps_mg:
-        if m <= room:
-            kept.append(m)
-            room -= m
+    kept = lumps_within(physics.scoop(material, TYPICAL_STROKE, rng).lumps_mg, 0.5 * mass_mg)
     return physics.SpoonLoad((mass_mg - sum(kept)) / material.density_mg_per_mm3, kept)
 
 

@@ -137,6 +137,16 @@ def random_load(
     return LoadDraw(physics.SpoonLoad(powder, lumps), pitch, depth)
 
 
+def lumps_within(lumps_mg: list[float], room_mg: float) -> list[float]:
+    """The lumps, in order, that fit in `room_mg` (a load is at most half lumps)."""
+    kept: list[float] = []
+    for m in lumps_mg:
+        if m <= room_mg:
+            kept.append(m)
+            room_mg -= m
+    return kept
+
+
 def mass_load(
     material: Material,
     rng: np.random.Generator,
@@ -149,12 +159,7 @@ def mass_load(
     mass = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
     pitch = float(rng.uniform(20.0, 60.0))
     stroke = physics.StrokeGeometry(pitch, float(rng.uniform(2.0, 15.0)), physics.REFERENCE_CHORD_MM)
-    lumps = [m for m in physics.scoop(material, stroke, rng, dispense_params).lumps_mg]
-    kept, room = [], 0.5 * mass  # lumps are at most half of a load
-    for m in lumps:
-        if m <= room:
-            kept.append(m)
-            room -= m
+    kept = lumps_within(physics.scoop(material, stroke, rng, dispense_params).lumps_mg, 0.5 * mass)
     powder_mm3 = (mass - sum(kept)) / material.density_mg_per_mm3
     return LoadDraw(physics.SpoonLoad(powder_mm3, kept), pitch, stroke.penetration_mm + SCOOP_START_ABOVE_SURFACE_MM)
 
@@ -177,11 +182,7 @@ def aimed_load(
     hi = max(AIMED_LOAD_RANGE_MG[1], 1.6 * lo)
     mass = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
     stroke = physics.StrokeGeometry(50.0, 8.0, physics.REFERENCE_CHORD_MM)
-    kept, room = [], 0.5 * mass
-    for m in physics.scoop(material, stroke, rng, dispense_params).lumps_mg:
-        if m <= room:
-            kept.append(m)
-            room -= m
+    kept = lumps_within(physics.scoop(material, stroke, rng, dispense_params).lumps_mg, 0.5 * mass)
     load = physics.SpoonLoad((mass - sum(kept)) / material.density_mg_per_mm3, kept)
     return LoadDraw(load, stroke.pitch_deg, stroke.penetration_mm + SCOOP_START_ABOVE_SURFACE_MM)
 
