@@ -36,6 +36,7 @@ from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Ou
 from powderbot.controller.scoop_loop import (
     ScoopParams,
     ScoopVerdict,
+    carries_share,
     classify,
     corrected,
     initial_params,
@@ -124,6 +125,7 @@ class _JobState:
     band: AimedBand | None = None  # `[scoop] aim = "load"`: the loads this job's scoops aim at
     mass_estimate_mg: float | None = None  # the last scoop's mass from its fill (None: saturated)
     at_limit_unders: int = 0  # the planner's largest stroke under-scooping, times in a row
+    short_load: bool = False  # that stroke's scoop was accepted short of the dose: the vial is topped up
 
 
 @dataclass
@@ -510,14 +512,15 @@ class WeighingController:
         job = self._job
         if job.plan_unreachable:
             return False
-        if job.verdict is ScoopVerdict.ACCEPTED or not job.mode.adaptive:
+        if job.verdict is ScoopVerdict.ACCEPTED or not job.mode.adaptive or job.short_load:
             return True
         # Algorithm 2 leaves the loop when D leaves its limits; on the over side it goes on to dispense.
         return job.verdict is ScoopVerdict.OVER and (job.exhausted or self._out_of_attempts())
 
     def is_source_depleted(self, event: EventData) -> bool:
         job = self._job
-        return job.verdict is ScoopVerdict.UNDER and (job.exhausted or self._out_of_attempts())
+        spent = job.exhausted or self._out_of_attempts()
+        return job.verdict is ScoopVerdict.UNDER and spent and not job.short_load
 
     def is_under_scoop(self, event: EventData) -> bool:
         return self._job.verdict is ScoopVerdict.UNDER
@@ -547,10 +550,12 @@ class WeighingController:
         return all(g < STALL_GAIN_MG for g in gains) and all(s.pitch_deg > flow + 1.0 for s in recent[1:])
 
     def _may_top_up(self) -> bool:
-        """Only a batch's later vials: they dose from a load the earlier vials have spent. A single dose
-        (or the first vial) pours from a fresh accepted scoop, and refilling it mid-dose risks a dump."""
+        """A batch's later vials (they dose from a load the earlier vials have spent) and a scoop accepted
+        short of the dose. Otherwise a dose pours from a fresh accepted scoop, and refilling it mid-dose
+        risks a dump."""
         job = self._job
-        return job.vial > 0 and job.topups < self.lab.throughput.max_topups and job.mode.adaptive
+        later_or_short = job.vial > 0 or job.short_load
+        return later_or_short and job.topups < self.lab.throughput.max_topups and job.mode.adaptive
 
     def is_spatula_short(self, event: EventData) -> bool:
         """The episode ended more than the tolerance short (or the load ran dry short of E_threshold):
@@ -659,6 +664,15 @@ class WeighingController:
             job.at_limit_unders, job.exhausted = limit_unders(
                 job.at_limit_unders, at_limit, job.verdict, self.lab.scoop.depletion_confirmations
             )
+            mass = job.mass_estimate_mg
+            job.short_load = (
+                job.exhausted
+                and job.band is not None
+                and mass is not None
+                and carries_share(mass, job.need_mg, self.lab.scoop.short_load_fraction)
+            )
+            if job.short_load:
+                self._emit("scoop_short_accepted", mass_mg=job.mass_estimate_mg, need_mg=job.need_mg)
         else:
             job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
         attempt = ScoopAttempt(
@@ -869,6 +883,7 @@ class WeighingController:
         """The spatula ran short in this vial: learn what its scoop delivered, then rescoop."""
         job = self._job
         job.topups += 1
+        job.need_mg = max(0.0, job.request.target_mg - job.w_current_mg)  # the rescoop need only top it up
         spoon = self._spoon
         if spoon.fill > 0.0 and spoon.dispensed_mg > 0.0:
             spoon.mg_per_fill = spoon.dispensed_mg / spoon.fill

@@ -61,6 +61,12 @@ def is_most_aggressive(params: ScoopParams, config: ScoopConfig) -> bool:
     return params.pitch_deg <= config.pitch_min_deg + 1e-9 and params.depth_mm >= config.depth_max_mm - 1e-9
 
 
+def carries_share(mass_mg: float, need_mg: float, fraction: float) -> bool:
+    """A scoop that carries at least `fraction` of the dose still needed is worth dispensing even when
+    it is short of it (the vial is topped up); less, and the strokes only move powder about."""
+    return mass_mg >= fraction * need_mg
+
+
 def limit_unders(count: int, at_limit: bool, verdict: ScoopVerdict, confirmations: int) -> tuple[int, bool]:
     """The planner's largest stroke under-scooping, counted in a row: the container is judged empty
     only after `confirmations` of them, so one misread fill on a carved bed is not a depletion."""

@@ -243,3 +243,58 @@ def test_depletion_needs_the_planners_largest_stroke_to_under_scoop_again_and_ag
         count, done = limit_unders(count, True, ScoopVerdict(verdict), LAB.scoop.depletion_confirmations)
     assert LAB.scoop.depletion_confirmations == 3 and done is exhausted
     assert limit_unders(2, False, ScoopVerdict.UNDER, 3) == (0, False)  # a stroke short of the limit: no count
+
+
+async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabConfig = LAB) -> tuple:
+    """A job on a world whose spoon carries a third of what the planner's model predicts, from a
+    container 30 % full: the planner's largest stroke still under-scoops the band."""
+    from powderbot.controller.research.experiments.robustness import full_container_mass_g
+    from powderbot.controller.scoop_planner import build_scoop_planner
+    from powderbot.drivers.sim import physics
+
+    m = builtin_library().get(material)
+    devices = build_devices(lab, m, LoopClock(), seed=seed, container_mass_g=0.3 * full_container_mass_g(lab, m),
+                            physics_params=physics.DispenseParams(carry_scale=1 / 3))  # fmt: skip
+    seen: list = []
+    events = EventBus(log_events=False)
+    original = events.emit
+
+    def record(kind: str, **data: object) -> None:
+        seen.append((kind, data))
+        original(kind, **data)
+
+    events.emit = record  # type: ignore[method-assign]
+    planner = build_scoop_planner(lab, m, devices, seed, None)
+    controller = WeighingController(lab, devices, POLICY, events, scoop_planner=planner)
+    try:
+        result = await controller.run_job(JobRequest(material, target_mg, seed=seed))
+    finally:
+        await devices.close()
+    return result, seen
+
+
+async def test_a_spoon_that_carries_less_than_predicted_doses_from_short_scoops_not_a_false_depletion() -> None:
+    result, seen = await _light_world_job("SiO2", 20.0, 280649216)
+    assert result.outcome is Outcome.OK, result.summary()
+    short = [d for k, d in seen if k == "scoop_short_accepted"]
+    assert short, "the largest stroke's scoop was dispensed though short of the band"
+    assert all(d["mass_mg"] >= LAB.scoop.short_load_fraction * d["need_mg"] for d in short)
+    assert result.scoop_attempts[-1].verdict == "under"  # judged short, and dispensed all the same
+
+
+async def test_a_short_scoop_below_the_share_of_the_dose_is_a_depletion_above_it_a_dose() -> None:
+    # The same light-world 30 mg job: its largest stroke's scoop reads ~29 mg, so it is dispensed
+    # when half the dose is enough, and the container is judged spent when the whole dose is asked.
+    dosed, seen = await _light_world_job("SiO2", 30.0, 280649216)
+    mass = next(d["mass_mg"] for k, d in seen if k == "scoop_short_accepted")
+    assert 0.5 * 30.0 <= mass < 30.0 and dosed.outcome is Outcome.OK, dosed.summary()
+    whole = LAB.model_copy(update={"scoop": LAB.scoop.model_copy(update={"short_load_fraction": 1.0})})
+    refused, seen = await _light_world_job("SiO2", 30.0, 280649216, whole)
+    assert refused.outcome is Outcome.DEPLETED and not [k for k, _ in seen if k == "scoop_short_accepted"]
+    assert "under-scoop on the largest stroke the scoop planner finds" in refused.reason
+
+
+def test_a_share_of_the_dose_counts_from_its_bound() -> None:
+    from powderbot.controller.scoop_loop import carries_share
+
+    assert carries_share(10.0, 20.0, 0.5) and not carries_share(9.99, 20.0, 0.5)

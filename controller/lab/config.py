@@ -74,6 +74,10 @@ class ScoopConfig(Strict):
     fill_saturation_percent: float = Field(default=27.0, gt=0.0, le=100.0)
     # The planner's largest stroke still under-scooping this many times in a row: the bed is spent.
     depletion_confirmations: int = Field(default=3, ge=1, le=100)
+    # ... unless that stroke's scoop still carries this share of the dose left to give: then the
+    # bed is not spent, the spoon is (a world that carries less than the model predicts), and the
+    # scoop is dispensed and the vial topped up by further scoops ([throughput] max_topups).
+    short_load_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _limits(self) -> ScoopConfig:

@@ -126,11 +126,11 @@ def export_csv(data_dir: Path) -> Path:
     return out
 
 
-def _scoop_job(spec: Any, p: Any, geom: Any) -> Any:
+def _scoop_job(spec: Any, p: Any, geom: Any, bed_half_width_mm: float | None = None) -> Any:
     from powderbot.controller.research.experiments.dem import jobs, sweep
 
     def build() -> Any:
-        files, meta = jobs.build_scoop(spec, p, geom)
+        files, meta = jobs.build_scoop(spec, p, geom, bed_half_width_mm)
         return files, lambda d: jobs.reduce_scoop(d, meta)
 
     settings = {"pitch_deg": spec.pitch_deg, "depth_mm": spec.depth_mm, "length_mm": spec.length_mm,
@@ -143,7 +143,8 @@ RESOLUTION_SCALES = (0.7, 0.5)  # sphere radius relative to the calibrated 0.7�
 
 
 def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0,
-                    settings: tuple[tuple[float, float, float], ...] = (CENTRE,)) -> list:
+                    settings: tuple[tuple[float, float, float], ...] = (CENTRE,),
+                    bed_half_width_mm: float | None = None) -> list:
     """One-factor grid settings (θ, D, L; the centre by default) with every sphere radius scaled, no episode.
 
     Why: at the calibrated size a 5.5 mm-wide bowl holds three spheres across, so the scooped mass
@@ -152,6 +153,8 @@ def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str
     friction knobs are kept (rolling friction sets the heap angle nearly independent of size); SJKR
     cohesion does not transfer across sizes, so only cohesionless powders are meaningful here. The
     grid's ends (θ 20°/60°, D 13/17 mm) show whether the model's pitch and depth trends survive too.
+    `bed_half_width_mm` narrows the strip to a local bed around the 6 mm spatula (0.35× and finer
+    spheres on the sweep's 6.5 mm half-width cost hours); its key gets `|w<mm>`.
     """
     from dataclasses import replace
 
@@ -168,9 +171,11 @@ def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str
             for scale in scales:
                 p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
                 spec = jobs.ScoopSpec(name, *setting, seed, episode=False)
-                job = _scoop_job(spec, p, geom)
-                job.key = f"{spec.key()}|r{scale:g}"
+                job = _scoop_job(spec, p, geom, bed_half_width_mm)
+                job.key = f"{spec.key()}|r{scale:g}" + ("" if bed_half_width_mm is None else f"|w{bed_half_width_mm:g}")
                 job.settings["radius_scale"] = scale
+                if bed_half_width_mm is not None:
+                    job.settings["bed_half_width_mm"] = bed_half_width_mm
                 out.append(job)
     return out
 
@@ -193,7 +198,7 @@ def _cmd_resolution(args: argparse.Namespace) -> int:
     _needs_liggghts()
     data = Path(args.data)
     jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"],
-                            settings=tuple(args.at or [CENTRE]))
+                            settings=tuple(args.at or [CENTRE]), bed_half_width_mm=args.bed_half_width)
     for rec in sweep.run_sweep(jobs_, data / "resolution.jsonl", workers=args.workers, timeout_s=args.timeout):
         res: dict[str, Any] = rec.get("result") or {}  # type: ignore[assignment]
         print(f"{rec['key']}: ok={rec['ok']} scooped {res.get('scooped_mg')} mg in {res.get('scooped_spheres')} "
@@ -298,6 +303,8 @@ def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
     res.add_argument("--powder", action="append", help="powders (repeatable; default SiO2, the cohesionless one)")
     res.add_argument("--at", type=parse_setting, action="append", metavar="PITCH,DEPTH,LENGTH",
                      help="grid setting in °, mm, mm (repeatable; default the centre 40,15,25)")
+    res.add_argument("--bed-half-width", type=number(3, 23, lo_open=True), default=None, metavar="MM",
+                     help="a local bed: the strip's half-width around the 6 mm spatula (default the sweep's 6.5)")
     res.set_defaults(func=_cmd_resolution)
     compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
     compare.add_argument("--data", type=_data_dir, default=DEFAULT_DATA, help="folder of the records")

@@ -82,14 +82,24 @@ def episode_actions(key: str, n: int = 10) -> list[templates.DispenseAction]:
     return acts
 
 
-def bed_setup(geom: paths.ScoopGeometry) -> templates.BedSetup:
-    return templates.BedSetup(inner_radius_m=geom.inner_radius_mm / 1000.0, fill_height_m=geom.fill_height_mm / 1000.0)
+def bed_setup(geom: paths.ScoopGeometry, half_width_mm: float | None = None) -> templates.BedSetup:
+    """The container strip; a narrower `half_width_mm` is the resolution study's local bed (fewer spheres)."""
+    bed = templates.BedSetup(inner_radius_m=geom.inner_radius_mm / 1000.0, fill_height_m=geom.fill_height_mm / 1000.0)
+    if half_width_mm is None:
+        return bed
+    spoon_half = mesh.SpatulaDims().outer_width_mm / 2.0
+    if not spoon_half < half_width_mm <= geom.inner_radius_mm:
+        raise ValueError(f"bed half-width {half_width_mm} mm must lie between the spatula's half-width "
+                         f"({spoon_half} mm) and the container radius ({geom.inner_radius_mm} mm)")
+    from dataclasses import replace
+
+    return replace(bed, half_width_m=half_width_mm / 1000.0)
 
 
-def build_scoop(spec: ScoopSpec, p: templates.DemParams,
-                geom: paths.ScoopGeometry) -> tuple[runner.JobFiles, dict[str, object]]:
+def build_scoop(spec: ScoopSpec, p: templates.DemParams, geom: paths.ScoopGeometry,
+                bed_half_width_mm: float | None = None) -> tuple[runner.JobFiles, dict[str, object]]:
     """Input text + spatula STL, and what the reducer needs to know (poses, schedule)."""
-    bed = bed_setup(geom)
+    bed = bed_setup(geom, bed_half_width_mm)
     pose0, stroke, lift, _ = paths.scoop_segments(geom, spec.pitch_deg, spec.depth_mm, spec.length_mm, V_MAX_M_S)
     # The spatula is clear of the bed after the first lift step at any pitch (lowest point > 20 mm).
     actions = episode_actions(spec.key()) if spec.episode else None
