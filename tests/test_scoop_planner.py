@@ -245,8 +245,9 @@ def test_depletion_needs_the_planners_largest_stroke_to_under_scoop_again_and_ag
     assert limit_unders(2, False, ScoopVerdict.UNDER, 3) == (0, False)  # a stroke short of the limit: no count
 
 
-async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabConfig = LAB) -> tuple:
-    """A job on a world whose spoon carries a third of what the planner's model predicts, from a
+async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabConfig = LAB,
+                           carry_scale: float = 1 / 3) -> tuple:  # fmt: skip
+    """A job on a world whose spoon carries `carry_scale` of what the planner's model predicts, from a
     container 30 % full: the planner's largest stroke still under-scoops the band."""
     from powderbot.controller.research.experiments.robustness import full_container_mass_g
     from powderbot.controller.scoop_planner import build_scoop_planner
@@ -254,7 +255,7 @@ async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabC
 
     m = builtin_library().get(material)
     devices = build_devices(lab, m, LoopClock(), seed=seed, container_mass_g=0.3 * full_container_mass_g(lab, m),
-                            physics_params=physics.DispenseParams(carry_scale=1 / 3))  # fmt: skip
+                            physics_params=physics.DispenseParams(carry_scale=carry_scale))  # fmt: skip
     seen: list = []
     events = EventBus(log_events=False)
     original = events.emit
@@ -273,13 +274,17 @@ async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabC
     return result, seen
 
 
-async def test_a_spoon_that_carries_less_than_predicted_doses_from_short_scoops_not_a_false_depletion() -> None:
-    result, seen = await _light_world_job("SiO2", 20.0, 280649216)
+async def test_a_spoon_that_carries_less_than_predicted_doses_from_short_scoops_and_tops_up() -> None:
+    # A quarter of the predicted carry: no stroke reaches the band, yet the bed is far from spent.
+    result, seen = await _light_world_job("SiO2", 30.0, 280649216, carry_scale=0.25)
     assert result.outcome is Outcome.OK, result.summary()
-    short = [d for k, d in seen if k == "scoop_short_accepted"]
-    assert short, "the largest stroke's scoop was dispensed though short of the band"
-    assert all(d["mass_mg"] >= LAB.scoop.short_load_fraction * d["need_mg"] for d in short)
-    assert result.scoop_attempts[-1].verdict == "under"  # judged short, and dispensed all the same
+    kinds = [k for k, _ in seen if k in ("scoop_short_accepted", "spatula_short")]
+    assert kinds == ["scoop_short_accepted", "spatula_short", "scoop_short_accepted"]
+    first, topup = (d for k, d in seen if k == "scoop_short_accepted")
+    short = next(d for k, d in seen if k == "spatula_short")
+    assert LAB.scoop.short_load_fraction * 30.0 <= first["mass_mg"] < 30.0 and first["need_mg"] == 30.0
+    assert short["vial"] == 0 and topup["need_mg"] == pytest.approx(30.0 - short["mass_mg"])  # only the rest
+    assert all(a.verdict == "under" for a in result.scoop_attempts)  # judged short, dispensed all the same
 
 
 async def test_a_short_scoop_below_the_share_of_the_dose_is_a_depletion_above_it_a_dose() -> None:

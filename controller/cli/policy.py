@@ -123,7 +123,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     bands.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped model)")
     bands.add_argument("--out", type=Path, default=None, help="the table (default: next to the shipped model)")
-    bands.add_argument("--episodes", default="20", metavar="N", help="episodes per cell (default 20)")
+    bands.add_argument("--episodes", default="40", metavar="N", help="episodes per cell (default 40)")
     bands.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
     bands.add_argument("--plot", type=Path, default=None, help="also draw the error-against-load curves (PNG)")
     bands.set_defaults(func=_run_bands)

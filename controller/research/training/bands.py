@@ -1,9 +1,12 @@
 """Measure the policy's error against spoon load, per powder, target and profile: the load-band table.
 
 `powderbot policy bands` runs the shipped (or a named) policy through seeded dispensing episodes
-at fixed loads in the nominal world and writes `models/flip_load_bands.json`, which the scoop loop
-aims by (`models/load_bands.py`). The controller's load estimate is off by a log-normal factor
-(`LOAD_ESTIMATE_SD`), as the scoop's predicted mass is. Numpy only (no torch).
+at fixed loads and writes `models/flip_load_bands.json`, which the scoop loop aims by
+(`models/load_bands.py`). Each episode draws its dispensing physics from the training's plausible
+ranges (`worlds.DR_RANGES`), the same draws at every load: a band measured in the nominal world
+alone aims at loads whose first shake overshoots as soon as the release is a little stronger.
+The controller's load estimate is off by a log-normal factor (`LOAD_ESTIMATE_SD`), as the scoop's
+predicted mass is. Numpy only (no torch).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from powderbot.controller.lab.config import VelocityConfig
 from powderbot.controller.research.training.domain import lumps_within
 from powderbot.controller.research.training.episode import DispenseEpisode
 from powderbot.controller.research.training.evaluate import run_episode
+from powderbot.controller.research.training.worlds import sample_world
 from powderbot.drivers.lab.materials import Material, builtin_library
 from powderbot.drivers.sim import physics
 from powderbot.models.load_bands import PROFILES, LoadBands, sha256_of
@@ -38,13 +42,16 @@ def fixed_load(material: Material, mass_mg: float, rng: np.random.Generator) -> 
 def mean_abs_error(
     policy: FlipPolicy, material: Material, target_mg: float, load_mg: float, velocity: float, episodes: int, seed: int
 ) -> float:
-    """Mean |final error| over `episodes` seeded episodes (common random numbers across loads)."""
+    """Mean |final error| over `episodes` seeded episodes in plausible physics worlds (episode i meets
+    the same world at every load and target: common random numbers)."""
     errors = []
     for i in range(episodes):
+        world = sample_world(np.random.default_rng([seed, i, 7]), frozenset({"powder"}))
         rng = np.random.default_rng([seed, i, int(load_mg * 10), int(target_mg * 10)])
         load = fixed_load(material, load_mg, rng)
         estimate = load_mg * math.exp(rng.normal(0.0, LOAD_ESTIMATE_SD))
-        ep = DispenseEpisode(material, load, target_mg, velocity, rng, load_estimate_mg=estimate)
+        ep = DispenseEpisode(material, load, target_mg, velocity, rng, params=world.dispense,
+                             load_estimate_mg=estimate)  # fmt: skip
         run_episode(ep, lambda w, th, g: policy.act(w, th, g).raw, policy.reset)
         errors.append(abs(ep.error_mg))
     return float(np.mean(errors))
@@ -82,6 +89,7 @@ def measure(model: Path, episodes: int = 20, seed: int = 0, materials: list[Mate
         "episodes": episodes,
         "seed": seed,
         "load_estimate_sd": LOAD_ESTIMATE_SD,
+        "physics": "drawn per episode from worlds.DR_RANGES",
         "targets_mg": list(TARGETS_MG),
         "loads_mg": list(LOADS_MG),
         "powders": powders,
