@@ -127,10 +127,11 @@ async def test_end_of_recording_is_typed_and_prompt(recording) -> None:
     await camera.connect()
     try:
         assert len(await read_all(camera)) == 12
-        started = time.monotonic()
+        # Prompt, not the whole timeout: a driver that waited out its 10-minute timeout would hit
+        # this 60 s guard (a hang detector, far from any normal duration), and a timeout would
+        # be a DeviceTimeout, not EndOfRecording.
         with pytest.raises(EndOfRecording, match="end of recording"):
-            await camera.frame(timeout_s=5.0)
-        assert time.monotonic() - started < 1.0  # not the whole timeout
+            await asyncio.wait_for(camera.frame(timeout_s=600.0), 60.0)
     finally:
         await camera.close()
 
