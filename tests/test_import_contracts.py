@@ -75,6 +75,8 @@ def test_no_contract_ignores_an_import() -> None:
         (SILA, "powderbot.controller.service.daemon", "integrations-by-client"),
         ("powderbot.controller.service.store", "powderbot.controller.service.daemon", "service-layers"),
         ("powderbot.controller.research.soak", "powderbot.controller.research.training.worlds", "research-apart"),
+        ("powderbot.controller.research.stamps", "powderbot.controller.research.regenerate", "research-layers"),
+        ("powderbot.controller.research.stamps", "powderbot.controller.research.training.worlds", "research-layers"),
         ("powderbot.statecharts.weighing", "powderbot.statecharts.factory", "statechart-layers"),
         ("powderbot.models.flip_actions", "powderbot.models.policy", "model-layers"),
         ("powderbot.drivers.kinematics", "powderbot.drivers.safety", "driver-layers"),

@@ -14,6 +14,7 @@ from powderbot.controller.cli import (
     audio,
     camera,
     daemon,
+    docs,
     doctor,
     emulate,
     experiments,
@@ -34,7 +35,7 @@ from powderbot.drivers.errors import DeviceError, PowderbotError
 # Each module defines `register(subparsers)`, adding parsers whose `func(args) -> int` runs them.
 COMMANDS = [
     sim, weigh, doctor, emulate, fill, camera, policy, statechart, daemon, replay, experiments, sila, audio, scoopmodel,
-    soak,
+    soak, docs,
 ]
 
 
