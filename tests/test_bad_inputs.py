@@ -181,6 +181,9 @@ CLI_CASES: list[list[str]] = [
     ["soak", "--jobs", "0"], ["soak", "--speedup", "0"], ["soak", "--time-limit-s", "-1"],
     ["soak", "--faults", "bogus"],
     ["soak", "--lab", "/no/lab.toml"], ["soak", "--seed", "-1"],
+    # docs
+    ["docs"], ["docs", "bogus"], ["docs", "regenerate", "--only", "nope"], ["docs", "regenerate", "--only"],
+    ["docs", "regenerate", "--list", "--checkout", _f("folder")], ["docs", "stamp", "--inputs"],
     # no command at all, an unknown one
     ["bogus"],
 ]

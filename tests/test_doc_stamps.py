@@ -59,11 +59,13 @@ def test_every_place_of_a_target_carries_its_stamp(target: rg.Target) -> None:
             assert rg._is_stamp_of(near, target.name), f"{doc}:{at + 1}: no stamp of {target.name} next to it"
 
 
-def test_no_doc_carries_a_stamp_of_no_target() -> None:
-    names = {t.name for t in rg.TARGETS}
+def test_every_stamp_in_docs_stands_at_a_place_of_its_target() -> None:
+    docs = {t.name: {p.doc for p in t.places} for t in rg.TARGETS}
     for path in sorted((ROOT / "docs").rglob("*.md")):
+        doc = path.relative_to(ROOT).as_posix()
         for line, _, name in rg.stamps_in(path.read_text()):
-            assert name in names, f"{path.relative_to(ROOT)}:{line}: a stamp of {name!r}, which is no target"
+            assert name in docs, f"{doc}:{line}: a stamp of {name!r}, which is no target"
+            assert doc in docs[name], f"{doc}:{line}: {name} has no place in {doc}"
 
 
 def test_stale_list_names_only_targets_still_stale() -> None:
