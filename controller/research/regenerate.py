@@ -3,8 +3,8 @@
 Every target below names the commands that produced a doc's figures or tables (the same commands
 the doc quotes) and the places in the docs whose numbers come from them. `powderbot docs regenerate`
 runs the commands from the source checkout, writes what a command prints into a generated block
-after the target's first stamp line (where the target keeps one), then writes the physics stamp
-(`stamps.physics_stamp()`) into every place of the target. tests/test_doc_stamps.py fails on a
+at the target's first place, then writes the physics stamp (`stamps.physics_stamp()`) into every
+place of the target. tests/test_doc_stamps.py fails on a
 stamp that differs from the code's, except for the targets in `STALE_TARGETS`.
 
 The shipped models and the load-band table are inputs of the stamp, not targets: retraining a
@@ -132,7 +132,8 @@ TARGETS: tuple[Target, ...] = (
         (_p("experiment", "all", "--runs", "10", "--seed", "0", "--workers", "2", "--results", "docs/results.md"),),
         600,
         "576 s measured with 2 workers (docs/results.md, wall time), before the CEM planner",
-        "the paper's experiments (Fig. 3–5, Tables 2–3) beside the paper; rewrites docs/results.md whole",
+        "the paper's experiments (Fig. 3–5, Tables 2–3) beside the paper; rewrites docs/results.md whole "
+        "(regenerate robustness after it)",
     ),
     Target(
         "robustness",
