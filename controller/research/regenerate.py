@@ -33,6 +33,7 @@ from powderbot.drivers.errors import ConfigError
 STALE_TARGETS: frozenset[str] = frozenset(
     {
         "results",
+        "robustness",
         "throughput",
         "throughput-ablation",
         "soak",
