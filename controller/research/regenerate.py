@@ -138,10 +138,10 @@ TARGETS: tuple[Target, ...] = (
     ),
     Target(
         "robustness",
-        (Place("docs/results.md", "### Robustness, measured (3 runs per powder and target, seed 0)"),),
-        (_p("experiment", "robustness", "--runs", "3", "--workers", "2", output="markdown"),),
+        (Place("docs/results.md", "### Robustness, measured (10 runs per powder and target, seed 0)"),),
+        (_p("experiment", "robustness", "--runs", "10", "--workers", "2", output="markdown"),),
         240,
-        "about 4 min measured for 420 weighings (an idle-ish machine)",
+        "about 16 min for 1,400 weighings (4 min measured for 420 on an idle-ish machine)",
         "the Tables 2–3 grid on five worlds, full and 30 % full",
     ),
     Target(
