@@ -4,12 +4,18 @@ a daemon subprocess on the simulated lab, once without a token and once with one
 
 Bounded in examples (`--max-examples`), not in time; the seed is fixed so a failure reproduces.
 `tests/schemathesis.toml` says which operations may answer 422 to schema-valid data, and why.
+
+The document states the lab's own limits (its powders as an enum, its target range, its rack), so
+schema-valid submissions are jobs the daemon takes: the stateful phase creates jobs and follows
+the links from each new job to the operations on it, and this test counts them.
 """
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -53,12 +59,27 @@ def test_schemathesis_all_checks_every_phase_is_green(tmp_path: Path, token: str
             with pytest.raises(DaemonError) as refused:
                 Client(url).state()
             assert refused.value.status == 401
+        material = spec["components"]["schemas"]["JobSubmission"]["properties"]["material"]
+        assert set(material["enum"]) >= {"flour", "NaCl", "sugar"}, material  # the lab's library, not free text
+        started = time.monotonic()
         result = run_schemathesis(url, tmp_path, token)
-        Client(url, token).state()  # the daemon still answers after the run
+        elapsed_s = time.monotonic() - started
+        client = Client(url, token)
+        client.state()  # the daemon still answers after the run
+        created = sum(1 for _ in client.iter_jobs(page_size=1000))  # this daemon's store began empty
     out = result.stdout + result.stderr
     assert result.returncode == 0, summary(out)
     assert "✅ Stateful" in out and "✅ Fuzzing" in out and "✅ Coverage" in out, summary(out)
     assert " passed" in out and "failed" not in summary(out), summary(out)
-    # The stateful phase reached jobs through the links (not only 404s on made-up ids).
+    # Schema-valid submissions were jobs the daemon took, and the stateful phase followed the
+    # links from them (not only 404s on made-up ids).
+    assert created >= 1, f"schemathesis created no job\n{summary(out)}"
     covered = next(line for line in out.splitlines() if "API Links:" in line)
     assert int(covered.split(":")[1].split("covered")[0]) > 0, covered
+    print(f"schemathesis: {requests_sent(out)} requests, {created} jobs created, {elapsed_s:.0f} s; {covered.strip()}")
+
+
+def requests_sent(out: str) -> str:
+    """The run's request count as its summary states it (for the log; `?` if the format changed)."""
+    found = re.search(r"([0-9,]+) (?:requests|test cases)", summary(out))
+    return found.group(1) if found else "?"

@@ -12,7 +12,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -263,7 +263,8 @@ def _job(args: argparse.Namespace) -> int:
 
 
 def _job_text(job: Job | dict[str, Any]) -> str:
-    req, result = job["request"], job.get("result") or {}
+    req = job["request"]
+    result: Mapping[str, Any] = job.get("result") or {}
     final = "—" if result.get("final_mg") is None else f"{result['final_mg']:.1f} mg"
     error = "" if result.get("error_mg") is None else f" (error {result['error_mg']:+.2f} mg)"
     text = f"job {job['id']}: {job['status']}; {req['material']} {req['target_mg']:g} mg → {final}{error}"

@@ -20,6 +20,7 @@ import re
 import tempfile
 import time
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.limits import GuardedRunner
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
+from powderbot.controller.service.wire import Event
 from powderbot.drivers.clock import SimulatedTime
 from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import MaterialLibrary
@@ -208,8 +210,8 @@ async def _drive(
     return False
 
 
-def _all_events(store: JobStore) -> list[dict[str, Any]]:
-    events: list[dict[str, Any]] = []
+def _all_events(store: JobStore) -> list[Event]:
+    events: list[Event] = []
     after = 0
     while batch := store.events_after(after, limit=5000):
         events.extend(batch)
@@ -263,7 +265,7 @@ def _audit(store: JobStore, lab: LabConfig, report: SoakReport) -> None:
             outcomes[job["outcome"]] += 1
         else:
             report.lost.append(f"{job['id']}: status {job['status']}, note {job['note']!r}")
-        result = job["result"] or {}
+        result: Mapping[str, Any] = job["result"] or {}
         if job["outcome"] == "fault":
             reason = str(result.get("reason", ""))
             cause, explained = fault_cause(reason, injected_into.get(job["id"], []))
@@ -333,7 +335,7 @@ def fault_cause(reason: str, injected: list[str] | None = None) -> tuple[str, bo
     return cause, False
 
 
-def _vials(result: dict[str, Any]) -> list[dict[str, Any]]:
+def _vials(result: Mapping[str, Any]) -> list[Mapping[str, Any]]:
     """A job's result per vial: a batch's vials, else the job's own result."""
     vials = result.get("vials")
     if isinstance(vials, list):  # a batch: the vials it reached (one not started has no result)
@@ -341,7 +343,7 @@ def _vials(result: dict[str, Any]) -> list[dict[str, Any]]:
     return [result] if result else []
 
 
-def _audit_vial(job_id: str, vial: dict[str, Any], report: SoakReport) -> None:
+def _audit_vial(job_id: str, vial: Mapping[str, Any], report: SoakReport) -> None:
     """Finite numbers where there are numbers, and `ok` only within the vial's tolerance."""
     numbers = [vial.get(k) for k in ("final_mg", "error_mg", "total_s", "target_mg", "tolerance_mg")]
     numbers += [a.get("p_fill") for a in vial.get("scoop_attempts", []) if isinstance(a, dict)]

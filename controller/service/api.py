@@ -20,29 +20,43 @@ import ipaddress
 import json
 import re
 import sqlite3
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from importlib import resources
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 from urllib.parse import urlencode, urlsplit
 
 import structlog
 from aiohttp import web
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
-from powderbot.controller.events import Event
-from powderbot.controller.modes import Mode
-from powderbot.controller.results import JobRejected, JobRequest, Outcome
-from powderbot.controller.service.batch import VIAL_STATUSES, BatchRequest, VialSpec
+from powderbot.controller.events import Event as BusEvent
+from powderbot.controller.results import JobRejected, JobRequest
+from powderbot.controller.service import wire
+from powderbot.controller.service.batch import BatchRequest, VialSpec
 from powderbot.controller.service.daemon import Conflict, Daemon, JobNotFound
 from powderbot.controller.service.job_plot import plot_png
 from powderbot.controller.service.limits import BODY_TIMEOUT_S, connection_middleware
 from powderbot.controller.service.loop_lag import LoopLagMonitor
-from powderbot.controller.service.store import STATUSES, JobStore
+from powderbot.controller.service.store import JobStore
+from powderbot.controller.service.wire import (
+    MAX_SEQ,
+    STATUSES,
+    BatchSubmission,
+    HoldRequest,
+    Job,
+    JobEventsQuery,
+    JobSubmission,
+    JobSummary,
+    LabLimits,
+    ListJobsQuery,
+    RefillRequest,
+    ResumeRequest,
+    bounds,
+)
 from powderbot.statecharts.diagram import render
 
 log = structlog.get_logger("powderbot.api")
 
-ModeName = Literal[tuple(m.value for m in Mode)]  # type: ignore[valid-type]
 SSE_HEARTBEAT_S = 15.0
 REPLAY_BATCH = 500  # stored events per query when a client resumes with Last-Event-ID
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
@@ -53,82 +67,6 @@ LAG: web.AppKey[LoopLagMonitor] = web.AppKey("lag", LoopLagMonitor)
 CLOSING: web.AppKey[asyncio.Event] = web.AppKey("closing", asyncio.Event)
 BODY_LIMIT: web.AppKey[int] = web.AppKey("body_limit", int)
 GUARD: web.AppKey[HostGuard] = web.AppKey("guard")
-
-
-class JobSubmission(BaseModel):
-    """Body of POST /jobs. The lab's own limits (target range, materials) are checked after this."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    material: str = Field(min_length=1, max_length=100, description="powder name or alias (flour, NaCl, …)")
-    target_mg: float = Field(gt=0, le=1e6, allow_inf_nan=False, description="mass to dispense, mg")
-    tolerance_mg: float | None = Field(default=None, gt=0, le=1e6, allow_inf_nan=False)
-    mode: ModeName = Field(default="adaptive-dual", description="method of Tables 2–3")  # type: ignore[valid-type]
-    label: str = Field(default="", max_length=200)
-    seed: int | None = Field(default=None, ge=0, le=2**32 - 1, description="simulated lab seed")
-
-
-class VialSubmission(BaseModel):
-    """One vial of a batch (POST /jobs with `vials`)."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    target_mg: float = Field(gt=0, le=1e6, allow_inf_nan=False, description="mass to dispense into this vial, mg")
-    tolerance_mg: float | None = Field(
-        default=None, gt=0, le=1e6, allow_inf_nan=False, description="this vial's accepted |error| (default: batch's)"
-    )
-
-
-MAX_VIALS = 1000  # a bound on the body; the lab's rack (`[locations] vials`) is the real limit
-
-
-class BatchSubmission(BaseModel):
-    """Body of POST /jobs for a batch: one powder into the rack's vials, in order, in one trip.
-
-    The lab's own limits are checked after this: no more vials than `[locations] vials` lists,
-    and each target within the lab's range (a refusal names `vials.<i>.target_mg`)."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    material: str = Field(min_length=1, max_length=100, description="powder name or alias (flour, NaCl, …)")
-    vials: list[VialSubmission] = Field(
-        min_length=1, max_length=MAX_VIALS, description="the vials, dosed into `[locations] vials` in this order"
-    )
-    tolerance_mg: float | None = Field(
-        default=None, gt=0, le=1e6, allow_inf_nan=False, description="accepted |error| of a vial without its own"
-    )
-    mode: ModeName = Field(default="adaptive-dual", description="method of Tables 2–3")  # type: ignore[valid-type]
-    label: str = Field(default="", max_length=200)
-    seed: int | None = Field(default=None, ge=0, le=2**32 - 1, description="simulated lab seed")
-
-    def request(self) -> BatchRequest:
-        vials = [VialSpec(v.target_mg, v.tolerance_mg) for v in self.vials]
-        return BatchRequest.of(
-            self.material, vials, tolerance_mg=self.tolerance_mg, mode=self.mode, label=self.label, seed=self.seed
-        )
-
-
-class ResumeRequest(BaseModel):
-    """`POST /resume` takes no fields: an empty object (or no body)."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-
-class HoldRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    reason: str = Field(default="", max_length=500)
-
-
-class RefillRequest(BaseModel):
-    """Body of POST /refill: the operator refilled a simulated lab's source container."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    material: str = Field(min_length=1, max_length=100, description="powder name or alias")
-    mass_g: float | None = Field(
-        default=None, gt=0, le=1000, allow_inf_nan=False, description="grams now in it (default: the lab's fill)"
-    )
 
 
 PROBLEM_BASE = "urn:powderbot:problem:"  # + a slug below: each problem's `type`
@@ -401,7 +339,6 @@ def query_middleware(allowed: dict[tuple[str, str], frozenset[str]]) -> Callable
 
 # --- request parsing -------------------------------------------------------------------------------
 MAX_JSON_DEPTH = 32  # no request of the API nests deeper than a few levels
-MAX_SEQ = 2**63 - 1  # SQLite's largest integer: no cursor or event seq beyond it
 
 
 def _depth(value: Any) -> int:
@@ -453,10 +390,12 @@ def validated(model: type[M], body: dict[str, Any]) -> M:
         raise ApiError(422, f"{first['field']}: {first['message']}", first["field"], errors) from None
 
 
-def int_query(request: web.Request, name: str, default: int, lo: int, hi: int) -> int:
+def int_query(request: web.Request, model: type[BaseModel], name: str) -> int:
+    """The integer query parameter `name`, within the bounds `model` (the schema's source) states."""
+    lo, hi = bounds(model, name)
     text = request.query.get(name)
     if text is None:
-        return default
+        return int(model.model_fields[name].default)
     try:
         value = int(text)
     except ValueError:
@@ -466,12 +405,21 @@ def int_query(request: web.Request, name: str, default: int, lo: int, hi: int) -
     return value
 
 
-def _summary(job: dict[str, Any]) -> dict[str, Any]:
-    result = job.get("result") or {}
-    view = {k: v for k, v in job.items() if k != "result"}
-    view["final_mg"] = result.get("final_mg")
-    view["error_mg"] = result.get("error_mg")
-    return view
+def _summary(job: Job) -> JobSummary:
+    result = job["result"]
+    return {
+        "id": job["id"],
+        "request": job["request"],
+        "status": job["status"],
+        "created_at": job["created_at"],
+        "started_at": job["started_at"],
+        "finished_at": job["finished_at"],
+        "outcome": job["outcome"],
+        "note": job["note"],
+        "sim": job["sim"],
+        "final_mg": None if result is None else result.get("final_mg"),
+        "error_mg": None if result is None else result.get("error_mg"),
+    }
 
 
 # --- handlers --------------------------------------------------------------------------------------
@@ -509,7 +457,7 @@ async def submit_job(request: web.Request) -> web.Response:
         headers = {"Location": f"/jobs/{job['id']}", "Idempotent-Replayed": "true"}
         return web.json_response({"id": job["id"], "status": job["status"]}, status=200, headers=headers)
     try:
-        submitted = spec.request() if isinstance(spec, BatchSubmission) else JobRequest(**spec.model_dump())
+        submitted = _batch_request(spec) if isinstance(spec, BatchSubmission) else JobRequest(**spec.model_dump())
         job = daemon.submit(submitted)
     except JobRejected as exc:
         raise ApiError(422, str(exc), exc.field) from None
@@ -519,6 +467,13 @@ async def submit_job(request: web.Request) -> web.Response:
         daemon.store.set_idempotency(job["id"], key, digest)
     return web.json_response(
         {"id": job["id"], "status": job["status"]}, status=201, headers={"Location": f"/jobs/{job['id']}"}
+    )
+
+
+def _batch_request(spec: BatchSubmission) -> BatchRequest:
+    vials = [VialSpec(v.target_mg, v.tolerance_mg) for v in spec.vials]
+    return BatchRequest.of(
+        spec.material, vials, tolerance_mg=spec.tolerance_mg, mode=spec.mode, label=spec.label, seed=spec.seed
     )
 
 
@@ -551,7 +506,7 @@ async def list_jobs(request: web.Request) -> web.Response:
     order = request.query.get("order", "asc")
     if order not in ("asc", "desc"):
         raise ApiError(422, f"order must be asc or desc, got {order!r}", "order")
-    limit = int_query(request, "limit", 200, 1, 1000)
+    limit = int_query(request, ListJobsQuery, "limit")
     cursor = request.query.get("cursor")
     after = decode_cursor(cursor, order, status) if cursor is not None else None
     rows = request.app[DAEMON].store.page(status=status, after_seq=after, limit=limit + 1, descending=order == "desc")
@@ -562,11 +517,11 @@ async def list_jobs(request: web.Request) -> web.Response:
     if next_cursor is not None:
         query = {"cursor": next_cursor, "limit": str(limit), "order": order, **({"status": status} if status else {})}
         headers["Link"] = f'</jobs?{urlencode(query)}>; rel="next"'
-    body = {"jobs": [_summary(job) for _, job in rows], "next": next_cursor}
+    body: wire.JobPage = {"jobs": [_summary(job) for _, job in rows], "next": next_cursor}
     return web.json_response(body, headers=headers)
 
 
-def _job_or_404(request: web.Request) -> dict[str, Any]:
+def _job_or_404(request: web.Request) -> Job:
     try:
         return request.app[DAEMON].job(request.match_info["id"])
     except JobNotFound as exc:
@@ -579,10 +534,11 @@ async def get_job(request: web.Request) -> web.Response:
 
 async def job_events(request: web.Request) -> web.Response:
     job = _job_or_404(request)
-    after = int_query(request, "after", 0, 0, 2**62)
-    limit = int_query(request, "limit", 10000, 1, 100000)
+    after = int_query(request, JobEventsQuery, "after")
+    limit = int_query(request, JobEventsQuery, "limit")
     events = request.app[DAEMON].store.events(job["id"], after_seq=after, limit=limit)
-    return web.json_response({"job_id": job["id"], "events": events})
+    body: wire.JobEvents = {"job_id": job["id"], "events": events}
+    return web.json_response(body)
 
 
 async def cancel_job(request: web.Request) -> web.Response:
@@ -598,7 +554,8 @@ async def abort(request: web.Request) -> web.Response:
         job_id = await request.app[DAEMON].abort()
     except (Conflict, TimeoutError) as exc:
         raise ApiError(409, str(exc) or "the job did not start in time to be aborted") from None
-    return web.json_response({"aborting": job_id}, status=202)
+    body: wire.AbortAccepted = {"aborting": job_id}
+    return web.json_response(body, status=202)
 
 
 async def hold(request: web.Request) -> web.Response:
@@ -683,16 +640,20 @@ async def web_asset(request: web.Request) -> web.Response:
     return web.Response(body=_web_file(name), content_type=WEB_FILES[name], charset="utf-8", headers=WEB_HEADERS)
 
 
+def _metrics(lag: LoopLagMonitor) -> wire.Metrics:
+    return {"loop_lag_ms": lag.stats_ms()}
+
+
 async def metrics(request: web.Request) -> web.Response:
-    return web.json_response({"loop_lag_ms": request.app[LAG].stats_ms()})
+    return web.json_response(_metrics(request.app[LAG]))
 
 
 async def reset_metrics(request: web.Request) -> web.Response:
     request.app[LAG].reset()
-    return web.json_response({"loop_lag_ms": request.app[LAG].stats_ms()})
+    return web.json_response(_metrics(request.app[LAG]))
 
 
-def _sse(kind: str, data: dict[str, Any], seq: int | None = None) -> bytes:
+def _sse(kind: str, data: Mapping[str, Any], seq: int | None = None) -> bytes:
     head = f"id: {seq}\n" if seq is not None else ""
     return f"{head}event: {kind}\ndata: {json.dumps(data, default=str)}\n\n".encode()
 
@@ -733,10 +694,10 @@ async def event_stream(request: web.Request) -> web.StreamResponse:
     daemon = request.app[DAEMON]
     closing = request.app[CLOSING]
     response = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache"})
-    queue: asyncio.Queue[Event] = daemon.events.subscribe()  # before the replay: nothing falls between
+    queue: asyncio.Queue[BusEvent] = daemon.events.subscribe()  # before the replay: nothing falls between
     sent_up_to = 0
 
-    def wanted(event: Event) -> bool:
+    def wanted(event: BusEvent) -> bool:
         return event.seq > sent_up_to and (only_job is None or event.job_id == only_job)
 
     try:
@@ -787,7 +748,7 @@ def build_app(
     daemon: Daemon, *, token: str | None, max_body_bytes: int, lag: LoopLagMonitor
 ) -> web.Application:
     """The aiohttp application; the server calls `app[GUARD].bind(host, port)` once it listens."""
-    spec = openapi(secured=token is not None)
+    spec = openapi(secured=token is not None, limits=lab_limits(daemon))
     app = web.Application(
         middlewares=[
             connection_middleware,
@@ -838,8 +799,13 @@ async def _json(data: dict[str, Any]) -> web.Response:
 
 
 # --- OpenAPI ---------------------------------------------------------------------------------------
+# The schemas are generated from the wire models (`wire.component_schemas`); what is declared here
+# is what only the routes know: the operations, their parameters, answers, headers and links.
+REF_TEMPLATE = "#/components/schemas/{model}"
+
+
 def _ref(name: str) -> dict[str, str]:
-    return {"$ref": f"#/components/schemas/{name}"}
+    return {"$ref": REF_TEMPLATE.format(model=name)}
 
 
 ERROR_REASONS = {
@@ -852,10 +818,31 @@ ERROR_REASONS = {
     415: "the request body is not application/json",
     422: "a field, header or query parameter is invalid (the problem's `field` names it)",
 }
+SSE_EVENT = {  # one server-sent event as SSE parsers (and schemathesis) see it; `data` is JSON
+    "type": "object",
+    "required": ["event", "data"],
+    "properties": {
+        "event": {"type": "string", "description": "the kind: state, transition, scale_reading, …, closing"},
+        "id": {"type": "string", "pattern": "^[0-9]+$", "description": "the event's seq (not on state and closing)"},
+        "data": {"type": "string", "contentMediaType": "application/json"},
+    },
+}
+JOB_OPERATIONS = ("getJob", "getJobEvents", "getJobPlot", "cancelJob")
 
 
-def _responses(ok: int, schema: dict[str, Any], description: str, *errors: int, media: str = "application/json"
-               ) -> dict[str, Any]:
+def lab_limits(daemon: Daemon) -> LabLimits:
+    """What this daemon accepts beyond the shapes: its library's powders (names and aliases), its
+    `[dispense]` target range, its rack's vials."""
+    keys: dict[str, None] = {}
+    for material in daemon.library.materials:
+        keys.update(dict.fromkeys((material.name, *material.aliases)))
+    d = daemon.lab.dispense
+    return LabLimits(tuple(keys), d.target_min_mg, d.target_max_mg, len(daemon.lab.locations.vials))
+
+
+def _responses(
+    ok: int, schema: dict[str, Any], description: str, *errors: int, media: str = "application/json"
+) -> dict[str, Any]:
     out: dict[str, Any] = {str(ok): {"description": description, "content": {media: {"schema": schema}}}}
     for code in sorted({401, 403, 422, *errors}):
         out[str(code)] = {"description": ERROR_REASONS[code], "content": {PROBLEM_JSON: {"schema": _ref("Problem")}}}
@@ -866,425 +853,185 @@ def _body(name: str, required: bool) -> dict[str, Any]:
     return {"required": required, "content": {"application/json": {"schema": _ref(name)}}}
 
 
-def _object(required: list[str], properties: dict[str, Any], *, closed: bool = True) -> dict[str, Any]:
-    schema: dict[str, Any] = {"type": "object", "required": required, "properties": properties}
-    if closed:
-        schema["additionalProperties"] = False
-    return schema
-
-
-NUMBER_OR_NULL = {"type": ["number", "null"]}
-SSE_EVENT = {  # one server-sent event as SSE parsers (and schemathesis) see it; `data` is JSON
-    "type": "object",
-    "required": ["event", "data"],
-    "properties": {
-        "event": {"type": "string", "description": "the kind: state, transition, scale_reading, …, closing"},
-        "id": {"type": "string", "pattern": "^[0-9]+$", "description": "the event's seq (not on state and closing)"},
-        "data": {"type": "string", "contentMediaType": "application/json"},
-    },
-}
-STRING_OR_NULL = {"type": ["string", "null"]}
-
-
-def schemas() -> dict[str, Any]:
-    """The components' schemas: request bodies from the pydantic models, responses by hand."""
-    job_fields = {
-        "id": {"type": "string"},
-        "status": {"enum": list(STATUSES)},
-        "request": _ref("JobRequest"),
-        "created_at": {"type": "number", "description": "Unix time"},
-        "started_at": NUMBER_OR_NULL,
-        "finished_at": NUMBER_OR_NULL,
-        "outcome": {"enum": [o.value for o in Outcome] + [None]},
-        "note": STRING_OR_NULL,
-        "sim": {
-            "type": ["object", "null"],
-            "description": "the simulated world the job ran in, to replay it: seed and starting container",
-            "properties": {"seed": {"type": "integer"}, "container_mass_g": {"type": ["number", "null"]}},
-        },
-    }
-    summary_fields = {**job_fields, "final_mg": NUMBER_OR_NULL, "error_mg": NUMBER_OR_NULL}
-    batch = BatchSubmission.model_json_schema(ref_template="#/components/schemas/{model}")
-    nested = batch.pop("$defs", {})
-    return {
-        "JobSubmission": JobSubmission.model_json_schema(),
-        "BatchSubmission": batch,
-        **nested,
-        "HoldRequest": HoldRequest.model_json_schema(),
-        "RefillRequest": RefillRequest.model_json_schema(),
-        "Problem": _object(
-            ["type", "title", "status", "detail", "field", "errors"],
-            {
-                "type": {"type": "string", "format": "uri", "description": PROBLEM_BASE + "<slug>"},
-                "title": {"type": "string"},
-                "status": {"type": "integer"},
-                "detail": {"type": "string"},
-                "instance": {"type": "string"},
-                "field": {**STRING_OR_NULL, "description": "the request field, header or parameter at fault"},
-                "errors": {
-                    "type": "array",
-                    "items": _object(["field", "message"], {"field": STRING_OR_NULL, "message": {"type": "string"}}),
-                },
-            },
-        ),
-        "JobRequest": _object(
-            ["id", "material", "target_mg", "tolerance_mg", "mode", "label", "seed"],
-            {
-                "id": {"type": "string"},
-                "material": {"type": "string"},
-                "target_mg": {"type": "number", "description": "a batch's: the total of its vials"},
-                "tolerance_mg": NUMBER_OR_NULL,
-                "mode": {"type": "string"},
-                "label": {"type": "string"},
-                "seed": {"type": ["integer", "null"]},
-                "vials": {
-                    "type": "array",
-                    "description": "a batch only: its vials, in dosing order",
-                    "items": _object(
-                        ["target_mg", "tolerance_mg"], {"target_mg": {"type": "number"}, "tolerance_mg": NUMBER_OR_NULL}
-                    ),
-                },
-                "first_vial": {
-                    "type": "integer",
-                    "minimum": 0,
-                    "description": "a batch only: the rack position (index into [locations] vials) of its first vial",
-                },
-                "remainder_of": {
-                    **STRING_OR_NULL,
-                    "description": "a batch only: the batch whose vials left undosed this job doses",
-                },
-            },
-        ),
-        "JobCreated": _object(["id", "status"], {"id": {"type": "string"}, "status": {"enum": list(STATUSES)}}),
-        "JobResult": _object(
-            ["job_id", "material", "target_mg", "tolerance_mg", "mode", "outcome"],
-            {
-                "job_id": {"type": "string"},
-                "material": {"type": "string"},
-                "target_mg": {"type": "number"},
-                "tolerance_mg": {"type": "number"},
-                "mode": {"type": "string"},
-                "outcome": {"enum": [o.value for o in Outcome]},
-                "reason": {"type": "string"},
-                "final_mg": NUMBER_OR_NULL,
-                "error_mg": NUMBER_OR_NULL,
-                "state_trace": {"type": "array", "items": {"type": "string"}},
-                "scoop_attempts": {"type": "array", "items": {"type": "object"}},
-                "dispense_steps": {"type": "array", "items": {"type": "object"}},
-                "durations_s": {"type": "object", "additionalProperties": {"type": "number"}},
-            },
-            closed=False,  # the controller's full record: more diagnostics than listed here
-        ),
-        "BatchResult": _object(
-            ["job_id", "material", "target_mg", "outcome", "vials", "first_vial", "remainder"],
-            {
-                "job_id": {"type": "string"},
-                "material": {"type": "string"},
-                "target_mg": {"type": "number", "description": "the vials' total"},
-                "outcome": {"enum": [o.value for o in Outcome]},
-                "reason": {"type": "string"},
-                "final_mg": {**NUMBER_OR_NULL, "description": "the total dosed"},
-                "total_s": {"type": "number", "description": "robot time of the whole trip"},
-                "first_vial": {"type": "integer", "minimum": 0},
-                "remainder": {**STRING_OR_NULL, "description": "the queued job dosing the vials left"},
-                "vials": {"type": "array", "items": _ref("VialRecord")},
-            },
-            closed=False,  # the trip's attempts, steps and stage durations, as a JobResult has them
-        ),
-        "VialRecord": _object(
-            ["vial", "rack", "target_mg", "status", "outcome", "final_mg", "error_mg", "queued_as", "result"],
-            {
-                "vial": {"type": "integer", "minimum": 0, "description": "index in the batch (events' `vial`)"},
-                "rack": {"type": "integer", "minimum": 0, "description": "index into [locations] vials"},
-                "target_mg": {"type": "number"},
-                "tolerance_mg": NUMBER_OR_NULL,
-                "status": {"enum": list(VIAL_STATUSES)},
-                "outcome": {"enum": [o.value for o in Outcome] + [None]},
-                "final_mg": NUMBER_OR_NULL,
-                "error_mg": NUMBER_OR_NULL,
-                "reason": {"type": "string"},
-                "total_s": NUMBER_OR_NULL,
-                "queued_as": {**STRING_OR_NULL, "description": "the remainder job that doses this vial"},
-                "result": {"anyOf": [_ref("JobResult"), {"type": "null"}]},
-            },
-        ),
-        "Job": _object(
-            [*job_fields, "result"],
-            {**job_fields, "result": {"anyOf": [_ref("BatchResult"), _ref("JobResult"), {"type": "null"}]}},
-        ),
-        "JobSummary": _object(list(summary_fields), summary_fields),
-        "JobPage": _object(
-            ["jobs", "next"],
-            {
-                "jobs": {"type": "array", "items": _ref("JobSummary")},
-                "next": {**STRING_OR_NULL, "description": "opaque cursor of the next page (null: the last page)"},
-            },
-        ),
-        "Event": _object(
-            ["seq", "at", "kind", "data"],
-            {
-                "seq": {"type": "integer"},
-                "at": {"type": "number"},
-                "kind": {"type": "string"},
-                "job_id": STRING_OR_NULL,
-                "data": {"type": "object"},
-            },
-        ),
-        "JobEvents": _object(
-            ["job_id", "events"], {"job_id": {"type": "string"}, "events": {"type": "array", "items": _ref("Event")}}
-        ),
-        "AbortAccepted": _object(["aborting"], {"aborting": {"type": "string", "description": "the job's id"}}),
-        "State": _object(
-            [
-                "state",
-                "held",
-                "held_reason",
-                "hold_pending",
-                "current_job",
-                "queued",
-                "lab",
-                "simulated",
-                "speedup",
-                "containers_g",
-            ],
-            {
-                "state": {"type": "string", "description": "the statechart's current (leaf) state"},
-                "held": {"type": "boolean"},
-                "held_reason": {"type": "string"},
-                "hold_pending": {"type": "boolean"},
-                "current_job": STRING_OR_NULL,
-                "queued": {"type": "integer", "minimum": 0},
-                "lab": {"type": "string"},
-                "simulated": {"type": "boolean"},
-                "speedup": {"type": "number"},
-                "containers_g": {
-                    "type": "object",
-                    "additionalProperties": {"type": "number"},
-                    "description": "grams in each simulated source container a job has used",
-                },
-            },
-        ),
-        "RefillResult": _object(
-            ["material", "before_g", "container_mass_g"],
-            {"material": {"type": "string"}, "before_g": {"type": "number"}, "container_mass_g": {"type": "number"}},
-        ),
-        "Metrics": _object(
-            ["loop_lag_ms"],
-            {"loop_lag_ms": {"type": "object", "additionalProperties": {"type": ["number", "integer", "null"]}}},
-        ),
-        "OpenAPI": {"type": "object", "required": ["openapi", "paths"]},
-    }
-
-
-def _query(name: str, schema: dict[str, Any], description: str = "") -> dict[str, Any]:
-    return {"name": name, "in": "query", "required": False, "schema": schema, "description": description}
-
-
 def _links(*operations: str) -> dict[str, Any]:
     """OpenAPI links from an answer carrying a job's `id` to the operations on that job (stateful tests)."""
     return {op: {"operationId": op, "parameters": {"id": "$response.body#/id"}} for op in operations}
 
 
-def openapi(*, secured: bool = True) -> dict[str, Any]:
-    """The OpenAPI 3.1 document of this API (request schemas generated from the pydantic models).
+def _parameters(model: type[BaseModel], where: str = "query") -> list[dict[str, Any]]:
+    """A query model's fields as OpenAPI parameters (a field that may be absent is not nullable)."""
+    out = []
+    for name, schema in model.model_json_schema()["properties"].items():
+        schema = dict(schema)
+        description = schema.pop("description", "")
+        schema.pop("title", None)
+        if schema.get("default", 0) is None:  # absent, not null
+            del schema["default"]
+        branches = [b for b in schema.pop("anyOf", []) if b != {"type": "null"}]
+        if branches:
+            schema.update(branches[0])
+        out.append({"name": name, "in": where, "required": False, "schema": schema, "description": description})
+    return out
+
+
+def _operation(
+    operation_id: str, summary: str, responses: dict[str, Any], **extra: Any
+) -> dict[str, Any]:
+    return {"operationId": operation_id, "summary": summary, **extra, "responses": responses}
+
+
+def openapi(*, secured: bool = True, limits: LabLimits | None = None) -> dict[str, Any]:
+    """The OpenAPI 3.1 document of this API, its schemas generated from `wire`'s models.
 
     `secured`: the daemon has a token. Only then does the document require a bearer token and
     list 401 answers; a daemon without one answers every request without credentials.
+    `limits`: the daemon's lab, which narrows the requests to the ones it accepts (None: the
+    shapes alone, as for a document read without a daemon).
     """
-    job_id = {"name": "id", "in": "path", "required": True, "schema": {"type": "string"}}
-    paging = [
-        _query("status", {"enum": list(STATUSES)}),
-        _query("limit", {"type": "integer", "minimum": 1, "maximum": 1000}, "page size (default 200)"),
-        _query(
-            "cursor",
-            {"type": "string", "minLength": 1, "pattern": "^[A-Za-z0-9_-]+$"},
-            "the `next` of the previous page (opaque; omit it for the first page)",
-        ),
-        _query("order", {"enum": ["asc", "desc"]}, "submission order (default asc); desc: newest first"),
-    ]
-    event_paging = [
-        _query("after", {"type": "integer", "minimum": 0}),
-        _query("limit", {"type": "integer", "minimum": 1, "maximum": 100000}),
-    ]
+    job_id = {"name": "id", "in": "path", "required": True, "schema": {"type": "string", "minLength": 1}}
     idempotency = {
         "name": "Idempotency-Key",
         "in": "header",
         "required": False,
-        "schema": {"type": "string", "pattern": "^[\\x21-\\x7e]{1,200}$"},
+        "schema": {"type": "string", "pattern": IDEMPOTENCY_KEY.pattern},
         "description": "a retried submission with the same key and body answers 200 with the first job",
     }
     created_headers = {"Location": {"schema": {"type": "string"}}}
-    submit_responses = _responses(201, _ref("JobCreated"), "queued", 400, 413, 415)
-    submit_responses["201"]["headers"] = created_headers
-    job_operations = ("getJob", "getJobEvents", "getJobPlot", "cancelJob")
-    submit_responses["201"]["links"] = _links(*job_operations)
-    submit_responses["200"] = {
+    submitted = _responses(201, _ref("JobCreated"), "queued", 400, 413, 415)
+    submitted["201"] |= {"headers": created_headers, "links": _links(*JOB_OPERATIONS)}
+    submitted["200"] = {
         "description": "the job an earlier request with this Idempotency-Key and body created",
         "headers": {**created_headers, "Idempotent-Replayed": {"schema": {"const": "true"}}},
         "content": {"application/json": {"schema": _ref("JobCreated")}},
-        "links": _links(*job_operations),
+        "links": _links(*JOB_OPERATIONS),
     }
-    list_responses = _responses(200, _ref("JobPage"), "a page of jobs")
-    list_responses["200"]["headers"] = {"Link": {"schema": {"type": "string"}, "description": 'rel="next"'}}
-    svg = {"type": "string"}
-    cancel_responses = _responses(200, _ref("Job"), "cancelled", 404, 409, 415)
-    cancel_responses["200"]["links"] = _links("getJob", "getJobEvents", "getJobPlot")
-    web_asset_ok = {
+    listed = _responses(200, _ref("JobPage"), "a page of jobs")
+    listed["200"]["headers"] = {"Link": {"schema": {"type": "string"}, "description": 'rel="next"'}}
+    cancelled = _responses(200, _ref("Job"), "cancelled", 404, 409, 415)
+    cancelled["200"]["links"] = _links("getJob", "getJobEvents", "getJobPlot")
+    web_asset = _responses(200, {"type": "string"}, "", 404)
+    web_asset["200"] = {
         "description": "the file, in its own media type (the script, the style sheet, the icon)",
         "content": {media: {"schema": {"type": "string"}} for media in sorted(set(WEB_FILES.values()))},
     }
-    web_asset_responses = {**_responses(200, svg, "", 404), "200": web_asset_ok}
+    last_event = {"name": "Last-Event-ID", "in": "header", "required": False,
+                  "schema": {"type": "integer", "minimum": 0, "maximum": MAX_SEQ}}  # fmt: skip
+    state = _ref("State")
     paths: dict[str, dict[str, dict[str, Any]]] = {
         "/jobs": {
-            "post": {
-                "operationId": "submitJob",
-                "summary": "queue a weighing job, or a batch (`vials`: one powder into several vials in one trip)",
-                "parameters": [idempotency],
-                "requestBody": {
+            "post": _operation(
+                "submitJob",
+                "queue a weighing job, or a batch (`vials`: one powder into several vials in one trip)",
+                submitted,
+                parameters=[idempotency],
+                requestBody={
                     "required": True,
                     "content": {
                         "application/json": {"schema": {"oneOf": [_ref("JobSubmission"), _ref("BatchSubmission")]}}
                     },
                 },
-                "responses": submit_responses,
-            },
-            "get": {
-                "operationId": "listJobs",
-                "summary": "jobs in submission order, a page at a time",
-                "parameters": paging,
-                "responses": list_responses,
-            },
+            ),
+            "get": _operation(
+                "listJobs", "jobs in submission order, a page at a time", listed, parameters=_parameters(ListJobsQuery)
+            ),
         },
         "/jobs/{id}": {
-            "get": {
-                "operationId": "getJob",
-                "summary": "one job with its result",
-                "parameters": [job_id],
-                "responses": _responses(200, _ref("Job"), "the job", 404),
-            }
+            "get": _operation(
+                "getJob", "one job with its result", _responses(200, _ref("Job"), "the job", 404), parameters=[job_id]
+            )
         },
         "/jobs/{id}/events": {
-            "get": {
-                "operationId": "getJobEvents",
-                "summary": "a job's stored events",
-                "parameters": [job_id, *event_paging],
-                "responses": _responses(200, _ref("JobEvents"), "the job's events", 404),
-            }
+            "get": _operation(
+                "getJobEvents",
+                "a job's stored events",
+                _responses(200, _ref("JobEvents"), "the job's events", 404),
+                parameters=[job_id, *_parameters(JobEventsQuery)],
+            )
         },
         "/jobs/{id}/plot.png": {
-            "get": {
-                "operationId": "getJobPlot",
-                "summary": "the job's mass against dispensing time",
-                "parameters": [job_id],
-                "responses": _responses(200, {"type": "string", "format": "binary"}, "PNG", 404, media="image/png"),
-            }
+            "get": _operation(
+                "getJobPlot",
+                "the job's mass against dispensing time",
+                _responses(200, {"type": "string", "format": "binary"}, "PNG", 404, media="image/png"),
+                parameters=[job_id],
+            )
         },
         "/jobs/{id}/cancel": {
-            "post": {
-                "operationId": "cancelJob",
-                "summary": "cancel a queued job",
-                "parameters": [job_id],
-                "responses": cancel_responses,
-            }
+            "post": _operation("cancelJob", "cancel a queued job", cancelled, parameters=[job_id])
         },
         "/abort": {
-            "post": {
-                "operationId": "abortJob",
-                "summary": "abort the running job (safe retreat)",
-                "responses": _responses(202, _ref("AbortAccepted"), "aborting", 409, 415),
-            }
+            "post": _operation(
+                "abortJob",
+                "abort the running job (safe retreat)",
+                _responses(202, _ref("AbortAccepted"), "aborting", 409, 415),
+            )
         },
         "/hold": {
-            "post": {
-                "operationId": "holdCell",
-                "summary": "hold the cell (after the running job, if any)",
-                "requestBody": _body("HoldRequest", False),
-                "responses": _responses(200, _ref("State"), "state", 400, 409, 413, 415),
-            }
+            "post": _operation(
+                "holdCell",
+                "hold the cell (after the running job, if any)",
+                _responses(200, state, "state", 400, 409, 413, 415),
+                requestBody=_body("HoldRequest", False),
+            )
         },
         "/resume": {
-            "post": {
-                "operationId": "resumeCell",
-                "summary": "leave held and carry on with the queue",
-                "responses": _responses(200, _ref("State"), "state", 400, 413, 415),
-            }
+            "post": _operation(
+                "resumeCell",
+                "leave held and carry on with the queue",
+                _responses(200, state, "state", 400, 413, 415),
+            )
         },
         "/refill": {
-            "post": {
-                "operationId": "refillContainer",
-                "summary": "the operator refilled a simulated source container (the depletion alert asks for it)",
-                "requestBody": _body("RefillRequest", True),
-                "responses": _responses(200, _ref("RefillResult"), "refilled", 400, 409, 413, 415),
-            }
+            "post": _operation(
+                "refillContainer",
+                "the operator refilled a simulated source container (the depletion alert asks for it)",
+                _responses(200, _ref("RefillResult"), "refilled", 400, 409, 413, 415),
+                requestBody=_body("RefillRequest", True),
+            )
         },
         "/state": {
-            "get": {
-                "operationId": "getState",
-                "summary": "controller state, held reason, current job",
-                "responses": _responses(200, _ref("State"), "state"),
-            }
+            "get": _operation("getState", "controller state, held reason, current job", _responses(200, state, "state"))
         },
         "/statechart.svg": {
-            "get": {
-                "operationId": "getStatechart",
-                "summary": "the statechart with the current state highlighted",
-                "responses": _responses(200, svg, "SVG", media="image/svg+xml"),
-            }
+            "get": _operation(
+                "getStatechart",
+                "the statechart with the current state highlighted",
+                _responses(200, {"type": "string"}, "SVG", media="image/svg+xml"),
+            )
         },
         "/events": {
-            "get": {
-                "operationId": "streamEvents",
-                "summary": "server-sent events: transitions, fill samples, scale readings, jobs",
-                "parameters": [
-                    _query("job", {"type": "string"}),
-                    _query("after", {"type": "integer", "minimum": 0}),
-                    {
-                        "name": "Last-Event-ID",
-                        "in": "header",
-                        "required": False,
-                        "schema": {"type": "integer", "minimum": 0},
-                    },
-                ],
-                "responses": _responses(200, SSE_EVENT, "the event stream, one event each", media="text/event-stream"),
-            }
+            "get": _operation(
+                "streamEvents",
+                "server-sent events: transitions, fill samples, scale readings, jobs",
+                _responses(200, SSE_EVENT, "the event stream, one event each", media="text/event-stream"),
+                parameters=[*_parameters(wire.EventStreamQuery), last_event],
+            )
         },
-        "/metrics": {
-            "get": {
-                "operationId": "getMetrics",
-                "summary": "event loop lag",
-                "responses": _responses(200, _ref("Metrics"), "metrics"),
-            }
-        },
+        "/metrics": {"get": _operation("getMetrics", "event loop lag", _responses(200, _ref("Metrics"), "metrics"))},
         "/metrics/reset": {
-            "post": {
-                "operationId": "resetMetrics",
-                "summary": "restart the lag window",
-                "responses": _responses(200, _ref("Metrics"), "metrics", 415),
-            }
+            "post": _operation(
+                "resetMetrics", "restart the lag window", _responses(200, _ref("Metrics"), "metrics", 415)
+            )
         },
         "/openapi.json": {
-            "get": {
-                "operationId": "getOpenAPI",
-                "summary": "this document",
-                "responses": _responses(200, _ref("OpenAPI"), "OpenAPI"),
-            }
+            "get": _operation("getOpenAPI", "this document", _responses(200, _ref("OpenAPI"), "OpenAPI"))
         },
         "/": {
-            "get": {
-                "operationId": "getWebView",
-                "summary": "the live web view (no token needed for the page; it asks for one)",
-                "security": [],
-                "responses": _responses(200, {"type": "string"}, "HTML", media="text/html"),
-            }
+            "get": _operation(
+                "getWebView",
+                "the live web view (no token needed for the page; it asks for one)",
+                _responses(200, {"type": "string"}, "HTML", media="text/html"),
+                security=[],
+            )
         },
         "/web/{name}": {
-            "get": {
-                "operationId": "getWebAsset",
-                "summary": "the web view's script, style sheet and icon",
-                "security": [],
-                "parameters": [{"name": "name", "in": "path", "required": True, "schema": {"enum": list(WEB_FILES)}}],
-                "responses": web_asset_responses,
-            }
+            "get": _operation(
+                "getWebAsset",
+                "the web view's script, style sheet and icon",
+                web_asset,
+                security=[],
+                parameters=[{"name": "name", "in": "path", "required": True, "schema": {"enum": list(WEB_FILES)}}],
+            )
         },
     }
     for item in paths.values():
@@ -1301,7 +1048,7 @@ def openapi(*, secured: bool = True) -> dict[str, Any]:
     document: dict[str, Any] = {
         "openapi": "3.1.0",
         "info": {"title": "powderbot daemon", "version": "2", "description": __doc__.strip().splitlines()[0]},
-        "components": {"schemas": schemas()},
+        "components": {"schemas": wire.component_schemas(limits, REF_TEMPLATE)},
         "paths": paths,
     }
     if secured:

@@ -14,6 +14,7 @@ its vials not started are recorded `not_started` and nothing is queued.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,9 +23,9 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 
 STOPPED = (Outcome.DEPLETED, Outcome.ABORTED, Outcome.FAULT)  # outcomes that end a batch early
-# A vial's fate in its batch's record: dosed (done, failed, aborted, interrupted), left to the
-# batch's remainder (queued), or never started because an operator aborted the batch.
-VIAL_STATUSES = ("done", "failed", "aborted", "interrupted", "queued", "not_started")
+# A vial's fate in its batch's record (`wire.VialStatus`): dosed (done, failed, aborted,
+# interrupted), left to the batch's remainder (queued), or never started because an operator
+# aborted the batch.
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ class BatchRequest(JobRequest):
         )
 
     @classmethod
-    def from_row(cls, data: dict[str, Any]) -> BatchRequest:
+    def from_row(cls, data: Mapping[str, Any]) -> BatchRequest:
         """The request as the store keeps it (JSON)."""
         vials = tuple(VialSpec(float(v["target_mg"]), v.get("tolerance_mg")) for v in data["vials"])
         return cls(**{**data, "vials": vials})
@@ -109,9 +110,14 @@ class BatchRequest(JobRequest):
         )
 
 
-def is_batch(request: dict[str, Any]) -> bool:
+def is_batch(request: Mapping[str, Any]) -> bool:
     """Whether a stored job request is a batch's."""
     return "vials" in request
+
+
+def single_request(data: Mapping[str, Any]) -> JobRequest:
+    """A stored single job's request; TypeError for a damaged one (a field missing or unknown)."""
+    return JobRequest(**data)
 
 
 def validate_batch(lab: LabConfig, batch: BatchRequest) -> None:

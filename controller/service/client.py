@@ -1,12 +1,13 @@
-"""The daemon's public Python client: `Client` (synchronous, standard library) and `AsyncClient` (aiohttp).
+"""The daemon's public Python client: `AsyncClient` (aiohttp) and `Client`, its blocking wrapper.
 
-Both have one typed method per API operation and return the daemon's JSON as the TypedDicts
-below (the OpenAPI document's schemas). An error answer raises `DaemonError`, which carries the
-HTTP `status`, the RFC 9457 problem's `field` (the request field, header or parameter at fault),
-`title`, `detail` and the whole `problem`; a daemon that cannot be reached, or whose event stream
-broke off, raises `DaemonUnavailable` (DaemonError's base class). `submit` sends an
-`Idempotency-Key` and retries a submission whose answer was lost with the same key, so a retry
-never doses twice. The CLI, the integrations, tests and benchmarks use these clients.
+One typed method per API operation, returning the daemon's JSON as the wire shapes of
+`powderbot.controller.service.wire` (the OpenAPI document's schemas), checked on arrival. An error
+answer raises `DaemonError`, which carries the HTTP `status`, the RFC 9457 problem's `field` (the
+request field, header or parameter at fault), `title`, `detail` and the whole `problem`; a daemon
+that cannot be reached, whose event stream broke off, or whose answer is not the shape it should
+be raises `DaemonUnavailable` (DaemonError's base class). `submit` sends an `Idempotency-Key` and
+retries a submission whose answer was lost with the same key, so a retry never doses twice. The
+CLI, the integrations, tests and benchmarks use these clients.
 
     client = Client("http://127.0.0.1:8765", token=None)
     job = client.submit("flour", 15.0)
@@ -17,112 +18,46 @@ never doses twice. The CLI, the integrations, tests and benchmarks use these cli
 from __future__ import annotations
 
 import asyncio
-import http.client
 import json
-import time
-import urllib.error
+import threading
 import urllib.parse
-import urllib.request
 import uuid
-from collections.abc import AsyncIterator, Iterable, Iterator
-from typing import TYPE_CHECKING, Any, Literal, NotRequired, TypedDict, cast
+from collections.abc import AsyncIterator, Callable, Coroutine, Iterable, Iterator
+from typing import TYPE_CHECKING, Any, Concatenate, Literal, ParamSpec, TypeVar
 
+from powderbot.controller.service.wire import (
+    AbortAccepted,
+    Closing,
+    Event,
+    Job,
+    JobCreated,
+    JobEvents,
+    JobPage,
+    JobRequest,
+    JobStatus,
+    JobSummary,
+    RefillResult,
+    State,
+    WireError,
+    check,
+)
 from powderbot.drivers.errors import PowderbotError
 
-if TYPE_CHECKING:  # aiohttp loads with the first AsyncClient request, not with the CLI
+if TYPE_CHECKING:  # aiohttp loads with the first request, not with the CLI
     import aiohttp
+
+__all__ = [
+    "DEFAULT_URL", "AbortAccepted", "AsyncClient", "Client", "DaemonError", "DaemonUnavailable", "Event", "Job",
+    "JobCreated", "JobEvents", "JobPage", "JobRequest", "JobStatus", "JobSummary", "RefillResult", "State",
+    "sse_events",
+]  # fmt: skip
 
 DEFAULT_URL = "http://127.0.0.1:8765"
 SUBMIT_RETRIES = 2  # resends of a submission whose answer was lost (same Idempotency-Key)
 STREAM_TIMEOUT_S = 60.0  # > the daemon's 15 s heartbeat
-
-JobStatus = Literal["queued", "running", "done", "failed", "aborted", "cancelled", "interrupted"]
-
-
-class JobCreated(TypedDict):
-    id: str
-    status: JobStatus
-
-
-class JobRequest(TypedDict):
-    id: str
-    material: str
-    target_mg: float  # a batch's: the total of its vials
-    tolerance_mg: float | None
-    mode: str
-    label: str
-    seed: int | None
-    vials: NotRequired[list[dict[str, Any]]]  # a batch only: {target_mg, tolerance_mg} per vial
-    first_vial: NotRequired[int]  # a batch only: the rack position of its first vial
-    remainder_of: NotRequired[str | None]  # a batch only: the batch whose vials left it doses
-
-
-class JobSummary(TypedDict):
-    id: str
-    status: JobStatus
-    request: JobRequest
-    created_at: float
-    started_at: float | None
-    finished_at: float | None
-    outcome: str | None
-    note: str | None
-    sim: dict[str, Any] | None
-    final_mg: float | None
-    error_mg: float | None
-
-
-class Job(TypedDict):
-    id: str
-    status: JobStatus
-    request: JobRequest
-    created_at: float
-    started_at: float | None
-    finished_at: float | None
-    outcome: str | None
-    note: str | None
-    sim: dict[str, Any] | None
-    result: dict[str, Any] | None
-
-
-class JobPage(TypedDict):
-    jobs: list[JobSummary]
-    next: str | None
-
-
-class Event(TypedDict):
-    seq: int
-    at: float
-    kind: str
-    job_id: NotRequired[str | None]
-    data: dict[str, Any]
-
-
-class JobEvents(TypedDict):
-    job_id: str
-    events: list[Event]
-
-
-class State(TypedDict):
-    state: str
-    held: bool
-    held_reason: str
-    hold_pending: bool
-    current_job: str | None
-    queued: int
-    lab: str
-    simulated: bool
-    speedup: float
-    containers_g: dict[str, float]
-
-
-class AbortAccepted(TypedDict):
-    aborting: str
-
-
-class RefillResult(TypedDict):
-    material: str
-    before_g: float
-    container_mass_g: float
+T = TypeVar("T")
+P = ParamSpec("P")
+StreamItem = tuple[str, Event | State | Closing]  # the first is `state`, the last `closing`
 
 
 class DaemonUnavailable(PowderbotError):
@@ -191,208 +126,25 @@ def _batch_submission(
     return body
 
 
-def _events_path(job_id: str | None) -> str:
-    return _query("/events", {"job": job_id})
+def _job_path(job_id: str) -> str:
+    return f"/jobs/{urllib.parse.quote(job_id, safe='')}"
 
 
-class Client:
-    """The synchronous client (standard library only): one typed method per API operation."""
+def _checked(kind: type[T], data: object, method: str, path: str) -> T:
+    try:
+        return check(kind, data)
+    except WireError as exc:
+        raise DaemonUnavailable(f"{method} {path}: the daemon's answer is {exc}") from None
 
-    def __init__(self, url: str = DEFAULT_URL, token: str | None = None, timeout_s: float = 10.0) -> None:
-        self.url = url.rstrip("/")
-        self.token = token
-        self.timeout_s = timeout_s
 
-    # --- transport ---------------------------------------------------------------------------
-    def _request(
-        self, method: str, path: str, body: dict[str, Any] | None, headers: dict[str, str] | None = None
-    ) -> urllib.request.Request:
-        sent = {"Accept": "application/json, application/problem+json", **(headers or {})}
-        data = None
-        if body is not None:
-            data = json.dumps(body).encode()
-            sent["Content-Type"] = "application/json"
-        if self.token:
-            sent["Authorization"] = f"Bearer {self.token}"
-        return urllib.request.Request(self.url + path, data=data, method=method, headers=sent)
-
-    def raw(
-        self, method: str, path: str, body: dict[str, Any] | None = None, headers: dict[str, str] | None = None
-    ) -> tuple[int, bytes]:
-        """(status, body bytes) of a 2xx answer; an error answer raises DaemonError."""
-        try:
-            with urllib.request.urlopen(self._request(method, path, body, headers), timeout=self.timeout_s) as resp:
-                return resp.status, resp.read()
-        except urllib.error.HTTPError as exc:
-            raise DaemonError(method, path, exc.code, _problem(exc.read())) from None
-        except (urllib.error.URLError, OSError, http.client.HTTPException) as exc:
-            reason = getattr(exc, "reason", exc)
-            raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {reason}") from None
-
-    def request(
-        self, method: str, path: str, body: dict[str, Any] | None = None, headers: dict[str, str] | None = None
-    ) -> tuple[int, dict[str, Any]]:
-        """(status, JSON body) of a 2xx answer; an error answer raises DaemonError."""
-        status, raw = self.raw(method, path, body, headers)
-        return status, json.loads(raw or b"{}")
-
-    def call(self, method: str, path: str, body: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
-        """(status, JSON body) for 2xx and for 409 (the problem); other errors raise DaemonError."""
-        try:
-            return self.request(method, path, body)
-        except DaemonError as exc:
-            if exc.status == 409:
-                return exc.status, exc.problem
-            raise
-
-    # --- operations --------------------------------------------------------------------------
-    def state(self) -> State:
-        """GET /state."""
-        return cast(State, self.request("GET", "/state")[1])
-
-    def submit(
-        self,
-        material: str,
-        target_mg: float,
-        *,
-        tolerance_mg: float | None = None,
-        mode: str | None = None,
-        label: str = "",
-        seed: int | None = None,
-        idempotency_key: str | None = None,
-    ) -> JobCreated:
-        """POST /jobs with an Idempotency-Key; a lost answer is retried with the same key."""
-        return self._post_job(_submission(material, target_mg, tolerance_mg, mode, label, seed), idempotency_key)
-
-    def submit_batch(
-        self,
-        material: str,
-        vials: Iterable[float | tuple[float, float | None]],
-        *,
-        tolerance_mg: float | None = None,
-        mode: str | None = None,
-        label: str = "",
-        seed: int | None = None,
-        idempotency_key: str | None = None,
-    ) -> JobCreated:
-        """POST /jobs with `vials` (a target each, or (target, tolerance)): one job, one trip."""
-        body = _batch_submission(material, vials, tolerance_mg, mode, label, seed)
-        return self._post_job(body, idempotency_key)
-
-    def _post_job(self, body: dict[str, Any], idempotency_key: str | None) -> JobCreated:
-        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
-        for attempt in range(SUBMIT_RETRIES + 1):
-            try:
-                return cast(JobCreated, self.request("POST", "/jobs", body, headers)[1])
-            except DaemonError:
-                raise
-            except DaemonUnavailable:
-                if attempt == SUBMIT_RETRIES:
-                    raise
-                time.sleep(0.5 * (attempt + 1))
-        raise AssertionError("unreachable")
-
-    def jobs(
-        self,
-        *,
-        status: str | None = None,
-        limit: int | None = None,
-        cursor: str | None = None,
-        order: Literal["asc", "desc"] | None = None,
-    ) -> JobPage:
-        """GET /jobs: one page; pass its `next` as `cursor` for the following one."""
-        path = _query("/jobs", {"status": status, "limit": limit, "cursor": cursor, "order": order})
-        return cast(JobPage, self.request("GET", path)[1])
-
-    def iter_jobs(
-        self, *, status: str | None = None, order: Literal["asc", "desc"] = "asc", page_size: int = 200
-    ) -> Iterator[JobSummary]:
-        """Every job, following the cursors page by page."""
-        cursor: str | None = None
-        while True:
-            page = self.jobs(status=status, limit=page_size, cursor=cursor, order=order)
-            yield from page["jobs"]
-            if page["next"] is None:
-                return
-            cursor = page["next"]
-
-    def job(self, job_id: str) -> Job:
-        """GET /jobs/{id}."""
-        return cast(Job, self.request("GET", f"/jobs/{urllib.parse.quote(job_id, safe='')}")[1])
-
-    def job_events(self, job_id: str, *, after: int | None = None, limit: int | None = None) -> JobEvents:
-        """GET /jobs/{id}/events."""
-        path = _query(f"/jobs/{urllib.parse.quote(job_id, safe='')}/events", {"after": after, "limit": limit})
-        return cast(JobEvents, self.request("GET", path)[1])
-
-    def job_plot(self, job_id: str) -> bytes:
-        """GET /jobs/{id}/plot.png: the PNG of the job's mass against dispensing time."""
-        return self.raw("GET", f"/jobs/{urllib.parse.quote(job_id, safe='')}/plot.png")[1]
-
-    def cancel(self, job_id: str) -> Job:
-        """POST /jobs/{id}/cancel (a queued job); 409 if it is not queued."""
-        return cast(Job, self.request("POST", f"/jobs/{urllib.parse.quote(job_id, safe='')}/cancel")[1])
-
-    def abort(self) -> AbortAccepted:
-        """POST /abort: the running job ends aborted, the arm retreats; 409 if none runs."""
-        return cast(AbortAccepted, self.request("POST", "/abort")[1])
-
-    def hold(self, reason: str = "") -> State:
-        """POST /hold."""
-        return cast(State, self.request("POST", "/hold", {"reason": reason})[1])
-
-    def resume(self) -> State:
-        """POST /resume."""
-        return cast(State, self.request("POST", "/resume")[1])
-
-    def refill(self, material: str, mass_g: float | None = None) -> RefillResult:
-        """POST /refill (a simulated lab's container)."""
-        body: dict[str, Any] = {"material": material}
-        if mass_g is not None:
-            body["mass_g"] = mass_g
-        return cast(RefillResult, self.request("POST", "/refill", body)[1])
-
-    def statechart_svg(self) -> str:
-        """GET /statechart.svg with the current state highlighted."""
-        return self.raw("GET", "/statechart.svg")[1].decode()
-
-    def openapi(self) -> dict[str, Any]:
-        """GET /openapi.json."""
-        return self.request("GET", "/openapi.json")[1]
-
-    def events(self, job_id: str | None = None, last_event_id: int | None = None) -> Iterator[tuple[str, Event]]:
-        """GET /events (one job's with `job_id`) as (kind, event) pairs; see `stream`."""
-        return cast(Iterator[tuple[str, Event]], self.stream(_events_path(job_id), last_event_id))
-
-    def stream(self, path: str, last_event_id: int | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
-        """Server-sent events as (kind, data) pairs, until the daemon closes the stream.
-
-        `last_event_id` resumes after that event (the daemon replays what was missed). The daemon
-        ends an orderly stream with a `closing` event; one that ends without it broke off (a
-        killed daemon's stream just stops) and raises DaemonUnavailable.
-        """
-        request = self._request("GET", path, None, {"Accept": "text/event-stream"})
-        if last_event_id is not None:
-            request.add_header("Last-Event-ID", str(last_event_id))
-        try:
-            resp = urllib.request.urlopen(request, timeout=STREAM_TIMEOUT_S)
-        except urllib.error.HTTPError as exc:
-            raise DaemonError("GET", path, exc.code, _problem(exc.read())) from None
-        except (urllib.error.URLError, OSError) as exc:
-            raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {getattr(exc, 'reason', exc)}") from None
-        with resp:
-            kind = ""
-            try:
-                for kind, data in sse_events(resp):
-                    yield kind, data
-            except (http.client.HTTPException, OSError) as exc:
-                raise DaemonUnavailable(f"the event stream from {self.url} broke off: {exc!r}") from None
-            if kind != "closing":
-                raise DaemonUnavailable(f"the event stream from {self.url} ended without the daemon closing it")
+def _reason(exc: BaseException) -> str:
+    """Why a connection failed, in a few words (the OS's reason when there is one)."""
+    cause = getattr(exc, "os_error", None) or exc
+    return str(getattr(cause, "strerror", None) or cause) or type(exc).__name__
 
 
 class AsyncClient:
-    """The asyncio client (aiohttp), with the same typed methods as `Client`; use `async with`."""
+    """The asyncio client (aiohttp): one typed method per API operation; use `async with`."""
 
     def __init__(self, url: str = DEFAULT_URL, token: str | None = None, timeout_s: float = 10.0) -> None:
         self.url = url.rstrip("/")
@@ -412,6 +164,7 @@ class AsyncClient:
             await self._session.close()
             self._session = None
 
+    # --- transport ---------------------------------------------------------------------------
     def _headers(self, extra: dict[str, str] | None = None) -> dict[str, str]:
         headers = {"Accept": "application/json, application/problem+json", **(extra or {})}
         if self.token:
@@ -438,18 +191,39 @@ class AsyncClient:
                     raise DaemonError(method, path, r.status, _problem(raw))
                 return r.status, raw
         except (aiohttp.ClientError, OSError, TimeoutError) as exc:
-            raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {exc!r}") from None
+            raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {_reason(exc)}") from None
 
     async def request(
         self, method: str, path: str, body: dict[str, Any] | None = None, headers: dict[str, str] | None = None
     ) -> tuple[int, dict[str, Any]]:
         """(status, JSON body) of a 2xx answer; an error answer raises DaemonError."""
         status, raw = await self.raw(method, path, body, headers)
-        return status, json.loads(raw or b"{}")
+        try:
+            data = json.loads(raw or b"{}")
+        except ValueError as exc:
+            raise DaemonUnavailable(f"{method} {path}: the answer from {self.url} is not JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise DaemonUnavailable(f"{method} {path}: the answer from {self.url} is not a JSON object")
+        return status, data
 
+    async def call(self, method: str, path: str, body: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
+        """(status, JSON body) for 2xx and for 409 (the problem); other errors raise DaemonError."""
+        try:
+            return await self.request(method, path, body)
+        except DaemonError as exc:
+            if exc.status == 409:
+                return exc.status, exc.problem
+            raise
+
+    async def _get(self, kind: type[T], method: str, path: str, body: dict[str, Any] | None = None) -> T:
+        """The JSON answer, checked to be a `kind` (DaemonUnavailable naming the field if it is not)."""
+        data = (await self.request(method, path, body))[1]
+        return _checked(kind, data, method, path)
+
+    # --- operations --------------------------------------------------------------------------
     async def state(self) -> State:
         """GET /state."""
-        return cast(State, (await self.request("GET", "/state"))[1])
+        return await self._get(State, "GET", "/state")
 
     async def submit(
         self,
@@ -476,7 +250,7 @@ class AsyncClient:
         seed: int | None = None,
         idempotency_key: str | None = None,
     ) -> JobCreated:
-        """POST /jobs with `vials`: one job, one trip (see Client.submit_batch)."""
+        """POST /jobs with `vials` (a target each, or (target, tolerance)): one job, one trip."""
         body = _batch_submission(material, vials, tolerance_mg, mode, label, seed)
         return await self._post_job(body, idempotency_key)
 
@@ -484,7 +258,7 @@ class AsyncClient:
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
         for attempt in range(SUBMIT_RETRIES + 1):
             try:
-                return cast(JobCreated, (await self.request("POST", "/jobs", body, headers))[1])
+                return _checked(JobCreated, (await self.request("POST", "/jobs", body, headers))[1], "POST", "/jobs")
             except DaemonError:
                 raise
             except DaemonUnavailable:
@@ -503,7 +277,7 @@ class AsyncClient:
     ) -> JobPage:
         """GET /jobs: one page; pass its `next` as `cursor` for the following one."""
         path = _query("/jobs", {"status": status, "limit": limit, "cursor": cursor, "order": order})
-        return cast(JobPage, (await self.request("GET", path))[1])
+        return await self._get(JobPage, "GET", path)
 
     async def iter_jobs(
         self, *, status: str | None = None, order: Literal["asc", "desc"] = "asc", page_size: int = 200
@@ -520,50 +294,68 @@ class AsyncClient:
 
     async def job(self, job_id: str) -> Job:
         """GET /jobs/{id}."""
-        return cast(Job, (await self.request("GET", f"/jobs/{urllib.parse.quote(job_id, safe='')}"))[1])
+        return await self._get(Job, "GET", _job_path(job_id))
 
     async def job_events(self, job_id: str, *, after: int | None = None, limit: int | None = None) -> JobEvents:
         """GET /jobs/{id}/events."""
-        path = _query(f"/jobs/{urllib.parse.quote(job_id, safe='')}/events", {"after": after, "limit": limit})
-        return cast(JobEvents, (await self.request("GET", path))[1])
+        path = _query(f"{_job_path(job_id)}/events", {"after": after, "limit": limit})
+        return await self._get(JobEvents, "GET", path)
 
     async def job_plot(self, job_id: str) -> bytes:
-        """GET /jobs/{id}/plot.png."""
-        return (await self.raw("GET", f"/jobs/{urllib.parse.quote(job_id, safe='')}/plot.png"))[1]
+        """GET /jobs/{id}/plot.png: the PNG of the job's mass against dispensing time."""
+        return (await self.raw("GET", f"{_job_path(job_id)}/plot.png"))[1]
 
     async def cancel(self, job_id: str) -> Job:
-        """POST /jobs/{id}/cancel."""
-        return cast(Job, (await self.request("POST", f"/jobs/{urllib.parse.quote(job_id, safe='')}/cancel"))[1])
+        """POST /jobs/{id}/cancel (a queued job); 409 if it is not queued."""
+        return await self._get(Job, "POST", f"{_job_path(job_id)}/cancel")
 
     async def abort(self) -> AbortAccepted:
-        """POST /abort."""
-        return cast(AbortAccepted, (await self.request("POST", "/abort"))[1])
+        """POST /abort: the running job ends aborted, the arm retreats; 409 if none runs."""
+        return await self._get(AbortAccepted, "POST", "/abort")
 
     async def hold(self, reason: str = "") -> State:
         """POST /hold."""
-        return cast(State, (await self.request("POST", "/hold", {"reason": reason}))[1])
+        return await self._get(State, "POST", "/hold", {"reason": reason})
 
     async def resume(self) -> State:
         """POST /resume."""
-        return cast(State, (await self.request("POST", "/resume"))[1])
+        return await self._get(State, "POST", "/resume")
 
     async def refill(self, material: str, mass_g: float | None = None) -> RefillResult:
-        """POST /refill."""
+        """POST /refill (a simulated lab's container)."""
         body: dict[str, Any] = {"material": material}
         if mass_g is not None:
             body["mass_g"] = mass_g
-        return cast(RefillResult, (await self.request("POST", "/refill", body))[1])
+        return await self._get(RefillResult, "POST", "/refill", body)
 
-    async def events(
-        self, job_id: str | None = None, last_event_id: int | None = None
-    ) -> AsyncIterator[tuple[str, Event]]:
-        """GET /events as (kind, event) pairs until the daemon closes the stream (see Client.stream)."""
+    async def statechart_svg(self) -> str:
+        """GET /statechart.svg with the current state highlighted."""
+        return (await self.raw("GET", "/statechart.svg"))[1].decode()
+
+    async def openapi(self) -> dict[str, Any]:
+        """GET /openapi.json."""
+        return (await self.request("GET", "/openapi.json"))[1]
+
+    async def events(self, job_id: str | None = None, last_event_id: int | None = None) -> AsyncIterator[StreamItem]:
+        """GET /events (one job's with `job_id`) as (kind, event) pairs, each checked: first the
+        cell's `state`, then the events, last `closing`; see `stream`."""
+        path = _query("/events", {"job": job_id})
+        async for kind, data in self.stream(path, last_event_id):
+            shape: type[Event | State | Closing] = State if kind == "state" else Closing if kind == "closing" else Event
+            yield kind, _checked(shape, data, "GET", path)
+
+    async def stream(self, path: str, last_event_id: int | None = None) -> AsyncIterator[tuple[str, dict[str, Any]]]:
+        """Server-sent events as (kind, data) pairs, until the daemon closes the stream.
+
+        `last_event_id` resumes after that event (the daemon replays what was missed). The daemon
+        ends an orderly stream with a `closing` event; one that ends without it broke off (a
+        killed daemon's stream just stops) and raises DaemonUnavailable.
+        """
         import aiohttp
 
         headers = self._headers({"Accept": "text/event-stream"})
         if last_event_id is not None:
             headers["Last-Event-ID"] = str(last_event_id)
-        path = _events_path(job_id)
         timeout = aiohttp.ClientTimeout(total=None, sock_read=STREAM_TIMEOUT_S)
         kind = ""
         try:
@@ -572,11 +364,136 @@ class AsyncClient:
                     raise DaemonError("GET", path, resp.status, _problem(await resp.read()))
                 lines = (raw async for raw in resp.content)
                 async for kind, data in _sse_async(lines):
-                    yield kind, cast(Event, data)
+                    yield kind, data
         except (aiohttp.ClientError, OSError, TimeoutError) as exc:
+            if not kind:
+                raise DaemonUnavailable(f"cannot reach the daemon at {self.url}: {_reason(exc)}") from None
             raise DaemonUnavailable(f"the event stream from {self.url} broke off: {exc!r}") from None
         if kind != "closing":
             raise DaemonUnavailable(f"the event stream from {self.url} ended without the daemon closing it")
+
+
+# --- the blocking client ----------------------------------------------------------------------------
+class _Portal:
+    """An event loop on its own thread, for a caller that blocks (it may be inside a loop itself)."""
+
+    def __init__(self) -> None:
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="powderbot-client", daemon=True)
+        self._thread.start()
+
+    def run(self, coro: Coroutine[Any, Any, T]) -> T:
+        future = asyncio.run_coroutine_threadsafe(coro, self._loop)
+        try:
+            return future.result()
+        except BaseException:
+            future.cancel()  # a KeyboardInterrupt while waiting stops the request too
+            raise
+
+    def close(self) -> None:
+        async def cancel_the_rest() -> None:
+            rest = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in rest:
+                task.cancel()
+            await asyncio.gather(*rest, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(cancel_the_rest(), self._loop).result()
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join()
+        self._loop.close()
+
+
+def _blocking(
+    method: Callable[Concatenate[AsyncClient, P], Coroutine[Any, Any, T]],
+) -> Callable[Concatenate[Client, P], T]:
+    """`AsyncClient.method` as a blocking method of `Client`, with its signature and docstring."""
+
+    def call(self: Client, *args: P.args, **kwargs: P.kwargs) -> T:
+        async def once() -> T:
+            async with self._async() as client:
+                return await method(client, *args, **kwargs)
+
+        portal = _Portal()
+        try:
+            return portal.run(once())
+        finally:
+            portal.close()
+
+    call.__name__, call.__qualname__, call.__doc__ = method.__name__, f"Client.{method.__name__}", method.__doc__
+    return call
+
+
+def _blocking_iter(
+    method: Callable[Concatenate[AsyncClient, P], AsyncIterator[T]],
+) -> Callable[Concatenate[Client, P], Iterator[T]]:
+    """`AsyncClient.method` (an async iterator) as a blocking iterator method of `Client`."""
+
+    def call(self: Client, *args: P.args, **kwargs: P.kwargs) -> Iterator[T]:
+        portal = _Portal()
+        client = self._async()
+        items = method(client, *args, **kwargs)
+        try:
+            while True:
+                try:
+                    item = portal.run(_next(items))
+                except StopAsyncIteration:
+                    return
+                yield item
+        finally:
+            try:
+                portal.run(_close(items, client))
+            finally:
+                portal.close()
+
+    call.__name__, call.__qualname__, call.__doc__ = method.__name__, f"Client.{method.__name__}", method.__doc__
+    return call
+
+
+async def _next(items: AsyncIterator[T]) -> T:
+    return await anext(items)
+
+
+async def _close(items: AsyncIterator[Any], client: AsyncClient) -> None:
+    try:
+        aclose = getattr(items, "aclose", None)
+        if aclose is not None:
+            await aclose()
+    finally:
+        await client.aclose()
+
+
+class Client:
+    """The blocking client: each method runs `AsyncClient`'s on a private event loop (own thread),
+    with a fresh connection per call, so it works from any thread, inside an event loop or not."""
+
+    def __init__(self, url: str = DEFAULT_URL, token: str | None = None, timeout_s: float = 10.0) -> None:
+        self.url = url.rstrip("/")
+        self.token = token
+        self.timeout_s = timeout_s
+
+    def _async(self) -> AsyncClient:
+        return AsyncClient(self.url, self.token, self.timeout_s)
+
+    raw = _blocking(AsyncClient.raw)
+    request = _blocking(AsyncClient.request)
+    call = _blocking(AsyncClient.call)
+    state = _blocking(AsyncClient.state)
+    submit = _blocking(AsyncClient.submit)
+    submit_batch = _blocking(AsyncClient.submit_batch)
+    jobs = _blocking(AsyncClient.jobs)
+    iter_jobs = _blocking_iter(AsyncClient.iter_jobs)
+    job = _blocking(AsyncClient.job)
+    job_events = _blocking(AsyncClient.job_events)
+    job_plot = _blocking(AsyncClient.job_plot)
+    cancel = _blocking(AsyncClient.cancel)
+    abort = _blocking(AsyncClient.abort)
+    hold = _blocking(AsyncClient.hold)
+    resume = _blocking(AsyncClient.resume)
+    refill = _blocking(AsyncClient.refill)
+    statechart_svg = _blocking(AsyncClient.statechart_svg)
+    openapi = _blocking(AsyncClient.openapi)
+    events = _blocking_iter(AsyncClient.events)
+    stream = _blocking_iter(AsyncClient.stream)
 
 
 def sse_events(resp: Iterable[bytes]) -> Iterator[tuple[str, dict[str, Any]]]:
@@ -608,8 +525,3 @@ async def _sse_async(lines: AsyncIterator[bytes]) -> AsyncIterator[tuple[str, di
             kind = line[6:].strip()
         elif line.startswith("data:"):
             data.append(line[5:].strip())
-
-
-def error_payload(exc: urllib.error.HTTPError) -> dict[str, Any]:
-    """The problem body of an HTTPError (empty if it is not JSON)."""
-    return _problem(exc.read())

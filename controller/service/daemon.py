@@ -34,11 +34,19 @@ from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.motion_audit import AuditedArm
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_planner import ScoopPlanner, build_scoop_planner, check_planner_setup
-from powderbot.controller.service.batch import BatchRequest, is_batch, rack_lab, validate_batch, vial_summaries
+from powderbot.controller.service.batch import (
+    BatchRequest,
+    is_batch,
+    rack_lab,
+    single_request,
+    validate_batch,
+    vial_summaries,
+)
 from powderbot.controller.service.job_run import BatchEnd, finish_batch, power_on_failure, record_outcome
 from powderbot.controller.service.recovery import interrupted_batch, interrupted_result
 from powderbot.controller.service.standby import StandbyCell
 from powderbot.controller.service.store import JobStore
+from powderbot.controller.service.wire import Job, RefillResult, State
 from powderbot.controller.sessions.record import start_recording
 from powderbot.drivers.clock import FastForwardLoop, LoopClock, SimulatedTime
 from powderbot.drivers.devices import Devices
@@ -278,7 +286,7 @@ class Daemon:
         return ids
 
     # --- operator requests ---------------------------------------------------------------------
-    def submit(self, request: JobRequest) -> dict[str, Any]:
+    def submit(self, request: JobRequest) -> Job:
         """Queue a job (a `BatchRequest`: one job for several vials) after the checks the
         controller would make; JobRejected names the field."""
         try:
@@ -304,7 +312,7 @@ class Daemon:
             request.id, "job_status", status="queued", material=request.material, target_mg=request.target_mg, **extra
         )
         self._wake.set()
-        return self.store.get(request.id) or {}
+        return self.job(request.id)
 
     def _queue_remainder(self, remainder: BatchRequest | None) -> None:
         """Queue what a stopped batch left (it runs before the other queued jobs: see `_next_job`)."""
@@ -322,7 +330,7 @@ class Daemon:
         )
         log.info("batch_remainder_queued", job_id=remainder.id, remainder_of=remainder.remainder_of)
 
-    def cancel(self, job_id: str) -> dict[str, Any]:
+    def cancel(self, job_id: str) -> Job:
         job = self.job(job_id)
         if job_id == self._claiming:
             raise Conflict(f"job {job_id} is starting: abort it once it runs")
@@ -336,7 +344,7 @@ class Daemon:
         """Abort the running job: its activity is cancelled and the arm retreats (result `aborted`)."""
         return await self._abort_current()
 
-    async def hold(self, reason: str = "") -> dict[str, Any]:
+    async def hold(self, reason: str = "") -> State:
         """Idle → held now; while a job runs, hold once it ends (a hold never interrupts motion)."""
         reason = reason or "operator hold"
         if self.cell.state == "held":
@@ -351,7 +359,7 @@ class Daemon:
             raise Conflict(f"the cell is {self.cell.state}; hold applies to an idle cell or a running queue")
         return self.snapshot()
 
-    async def resume(self) -> dict[str, Any]:
+    async def resume(self) -> State:
         """Held → idle and carry on with the queue; cancels a pending hold. Idempotent."""
         if self.store.failure is not None or self.store.pending:
             if not await self._db(self.store.retry):
@@ -366,7 +374,7 @@ class Daemon:
         self._wake.set()
         return self.snapshot()
 
-    def refill(self, material_name: str, mass_g: float | None = None) -> dict[str, Any]:
+    def refill(self, material_name: str, mass_g: float | None = None) -> RefillResult:
         """The operator refilled a source container: the simulated lab's container holds `mass_g`
         (default: the lab file's fill) from the next job on. Never while a job uses that container."""
         try:
@@ -391,13 +399,14 @@ class Daemon:
         return self.stock.snapshot() if self.stock is not None else {}
 
     # --- views ---------------------------------------------------------------------------------
-    def job(self, job_id: str) -> dict[str, Any]:
+    def job(self, job_id: str) -> Job:
         job = self.store.get(job_id)
         if job is None:
             raise JobNotFound(f"no job {job_id!r}")
         return job
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> State:
+        """The cell as GET /state and the event stream's first event show it."""
         state = self.cell.state
         return {
             "state": state,
@@ -445,13 +454,13 @@ class Daemon:
                 self._job_task = asyncio.get_running_loop().create_task(self._run_job(job), name=f"job-{job['id']}")
                 await asyncio.wait({self._job_task})
 
-    def _next_job(self) -> dict[str, Any] | None:
+    def _next_job(self) -> Job | None:
         """The next job to run: a stopped batch's remainder first (it continues a job that was
         already running, on the rack positions it left), else the oldest queued job."""
         queued = self.store.with_status("queued")
         return next((j for j in queued if j["request"].get("remainder_of")), queued[0] if queued else None)
 
-    async def _run_job(self, job: dict[str, Any]) -> None:
+    async def _run_job(self, job: Job) -> None:
         """Run a job `_run_queue` has claimed (the store already says `running`).
 
         On simulated time (`SimulatedTime`) the job runs on its own paced `FastForwardLoop` in a
@@ -459,7 +468,7 @@ class Daemon:
         advances, while this loop keeps serving the API in real time."""
         try:
             batch = BatchRequest.from_row(job["request"]) if is_batch(job["request"]) else None
-            request = batch.vial_requests()[0] if batch is not None else JobRequest(**job["request"])
+            request = batch.vial_requests()[0] if batch is not None else single_request(job["request"])
         except (TypeError, ValueError, KeyError) as exc:  # a stored request this daemon cannot read
             unreadable = f"the stored request cannot be read ({type(exc).__name__}: {exc}); nothing moved"
             log.error("job_request_unreadable", job_id=job["id"], error=str(exc))

@@ -7,14 +7,14 @@ own `duration_s`. That axis does not depend on the daemon's simulation speedup (
 from __future__ import annotations
 
 import io
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from powderbot.controller.plots import DPI, pyplot
 
 
-def mass_trace(events: Iterable[dict[str, Any]]) -> list[tuple[float, float]]:
+def mass_trace(events: Iterable[Mapping[str, Any]]) -> list[tuple[float, float]]:
     """(t_s, mass_mg) points of a job's events, in order: tare readings at the current t, then steps."""
     points: list[tuple[float, float]] = []
     t = 0.0
@@ -39,7 +39,7 @@ class VialTrace:
 
 
 def vial_traces(
-    events: Iterable[dict[str, Any]], target_mg: float, tolerance_mg: float | None
+    events: Iterable[Mapping[str, Any]], target_mg: float, tolerance_mg: float | None
 ) -> list[VialTrace]:
     """The job's traces, one per `job_started` (one per vial of a batch), on one running time axis.
 
@@ -78,7 +78,7 @@ NO_READINGS = {
 }
 
 
-def plot_png(job: dict[str, Any], events: Iterable[dict[str, Any]]) -> bytes:
+def plot_png(job: Mapping[str, Any], events: Iterable[Mapping[str, Any]]) -> bytes:
     """The job's mass against time as PNG bytes (matplotlib Agg): per vial, its trace, target and band."""
     plt = pyplot()
     request = job.get("request") or {}

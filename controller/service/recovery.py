@@ -8,6 +8,7 @@ A batch is rebuilt vial by vial: the controller's `job_started` events open each
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import fields
 from typing import Any
 
@@ -15,12 +16,12 @@ from powderbot.controller.results import DispenseStep, JobRequest, JobResult, Ou
 from powderbot.controller.service.batch import BatchRecord, BatchRequest, batch_record, requeue_from
 
 
-def _pick(cls: type, data: dict[str, Any], **extra: Any) -> Any:
+def _pick(cls: type, data: Mapping[str, Any], **extra: Any) -> Any:
     names = {f.name for f in fields(cls)}
     return cls(**{k: v for k, v in data.items() if k in names}, **extra)
 
 
-def _fold(result: JobResult, events: list[dict[str, Any]]) -> JobResult:
+def _fold(result: JobResult, events: Sequence[Mapping[str, Any]]) -> JobResult:
     """Add what `events` say (states, scoop attempts, dispense steps) to `result`."""
     for event in events:
         kind, data = event["kind"], event["data"]
@@ -44,7 +45,9 @@ def _interrupted(result: JobResult) -> JobResult:
     return result
 
 
-def interrupted_result(job: dict[str, Any], events: list[dict[str, Any]], default_tolerance_mg: float) -> JobResult:
+def interrupted_result(
+    job: Mapping[str, Any], events: Sequence[Mapping[str, Any]], default_tolerance_mg: float
+) -> JobResult:
     """A FAULT result whose reason says where the job was when the daemon stopped."""
     request = job["request"]
     result = JobResult(
@@ -59,13 +62,13 @@ def interrupted_result(job: dict[str, Any], events: list[dict[str, Any]], defaul
 
 
 def interrupted_batch(
-    batch: BatchRequest, events: list[dict[str, Any]], default_tolerance_mg: float
+    batch: BatchRequest, events: Sequence[Mapping[str, Any]], default_tolerance_mg: float
 ) -> tuple[BatchRecord, BatchRequest | None]:
     """The record of a batch the daemon died in, and the remainder to queue (None: none left).
 
     Vials closed by a `job_result` event keep its outcome; the vial open at the crash is
     `interrupted` (and goes into the remainder if it never reached dispensing, as after a depletion)."""
-    segments: list[list[dict[str, Any]]] = []
+    segments: list[list[Mapping[str, Any]]] = []
     for event in events:
         if event["kind"] == "job_started":
             segments.append([])
@@ -90,7 +93,7 @@ def interrupted_batch(
 
 
 def _vial_result(
-    request: JobRequest, events: list[dict[str, Any]], default_tolerance_mg: float
+    request: JobRequest, events: Sequence[Mapping[str, Any]], default_tolerance_mg: float
 ) -> tuple[JobResult, bool]:
     """One vial's result from its events, and whether a `job_result` event closed it."""
     result = JobResult(

@@ -30,11 +30,15 @@ from pathlib import Path
 from typing import Any
 
 from powderbot.controller.results import JobRequest, JobResult
+from powderbot.controller.service import wire
+from powderbot.controller.service.wire import STATUSES, Event, Job
 from powderbot.drivers.errors import ConfigError
 
-JobRow = dict[str, Any]
+# A job row as the store holds it: the public `Job` plus its submission `seq`. Rows leave the
+# store only through `_public` (a `Job`), events only as `Event`s.
+_Row = dict[str, Any]
 
-STATUSES = ("queued", "running", "done", "failed", "aborted", "cancelled", "interrupted")
+__all__ = ["STATUSES", "JobStore", "json_safe"]
 RETRY_EVERY_S = 2.0  # the background writer's retry period after a failed write
 CLOSE_LOCKED_WAIT_S = 60.0  # how long close() waits for another process to release the file
 
@@ -110,8 +114,8 @@ class _Write:
 
     sql: str
     params: tuple[Any, ...]
-    job: JobRow | None = None  # the job row as it will be once written
-    event: JobRow | None = None  # the event as the SSE stream sends it
+    job: _Row | None = None  # the job row as it will be once written
+    event: _Row | None = None  # the event as the SSE stream sends it
     cell: tuple[str, str | None] | None = None
 
 
@@ -153,7 +157,7 @@ class JobStore:
         self._lock = threading.RLock()  # the pending writes and the write connection
         self._read_lock = threading.Lock()
         self._pending: list[_Write] = []
-        self._jobs: dict[str, JobRow] = {}  # job rows with a pending write, as they will be
+        self._jobs: dict[str, _Row] = {}  # job rows with a pending write, as they will be
         self._cell: dict[str, str | None] = {}  # cell keys with a pending write
         self.failure: str | None = None  # why the last write failed; None once everything is written
         self.on_failure: Callable[[str], None] | None = None  # called (any thread) when writes start failing
@@ -329,7 +333,7 @@ class JobStore:
             self._read.close()
         self._db.close()
 
-    def _write_job(self, row: JobRow) -> None:
+    def _write_job(self, row: _Row) -> None:
         params = tuple(
             _dumps(row[c]) if c in ("request", "result", "sim") and row[c] is not None else row[c] for c in _JOB_COLUMNS
         )
@@ -341,7 +345,7 @@ class JobStore:
         with self._lock:
             if self.get(request.id) is not None:
                 raise ValueError(f"a job with id {request.id!r} already exists")
-            row: JobRow = {
+            row: _Row = {
                 "seq": self._next_job_seq,
                 "id": request.id,
                 "request": json_safe(asdict(request)),
@@ -357,7 +361,7 @@ class JobStore:
             self._next_job_seq += 1
             self._write_job(row)
 
-    def _row(self, job_id: str) -> JobRow | None:
+    def _row(self, job_id: str) -> _Row | None:
         """The job row with its submission `seq` (pending state first)."""
         with self._lock:
             if job_id in self._jobs:
@@ -430,13 +434,13 @@ class JobStore:
             result=json_safe(result.to_dict()),
         )
 
-    def _query_jobs(self, query: str, params: tuple[Any, ...] = ()) -> list[JobRow]:
+    def _query_jobs(self, query: str, params: tuple[Any, ...] = ()) -> list[_Row]:
         with self._read_lock:
             return [_job_row(r) for r in self._read.execute(query, params).fetchall()]
 
     def _merged(
-        self, query: str, params: tuple[Any, ...], keep: Callable[[JobRow], bool], limit: int | None = None
-    ) -> list[JobRow]:
+        self, query: str, params: tuple[Any, ...], keep: Callable[[_Row], bool], limit: int | None = None
+    ) -> list[_Row]:
         """The file's rows for `query` overlaid with the pending ones (those replace or join them),
         in submission order. With `limit`, `query` ends in LIMIT ?, which is given `limit` plus the
         number of pending rows: a pending row may replace a file row that no longer matches.
@@ -453,21 +457,21 @@ class JobStore:
         by_id.update({k: v for k, v in pending.items() if keep(v)})
         return sorted(by_id.values(), key=lambda r: r["seq"])
 
-    def get(self, job_id: str) -> JobRow | None:
+    def get(self, job_id: str) -> Job | None:
         row = self._row(job_id)
         return None if row is None else _public(row)
 
-    def recent(self, limit: int = 200) -> list[JobRow]:
+    def recent(self, limit: int = 200) -> list[Job]:
         if limit <= 0:
             return []
         rows = self._merged("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,), lambda r: True)
         return [_public(r) for r in rows[-limit:]]
 
-    def with_status(self, status: str) -> list[JobRow]:
+    def with_status(self, status: str) -> list[Job]:
         query = "SELECT * FROM jobs WHERE status=? ORDER BY seq"
         return [_public(r) for r in self._merged(query, (status,), lambda r: r["status"] == status)]
 
-    def next_queued(self) -> JobRow | None:
+    def next_queued(self) -> Job | None:
         queued = self.with_status("queued")
         return queued[0] if queued else None
 
@@ -511,17 +515,17 @@ class JobStore:
             )
             return seq
 
-    def events(self, job_id: str, after_seq: int = 0, limit: int | None = None) -> list[JobRow]:
+    def events(self, job_id: str, after_seq: int = 0, limit: int | None = None) -> list[Event]:
         """The job's events after `after_seq`, oldest first; at most `limit` of them (None: all)."""
         rows = self.events_after(after_seq, job_id, limit=-1 if limit is None else limit)  # -1: no limit
-        return [{k: v for k, v in row.items() if k != "job_id"} for row in rows]
+        return [{"seq": e["seq"], "at": e["at"], "kind": e["kind"], "data": e["data"]} for e in rows]
 
-    def events_after(self, after_seq: int, job_id: str | None = None, limit: int = 1000) -> list[JobRow]:
+    def events_after(self, after_seq: int, job_id: str | None = None, limit: int = 1000) -> list[Event]:
         """Stored events after `after_seq` (one job's when `job_id` is given), oldest first, in the
         shape the SSE stream sends: {seq, at, kind, job_id, data}."""
         with self._lock:
-            pending = [
-                dict(w.event)
+            pending: list[Event] = [
+                _event(w.event)
                 for w in self._pending
                 if w.event is not None
                 and w.event["seq"] > after_seq
@@ -532,7 +536,7 @@ class JobStore:
         if job_id is not None:
             query, params = "SELECT * FROM events WHERE job_id=? AND seq>? ORDER BY seq LIMIT ?", (job_id, *params)
         with self._read_lock:
-            stored = [
+            stored: list[Event] = [
                 {
                     "seq": r["seq"],
                     "at": r["at"],
@@ -549,7 +553,7 @@ class JobStore:
     # --- the HTTP API's queries (cursor pages, Idempotency-Key) ----------------------------------
     def page(
         self, *, status: str | None = None, after_seq: int | None = None, limit: int = 200, descending: bool = False
-    ) -> list[tuple[int, JobRow]]:
+    ) -> list[tuple[int, Job]]:
         """(seq, job) pairs in submission order (newest first if `descending`), strictly past
         `after_seq` in that order, at most `limit`: what GET /jobs's cursor pages read."""
         where: list[str] = []
@@ -563,7 +567,7 @@ class JobStore:
         query = "SELECT * FROM jobs" + (" WHERE " + " AND ".join(where) if where else "")
         query += f" ORDER BY seq {'DESC' if descending else 'ASC'} LIMIT ?"
 
-        def keep(row: JobRow) -> bool:
+        def keep(row: _Row) -> bool:
             past = after_seq is None or (row["seq"] < after_seq if descending else row["seq"] > after_seq)
             return past and (status is None or row["status"] == status)
 
@@ -576,7 +580,7 @@ class JobStore:
         """Remember the Idempotency-Key a job was submitted with and its request's digest (first wins)."""
         self._enqueue(_Write(_IDEMPOTENCY_INSERT, (key, job_id, digest)))
 
-    def by_idempotency_key(self, key: str) -> tuple[JobRow, str] | None:
+    def by_idempotency_key(self, key: str) -> tuple[Job, str] | None:
         """The job submitted with `key` and its request's digest, or None."""
         with self._lock:
             pending = [w.params for w in self._pending if w.sql == _IDEMPOTENCY_INSERT and w.params[0] == key]
@@ -592,9 +596,31 @@ class JobStore:
         return None if job is None else (job, digest)
 
 
-def _public(row: JobRow) -> JobRow:
-    row.pop("seq", None)
-    return row
+def _public(row: _Row) -> Job:
+    """The row as the daemon, the API and the clients see it (without its `seq`), in the stored order."""
+    return {
+        "id": row["id"],
+        "request": row["request"],
+        "status": row["status"],
+        "created_at": row["created_at"],
+        "started_at": row["started_at"],
+        "finished_at": row["finished_at"],
+        "outcome": row["outcome"],
+        "result": row["result"],
+        "note": row["note"],
+        "sim": row["sim"],
+    }
+
+
+def _event(event: dict[str, Any]) -> Event:
+    """A pending event as the stream sends it (a copy: the pending write keeps its own)."""
+    return {
+        "seq": event["seq"],
+        "at": event["at"],
+        "kind": event["kind"],
+        "job_id": event["job_id"],
+        "data": event["data"],
+    }
 
 
 def _text(raw: bytes) -> str:
@@ -602,16 +628,21 @@ def _text(raw: bytes) -> str:
     return raw.decode("utf-8", "replace")
 
 
-def _request(text: str) -> dict[str, Any]:
-    """A stored request; one that is not a JSON object (a damaged row) says so instead of raising."""
+def _request(text: str) -> wire.JobRequest:
+    """A stored request; one that is not a JSON object (a damaged row) says so instead of raising.
+
+    Not checked field by field: a damaged row reaches the daemon, which fails that job by name."""
+    value: Any  # a JobRequest as the store wrote it (not checked on every read)
     try:
         value = json.loads(text)
     except ValueError:
         value = None
-    return value if isinstance(value, dict) else {"unreadable": text[:200]}
+    if not isinstance(value, dict):
+        value = {"unreadable": text[:200]}  # not a JobRequest: the daemon fails the job, naming why
+    return value
 
 
-def _job_row(row: sqlite3.Row) -> dict[str, Any]:
+def _job_row(row: sqlite3.Row) -> _Row:
     return {
         "seq": row["seq"],
         "id": row["id"],
