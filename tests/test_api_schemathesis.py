@@ -12,11 +12,12 @@ the links from each new job to the operations on it, and this test counts them.
 
 from __future__ import annotations
 
-import re
+import json
 import subprocess
 import sys
 import time
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import pytest
 from lab_processes import daemon
@@ -33,7 +34,7 @@ def run_schemathesis(url: str, tmp: Path, token: str | None) -> subprocess.Compl
     cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG), "run", f"{url}/openapi.json"]
     cmd += ["--checks", "all", "--phases", "examples,coverage,fuzzing,stateful"]
     cmd += ["--max-examples", str(MAX_EXAMPLES), "--seed", str(SEED), "--workers", "1"]
-    cmd += ["--generation-database", "none", "--no-color", "--report-dir", str(tmp / "report")]
+    cmd += ["--generation-database", "none", "--no-color", "--report", "har", "--report-dir", str(tmp / "report")]
     if token is not None:
         cmd += ["--header", f"Authorization: Bearer {token}"]
     # A hang of the daemon would show here; the bound on the work is --max-examples.
@@ -76,10 +77,17 @@ def test_schemathesis_all_checks_every_phase_is_green(tmp_path: Path, token: str
     assert created >= 1, f"schemathesis created no job\n{summary(out)}"
     covered = next(line for line in out.splitlines() if "API Links:" in line)
     assert int(covered.split(":")[1].split("covered")[0]) > 0, covered
-    print(f"schemathesis: {requests_sent(out)} requests, {created} jobs created, {elapsed_s:.0f} s; {covered.strip()}")
+    posts = requests_sent(tmp_path / "report", "POST", "/jobs")
+    assert posts >= created, (posts, created)
+    print(f"schemathesis: {requests_sent(tmp_path / 'report')} requests ({posts} POST /jobs), {created} jobs created, "
+          f"{elapsed_s:.0f} s; {covered.strip()}")
 
 
-def requests_sent(out: str) -> str:
-    """The run's request count as its summary states it (for the log; `?` if the format changed)."""
-    found = re.search(r"([0-9,]+) (?:requests|test cases)", summary(out))
-    return found.group(1) if found else "?"
+def requests_sent(report: Path, method: str | None = None, path: str | None = None) -> int:
+    """Requests in the run's HAR report (those of `method` on `path`, when given)."""
+    entries = [e["request"] for har in report.glob("har-*.json") for e in json.loads(har.read_text())["log"]["entries"]]
+    return sum(
+        1
+        for r in entries
+        if (method is None or r["method"] == method) and (path is None or urlsplit(r["url"]).path == path)
+    )

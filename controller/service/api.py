@@ -5,8 +5,9 @@ the `field` at fault plus all `errors` as extensions) with a specific 4xx status
 500 with no trace (the trace goes to the log). A configured token is required on every request
 but the web view's static files, as `Authorization: Bearer <token>`. Cross-site requests (a
 foreign Origin or Host) and non-JSON bodies are refused. The OpenAPI document at `/openapi.json`
-is built here from the same pydantic models that validate the requests, and it declares every
-response; unknown query parameters are refused by its parameter lists.
+declares every operation and response; its schemas are generated from the wire models
+(`service/wire.py`) that validate the requests and type the answers, narrowed to this daemon's
+lab, and unknown query parameters are refused by its parameter lists.
 """
 
 from __future__ import annotations
@@ -455,7 +456,8 @@ async def submit_job(request: web.Request) -> web.Response:
                 title="Idempotency-Key reused with a different body",
             )
         headers = {"Location": f"/jobs/{job['id']}", "Idempotent-Replayed": "true"}
-        return web.json_response({"id": job["id"], "status": job["status"]}, status=200, headers=headers)
+        replayed: wire.JobCreated = {"id": job["id"], "status": job["status"]}
+        return web.json_response(replayed, status=200, headers=headers)
     try:
         submitted = _batch_request(spec) if isinstance(spec, BatchSubmission) else JobRequest(**spec.model_dump())
         job = daemon.submit(submitted)
@@ -465,9 +467,8 @@ async def submit_job(request: web.Request) -> web.Response:
         raise ApiError(409, str(exc)) from None
     if key is not None:
         daemon.store.set_idempotency(job["id"], key, digest)
-    return web.json_response(
-        {"id": job["id"], "status": job["status"]}, status=201, headers={"Location": f"/jobs/{job['id']}"}
-    )
+    created: wire.JobCreated = {"id": job["id"], "status": job["status"]}
+    return web.json_response(created, status=201, headers={"Location": f"/jobs/{job['id']}"})
 
 
 def _batch_request(spec: BatchSubmission) -> BatchRequest:
