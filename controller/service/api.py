@@ -819,15 +819,6 @@ ERROR_REASONS = {
     415: "the request body is not application/json",
     422: "a field, header or query parameter is invalid (the problem's `field` names it)",
 }
-SSE_EVENT = {  # one server-sent event as SSE parsers (and schemathesis) see it; `data` is JSON
-    "type": "object",
-    "required": ["event", "data"],
-    "properties": {
-        "event": {"type": "string", "description": "the kind: state, transition, scale_reading, …, closing"},
-        "id": {"type": "string", "pattern": "^[0-9]+$", "description": "the event's seq (not on state and closing)"},
-        "data": {"type": "string", "contentMediaType": "application/json"},
-    },
-}
 JOB_OPERATIONS = ("getJob", "getJobEvents", "getJobPlot", "cancelJob")
 
 
@@ -1004,7 +995,7 @@ def openapi(*, secured: bool = True, limits: LabLimits | None = None) -> dict[st
             "get": _operation(
                 "streamEvents",
                 "server-sent events: transitions, fill samples, scale readings, jobs",
-                _responses(200, SSE_EVENT, "the event stream, one event each", media="text/event-stream"),
+                _responses(200, _ref("ServerSentEvent"), "the event stream, one event each", media="text/event-stream"),
                 parameters=[*_parameters(wire.EventStreamQuery), last_event],
             )
         },

@@ -189,6 +189,15 @@ class JobEvents(TypedDict):
 
 
 @with_config(OPEN)
+class ServerSentEvent(TypedDict):
+    """One frame of GET /events as SSE parsers (and schemathesis) see it; its `data` is JSON text."""
+
+    event: Annotated[str, Field(description="the kind: state, transition, scale_reading, …, closing")]
+    id: NotRequired[Annotated[str, Field(pattern="^[0-9]+$", description="the event's seq (not on state and closing)")]]
+    data: Annotated[str, Field(json_schema_extra={"contentMediaType": "application/json"})]
+
+
+@with_config(OPEN)
 class Closing(TypedDict):
     """The event stream's last event on an orderly close (one that ends without it broke off)."""
 
@@ -462,7 +471,7 @@ def lab_requests(limits: LabLimits | None) -> dict[str, type[BaseModel]]:
 
 ANSWERS: tuple[type, ...] = (
     Job, JobSummary, JobPage, JobRequest, JobCreated, JobResult, BatchResult, VialRecord, Event, JobEvents,
-    AbortAccepted, State, RefillResult, Metrics, Problem, OpenAPI,
+    AbortAccepted, State, RefillResult, Metrics, Problem, OpenAPI, ServerSentEvent,
 )  # fmt: skip
 
 
