@@ -108,7 +108,7 @@ class ApiError(Exception):
         status: int,
         message: str,
         field: str | None = None,
-        errors: list[dict] | None = None,
+        errors: list[wire.ProblemError] | None = None,
         *,
         slug: str | None = None,
         title: str | None = None,
@@ -118,7 +118,7 @@ class ApiError(Exception):
         self.status = status
         self.message = message
         self.field = field
-        self.errors = errors or [{"field": field, "message": message}]
+        self.errors: list[wire.ProblemError] = errors or [{"field": field, "message": message}]
         self.slug = slug
         self.title = title
         self.headers = headers
@@ -128,14 +128,14 @@ def problem(
     status: int,
     detail: str,
     field: str | None = None,
-    errors: list[dict] | None = None,
+    errors: list[wire.ProblemError] | None = None,
     *,
     slug: str | None = None,
     title: str | None = None,
     instance: str | None = None,
-) -> dict[str, Any]:
+) -> wire.Problem:
     """The problem-details object (RFC 9457) with this API's extensions `field` and `errors`."""
-    body: dict[str, Any] = {
+    body: wire.Problem = {
         "type": PROBLEM_BASE + (slug or PROBLEM_SLUGS.get(status, "error")),
         "title": title or PROBLEM_TITLES.get(status, "Error"),
         "status": status,
@@ -152,7 +152,7 @@ def error_response(
     status: int,
     message: str,
     field: str | None = None,
-    errors: list[dict] | None = None,
+    errors: list[wire.ProblemError] | None = None,
     headers: dict[str, str] | None = None,
     *,
     slug: str | None = None,
@@ -386,7 +386,9 @@ def validated(model: type[M], body: dict[str, Any]) -> M:
     try:
         return model.model_validate(body)
     except ValidationError as exc:
-        errors = [{"field": ".".join(str(p) for p in e["loc"]) or None, "message": e["msg"]} for e in exc.errors()]
+        errors: list[wire.ProblemError] = [
+            {"field": ".".join(str(p) for p in e["loc"]) or None, "message": e["msg"]} for e in exc.errors()
+        ]
         first = errors[0]
         raise ApiError(422, f"{first['field']}: {first['message']}", first["field"], errors) from None
 
