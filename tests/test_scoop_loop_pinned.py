@@ -123,9 +123,13 @@ def test_initial_parameters_are_the_configured_ones() -> None:
 
 @pytest.fixture(scope="module")
 def lab() -> LabConfig:
-    # Algorithm 2's scoop loop of one dose: no top-up rescoop after the dispense (issue 18's addition).
+    # Algorithm 2's scoop loop of one dose, judged by the paper's fill band (t_empty/t_clumps, not the
+    # shipped lab's load bands): no top-up rescoop after the dispense (issue 18's addition).
     shipped = load_lab()
-    return shipped.model_copy(update={"throughput": shipped.throughput.model_copy(update={"max_topups": 0})})
+    return shipped.model_copy(update={
+        "throughput": shipped.throughput.model_copy(update={"max_topups": 0}),
+        "scoop": shipped.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"}),
+    })  # fmt: skip
 
 
 @pytest.fixture(scope="module")
