@@ -42,6 +42,7 @@ STALE_TARGETS: frozenset[str] = frozenset(
         "audio-curve",
         "audio-pour",
         "audio-settle",
+        "scoopmodel-eval",
         "scoopmodel-curve",
         "scoopmodel-held-out",
         "scoopmodel-jobs",
