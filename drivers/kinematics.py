@@ -86,7 +86,8 @@ def tool_transform(
 def rotation_from_rpy(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
     """The TCP rotation matrix of a `ToolPose` orientation (module docstring convention)."""
     r, p, y = math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg)
-    return _rot_z(y) @ _rot_y(p) @ _rot_x(r) @ R_DOWN
+    out: np.ndarray = _rot_z(y) @ _rot_y(p) @ _rot_x(r) @ R_DOWN
+    return out
 
 
 def rpy_from_rotation(rot: np.ndarray) -> tuple[float, float, float]:
@@ -119,14 +120,17 @@ def rotation_error(rot_target: np.ndarray, rot: np.ndarray) -> np.ndarray:
     angle = math.acos(cos)
     v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
     if angle < 1e-9:
-        return 0.5 * v
+        small: np.ndarray = 0.5 * v
+        return small
     if angle > math.pi - 1e-6:  # near 180°: axis from the symmetric part
         axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
         k = int(np.argmax(axis))
         signs = np.sign(r[k] + r[:, k])
         signs[k] = 1.0
-        return angle * axis * signs
-    return angle / (2.0 * math.sin(angle)) * v
+        about_axis: np.ndarray = angle * axis * signs
+        return about_axis
+    scaled: np.ndarray = angle / (2.0 * math.sin(angle)) * v
+    return scaled
 
 
 @dataclass(frozen=True)
@@ -202,7 +206,8 @@ class Fr3Kinematics:
 
     def flange(self, q: Sequence[float]) -> np.ndarray:
         """Flange transform (4×4, base frame): what libfranka calls O_T_F."""
-        return self.forward(q) @ np.linalg.inv(self.tcp)
+        out: np.ndarray = self.forward(q) @ np.linalg.inv(self.tcp)
+        return out
 
     def pose(self, q: Sequence[float]) -> ToolPose:
         """TCP `ToolPose` at joint positions `q`."""

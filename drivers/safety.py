@@ -58,7 +58,8 @@ def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
         return np.eye(3)
     k = rotvec / angle
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+    out: np.ndarray = np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+    return out
 
 
 def _segment(start: np.ndarray, end: np.ndarray, max_step_m: float, max_step_rad: float) -> list[np.ndarray]:

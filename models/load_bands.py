@@ -14,6 +14,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -58,7 +59,7 @@ class PowderCurves:
 class LoadBands:
     """The table: loads × targets × profiles per powder, and the band rule over it."""
 
-    def __init__(self, data: dict, source: str) -> None:
+    def __init__(self, data: dict[str, Any], source: str) -> None:
         try:
             self.model_sha256 = str(data["model_sha256"])
             self.targets_mg = np.asarray(data["targets_mg"], dtype=float)

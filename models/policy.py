@@ -160,7 +160,8 @@ class FlipPolicy:
         except ValueError as exc:
             raise PolicyError(str(exc)) from None
         if not self.recurrent:
-            return self.session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
+            out: np.ndarray = self.session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
+            return out
         h, c = np.zeros_like(self._h), np.zeros_like(self._c)
         rows = []
         for row in inputs:

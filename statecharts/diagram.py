@@ -141,7 +141,9 @@ def render(
         return mermaid(chart, active=active, path=path).encode()
     digraph = graphviz_graph(chart, active=active, path=path)
     if fmt == "dot":
-        return digraph.source.encode()
+        out: bytes = digraph.source.encode()
+        return out
     if fmt in ("svg", "png"):
-        return digraph.pipe(format=fmt)
+        out = digraph.pipe(format=fmt)
+        return out
     raise ValueError(f"unknown diagram format {fmt!r}; choose from {', '.join(FORMATS)}")

@@ -20,7 +20,7 @@ DEFAULT_DATA = Path("runs/audio/dataset.npz")
 DEFAULT_HELDOUT = Path("runs/audio/heldout.npz")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     audio = subparsers.add_parser("audio", help="audio (contact microphone) estimate of poured mass")
     sub = audio.add_subparsers(dest="audio_command", metavar="AUDIO_COMMAND", required=True)
 

@@ -24,7 +24,7 @@ DEFAULT_SIM_FRAMES = 30
 DEFAULT_MATERIAL = "SiO2"
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     record = subparsers.add_parser(
         "record-frames",
         help="write colour frames (simulated camera or PNGs) into a RealSense .db3 recording",

@@ -37,13 +37,13 @@ if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command impo
 FINISHED = ("done", "failed", "aborted", "cancelled", "interrupted")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _register_daemon(subparsers)
     _register_clients(subparsers)
 
 
 # --- the daemon --------------------------------------------------------------------------------
-def _register_daemon(subparsers: argparse._SubParsersAction) -> None:
+def _register_daemon(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = subparsers.add_parser(
         "daemon",
         help="run the controller and its HTTP API (simulated lab by default)",
@@ -126,7 +126,7 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     use(p, json_parent(help="print the daemon's JSON answer"))
 
 
-def _register_clients(subparsers: argparse._SubParsersAction) -> None:
+def _register_clients(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from powderbot.controller.modes import Mode
 
     p = subparsers.add_parser("submit", help="queue a weighing job (or a batch, --vials) on a running daemon")

@@ -6,13 +6,16 @@ import argparse
 import inspect
 import json
 from dataclasses import asdict, is_dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from powderbot.controller.cli.common import json_parent, lab_parent, use
 from powderbot.controller.cli.exit_codes import EXIT_FAILED, EXIT_OK
 
+if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
+    from powderbot.controller.lab.config import LabConfig
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = subparsers.add_parser(
         "doctor",
         help="check every configured device (no motion)",
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_OK if all(e["ok"] for e in report.values()) else EXIT_FAILED  # as the exit-code table says
 
 
-async def _check(lab) -> dict[str, dict[str, Any]]:  # noqa: ANN001
+async def _check(lab: LabConfig) -> dict[str, dict[str, Any]]:
     from powderbot.controller.lab.devices import build_devices
     from powderbot.drivers.clock import ScaledClock
     from powderbot.drivers.lab.materials import builtin_library

@@ -9,8 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
 from powderbot.controller.cli.common import from_schema, integer, lab_parent, materials_parent, number, seed_parent, use
 from powderbot.drivers.errors import ConfigError
@@ -21,10 +22,12 @@ if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command impo
 
 
 EXPERIMENTS = ("grid-search", "fill-calibration", "lighting", "end-to-end", "session", "robustness", "all")
+P = ParamSpec("P")
+R = TypeVar("R")
 ROBUSTNESS_ONLY = ("json", "worlds", "fills")  # options no other experiment reads
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from powderbot.controller.research.experiments import default_workers
 
     cal = subparsers.add_parser("calibrate", help="calibrate the fill thresholds (Section 3.3)")
@@ -160,7 +163,7 @@ def _run_calibrate_fill(args: argparse.Namespace) -> int:
     return 0
 
 
-def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argparse.Namespace) -> list[dict]:
+def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argparse.Namespace) -> list[dict[str, Any]]:
     """The same trials on the robot: the operator puts each powder's container in its holder."""
     import asyncio
 
@@ -169,11 +172,11 @@ def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argp
     from powderbot.controller.research.experiments.trials import DeviceScoopSource
     from powderbot.drivers.clock import real_clock
 
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
     for material in materials:
         input(f"Put the {material.name} container in its holder and the spatula in its holder; press Enter ")
 
-        async def one(material: Material = material) -> list[dict]:
+        async def one(material: Material = material) -> list[dict[str, Any]]:
             devices = build_devices(lab, material, real_clock())
             source = DeviceScoopSource(lab, devices)
             try:
@@ -240,7 +243,8 @@ def _run_experiment(args: argparse.Namespace) -> int:
     wall: dict[str, float] = {}
     started = time.perf_counter()
 
-    def timed(name: str, fn, *a, **kw):  # noqa: ANN001, ANN202 - a thin stopwatch
+    def timed(name: str, fn: Callable[P, R], *a: P.args, **kw: P.kwargs) -> R:
+        """A thin stopwatch: run `fn` and note its wall time under `name`."""
         t0 = time.perf_counter()
         out = fn(*a, **kw)
         wall[name] = time.perf_counter() - t0

@@ -22,7 +22,7 @@ _MASK_BGR = (0, 220, 255)  # pixels within τ of C_ref
 _COMPONENT_BGR = (255, 0, 255)  # the largest component, A_powder
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
         "fill",
         help="estimate the spatula's fill (P_fill, Algorithm 1) on a saved camera frame",

@@ -61,7 +61,7 @@ def seed_option(text: str | None) -> int | None:
         raise ConfigError(f"--held-out-seed: {exc}") from None
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     policy = subparsers.add_parser("policy", help="train, export and evaluate the FLIP dispensing policy")
     sub = policy.add_subparsers(dest="policy_command", metavar="POLICY_COMMAND", required=True)
 

@@ -31,7 +31,7 @@ _SUFFIX_FORMAT: dict[str, Format] = {
 }
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = subparsers.add_parser(
         "replay",
         help="re-run the controller against a recorded session (checks every command)",

@@ -12,15 +12,20 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from powderbot.controller.cli.arg_types import seed_int
 from powderbot.controller.cli.common import integer, json_parent, lab_parent, materials_parent, number, seed_parent, use
+
+if TYPE_CHECKING:  # heavy imports happen inside the run functions
+    from powderbot.drivers.lab.materials import Material
+    from powderbot.models.scoopmodel.planner import ActionRanges
 
 DEFAULT_DATA = Path("out/scoopmodel/data.npz")
 DEFAULT_MODEL = Path("out/scoopmodel/scoopmodel.onnx")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sm = subparsers.add_parser("scoopmodel", help="the height-map scoop model: data, train, eval (docs/scoopmodel.md)")
     sub = sm.add_subparsers(dest="scoopmodel_command", metavar="SCOOPMODEL_COMMAND", required=True)
 
@@ -72,7 +77,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     use(p, json_parent(help='print the result as JSON'))
 
 
-def _setup(args: argparse.Namespace):  # noqa: ANN202
+def _setup(args: argparse.Namespace) -> tuple[ActionRanges, dict[str, Material]]:
     from powderbot.controller.lab.config import load_lab
     from powderbot.controller.research.experiments.grid import SWEEPS
     from powderbot.drivers.lab.materials import library_with

@@ -22,7 +22,7 @@ from powderbot.drivers.errors import ConfigError
 DEFAULT_PORT = 50052
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = subparsers.add_parser(
         "sila",
         help="serve the daemon as a SiLA 2 server (PowderDosing feature)",

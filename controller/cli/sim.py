@@ -20,7 +20,7 @@ from powderbot.controller.research.experiments.dem.cli import register_dem_comma
 from powderbot.drivers.errors import ConfigError
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sim = subparsers.add_parser("sim", help="explore a powder in the simulated lab")
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
     register_dem_commands(sim_sub)  # `sim dem calibrate|sweep`: the offline particle simulation
@@ -89,7 +89,7 @@ def _run_scoop(args: argparse.Namespace) -> int:
     import numpy as np
 
     from powderbot.controller.lab.config import load_lab
-    from powderbot.controller.research.experiments.rig import SimScoopRig
+    from powderbot.controller.research.experiments.rig import ScoopTrial, SimScoopRig
     from powderbot.drivers.clock import run_fast
     from powderbot.drivers.lab.materials import library_with
 
@@ -99,7 +99,7 @@ def _run_scoop(args: argparse.Namespace) -> int:
     material = library_with(args.materials).get(args.material)
     rig = SimScoopRig(lab, material, args.seed, lux=args.lux)
 
-    async def run() -> list:
+    async def run() -> list[ScoopTrial]:
         return [await rig.scoop(args.pitch_deg, args.depth_mm, args.length_mm) for _ in range(args.trials)]
 
     trials = run_fast(run())

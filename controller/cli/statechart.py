@@ -12,7 +12,7 @@ from powderbot.statecharts.diagram import FORMATS, Format, render
 _TEXT_FORMATS = {"mermaid", "dot", "svg"}
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
         "statechart",
         help="draw the weighing statechart (mermaid, dot, svg, png)",

@@ -23,13 +23,17 @@ from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
     from powderbot.controller.events import Event, EventBus
+    from powderbot.controller.lab.config import LabConfig
     from powderbot.controller.results import JobRequest, JobResult
+    from powderbot.controller.scoop_planner import ScoopPlanner
     from powderbot.controller.service.store import JobStore
+    from powderbot.drivers.devices import Devices
+    from powderbot.drivers.lab.materials import Material
 
 
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from powderbot.controller.modes import Mode
     from powderbot.drivers.replay.frames import FRAME_FORMATS
 
@@ -162,8 +166,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _weigh(
-    lab, material, requests: list[JobRequest], store: JobStore, args: argparse.Namespace
-) -> list[JobResult]:  # noqa: ANN001
+    lab: LabConfig, material: Material, requests: list[JobRequest], store: JobStore, args: argparse.Namespace
+) -> list[JobResult]:
     """Run the job (or the batch, one request per vial); results in vial order, those reached."""
     import asyncio
 
@@ -215,7 +219,7 @@ async def _weigh(
     return results
 
 
-def _planner_choice(lab, args: argparse.Namespace, request: JobRequest | None = None) -> str:  # noqa: ANN001
+def _planner_choice(lab: LabConfig, args: argparse.Namespace, request: JobRequest | None = None) -> str:
     """The flag, else the lab's planner; a lab's `cem` leaves fixed modes and recordings to Algorithm 2
     (a fixed stroke plans nothing, and a session does not record the planner's height maps yet)."""
     if args.scoop_planner:
@@ -228,7 +232,7 @@ def _planner_choice(lab, args: argparse.Namespace, request: JobRequest | None = 
     return str(lab.scoop.planner)
 
 
-def _check_planner(lab, request: JobRequest, args: argparse.Namespace) -> None:  # noqa: ANN001
+def _check_planner(lab: LabConfig, request: JobRequest, args: argparse.Namespace) -> None:
     """Refuse what the planner cannot do before anything is built or recorded."""
     from powderbot.controller.modes import Mode
 
@@ -240,7 +244,9 @@ def _check_planner(lab, request: JobRequest, args: argparse.Namespace) -> None: 
         raise ConfigError("--record does not record the planner's height maps yet: leave out --scoop-planner cem")
 
 
-def _scoop_planner(lab, material, devices, request: JobRequest, args: argparse.Namespace):  # noqa: ANN001, ANN202
+def _scoop_planner(
+    lab: LabConfig, material: Material, devices: Devices, request: JobRequest, args: argparse.Namespace
+) -> ScoopPlanner | None:
     """Issue 16's planner when `--scoop-planner cem` (or `[scoop] planner = "cem"`); the simulated
     bed becomes a carved height field for it (and for `--sim-bed`)."""
     from powderbot.controller.lab.surface import carve_sim_bed

@@ -87,4 +87,5 @@ def _open_log_file(file: Path) -> logging.FileHandler:
 
 
 def get_logger(name: str) -> structlog.stdlib.BoundLogger:
-    return structlog.get_logger(name)
+    out: structlog.stdlib.BoundLogger = structlog.get_logger(name)
+    return out

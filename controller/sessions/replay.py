@@ -17,9 +17,9 @@ from typing import Any, Literal, TypeVar
 from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
-from powderbot.controller.policies import SCRIPTED, ScriptedPolicy, load_policy
+from powderbot.controller.policies import SCRIPTED, ScriptedPolicy, load_policy, policy_file
 from powderbot.controller.results import JobRequest, JobResult
-from powderbot.controller.sessions.record import policy_file, sha256_of
+from powderbot.controller.sessions.record import sha256_of
 from powderbot.drivers.clock import FastForwardLoop, LoopClock, run_fast
 from powderbot.drivers.lab.materials import Material, MaterialLibrary, builtin_library
 from powderbot.drivers.replay import codec

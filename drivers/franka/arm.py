@@ -154,10 +154,12 @@ class FrankaArm:
     # -- state ---------------------------------------------------------------------------------
 
     def _tcp_from_ee(self, o_t_ee: np.ndarray) -> np.ndarray:
-        return o_t_ee @ self._ee_to_tcp
+        out: np.ndarray = o_t_ee @ self._ee_to_tcp
+        return out
 
     def _ee_from_tcp(self, o_t_tcp: np.ndarray) -> np.ndarray:
-        return o_t_tcp @ np.linalg.inv(self._ee_to_tcp)
+        out: np.ndarray = o_t_tcp @ np.linalg.inv(self._ee_to_tcp)
+        return out
 
     async def state(self) -> ArmState:
         robot = self._robot_or_raise()

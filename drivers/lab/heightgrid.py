@@ -42,7 +42,8 @@ class ContainerGrid:
         """True for cells whose whole square lies within the inner radius less `margin_mm`."""
         x, y = self.centres_mm()
         corner = self.cell_mm * np.sqrt(0.5)
-        return np.hypot(x, y) + corner <= self.inner_radius_mm - margin_mm
+        out: np.ndarray = np.hypot(x, y) + corner <= self.inner_radius_mm - margin_mm
+        return out
 
     def index_of(self, x_mm: np.ndarray | float, y_mm: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Fractional (iy, ix) indices of container-frame points (cell centres at integers)."""
@@ -125,9 +126,10 @@ def bilinear(field: np.ndarray, grid: ContainerGrid, x_mm: np.ndarray | float, y
     y0 = np.clip(np.floor(iy).astype(int), 0, n - 2)
     x0 = np.clip(np.floor(ix).astype(int), 0, n - 2)
     fy, fx = iy - y0, ix - x0
-    return (
+    out: np.ndarray = (
         field[y0, x0] * (1 - fy) * (1 - fx)
         + field[y0, x0 + 1] * (1 - fy) * fx
         + field[y0 + 1, x0] * fy * (1 - fx)
         + field[y0 + 1, x0 + 1] * fy * fx
     )
+    return out

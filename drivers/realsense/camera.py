@@ -147,7 +147,8 @@ class RealSenseCamera:
         """The next frame; `DeviceTimeout` if none comes in `timeout_s`, `EndOfRecording` at the end."""
         if self._pipeline is None:
             raise DeviceNotConnected(self.device_label, "frame() before connect()")
-        return await self._run(self._next_frame, timeout_s)
+        out: Frame = await self._run(self._next_frame, timeout_s)
+        return out
 
     def info(self) -> dict[str, str]:
         """What `powderbot doctor` shows: device name, serial and firmware, or the recording's file."""

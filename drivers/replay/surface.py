@@ -34,7 +34,8 @@ class _Calls:
 
 class ArmCalls(_Calls):
     async def state(self) -> ArmState:
-        return await self._call("state", {})
+        out: ArmState = await self._call("state", {})
+        return out
 
     async def move_path(
         self,
@@ -42,12 +43,14 @@ class ArmCalls(_Calls):
         dynamics: DynamicsFactor,
         stiffness: tuple[float, ...] | None = None,
     ) -> ArmState:
-        return await self._call(
+        out: ArmState = await self._call(
             "move_path", {"waypoints": list(waypoints), "dynamics": dynamics, "stiffness": stiffness}
         )
+        return out
 
     async def shake(self, amplitude_m: float, dynamics: DynamicsFactor, cycles: int = 1) -> ArmState:
-        return await self._call("shake", {"amplitude_m": amplitude_m, "dynamics": dynamics, "cycles": cycles})
+        out: ArmState = await self._call("shake", {"amplitude_m": amplitude_m, "dynamics": dynamics, "cycles": cycles})
+        return out
 
     async def stop(self) -> None:
         await self._call("stop", {})
@@ -58,44 +61,54 @@ class ArmCalls(_Calls):
 
 class GripperCalls(_Calls):
     async def activate(self) -> GripperStatus:
-        return await self._call("activate", {})
+        out: GripperStatus = await self._call("activate", {})
+        return out
 
     async def open(self, speed: int = 255, force: int = 128) -> GripperStatus:
-        return await self._call("open", {"speed": speed, "force": force})
+        out: GripperStatus = await self._call("open", {"speed": speed, "force": force})
+        return out
 
     async def grip(self, speed: int = 255, force: int = 128) -> GripperStatus:
-        return await self._call("grip", {"speed": speed, "force": force})
+        out: GripperStatus = await self._call("grip", {"speed": speed, "force": force})
+        return out
 
     async def status(self) -> GripperStatus:
-        return await self._call("status", {})
+        out: GripperStatus = await self._call("status", {})
+        return out
 
 
 class ScaleCalls(_Calls):
     readability_mg: float
 
     async def read(self) -> ScaleReading:
-        return await self._call("read", {})
+        out: ScaleReading = await self._call("read", {})
+        return out
 
     async def read_stable(self, timeout_s: float = 10.0) -> ScaleReading:
-        return await self._call("read_stable", {"timeout_s": timeout_s})
+        out: ScaleReading = await self._call("read_stable", {"timeout_s": timeout_s})
+        return out
 
     async def tare(self, timeout_s: float = 10.0) -> ScaleReading:
-        return await self._call("tare", {"timeout_s": timeout_s})
+        out: ScaleReading = await self._call("tare", {"timeout_s": timeout_s})
+        return out
 
     async def zero(self, timeout_s: float = 10.0) -> ScaleReading:
-        return await self._call("zero", {"timeout_s": timeout_s})
+        out: ScaleReading = await self._call("zero", {"timeout_s": timeout_s})
+        return out
 
 
 class CameraCalls(_Calls):
     async def frame(self, timeout_s: float = 1.0) -> Frame:
-        return await self._call("frame", {"timeout_s": timeout_s})
+        out: Frame = await self._call("frame", {"timeout_s": timeout_s})
+        return out
 
 
 class MicrophoneCalls(_Calls):
     sample_rate_hz: int
 
     async def read(self, duration_s: float, timeout_s: float = 1.0) -> AudioBlock:
-        return await self._call("read", {"duration_s": duration_s, "timeout_s": timeout_s})
+        out: AudioBlock = await self._call("read", {"duration_s": duration_s, "timeout_s": timeout_s})
+        return out
 
     async def flush(self) -> None:
         await self._call("flush", {})

@@ -252,7 +252,10 @@ class RobotiqEmulator:
         return None if unit == 0 else bytes([unit]) + data
 
     def _execute(self, function: int, body: bytes) -> bytes:
-        word = lambda i: int.from_bytes(body[i : i + 2], "big")  # noqa: E731 - local field reader
+        def word(i: int) -> int:
+            """The big-endian 16-bit field at byte `i` of the request body."""
+            return int.from_bytes(body[i : i + 2], "big")
+
         if function in (0x03, 0x04):
             address, count = word(0), word(2)
             values = self._read(address, count)

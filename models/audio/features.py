@@ -47,17 +47,20 @@ def log_spectrogram(samples: np.ndarray, n_bands: int = N_BANDS) -> np.ndarray:
     """dB power of each complete frame and band: shape (n_frames, n_bands), time first."""
     n_frames = len(samples) // FRAME_SAMPLES
     frames = np.asarray(samples[: n_frames * FRAME_SAMPLES], dtype=np.float64).reshape(n_frames, FRAME_SAMPLES)
-    return 10.0 * np.log10(frame_power(frames, n_bands) + FLOOR_POWER)
+    out: np.ndarray = 10.0 * np.log10(frame_power(frames, n_bands) + FLOOR_POWER)
+    return out
 
 
 def network_input(spectrogram_db: np.ndarray) -> np.ndarray:
     """The models' input scaling of a dB spectrogram (float32)."""
-    return ((spectrogram_db + DB_OFFSET) / DB_SCALE).astype(np.float32)
+    out: np.ndarray = ((spectrogram_db + DB_OFFSET) / DB_SCALE).astype(np.float32)
+    return out
 
 
 def linear_power(network_x: np.ndarray) -> np.ndarray:
     """Back from network input to linear band power (for the summed-energy baseline)."""
-    return np.power(10.0, (network_x * DB_SCALE - DB_OFFSET) / 10.0)
+    out: np.ndarray = np.power(10.0, (network_x * DB_SCALE - DB_OFFSET) / 10.0)
+    return out
 
 
 class StreamingSpectrogram:

@@ -111,7 +111,8 @@ class RidgeEstimator:
     def features(x: np.ndarray, summed: bool) -> np.ndarray:
         """(N, T, B) → flattened log spectrogram, or band energy summed over time (floor-relative)."""
         if summed:
-            return F.linear_power(x).sum(axis=1) * 1e6
+            out: np.ndarray = F.linear_power(x).sum(axis=1) * 1e6
+            return out
         return x.reshape(len(x), -1)
 
     @classmethod
@@ -127,7 +128,8 @@ class RidgeEstimator:
         return cls(w, float(y.mean()), mean, summed)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        return (self.features(x, self.summed) - self.mean) @ self.weights + self.bias
+        out: np.ndarray = (self.features(x, self.summed) - self.mean) @ self.weights + self.bias
+        return out
 
     def series(self, clip: np.ndarray) -> np.ndarray:
         """The estimate on the clip so far, the rest padded with the clip's quietest frame."""

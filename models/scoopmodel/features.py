@@ -63,7 +63,8 @@ def local_height_maps(height_mm: np.ndarray, valid: np.ndarray, grid: ContainerG
     h = bilinear(filled, grid, px, py)
     wall = np.hypot(px, py) > grid.inner_radius_mm
     h = np.where(wall, grid.depth_mm, h)
-    return (h - a[:, 2, None, None]).astype(np.float32)
+    out: np.ndarray = (h - a[:, 2, None, None]).astype(np.float32)
+    return out
 
 
 def action_features(actions: np.ndarray, material: Material) -> np.ndarray:

@@ -54,7 +54,7 @@ class ScoopConstraints:
         a = np.atleast_2d(actions)
         x, y, z, depth, length = a[:, 0], a[:, 1], a[:, 2], a[:, 4], a[:, 5]
         limit = self.grid.inner_radius_mm - self.blade_half_length_mm
-        ok = (np.hypot(x, y) <= limit) & (np.hypot(x + length, y) <= limit)
+        ok: np.ndarray = (np.hypot(x, y) <= limit) & (np.hypot(x + length, y) <= limit)
         ok &= z - depth >= self.floor_clearance_mm
         ok &= z <= self.grid.depth_mm
         t = np.linspace(0.0, 1.0, 11)[None, :]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ def mean_abs_error(
     return float(np.mean(errors))
 
 
-def measure(model: Path, episodes: int = 20, seed: int = 0, materials: list[Material] | None = None) -> dict:
+def measure(model: Path, episodes: int = 20, seed: int = 0, materials: list[Material] | None = None) -> dict[str, Any]:
     """The table as a JSON-ready dict (see `models/load_bands.py` for its use)."""
     from tqdm import tqdm
 
@@ -96,7 +97,7 @@ def measure(model: Path, episodes: int = 20, seed: int = 0, materials: list[Mate
     }
 
 
-def write(table: dict, out: Path) -> LoadBands:
+def write(table: dict[str, Any], out: Path) -> LoadBands:
     out.write_text(json.dumps(table, indent=1) + "\n")
     return LoadBands(table, str(out))
 

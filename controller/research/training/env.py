@@ -58,7 +58,9 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.episode: DispenseEpisode | None = None
         self._prev_obs: np.ndarray | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self.episode = domain.new_episode(
             self.np_random,
@@ -75,7 +77,7 @@ class FlipDispenseEnv(gym.Env[np.ndarray, np.ndarray]):
         self._prev_obs = obs
         return (fa.memory_input(obs, None, None) if self.memory else obs), self._info()
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         assert self.episode is not None, "call reset() first"
         result = self.episode.step(float(action[0]), float(action[1]))
         obs = result.observation

@@ -14,11 +14,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from powderbot.models import flip_actions as fa
+
+if TYPE_CHECKING:  # torch, onnx and stable-baselines3 are the optional `train` extra
+    import onnx
+    import torch
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3 import SAC
 
 OPSET = 17
 MODEL_VERSION = "flip-random-1"
@@ -60,7 +66,7 @@ def reference_observations() -> np.ndarray:
     return np.stack([fa.observation(*s) for s in states]).astype(np.float32)
 
 
-def _actor_module(model_zip: Path):
+def _actor_module(model_zip: Path) -> tuple[torch.nn.Module, SAC]:
     import torch
     from stable_baselines3 import SAC
 
@@ -79,7 +85,7 @@ def _actor_module(model_zip: Path):
     return DeterministicActor().eval(), sac
 
 
-def _lstm_actor_module(model_zip: Path):
+def _lstm_actor_module(model_zip: Path) -> tuple[torch.nn.Module, RecurrentPPO]:
     import torch
     from sb3_contrib import RecurrentPPO
 
@@ -94,7 +100,9 @@ def _lstm_actor_module(model_zip: Path):
             self.mlp = policy.mlp_extractor.policy_net
             self.action_net = policy.action_net
 
-        def forward(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+        def forward(
+            self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor
+        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             features = self.features(obs)
             out, (h_out, c_out) = self.lstm(features.unsqueeze(0), (h, c))
             action = torch.clamp(self.action_net(self.mlp(out.squeeze(0))), -1.0, 1.0)
@@ -108,10 +116,10 @@ def _export_lstm(run_dir: Path, out: Path) -> None:
     import torch
 
     module, ppo = _lstm_actor_module(run_dir / "model.zip")
-    if int(ppo.observation_space.shape[0]) != fa.OBS_DIM:
-        shape = ppo.observation_space.shape
+    shape = ppo.observation_space.shape
+    if shape is None or int(shape[0]) != fa.OBS_DIM:
         raise RuntimeError(f"{run_dir}: LSTM actor input has shape {shape}, expected ({fa.OBS_DIM},)")
-    hidden = int(ppo.policy.lstm_actor.hidden_size)
+    hidden = int(cast(torch.nn.LSTM, ppo.policy.lstm_actor).hidden_size)
     refs_obs = reference_observations()
     h = torch.zeros(1, 1, hidden)
     c = torch.zeros(1, 1, hidden)
@@ -159,7 +167,7 @@ def _export_lstm(run_dir: Path, out: Path) -> None:
 def _write_metadata(
     run_dir: Path,
     out: Path,
-    proto,
+    proto: onnx.ModelProto,
     refs_obs: np.ndarray,
     refs_act: np.ndarray,
     memory: str,
@@ -197,7 +205,8 @@ def export_run(run_dir: Path, out: Path) -> None:
         _export_lstm(run_dir, out)
         return
     module, sac = _actor_module(run_dir / "model.zip")
-    input_dim = int(sac.observation_space.shape[0])
+    shape = sac.observation_space.shape
+    input_dim = 0 if shape is None else int(shape[0])  # a space without a shape fails the check below
     if input_dim not in (fa.OBS_DIM, fa.MEMORY_INPUT_DIM):
         raise RuntimeError(
             f"{run_dir}: actor input has {input_dim} values, expected {fa.OBS_DIM} or {fa.MEMORY_INPUT_DIM}"

@@ -40,7 +40,7 @@ def generalisation(
     seed: int = 0,
     materials: Sequence[Material] | None = None,
     targets: Sequence[float] = TARGETS_MG,
-) -> dict:
+) -> dict[str, Any]:
     """{model, episodes, seed, targets_mg, training_world, held_out_worlds, powders: [...], all: {...}}.
 
     Each powder's MAE in a world averages its targets (`episodes` episodes each); `gap_mg` is the
@@ -94,7 +94,7 @@ def generalisation(
     }
 
 
-def text_table(result: dict) -> str:
+def text_table(result: dict[str, Any]) -> str:
     """The same figures as aligned text, one line per powder and one for all."""
     names = [w["name"] for w in result["held_out_worlds"]]
     head = f"{'powder':10s} {'training':>9s} " + " ".join(f"{n:>15s}" for n in names) + f" {'held-out':>9s} {'gap':>7s}"

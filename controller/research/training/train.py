@@ -16,7 +16,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, SupportsFloat
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +25,9 @@ from tqdm import tqdm
 from powderbot.controller.research.training import worlds
 from powderbot.controller.research.training.env import FlipDispenseEnv
 from powderbot.models import flip_actions as fa
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.callbacks import BaseCallback
 
 
 @dataclass(frozen=True)
@@ -73,7 +76,7 @@ class _ScaledReward(gym.RewardWrapper):
 
 def _progress_callback(
     total: int, log: list[dict[str, float]], max_wall_s: float | None = None, max_cpu_s: float | None = None
-):
+) -> BaseCallback:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class ProgressAndLog(BaseCallback):

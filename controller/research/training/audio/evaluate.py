@@ -205,7 +205,7 @@ def learning_curve(
 def real_time(fitted: dict[str, Fitted], ds: AudioDataset, report: Report, seed: int) -> np.ndarray:
     """Per-frame behaviour on the test pours of over 10 mg; returns their indices for the figure."""
     _, _, te = split(ds, seed)
-    pours = te[(ds.kind[te] == "pour") & (ds.mass_mg[te] > 10.0)]
+    pours: np.ndarray = te[(ds.kind[te] == "pour") & (ds.mass_mg[te] > 10.0)]
     for name in ("lstm", "gru", "sumfc", "sumgru"):
         if name not in fitted:
             continue

@@ -89,7 +89,8 @@ class CNN(Scaled):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """A CNN sees the whole clip; its 'series' is its final estimate repeated."""
         out = self.head(self.features(self.norm(x)[:, None]))  # (B, 1)
-        return (out * self.mass_scale_mg).expand(-1, x.shape[1])
+        series: torch.Tensor = (out * self.mass_scale_mg).expand(-1, x.shape[1])
+        return series
 
 
 class Recurrent(Scaled):
@@ -105,7 +106,8 @@ class Recurrent(Scaled):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, _ = self.rnn(self.norm(x))
-        return self.head(h)[..., 0] * self.mass_scale_mg
+        out: torch.Tensor = self.head(h)[..., 0] * self.mass_scale_mg
+        return out
 
 
 class SumFC(Scaled):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -17,13 +18,17 @@ from powderbot.models.scoopmodel.runtime import ScoopModel
 LEARNING_FRACTIONS = (0.05, 0.15, 0.4, 1.0)
 
 
-def make_data(materials: Sequence[Material], per_material: int, seed: int, ranges: ActionRanges, out: Path) -> dict:
+def make_data(
+    materials: Sequence[Material], per_material: int, seed: int, ranges: ActionRanges, out: Path
+) -> dict[str, Any]:
     data = generate(materials, per_material, seed, ranges)
     data.save(out)
     return {"samples": len(data), "materials": data.names, "path": str(out), "mean_mass_mg": float(data.mass_mg.mean())}
 
 
-def train_and_export(data_path: Path, model_path: Path, materials: dict[str, Material], config: TrainConfig) -> dict:
+def train_and_export(
+    data_path: Path, model_path: Path, materials: dict[str, Material], config: TrainConfig
+) -> dict[str, Any]:
     """Train on five sixths of the data, export ONNX, report the held-out sixth against the baseline."""
     data = ScoopDataset.load(data_path)
     tr, te = ev.split(data, config.seed)
@@ -34,7 +39,9 @@ def train_and_export(data_path: Path, model_path: Path, materials: dict[str, Mat
     return report
 
 
-def learning_curve(data_path: Path, work: Path, materials: dict[str, Material], config: TrainConfig) -> list[dict]:
+def learning_curve(
+    data_path: Path, work: Path, materials: dict[str, Material], config: TrainConfig
+) -> list[dict[str, Any]]:
     """Test RMSE after training on growing shares of the training split (same test set throughout)."""
     data = ScoopDataset.load(data_path)
     tr, te = ev.split(data, config.seed)
@@ -59,9 +66,9 @@ def evaluate_all(
     seed: int,
     ranges: ActionRanges,
     figures: Path | None,
-    learning: list[dict] | None = None,
+    learning: list[dict[str, Any]] | None = None,
     trained: dict[str, Material] | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """RMSE vs baseline on the test split, then planned-scoop error per powder with CEM on the model and
     on the baseline. Goals are drawn between the 20th and 80th percentile of that powder's training scoops
     (all training scoops for a held-out powder). `trained`: the data's powders, for the RMSE part, when

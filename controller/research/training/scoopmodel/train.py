@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from powderbot.controller.research.training.scoopmodel.data import ScoopDataset
+
+if TYPE_CHECKING:  # torch is the optional `train` extra
+    from powderbot.controller.research.training.scoopmodel.net import ScoopNet
 
 H_WEIGHT = 1.0  # the H′ loss is in (mm / MAP_SCALE)², the mass loss in (mg / MASS_SCALE)²: both order one
 
@@ -22,7 +26,7 @@ class TrainConfig:
     seed: int = 0
 
 
-def train(data: ScoopDataset, config: TrainConfig = TrainConfig()):  # noqa: ANN201 (torch is optional)
+def train(data: ScoopDataset, config: TrainConfig = TrainConfig()) -> ScoopNet:
     """Adam on MSE of mass and H′; keeps the weights with the lowest validation loss."""
     import torch
 
@@ -51,7 +55,9 @@ def train(data: ScoopDataset, config: TrainConfig = TrainConfig()):  # noqa: ANN
 
     def loss_of(m: torch.Tensor, a: torch.Tensor, y: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         pm, ph = net(m, a)
-        return ((pm - y) / MASS_SCALE_MG).pow(2).mean() + H_WEIGHT * ((ph - h) / MAP_SCALE_MM).pow(2).mean()
+        mass_loss = ((pm - y) / MASS_SCALE_MG).pow(2).mean()
+        loss: torch.Tensor = mass_loss + H_WEIGHT * ((ph - h) / MAP_SCALE_MM).pow(2).mean()
+        return loss
 
     best, best_state = float("inf"), None
     for _ in range(config.epochs):
@@ -74,7 +80,7 @@ def train(data: ScoopDataset, config: TrainConfig = TrainConfig()):  # noqa: ANN
     return net
 
 
-def export_onnx(net, path: Path) -> Path:  # noqa: ANN001
+def export_onnx(net: ScoopNet, path: Path) -> Path:
     """Write the net as ONNX with the runtime's input and output names and a dynamic batch."""
     import torch
 
