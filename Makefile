@@ -20,10 +20,13 @@ demo: venv
 	$(BIN)/powderbot statechart --format svg --out out/statechart.svg && \
 	echo "statechart diagram: out/statechart.svg"; exit $$status
 
+# mypy runs with pyproject's [tool.mypy] (strict, with its stated exceptions) on the rooms, then on
+# tests/ with the same flags: the tests are type-checked as strictly as the code they test.
 test: venv
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/mypy $(addprefix -p powderbot.,$(ROOMS))
+	$(BIN)/mypy tests
 	$(BIN)/python -m pytest -q
 
 bench: venv

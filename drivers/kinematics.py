@@ -204,16 +204,16 @@ class Fr3Kinematics:
         """TCP transform (4×4, base frame) at joint positions `q` (rad)."""
         return self._frames(self._check_q(q))[2]
 
-    def flange(self, q: Sequence[float]) -> np.ndarray:
+    def flange(self, q: JointVector) -> np.ndarray:
         """Flange transform (4×4, base frame): what libfranka calls O_T_F."""
         out: np.ndarray = self.forward(q) @ np.linalg.inv(self.tcp)
         return out
 
-    def pose(self, q: Sequence[float]) -> ToolPose:
+    def pose(self, q: JointVector) -> ToolPose:
         """TCP `ToolPose` at joint positions `q`."""
         return matrix_to_pose(self.forward(q))
 
-    def jacobian(self, q: Sequence[float]) -> np.ndarray:
+    def jacobian(self, q: JointVector) -> np.ndarray:
         """Geometric Jacobian (6×7: linear then angular velocity, base frame) of the TCP."""
         axes, origins, t = self._frames(self._check_q(q))
         return self._jacobian(axes, origins, t)
@@ -225,7 +225,7 @@ class Fr3Kinematics:
         jac[3:] = axes.T
         return jac
 
-    def within_limits(self, q: Sequence[float]) -> bool:
+    def within_limits(self, q: JointVector) -> bool:
         qa = self._check_q(q)
         return bool(np.all(qa >= self.q_min) and np.all(qa <= self.q_max))
 

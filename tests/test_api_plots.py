@@ -77,8 +77,9 @@ def test_end_to_end_sd_bars_never_go_below_zero_and_the_caption_says_so(
     (ax,) = fig.axes
     lows = []
     for container in ax.containers:
-        if getattr(container, "errorbar", None) is not None:
-            for collection in container.errorbar.lines[2]:
+        errorbar = getattr(container, "errorbar", None)  # only an ErrorbarContainer has one
+        if errorbar is not None:
+            for collection in errorbar.lines[2]:
                 lows += [min(seg[0][1], seg[1][1]) for seg in collection.get_segments()]
     assert len(lows) == 4 and min(lows) >= 0.0
     assert max(lows) == pytest.approx(1.5)  # 2.0 − 0.5: an unclipped bar keeps its lower arm
@@ -99,6 +100,7 @@ def test_grid_figure_explains_its_band_and_threshold_line_in_the_legend(
     plot_grid(rows, tmp_path / "grid.png")
     (fig,) = figures
     legend = fig.axes[-1].get_legend()
+    assert legend is not None
     texts = [t.get_text() for t in legend.get_texts()]
     assert any(f"≥ {MIN_MASS_MG:g} mg" in t for t in texts) and any("lower edge" in t for t in texts)
     assert {"flour", "NaCl"} <= set(texts)
@@ -126,7 +128,9 @@ def test_a_batch_has_one_trace_and_target_per_vial_on_one_time_axis(figures: lis
     plot_png(job, BATCH_EVENTS)
     (fig,) = figures
     (ax,) = fig.axes
-    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    legend = ax.get_legend()
+    assert legend is not None
+    labels = [t.get_text() for t in legend.get_texts()]
     assert labels == ["vial 1: target 10 mg", "vial 2: target 20 mg"]  # no summed 30 mg target
     targets = sorted({float(seg[0][1]) for coll in ax.collections for seg in getattr(coll, "get_segments", list)()})
     assert targets == [10.0, 20.0]

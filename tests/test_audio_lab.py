@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -100,7 +100,7 @@ def test_the_sim_lab_bundle_carries_a_microphone_that_hears_what_the_world_lets_
         lab = load_lab()
         devices = build_devices(lab, LIB.get("NaCl"), LoopClock(), seed=3)
         assert isinstance(devices.microphone, SimMicrophone)
-        assert devices.microphone in devices.connected() and devices.microphone not in devices.all()
+        assert devices.microphone in devices.connected() and devices.microphone not in cast(list[object], devices.all())
         await devices.connect()
         world = devices.sim.world  # type: ignore[union-attr]
         heard: list[tuple[float, str]] = []
@@ -175,10 +175,10 @@ class _StableLog:
         return reading
 
 
-def _job(settle: str, nothing_fell_mg: float, material: str = "flour", seed: int = 2) -> tuple[Any, Any, list]:
+def _job(settle: str, nothing_fell_mg: float, material: str = "flour", seed: int = 2) -> tuple[Any, Any, list[Any]]:
     lab = _lab_with(audio=f'settle = "{settle}"\nnothing_fell_mg = {nothing_fell_mg}')
 
-    async def run() -> tuple[Any, Any, list]:
+    async def run() -> tuple[Any, Any, list[Any]]:
         devices = build_devices(lab, LIB.get(material), LoopClock(), seed=seed)
         scale = _StableLog(devices.scale)
         devices.scale = scale  # type: ignore[assignment]

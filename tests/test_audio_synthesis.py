@@ -65,7 +65,7 @@ class _Clock:
     async def sleep(self, seconds: float) -> None:
         self.t += max(0.0, seconds)
 
-    def timeout(self, seconds: float):  # type: ignore[no-untyped-def]
+    def timeout(self, seconds: float) -> asyncio.Timeout:
         return asyncio.timeout(seconds)
 
 

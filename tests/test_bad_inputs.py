@@ -411,7 +411,9 @@ def _lab_cases() -> list[tuple[str, dict[str, Any] | str]]:
 
 LAB_CASES = _lab_cases()
 # the real arm's case must really lack a camera table to test that validator
-del LAB_CASES[[name for name, _ in LAB_CASES].index("a real arm and no camera table")][1]["devices"]["camera"]
+_NO_CAMERA = LAB_CASES[[name for name, _ in LAB_CASES].index("a real arm and no camera table")][1]
+assert isinstance(_NO_CAMERA, dict)
+del _NO_CAMERA["devices"]["camera"]
 
 
 @pytest.mark.parametrize("case", LAB_CASES, ids=[name[:80] for name, _ in LAB_CASES])

@@ -12,7 +12,8 @@ import pytest
 import structlog
 
 from powderbot.controller.cli import emulate as cli_emulate
-from powderbot.drivers.balances.emulator import BalanceEmulator, BalanceProtocol
+from powderbot.drivers.balances import BalanceProtocol
+from powderbot.drivers.balances.emulator import BalanceEmulator
 from powderbot.drivers.balances.fisherbrand import FisherbrandScale
 from powderbot.drivers.balances.mettler import MettlerScale
 from powderbot.drivers.balances.sartorius import SartoriusScale

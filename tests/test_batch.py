@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
+from typing import cast
 
 import pytest
 
@@ -16,6 +18,7 @@ from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRejected, JobRequest
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.sim.arm import SimArm
 
 LAB = load_lab()
 
@@ -32,7 +35,7 @@ async def test_a_batch_doses_each_vial_of_the_rack_in_one_trip() -> None:
     controller = _controller("NaCl")
     targets = [15.0, 20.0, 15.0]
     batch = await controller.run_batch([JobRequest("NaCl", t) for t in targets])
-    world = controller.devices.arm.world
+    world = cast(SimArm, controller.devices.arm).world  # the simulated lab's arm
     assert [r.target_mg for r in batch.results] == targets and batch.queued == []
     for i, result in enumerate(batch.results):
         # Each result is its own vial's dose, weighed against that vial's tare.
@@ -81,7 +84,7 @@ def test_the_lab_file_lists_the_rack_and_vial_defaults_to_it() -> None:
     assert type(LAB).model_validate(data).locations.vials == [LAB.locations.vial]
 
 
-def test_weigh_vials_prints_one_result_per_vial(tmp_path) -> None:  # noqa: ANN001
+def test_weigh_vials_prints_one_result_per_vial(tmp_path: Path) -> None:
     out = subprocess.run(
         [
             sys.executable,

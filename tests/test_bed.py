@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from powderbot.drivers.lab.heightgrid import CameraPose, ContainerGrid, PinholeIntrinsics
-from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.lab.materials import Material, builtin_library
 from powderbot.drivers.realsense.heightmap import height_map_from_depth
 from powderbot.drivers.sim.bed import Bed, eqn1_path_mm, render_depth_mm
 
@@ -16,7 +16,7 @@ GRID = ContainerGrid(inner_radius_mm=23.0, depth_mm=40.0, cell_mm=1.0)
 INTRINSICS = PinholeIntrinsics(320, 240, 220.0, 220.0, 160.0, 120.0)
 
 
-def material(name: str = "flour"):
+def material(name: str = "flour") -> Material:
     return builtin_library().get(name)
 
 
@@ -113,8 +113,8 @@ def test_depth_render_is_nearer_above_a_heap() -> None:
             int(round(INTRINSICS.cx_px + INTRINSICS.fx_px * p_cam[0] / p_cam[2])),
         )
 
-    heap = depth[pixel(8.0, 0.0, bed.height_at_mm(8.0, 0.0))]
-    flat = depth[pixel(-12.0, 0.0, bed.height_at_mm(-12.0, 0.0))]
+    heap = depth[pixel(8.0, 0.0, float(bed.height_at_mm(8.0, 0.0)))]
+    flat = depth[pixel(-12.0, 0.0, float(bed.height_at_mm(-12.0, 0.0)))]
     assert heap < flat - 2.0
     assert heap == pytest.approx(150.0 - float(bed.height_at_mm(8.0, 0.0)), abs=0.3)
     assert depth.max() == pytest.approx(153.0, abs=0.5)  # the table beyond the container

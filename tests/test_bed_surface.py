@@ -39,7 +39,7 @@ async def test_a_depth_frame_becomes_the_beds_height_map_crater_included() -> No
     seen = hm.valid
     assert seen.sum() > 0.8 * GRID.inside_mask().sum()
     assert np.abs(hm.height_mm[seen] - bed.height_mm[seen]).mean() < 0.2
-    iy, ix = (int(round(v)) for v in GRID.index_of(-6.0, 4.0))
+    iy, ix = (int(round(float(v))) for v in GRID.index_of(-6.0, 4.0))
     assert hm.height_mm[iy, ix] < 17.0 - 2.0  # the crater's floor, not the level bed
 
 

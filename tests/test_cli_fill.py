@@ -41,18 +41,18 @@ def frame_png(tmp_path: Path) -> Path:
     return path
 
 
-def test_fill_is_registered():
+def test_fill_is_registered() -> None:
     assert fill in COMMANDS
 
 
-def test_prints_p_fill_with_the_lab_rois(frame_png, lab_file, capsys):
+def test_prints_p_fill_with_the_lab_rois(frame_png: Path, lab_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fill", str(frame_png), "--lab", str(lab_file)]) == 0
     out = capsys.readouterr().out
     assert "P_fill = 20.00 %" in out
     assert "[175, 220, 90, 55]" in out
 
 
-def test_json_report(frame_png, lab_file, capsys):
+def test_json_report(frame_png: Path, lab_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fill", str(frame_png), "--lab", str(lab_file), "--json", "--tau", "25"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["p_fill"] == pytest.approx(20.0)
@@ -62,7 +62,7 @@ def test_json_report(frame_png, lab_file, capsys):
     assert report["low_confidence"] is False
 
 
-def test_rois_from_the_command_line(frame_png, capsys):
+def test_rois_from_the_command_line(frame_png: Path, capsys: pytest.CaptureFixture[str]) -> None:
     args = ["fill", str(frame_png), "--json", "--spoon-roi", "175,220,90,11", "--container-roi", "0,0,5,5"]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
@@ -71,7 +71,9 @@ def test_rois_from_the_command_line(frame_png, capsys):
     assert report["p_fill"] == 0.0
 
 
-def test_overlay_marks_rois_mask_and_component(frame_png, lab_file, tmp_path, capsys):
+def test_overlay_marks_rois_mask_and_component(
+    frame_png: Path, lab_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     overlay = tmp_path / "overlay.png"
     assert main(["fill", str(frame_png), "--lab", str(lab_file), "--overlay", str(overlay)]) == 0
     image = cv2.imread(str(overlay))
@@ -83,23 +85,23 @@ def test_overlay_marks_rois_mask_and_component(frame_png, lab_file, tmp_path, ca
     assert np.array_equal(image[219, 200], (0, 200, 0))  # spoon ROI outline above its top row
 
 
-def test_unreadable_image_is_a_usage_error(tmp_path, capsys):
+def test_unreadable_image_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bogus = tmp_path / "not-an-image.png"
     bogus.write_text("hello")
     assert main(["fill", str(bogus)]) == EXIT_USAGE
     assert "not an image" in capsys.readouterr().err
 
 
-def test_missing_image_is_a_usage_error(tmp_path, capsys):
+def test_missing_image_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fill", str(tmp_path / "nope.png")]) == EXIT_USAGE
     assert "image not found" in capsys.readouterr().err
 
 
-def test_malformed_roi_is_a_usage_error(frame_png, capsys):
+def test_malformed_roi_is_a_usage_error(frame_png: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fill", str(frame_png), "--spoon-roi", "1,2,3"]) == EXIT_USAGE
     assert "--spoon-roi" in capsys.readouterr().err
 
 
-def test_roi_outside_the_image_is_a_usage_error_naming_it(frame_png, capsys):
+def test_roi_outside_the_image_is_a_usage_error_naming_it(frame_png: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fill", str(frame_png), "--container-roi", "600,450,50,35"]) == EXIT_USAGE
     assert "container_roi" in capsys.readouterr().err

@@ -92,7 +92,7 @@ def test_the_weigh_summary_states_the_tolerance(capsys: pytest.CaptureFixture[st
     from powderbot.controller.modes import Mode
     from powderbot.controller.results import JobResult, Outcome
 
-    result = JobResult("j1", "flour", 15.0, 2.0, Mode.ADAPTIVE_DUAL, Outcome.OK)
+    result = JobResult("j1", "flour", 15.0, 2.0, Mode.ADAPTIVE_DUAL.value, Outcome.OK)
     result.final_mg = 15.4
     result.error_mg = 0.4
     _print_result(result)
@@ -138,7 +138,12 @@ def test_sim_grid_shows_progress_unless_quiet(monkeypatch: pytest.MonkeyPatch, t
     import powderbot.controller.research.experiments.grid as grid
 
     seen: list[bool] = []
-    monkeypatch.setattr(grid, "run_grid_search", lambda *a, progress=False, **k: seen.append(progress) or [])
+
+    def fake_grid(*a: Any, progress: bool = False, **k: Any) -> list[Any]:
+        seen.append(progress)
+        return []
+
+    monkeypatch.setattr(grid, "run_grid_search", fake_grid)
     assert main(["sim", "grid", "--out", str(tmp_path)]) == 0
     assert main(["sim", "grid", "--out", str(tmp_path), "--quiet"]) == 0
     assert seen == [True, False]

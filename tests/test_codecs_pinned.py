@@ -4,6 +4,8 @@ that were wrong; status and fault lines are told apart from weights at their exa
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from powderbot.drivers.balances import mtsics_codec, ohaus_codec, sbi_codec
@@ -191,12 +193,16 @@ def test_robotiq_each_action_bit_alone_and_the_defaults() -> None:
 
 @pytest.mark.parametrize("field", ["position", "speed", "force"])
 def test_robotiq_a_byte_outside_0_to_255_is_refused_by_name(field: str) -> None:
-    pack_command(activate=True, **{field: 255})
-    pack_command(activate=True, **{field: 0})
+    def pack(value: int) -> list[int]:
+        byte: dict[str, Any] = {field: value}
+        return pack_command(activate=True, **byte)
+
+    pack(255)
+    pack(0)
     with pytest.raises(ValueError, match=f"^{field} must be 0..255, got 256$"):
-        pack_command(activate=True, **{field: 256})
+        pack(256)
     with pytest.raises(ValueError, match=f"^{field} must be 0..255, got -1$"):
-        pack_command(activate=True, **{field: -1})
+        pack(-1)
 
 
 def test_robotiq_status_bits_decode_one_by_one_and_round_trip() -> None:

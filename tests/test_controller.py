@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
+from typing import Any
 
 import pytest
 
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
@@ -16,6 +18,7 @@ from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.protocols import GripperStatus
 from powderbot.drivers.sim.world import Place
 from powderbot.statecharts.weighing import WEIGHING
 
@@ -34,17 +37,17 @@ def lab() -> LabConfig:
 
 
 @pytest.fixture(scope="module")
-def policy(lab: LabConfig):  # noqa: ANN201
+def policy(lab: LabConfig) -> DispensePolicy:
     return load_policy(lab.dispense.policy_model)
 
 
 def make_controller(
     lab: LabConfig,
-    policy,
+    policy: DispensePolicy,
     material: str,
     *,
     seed: int = 0,
-    fill_height_mm: float | None = None,  # noqa: ANN001
+    fill_height_mm: float | None = None,
     store: JobStore | None = None,
 ) -> tuple[WeighingController, Devices]:
     devices = build_devices(
@@ -53,13 +56,15 @@ def make_controller(
     return WeighingController(lab, devices, policy, EventBus(store, log_events=False)), devices
 
 
-async def weigh(lab: LabConfig, policy, material: str, target_mg: float = 15.0, **kwargs) -> JobResult:  # noqa: ANN001
+async def weigh(
+    lab: LabConfig, policy: DispensePolicy, material: str, target_mg: float = 15.0, **kwargs: Any
+) -> JobResult:
     controller, _ = make_controller(lab, policy, material, **kwargs)
     return await controller.run_job(JobRequest(material, target_mg))
 
 
 @pytest.mark.parametrize("material", POWDERS)
-async def test_full_job_ends_judged_by_its_tolerance(lab: LabConfig, policy, material: str) -> None:  # noqa: ANN001
+async def test_full_job_ends_judged_by_its_tolerance(lab: LabConfig, policy: DispensePolicy, material: str) -> None:
     result = await weigh(lab, policy, material, 15.0, seed=3)
     assert result.outcome in (Outcome.OK, Outcome.OUT_OF_TOLERANCE), result.summary()
     assert result.error_mg is not None and result.final_mg is not None
@@ -75,7 +80,7 @@ async def test_full_job_ends_judged_by_its_tolerance(lab: LabConfig, policy, mat
     assert result.dispense_velocity == ("slow" if slow else "fast"), result.summary()
 
 
-async def test_state_trace_follows_the_statechart(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_state_trace_follows_the_statechart(lab: LabConfig, policy: DispensePolicy) -> None:
     result = await weigh(lab, policy, "NaCl", seed=1)
     trace = ["off", "idle", *result.state_trace]
     for before, after in zip(trace, trace[1:], strict=False):
@@ -83,7 +88,7 @@ async def test_state_trace_follows_the_statechart(lab: LabConfig, policy) -> Non
     assert trace[-3:] == ["execute_unload", "complete", "idle"]
 
 
-async def test_under_scoop_lowers_pitch_then_deepens(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_under_scoop_lowers_pitch_then_deepens(lab: LabConfig, policy: DispensePolicy) -> None:
     # A container filled only 7 mm deep: the central stroke barely dips into the powder.
     result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=7.0)
     attempts = [(a.pitch_deg, a.depth_mm, a.verdict) for a in result.scoop_attempts]
@@ -96,7 +101,7 @@ async def test_under_scoop_lowers_pitch_then_deepens(lab: LabConfig, policy) -> 
     assert "execute_scoopLoop_scoop" in result.state_trace
 
 
-async def test_over_scoop_of_cohesive_powder_raises_pitch(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_over_scoop_of_cohesive_powder_raises_pitch(lab: LabConfig, policy: DispensePolicy) -> None:
     # Thresholds that call any visible load an over-scoop, so the first stroke is one whatever the seed.
     strict = lab.model_copy(update={"scoop": lab.scoop.model_copy(update={"t_empty": 1.0, "t_clumps": 2.0})})
     result = await weigh(strict, policy, "flour", seed=2)
@@ -105,7 +110,7 @@ async def test_over_scoop_of_cohesive_powder_raises_pitch(lab: LabConfig, policy
     assert second.pitch_deg == 45.0 and second.depth_mm == first.depth_mm
 
 
-async def test_depleted_container_ends_depleted_with_alert(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_depleted_container_ends_depleted_with_alert(lab: LabConfig, policy: DispensePolicy) -> None:
     controller, devices = make_controller(lab, policy, "sugar", fill_height_mm=2.0)
     alerts = []
     queue = controller.events.subscribe()
@@ -122,7 +127,7 @@ async def test_depleted_container_ends_depleted_with_alert(lab: LabConfig, polic
     assert devices.sim is not None and devices.sim.world.tool_place is Place.HOLDER  # put back safely
 
 
-async def test_abort_during_dispensing_retreats_and_records_aborted(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_abort_during_dispensing_retreats_and_records_aborted(lab: LabConfig, policy: DispensePolicy) -> None:
     controller, devices = make_controller(lab, policy, "semolina", seed=4)
     job = asyncio.create_task(controller.run_job(JobRequest("semolina", 15.0)))
     await controller.machine.wait_for("execute_dispense_step")
@@ -138,8 +143,8 @@ async def test_abort_during_dispensing_retreats_and_records_aborted(lab: LabConf
 
 
 async def test_scale_that_stops_answering_mid_dispense_ends_in_fault(
-    lab: LabConfig, policy, tmp_path
-) -> None:  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy, tmp_path: Path
+) -> None:
     store = JobStore(tmp_path / "results.sqlite")
     controller, devices = make_controller(lab, policy, "NaCl", seed=1, store=store)
     request = JobRequest("NaCl", 15.0)
@@ -162,8 +167,8 @@ async def test_scale_that_stops_answering_mid_dispense_ends_in_fault(
 @pytest.mark.parametrize("target_mg", [0.5, 500.0, float("nan")])
 async def test_target_outside_the_configured_range_is_refused_before_anything_moves(
     lab: LabConfig,
-    policy,
-    target_mg: float,  # noqa: ANN001
+    policy: DispensePolicy,
+    target_mg: float,
 ) -> None:
     controller, devices = make_controller(lab, policy, "sugar")
     with pytest.raises(JobRejected, match="target"):
@@ -172,7 +177,7 @@ async def test_target_outside_the_configured_range_is_refused_before_anything_mo
     assert controller.state == "off"
 
 
-async def test_fixed_mode_takes_the_first_scoop_without_correction(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_fixed_mode_takes_the_first_scoop_without_correction(lab: LabConfig, policy: DispensePolicy) -> None:
     controller, _ = make_controller(lab, policy, "flour", seed=2)
     result = await controller.run_job(JobRequest("flour", 15.0, mode="fixed-high"))
     assert len(result.scoop_attempts) == 1
@@ -180,14 +185,14 @@ async def test_fixed_mode_takes_the_first_scoop_without_correction(lab: LabConfi
     assert result.dispense_velocity == "fast"
 
 
-async def test_dual_velocity_is_slow_below_40_degrees(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_dual_velocity_is_slow_below_40_degrees(lab: LabConfig, policy: DispensePolicy) -> None:
     result = await weigh(lab, policy, "sugar", seed=1, fill_height_mm=7.0)  # ends at θ = 20°
     assert result.scoop_attempts[-1].pitch_deg < 40.0
     assert result.dispense_velocity == "slow"
 
 
 async def test_abort_whose_retreat_cannot_put_the_tool_back_holds_for_the_operator(
-    lab: LabConfig, policy  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy
 ) -> None:
     from powderbot.drivers.errors import DeviceFault
 
@@ -195,7 +200,7 @@ async def test_abort_whose_retreat_cannot_put_the_tool_back_holds_for_the_operat
     job = asyncio.create_task(controller.run_job(JobRequest("semolina", 15.0)))
     await controller.machine.wait_for("execute_dispense_step")
 
-    async def jammed_open(speed: int = 255, force: int = 128):  # noqa: ANN202
+    async def jammed_open(speed: int = 255, force: int = 128) -> GripperStatus:
         raise DeviceFault("sim gripper", "fingers jammed")
 
     devices.gripper.open = jammed_open  # type: ignore[method-assign]
@@ -207,6 +212,6 @@ async def test_abort_whose_retreat_cannot_put_the_tool_back_holds_for_the_operat
     assert controller.holding_tool
 
 
-async def test_depleted_reason_says_why(lab: LabConfig, policy) -> None:  # noqa: ANN001
+async def test_depleted_reason_says_why(lab: LabConfig, policy: DispensePolicy) -> None:
     result = await weigh(lab, policy, "sugar", fill_height_mm=2.0)
     assert "most aggressive parameters (θ=20.0°, D=18.0 mm)" in result.reason

@@ -9,7 +9,7 @@ of the device calls, the events it emits), never milligrams of a simulated powde
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, MutableMapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +34,7 @@ from powderbot.drivers.protocols import (
     Waypoint,
 )
 from powderbot.models.flip_actions import DispenseAction
+from powderbot.statecharts.model import WeighingEvent
 
 # The paper's procedure (Algorithm 2 from point A, judged by the global fill band): these fakes script
 # the fill readings. The aimed loop of the shipped lab is pinned in test_scoop_planner.py/test_load_aim.py.
@@ -252,7 +253,9 @@ class ScriptedFills:
         self.measured = 0
         self.low_confidence = False  # what every measurement says of its container reference
 
-    def __call__(self, camera: Any, clock: Any, config: Any, camera_config: Any, on_sample: Any = None, **kw: Any):  # noqa: ANN204
+    def __call__(
+        self, camera: Any, clock: Any, config: Any, camera_config: Any, on_sample: Any = None, **kw: Any
+    ) -> Any:  # a FillSampler stand-in
         self.made.append({"camera": camera, "clock": clock, "config": config, "camera_config": camera_config, **kw})
         fills = self
 
@@ -302,7 +305,7 @@ def make_cell(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[..., Cell]]:
         monkeypatch.setattr(controller_module, "FillSampler", script)
         from powderbot.drivers.clock import LoopClock
 
-        devices = Devices(bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), LoopClock())  # type: ignore[arg-type]
+        devices = Devices(bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), LoopClock())
         bus = RecordingBus()
         policy = policy or ScriptedPolicy()
         controller = WeighingController(lab, devices, policy, bus, **controller_kw)
@@ -661,7 +664,7 @@ async def test_a_finished_job_emits_its_result_then_complete(make_cell: Callable
 async def test_run_job_refuses_a_held_controller_and_says_so(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
     await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
-    await cell.controller.fire("hold")
+    await cell.controller.fire(WeighingEvent.HOLD)
     assert (cell.controller.state, cell.controller.held_reason) == ("held", "operator hold")
     with pytest.raises(RuntimeError, match="^controller is held, not idle: clear it before starting a job$"):
         await cell.run()
@@ -680,7 +683,7 @@ async def test_run_job_refuses_a_held_controller_and_says_so(make_cell: Callable
 async def test_a_hold_keeps_the_reason_it_was_given(make_cell: Callable[..., Cell]) -> None:
     cell = make_cell()
     await asyncio.wait_for(cell.controller.power_on_if_needed(), SIM_LIMIT_S)
-    await cell.controller.fire("hold", reason="calibrating")
+    await cell.controller.fire(WeighingEvent.HOLD, reason="calibrating")
     assert cell.controller.held_reason == "calibrating"
     assert cell.bus.of("hold") == [{"reason": "calibrating"}]
 
@@ -1016,7 +1019,7 @@ async def test_a_fault_with_no_error_is_recorded_as_fault(make_cell: Callable[..
     cell = make_cell()
     job = asyncio.create_task(cell.run())
     await cell.reach("execute_dispense_step")
-    await cell.controller.fire("fault")
+    await cell.controller.fire(WeighingEvent.FAULT)
     result = await job
     assert (result.outcome, result.reason) == (Outcome.FAULT, "fault")
     assert cell.bus.of("fault")[0] == {"reason": "fault", "origin": None}
@@ -1029,7 +1032,7 @@ async def test_a_second_fault_does_not_replace_the_first_reason(make_cell: Calla
     await cell.reach("execute_dispense_step")
     assert ctl.job is not None
     ctl.job.fault = "first"
-    await ctl.fire("fault", error=ValueError("second"))
+    await ctl.fire(WeighingEvent.FAULT, error=ValueError("second"))
     result = await job
     assert result.reason == "first"
     assert ctl.held_reason == "ValueError: second"
@@ -1741,9 +1744,10 @@ async def _transfer_path(make_cell: Callable[..., Cell], lab: LabConfig, vial: i
     else:
         await cell.batch(_batch(n))
     target = lab.locations.vials[vial].pose().position()
-    return next(
+    waypoints: list[ToolPose] = next(
         c[4] for c in cell.bench.calls if c[0] == "move" and c[1].position() == target and c[1].pitch_deg == 0.0
     )
+    return waypoints
 
 
 async def test_a_transfer_climbs_unless_it_starts_within_ten_cm_of_the_vial_and_no_lower(
@@ -1869,7 +1873,7 @@ def test_a_lab_that_asks_for_the_cem_planner_warns_when_none_was_built(make_cell
 
     cem = lab_with(scoop={"planner": "cem"})
 
-    def warnings(**kw: Any) -> list[dict[str, Any]]:
+    def warnings(**kw: Any) -> list[MutableMapping[str, Any]]:
         with capture_logs() as logs:
             make_cell(**kw)
         return [e for e in logs if e["event"] == "scoop_planner_not_built"]

@@ -21,6 +21,7 @@ import aiohttp
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
+from schemathesis.core.result import Ok
 
 from powderbot.controller.service.server import check_exposure
 from powderbot.controller.service.store import JobStore
@@ -193,7 +194,8 @@ async def submit(http: aiohttp.ClientSession, d: DaemonProcess, **body: Any) -> 
     body = {"material": "NaCl", "target_mg": 15.0, **body}
     async with http.post(f"{d.url}/jobs", json=body, headers=d.headers()) as resp:
         assert resp.status == 201, await resp.text()
-        return (await resp.json())["id"]
+        job_id: str = (await resp.json())["id"]
+        return job_id
 
 
 async def get(http: aiohttp.ClientSession, d: DaemonProcess, path: str) -> Any:
@@ -217,14 +219,14 @@ async def test_three_jobs_submitted_at_once_complete_in_order_with_results_persi
     )
     submitted = [j["id"] for j in (await get(http, daemon, "/jobs"))["jobs"] if j["id"] in ids]
     started: list[str] = []
-    await stream.until(
-        lambda k, p: (
-            k == "job_status"
-            and p["data"]["status"] == "running"
-            and started.append(p["job_id"]) is None
-            and len(started) == 3
-        )
-    )
+
+    def third_running(k: str, p: dict[str, Any]) -> bool:
+        if k == "job_status" and p["data"]["status"] == "running":
+            started.append(p["job_id"])
+            return len(started) == 3
+        return False
+
+    await stream.until(third_running)
     await stream.until(finished(submitted[-1]))
     assert started == submitted
     store = JobStore(daemon.db)
@@ -234,6 +236,7 @@ async def test_three_jobs_submitted_at_once_complete_in_order_with_results_persi
         store.close()
     assert all(j is not None and j["status"] == "done" and j["result"]["final_mg"] is not None for j in jobs)
     for before, after in zip(jobs, jobs[1:], strict=False):
+        assert before is not None and after is not None
         assert before["finished_at"] <= after["started_at"]  # one at a time
 
 
@@ -461,11 +464,12 @@ def test_fuzzing_the_api_from_its_openapi_schema_gives_no_5xx(token_daemon: Daem
     session = requests.Session()
     statuses: dict[str, set[int]] = {}
     for result in schema.get_all_operations():
+        assert isinstance(result, Ok), result
         operation = result.ok()
 
         @settings(max_examples=15, deadline=None, database=None, suppress_health_check=list(HealthCheck))
         @given(case=operation.as_strategy())
-        def call(case: schemathesis.Case) -> None:
+        def call(case: schemathesis.Case[Any]) -> None:
             response = case.call(base_url=token_daemon.url, session=session, headers=token_daemon.headers())
             statuses.setdefault(case.operation.label, set()).add(response.status_code)
             assert response.status_code < 500, f"{case.method} {case.formatted_path}: {response.text}"

@@ -52,11 +52,13 @@ async def http() -> AsyncIterator[aiohttp.ClientSession]:
 async def submit_batch(http: aiohttp.ClientSession, d: DaemonProcess, **body: Any) -> str:
     async with http.post(f"{d.url}/jobs", json=body, headers=d.headers()) as resp:
         assert resp.status == 201, await resp.text()
-        return (await resp.json())["id"]
+        job_id: str = (await resp.json())["id"]
+        return job_id
 
 
 async def events(http: aiohttp.ClientSession, d: DaemonProcess, job_id: str) -> list[dict[str, Any]]:
-    return (await get(http, d, f"/jobs/{job_id}/events"))["events"]
+    listed: list[dict[str, Any]] = (await get(http, d, f"/jobs/{job_id}/events"))["events"]
+    return listed
 
 
 def vial_started(vial: int) -> Any:
@@ -67,7 +69,8 @@ def vial_started(vial: int) -> Any:
 def transfer_targets(job_events: list[dict[str, Any]]) -> list[tuple[float, float]]:
     """The rack positions the arm took the spatula to, in order: (x, y) of each transfer's end
     (a top-up returns to the same vial: counted once)."""
-    targets, after_transfer = [], False
+    targets: list[tuple[float, float]] = []
+    after_transfer = False
     for event in job_events:
         if event["kind"] == "transition":
             after_transfer = event["data"].get("state") == "execute_transfer"
@@ -196,7 +199,8 @@ async def _probe(http: aiohttp.ClientSession, d: DaemonProcess, stream: Any, mas
     vials = [{"target_mg": LAB.dispense.target_max_mg}] * VIALS
     batch = await submit_batch(http, d, material="NaCl", vials=vials, seed=11)
     await stream.until(finished(batch), timeout_s=60)
-    return await get(http, d, f"/jobs/{batch}")
+    job: dict[str, Any] = await get(http, d, f"/jobs/{batch}")
+    return job
 
 
 async def test_a_batch_that_runs_the_source_dry_records_the_vials_done_and_queues_the_rest(

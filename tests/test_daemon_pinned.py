@@ -68,7 +68,8 @@ def _kinds(store: JobStore, job_id: str) -> list[str]:
 
 
 def _submit(daemon: Daemon, material: str = "sugar", **kw: Any) -> str:
-    return daemon.submit(JobRequest(material, 15.0, **kw))["id"]
+    job_id: str = daemon.submit(JobRequest(material, 15.0, **kw))["id"]
+    return job_id
 
 
 # --- hold and resume -------------------------------------------------------------------------------
@@ -324,7 +325,7 @@ class Bay:
         self.built.append({"material": material.name, "seed": seed, "container_mass_g": container_mass_g, "lab": lab})
         parts = (bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), clock)
         if container_mass_g is None:  # a real lab: no simulated world
-            return Devices(*parts)  # type: ignore[arg-type]
+            return Devices(*parts)
         # The world's container: what it held, less what reached the pan (`settle_worlds`).
         world = SimpleNamespace(material=material, container_mass_mg=container_mass_g * 1000.0)
         sim = SimpleNamespace(camera=SimpleNamespace(prepare=lambda: None), world=world)
@@ -336,7 +337,8 @@ class Bay:
             world.container_mass_mg = start_mg - bench.pan_mg
 
     def submit(self, material: str = "sugar", target_mg: float = 15.0, **kw: Any) -> str:
-        return self.daemon.submit(JobRequest(material, target_mg, **kw))["id"]
+        job_id: str = self.daemon.submit(JobRequest(material, target_mg, **kw))["id"]
+        return job_id
 
     async def finished(self, job_id: str) -> dict[str, Any]:
         """Jobs on fake devices take milliseconds of CPU; 60 s of wall time allows for a loaded machine."""
@@ -1077,7 +1079,7 @@ async def test_a_held_cell_without_a_reason_is_stored_as_held(bay: Bay) -> None:
 
 
 async def test_a_store_failure_before_the_cell_is_up_holds_it_once_it_is(bay: Bay) -> None:
-    bay.daemon.cell = SimpleNamespace(state="off", held_reason="")  # type: ignore[assignment]
+    bay.daemon.cell = SimpleNamespace(state="off", held_reason="")
     bay.daemon._store_failed("disk full")
     assert bay.daemon.hold_pending == "disk full: free space (or release the database), then resume"
 
@@ -1085,7 +1087,7 @@ async def test_a_store_failure_before_the_cell_is_up_holds_it_once_it_is(bay: Ba
 async def test_a_job_that_fails_after_powder_moved_still_takes_it_out_of_the_container(
     bay: Bay, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    class Breaks(daemon_module.WeighingController):  # type: ignore[misc,name-defined]
+    class Breaks(daemon_module.WeighingController):
         async def run_job(self, request: Any, *args: Any, **kw: Any) -> Any:
             await super().run_job(request, *args, **kw)
             raise RuntimeError("the result could not be read")

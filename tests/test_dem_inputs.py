@@ -11,7 +11,9 @@ import math
 import os
 import re
 import shutil
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -38,13 +40,13 @@ GEOM = paths.ScoopGeometry()
 # ---------------------------------------------------------------- parameters and text
 
 
-def test_timestep_is_within_a_quarter_of_the_rayleigh_time():
+def test_timestep_is_within_a_quarter_of_the_rayleigh_time() -> None:
     for p in (P, PC):
         assert 0 < p.dt_s <= 0.25 * p.rayleigh_time_s()
         assert math.isclose(p.youngs_pa / p.particle_density_kg_m3, p.stiffness_per_density)
 
 
-def test_contact_model_keyword_order_and_cohesion_only_when_asked():
+def test_contact_model_keyword_order_and_cohesion_only_when_asked() -> None:
     plain, coh = templates.header(P, templates.BedSetup().domain), templates.header(PC, templates.BedSetup().domain)
     assert "pair_style gran model hertz tangential history rolling_friction epsd2" in plain
     assert "cohesion" not in plain
@@ -54,7 +56,7 @@ def test_contact_model_keyword_order_and_cohesion_only_when_asked():
     assert "soft_particles yes" in plain
 
 
-def test_heap_tube_is_not_adhesive_but_the_powder_is():
+def test_heap_tube_is_not_adhesive_but_the_powder_is() -> None:
     text = templates.heap_input(PC, 0)
     line = next(x for x in text.splitlines() if "cohesionEnergyDensity" in x)
     vals = [float(v) for v in line.split()[7:]]
@@ -63,10 +65,13 @@ def test_heap_tube_is_not_adhesive_but_the_powder_is():
     assert text.count("insert/pack") == 2
 
 
-def test_seeds_change_the_bed_and_nothing_else():
+def test_seeds_change_the_bed_and_nothing_else() -> None:
     a, b = templates.heap_input(P, 0), templates.heap_input(P, 1)
     assert a != b
-    strip = lambda t: re.sub(r"\b\d{8,9}\b", "SEED", t)  # noqa: E731
+
+    def strip(t: str) -> str:
+        return re.sub(r"\b\d{8,9}\b", "SEED", t)
+
     assert strip(a) == strip(b)
 
 
@@ -93,7 +98,7 @@ def _integrate_tcp(text: str, p: templates.DemParams) -> tuple[float, float, flo
     return (pos[0], pos[1], pos[2])
 
 
-def test_scoop_input_moves_the_spatula_exactly_along_eqn1_and_the_lift():
+def test_scoop_input_moves_the_spatula_exactly_along_eqn1_and_the_lift() -> None:
     pose0, stroke, lift, final = paths.scoop_segments(GEOM, 40.0, 15.0, 25.0, jobs.V_MAX_M_S)
     text, lift_pose, _ = templates.scoop_input(P, 0, jobs.bed_setup(GEOM), pose0, stroke, lift, clear_bed_after=2)
     d = _integrate_tcp(text, P)
@@ -104,7 +109,7 @@ def test_scoop_input_moves_the_spatula_exactly_along_eqn1_and_the_lift():
     assert "delete_atoms region bedzone" in text and "dump d_lift" in text
 
 
-def test_stroke_comes_from_the_controllers_eqn1():
+def test_stroke_comes_from_the_controllers_eqn1() -> None:
     a = GEOM.start_pose(30.0, 25.0)
     wps = scoop_path(a, 30.0, 15.0, 25.0, GEOM.n_waypoints)
     segs = paths.segments_from_waypoints(wps, a, 0.1)
@@ -116,7 +121,7 @@ def test_stroke_comes_from_the_controllers_eqn1():
     assert a.x_m == pytest.approx(-0.0125)  # stroke centred on the container axis
 
 
-def test_episode_input_tilts_shakes_and_records():
+def test_episode_input_tilts_shakes_and_records() -> None:
     pose0, stroke, lift, _ = paths.scoop_segments(GEOM, 40.0, 15.0, 25.0, jobs.V_MAX_M_S)
     acts = [templates.DispenseAction(2.0, 5.0), templates.DispenseAction(3.0, 0.0)]
     text, _, sched = templates.scoop_input(P, 0, jobs.bed_setup(GEOM), pose0, stroke, lift, 2, actions=acts)
@@ -126,20 +131,20 @@ def test_episode_input_tilts_shakes_and_records():
     assert text.count("*sin(") == 2  # one shake: vx and vz along the tilted tool axis
 
 
-def test_episode_actions_are_policy_like_and_reproducible():
+def test_episode_actions_are_policy_like_and_reproducible() -> None:
     a, b = jobs.episode_actions("k"), jobs.episode_actions("k")
     assert a == b and len(a) == 10
     assert all(1.0 <= x.dpitch_deg <= 3.0 and (x.shake_mm == 0.0 or 0.9 <= x.shake_mm <= 1000 / 65) for x in a)
 
 
-def test_powders_and_lab_geometry_are_read_not_invented():
+def test_powders_and_lab_geometry_are_read_not_invented() -> None:
     pw = jobs.powders()
     assert len(pw) == 7 and pw["flour"][0] == pytest.approx(51.21) and pw["SiO2"][0] == pytest.approx(27.69)
     g = jobs.lab_geometry()
     assert (g.inner_radius_mm, g.fill_height_mm, g.start_above_surface_mm) == pytest.approx((23.0, 17.0, 3.0))
 
 
-def test_fig3_grid_is_the_papers_one_factor_grid():
+def test_fig3_grid_is_the_papers_one_factor_grid() -> None:
     s = cli.fig3_settings()
     assert len(s) == 13 and s[0] == (20.0, 15.0, 25.0)
     assert {x[0] for x in s} == {20.0, 30.0, 40.0, 50.0, 60.0}
@@ -147,7 +152,7 @@ def test_fig3_grid_is_the_papers_one_factor_grid():
     assert {x[2] for x in s} == {21.0, 23.0, 25.0, 27.0, 29.0}
 
 
-def test_resolution_jobs_scale_every_radius_and_only_the_radius():
+def test_resolution_jobs_scale_every_radius_and_only_the_radius() -> None:
     data = Path(_dem.__file__).resolve().parents[4] / "drivers" / "sim" / "dem_data"
     base = calibrate.load_calibration(data)["SiO2"]
     jobs_ = cli.resolution_jobs(data, (0.7, 0.5), ["SiO2"])
@@ -161,7 +166,7 @@ def test_resolution_jobs_scale_every_radius_and_only_the_radius():
         cli.resolution_jobs(data, (0.5,), ["talc"])
 
 
-def test_resolution_jobs_run_the_chosen_grid_settings():
+def test_resolution_jobs_run_the_chosen_grid_settings() -> None:
     data = Path(_dem.__file__).resolve().parents[4] / "drivers" / "sim" / "dem_data"
     jobs_ = cli.resolution_jobs(data, (0.35,), ["SiO2"], settings=((20.0, 15.0, 25.0), (40.0, 13.0, 25.0)))
     assert [j.key for j in jobs_] == ["scoop|SiO2|p20|d15|l25|s0|r0.35", "scoop|SiO2|p40|d13|l25|s0|r0.35"]
@@ -172,7 +177,7 @@ def test_resolution_jobs_run_the_chosen_grid_settings():
             cli.parse_setting(bad)
 
 
-def test_the_dem_spatula_is_the_sim_labs_spatula():
+def test_the_dem_spatula_is_the_sim_labs_spatula() -> None:
     from powderbot.drivers.sim import physics, spatula
 
     d = mesh.SpatulaDims()
@@ -183,7 +188,7 @@ def test_the_dem_spatula_is_the_sim_labs_spatula():
 # ---------------------------------------------------------------- mesh
 
 
-def test_spatula_is_watertight_with_the_measured_dimensions():
+def test_spatula_is_watertight_with_the_measured_dimensions() -> None:
     d = mesh.SpatulaDims()
     tris = mesh.spatula_triangles(d)
     assert mesh.open_edges(tris) == 0
@@ -195,7 +200,7 @@ def test_spatula_is_watertight_with_the_measured_dimensions():
     assert d.cavity_volume_mm3() == pytest.approx(66.0, rel=0.05)  # dem.md: about 66 mm³
 
 
-def test_stl_round_trip_and_pose():
+def test_stl_round_trip_and_pose() -> None:
     tris = mesh.transform(mesh.spatula_triangles(), 90.0, (0.0, 0.0, 0.02))
     back = mesh.parse_ascii_stl(mesh.to_ascii_stl(tris))
     assert len(back) == len(tris) and mesh.open_edges(back, 12) == 0
@@ -207,13 +212,16 @@ def test_stl_round_trip_and_pose():
 # ---------------------------------------------------------------- reduction
 
 
-def _atoms(x, y, z, r=0.0008) -> dict[str, np.ndarray]:
+Coords = Sequence[float] | np.ndarray
+
+
+def _atoms(x: Coords, y: Coords, z: Coords, r: float = 0.0008) -> dict[str, np.ndarray]:
     n = len(x)
     return {"x": np.asarray(x, float), "y": np.asarray(y, float), "z": np.asarray(z, float),
             "radius": np.full(n, r), "mass": np.full(n, 1e-6)}
 
 
-def test_heap_angle_of_a_synthetic_cone():
+def test_heap_angle_of_a_synthetic_cone() -> None:
     rng = np.random.default_rng(0)
     pts = []
     for _ in range(20000):
@@ -225,7 +233,7 @@ def test_heap_angle_of_a_synthetic_cone():
     assert runner.heap_angle_deg(atoms) == pytest.approx(35.0, abs=1.5)
 
 
-def test_scooped_counts_only_what_is_inside_the_bowl():
+def test_scooped_counts_only_what_is_inside_the_bowl() -> None:
     tcp = (0.01, 0.0, 0.06)  # bowl bottom; the rim is 3 mm higher
     atoms = _atoms([0.01, 0.012, 0.01, 0.01 - 0.02], [0.0, 0.001, 0.0035, 0.0], [0.0625, 0.065, 0.0625, 0.0635])
     below = _atoms([0.01], [0.0], [0.06 - 0.0009])  # stuck under the bowl
@@ -233,7 +241,7 @@ def test_scooped_counts_only_what_is_inside_the_bowl():
     assert not jobs.in_bowl(below, tcp).any()
 
 
-def test_dump_parser_reads_every_frame(tmp_path: Path):
+def test_dump_parser_reads_every_frame(tmp_path: Path) -> None:
     f = tmp_path / "a.dump"
     frame = "ITEM: TIMESTEP\n{s}\nITEM: NUMBER OF ATOMS\n2\nITEM: BOX BOUNDS ff ff ff\n0 1\n0 1\n0 1\n" \
             "ITEM: ATOMS id x y z radius mass \n1 0 0 {s} 0.1 1\n2 0 0 0 0.1 1\n"
@@ -250,14 +258,16 @@ def _fake_jobs(n: int, rho: float = 2000.0) -> list[sweep.Job]:
     for i in range(n):
         p = templates.DemParams(rho)
 
-        def build(i: int = i, p: templates.DemParams = p):  # noqa: ANN202
+        def build(
+            i: int = i, p: templates.DemParams = p
+        ) -> tuple[runner.JobFiles, Callable[[Path], dict[str, Any]]]:
             return runner.JobFiles(f"# job {i} {p.particle_density_kg_m3}\n"), lambda d: {}
 
         out.append(sweep.Job(f"fake|{i}", "fake", "sand", 0, p, {"i": i}, build))
     return out
 
 
-def test_sweep_skips_done_runs_and_resumes(tmp_path: Path):
+def test_sweep_skips_done_runs_and_resumes(tmp_path: Path) -> None:
     out = tmp_path / "runs.jsonl"
     calls: list[str] = []
 
@@ -277,11 +287,11 @@ def test_sweep_skips_done_runs_and_resumes(tmp_path: Path):
     assert sorted(calls) == ["fake|0", "fake|1"]  # new inputs, new hash: rerun
     recs = sweep.read_records(out)
     assert len(recs) == 6
-    r = recs[0]
+    r: dict[str, Any] = recs[0]  # a JSON record
     assert r["liggghts_version"] == "test" and len(r["input_sha256"]) == 64 and r["dem"]["dt_s"] > 0
 
 
-def test_sweep_never_runs_more_than_two_at_once(tmp_path: Path):
+def test_sweep_never_runs_more_than_two_at_once(tmp_path: Path) -> None:
     import threading
     import time
 
@@ -300,8 +310,8 @@ def test_sweep_never_runs_more_than_two_at_once(tmp_path: Path):
     assert peak[0] == 2
 
 
-def test_calibration_choice_from_grids():
-    def rec(stage, mus, mur, ced, ang, phi=0.55):
+def test_calibration_choice_from_grids() -> None:
+    def rec(stage: str, mus: float, mur: float, ced: float, ang: float, phi: float = 0.55) -> dict[str, Any]:
         return {"ok": True, "powder": "any", "settings": {"stage": stage}, "result": {"angle_deg": ang,
                 "packing_fraction": phi}, "dem": {"friction": mus, "rolling_friction": mur, "cohesion_j_m3": ced}}
 
@@ -309,7 +319,7 @@ def test_calibration_choice_from_grids():
             rec("grid", 0.8, 1.0, 0.0, 33.0), rec("grid", 0.5, 0.3, 0.0, 25.0), rec("grid", 1.0, 0.3, 0.0, 30.0),
             rec("cohesion", 0.8, 0.3, 6000.0, 32.0), rec("cohesion", 0.8, 0.3, 12000.0, 38.0),
             rec("cohesion", 0.8, 0.3, 24000.0, 46.0), rec("cohesion", 0.8, 0.3, 48000.0, 55.0)]
-    chosen = calibrate.choose(recs)
+    chosen: dict[str, dict[str, Any]] = calibrate.choose(recs)
     assert chosen["SiO2"]["knob"] == "rolling_friction" and chosen["SiO2"]["cohesion_per_density"] == 0.0
     assert 0.3 < chosen["sugar"]["rolling_friction"] < 0.6
     assert chosen["flour"]["knob"] == "cohesion"
@@ -323,17 +333,18 @@ def test_calibration_choice_from_grids():
 
 @pytest.mark.skipif(shutil.which("liggghts") is None or os.environ.get("POWDERBOT_RUN_DEM") != "1",
                     reason="needs liggghts and POWDERBOT_RUN_DEM=1")
-def test_smoke_small_heap_runs_in_liggghts(tmp_path: Path):
+def test_smoke_small_heap_runs_in_liggghts(tmp_path: Path) -> None:
     setup = templates.HeapSetup(tube_radius_m=0.005, fill_height_m=0.012, lift_m=0.015, settle_s=0.1, rest_s=0.2)
     p = templates.DemParams(2000.0, rolling_friction=0.3)
-    res, out = runner.with_job_dir(jobs.heap_job(p, 0, setup), 120, lambda d: jobs.reduce_heap(d, setup))
+    res, reduced = runner.with_job_dir(jobs.heap_job(p, 0, setup), 120, lambda d: jobs.reduce_heap(d, setup))
+    out: dict[str, Any] = reduced  # a JSON record
     assert res.ok, res.error
     assert 100 < out["n_particles"] < 1000
     assert 0.3 < out["packing_fraction"] < 0.7
     assert runner.liggghts_version().startswith("LIGGGHTS")
 
 
-def test_scoop_csv_export(tmp_path: Path):
+def test_scoop_csv_export(tmp_path: Path) -> None:
     rec = {"key": "scoop|SiO2|p40|d15|l25|s0", "powder": "SiO2", "seed": 0, "ok": True, "wall_s": 40.0,
            "input_sha256": "0" * 64, "settings": {"pitch_deg": 40.0, "depth_mm": 15.0, "length_mm": 25.0},
            "result": {"scooped_mg": 50.0, "scooped_spheres": 9, "carried_mg": 50.0, "n_particles": 2800,
@@ -344,7 +355,7 @@ def test_scoop_csv_export(tmp_path: Path):
     assert rows[1].startswith("SiO2,0,40.0,15.0,25.0,True,50.0,9,50.0,7.5")
 
 
-def test_failed_runs_are_retried_on_resume(tmp_path: Path):
+def test_failed_runs_are_retried_on_resume(tmp_path: Path) -> None:
     out, calls = tmp_path / "r.jsonl", []
 
     def flaky(job: sweep.Job, timeout_s: float) -> dict[str, object]:
@@ -358,7 +369,7 @@ def test_failed_runs_are_retried_on_resume(tmp_path: Path):
     assert [r["ok"] for r in sweep.read_records(out)] == [False, True]
 
 
-def test_pour_input_streams_onto_a_fixed_rough_base():
+def test_pour_input_streams_onto_a_fixed_rough_base() -> None:
     text = templates.pour_input(PC, 0)
     assert "insert/rate/region" in text and "nparticles 1400" in text
     assert "fix base all mesh/surface file base.stl type 3" in text

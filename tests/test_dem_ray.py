@@ -8,7 +8,9 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -38,7 +40,7 @@ def dies_once_runner(job: sweep.Job, timeout_s: float) -> dict[str, object]:
 
 
 @pytest.fixture(scope="module")
-def local_ray():
+def local_ray() -> Iterator[None]:
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield
@@ -71,7 +73,8 @@ def test_a_worker_that_keeps_dying_is_recorded_as_failed_and_retried_on_resume(l
     out = tmp_path / "scoop.jsonl"
     job = _job("scoop|SiO2|p50|d15|l25|s0")
     job.settings["marker_dir"] = str(tmp_path)
-    (rec,) = ray_sweep.run_sweep_ray([job], out, run=dies_once_runner, version="fake", max_retries=0)
+    (record,) = ray_sweep.run_sweep_ray([job], out, run=dies_once_runner, version="fake", max_retries=0)
+    rec: dict[str, Any] = record  # a JSON record
     assert rec["ok"] is False and rec["error"].startswith("ray: ")
     (again,) = ray_sweep.run_sweep_ray([job], out, run=dies_once_runner, version="fake", max_retries=0)
     assert again["ok"] is True  # the failed line does not count as done; the marker lets it live now

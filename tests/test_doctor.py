@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 
 from powderbot.controller.cli.doctor import _check
-from powderbot.controller.lab.config import default_lab_text, parse_lab
+from powderbot.controller.lab.config import LabConfig, default_lab_text, parse_lab
 from powderbot.drivers.balances.emulator import BalanceEmulator
 from powderbot.drivers.realsense.recording import write_recording
 
 
-def _lab_with(scale_port: str, recording: Path):  # noqa: ANN202
+def _lab_with(scale_port: str, recording: Path) -> LabConfig:
     text = default_lab_text()
     head, _, tail = text.partition("[devices.scale]")
     _, _, rest = tail.partition("[devices.camera]")

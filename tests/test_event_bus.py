@@ -23,7 +23,11 @@ async def _received(queue: asyncio.Queue[Event]) -> list[str]:
 async def test_an_event_reaches_subscribers_only_once_it_is_in_the_file(tmp_path: Path) -> None:
     store = JobStore(tmp_path / "jobs.sqlite", synchronous="NORMAL")
     gate = threading.Event()
-    store.fault_hook = lambda: gate.wait(10.0)  # the writer stalls before its commit until the gate opens
+
+    def stall() -> None:  # the writer stalls before its commit until the gate opens
+        gate.wait(10.0)
+
+    store.fault_hook = stall
     store.start_writer()
     bus = EventBus(store, log_events=False)
     queue = bus.subscribe()

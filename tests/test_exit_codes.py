@@ -62,7 +62,7 @@ def test_a_followed_job_exits_as_weigh_would(status: str, outcome: str | None, c
 def test_depleted_is_4_from_weigh_too() -> None:
     from powderbot.controller.cli import weigh
 
-    assert weigh.OUTCOME_EXIT[Outcome.DEPLETED.value] == EXIT_ABORTED
+    assert vars(weigh)["OUTCOME_EXIT"][Outcome.DEPLETED.value] == EXIT_ABORTED  # the table weigh imported
 
 
 def test_a_failed_doctor_check_is_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -9,6 +9,7 @@ import json
 import re
 from itertools import product
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -106,12 +107,12 @@ def flour_pair(lab: LabConfig) -> list[robustness.RobustTask]:
 
 
 @pytest.fixture(scope="module")
-def flour_rows(flour_pair: list[robustness.RobustTask]) -> list[dict]:
+def flour_rows(flour_pair: list[robustness.RobustTask]) -> list[dict[str, Any]]:
     return robustness.run_robustness(flour_pair, workers=1)
 
 
 def test_a_light_loads_job_hands_over_less_than_nominal_on_the_same_seed(
-    flour_pair: list[robustness.RobustTask], flour_rows: list[dict]
+    flour_pair: list[robustness.RobustTask], flour_rows: list[dict[str, Any]]
 ) -> None:
     nominal, light = flour_rows
     assert flour_pair[0].seed == flour_pair[1].seed
@@ -121,7 +122,7 @@ def test_a_light_loads_job_hands_over_less_than_nominal_on_the_same_seed(
 
 
 def test_the_same_seed_gives_the_same_rows_on_two_workers(
-    flour_pair: list[robustness.RobustTask], flour_rows: list[dict]
+    flour_pair: list[robustness.RobustTask], flour_rows: list[dict[str, Any]]
 ) -> None:
     assert robustness.run_robustness(flour_pair, workers=2) == flour_rows
 
@@ -196,7 +197,7 @@ def test_the_load_handed_over_is_the_last_stroke_less_what_fell_elsewhere_before
 
 
 def test_a_cell_summarises_its_world_and_fill() -> None:
-    def row(world: str, powder: str, error: float, outcome: str, load: float | None) -> dict:
+    def row(world: str, powder: str, error: float, outcome: str, load: float | None) -> dict[str, Any]:
         return {
             "world": world,
             "fill": "full",

@@ -6,6 +6,9 @@ recorded row replays its job, and a depleted container is refilled only when the
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import pytest
 
 from powderbot.controller.cli.main import main
@@ -22,12 +25,12 @@ SUGAR, FLOUR = LIBRARY.get("sugar"), LIBRARY.get("flour")
 
 
 @pytest.fixture(scope="module")
-def four_jobs() -> list[dict]:
+def four_jobs() -> list[dict[str, Any]]:
     rows, _ = session.run_session(LAB, [SUGAR, FLOUR], None, jobs=4, seed=3)
     return rows
 
 
-def test_the_container_mass_decreases_across_the_jobs_of_one_run(four_jobs: list[dict]) -> None:
+def test_the_container_mass_decreases_across_the_jobs_of_one_run(four_jobs: list[dict[str, Any]]) -> None:
     for powder in ("sugar", "flour"):
         jobs = [r for r in four_jobs if r["powder"] == powder]
         assert len(jobs) == 2
@@ -39,13 +42,13 @@ def test_the_container_mass_decreases_across_the_jobs_of_one_run(four_jobs: list
     assert {r["outcome"] for r in four_jobs} <= {"ok", "out_of_tolerance"}
 
 
-def test_every_job_draws_the_next_seed_of_the_run(four_jobs: list[dict]) -> None:
+def test_every_job_draws_the_next_seed_of_the_run(four_jobs: list[dict[str, Any]]) -> None:
     stock = SimStock(LAB, seed=3)
     assert [r["seed"] for r in four_jobs] == [stock.next_seed() for _ in range(4)]
     assert len({r["seed"] for r in four_jobs}) == 4
 
 
-def test_a_recorded_row_replays_its_job(four_jobs: list[dict]) -> None:
+def test_a_recorded_row_replays_its_job(four_jobs: list[dict[str, Any]]) -> None:
     later = four_jobs[3]  # flour's second job: its container was no longer full
     result, left_g = session.replay_job(LAB, session.session_job(later, [SUGAR, FLOUR]))
     assert result.final_mg == later["final_mg"]
@@ -65,7 +68,7 @@ def test_a_depleted_container_is_refilled_only_when_asked() -> None:
     assert refilled[1]["container_g_before"] == pytest.approx(SimStock(LAB).container_mass_g(SUGAR))
 
 
-def test_the_cli_writes_the_session_and_rejects_bad_input(tmp_path, capsys) -> None:  # noqa: ANN001
+def test_the_cli_writes_the_session_and_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "exp"
     assert main(["experiment", "session", "--jobs", "2", "--powders", "sugar", "--out", str(out), "--quiet"]) == 0
     rows = read_csv(out / "session" / "session.csv")

@@ -197,6 +197,7 @@ async def test_device_source_weighs_a_free_flowing_scoop_through_the_tared_vial(
     source = DeviceScoopSource(lab, devices)
     await source.prepare()
     measured = await source.trial(25.0, 15.0, 25.0)  # sand keeps no heap at 40°: a low pitch fills
+    assert devices.sim is not None
     scooped = [e for e in devices.sim.world.events if e.kind == "scoop"][-1].detail["mass_mg"]
     await source.finish()
     assert measured.mass_mg == pytest.approx(scooped, abs=2.0)

@@ -5,6 +5,7 @@ an activity sees, the queue, the background tasks and waiters it cleans up, and 
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import pytest
@@ -41,6 +42,11 @@ TINY = Statechart(
 
 
 class Model:
+    # Bound by the state machine at run time: its trigger and one method per event.
+    trigger: Callable[..., Awaitable[bool]]
+    start: Callable[[], Awaitable[bool]]
+    abort: Callable[[], Awaitable[bool]]
+
     def __init__(self, *, good: bool = True, fail: bool = False, hang: bool = False) -> None:
         self.good, self.fail, self.hang = good, fail, hang
         self.calls: list[str] = []

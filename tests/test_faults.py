@@ -98,7 +98,8 @@ async def test_gripper_fault_at_power_on_ends_the_job_held_with_the_devices_erro
     [("arm_reflex", "cartesian_reflex"), ("arm_control_error", "communication_constraints_violation")],
 )
 async def test_an_arm_error_mid_job_is_a_fault_with_its_message(kind: str, words: str) -> None:
-    result, devices = await _job(**{kind: 0.2})
+    rates: dict[str, Any] = {kind: 0.2}
+    result, devices = await _job(**rates)
     assert result.outcome is Outcome.FAULT and words in result.reason
     assert kind in devices.injected_faults
 

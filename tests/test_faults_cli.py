@@ -66,6 +66,7 @@ def test_bad_files_exit_2_with_one_line(kind: str, tmp_path: Path, capsys: pytes
             'bulk_density_g_per_cm3 = 0.5\nparticle_size_um = 50\ncolor = "#c8c8c8"\n'
         )
         argv += ["--materials", str(materials)]
+    code: int | str | None
     try:
         code = main([*argv, "--db", str(db)])
     except SystemExit as exc:  # a bad --materials file is refused while the command line is parsed

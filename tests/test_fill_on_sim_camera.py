@@ -6,11 +6,11 @@ import asyncio
 
 import pytest
 
-from powderbot.controller.fill_sampler import FillSampler
+from powderbot.controller.fill_sampler import FillSample, FillSampler
 from powderbot.controller.lab.config import load_lab
 from powderbot.drivers.errors import DeviceTimeout
 from powderbot.drivers.lab.materials import builtin_library
-from powderbot.drivers.sim.lab import build_sim_lab
+from powderbot.drivers.sim.lab import SimLab, build_sim_lab
 from powderbot.drivers.sim.world import Place
 
 pytestmark = pytest.mark.simtime
@@ -19,7 +19,7 @@ _SHIPPED = load_lab()
 LAB = _SHIPPED.model_copy(update={"fill": _SHIPPED.fill.model_copy(update={"sampling": "interval"})})
 
 
-def _loaded_spoon(volume_mm3: float):  # noqa: ANN202
+def _loaded_spoon(volume_mm3: float) -> SimLab:
     sim = build_sim_lab(LAB, builtin_library().get("semolina"))
     world = sim.world
     world.tool_place, world.container_place = Place.GRIPPER, Place.STATION
@@ -31,7 +31,7 @@ def _loaded_spoon(volume_mm3: float):  # noqa: ANN202
 
 async def test_n_samples_at_the_update_interval_from_the_sim_camera() -> None:
     sim = _loaded_spoon(110.0)
-    samples = []
+    samples: list[FillSample] = []
     sampler = FillSampler(sim.camera, sim.clock, LAB.fill, LAB.camera, on_sample=samples.append)
     t0 = sim.clock.now()
     measurement = await sampler.measure()

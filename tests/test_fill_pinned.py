@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_fill_estimator import CONTAINER, SPOON, frame, paint
 
 from powderbot.models.fill import estimate_fill, estimate_fill_naive, roi_tuple, warm_up
-from tests.test_fill_estimator import CONTAINER, SPOON, frame, paint
 
 
 def test_the_larger_blob_counts_even_when_the_smaller_is_labelled_first() -> None:
@@ -16,6 +16,7 @@ def test_the_larger_blob_counts_even_when_the_smaller_is_labelled_first() -> Non
     paint(image, 2, 2, 10, 10)  # 100 px, first in scan order
     paint(image, 40, 20, 30, 30)  # 900 px
     est = estimate_fill(image, SPOON, CONTAINER, with_masks=True)
+    assert est.component is not None
     assert est.component_area_px == 900 and int(est.component.sum()) == 900
     assert not est.component[2:12, 2:12].any()
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ BACKGROUND_BGR = (40, 30, 20)
 DT = 2.0
 
 
-def fill_frame(p_fill: float, low_confidence: bool = False, width: int = 640, height: int = 480):
+def fill_frame(p_fill: float, low_confidence: bool = False, width: int = 640, height: int = 480) -> np.ndarray:
     """A frame whose spoon ROI holds one connected powder region of exactly p_fill % of its area."""
     image = np.full((height, width, 3), BACKGROUND_BGR, np.uint8)
     x, y, w, h = CAMERA.container_roi.as_tuple()
@@ -63,6 +64,7 @@ class ScriptedCamera:
         if isinstance(item, str) and item == "stall":
             await asyncio.Event().wait()  # a driver that never gives up
         self.delivered += 1
+        assert not isinstance(item, str), item  # a script holds images, "drop" and "stall"
         return Frame(index=self.delivered, timestamp_s=self.clock.now(), color_bgr=item)
 
 
@@ -76,7 +78,7 @@ class RecordingClock(ScaledClock):
         await super().sleep(seconds)
 
 
-def config(**overrides) -> FillConfig:
+def config(**overrides: Any) -> FillConfig:
     values = dict(update_interval_s=DT, samples=5, frame_timeout_s=2.0, max_frame_retries=2, sampling="interval")
     return FillConfig(**{**values, **overrides})
 
@@ -84,11 +86,11 @@ def config(**overrides) -> FillConfig:
 FILLS = [10.0, 20.0, 30.0, 40.0, 50.0]
 
 
-def test_scripted_camera_is_a_camera():
+def test_scripted_camera_is_a_camera() -> None:
     assert isinstance(ScriptedCamera(ScaledClock(), []), Camera)
 
 
-async def test_returns_the_mean_of_n_samples_taken_delta_t_apart():
+async def test_returns_the_mean_of_n_samples_taken_delta_t_apart() -> None:
     clock = RecordingClock()
     camera = ScriptedCamera(clock, [fill_frame(p) for p in FILLS])
     seen: list[FillSample] = []
@@ -104,7 +106,7 @@ async def test_returns_the_mean_of_n_samples_taken_delta_t_apart():
     assert camera.calls == 5
 
 
-async def test_each_sample_is_logged_as_fill_sample():
+async def test_each_sample_is_logged_as_fill_sample() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(p) for p in FILLS])
     with capture_logs() as logs:
@@ -115,7 +117,7 @@ async def test_each_sample_is_logged_as_fill_sample():
     assert all(e["camera"] == "test-camera" and e["low_confidence"] is False for e in events)
 
 
-async def test_async_on_sample_callbacks_are_awaited():
+async def test_async_on_sample_callbacks_are_awaited() -> None:
     clock = ScaledClock(speedup=1000)
     seen: list[int] = []
 
@@ -128,7 +130,7 @@ async def test_async_on_sample_callbacks_are_awaited():
     assert seen == [0, 1, 2]
 
 
-async def test_vote_returns_the_median_of_the_winning_class():
+async def test_vote_returns_the_median_of_the_winning_class() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(p) for p in (10.0, 20.0, 22.0, 24.0, 40.0)])
     sampler = FillSampler(camera, clock, config(reduce="vote"), CAMERA, t_empty=16.0, t_clumps=28.0)
@@ -137,25 +139,25 @@ async def test_vote_returns_the_median_of_the_winning_class():
     assert (result.fill_class, result.reduce) == (ScoopVerdict.ACCEPTED, "vote")
 
 
-def test_vote_without_a_majority_falls_back_to_the_overall_median():
+def test_vote_without_a_majority_falls_back_to_the_overall_median() -> None:
     assert vote([10.0, 12.0, 20.0, 30.0, 35.0], 16.0, 28.0) == (20.0, ScoopVerdict.ACCEPTED)
     assert vote([10.0, 12.0, 14.0, 30.0, 35.0], 16.0, 28.0) == (12.0, ScoopVerdict.UNDER)
 
 
-def test_vote_needs_thresholds():
+def test_vote_needs_thresholds() -> None:
     clock = ScaledClock(speedup=1000)
     with pytest.raises(ValueError, match="t_empty and t_clumps"):
         FillSampler(ScriptedCamera(clock, []), clock, config(reduce="vote"), CAMERA)
 
 
-async def test_mean_is_classified_when_thresholds_are_given():
+async def test_mean_is_classified_when_thresholds_are_given() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(10.0)])
     result = await FillSampler(camera, clock, config(), CAMERA, t_empty=16.0, t_clumps=28.0).measure()
     assert result.fill_class is ScoopVerdict.UNDER
 
 
-async def test_a_dropped_frame_is_logged_and_retried():
+async def test_a_dropped_frame_is_logged_and_retried() -> None:
     clock = ScaledClock(speedup=1000)
     frames = [fill_frame(p) for p in FILLS]
     camera = ScriptedCamera(clock, [frames[0], "drop", *frames[1:]])
@@ -167,7 +169,7 @@ async def test_a_dropped_frame_is_logged_and_retried():
     assert len(dropped) == 1 and dropped[0]["sample"] == 1 and dropped[0]["log_level"] == "warning"
 
 
-async def test_a_late_frame_from_a_driver_that_never_times_out_is_retried():
+async def test_a_late_frame_from_a_driver_that_never_times_out_is_retried() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, ["stall", fill_frame(20.0)])
     result = await FillSampler(camera, clock, config(samples=2), CAMERA).measure()
@@ -175,7 +177,7 @@ async def test_a_late_frame_from_a_driver_that_never_times_out_is_retried():
     assert camera.calls == 3
 
 
-async def test_a_stalled_camera_raises_a_device_timeout_naming_it():
+async def test_a_stalled_camera_raises_a_device_timeout_naming_it() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(20.0), "stall"])
     with pytest.raises(DeviceTimeout, match="test-camera") as info:
@@ -185,7 +187,7 @@ async def test_a_stalled_camera_raises_a_device_timeout_naming_it():
     assert camera.calls == 1 + 3
 
 
-async def test_a_camera_that_keeps_timing_out_gives_up_after_the_retries():
+async def test_a_camera_that_keeps_timing_out_gives_up_after_the_retries() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, ["drop"])
     with pytest.raises(DeviceTimeout, match="test-camera"):
@@ -193,7 +195,7 @@ async def test_a_camera_that_keeps_timing_out_gives_up_after_the_retries():
     assert camera.calls == 1
 
 
-async def test_cancelling_mid_buffer_leaves_no_task_behind():
+async def test_cancelling_mid_buffer_leaves_no_task_behind() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(20.0)])
     two_taken = asyncio.Event()
@@ -213,7 +215,7 @@ async def test_cancelling_mid_buffer_leaves_no_task_behind():
     assert len(result.samples) == 5
 
 
-async def test_cancelling_during_a_camera_read_leaves_no_task_behind():
+async def test_cancelling_during_a_camera_read_leaves_no_task_behind() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, ["stall"])
     task = FillSampler(camera, clock, config(frame_timeout_s=60.0), CAMERA).start()
@@ -224,7 +226,7 @@ async def test_cancelling_during_a_camera_read_leaves_no_task_behind():
     assert asyncio.all_tasks() == {asyncio.current_task()}
 
 
-async def test_a_second_background_measurement_is_refused_while_one_runs():
+async def test_a_second_background_measurement_is_refused_while_one_runs() -> None:
     clock = ScaledClock(speedup=1000)
     sampler = FillSampler(ScriptedCamera(clock, [fill_frame(20.0)]), clock, config(), CAMERA)
     sampler.start()
@@ -235,7 +237,7 @@ async def test_a_second_background_measurement_is_refused_while_one_runs():
     await sampler.cancel()
 
 
-async def test_the_sampler_runs_alongside_other_work():
+async def test_the_sampler_runs_alongside_other_work() -> None:
     clock = ScaledClock(speedup=1000)
     sampler = FillSampler(ScriptedCamera(clock, [fill_frame(20.0)]), clock, config(), CAMERA)
     task = sampler.start()
@@ -247,7 +249,7 @@ async def test_the_sampler_runs_alongside_other_work():
     assert ticks >= 5  # the loop kept running other work across 5 × Δt
 
 
-async def test_a_majority_of_low_confidence_samples_marks_the_measurement():
+async def test_a_majority_of_low_confidence_samples_marks_the_measurement() -> None:
     clock = ScaledClock(speedup=1000)
     flags = [True, False, True, False, True]
     camera = ScriptedCamera(clock, [fill_frame(20.0, low_confidence=f) for f in flags])
@@ -256,7 +258,7 @@ async def test_a_majority_of_low_confidence_samples_marks_the_measurement():
     assert (result.low_confidence_samples, result.low_confidence) == (3, True)
 
 
-async def test_a_minority_of_low_confidence_samples_does_not():
+async def test_a_minority_of_low_confidence_samples_does_not() -> None:
     clock = ScaledClock(speedup=1000)
     flags = [True, False, False, False, True]
     camera = ScriptedCamera(clock, [fill_frame(20.0, low_confidence=f) for f in flags])
@@ -264,7 +266,7 @@ async def test_a_minority_of_low_confidence_samples_does_not():
     assert (result.low_confidence_samples, result.low_confidence) == (2, False)
 
 
-async def test_frames_of_another_resolution_are_a_config_error():
+async def test_frames_of_another_resolution_are_a_config_error() -> None:
     clock = ScaledClock(speedup=1000)
     camera = ScriptedCamera(clock, [fill_frame(20.0, width=1280, height=720)])
     with pytest.raises(ConfigError, match="1280×720.*640×480"):

@@ -53,7 +53,8 @@ def test_a_shake_under_0_9_mm_is_skipped_and_one_of_exactly_0_9_mm_is_made() -> 
 
 def test_to_physical_keeps_the_raw_action() -> None:
     action = to_physical(1.0, -1.0)
-    assert (action.incline_deg, action.shake_mm, action.raw) == (pytest.approx(3.0), 0.0, (1.0, -1.0))
+    assert action.incline_deg == pytest.approx(3.0)
+    assert (action.shake_mm, action.raw) == (0.0, (1.0, -1.0))
 
 
 @pytest.mark.parametrize(

@@ -3,7 +3,7 @@ are the protocols they wrap."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import build_devices
@@ -61,6 +61,7 @@ async def test_wrappers_are_their_protocols_and_unwrap_to_the_driver() -> None:
     assert isinstance(faulty.scale, Scale) and isinstance(faulty.camera, Camera)
     assert isinstance(devices.scale, PlausibleScale) and isinstance(faulty.scale, FaultyScale)
     assert isinstance(innermost(faulty.scale), SimScale) and isinstance(innermost(faulty.arm), SimArm)
-    assert faulty.arm.path_log is innermost(faulty.arm).path_log  # a driver's extras, at run time
+    # a driver's extras, at run time (not part of the Arm protocol, hence untyped)
+    assert cast(Any, faulty.arm).path_log is cast(Any, innermost(faulty.arm)).path_log
     await faulty.scale.connect()
     assert isinstance(await faulty.scale.read(), ScaleReading)

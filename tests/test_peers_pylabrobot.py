@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("pylabrobot", reason="peer test needs pylabrobot (pinned in the test extra)")
 
-from pylabrobot.scales.mettler_toledo_backend import (  # noqa: E402
+from pylabrobot.scales.mettler_toledo_backend import (  # type: ignore[import-untyped]  # noqa: E402
     MettlerToledoError,
     MettlerToledoWXS205SDUBackend,
 )
@@ -90,7 +90,8 @@ async def _raw(plr: MettlerToledoWXS205SDUBackend, port: str, command: str) -> l
     """One command through PyLabRobot's own I/O before its setup() changes the unit."""
     await plr.io.setup()
     try:
-        return await plr.send_command(command)
+        lines: list[str] = await plr.send_command(command)
+        return lines
     finally:
         await plr.io.stop()
 

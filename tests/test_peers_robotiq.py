@@ -94,11 +94,11 @@ def _robotiq2f_session(port: str) -> dict[str, Any]:
 
     finder = r2f.LinuxFindTTYWithSerialNumber
     original = finder.find
-    finder.find = lambda self, serial_number: port if serial_number == "EMULATED" else None  # type: ignore[method-assign]
+    finder.find = lambda self, serial_number: port if serial_number == "EMULATED" else None
     try:
         gripper = r2f.Robotiq2F85(serial_number="EMULATED", async_control=False)
     finally:
-        finder.find = original  # type: ignore[method-assign]
+        finder.find = original
 
     def go_to(opening: float, speed: float, force: float) -> None:
         gripper._last_status_time = None  # see the docstring: its cache would end the wait at once

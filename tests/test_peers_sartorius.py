@@ -15,7 +15,7 @@ import pytest
 
 pytest.importorskip("sartorius", reason="peer test needs numat sartorius (pinned in the test extra)")
 
-from sartorius import Scale  # noqa: E402
+from sartorius.driver import Scale  # noqa: E402
 
 from powderbot.drivers.balances.emulator import BalanceEmulator  # noqa: E402
 

@@ -15,11 +15,12 @@ import pytest
 
 pytest.importorskip("pylabrobot", reason="needs pylabrobot (pinned in the test extra)")
 
-from pylabrobot.scales.scale import Scale as PlrScale  # noqa: E402
-from pylabrobot.scales.scale_backend import ScaleBackend  # noqa: E402
+from pylabrobot.scales.scale import Scale as PlrScale  # type: ignore[import-untyped]  # noqa: E402
+from pylabrobot.scales.scale_backend import ScaleBackend  # type: ignore[import-untyped]  # noqa: E402
 
 from powderbot.controller.service.integrations.plr_scales import PowderbotScaleBackend, plr_scale  # noqa: E402
-from powderbot.drivers.balances.emulator import BalanceEmulator, BalanceProtocol  # noqa: E402
+from powderbot.drivers.balances import BalanceProtocol
+from powderbot.drivers.balances.emulator import BalanceEmulator  # noqa: E402
 from powderbot.drivers.balances.fisherbrand import FisherbrandScale  # noqa: E402
 from powderbot.drivers.balances.mettler import MettlerScale  # noqa: E402
 from powderbot.drivers.balances.sartorius import SartoriusScale  # noqa: E402

@@ -6,7 +6,9 @@ world, and the fields of the held-out evaluation's JSON.
 
 from __future__ import annotations
 
+import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +23,7 @@ from powderbot.drivers.sim import physics
 from powderbot.models.policy import FlipPolicy
 
 
-def _args(*argv: str):  # noqa: ANN202 - argparse.Namespace
+def _args(*argv: str) -> argparse.Namespace:
     return build_parser().parse_args(["policy", *argv])
 
 
@@ -57,6 +59,7 @@ def test_randomise_and_held_out_seed_parse() -> None:
     ],
 )
 def test_a_bad_value_is_one_line_and_exit_2(argv: list[str], named: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code: int | str | None
     try:
         code = main(["policy", *argv])
     except SystemExit as exc:  # argparse's error: one line (controller/cli/main.py _Parser)
@@ -137,6 +140,7 @@ def test_the_env_draws_only_the_categories_asked_for() -> None:
         env.reset(seed=seed)
         assert env.episode is not None
         assert env.episode.params == physics.DEFAULT_DISPENSE_PARAMS
+        assert env.episode.sensor is not None
         readings.add(env.episode.sensor.readability_mg)
     assert readings == {0.1, 1.0}
     with pytest.raises(ValueError, match="moon"):
@@ -173,7 +177,9 @@ def test_the_held_out_eval_reports_training_held_out_and_gap_per_powder(capsys: 
     )
 
 
-def test_train_records_the_options_and_writes_the_held_out_eval(tmp_path, capsys) -> None:  # noqa: ANN001
+def test_train_records_the_options_and_writes_the_held_out_eval(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     pytest.importorskip("stable_baselines3")
     argv = ["policy", "train", "--timesteps", "200", "--randomise", "balance,sensor", "--held-out-seed", "9"]
     assert main([*argv, "--eval-episodes", "1", "--runs-dir", str(tmp_path)]) == 0

@@ -6,9 +6,13 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
+
+if TYPE_CHECKING:  # onnx is only in the test and train extras
+    import onnx
 
 from powderbot.models import flip_actions as fa
 from powderbot.models.policy import FlipPolicy, PolicyError, shipped_model_path
@@ -139,7 +143,7 @@ def test_opset_at_least_17() -> None:
     assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
 
 
-def _save(model, path: Path) -> Path:
+def _save(model: onnx.ModelProto, path: Path) -> Path:
     import onnx
 
     onnx.save(model, str(path))

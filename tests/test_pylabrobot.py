@@ -16,9 +16,9 @@ from typing import Any
 
 import pytest
 from lab_processes import daemon, free_port
-from pylabrobot.machines.backend import MachineBackend
-from pylabrobot.powder_dispensing import PowderDispenser
-from pylabrobot.resources import Powder, cor_96_wellplate_360uL_Fb
+from pylabrobot.machines.backend import MachineBackend  # type: ignore[import-untyped]
+from pylabrobot.powder_dispensing import PowderDispenser  # type: ignore[import-untyped]
+from pylabrobot.resources import Powder, cor_96_wellplate_360uL_Fb  # type: ignore[import-untyped]
 
 from powderbot.controller.service.client import DaemonUnavailable
 from powderbot.controller.service.integrations.daemon_jobs import JobRefused
@@ -38,7 +38,8 @@ def http(url: str, method: str = "GET") -> dict[str, Any]:
     request = urllib.request.Request(url, method=method, data=b"{}" if method == "POST" else None)
     request.add_header("Content-Type", "application/json")
     with urllib.request.urlopen(request, timeout=10) as resp:
-        return json.loads(resp.read())
+        body: dict[str, Any] = json.loads(resp.read())
+        return body
 
 
 def wait_for_running_job(url: str) -> None:

@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -16,7 +17,7 @@ import pytest
 
 from powderbot.controller.cli import camera as cli_camera
 from powderbot.drivers.errors import ConfigError, DeviceError, DeviceNotConnected, DeviceTimeout
-from powderbot.drivers.protocols import Camera
+from powderbot.drivers.protocols import Camera, Frame
 from powderbot.drivers.realsense.camera import (
     EndOfRecording,
     RealSenseCamera,
@@ -39,7 +40,7 @@ def stamped_noise(n: int, seed: int = 0) -> list[np.ndarray]:
     return frames
 
 
-async def read_all(camera: RealSenseCamera) -> list:
+async def read_all(camera: RealSenseCamera) -> list[Frame]:
     frames = []
     while True:
         try:
@@ -48,15 +49,18 @@ async def read_all(camera: RealSenseCamera) -> list:
             return frames
 
 
+Recording = tuple[Path, list[np.ndarray]]  # a .db3 file and the frames written into it
+
+
 @pytest.fixture
-def recording(tmp_path: Path) -> tuple[Path, list[np.ndarray]]:
+def recording(tmp_path: Path) -> Recording:
     frames = stamped_noise(12)
     path = tmp_path / "noise.db3"
     assert write_recording(path, frames, fps=30) == 12
     return path, frames
 
 
-async def test_recording_plays_back_exact_pixels_in_order(recording) -> None:
+async def test_recording_plays_back_exact_pixels_in_order(recording: Recording) -> None:
     path, written = recording
     camera = RealSenseCamera.from_file(path)
     assert isinstance(camera, Camera)
@@ -73,7 +77,7 @@ async def test_recording_plays_back_exact_pixels_in_order(recording) -> None:
         assert frame.depth is None
 
 
-async def test_frames_are_copied_out_of_librealsense_buffers(recording) -> None:
+async def test_frames_are_copied_out_of_librealsense_buffers(recording: Recording) -> None:
     path, written = recording
     camera = RealSenseCamera.from_file(path)
     await camera.connect()
@@ -107,7 +111,7 @@ async def test_depth_is_aligned_to_the_colour_frame(tmp_path: Path) -> None:
         assert set(np.unique(covered)) == {2000 + 10 * i}
 
 
-async def test_align_depth_on_a_colour_only_recording_is_refused(recording) -> None:
+async def test_align_depth_on_a_colour_only_recording_is_refused(recording: Recording) -> None:
     path, _ = recording
     camera = RealSenseCamera.from_file(path, align_depth=True)
     with pytest.raises(DeviceError, match="no depth stream"):
@@ -121,7 +125,7 @@ async def test_missing_recording_is_a_clear_error(tmp_path: Path) -> None:
     assert info.value.device == f"realsense {tmp_path / 'absent.db3'}"
 
 
-async def test_end_of_recording_is_typed_and_prompt(recording) -> None:
+async def test_end_of_recording_is_typed_and_prompt(recording: Recording) -> None:
     path, _ = recording
     camera = RealSenseCamera.from_file(path)
     await camera.connect()
@@ -139,7 +143,7 @@ async def test_end_of_recording_is_typed_and_prompt(recording) -> None:
 class StalledPipeline:
     """A live pipeline whose camera went quiet: each wait blocks for its whole timeout."""
 
-    def __init__(self, real, playback) -> None:
+    def __init__(self, real: Any, playback: Any) -> None:  # pyrealsense2 objects (untyped)
         self.real = real
         self.playback = playback  # released only after stop(), as the driver does
 
@@ -153,7 +157,7 @@ class StalledPipeline:
         self.real.stop()
 
 
-async def test_stalled_camera_times_out_without_blocking_the_loop(recording) -> None:
+async def test_stalled_camera_times_out_without_blocking_the_loop(recording: Recording) -> None:
     camera = RealSenseCamera.from_file(recording[0])
     await camera.connect()
     ticks = 0
@@ -177,7 +181,7 @@ async def test_stalled_camera_times_out_without_blocking_the_loop(recording) -> 
         await camera.close()
 
 
-async def test_playback_reads_never_block_the_loop(recording) -> None:
+async def test_playback_reads_never_block_the_loop(recording: Recording) -> None:
     camera = RealSenseCamera.from_file(recording[0])
     await camera.connect()
     loop_thread = threading.get_ident()
@@ -200,7 +204,7 @@ async def test_playback_reads_never_block_the_loop(recording) -> None:
     assert len(played) == 12 and ticks >= len(played)
 
 
-async def test_frame_before_connect_is_refused(recording) -> None:
+async def test_frame_before_connect_is_refused(recording: Recording) -> None:
     camera = RealSenseCamera.from_file(recording[0])
     with pytest.raises(DeviceNotConnected):
         await camera.frame()
@@ -208,7 +212,7 @@ async def test_frame_before_connect_is_refused(recording) -> None:
         camera.info()
 
 
-async def test_info_names_the_recording(recording) -> None:
+async def test_info_names_the_recording(recording: Recording) -> None:
     camera = RealSenseCamera.from_file(recording[0])
     await camera.connect()
     try:
@@ -277,10 +281,11 @@ def run_cli(*argv: str) -> int:
     parser = argparse.ArgumentParser()
     cli_camera.register(parser.add_subparsers())
     args = parser.parse_args(argv)
-    return args.func(args)
+    code: int = args.func(args)
+    return code
 
 
-def test_record_and_play_frames_round_trip_a_png_folder(tmp_path: Path, capsys) -> None:
+def test_record_and_play_frames_round_trip_a_png_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     source = tmp_path / "pngs"
     source.mkdir()
     frames = stamped_noise(4, seed=3)
@@ -311,7 +316,9 @@ def test_record_frames_from_the_simulated_camera(tmp_path: Path) -> None:
     assert asyncio.run(count()) == 3
 
 
-def test_record_frames_says_when_the_simulated_camera_is_unavailable(tmp_path: Path, monkeypatch) -> None:
+def test_record_frames_says_when_the_simulated_camera_is_unavailable(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setitem(sys.modules, "powderbot.drivers.sim.lab", None)
     with pytest.raises(ConfigError, match="simulated camera is unavailable"):
         run_cli("record-frames", str(tmp_path / "x.db3"))

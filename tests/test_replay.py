@@ -8,6 +8,8 @@ import importlib
 import json
 import shutil
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +22,7 @@ from powderbot.controller.policies import ScriptedPolicy
 from powderbot.controller.results import JobRequest
 from powderbot.controller.sessions.record import build_manifest, start_recording
 from powderbot.controller.sessions.replay import (
+    ReplayReport,
     ResultMismatch,
     replay,
     replay_session,
@@ -31,7 +34,7 @@ from powderbot.drivers.lab.materials import library_with
 from powderbot.drivers.protocols import ArmState, Frame, GripperObject, GripperStatus, ToolPose, Waypoint
 from powderbot.drivers.replay import codec
 from powderbot.drivers.replay.compare import first_difference
-from powderbot.drivers.replay.frames import FrameReader, FrameWriter
+from powderbot.drivers.replay.frames import FrameFormat, FrameReader, FrameWriter
 from powderbot.drivers.replay.kinds import DEVICE_KINDS, UNREGISTERED, known_kind
 from powderbot.drivers.replay.recorder import wrap_for_recording
 from powderbot.drivers.replay.replay import ReplayDivergence
@@ -56,7 +59,7 @@ def dispense(steps: int) -> list[str]:
     ] * steps
 
 
-def decisions(report) -> list[tuple[float, float, str]]:  # noqa: ANN001
+def decisions(report: ReplayReport) -> list[tuple[float, float, str]]:
     return [(a.pitch_deg, a.depth_mm, a.verdict) for a in report.result.scoop_attempts]
 
 
@@ -121,6 +124,7 @@ async def test_scale_fault_mid_dispense_retreats_and_holds_with_the_timeout_as_r
 async def test_replay_reproduces_recorded_robot_time() -> None:
     session = Session.load(SESSIONS / "flour_over_then_ok")
     report = await replay_session(session)
+    assert session.result is not None
     assert report.result.total_s == pytest.approx(session.result["total_s"], abs=1e-6)
     assert report.calls_replayed == len(session.calls)
 
@@ -294,7 +298,7 @@ def test_replay_refuses_a_real_time_loop() -> None:
 # --- recording ----------------------------------------------------------------------------------
 
 
-async def record_job(folder: Path, frames: str, material: str = "NaCl", seed: int = 2) -> None:
+async def record_job(folder: Path, frames: FrameFormat, material: str = "NaCl", seed: int = 2) -> None:
     lab = load_lab()
     mat = library_with(None).get(material)
     request = JobRequest(mat.name, 20.0, seed=seed, id="test-job")
@@ -309,12 +313,13 @@ async def record_job(folder: Path, frames: str, material: str = "NaCl", seed: in
 
 
 @pytest.mark.parametrize("frames", ["rois", "full", "db3"])
-async def test_recorded_job_replays_identically_with_each_frame_store(tmp_path: Path, frames: str) -> None:
+async def test_recorded_job_replays_identically_with_each_frame_store(tmp_path: Path, frames: FrameFormat) -> None:
     await record_job(tmp_path / "s", frames)
     session = Session.load(tmp_path / "s")
     assert session.manifest["frames"]["format"] == frames
     assert session.manifest["policy"] == {"spec": "scripted:proportional", "sha256": None}
     report = await replay_session(session)
+    assert session.result is not None
     assert report.result.outcome.value == session.result["outcome"]
     assert report.calls_replayed == len(session.calls)
 
@@ -382,7 +387,12 @@ def test_codec_rebuilds_recorded_errors_with_their_type_and_message(monkeypatch:
     assert type(foreign) is DeviceError and "Boom" in str(foreign)
     imported: list[str] = []
     real_import = importlib.import_module
-    monkeypatch.setattr(importlib, "import_module", lambda name: imported.append(name) or real_import(name))
+
+    def noting_import(name: str) -> ModuleType:
+        imported.append(name)
+        return real_import(name)
+
+    monkeypatch.setattr(importlib, "import_module", noting_import)
     unlisted = "powderbot.controller.research.soak"  # a real module, but not one errors come from
     rebuilt = codec.decode_error({"type": "SoakFailed", "module": unlisted, "message": "x", "device": "scale"})
     assert type(rebuilt) is DeviceError and unlisted not in imported  # named, never imported
@@ -404,15 +414,17 @@ def test_frames_keep_only_regions_and_rebuild_full_size(tmp_path: Path) -> None:
 
 
 def test_tolerances_follow_the_unit_in_the_field_name() -> None:
-    def pose(x_m: float, pitch_deg: float) -> dict:
-        return codec.encode(ToolPose(x_m, 0.0, 0.0, pitch_deg=pitch_deg))
+    def pose(x_m: float, pitch_deg: float) -> dict[str, Any]:
+        encoded: dict[str, Any] = codec.encode(ToolPose(x_m, 0.0, 0.0, pitch_deg=pitch_deg))
+        return encoded
 
     assert first_difference(pose(0.5, 40.0), pose(0.5 + 5e-7, 40.0 + 5e-5)) is None
     diff = first_difference(pose(0.5, 40.0), pose(0.5 + 2e-6, 40.0))
     assert diff is not None and diff.path == "x_m" and diff.tolerance == "1e-06 m"
     diff = first_difference(pose(0.5, 40.0), pose(0.5, 40.001))
     assert diff is not None and diff.path == "pitch_deg" and diff.tolerance == "0.0001 deg"
-    assert first_difference([1, 2], [1, 2, 3]).path == "(list) length"
+    diff = first_difference([1, 2], [1, 2, 3])
+    assert diff is not None and diff.path == "(list) length"
 
 
 # --- command line -------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ what it was asked to solve."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from types import SimpleNamespace
 
 import numpy as np
@@ -56,7 +57,7 @@ class RecordingKinematics:
         return [matrix_to_pose(t) for t in self.targets]
 
 
-def _check(path: list[ToolPose | Waypoint], kin: RecordingKinematics, **kw: float) -> list[np.ndarray]:
+def _check(path: Sequence[ToolPose | Waypoint], kin: RecordingKinematics, **kw: float) -> list[np.ndarray]:
     return check_path(path, ZONE, kin, np.zeros(7), **kw)  # type: ignore[arg-type]
 
 

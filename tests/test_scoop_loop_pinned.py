@@ -4,10 +4,12 @@ the limit goes on to dispense instead of looping until the watchdog. Boundaries 
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from powderbot.controller import controller as controller_module
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement
 from powderbot.controller.lab.config import LabConfig, ScoopConfig, load_lab
@@ -133,7 +135,7 @@ def lab() -> LabConfig:
 
 
 @pytest.fixture(scope="module")
-def policy(lab: LabConfig):  # noqa: ANN201
+def policy(lab: LabConfig) -> DispensePolicy:
     return load_policy(lab.dispense.policy_model)
 
 
@@ -144,7 +146,9 @@ def _scripted_fill(monkeypatch: pytest.MonkeyPatch, p_fill: float) -> None:
     monkeypatch.setattr(controller_module.FillSampler, "measure", measure)
 
 
-async def _run(lab: LabConfig, policy, material: str = "sugar") -> tuple[JobResult, list[dict]]:  # noqa: ANN001
+async def _run(
+    lab: LabConfig, policy: DispensePolicy, material: str = "sugar"
+) -> tuple[JobResult, list[dict[str, Any]]]:
     devices = build_devices(lab, builtin_library().get(material), LoopClock(), seed=1)
     controller = WeighingController(lab, devices, policy, EventBus(None, log_events=False))
     queue = controller.events.subscribe()
@@ -159,7 +163,7 @@ async def _run(lab: LabConfig, policy, material: str = "sugar") -> tuple[JobResu
 
 @pytest.mark.simtime
 async def test_an_over_scoop_at_the_limit_goes_on_to_dispense_instead_of_looping(
-    lab: LabConfig, policy, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     _scripted_fill(monkeypatch, 45.0)  # every scoop is a clump
     result, corrections = await _run(lab, policy)
@@ -178,7 +182,7 @@ async def test_an_over_scoop_at_the_limit_goes_on_to_dispense_instead_of_looping
 
 @pytest.mark.simtime
 async def test_an_over_scoop_on_the_last_allowed_attempt_dispenses(
-    lab: LabConfig, policy, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     _scripted_fill(monkeypatch, 45.0)
     short = lab.model_copy(update={"scoop": lab.scoop.model_copy(update={"max_attempts": 3})})
@@ -190,7 +194,7 @@ async def test_an_over_scoop_on_the_last_allowed_attempt_dispenses(
 
 @pytest.mark.simtime
 async def test_an_under_scoop_on_the_last_allowed_attempt_ends_depleted_naming_the_limit(
-    lab: LabConfig, policy, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     _scripted_fill(monkeypatch, 3.0)
     short = lab.model_copy(update={"scoop": lab.scoop.model_copy(update={"max_attempts": 3})})
@@ -206,7 +210,7 @@ async def test_an_under_scoop_on_the_last_allowed_attempt_ends_depleted_naming_t
 
 @pytest.mark.simtime
 async def test_an_under_scoop_at_the_most_aggressive_stroke_ends_depleted_saying_so(
-    lab: LabConfig, policy, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     _scripted_fill(monkeypatch, 3.0)
     result, _ = await _run(lab, policy)
@@ -222,7 +226,7 @@ async def test_an_under_scoop_at_the_most_aggressive_stroke_ends_depleted_saying
 
 @pytest.mark.simtime
 async def test_a_scoop_exactly_at_t_empty_is_accepted_first_time(
-    lab: LabConfig, policy, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    lab: LabConfig, policy: DispensePolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     _scripted_fill(monkeypatch, lab.scoop.t_empty)
     result, corrections = await _run(lab, policy)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,18 +14,19 @@ import pytest
 from powderbot.controller import motions
 from powderbot.controller.cli.main import main
 from powderbot.controller.controller import WeighingController
-from powderbot.controller.events import EventBus
+from powderbot.controller.events import Event, EventBus
 from powderbot.controller.lab.config import LabConfig, default_lab_text, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.surface import bed_surface
 from powderbot.controller.policies import load_policy
-from powderbot.controller.results import JobRequest, Outcome
+from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_loop import ScoopVerdict
 from powderbot.controller.scoop_planner import ScoopPlanner, constraints_for, onnx_predictor
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim.surface import SimBedSurface
+from powderbot.models.flip_actions import DispenseContext
 from powderbot.models.scoopmodel.planner import MassPredictor
 
 pytestmark = pytest.mark.simtime
@@ -33,18 +35,18 @@ POLICY = load_policy(LAB.dispense.policy_model)
 
 
 def planned_controller(
-    material: str, predict: MassPredictor | None = None, lab: LabConfig = LAB, **kwargs: float
-) -> tuple[WeighingController, Devices, list]:
+    material: str, predict: MassPredictor | None = None, lab: LabConfig = LAB, **kwargs: Any
+) -> tuple[WeighingController, Devices, list[tuple[str, dict[str, Any]]]]:
     m = builtin_library().get(material)
     devices = build_devices(lab, m, LoopClock(), seed=5, **kwargs)
     planner = ScoopPlanner(lab, bed_surface(lab, devices), predict or onnx_predictor(lab.scoop.planner_model, m), 5)
     events = EventBus(log_events=False)
-    seen: list = []
+    seen: list[tuple[str, dict[str, Any]]] = []
     original = events.emit
 
-    def record(kind: str, **data: object) -> None:
+    def record(kind: str, **data: Any) -> Event:
         seen.append((kind, data))
-        original(kind, **data)
+        return original(kind, **data)
 
     events.emit = record  # type: ignore[method-assign]
     return WeighingController(lab, devices, POLICY, events, scoop_planner=planner), devices, seen
@@ -92,7 +94,8 @@ def test_cem_with_a_fixed_mode_is_refused_as_bad_usage(tmp_path: Path, capsys: p
 def _greedy_for_plus_x(maps: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """A predictor that wants the stroke as far along +x and as long and deep as possible: the
     optimum presses against the wall, the floor and the safe zone."""
-    return 1000.0 + actions[:, 0] + actions[:, 5] + actions[:, 4]
+    mass: np.ndarray = 1000.0 + actions[:, 0] + actions[:, 5] + actions[:, 4]
+    return mass
 
 
 async def test_planned_strokes_stay_inside_the_walls_floor_and_safe_zone() -> None:
@@ -134,7 +137,7 @@ def _at_most_5_mg(maps: np.ndarray, actions: np.ndarray) -> np.ndarray:
 async def test_an_unreachable_payload_raises_depletion_without_a_stroke(
     why: str, predict: MassPredictor | None, fill_height_mm: float | None
 ) -> None:
-    kwargs = {} if fill_height_mm is None else {"fill_height_mm": fill_height_mm}
+    kwargs: dict[str, Any] = {} if fill_height_mm is None else {"fill_height_mm": fill_height_mm}
     controller, devices, seen = planned_controller("semolina", predict, **kwargs)
     world = devices.sim.world  # type: ignore[union-attr]
     before = world.bed.volume_mm3()  # type: ignore[union-attr]
@@ -193,11 +196,11 @@ class _ContextRecorder:
     """The shipped policy, keeping every context the controller hands it."""
 
     def __init__(self) -> None:
-        self.contexts: list = []
+        self.contexts: list[DispenseContext | None] = []
 
-    def reset(self, context: object = None) -> None:
+    def reset(self, context: DispenseContext | None = None) -> None:
         self.contexts.append(context)
-        POLICY.reset(context)  # type: ignore[arg-type]
+        POLICY.reset(context)
 
     def act(self, w: float, pitch: float, goal: float) -> object:
         return POLICY.act(w, pitch, goal)
@@ -216,6 +219,7 @@ async def test_aiming_by_load_accepts_a_scoop_in_the_band_and_tells_the_policy_w
     mass = accepted.p_fill / LAB.scoop.fill_percent_per_mm3 * sugar.bulk_density_g_per_cm3
     assert band["lo_mg"] <= mass <= band["hi_mg"]
     context = recorder.contexts[0]
+    assert context is not None
     assert context.load_mg == pytest.approx(mass)  # nothing dispensed yet: the whole estimate
     assert context.angle_of_repose_deg == sugar.angle_of_repose_deg
     assert context.bulk_density_g_per_cm3 == sugar.bulk_density_g_per_cm3
@@ -245,8 +249,9 @@ def test_depletion_needs_the_planners_largest_stroke_to_under_scoop_again_and_ag
     assert limit_unders(2, False, ScoopVerdict.UNDER, 3) == (0, False)  # a stroke short of the limit: no count
 
 
-async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabConfig = LAB,
-                           carry_scale: float = 1 / 3) -> tuple:  # fmt: skip
+async def _light_world_job(
+    material: str, target_mg: float, seed: int, lab: LabConfig = LAB, carry_scale: float = 1 / 3
+) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
     """A job on a world whose spoon carries `carry_scale` of what the planner's model predicts, from a
     container 30 % full: the planner's largest stroke still under-scoops the band."""
     from powderbot.controller.research.experiments.robustness import full_container_mass_g
@@ -256,13 +261,13 @@ async def _light_world_job(material: str, target_mg: float, seed: int, lab: LabC
     m = builtin_library().get(material)
     devices = build_devices(lab, m, LoopClock(), seed=seed, container_mass_g=0.3 * full_container_mass_g(lab, m),
                             physics_params=physics.DispenseParams(carry_scale=carry_scale))  # fmt: skip
-    seen: list = []
+    seen: list[tuple[str, dict[str, Any]]] = []
     events = EventBus(log_events=False)
     original = events.emit
 
-    def record(kind: str, **data: object) -> None:
+    def record(kind: str, **data: Any) -> Event:
         seen.append((kind, data))
-        original(kind, **data)
+        return original(kind, **data)
 
     events.emit = record  # type: ignore[method-assign]
     planner = build_scoop_planner(lab, m, devices, seed, None)

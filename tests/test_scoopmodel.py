@@ -78,7 +78,8 @@ def test_the_baseline_carves_the_map_down_to_the_edge_only_under_the_blade() -> 
 
 def known_model(maps: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """A made-up predictor with a known optimum: mass grows with depth and falls with pitch."""
-    return 4.0 * actions[:, 4] * np.cos(np.radians(actions[:, 3])) + 0.0 * maps.sum(axis=(1, 2))
+    mass: np.ndarray = 4.0 * actions[:, 4] * np.cos(np.radians(actions[:, 3])) + 0.0 * maps.sum(axis=(1, 2))
+    return mass
 
 
 @pytest.mark.parametrize("goal_mg", [30.0, 45.0, 60.0])

@@ -12,7 +12,7 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import pytest
 from lab_processes import daemon, free_port, powderbot_process
@@ -31,7 +31,7 @@ class Cell:
     def __init__(self, url: str, client: SilaClient, log: Path | None = None) -> None:
         self.url = url
         self.client = client
-        self.dosing: Any = client.PowderDosing
+        self.dosing: Any = cast(Any, client).PowderDosing  # sila2 adds a feature's client at run time
         self.log = log  # the SiLA server's stderr
         self._log_seen = 0
 
@@ -44,7 +44,8 @@ class Cell:
 
     def job(self, job_id: str) -> dict[str, Any]:
         with urllib.request.urlopen(f"{self.url}/jobs/{job_id}", timeout=10) as resp:
-            return json.loads(resp.read())
+            job: dict[str, Any] = json.loads(resp.read())
+            return job
 
     def events(self, job_id: str) -> list[dict[str, Any]]:
         with urllib.request.urlopen(f"{self.url}/jobs/{job_id}/events", timeout=10) as resp:
@@ -75,8 +76,8 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
 
 
 def run_dispense(
-    cell: Cell, material: str, target: float, tolerance: float, during: Any = None, progress: list | None = None
-) -> tuple[Any, list]:
+    cell: Cell, material: str, target: float, tolerance: float, during: Any = None, progress: list[Any] | None = None
+) -> tuple[Any, list[Any]]:
     """Run DispensePowder to its end; returns (responses, intermediate responses seen).
 
     `progress` collects the execution info's progress as the client receives it (the sila2
@@ -187,7 +188,7 @@ def test_defined_errors_are_logged_one_line_each(cell: Cell) -> None:
 def test_a_hold_asked_for_mid_job_shows_as_pending_in_cell_state(cell: Cell) -> None:
     pending: list[Any] = []
 
-    def hold_once_running(instance: Any, seen: list) -> None:
+    def hold_once_running(instance: Any, seen: list[Any]) -> None:
         deadline = time.monotonic() + WAIT_S
         while not any(r.Stage.startswith("execute_") for r in seen):
             assert time.monotonic() < deadline and not instance.done, seen
@@ -207,7 +208,7 @@ def test_a_hold_asked_for_mid_job_shows_as_pending_in_cell_state(cell: Cell) -> 
 def test_progress_follows_the_stages_then_the_dispensed_mass_and_never_goes_back() -> None:
     seen: list[Progress] = []
     tracker = _Tracker(seen.append, target_mg=20.0)
-    for kind, data in [
+    stream: list[tuple[str, dict[str, Any]]] = [
         ("job_status", {"status": "running"}),
         ("transition", {"state": "execute_loadContainer"}),
         ("transition", {"state": "execute_scoopLoop_scoop"}),
@@ -218,7 +219,8 @@ def test_progress_follows_the_stages_then_the_dispensed_mass_and_never_goes_back
         ("dispense_step", {"reading_mg": 19.5, "error_mg": -0.5}),
         ("transition", {"state": "execute_unload"}),
         ("transition", {"state": "complete"}),
-    ]:
+    ]
+    for kind, data in stream:
         tracker.update(kind, data)
     overall = [p.overall for p in seen]
     lo, hi = DISPENSE_SPAN
@@ -235,7 +237,7 @@ def test_abort_while_idle_is_refused(cell: Cell) -> None:
 
 
 def test_abort_ends_the_running_dispense(cell: Cell) -> None:
-    def abort_once_running(instance: Any, seen: list) -> None:
+    def abort_once_running(instance: Any, seen: list[Any]) -> None:
         deadline = time.monotonic() + WAIT_S
         while not any(r.Stage.startswith("execute_") for r in seen):
             assert time.monotonic() < deadline and not instance.done, seen
@@ -256,7 +258,7 @@ def test_unreachable_daemon_is_a_defined_error(tmp_path: Path) -> None:
         client = SilaClient("127.0.0.1", port, insecure=True)
         try:
             with pytest.raises(DefinedExecutionError) as excinfo:
-                client.PowderDosing.CellState.get()
+                cast(Any, client).PowderDosing.CellState.get()
             assert error_id(excinfo) == "DaemonUnreachable" and dead in excinfo.value.message
             with pytest.raises(DefinedExecutionError) as excinfo:
                 run_dispense(Cell(dead, client), "flour", 10.0, 1.0)

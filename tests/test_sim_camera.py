@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ LAB = load_lab()
 LIFTED = (0.5125, 0.0, 0.110)  # where the scoop leaves the blade for the camera (L = 25 mm)
 
 
-def _sim(material: str = "semolina", volume_mm3: float = 0.0, lux: float | None = None, **kw: float) -> SimLab:
+def _sim(material: str = "semolina", volume_mm3: float = 0.0, lux: float | None = None, **kw: Any) -> SimLab:
     sim = build_sim_lab(LAB, builtin_library().get(material), lux=lux, **kw)
     world = sim.world
     world.tool_place, world.container_place = Place.GRIPPER, Place.STATION

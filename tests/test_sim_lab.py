@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import pytest
 
@@ -13,7 +14,7 @@ from powderbot.drivers.errors import SafetyViolation
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.protocols import DynamicsFactor, Waypoint
 from powderbot.drivers.sim import physics
-from powderbot.drivers.sim.lab import build_sim_lab
+from powderbot.drivers.sim.lab import SimLab, build_sim_lab
 from powderbot.drivers.sim.world import Place
 
 pytestmark = pytest.mark.simtime
@@ -21,14 +22,14 @@ LAB = load_lab()
 DYN = DynamicsFactor()
 
 
-async def _ready(material: str = "sugar", **kwargs):  # noqa: ANN003, ANN202
+async def _ready(material: str = "sugar", **kwargs: Any) -> SimLab:
     sim = build_sim_lab(LAB, builtin_library().get(material), **kwargs)
     await sim.arm.connect()
     sim.world.container_place, sim.world.tool_place = Place.STATION, Place.GRIPPER
     return sim
 
 
-async def _scoop(sim, pitch: float = 40.0, depth: float = 15.0, length: float = 25.0) -> float:  # noqa: ANN001
+async def _scoop(sim: SimLab, pitch: float = 40.0, depth: float = 15.0, length: float = 25.0) -> float:
     start = LAB.locations.scoop_start.pose()
     path = motions.scoop_path(start, pitch, depth, length, 100)
     for segment in (motions.scoop_approach(start, pitch), path, motions.scoop_lift(path[-1].pose, 40.0)):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import statistics
+from collections.abc import Coroutine
+from typing import Any, TypeVar
 
 import pytest
 
@@ -17,9 +19,10 @@ from powderbot.drivers.sim.world import PowderWorld
 
 LAB = load_lab()
 SUGAR = builtin_library().get("sugar")
+T = TypeVar("T")
 
 
-def _run(coro):  # type: ignore[no-untyped-def]
+def _run(coro: Coroutine[Any, Any, T]) -> T:
     loop = FastForwardLoop()
     try:
         return loop.run_until_complete(coro)

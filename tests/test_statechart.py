@@ -183,7 +183,8 @@ def make(model: RecordingModel, **kwargs: Any) -> Any:
 async def run_job(model: RecordingModel, machine: Any, *until: str) -> str:
     await model.power_on()  # type: ignore[attr-defined]
     await model.start(job="job-1")  # type: ignore[attr-defined]
-    return await asyncio.wait_for(machine.wait_for(*until), WAIT_S)
+    state: str = await asyncio.wait_for(machine.wait_for(*until), WAIT_S)
+    return state
 
 
 PROCEDURE_HEAD = ["execute_loadContainer", "execute_graspTool"]

@@ -3,8 +3,10 @@ and a job with more than 1,000 events."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 
@@ -13,7 +15,7 @@ from powderbot.controller.service.store import STATUSES, JobStore
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> JobStore:
+def store(tmp_path: Path) -> Iterator[JobStore]:
     s = JobStore(tmp_path / "sub" / "jobs.sqlite")  # the folder is created
     yield s
     s.close()
@@ -407,17 +409,17 @@ def test_a_write_that_fails_keeps_every_pending_write_in_order_readable_and_call
     # Readable as if written, in order.
     assert [e["data"]["n"] for e in store.events("a")] == [0, 1, 2, 3]
     assert [e["seq"] for e in store.events("a", after_seq=first)] == seqs
-    assert store.get("a")["status"] == "running" and store.get("b")["status"] == "queued"  # type: ignore[index]
+    assert store.get("a")["status"] == "running" and store.get("b")["status"] == "queued"
     assert [j["id"] for j in store.with_status("queued")] == ["b"]
     assert store.held_reason() == "door open"
     # The file has none of it.
     other = _in_file(path)
-    assert [j["id"] for j in other.recent()] == ["a"] and other.get("a")["status"] == "queued"  # type: ignore[index]
+    assert [j["id"] for j in other.recent()] == ["a"] and other.get("a")["status"] == "queued"
     assert len(other.events("a")) == 1 and other.held_reason() is None
     _free_space(store)
     assert written == [first, seqs[-1]]
     assert [e["data"]["n"] for e in other.events("a")] == [0, 1, 2, 3]
-    assert other.get("a")["status"] == "running" and other.get("b") is not None  # type: ignore[index]
+    assert other.get("a")["status"] == "running" and other.get("b") is not None
     assert other.held_reason() == "door open"
     # A new failure is reported again.
     _hold_writes(store)
@@ -589,7 +591,7 @@ def test_an_event_the_writer_commits_between_the_two_reads_is_given_once(store: 
     class CommitFirst:
         """The read connection, but the writer commits right before each query."""
 
-        def execute(self, *args: object) -> sqlite3.Cursor:
+        def execute(self, *args: Any) -> sqlite3.Cursor:
             store.retry()
             return real.execute(*args)
 
@@ -762,7 +764,12 @@ def test_drain_returns_soon_after_the_writer_has_written(tmp_path: Path, monkeyp
     store.start_writer()
     store.append_event(None, "tick", {})
     naps: list[float] = []
-    clock = SimpleNamespace(monotonic=time.monotonic, time=time.time, sleep=lambda s: (naps.append(s), time.sleep(s)))
+
+    def nap(s: float) -> None:
+        naps.append(s)
+        time.sleep(s)
+
+    clock = SimpleNamespace(monotonic=time.monotonic, time=time.time, sleep=nap)
     monkeypatch.setattr(store_module, "time", clock)
     assert store.drain(timeout_s=5.0) is True
     assert naps and max(naps) <= 0.01  # it polls; it does not sleep for long stretches

@@ -3,12 +3,14 @@ whole dose against today's method on the same simulated lab."""
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 import pytest
 
 from powderbot.controller.controller import WeighingController
 from powderbot.controller.events import EventBus
-from powderbot.controller.fill_sampler import FillSampler, image_shift_px
+from powderbot.controller.fill_sampler import FillMeasurement, FillSampler, image_shift_px
 from powderbot.controller.lab.config import LabConfig, ScoopConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
@@ -20,6 +22,8 @@ from powderbot.drivers.kinematics import DQ_MAX_RAD_S
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import arm as sim_arm
 from powderbot.drivers.sim import world as sim_world
+from powderbot.drivers.sim.arm import SimArm
+from powderbot.drivers.sim.world import PowderWorld
 
 LAB = load_lab()
 # Algorithm 2's warm start, on the paper's procedure (judged by fill): sugar under-scoops at 40° there.
@@ -40,7 +44,7 @@ def cv2_blur(image: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(image, (0, 0), 2.0)
 
 
-async def _lift_then_measure(lab: LabConfig) -> tuple[float, float, object]:
+async def _lift_then_measure(lab: LabConfig) -> tuple[float, float, tuple[PowderWorld, FillMeasurement]]:
     """Grasp, scoop, lift (as the controller does) and measure; returns (lift end, first sample, world)."""
     devices = build_devices(lab, builtin_library().get("NaCl"), LoopClock(), seed=2)
     controller = WeighingController(lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False))
@@ -50,7 +54,8 @@ async def _lift_then_measure(lab: LabConfig) -> tuple[float, float, object]:
     await controller.hands.place(loc.scoop_station, "station")
     await controller.hands.pick(loc.tool_holder, "tool")
     await controller.hands.scoop(40.0, 15.0, lab.scoop.length_mm)
-    world = devices.arm.world
+    world = cast(SimArm, devices.arm).world  # the simulated lab's arm
+    assert world.last_motion is not None
     lifted_at = world.last_motion.ended_at_s
     sampler = FillSampler(devices.camera, devices.clock, lab.fill, lab.camera)
     measurement = await sampler.measure()
@@ -92,7 +97,7 @@ def test_joint_speed_is_capped_at_the_fr3_limits_times_the_velocity_factor() -> 
     assert sim_arm._joint_limited([2.0], [0], [q1], q0, velocity=0.5) == [2.0]
 
 
-def _row(material: str, mode: str, attempts: list[tuple[float, float, str]]) -> dict:
+def _row(material: str, mode: str, attempts: list[tuple[float, float, str]]) -> dict[str, Any]:
     return {
         "result": {
             "material": material,

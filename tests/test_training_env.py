@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -55,6 +57,6 @@ def test_the_mass_source_hands_the_policy_an_estimate_not_the_truth() -> None:
     ("kwargs", "match"),
     [({"load_source": "bucket"}, "load source"), ({"dual_speed_share": 2.0}, "dual_speed_share")],
 )
-def test_bad_options_are_refused(kwargs: dict, match: str) -> None:
+def test_bad_options_are_refused(kwargs: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         FlipDispenseEnv(**kwargs)

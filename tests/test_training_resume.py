@@ -6,6 +6,8 @@ model.zip holds no replay buffer; without one SB3 would update at once on the fi
 from __future__ import annotations
 
 import json
+from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -13,10 +15,12 @@ pytest.importorskip("stable_baselines3")
 
 from powderbot.controller.research.training.train import REPLAY_BUFFER_FILE, TrainConfig, _restore_replay_buffer, train  # noqa: E402
 
-TINY = dict(total_timesteps=150, learning_starts=50, batch_size=16, net_arch=[8], randomise=("balance",))
+TINY: dict[str, Any] = dict(
+    total_timesteps=150, learning_starts=50, batch_size=16, net_arch=[8], randomise=("balance",)
+)
 
 
-def test_a_resumed_sac_run_loads_the_replay_buffer_it_saved(tmp_path) -> None:  # noqa: ANN001
+def test_a_resumed_sac_run_loads_the_replay_buffer_it_saved(tmp_path: Path) -> None:
     first = train(TrainConfig(seed=1, **TINY), tmp_path)
     assert (first / REPLAY_BUFFER_FILE).is_file()
     second = train(TrainConfig(seed=2, resume_from=str(first), **TINY), tmp_path)
@@ -27,7 +31,7 @@ def test_a_resumed_sac_run_loads_the_replay_buffer_it_saved(tmp_path) -> None:  
     assert meta["config"]["randomise"] == ["balance"]
 
 
-def test_a_run_without_a_saved_buffer_refills_before_updating(tmp_path) -> None:  # noqa: ANN001
+def test_a_run_without_a_saved_buffer_refills_before_updating(tmp_path: Path) -> None:
     first = train(TrainConfig(seed=1, **TINY), tmp_path)
     (first / REPLAY_BUFFER_FILE).unlink()  # as the runs saved before the buffer was
     second = train(TrainConfig(seed=2, resume_from=str(first), **TINY), tmp_path)

@@ -210,6 +210,7 @@ def test_operator_submits_watches_holds_resumes_and_aborts(browser: Browser, tmp
                 f"{json.dumps(job_id)} && document.getElementById('detail-traces').dataset.traces === '1'",
                 "the job's detail")
         summary = b.text("detail-summary")
+        assert job["outcome"] is not None and job["result"] is not None
         assert job["outcome"] in summary and f"final {job['result']['final_mg']:.1f} mg" in summary
         assert f"± {job['result']['tolerance_mg']:.1f}" in summary
         assert b.js("return +document.querySelector('#detail-traces svg').dataset.points") == len(steps) + 1

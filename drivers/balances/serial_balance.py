@@ -8,7 +8,7 @@ every wait, and errors that name the device, the port and the condition.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncGenerator, Callable
 from dataclasses import dataclass
 from typing import ClassVar, TypeVar
 
@@ -130,7 +130,7 @@ class SerialBalance(ABC):
     async def zero(self, timeout_s: float = 10.0) -> ScaleReading:
         return await self._settle_to_zero(self.zero_command, timeout_s)
 
-    async def stream(self) -> AsyncIterator[ScaleReading]:
+    async def stream(self) -> AsyncGenerator[ScaleReading, None]:
         """Readings as the balance prints them, until the caller stops iterating.
 
         Holds the line for the whole stream (other commands wait), so close it promptly:
