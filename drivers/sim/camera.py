@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import AsyncIterator
-from typing import Any
 
 import cv2
 import numpy as np
@@ -26,7 +25,7 @@ from powderbot.drivers.sim.world import PowderWorld
 
 TREMBLE_MM = 0.05  # sd of the blade's position between frames: the arm at standstill, servoing
 CACHE_LIMIT = 64  # entries per cache; beyond it the oldest go (a long run meets many bed heights)
-_SHARED_SCENES: dict[tuple[object, ...], render.StaticScene] = {}  # ray-cast scenes (~0.3 s each), across cameras
+_SHARED_SCENES: dict[tuple, render.StaticScene] = {}  # ray-cast scenes (~0.3 s each), across cameras
 
 
 class SimCamera:
@@ -59,8 +58,8 @@ class SimCamera:
         )
         self._scenes: dict[float, render.StaticScene] = {}
         self._exposures: dict[tuple[float, float], tuple[render.Exposure, np.ndarray]] = {}
-        self._bases: dict[tuple[object, ...], np.ndarray] = {}
-        self._clouds: dict[tuple[object, ...], tuple[render.SpoonCloud, np.ndarray]] = {}
+        self._bases: dict[tuple, np.ndarray] = {}
+        self._clouds: dict[tuple, tuple[render.SpoonCloud, np.ndarray]] = {}
         self._noise: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._depth_noise: list[np.ndarray] = []
         self._sigma_key: float | None = None
@@ -337,7 +336,7 @@ class SimCamera:
         flat_depth[pix] = z[win]
 
 
-def _trim(cache: dict[Any, Any], limit: int) -> None:
+def _trim(cache: dict, limit: int) -> None:
     """Drop the oldest entries so a cache holds fewer than `limit`."""
     while len(cache) >= limit:
         cache.pop(next(iter(cache)))

@@ -125,8 +125,7 @@ def contact_time_s(material: Material, drop_height_m: float) -> float:
     mass_kg = material.flow_unit_mg * 1e-6
     v = math.sqrt(2.0 * G_M_S2 * max(drop_height_m, 1e-3))
     modulus = AGGLOMERATE_MODULUS_PA if is_agglomerate(material) else GRAIN_MODULUS_PA
-    out: float = 2.87 * (mass_kg**2 / ((d / 2.0) * modulus**2 * v)) ** 0.2
-    return out
+    return 2.87 * (mass_kg**2 / ((d / 2.0) * modulus**2 * v)) ** 0.2
 
 
 def impact_kernel(material: Material, drop_height_m: float, sample_rate_hz: int) -> np.ndarray:
@@ -165,8 +164,7 @@ def reference_amplitude(sample_rate_hz: int) -> float:
     """
     target_var = ROOM_NOISE_RMS_FS**2 * 10.0 ** (REFERENCE_SNR_DB / 10.0)
     e_ref = energy_per_mg(DEFAULT_DROP_HEIGHT_M, REFERENCE_TILT_DEG)
-    out: float = target_var * sample_rate_hz / (REFERENCE_FLOW_MG_S * e_ref)
-    return out
+    return target_var * sample_rate_hz / (REFERENCE_FLOW_MG_S * e_ref)
 
 
 def impacts_for(
@@ -237,8 +235,7 @@ def motor_noise(
     spectrum[np.fft.rfftfreq(n, 1.0 / sample_rate_hz) > MOTOR_BROADBAND_CUTOFF_HZ] = 0.0
     whine = np.fft.irfft(spectrum, n)
     base = np.asarray(tones) / math.sqrt(0.5 * (1 + 1 / 4 + 1 / 9)) + whine / max(float(np.std(whine)), 1e-12)
-    out: np.ndarray = MOTOR_RMS_AT_REFERENCE / math.sqrt(2.0) * envelope * base
-    return out
+    return MOTOR_RMS_AT_REFERENCE / math.sqrt(2.0) * envelope * base
 
 
 def synthesise(

@@ -77,8 +77,7 @@ _SRGB_LUT = _lut_linear_to_srgb8()
 def encode_srgb8(linear_rgb: np.ndarray) -> np.ndarray:
     """Linear RGB in [0, 1] (any shape, last axis RGB) to 8-bit BGR through the sRGB curve."""
     idx = np.clip(linear_rgb * 4095.0, 0, 4095).astype(np.int32)
-    out: np.ndarray = _SRGB_LUT[idx[..., ::-1]]
-    return out
+    return _SRGB_LUT[idx[..., ::-1]]
 
 
 @dataclass(frozen=True)
@@ -125,8 +124,7 @@ class Pinhole:
         u, v = np.meshgrid(np.arange(self.width_px) + 0.0, np.arange(self.height_px) + 0.0)
         cam = np.stack([(u - self.cx_px) / self.fx_px, (v - self.cy_px) / self.fy_px, np.ones_like(u)], -1)
         world = cam @ self.rotation
-        out: np.ndarray = world / np.linalg.norm(world, axis=-1, keepdims=True)
-        return out
+        return world / np.linalg.norm(world, axis=-1, keepdims=True)
 
 
 @dataclass(frozen=True)
@@ -164,8 +162,7 @@ def irradiance(normals: np.ndarray, light: Lighting, visibility: np.ndarray | No
     if visibility is not None:
         cos = cos * visibility
     sky = 0.5 * (1.0 + normals[..., 2:3])  # an upper-hemisphere ambient: floors get all, walls half
-    out: np.ndarray = cos @ light.irradiance_rgb + sky * light.ambient_rgb
-    return out
+    return cos @ light.irradiance_rgb + sky * light.ambient_rgb
 
 
 def specular(normals: np.ndarray, view_dirs: np.ndarray, light: Lighting) -> np.ndarray:
@@ -175,8 +172,7 @@ def specular(normals: np.ndarray, view_dirs: np.ndarray, light: Lighting) -> np.
     n_dot_h = np.clip(np.einsum("pk,plk->pl", normals, half), 0.0, None)
     lit = (normals @ light.directions.T) > 0
     lobe = (STEEL_SHININESS + 8.0) / 8.0 * n_dot_h**STEEL_SHININESS * lit
-    out: np.ndarray = STEEL_SPECULAR * (lobe @ light.irradiance_rgb)
-    return out
+    return STEEL_SPECULAR * (lobe @ light.irradiance_rgb)
 
 
 @dataclass(frozen=True)
@@ -210,8 +206,7 @@ def noise_sigma_8bit(gain: float) -> float:
     electrons = AE_TARGET * FULL_WELL_E / gain
     sigma_fraction = math.sqrt(electrons + READ_NOISE_E**2) / FULL_WELL_E * gain
     slope = 1.055 / 2.4 * AE_TARGET ** (1 / 2.4 - 1)  # d(sRGB)/d(linear) at mid-grey
-    out: float = sigma_fraction * slope * 255.0
-    return out
+    return sigma_fraction * slope * 255.0
 
 
 # --- the static scene --------------------------------------------------------------------------
@@ -289,8 +284,7 @@ def cast_static_scene(
 
     def radial(t: np.ndarray) -> np.ndarray:
         p = origin + rays * np.where(np.isfinite(t), t, 0.0)[..., None]
-        out: np.ndarray = np.hypot(p[..., 0] - centre[0], p[..., 1] - centre[1])
-        return out
+        return np.hypot(p[..., 0] - centre[0], p[..., 1] - centre[1])
 
     with np.errstate(divide="ignore", invalid="ignore"):
         for z_plane, sid in ((z_bench, 0), (z_rim, 1), (z_bed, 2)):
@@ -362,8 +356,7 @@ def bowl_profile_mm(
 ) -> np.ndarray:
     """Depth of the cavity below the rim plane: half an ellipsoid under the opening, 0 on the rim."""
     r2 = (2.0 * x_mm / cavity_length_mm) ** 2 + (2.0 * y_mm / cavity_width_mm) ** 2
-    out: np.ndarray = bowl_mm * np.sqrt(np.clip(1.0 - r2, 0.0, None))
-    return out
+    return bowl_mm * np.sqrt(np.clip(1.0 - r2, 0.0, None))
 
 
 def heap_surface_mm(
@@ -460,8 +453,7 @@ def blade_to_world(points_mm: np.ndarray, centre_mm: np.ndarray, pitch_deg: floa
     p, w = math.radians(pitch_deg), math.radians(yaw_deg)
     ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
     rz = np.array([[math.cos(w), -math.sin(w), 0], [math.sin(w), math.cos(w), 0], [0, 0, 1]])
-    out: np.ndarray = points_mm @ (rz @ ry).T + centre_mm
-    return out
+    return points_mm @ (rz @ ry).T + centre_mm
 
 
 def splat(u: np.ndarray, v: np.ndarray, z: np.ndarray, width_px: int, height_px: int) -> tuple[np.ndarray, np.ndarray]:
