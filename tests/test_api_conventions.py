@@ -12,13 +12,14 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 from urllib.parse import urlsplit
 
 import jsonschema_rs
 import pytest
 from lab_processes import daemon
 
+from powderbot.controller.service import wire
 from powderbot.controller.service.client import AsyncClient, Client, DaemonError
 from powderbot.controller.service.integrations.daemon_jobs import JobRefused, submit
 
@@ -269,7 +270,7 @@ async def test_async_client_submits_follows_and_pages(url: str) -> None:
         kinds: list[str] = []
         async for kind, event in client.events(created["id"]):
             kinds.append(kind)
-            if kind == "job_status" and event["data"]["status"] in ("done", "failed", "aborted"):
+            if kind == "job_status" and cast(wire.Event, event)["data"]["status"] in ("done", "failed", "aborted"):
                 break
         job = await client.job(created["id"])
         assert job["status"] == "done" and job["result"] is not None

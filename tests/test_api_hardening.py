@@ -22,12 +22,19 @@ from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.limits import GuardedRunner
 from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
+from powderbot.controller.service.wire import Job
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
 
 LAB = load_lab()
 LIBRARY = builtin_library()
 BIG = 2**63
+
+
+def _status(store: JobStore, job_id: str) -> str | None:
+    """The stored job's status; None while it is not in the store."""
+    job = store.get(job_id)
+    return None if job is None else job["status"]
 
 
 @pytest.fixture
@@ -120,14 +127,14 @@ def test_a_damaged_queued_request_fails_that_job_and_the_daemon_starts(tmp_path:
     raw.commit()
     raw.close()
 
-    async def start() -> dict[str, Any]:
+    async def start() -> Job | dict[str, Any]:
         store = JobStore(path)
         daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
         await daemon.start()
         try:
             async with asyncio.timeout(60):
                 while True:
-                    if (store.get("bad") or {}).get("status") not in ("queued", "running"):
+                    if _status(store, "bad") not in ("queued", "running"):
                         break
                     await asyncio.sleep(0.01)
             return store.get("bad") or {}
@@ -136,7 +143,8 @@ def test_a_damaged_queued_request_fails_that_job_and_the_daemon_starts(tmp_path:
             store.close()
 
     job = asyncio.run(start())
-    assert job["status"] == "failed" and job["note"].startswith("the stored request cannot be read")
+    assert job["status"] == "failed" and job["note"] is not None
+    assert job["note"].startswith("the stored request cannot be read")
 
 
 async def _guarded(daemon: Daemon, **limits: Any) -> tuple[GuardedRunner, str, int]:

@@ -234,9 +234,13 @@ async def test_three_jobs_submitted_at_once_complete_in_order_with_results_persi
         jobs = [store.get(i) for i in submitted]
     finally:
         store.close()
-    assert all(j is not None and j["status"] == "done" and j["result"]["final_mg"] is not None for j in jobs)
+    assert all(
+        j is not None and j["status"] == "done" and j["result"] is not None and j["result"]["final_mg"] is not None
+        for j in jobs
+    )
     for before, after in zip(jobs, jobs[1:], strict=False):
         assert before is not None and after is not None
+        assert before["finished_at"] is not None and after["started_at"] is not None
         assert before["finished_at"] <= after["started_at"]  # one at a time
 
 

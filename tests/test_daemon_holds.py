@@ -16,6 +16,12 @@ from powderbot.drivers.clock import LoopClock
 pytestmark = pytest.mark.simtime
 
 
+def _status(store: JobStore, job_id: str) -> str | None:
+    """The stored job's status; None while it is not in the store."""
+    job = store.get(job_id)
+    return None if job is None else job["status"]
+
+
 async def test_a_hold_asked_for_during_a_job_survives_a_shutdown_with_its_reason(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -28,12 +34,12 @@ async def test_a_hold_asked_for_during_a_job_survives_a_shutdown_with_its_reason
     await daemon.hold("lunch")
     assert store.held_reason() == "lunch"  # on disk before the job ends
     await daemon.stop()
-    assert (store.get(first) or {})["status"] == "aborted"
+    assert _status(store, first) == "aborted"
     again = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     await again.start()
     try:
         assert (again.cell.state, again.cell.held_reason) == ("held", "lunch")
-        assert (store.get(second) or {})["status"] == "queued"  # the queue waits for the operator
+        assert _status(store, second) == "queued"  # the queue waits for the operator
     finally:
         await again.stop()
         store.close()

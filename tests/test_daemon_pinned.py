@@ -532,6 +532,7 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
     job = store.get(job_id)
     assert job is not None and (job["status"], job["outcome"]) == ("aborted", "aborted")
     assert job["note"] == "aborted by daemon shutdown"
+    assert job["result"] is not None
     assert job["result"]["reason"] == "aborted by daemon shutdown"  # the job's own reason too, not the operator
     store.close()
 

@@ -60,12 +60,18 @@ def _busy_neighbours() -> Iterator[None]:
             process.kill()
 
 
+def _status(store: JobStore, job_id: str) -> str | None:
+    """The stored job's status; None while it is not in the store."""
+    job = store.get(job_id)
+    return None if job is None else job["status"]
+
+
 def _record(store: JobStore, job_id: str) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
     """What a job left in the store, without the wall-clock stamps: its events and its result
     (with the simulated world it ran in)."""
     events = [(e["kind"], e["data"]) for e in store.events(job_id)]
     job = store.get(job_id)
-    assert job is not None
+    assert job is not None and job["result"] is not None
     return events, {**job["result"], "sim": job["sim"]}
 
 
@@ -77,7 +83,7 @@ async def _daemon_job(speedup: float, seed: int) -> tuple[list[tuple[str, Any]],
         job_id = daemon.submit(JobRequest("sugar", 15.0, seed=seed, id=f"seed-{seed}"))["id"]
         async with asyncio.timeout(HANG_S):
             while True:
-                if (store.get(job_id) or {}).get("status") in FINISHED:
+                if _status(store, job_id) in FINISHED:
                     break
                 await asyncio.sleep(0.05)
         return _record(store, job_id)

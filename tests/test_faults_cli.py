@@ -27,6 +27,7 @@ def test_a_gripper_that_fails_at_power_on_is_a_recorded_fault_and_exit_3(
     assert code == 3 and "fault" in out and "power-on failed" in out and "fault 0x0B" in out
     store = JobStore(db)
     [job] = store.recent()
+    assert job["result"] is not None
     assert (job["status"], job["outcome"]) == ("failed", "fault") and "fault 0x0B" in job["result"]["reason"]
     store.close()
 

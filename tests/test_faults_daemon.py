@@ -42,8 +42,14 @@ async def _until(cond: Callable[[], bool], what: str, wall_s: float = 90.0) -> N
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def _status(store: JobStore, job_id: str) -> str | None:
+    """The stored job's status; None while it is not in the store."""
+    job = store.get(job_id)
+    return None if job is None else job["status"]
+
+
 async def _finished(store: JobStore, job_id: str) -> dict[str, Any]:
-    await _until(lambda: (store.get(job_id) or {}).get("status") in FINISHED, f"job {job_id} to finish")
+    await _until(lambda: _status(store, job_id) in FINISHED, f"job {job_id} to finish")
     return store.get(job_id)  # type: ignore[return-value]
 
 

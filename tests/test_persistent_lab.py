@@ -4,7 +4,7 @@ a recorded seed replays its job, and the operator's refill (API, CLI) ends a dep
 from __future__ import annotations
 
 import asyncio
-from typing import Any
+from typing import Any, cast
 
 import pytest
 from aiohttp.test_utils import TestClient, TestServer
@@ -47,7 +47,7 @@ async def _finish(store: JobStore, job_id: str) -> dict[str, Any]:
         job = store.get(job_id)
         assert job is not None
         if job["status"] in FINISHED:
-            return job
+            return cast(dict[str, Any], job)  # one dose's record, read by key (its sim and result are set)
         await asyncio.sleep(1.0)
     raise AssertionError(f"job {job_id} did not finish")
 

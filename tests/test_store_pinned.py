@@ -12,6 +12,7 @@ import pytest
 
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.service.store import STATUSES, JobStore
+from powderbot.controller.service.wire import Job
 
 
 @pytest.fixture
@@ -73,7 +74,9 @@ def test_running_sets_started_at_and_finishing_sets_finished_at(store: JobStore)
     assert job["finished_at"] is None
     store.set_status("a", "done", note="fine")
     job = store.get("a")
-    assert job is not None and job["status"] == "done" and job["finished_at"] >= job["started_at"]
+    assert job is not None and job["status"] == "done"
+    assert job["finished_at"] is not None and job["started_at"] is not None
+    assert job["finished_at"] >= job["started_at"]
     assert job["note"] == "fine"
 
 
@@ -111,6 +114,7 @@ def test_a_result_is_stored_with_its_outcome_and_status(store: JobStore) -> None
     job = store.get("a")
     assert job is not None
     assert (job["status"], job["outcome"]) == ("failed", "depleted")
+    assert job["result"] is not None
     assert job["result"]["reason"] == "empty" and job["finished_at"] is not None
     assert job["request"]["material"] == "sugar" and job["request"]["target_mg"] == 15.0
 
@@ -252,7 +256,7 @@ def _four_jobs(store: JobStore, mode: str) -> None:
         assert store.pending > 0
 
 
-def _ids(page: list[tuple[int, dict[str, object]]]) -> list[tuple[int, object]]:
+def _ids(page: list[tuple[int, Job]]) -> list[tuple[int, str]]:
     return [(seq, job["id"]) for seq, job in page]
 
 
@@ -452,6 +456,7 @@ def test_every_write_is_in_the_file_at_once_without_the_writer(tmp_path: Path) -
     assert store.pending == 0 and store.failure is None
     job = other.get("a")
     assert job is not None and job["status"] == "done" and job["outcome"] == "ok"
+    assert job["result"] is not None
     assert job["sim"] == {"seed": 3} and job["result"]["reason"] == "within tolerance"
     assert other.events("a") == [{"seq": seq, "at": job["finished_at"] and other.events("a")[0]["at"],
                                   "kind": "done", "data": {"mass_mg": 14.8}}]

@@ -16,11 +16,12 @@ import math
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import pytest
 from lab_processes import daemon
 
+from powderbot.controller.service import wire
 from powderbot.controller.service.client import Client, DaemonError
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -211,8 +212,9 @@ def test_operator_submits_watches_holds_resumes_and_aborts(browser: Browser, tmp
                 "the job's detail")
         summary = b.text("detail-summary")
         assert job["outcome"] is not None and job["result"] is not None
-        assert job["outcome"] in summary and f"final {job['result']['final_mg']:.1f} mg" in summary
-        assert f"± {job['result']['tolerance_mg']:.1f}" in summary
+        result = cast(wire.JobResult, job["result"])  # one dose, not a batch
+        assert job["outcome"] in summary and f"final {result['final_mg']:.1f} mg" in summary
+        assert f"± {result['tolerance_mg']:.1f}" in summary
         assert b.js("return +document.querySelector('#detail-traces svg').dataset.points") == len(steps) + 1
         history = b.js(TRACE_LAYOUT.replace("getElementById(arguments[0])", "querySelector('#detail-traces svg')"))
         assert is_nice(history["yticks"]) and history["clear"] and history["band"], history
