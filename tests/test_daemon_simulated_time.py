@@ -27,6 +27,7 @@ from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import FastForwardLoop, SimulatedTime, run_fast
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.sim.camera import SimCamera
 
 LAB = load_lab()
 LIBRARY = builtin_library()
@@ -99,6 +100,52 @@ def test_the_pace_changes_no_event_of_a_simulated_job() -> None:
     fast = asyncio.run(_daemon_job(10_000.0, seed=5))
     paced = asyncio.run(_daemon_job(400.0, seed=5))
     assert paced == fast
+
+
+def test_a_job_reads_as_finished_only_once_its_record_is_complete(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The job's thread may stall at its very end (descheduled on a loaded machine), after its
+    result is stored and before the daemon has written the job's last events. A reader that finds
+    the job finished must find its whole record, or the record would depend on when it looked.
+
+    The stall is a gate, not a duration: the job's thread waits in its devices' close until the
+    reader has looked at the store once while the thread was stalled."""
+    stalled, looked = threading.Event(), threading.Event()
+    close = SimCamera.close
+
+    async def stalling_close(camera: SimCamera) -> None:
+        stalled.set()
+        looked.wait(HANG_S)  # the job's thread, past its result, held until a reader has looked
+        await close(camera)
+
+    monkeypatch.setattr(SimCamera, "close", stalling_close)
+
+    async def run() -> tuple[Any, Any]:
+        store = JobStore(":memory:")
+        daemon = Daemon(LAB, store, LIBRARY, POLICY, SimulatedTime(400.0))
+        await daemon.start()
+        try:
+            job_id = daemon.submit(JobRequest("sugar", 15.0, seed=5, id="seed-5"))["id"]
+            async with asyncio.timeout(HANG_S):
+                while True:
+                    was_stalled = stalled.is_set()  # before the read: the read then saw the stall
+                    if (store.get(job_id) or {}).get("status") in FINISHED:
+                        break
+                    if was_stalled:
+                        looked.set()
+                    await asyncio.sleep(0.05)
+            seen = _record(store, job_id)
+        finally:
+            looked.set()
+            await daemon.stop()
+        try:
+            return seen, _record(store, job_id)
+        finally:
+            store.close()
+
+    seen, final = asyncio.run(run())
+    assert stalled.is_set() and looked.is_set()
+    assert seen == final
+    assert seen[0][-1] == ("job_status", {"status": "done", "note": None})
 
 
 def test_a_daemon_job_and_weigh_on_the_same_seed_and_container_agree(tmp_path: Path, capsys: Any) -> None:
