@@ -21,7 +21,7 @@ import pytest
 from powderbot.controller.cli.main import main as cli_main
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.policies import load_policy
-from powderbot.controller.results import JobRequest
+from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import FastForwardLoop, SimulatedTime, run_fast
@@ -146,6 +146,36 @@ def test_a_job_reads_as_finished_only_once_its_record_is_complete(monkeypatch: p
     assert stalled.is_set() and looked.is_set()
     assert seen == final
     assert seen[0][-1] == ("job_status", {"status": "done", "note": None})
+
+
+def test_a_result_stored_before_a_crash_gives_the_job_its_status_on_restart() -> None:
+    """The daemon stores a job's result while the job still reads `running`, and writes its status
+    after the job's last events: a crash in between restarts with the job finished as its result
+    says (not interrupted, and the cell not held for it)."""
+    request = JobRequest("sugar", 15.0, seed=5, id="a")
+    store = JobStore(":memory:")
+    store.add(request, status="running")
+    store.record_result(JobResult("a", "sugar", 15.0, 2.0, request.mode, Outcome.OUT_OF_TOLERANCE, ""), "running")
+
+    async def restart() -> str:
+        daemon = Daemon(LAB, store, LIBRARY, POLICY, SimulatedTime(10_000.0))
+        await daemon.start(take_jobs=False)
+        try:
+            return daemon.cell.state
+        finally:
+            await daemon.stop()
+
+    try:
+        assert asyncio.run(restart()) == "idle"
+        job = store.get("a") or {}
+        assert (job["status"], job["outcome"], job["result"]["outcome"]) == (
+            "done",
+            "out_of_tolerance",
+            "out_of_tolerance",
+        )
+        assert [(e["kind"], e["data"]) for e in store.events("a")] == [("job_status", {"status": "done"})]
+    finally:
+        store.close()
 
 
 def test_a_daemon_job_and_weigh_on_the_same_seed_and_container_agree(tmp_path: Path, capsys: Any) -> None:

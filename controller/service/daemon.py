@@ -264,10 +264,16 @@ class Daemon:
         self._db_pool.shutdown(wait=True)
 
     def _recover(self) -> list[str]:
-        """Mark jobs left `running` by a dead daemon as `interrupted`, with what their events say."""
+        """Mark jobs left `running` by a dead daemon as `interrupted`, with what their events say (one
+        whose result was stored before the daemon died gets the status that result says)."""
         ids = []
         queued = self.store.with_status("queued")
         for job in self.store.with_status("running"):
+            if job["outcome"] is not None:  # it ended and its result is stored; the daemon died before the status
+                status = Outcome(job["outcome"]).job_status
+                self.store.set_status(job["id"], status)
+                self._emit_for(job["id"], "job_status", status=status)
+                continue
             events, tolerance = self.store.events(job["id"]), self.lab.dispense.tolerance_mg
             if is_batch(job["request"]):
                 record, remainder = interrupted_batch(BatchRequest.from_row(job["request"]), events, tolerance)
@@ -590,7 +596,7 @@ class Daemon:
                 end = self._finish_batch(batch, results)
                 status = end.status
             else:
-                status = record_outcome(result, devices, self.store)
+                status = record_outcome(result, devices, self.store, final=False)
             if result.outcome is Outcome.DEPLETED:
                 self._alert_refill(request.id, material.name, end)
             if self._shutdown_abort and result.outcome is Outcome.ABORTED:
@@ -610,7 +616,7 @@ class Daemon:
         before the batch's own record names it (a crash in between is caught by `_recover`)."""
         end = finish_batch(batch, results, requeue=self._shutdown_abort or results[-1].outcome is not Outcome.ABORTED)
         self._queue_remainder(end.remainder)
-        self.store.record_result(end.record, end.status)
+        self.store.record_result(end.record, "running")  # _run_job writes end.status after the last event
         self._emit_for(
             batch.id,
             "batch_result",
@@ -654,7 +660,7 @@ class Daemon:
             log.info("job_aborted_before_start", job_id=request.id)
             rest = f"; {len(end.remainder.vials)} vial(s) queued as job {end.remainder.id}" if end.remainder else ""
             return "aborted", note + rest
-        self.store.record_result(result, "aborted")
+        self.store.record_result(result, "running")  # _run_job writes "aborted" after the last event
         log.info("job_aborted_before_start", job_id=request.id)
         return "aborted", note
 

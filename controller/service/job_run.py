@@ -12,12 +12,15 @@ from powderbot.drivers.devices import Devices
 from powderbot.drivers.replay.recorder import RecordingDevices
 
 
-def record_outcome(result: JobResult, devices: Devices, store: JobStore) -> str:
-    """Store `result`, and finish the session folder if the job was recorded; returns the job's status."""
+def record_outcome(result: JobResult, devices: Devices, store: JobStore, *, final: bool = True) -> str:
+    """Store `result`, and finish the session folder if the job was recorded; returns the job's status.
+
+    With `final=False` (the daemon) the stored status stays `running`: the daemon writes the status
+    returned here after the job's last events, so nobody finds the job finished while its record grows."""
     if isinstance(devices, RecordingDevices):
         devices.record_result(result)
     status = result.outcome.job_status
-    store.record_result(result, status)
+    store.record_result(result, status if final else "running")
     return status
 
 
