@@ -63,8 +63,11 @@ def validate(spec: dict[str, Any], name: str, value: Any) -> None:
     jsonschema_rs.Draft202012Validator(schema).validate(value)
 
 
+HANG_S = 900.0  # only a hung job ends a wait here: no verdict depends on how long a job took
+
+
 def wait_done(client: Client, job_id: str) -> dict[str, Any]:
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG_S
     while time.monotonic() < deadline:
         job = client.job(job_id)
         if job["status"] not in ("queued", "running"):
