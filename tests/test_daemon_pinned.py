@@ -48,8 +48,9 @@ async def cell() -> AsyncIterator[tuple[Daemon, JobStore]]:
         store.close()
 
 
-async def _until(cond: Callable[[], bool], what: str, wall_s: float = 90.0) -> None:
-    """Wait on wall time: simulated time races ahead while devices are built in a thread."""
+async def _until(cond: Callable[[], bool], what: str, wall_s: float = 600.0) -> None:
+    """Wait on wall time: simulated time races ahead while devices are built in a thread. `wall_s` only
+    catches a hang (no verdict depends on how long the wait took), so it is far above any busy machine's."""
     deadline = time.monotonic() + wall_s
     while time.monotonic() < deadline:
         if cond():
@@ -341,8 +342,8 @@ class Bay:
         return job_id
 
     async def finished(self, job_id: str) -> dict[str, Any]:
-        """Jobs on fake devices take milliseconds of CPU; 60 s of wall time allows for a loaded machine."""
-        await _until(lambda: self.store.get(job_id)["status"] in FINISHED, f"job {job_id} to finish", wall_s=60)  # type: ignore[index]
+        """Jobs on fake devices take milliseconds of CPU; the wait only catches a hang."""
+        await _until(lambda: self.store.get(job_id)["status"] in FINISHED, f"job {job_id} to finish")  # type: ignore[index]
         return self.store.get(job_id)  # type: ignore[return-value]
 
     def statuses(self, job_id: str) -> list[Any]:
@@ -485,7 +486,6 @@ async def test_an_abort_of_a_running_job_retreats_records_aborted_and_the_queue_
     await _until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
-        wall_s=60,
     )
     assert await bay.daemon.abort() == first
     job = await bay.finished(first)
@@ -496,7 +496,7 @@ async def test_an_abort_of_a_running_job_retreats_records_aborted_and_the_queue_
 
 async def test_an_abort_while_the_job_powers_on_waits_for_it_to_start_then_aborts(bay: Bay) -> None:
     job_id = bay.submit()
-    await _until(lambda: bay.daemon.controller is not None, "the controller", wall_s=60)
+    await _until(lambda: bay.daemon.controller is not None, "the controller")
     assert bay.daemon.controller is not None and bay.daemon.controller.job is None
     assert await bay.daemon.abort() == job_id
     job = await bay.finished(job_id)
@@ -509,7 +509,6 @@ async def test_a_second_abort_of_a_job_already_retreating_is_a_conflict(bay: Bay
     await _until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
-        wall_s=60,
     )
     await bay.daemon.abort()
     with pytest.raises(Conflict, match=f"^job {job_id} is already ending \\(retreat\\)$"):
@@ -526,7 +525,7 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
     try:
         job_id = bay.submit()
         executing = lambda: daemon.controller is not None and daemon.controller.state.startswith("execute")  # noqa: E731
-        await _until(executing, "execute", wall_s=60)
+        await _until(executing, "execute")
     finally:
         await daemon.stop()
     job = store.get(job_id)
@@ -540,11 +539,11 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
 # --- hold, resume and the hold that outlives a restart -------------------------------------------------
 async def test_a_hold_during_a_job_is_pending_until_it_ends_then_persisted(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job", wall_s=60)
+    await _until(lambda: bay.daemon.current_job == first, "the first job")
     snapshot = await bay.daemon.hold("lunch")
     assert snapshot["hold_pending"] is True and bay.daemon.hold_pending == "lunch"
     assert (await bay.finished(first))["status"] == "done"
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=60)
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
     assert bay.daemon.cell.held_reason == "lunch" and bay.store.held_reason() == "lunch"
     assert bay.store.get(second)["status"] == "queued"  # type: ignore[index]
     assert bay.daemon.hold_pending is None
@@ -603,7 +602,7 @@ async def test_take_jobs_before_start_is_an_error_and_a_daemon_started_without_i
 
 async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jobs(bay: Bay) -> None:
     bay.daemon._store_failed("the job store x cannot be written (disk full)")
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=60)
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
     reason = "the job store x cannot be written (disk full): free space (or release the database), then resume"
     assert bay.daemon.cell.held_reason == reason
     assert bay.data(None, "operator_alert")[-1] == {"alert": "store_write_failed", "message": reason}
@@ -622,12 +621,12 @@ async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jo
 
 async def test_a_store_failure_during_a_job_holds_the_cell_once_the_job_ends(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job", wall_s=60)
+    await _until(lambda: bay.daemon.current_job == first, "the first job")
     bay.daemon._store_failed("disk full")
     assert bay.daemon.hold_pending == "disk full: free space (or release the database), then resume"
     assert bay.data(first, "operator_alert")[-1]["alert"] == "store_write_failed"
     await bay.finished(first)
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=60)
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
     assert bay.store.get(second)["status"] == "queued"  # type: ignore[index]
 
 
@@ -718,7 +717,7 @@ async def test_refill_fills_a_container_for_the_next_job_and_says_what_it_held(b
 async def test_refill_of_the_container_a_job_is_using_waits_for_the_job(bay: Bay) -> None:
     bay.pour_mg = 0.5
     job_id = bay.submit()
-    await _until(lambda: bay.daemon.controller is not None, "the job", wall_s=60)
+    await _until(lambda: bay.daemon.controller is not None, "the job")
     with pytest.raises(Conflict, match=f"^job {job_id} is using the sugar container: refill after it ends$"):
         bay.daemon.refill("sugar")
     bay.daemon.refill("flour")  # another container: fine
@@ -801,7 +800,6 @@ async def test_an_aborted_batch_queues_nothing(bay: Bay) -> None:
     await _until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
-        wall_s=60,
     )
     await bay.daemon.abort()
     job = await bay.finished(batch.id)
@@ -867,7 +865,7 @@ def test_an_event_for_another_job_leaves_the_current_jobs_id(bay: Bay) -> None:
 
 async def test_resume_during_a_job_cancels_the_pending_hold_and_the_queue_goes_on(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job", wall_s=60)
+    await _until(lambda: bay.daemon.current_job == first, "the first job")
     await bay.daemon.hold("later")
     assert (await bay.daemon.resume())["hold_pending"] is False
     assert (await bay.finished(first))["status"] == "done"
@@ -934,7 +932,7 @@ async def test_a_store_failure_reported_from_the_writer_thread_holds_the_cell(ba
     writer = threading.Thread(target=bay.store.on_failure, args=("the job store x cannot be written (disk full)",))
     writer.start()
     writer.join()
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold", wall_s=60)
+    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
     assert bay.daemon.cell.held_reason.startswith("the job store x cannot be written (disk full): free space")
 
 
@@ -945,7 +943,7 @@ async def test_a_daemon_started_on_a_store_that_already_failed_starts_held(monke
     daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     await daemon.start()
     try:
-        await _until(lambda: daemon.cell.state == "held", "the hold", wall_s=60)
+        await _until(lambda: daemon.cell.state == "held", "the hold")
         assert daemon.cell.held_reason.startswith("the job store x cannot be written (disk full)")
     finally:
         store.failure = None
@@ -991,7 +989,7 @@ async def test_a_batch_aborted_while_its_devices_are_built_queues_nothing_and_sa
     bay.on_build = slow
     batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 2)
     bay.daemon.submit(batch)
-    await _until(building.is_set, "the devices to be built", wall_s=60)
+    await _until(building.is_set, "the devices to be built")
     assert await bay.daemon.abort() == batch.id
     release.set()
     job = await bay.finished(batch.id)
@@ -1011,7 +1009,7 @@ async def test_a_single_job_aborted_while_its_devices_are_built_keeps_its_own_to
 
     bay.on_build = slow
     job_id = bay.submit(tolerance_mg=1.5)
-    await _until(building.is_set, "the devices to be built", wall_s=60)
+    await _until(building.is_set, "the devices to be built")
     await bay.daemon.abort()
     release.set()
     job = await bay.finished(job_id)
@@ -1029,7 +1027,7 @@ async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatc
     try:
         daemon.submit(batch)
         dispensing = lambda: daemon.controller is not None and daemon.controller.state.startswith("execute_dispense")  # noqa: E731
-        await _until(dispensing, "dispensing", wall_s=60)
+        await _until(dispensing, "dispensing")
     finally:
         await asyncio.wait_for(daemon.stop(), 3600)
     job = store.get(batch.id)
@@ -1141,11 +1139,11 @@ async def test_shutdown_while_a_job_is_built_ends_it_aborted_before_anything_mov
     request = BatchRequest.of("sugar", [VialSpec(10.0)] * vials) if vials else JobRequest("sugar", 15.0)
     try:
         bay.daemon.submit(request)
-        await _until(building.is_set, "the devices to be built", wall_s=60)
+        await _until(building.is_set, "the devices to be built")
         stopping = asyncio.ensure_future(bay.daemon.stop())
-        await _until(lambda: bay.daemon.abort_requested, "the abort", wall_s=60)
+        await _until(lambda: bay.daemon.abort_requested, "the abort")
         release.set()
-        await _until(stopping.done, "the daemon to stop", wall_s=60)  # wall time: the build is a thread
+        await _until(stopping.done, "the daemon to stop")  # wall time: the build is a thread
         await stopping
     finally:
         release.set()

@@ -33,7 +33,7 @@ def _daemon(store: JobStore, **kw: Any) -> Daemon:
     return Daemon(LAB, store, LIBRARY, POLICY, LoopClock(), **kw)
 
 
-async def _until(cond: Callable[[], bool], what: str, wall_s: float = 90.0) -> None:
+async def _until(cond: Callable[[], bool], what: str, wall_s: float = 600.0) -> None:
     deadline = time.monotonic() + wall_s
     while time.monotonic() < deadline:
         if cond():
