@@ -28,6 +28,7 @@ from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.controller.scoop_memory import learned_start
+from powderbot.controller.scoop_planner import build_scoop_planner
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import builtin_library
 
@@ -40,8 +41,12 @@ async def _jobs(
     lab: LabConfig, material: str, seed: int, targets: list[float], memory: list[dict[str, Any]], batch: bool
 ) -> list[JobResult]:
     """Run `targets` on one simulated lab: one job each, or one batch job (one vial each)."""
-    devices = build_devices(lab, builtin_library().get(material), LoopClock(), seed=seed)
-    controller = WeighingController(lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False))
+    powder = builtin_library().get(material)
+    devices = build_devices(lab, powder, LoopClock(), seed=seed)
+    planner = build_scoop_planner(lab, powder, devices, seed)  # the lab file's planner, as `weigh` runs it
+    controller = WeighingController(
+        lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False), scoop_planner=planner
+    )
     start = learned_start(memory, material, lab.scoop) if lab.throughput.warm_start else None
     try:
         if batch:

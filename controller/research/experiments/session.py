@@ -20,9 +20,11 @@ from powderbot.controller.controller import WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import SimStock, build_devices
+from powderbot.controller.modes import Mode
 from powderbot.controller.policies import load_policy
 from powderbot.controller.research.experiments.tables import markdown_table, write_csv
 from powderbot.controller.results import JobRequest, JobResult
+from powderbot.controller.scoop_planner import build_scoop_planner
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import Material
 from powderbot.drivers.sim.world import PowderWorld
@@ -53,7 +55,10 @@ class SessionJob:
 async def _weigh(lab: LabConfig, job: SessionJob, policy: str) -> tuple[JobResult, PowderWorld]:
     """Run one job on a fresh world whose container holds `job.container_g`; returns the world after."""
     devices = build_devices(lab, job.material, LoopClock(), seed=job.seed, container_mass_g=job.container_g)
-    controller = WeighingController(lab, devices, _policy(policy), EventBus(None, log_events=False))
+    # The lab file's planner for an adaptive job, as `weigh` and the daemon run it.
+    planner = build_scoop_planner(lab, job.material, devices, job.seed) if Mode(job.mode).adaptive else None
+    events = EventBus(None, log_events=False)
+    controller = WeighingController(lab, devices, _policy(policy), events, scoop_planner=planner)
     request = JobRequest(material=job.material.name, target_mg=job.target_mg, mode=job.mode, seed=job.seed)
     try:
         result = await controller.run_job(request)
