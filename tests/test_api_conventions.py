@@ -12,13 +12,14 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 from urllib.parse import urlsplit
 
 import jsonschema_rs
 import pytest
 from lab_processes import daemon
 
+from powderbot.controller.service import wire
 from powderbot.controller.service.client import AsyncClient, Client, DaemonError
 from powderbot.controller.service.integrations.daemon_jobs import JobRefused, submit
 
@@ -36,9 +37,12 @@ def spec(url: str) -> dict[str, Any]:
     return Client(url).openapi()
 
 
-def raw(url: str, method: str, path: str, body: bytes | None = None, **headers: str) -> tuple[int, dict, bytes]:
+def raw(
+    url: str, method: str, path: str, body: bytes | None = None, **headers: str
+) -> tuple[int, dict[str, str], bytes]:
     """One request with exactly these headers (no client library adds any)."""
     parts = urlsplit(url)
+    assert parts.hostname is not None, url
     conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=30)
     try:
         conn.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
@@ -59,8 +63,11 @@ def validate(spec: dict[str, Any], name: str, value: Any) -> None:
     jsonschema_rs.Draft202012Validator(schema).validate(value)
 
 
+HANG_S = 900.0  # only a hung job ends a wait here: no verdict depends on how long a job took
+
+
 def wait_done(client: Client, job_id: str) -> dict[str, Any]:
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG_S
     while time.monotonic() < deadline:
         job = client.job(job_id)
         if job["status"] not in ("queued", "running"):
@@ -266,7 +273,7 @@ async def test_async_client_submits_follows_and_pages(url: str) -> None:
         kinds: list[str] = []
         async for kind, event in client.events(created["id"]):
             kinds.append(kind)
-            if kind == "job_status" and event["data"]["status"] in ("done", "failed", "aborted"):
+            if kind == "job_status" and cast(wire.Event, event)["data"]["status"] in ("done", "failed", "aborted"):
                 break
         job = await client.job(created["id"])
         assert job["status"] == "done" and job["result"] is not None

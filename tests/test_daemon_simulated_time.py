@@ -21,12 +21,13 @@ import pytest
 from powderbot.controller.cli.main import main as cli_main
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.policies import load_policy
-from powderbot.controller.results import JobRequest
+from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import FastForwardLoop, SimulatedTime, run_fast
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.sim.camera import SimCamera
 
 LAB = load_lab()
 LIBRARY = builtin_library()
@@ -60,12 +61,18 @@ def _busy_neighbours() -> Iterator[None]:
             process.kill()
 
 
+def _status(store: JobStore, job_id: str) -> str | None:
+    """The stored job's status; None while it is not in the store."""
+    job = store.get(job_id)
+    return None if job is None else job["status"]
+
+
 def _record(store: JobStore, job_id: str) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
     """What a job left in the store, without the wall-clock stamps: its events and its result
     (with the simulated world it ran in)."""
     events = [(e["kind"], e["data"]) for e in store.events(job_id)]
     job = store.get(job_id)
-    assert job is not None
+    assert job is not None and job["result"] is not None
     return events, {**job["result"], "sim": job["sim"]}
 
 
@@ -77,7 +84,7 @@ async def _daemon_job(speedup: float, seed: int) -> tuple[list[tuple[str, Any]],
         job_id = daemon.submit(JobRequest("sugar", 15.0, seed=seed, id=f"seed-{seed}"))["id"]
         async with asyncio.timeout(HANG_S):
             while True:
-                if (store.get(job_id) or {}).get("status") in FINISHED:
+                if _status(store, job_id) in FINISHED:
                     break
                 await asyncio.sleep(0.05)
         return _record(store, job_id)
@@ -99,6 +106,82 @@ def test_the_pace_changes_no_event_of_a_simulated_job() -> None:
     fast = asyncio.run(_daemon_job(10_000.0, seed=5))
     paced = asyncio.run(_daemon_job(400.0, seed=5))
     assert paced == fast
+
+
+def test_a_job_reads_as_finished_only_once_its_record_is_complete(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The job's thread may stall at its very end (descheduled on a loaded machine), after its
+    result is stored and before the daemon has written the job's last events. A reader that finds
+    the job finished must find its whole record, or the record would depend on when it looked.
+
+    The stall is a gate, not a duration: the job's thread waits in its devices' close until the
+    reader has looked at the store once while the thread was stalled."""
+    stalled, looked = threading.Event(), threading.Event()
+    close = SimCamera.close
+
+    async def stalling_close(camera: SimCamera) -> None:
+        stalled.set()
+        looked.wait(HANG_S)  # the job's thread, past its result, held until a reader has looked
+        await close(camera)
+
+    monkeypatch.setattr(SimCamera, "close", stalling_close)
+
+    async def run() -> tuple[Any, Any]:
+        store = JobStore(":memory:")
+        daemon = Daemon(LAB, store, LIBRARY, POLICY, SimulatedTime(400.0))
+        await daemon.start()
+        try:
+            job_id = daemon.submit(JobRequest("sugar", 15.0, seed=5, id="seed-5"))["id"]
+            async with asyncio.timeout(HANG_S):
+                while True:
+                    was_stalled = stalled.is_set()  # before the read: the read then saw the stall
+                    if (store.get(job_id) or {}).get("status") in FINISHED:
+                        break
+                    if was_stalled:
+                        looked.set()
+                    await asyncio.sleep(0.05)
+            seen = _record(store, job_id)
+        finally:
+            looked.set()
+            await daemon.stop()
+        try:
+            return seen, _record(store, job_id)
+        finally:
+            store.close()
+
+    seen, final = asyncio.run(run())
+    assert stalled.is_set() and looked.is_set()
+    assert seen == final
+    assert seen[0][-1] == ("job_status", {"status": "done", "note": None})
+
+
+def test_a_result_stored_before_a_crash_gives_the_job_its_status_on_restart() -> None:
+    """The daemon stores a job's result while the job still reads `running`, and writes its status
+    after the job's last events: a crash in between restarts with the job finished as its result
+    says (not interrupted, and the cell not held for it)."""
+    request = JobRequest("sugar", 15.0, seed=5, id="a")
+    store = JobStore(":memory:")
+    store.add(request, status="running")
+    store.record_result(JobResult("a", "sugar", 15.0, 2.0, request.mode, Outcome.OUT_OF_TOLERANCE, ""), "running")
+
+    async def restart() -> str:
+        daemon = Daemon(LAB, store, LIBRARY, POLICY, SimulatedTime(10_000.0))
+        await daemon.start(take_jobs=False)
+        try:
+            return daemon.cell.state
+        finally:
+            await daemon.stop()
+
+    try:
+        assert asyncio.run(restart()) == "idle"
+        job = store.get("a") or {}
+        assert (job["status"], job["outcome"], job["result"]["outcome"]) == (
+            "done",
+            "out_of_tolerance",
+            "out_of_tolerance",
+        )
+        assert [(e["kind"], e["data"]) for e in store.events("a")] == [("job_status", {"status": "done"})]
+    finally:
+        store.close()
 
 
 def test_a_daemon_job_and_weigh_on_the_same_seed_and_container_agree(tmp_path: Path, capsys: Any) -> None:

@@ -27,6 +27,7 @@ def test_a_gripper_that_fails_at_power_on_is_a_recorded_fault_and_exit_3(
     assert code == 3 and "fault" in out and "power-on failed" in out and "fault 0x0B" in out
     store = JobStore(db)
     [job] = store.recent()
+    assert job["result"] is not None
     assert (job["status"], job["outcome"]) == ("failed", "fault") and "fault 0x0B" in job["result"]["reason"]
     store.close()
 
@@ -66,6 +67,7 @@ def test_bad_files_exit_2_with_one_line(kind: str, tmp_path: Path, capsys: pytes
             'bulk_density_g_per_cm3 = 0.5\nparticle_size_um = 50\ncolor = "#c8c8c8"\n'
         )
         argv += ["--materials", str(materials)]
+    code: int | str | None
     try:
         code = main([*argv, "--db", str(db)])
     except SystemExit as exc:  # a bad --materials file is refused while the command line is parsed
