@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from powderbot.controller import controller as controller_module
+from powderbot.controller.audio_settle import StepListener
 from powderbot.controller.controller import BatchResult, RetreatIncomplete, WeighingController, validate_request
 from powderbot.controller.events import Event, EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSample
@@ -1367,7 +1368,7 @@ def _listening(
         listeners.append(listener)
         return listener
 
-    monkeypatch.setattr(controller_module.StepListener, "for_model", staticmethod(for_model))
+    monkeypatch.setattr(StepListener, "for_model", staticmethod(for_model))  # the class the controller uses
     cell = make_cell(kw.pop("lab", None) or lab_with(audio={"settle": settle}), **kw)
     cell.controller.devices.microphone = FakeMicrophone()  # type: ignore[assignment]
     return cell, listeners

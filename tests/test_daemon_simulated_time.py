@@ -134,7 +134,8 @@ def test_a_job_reads_as_finished_only_once_its_record_is_complete(monkeypatch: p
             async with asyncio.timeout(HANG_S):
                 while True:
                     was_stalled = stalled.is_set()  # before the read: the read then saw the stall
-                    if (store.get(job_id) or {}).get("status") in FINISHED:
+                    stored = store.get(job_id)
+                    if stored is not None and stored["status"] in FINISHED:
                         break
                     if was_stalled:
                         looked.set()
@@ -173,7 +174,8 @@ def test_a_result_stored_before_a_crash_gives_the_job_its_status_on_restart() ->
 
     try:
         assert asyncio.run(restart()) == "idle"
-        job = store.get("a") or {}
+        job = store.get("a")
+        assert job is not None and job["result"] is not None
         assert (job["status"], job["outcome"], job["result"]["outcome"]) == (
             "done",
             "out_of_tolerance",

@@ -8,10 +8,9 @@ from typing import Any
 
 import pytest
 
-from powderbot.controller import controller as controller_module
 from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
-from powderbot.controller.fill_sampler import FillMeasurement
+from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
 from powderbot.controller.lab.config import LabConfig, ScoopConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
@@ -143,7 +142,7 @@ def _scripted_fill(monkeypatch: pytest.MonkeyPatch, p_fill: float) -> None:
     async def measure(self: object) -> FillMeasurement:
         return FillMeasurement(p_fill, (), "mean", 0, False, None)
 
-    monkeypatch.setattr(controller_module.FillSampler, "measure", measure)
+    monkeypatch.setattr(FillSampler, "measure", measure)  # the class the controller uses
 
 
 async def _run(
