@@ -120,16 +120,20 @@ class LoadBands:
     def band(self, powder: PowderFeatures, target_mg: float, profiles: tuple[str, ...] = PROFILES) -> LoadBand:
         """The widest run of loads the policy doses well from, and the profile that gives it.
 
-        "Well" is within `GOOD_ERROR_MG`, or within the slack of the curve's best where even the best is
-        worse. A wide band is what lets a scoop land in it at the first attempt; between equally wide
-        bands the lower best error wins."""
+        "Well" is within `GOOD_ERROR_MG`, or within the slack of the best load of any profile where even
+        that is worse: one limit for every profile, so a profile that doses worse everywhere cannot win
+        by being uniformly mediocre over more loads. A wide band is what lets a scoop land in it at the
+        first attempt; between equally wide bands the lower best error wins."""
         curves = self.nearest_powder(powder)
         best: tuple[float, float, LoadBand] | None = None
         logs = np.log(self.loads_mg)
-        for profile in profiles:
-            err = self.curve(curves, profile, target_mg)
-            limit = max(GOOD_ERROR_MG, float(err.min()) + max(BAND_SLACK_MG, BAND_SLACK_SHARE * float(err.min())))
+        errors = {profile: self.curve(curves, profile, target_mg) for profile in profiles}
+        least = min(float(err.min()) for err in errors.values())
+        limit = max(GOOD_ERROR_MG, least + max(BAND_SLACK_MG, BAND_SLACK_SHARE * least))
+        for profile, err in errors.items():
             good = err <= limit
+            if not good.any():
+                continue
             lo = hi = int(np.argmin(err))
             start = None
             for j in range(len(err) + 1):  # the widest contiguous run of good loads

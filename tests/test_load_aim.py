@@ -101,6 +101,15 @@ def test_slow_wins_where_it_doses_better(tmp_path: Path) -> None:
     assert band.profile == "slow" and band.lo_mg == 40.0 and band.hi_mg == 80.0
 
 
+def test_a_profile_worse_at_every_load_does_not_win_by_being_evenly_worse(tmp_path: Path) -> None:
+    # slow is within its own slack of its best over 40–160 mg, fast only over 40 mg, but fast's 0.8 mg
+    # is the better dose: one limit (the best of any profile + slack) judges both curves.
+    fast = [[9.0, 0.8, 1.5, 4.0], [9.0, 0.8, 1.5, 4.0]]
+    slow = [[9.0, 1.6, 1.6, 1.7], [9.0, 1.6, 1.6, 1.7]]
+    band = LoadBands.load(_table(tmp_path, fast, slow)).band(SUGAR, 15.0)
+    assert band.profile == "fast" and band.expected_error_mg == pytest.approx(0.8)
+
+
 def test_a_table_of_another_model_is_refused(tmp_path: Path) -> None:
     bands = LoadBands.load(_table(tmp_path, [[1.0] * 4] * 2, [[1.0] * 4] * 2))
     model = tmp_path / "m.onnx"
