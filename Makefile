@@ -13,7 +13,7 @@ LAYOUT_STAMP := $(VENV)/.layout-$(word 1,$(shell echo '$(MODULES)' | md5sum))
 
 .PHONY: demo test bench mutate system venv clean
 
-# The weighing's exit code (0 ok, 3 out of tolerance, ...: `powderbot weigh --help`) is make's, after
+# The weighing's exit code (0 ok, 1 out of tolerance, ...: `powderbot weigh --help`) is make's, after
 # the diagram is drawn: an out-of-tolerance dose is an outcome to show, not a reason to stop the demo.
 demo: venv
 	@$(BIN)/powderbot weigh --material flour --target-mg 15; status=$$?; \

@@ -5,6 +5,7 @@ cancel of a running job, abort while the devices are being built, crash recovery
 from __future__ import annotations
 
 import asyncio
+import sqlite3
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -936,17 +937,26 @@ async def test_a_store_failure_reported_from_the_writer_thread_holds_the_cell(ba
     assert bay.daemon.cell.held_reason.startswith("the job store x cannot be written (disk full): free space")
 
 
-async def test_a_daemon_started_on_a_store_that_already_failed_starts_held(monkeypatch: pytest.MonkeyPatch) -> None:
+def _disk_full() -> None:
+    raise sqlite3.OperationalError("database or disk is full")
+
+
+async def test_a_daemon_started_on_a_store_that_already_failed_starts_held() -> None:
+    # A store whose disk is really full (every write fails), not a `failure` string on a working store:
+    # the daemon's first writes are flushed by the background writer, and on a working store that flush
+    # succeeds and clears the failure, a race the daemon's start could lose on a busy machine.
     store = JobStore(":memory:")
-    store.failure = "the job store x cannot be written (disk full)"
-    monkeypatch.setattr(store, "drain", lambda *a, **k: True)
+    store.fault_hook = _disk_full
+    store.set_hold(None)  # a write before the daemon (no hold): it fails and stays pending
+    assert store.failure is not None and store.pending == 1
     daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     await daemon.start()
     try:
         await _until(lambda: daemon.cell.state == "held", "the hold")
-        assert daemon.cell.held_reason.startswith("the job store x cannot be written (disk full)")
+        assert daemon.cell.held_reason.startswith("the job store :memory: cannot be written (database or disk is full)")
     finally:
-        store.failure = None
+        store.fault_hook = None
+        assert store.retry()
         await daemon.stop()
         store.close()
 
