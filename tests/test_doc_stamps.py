@@ -1,14 +1,16 @@
-"""Simulated-lab results in docs/ carry the physics stamp they were made with, and it is the code's.
+"""Simulated-lab results in docs/ carry the stamp of their target's physics inputs, and it is the code's.
 
-A stamp that differs from `physics_stamp()` fails here, naming the doc and the command that
-regenerates it. Targets still listed in `regenerate.STALE_TARGETS` carry the marker `stale` and
-are reported as expected failures until they are regenerated.
+A stamp that differs from its target's `target_stamp()` fails here, naming the doc and the command
+that regenerates it. Targets still listed in `regenerate.STALE_TARGETS` carry the marker `stale`
+and are reported as expected failures until they are regenerated. A target's stamp covers only
+the inputs it reads: a DEM record stales the DEM comparison, not the whole-weighing experiments.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import io
+import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -22,8 +24,9 @@ from powderbot.controller.research import stamps
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.settings import SIM_SCALE_MODELS
 
-ROOT = Path(__file__).resolve().parents[1]
-CURRENT = stamps.physics_stamp()
+ROOT = next(p for p in Path(__file__).resolve().parents if (p / "pyproject.toml").is_file())
+INPUTS = stamps.physics_inputs()
+CURRENT = {target.name: rg.target_stamp(target, INPUTS) for target in rg.TARGETS}
 
 
 def _stamps(doc: str, target: str) -> list[tuple[int, str]]:
@@ -34,15 +37,15 @@ def _stamps(doc: str, target: str) -> list[tuple[int, str]]:
 def test_doc_stamp_matches_the_physics(target: rg.Target) -> None:
     for doc in dict.fromkeys(p.doc for p in target.places):
         for line, stamp in _stamps(doc, target.name):
-            if stamp == CURRENT:
+            if stamp == CURRENT[target.name]:
                 continue
             if stamp == stamps.STALE_MARKER and target.name in rg.STALE_TARGETS:
                 pytest.xfail(f"{doc}:{line}: {target.name} predates the current physics: run `{target.command}`")
             if stamp == stamps.STALE_MARKER:
                 pytest.fail(f"{doc}:{line}: {target.name} is marked stale but is not in regenerate.STALE_TARGETS")
             pytest.fail(
-                f"{doc}:{line}: {target.name} was made on physics {stamp}, the code's is {CURRENT}: "
-                f"run `{target.command}`"
+                f"{doc}:{line}: {target.name} was made on inputs {stamp}, the code's are {CURRENT[target.name]} "
+                f"({', '.join(target.inputs)}): run `{target.command}`"
             )
 
 
@@ -92,12 +95,26 @@ def test_every_powderbot_step_parses_and_every_script_exists() -> None:
 def test_list_shows_every_target_and_its_state(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["docs", "regenerate", "--list"]) == 0
     out = capsys.readouterr().out
-    assert f"physics stamp of this code: {CURRENT}" in out
     for target in rg.TARGETS:
         assert f"\n{target.name}: " in out
+        assert f"  stamp of this code: {CURRENT[target.name]} (inputs: {', '.join(target.inputs)})" in out
 
 
-# The stamp itself: it moves with every physics input, and only with them.
+def test_stamp_shows_every_target_and_every_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["docs", "stamp", "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert {name: t["stamp"] for name, t in shown["targets"].items()} == CURRENT
+    assert shown["inputs"] == dict(INPUTS.digests)
+    assert "sim/spatula.py" in shown["targets"]["dem-compare"]["inputs"]  # physics imports it
+
+
+# The stamps themselves: each moves with the inputs its target reads, and only with them.
+
+WEIGHINGS = {"results", "robustness", "scoopmodel-jobs", "throughput", "throughput-ablation", "soak",
+             "soak-under-load", "audio-settle"}  # whole weighings on the simulated lab, as its lab file runs them
+SCOOP_MODEL = {"scoopmodel-eval", "scoopmodel-curve", "scoopmodel-held-out"}
+AUDIO_ONLY = {"audio-eval", "audio-curve", "audio-pour"}  # the synthesised sound alone
+EVERY = set(CURRENT)
 
 
 def _copies(tmp_path: Path) -> tuple[Path, Path]:
@@ -110,24 +127,49 @@ def _copies(tmp_path: Path) -> tuple[Path, Path]:
     return sim_dir, models_dir
 
 
-def _stamp_of(sim_dir: Path, models_dir: Path, **kw: object) -> str:
-    return stamps.physics_stamp(stamps.physics_inputs(sim_dir, models_dir, **kw))  # type: ignore[arg-type]
+def _inputs_of(sim_dir: Path, models_dir: Path, **kw: object) -> stamps.PhysicsInputs:
+    return stamps.physics_inputs(sim_dir, models_dir, **kw)  # type: ignore[arg-type]
 
 
-def test_a_copy_of_the_inputs_has_the_same_stamp(tmp_path: Path) -> None:
-    assert _stamp_of(*_copies(tmp_path)) == CURRENT
+def _stamps_of(sim_dir: Path, models_dir: Path, **kw: object) -> dict[str, str]:
+    inputs = _inputs_of(sim_dir, models_dir, **kw)
+    return {target.name: rg.target_stamp(target, inputs) for target in rg.TARGETS}
 
 
-def test_a_physics_constant_changes_the_stamp(tmp_path: Path) -> None:
+def _changed(sim_dir: Path, models_dir: Path, **kw: object) -> set[str]:
+    """The targets whose stamp the copies (edited) no longer share with the code."""
+    now = _stamps_of(sim_dir, models_dir, **kw)
+    return {name for name in CURRENT if now[name] != CURRENT[name]}
+
+
+def _append(path: Path, data: bytes) -> None:
+    with path.open("ab") as handle:
+        handle.write(data)
+
+
+def _edit(path: Path, old: str, new: str) -> None:
+    text = path.read_text()
+    assert old in text, f"{path.name}: {old!r} is gone: update this test"
+    path.write_text(text.replace(old, new, 1))
+
+
+def test_a_copy_of_the_inputs_has_the_same_stamps(tmp_path: Path) -> None:
+    assert _stamps_of(*_copies(tmp_path)) == CURRENT
+
+
+def test_the_combined_stamp_of_every_input_is_the_plain_hash(tmp_path: Path) -> None:
+    inputs = _inputs_of(*_copies(tmp_path))
+    assert stamps.stamp_of(inputs.digests) == stamps.stamp_of(INPUTS.digests)
+    assert inputs.stamp(["*"]) == stamps.stamp_of(INPUTS.digests)
+
+
+def test_a_physics_constant_changes_every_stamp(tmp_path: Path) -> None:
     sim_dir, models_dir = _copies(tmp_path)
-    physics = sim_dir / "physics.py"
-    text = physics.read_text()
-    assert "PACKING_MEAN, PACKING_SD = 0.82, 0.08" in text
-    physics.write_text(text.replace("PACKING_MEAN, PACKING_SD = 0.82, 0.08", "PACKING_MEAN, PACKING_SD = 0.83, 0.08"))
-    assert _stamp_of(sim_dir, models_dir) != CURRENT
+    _edit(sim_dir / "physics.py", "PACKING_MEAN, PACKING_SD = 0.82, 0.08", "PACKING_MEAN, PACKING_SD = 0.83, 0.08")
+    assert _changed(sim_dir, models_dir) == EVERY  # every target reads the scoop and dispensing laws
 
 
-def test_a_comment_or_a_docstring_leaves_the_stamp(tmp_path: Path) -> None:
+def test_a_comment_or_a_docstring_leaves_the_stamps(tmp_path: Path) -> None:
     sim_dir, models_dir = _copies(tmp_path)
     physics = sim_dir / "physics.py"
     text = physics.read_text()
@@ -136,33 +178,113 @@ def test_a_comment_or_a_docstring_leaves_the_stamp(tmp_path: Path) -> None:
     edited = edited.replace("PACKING_MEAN, PACKING_SD = 0.82, 0.08", "PACKING_MEAN, PACKING_SD = 0.82, 0.08  # note")
     assert edited != text
     physics.write_text(edited)
-    assert _stamp_of(sim_dir, models_dir) == CURRENT
+    assert _stamps_of(sim_dir, models_dir) == CURRENT
 
 
-@pytest.mark.parametrize("name", ["flip_random.onnx", "scoopmodel.onnx", "flip_load_bands.json"])
-def test_a_shipped_model_changes_the_stamp(tmp_path: Path, name: str) -> None:
+def test_a_resolution_record_stales_the_dem_comparison_only(tmp_path: Path) -> None:
+    """What a resolution-study run appending a record does: `sim dem compare` reads it, no weighing does."""
     sim_dir, models_dir = _copies(tmp_path)
-    with (models_dir / name).open("ab") as handle:
-        handle.write(b" ")
-    assert _stamp_of(sim_dir, models_dir) != CURRENT
+    _append(sim_dir / "dem_data" / "resolution.jsonl", b'{"powder": "SiO2"}\n')
+    assert _changed(sim_dir, models_dir) == {"dem-compare"}
+    docs = _doc_stamps()
+    assert docs["results"] == CURRENT["results"] == _stamps_of(sim_dir, models_dir)["results"]
 
 
-def test_a_dem_record_changes_the_stamp(tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", ["calibration.json", "heap.jsonl", "scoop.csv", "scoop.jsonl", "new_run.jsonl"])
+def test_any_dem_record_stales_the_dem_comparison_only(tmp_path: Path, name: str) -> None:
     sim_dir, models_dir = _copies(tmp_path)
-    with (sim_dir / "dem_data" / "calibration.json").open("a") as handle:
-        handle.write("\n")
-    assert _stamp_of(sim_dir, models_dir) != CURRENT
+    _append(sim_dir / "dem_data" / name, b"\n")
+    assert _changed(sim_dir, models_dir) == {"dem-compare"}
 
 
-def test_a_material_or_a_balance_changes_the_stamp(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("name", "stales"),
+    [
+        ("flip_random.onnx", WEIGHINGS | {"policy-accuracy"}),
+        ("flip_load_bands.json", WEIGHINGS),
+        ("scoopmodel.onnx", WEIGHINGS | SCOOP_MODEL),
+        ("audio_sumgru.onnx", {"audio-pour", "audio-settle"}),
+    ],
+)
+def test_a_shipped_model_stales_the_targets_that_run_it(tmp_path: Path, name: str, stales: set[str]) -> None:
+    sim_dir, models_dir = _copies(tmp_path)
+    _append(models_dir / name, b" ")
+    assert _changed(sim_dir, models_dir) == stales
+
+
+def test_the_flip_policy_stales_results_and_policy_accuracy_not_the_dem_comparison(tmp_path: Path) -> None:
+    sim_dir, models_dir = _copies(tmp_path)
+    _append(models_dir / "flip_random.onnx", b" ")
+    changed = _changed(sim_dir, models_dir)
+    assert {"results", "policy-accuracy"} <= changed and "dem-compare" not in changed
+
+
+@pytest.mark.parametrize(
+    ("module", "stales"),
+    [
+        ("spatula.py", EVERY),  # physics imports the spatula's geometry: it reaches every law
+        ("world.py", WEIGHINGS),  # the whole lab's, not the laws' or the bed's
+        ("bed.py", WEIGHINGS | SCOOP_MODEL),  # the carved bed the scoop model's strokes scoop from
+        ("microphone.py", AUDIO_ONLY | WEIGHINGS),
+        ("scale.py", WEIGHINGS),
+    ],
+)
+def test_a_lab_module_stales_the_targets_that_read_it(tmp_path: Path, module: str, stales: set[str]) -> None:
+    sim_dir, models_dir = _copies(tmp_path)
+    _append(sim_dir / module, b"\n_EDITED_BY_THE_TEST = 1\n")
+    assert _changed(sim_dir, models_dir) == stales
+
+
+@pytest.mark.parametrize(
+    "statement",
+    ["from powderbot.drivers.sim import world", "import powderbot.drivers.sim.world", "from .world import PowderWorld"],
+)
+def test_a_module_a_target_reads_brings_what_it_imports(tmp_path: Path, statement: str) -> None:
+    sim_dir, models_dir = _copies(tmp_path)
+    dem = rg.target_named("dem-compare")
+    assert "sim/world.py" not in _inputs_of(sim_dir, models_dir).select(dem.inputs)
+    _append(sim_dir / "physics.py", f"\n\ndef _late() -> None:\n    {statement}\n".encode())
+    assert "sim/world.py" in _inputs_of(sim_dir, models_dir).select(dem.inputs)
+
+
+def test_a_material_or_a_balance_changes_the_stamps_that_read_it(tmp_path: Path) -> None:
     sim_dir, models_dir = _copies(tmp_path)
     library = builtin_library()
     powders = [library.get(name) for name in library.names()]
     denser = [replace(powders[0], bulk_density_g_per_cm3=2 * powders[0].bulk_density_g_per_cm3), *powders[1:]]
-    assert _stamp_of(sim_dir, models_dir, materials=powders) == CURRENT
-    assert _stamp_of(sim_dir, models_dir, materials=denser) != CURRENT
+    assert _stamps_of(sim_dir, models_dir, materials=powders) == CURRENT
+    assert _changed(sim_dir, models_dir, materials=denser) == EVERY
     noisier = {**SIM_SCALE_MODELS, "entris-ii": {**SIM_SCALE_MODELS["entris-ii"], "noise_mg": 0.06}}
-    assert _stamp_of(sim_dir, models_dir, balances=noisier) != CURRENT
+    assert _changed(sim_dir, models_dir, balances=noisier) == WEIGHINGS | {"policy-accuracy"}
+
+
+def _unread(inputs: stamps.PhysicsInputs) -> set[str]:
+    read = {label for target in rg.TARGETS for label in inputs.select(target.inputs)}
+    return set(inputs.digests) - read
+
+
+def test_every_input_is_read_by_some_target(tmp_path: Path) -> None:
+    assert not _unread(INPUTS), "inputs no target declares: add them to the targets that read them"
+    sim_dir, models_dir = _copies(tmp_path)
+    _append(models_dir / "new_model.onnx", b"onnx")  # a model shipped and declared nowhere is caught
+    assert _unread(_inputs_of(sim_dir, models_dir)) == {"models/new_model.onnx"}
+
+
+def test_an_input_a_target_names_must_exist(tmp_path: Path) -> None:
+    sim_dir, models_dir = _copies(tmp_path)
+    (models_dir / "audio_sumgru.onnx").unlink()
+    with pytest.raises(ValueError, match="no physics input matches 'models/audio_sumgru.onnx'"):
+        _stamps_of(sim_dir, models_dir)
+
+
+def _doc_stamps() -> dict[str, str]:
+    """Each target's stamp in the docs (its first place's)."""
+    found: dict[str, str] = {}
+    for target in rg.TARGETS:
+        for doc in dict.fromkeys(p.doc for p in target.places):
+            for _, stamp in _stamps(doc, target.name):
+                found.setdefault(target.name, stamp)
+    return found
 
 
 # Writing stamps and generated blocks into a doc.
@@ -185,6 +307,7 @@ TARGET = rg.Target(
     1,
     "test",
     "a demo",
+    (rg.PHYSICS, rg.MATERIALS, rg.DEM_RECORDS),
 )
 
 
@@ -250,8 +373,8 @@ def test_regenerate_runs_the_steps_then_stamps_the_places(tmp_path: Path) -> Non
 
     report = rg.regenerate([TARGET], root, log_dir=tmp_path / "logs", echo=io.StringIO(), runner=fake)
     text = (root / "docs" / "demo.md").read_text()
-    assert ran == ["powderbot sim dem compare"] and report.stamp == CURRENT
-    assert [s for _, s, _ in rg.stamps_in(text)] == [CURRENT, CURRENT]
+    assert ran == ["powderbot sim dem compare"] and report.stamps == {"demo": CURRENT["dem-compare"]}
+    assert [s for _, s, _ in rg.stamps_in(text)] == [CURRENT["dem-compare"]] * 2
     assert "`powderbot sim dem compare`:\n\n| x |" in text
 
 
@@ -260,8 +383,8 @@ def test_regenerate_stamps_nothing_when_the_physics_moves_under_it(
 ) -> None:
     root = _checkout(tmp_path)
     seen = iter(["aaaaaaaaaaaa", "bbbbbbbbbbbb"])
-    monkeypatch.setattr(rg, "physics_stamp", lambda: next(seen))
-    with pytest.raises(rg.RegenerationFailed, match="changed while demo ran"):
+    monkeypatch.setattr(rg, "target_stamp", lambda target, inputs=None: next(seen))
+    with pytest.raises(rg.RegenerationFailed, match="inputs of demo changed while it ran"):
         rg.regenerate([TARGET], root, log_dir=tmp_path / "logs", echo=io.StringIO(), runner=lambda *a: "out")
     assert (root / "docs" / "demo.md").read_text() == DOC
 

@@ -1,6 +1,7 @@
 """`powderbot docs stamp|regenerate`: the simulated lab's figures and tables under docs/, kept current.
 
-Each generated section of a doc carries the physics stamp it was made with (controller/research/stamps.py);
+Each generated section of a doc carries the stamp of its target's physics inputs as they were when it was made
+(controller/research/stamps.py);
 `regenerate` reruns the commands behind the sections (controller/research/regenerate.py) and stamps them.
 See docs/regenerate.md.
 """
@@ -31,8 +32,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     docs = subparsers.add_parser("docs", help="the simulated lab's figures and tables in docs/, and their stamps")
     sub = docs.add_subparsers(dest="docs_command", metavar="WHAT", required=True)
 
-    stamp = sub.add_parser("stamp", help="print the physics stamp of this code and what it is made of")
-    use(stamp, json_parent(help="print the stamp and each input's SHA-256 as one JSON object"))
+    stamp = sub.add_parser(
+        "stamp", help="print each doc target's physics stamp of this code, and the inputs it is made of"
+    )
+    use(stamp, json_parent(help="print each target's stamp and inputs, and each input's SHA-256, as one JSON object"))
     stamp.set_defaults(func=_run_stamp)
 
     regen = sub.add_parser(
@@ -40,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="rerun the commands behind every simulated-lab figure and table under docs/ and stamp them",
         description="Rerun, in the source checkout, the experiment and benchmark commands behind each "
         "simulated-lab section of docs/, write what they print into the section's generated block, and "
-        "write the current physics stamp into it. Hours for all of them on two cores: --list shows each "
+        "write the stamp of its target's physics inputs into it. Hours for all of them on two cores: --list shows each "
         "target's estimate. Stops at the first failing command; what it printed is in --log-dir.",
     )
     regen.add_argument(
@@ -70,16 +73,23 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _run_stamp(args: argparse.Namespace) -> int:
-    from powderbot.controller.research.stamps import physics_inputs, physics_stamp
+    from powderbot.controller.research.regenerate import TARGETS
+    from powderbot.controller.research.stamps import physics_inputs
 
     inputs = physics_inputs()
-    stamp = physics_stamp(inputs)
+    chosen = {target.name: inputs.select(target.inputs) for target in TARGETS}
+    stamps = {target.name: inputs.stamp(target.inputs) for target in TARGETS}
     if args.json:
-        print(json.dumps({"stamp": stamp, "inputs": inputs}, indent=2))
-    else:
-        print(stamp)
-        for label in sorted(inputs):
-            print(f"  {label}  {inputs[label][:12]}")
+        targets = {name: {"stamp": stamps[name], "inputs": sorted(chosen[name])} for name in stamps}
+        print(json.dumps({"targets": targets, "inputs": dict(sorted(inputs.digests.items()))}, indent=2))
+        return EXIT_OK
+    width = max(len(name) for name in stamps)
+    for target in TARGETS:
+        print(f"{target.name:<{width}}  {stamps[target.name]}  {', '.join(target.inputs)}")
+    print("\ninputs (SHA-256), and the targets that read them:")
+    for label in sorted(inputs.digests):
+        readers = [name for name in stamps if label in chosen[name]]
+        print(f"  {label}  {inputs.digests[label][:12]}  {len(readers)} target(s)")
     return EXIT_OK
 
 
@@ -108,16 +118,17 @@ def _run_regenerate(args: argparse.Namespace) -> int:
 
 
 def _print_list(targets: Sequence[Target], root: Path) -> None:
-    from powderbot.controller.research.regenerate import STALE_TARGETS, stamps_in
-    from powderbot.controller.research.stamps import physics_stamp
+    from powderbot.controller.research.regenerate import STALE_TARGETS, stamps_in, target_stamp
+    from powderbot.controller.research.stamps import physics_inputs
 
-    current = physics_stamp()
-    print(f"physics stamp of this code: {current}")
+    inputs = physics_inputs()
     for target in targets:
         minutes = target.estimate_s / 60
+        current = target_stamp(target, inputs)
         print(f"\n{target.name}: {target.what}")
         print(f"  about {minutes:.0f} min" if minutes >= 2 else f"  about {target.estimate_s:.0f} s", end="")
         print(f" ({target.estimate_note})")
+        print(f"  stamp of this code: {current} (inputs: {', '.join(target.inputs)})")
         for doc in dict.fromkeys(place.doc for place in target.places):
             path = root / doc
             found = [s for _, s, name in stamps_in(path.read_text()) if name == target.name] if path.exists() else []
@@ -135,4 +146,4 @@ def _state(stamp: str, current: str, listed_stale: bool) -> str:
         return "current"
     if stamp == STALE_MARKER:
         return "stale (listed in STALE_TARGETS)" if listed_stale else "stale, but not listed in STALE_TARGETS"
-    return f"made on other physics ({stamp})"
+    return f"made on other inputs ({stamp})"

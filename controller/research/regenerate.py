@@ -1,13 +1,14 @@
-"""What makes each simulated-lab figure and table under docs/, and how to make it again.
+"""What makes each simulated-lab figure and table under docs/, what it is made of, and how to make it again.
 
 Every target below names the commands that produced a doc's figures or tables (the same commands
-the doc quotes) and the places in the docs whose numbers come from them. `powderbot docs regenerate`
+the doc quotes), the places in the docs whose numbers come from them, and the physics inputs those
+commands read (`Target.inputs`: labels of `stamps.physics_inputs()`). `powderbot docs regenerate`
 runs the commands from the source checkout, writes what a command prints into a generated block
-at the target's first place, then writes the physics stamp (`stamps.physics_stamp()`) into every
-place of the target. tests/test_doc_stamps.py fails on a
-stamp that differs from the code's, except for the targets in `STALE_TARGETS`.
+at the target's first place, then writes the target's stamp (the hash of its inputs only) into
+every place of the target. tests/test_doc_stamps.py fails on a stamp that differs from the code's,
+except for the targets in `STALE_TARGETS`.
 
-The shipped models and the load-band table are inputs of the stamp, not targets: retraining a
+The shipped models and the load-band table are inputs of the stamps, not targets: retraining a
 policy or the scoop model, or re-measuring the bands, is a decision about the lab, taken first.
 """
 
@@ -23,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, TextIO
 
-from powderbot.controller.research.stamps import STAMP_LINE, physics_stamp, stamp_line
+from powderbot.controller.research.stamps import STAMP_LINE, PhysicsInputs, physics_inputs, stamp_line
 from powderbot.drivers.errors import ConfigError
 
 # Targets whose docs still show results measured on older physics and are not regenerated yet:
@@ -47,6 +48,29 @@ STALE_TARGETS: frozenset[str] = frozenset(
 )
 
 Output = Literal["markdown", "text"]
+
+# What the targets read, as labels of `stamps.physics_inputs()` (shell patterns). A lab module brings
+# the lab modules it imports with it (`stamps.PhysicsInputs.select`).
+SIM = "sim/*.py"  # every module of the simulated lab
+PHYSICS = "sim/physics.py"  # the scoop and dispensing laws alone (and the spatula's geometry they import)
+MICROPHONE = "sim/microphone.py"  # the synthesised sound of falling powder (imports physics)
+MATERIALS = "materials"
+BALANCES = "balances"
+DEM_RECORDS = "dem_data/*"
+FLIP = "models/flip_random.onnx"
+LOAD_BANDS = "models/flip_load_bands.json"
+SCOOP_MODEL = "models/scoopmodel.onnx"
+AUDIO_MODEL = "models/audio_sumgru.onnx"
+# A whole weighing as the simulated lab file runs it: every module of the lab, its powders and
+# balances, the FLIP policy dispensing, the scoops aimed at its load bands (`aim = "load"`) and
+# planned by the scoop model (`planner = "cem"`). The lab file leaves `[audio] settle` off, so the
+# audio model is not in it; the DEM records reach it only through the constants fitted to them,
+# which are written in sim/physics.py.
+WEIGHING: tuple[str, ...] = (SIM, MATERIALS, BALANCES, FLIP, LOAD_BANDS, SCOOP_MODEL)
+BED = "sim/bed.py"  # the carved bed a stroke scoops from (imports physics)
+# The scoop model's data set and its planned-scoop error: strokes scooped from the carved bed alone
+# (`Bed.scoop`, no world, arm or balance) and, planned, by the shipped scoop model; no policy.
+SCOOPING: tuple[str, ...] = (BED, MATERIALS, SCOOP_MODEL)
 
 
 @dataclass(frozen=True)
@@ -98,6 +122,7 @@ class Target:
     estimate_s: float  # wall time on this project's 2-core machine, busy (what the doc reports, or counted)
     estimate_note: str
     what: str
+    inputs: tuple[str, ...]  # the physics inputs its commands read (labels or patterns of stamps.physics_inputs())
 
     @property
     def command(self) -> str:
@@ -133,6 +158,7 @@ TARGETS: tuple[Target, ...] = (
         "576 s measured with 2 workers (docs/results.md, wall time), before the CEM planner",
         "the paper's experiments (Fig. 3–5, Tables 2–3) beside the paper; rewrites docs/results.md whole "
         "(regenerate robustness after it)",
+        WEIGHING,
     ),
     Target(
         "robustness",
@@ -141,6 +167,7 @@ TARGETS: tuple[Target, ...] = (
         240,
         "about 16 min for 1,400 weighings (4 min measured for 420 on an idle-ish machine)",
         "the Tables 2–3 grid on five worlds, full and 30 % full",
+        WEIGHING,
     ),
     Target(
         "policy-accuracy",
@@ -150,6 +177,7 @@ TARGETS: tuple[Target, ...] = (
         300,
         "counted: 7 powders × 2 targets × 50 episodes, policy and baseline, each fixed profile",
         "the shipped policy's per-powder accuracy against the scripted baseline",
+        (PHYSICS, MATERIALS, BALANCES, FLIP),
     ),
     Target(
         "dem-compare",
@@ -158,6 +186,7 @@ TARGETS: tuple[Target, ...] = (
         5,
         "2.4 s measured",
         "the DEM records against the reduced-order scoop model",
+        (PHYSICS, MATERIALS, DEM_RECORDS),
     ),
     Target(
         "scoopmodel-eval",
@@ -170,6 +199,7 @@ TARGETS: tuple[Target, ...] = (
         2700,
         "data: 1,400 scoops, over 30 min in one process on the busy machine (docs/scoopmodel.md); eval ~10 min",
         "the shipped scoop model's planned-scoop error (docs/results/scoopmodel_eval.json)",
+        SCOOPING,
     ),
     Target(
         "scoopmodel-curve",
@@ -187,6 +217,7 @@ TARGETS: tuple[Target, ...] = (
         5400,
         "data (shared with scoopmodel-eval) + a learning curve of 5 trainings (~5 min each) + 60 trials a powder",
         "the learning curve and the 60-trial planned-scoop error, with their figures",
+        SCOOPING,
     ),
     Target(
         "scoopmodel-held-out",
@@ -200,6 +231,7 @@ TARGETS: tuple[Target, ...] = (
         600,
         "counted: 2 powders × 60 trials × 2 predictors, after the shared data set",
         "the scoop model on two powders it never saw",
+        SCOOPING,
     ),
     Target(
         "scoopmodel-jobs",
@@ -209,6 +241,7 @@ TARGETS: tuple[Target, ...] = (
         420,
         "counted: 105 whole weighings at about 4 s each",
         "whole weighings with the planner beside Algorithm 2",
+        WEIGHING,
     ),
     Target(
         "throughput",
@@ -217,6 +250,7 @@ TARGETS: tuple[Target, ...] = (
         420,
         "counted: 112 single doses and 14 batches of 8 vials at about 1.2 s of CPU a dose",
         "robot time per dose and its error, today's method beside the shipped one",
+        WEIGHING,
     ),
     Target(
         "throughput-ablation",
@@ -235,6 +269,7 @@ TARGETS: tuple[Target, ...] = (
         1500,
         "counted: about 960 single doses at about 1.2 s of CPU a dose, plus each run's batches",
         "which of the throughput settings costs accuracy (three seed sets)",
+        WEIGHING,
     ),
     Target(
         "soak",
@@ -243,6 +278,7 @@ TARGETS: tuple[Target, ...] = (
         1550,
         "1,523 s measured (docs/soak.md)",
         "the daemon under injected faults, 1,000 jobs",
+        WEIGHING,
     ),
     Target(
         "soak-under-load",
@@ -251,6 +287,7 @@ TARGETS: tuple[Target, ...] = (
         1950,
         "1,952 s measured without the busy loops (docs/soak.md; the jobs are the same with them)",
         "100 fault-free jobs on simulated time (run the busy loops beside it by hand)",
+        WEIGHING,
     ),
     Target(
         "audio-eval",
@@ -264,6 +301,7 @@ TARGETS: tuple[Target, ...] = (
         840,
         "dataset ~2 min + eval ≈ 12 min (docs/audio.md)",
         "the audio models' error per powder and mass level, with the figures",
+        (MICROPHONE, MATERIALS),
     ),
     Target(
         "audio-curve",
@@ -284,6 +322,7 @@ TARGETS: tuple[Target, ...] = (
         1920,
         "11.5 + 10.1 + 10.2 min measured (docs/audio.md)",
         "leave-one-level-out and the audio learning curve",
+        (MICROPHONE, MATERIALS),
     ),
     Target(
         "audio-pour",
@@ -297,6 +336,7 @@ TARGETS: tuple[Target, ...] = (
         180,
         "counted: 50 simulated pours with the shipped audio model",
         "pouring to a mass on audio alone",
+        (MICROPHONE, MATERIALS, AUDIO_MODEL),
     ),
     Target(
         "audio-settle",
@@ -305,6 +345,7 @@ TARGETS: tuple[Target, ...] = (
         300,
         "~5 min (docs/audio.md)",
         "dosing on audio against the balance alone",
+        (*WEIGHING, AUDIO_MODEL),
     ),
 )
 
@@ -394,14 +435,19 @@ def _block(step: Step, out: str) -> str:
 
 
 class RegenerationFailed(RuntimeError):
-    """A command failed, or the physics changed under the run: nothing of that target was stamped."""
+    """A command failed, or a target's inputs changed under the run: nothing of that target was stamped."""
+
+
+def target_stamp(target: Target, inputs: PhysicsInputs | None = None) -> str:
+    """The stamp of `target`'s inputs, by default as the installed package has them."""
+    return (inputs or physics_inputs()).stamp(target.inputs)
 
 
 @dataclass
 class RunReport:
     """What one regeneration did: per target its wall time, and the stamp it wrote."""
 
-    stamp: str
+    stamps: dict[str, str] = field(default_factory=dict)
     wall_s: dict[str, float] = field(default_factory=dict)
 
 
@@ -425,20 +471,22 @@ def regenerate(
 ) -> RunReport:
     """Run each target's steps in `root`, then stamp its places; stop at the first failing command.
 
-    The stamp is taken before the first command and checked after every target: an input that
-    changes meanwhile (a model retrained beside it, a pull) stops the run instead of stamping
-    results made on two physics.
+    Every target's stamp is taken before the first command and checked after the target ran: an
+    input of it that changes meanwhile (a model retrained beside it, a pull) stops the run instead
+    of stamping results made on two physics (a data set shared by targets is made once per run).
     """
     run = runner or _run_step
-    stamp = physics_stamp()
-    report = RunReport(stamp)
+    inputs = physics_inputs()
+    stamps = {target.name: target_stamp(target, inputs) for target in targets}
+    report = RunReport()
     made: set[str] = set()
     total_estimate = sum(t.estimate_s for t in targets)
-    print(f"physics stamp {stamp}; {len(targets)} target(s), about {_minutes(total_estimate)} in all", file=echo)
+    print(f"{len(targets)} target(s), about {_minutes(total_estimate)} in all", file=echo)
     started = time.monotonic()
     for number, target in enumerate(targets, start=1):
-        print(f"[{number}/{len(targets)}] {target.name}: {target.what} (about {_minutes(target.estimate_s)})",
-              file=echo, flush=True)
+        stamp = stamps[target.name]
+        print(f"[{number}/{len(targets)}] {target.name}: {target.what} (about {_minutes(target.estimate_s)}; "
+              f"stamp {stamp})", file=echo, flush=True)
         t0 = time.monotonic()
         blocks: list[str] = []
         for index, step in enumerate(target.steps, start=1):
@@ -456,20 +504,21 @@ def regenerate(
                 (root / step.stdout_to).write_text(out)
             elif step.output is not None:
                 blocks.append(_block(step, out))
-        now = physics_stamp()
+        now = target_stamp(target)
         if now != stamp:
             raise RegenerationFailed(
-                f"the physics inputs changed while {target.name} ran (stamp {stamp} → {now}): nothing of it stamped; "
-                "rerun once they settle"
+                f"the physics inputs of {target.name} changed while it ran (stamp {stamp} → {now}): nothing of it "
+                "stamped; rerun once they settle"
             )
         for i, place in enumerate(target.places):
             path = root / place.doc
             block = "\n".join(blocks) if (i == 0 and blocks) else ("" if i == 0 else None)
             path.write_text(write_stamp(path.read_text(), place, target, stamp, block))
+        report.stamps[target.name] = stamp
         report.wall_s[target.name] = time.monotonic() - t0
-        print(f"    stamped {', '.join(sorted({p.doc for p in target.places}))} in "
+        print(f"    stamped {', '.join(sorted({p.doc for p in target.places}))} with {stamp} in "
               f"{report.wall_s[target.name]:.0f} s", file=echo, flush=True)
-    print(f"done in {time.monotonic() - started:.0f} s; stamp {stamp}", file=echo)
+    print(f"done in {time.monotonic() - started:.0f} s", file=echo)
     return report
 
 
