@@ -1,8 +1,8 @@
 """`powderbot docs stamp|regenerate`: the simulated lab's figures and tables under docs/, kept current.
 
-Each generated section of a doc carries the stamp of its target's physics inputs as they were when it was made
-(controller/research/stamps.py);
-`regenerate` reruns the commands behind the sections (controller/research/regenerate.py) and stamps them.
+Each generated section of a doc carries the stamp of its target's physics inputs as they were when it was
+made (controller/research/stamps.py); `regenerate` reruns the commands behind the sections
+(controller/research/regenerate.py) and stamps them.
 See docs/regenerate.md.
 """
 
