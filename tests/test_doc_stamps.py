@@ -111,7 +111,7 @@ def test_stamp_shows_every_target_and_every_input(capsys: pytest.CaptureFixture[
 # The stamps themselves: each moves with the inputs its target reads, and only with them.
 
 WEIGHINGS = {"results", "robustness", "scoopmodel-jobs", "throughput", "throughput-ablation", "soak",
-             "soak-under-load", "audio-settle"}  # whole weighings on the simulated lab, as its lab file runs them
+             "soak-under-load", "audio-settle"}  # whole weighings on the simulated lab
 SCOOP_MODEL = {"scoopmodel-eval", "scoopmodel-curve", "scoopmodel-held-out"}
 AUDIO_ONLY = {"audio-eval", "audio-curve", "audio-pour"}  # the synthesised sound alone
 EVERY = set(CURRENT)
@@ -202,7 +202,7 @@ def test_any_dem_record_stales_the_dem_comparison_only(tmp_path: Path, name: str
     [
         ("flip_random.onnx", WEIGHINGS | {"policy-accuracy"}),
         ("flip_load_bands.json", WEIGHINGS),
-        ("scoopmodel.onnx", WEIGHINGS | SCOOP_MODEL),
+        ("scoopmodel.onnx", WEIGHINGS - {"audio-settle"} | SCOOP_MODEL),  # the audio bench plans no strokes
         ("audio_sumgru.onnx", {"audio-pour", "audio-settle"}),
     ],
 )

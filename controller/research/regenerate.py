@@ -345,7 +345,8 @@ TARGETS: tuple[Target, ...] = (
         300,
         "~5 min (docs/audio.md)",
         "dosing on audio against the balance alone",
-        (*WEIGHING, AUDIO_MODEL),
+        # its weighings scoop by Algorithm 2 (bench_audio_settle.py passes no planner): no scoop model
+        (SIM, MATERIALS, BALANCES, FLIP, LOAD_BANDS, AUDIO_MODEL),
     ),
 )
 
