@@ -1,4 +1,8 @@
-"""The fill sampler (Algorithm 1 as a task) against a scripted camera on a 1000× clock."""
+"""The fill sampler (Algorithm 1 as a task) against a scripted camera, on simulated time.
+
+On a FastForwardLoop robot time costs no wall time and no other process can stretch it: the
+sampler's schedule is pinned exactly, however busy the machine (a 1000× wall clock was not).
+"""
 
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ from structlog.testing import capture_logs
 from powderbot.controller.fill_sampler import FillSample, FillSampler, vote
 from powderbot.controller.lab.config import FillConfig
 from powderbot.controller.scoop_loop import ScoopVerdict
-from powderbot.drivers.clock import ScaledClock
+from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.errors import ConfigError, DeviceTimeout
 from powderbot.drivers.lab.geometry import CameraConfig
 from powderbot.drivers.protocols import Camera, Frame
@@ -23,6 +27,8 @@ SPOON_AREA = CAMERA.spoon_roi.w * CAMERA.spoon_roi.h  # 4950
 POWDER_BGR = (123, 153, 197)
 BACKGROUND_BGR = (40, 30, 20)
 DT = 2.0
+
+pytestmark = pytest.mark.simtime
 
 
 def fill_frame(p_fill: float, low_confidence: bool = False, width: int = 640, height: int = 480) -> np.ndarray:
@@ -44,7 +50,7 @@ class ScriptedCamera:
 
     name = "test-camera"
 
-    def __init__(self, clock: ScaledClock, script: Iterable[np.ndarray | str]) -> None:
+    def __init__(self, clock: LoopClock, script: Iterable[np.ndarray | str]) -> None:
         self.clock = clock
         self.script = list(script)
         self.calls = 0
@@ -68,9 +74,9 @@ class ScriptedCamera:
         return Frame(index=self.delivered, timestamp_s=self.clock.now(), color_bgr=item)
 
 
-class RecordingClock(ScaledClock):
+class RecordingClock(LoopClock):
     def __init__(self) -> None:
-        super().__init__(speedup=1000)
+        super().__init__()
         self.sleeps: list[float] = []
 
     async def sleep(self, seconds: float) -> None:
@@ -87,7 +93,7 @@ FILLS = [10.0, 20.0, 30.0, 40.0, 50.0]
 
 
 def test_scripted_camera_is_a_camera() -> None:
-    assert isinstance(ScriptedCamera(ScaledClock(), []), Camera)
+    assert isinstance(ScriptedCamera(LoopClock(), []), Camera)
 
 
 async def test_returns_the_mean_of_n_samples_taken_delta_t_apart() -> None:
@@ -101,13 +107,13 @@ async def test_returns_the_mean_of_n_samples_taken_delta_t_apart() -> None:
     assert [s.index for s in seen] == [0, 1, 2, 3, 4]
     times = [start] + [s.timestamp_s for s in seen]
     assert all(later - earlier >= DT - 1e-3 for earlier, later in zip(times, times[1:], strict=False))
-    # Wall-clock jitter is magnified 1000×, so the schedule is pinned by what the sampler asked for.
-    assert len(clock.sleeps) == 5 and all(DT - 0.5 < s <= DT for s in clock.sleeps)
+    # On simulated time a frame costs no robot time: the sampler sleeps exactly Δt before each sample.
+    assert clock.sleeps == pytest.approx([DT] * 5)
     assert camera.calls == 5
 
 
 async def test_each_sample_is_logged_as_fill_sample() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, [fill_frame(p) for p in FILLS])
     with capture_logs() as logs:
         await FillSampler(camera, clock, config(), CAMERA).measure()
@@ -118,7 +124,7 @@ async def test_each_sample_is_logged_as_fill_sample() -> None:
 
 
 async def test_async_on_sample_callbacks_are_awaited() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     seen: list[int] = []
 
     async def on_sample(sample: FillSample) -> None:
@@ -131,7 +137,7 @@ async def test_async_on_sample_callbacks_are_awaited() -> None:
 
 
 async def test_vote_returns_the_median_of_the_winning_class() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, [fill_frame(p) for p in (10.0, 20.0, 22.0, 24.0, 40.0)])
     sampler = FillSampler(camera, clock, config(reduce="vote"), CAMERA, t_empty=16.0, t_clumps=28.0)
     result = await sampler.measure()
@@ -145,20 +151,20 @@ def test_vote_without_a_majority_falls_back_to_the_overall_median() -> None:
 
 
 def test_vote_needs_thresholds() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     with pytest.raises(ValueError, match="t_empty and t_clumps"):
         FillSampler(ScriptedCamera(clock, []), clock, config(reduce="vote"), CAMERA)
 
 
 async def test_mean_is_classified_when_thresholds_are_given() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, [fill_frame(10.0)])
     result = await FillSampler(camera, clock, config(), CAMERA, t_empty=16.0, t_clumps=28.0).measure()
     assert result.fill_class is ScoopVerdict.UNDER
 
 
 async def test_a_dropped_frame_is_logged_and_retried() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     frames = [fill_frame(p) for p in FILLS]
     camera = ScriptedCamera(clock, [frames[0], "drop", *frames[1:]])
     with capture_logs() as logs:
@@ -170,7 +176,7 @@ async def test_a_dropped_frame_is_logged_and_retried() -> None:
 
 
 async def test_a_late_frame_from_a_driver_that_never_times_out_is_retried() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, ["stall", fill_frame(20.0)])
     result = await FillSampler(camera, clock, config(samples=2), CAMERA).measure()
     assert result.p_fill == pytest.approx(20.0)
@@ -178,7 +184,7 @@ async def test_a_late_frame_from_a_driver_that_never_times_out_is_retried() -> N
 
 
 async def test_a_stalled_camera_raises_a_device_timeout_naming_it() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, [fill_frame(20.0), "stall"])
     with pytest.raises(DeviceTimeout, match="test-camera") as info:
         await FillSampler(camera, clock, config(max_frame_retries=2), CAMERA).measure()
@@ -188,7 +194,7 @@ async def test_a_stalled_camera_raises_a_device_timeout_naming_it() -> None:
 
 
 async def test_a_camera_that_keeps_timing_out_gives_up_after_the_retries() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, ["drop"])
     with pytest.raises(DeviceTimeout, match="test-camera"):
         await FillSampler(camera, clock, config(max_frame_retries=0), CAMERA).measure()
@@ -196,7 +202,7 @@ async def test_a_camera_that_keeps_timing_out_gives_up_after_the_retries() -> No
 
 
 async def test_cancelling_mid_buffer_leaves_no_task_behind() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, [fill_frame(20.0)])
     two_taken = asyncio.Event()
 
@@ -216,7 +222,7 @@ async def test_cancelling_mid_buffer_leaves_no_task_behind() -> None:
 
 
 async def test_cancelling_during_a_camera_read_leaves_no_task_behind() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, ["stall"])
     task = FillSampler(camera, clock, config(frame_timeout_s=60.0), CAMERA).start()
     await asyncio.wait_for(camera.called.wait(), timeout=5)
@@ -227,7 +233,7 @@ async def test_cancelling_during_a_camera_read_leaves_no_task_behind() -> None:
 
 
 async def test_a_second_background_measurement_is_refused_while_one_runs() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     sampler = FillSampler(ScriptedCamera(clock, [fill_frame(20.0)]), clock, config(), CAMERA)
     sampler.start()
     with pytest.raises(RuntimeError, match="already running"):
@@ -238,7 +244,7 @@ async def test_a_second_background_measurement_is_refused_while_one_runs() -> No
 
 
 async def test_the_sampler_runs_alongside_other_work() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     sampler = FillSampler(ScriptedCamera(clock, [fill_frame(20.0)]), clock, config(), CAMERA)
     task = sampler.start()
     ticks = 0
@@ -250,7 +256,7 @@ async def test_the_sampler_runs_alongside_other_work() -> None:
 
 
 async def test_a_majority_of_low_confidence_samples_marks_the_measurement() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     flags = [True, False, True, False, True]
     camera = ScriptedCamera(clock, [fill_frame(20.0, low_confidence=f) for f in flags])
     result = await FillSampler(camera, clock, config(), CAMERA).measure()
@@ -259,7 +265,7 @@ async def test_a_majority_of_low_confidence_samples_marks_the_measurement() -> N
 
 
 async def test_a_minority_of_low_confidence_samples_does_not() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     flags = [True, False, False, False, True]
     camera = ScriptedCamera(clock, [fill_frame(20.0, low_confidence=f) for f in flags])
     result = await FillSampler(camera, clock, config(), CAMERA).measure()
@@ -267,7 +273,7 @@ async def test_a_minority_of_low_confidence_samples_does_not() -> None:
 
 
 async def test_frames_of_another_resolution_are_a_config_error() -> None:
-    clock = ScaledClock(speedup=1000)
+    clock = LoopClock()
     camera = ScriptedCamera(clock, [fill_frame(20.0, width=1280, height=720)])
     with pytest.raises(ConfigError, match="1280×720.*640×480"):
         await FillSampler(camera, clock, config(), CAMERA).measure()

@@ -14,7 +14,12 @@ from powderbot.controller.lab.config import WatchdogConfig
 from powderbot.statecharts.factory import NoTransitionTaken, WatchdogExpired, build_machine
 from powderbot.statecharts.weighing import WEIGHING, Statechart, StateSpec, TransitionSpec, validate
 
-WAIT_S = 2.0  # generous bound on wall time for a whole simulated job; jobs take milliseconds
+WAIT_S = 2.0  # bound on robot time for a whole job of the in-test model, whose callbacks take none
+
+# On simulated time (a FastForwardLoop) a watchdog of 10 robot-ms fires after exactly 10 ms of the
+# loop's clock, never early because the machine was busy: on a wall clock, a loaded machine let a
+# scaled-down watchdog expire before the scripted hang was reached.
+pytestmark = pytest.mark.simtime
 
 
 class RecordingModel:
