@@ -133,8 +133,8 @@ class BatchResult(TypedDict):
 
 
 @with_config(CLOSED)
-class Job(TypedDict):
-    """A job as the store keeps it: its request, status, times and result."""
+class JobFields(TypedDict):
+    """The fields a job has in every answer (`Job`, `JobSummary`): one place, so the two agree."""
 
     id: str
     status: JobStatus
@@ -145,22 +145,19 @@ class Job(TypedDict):
     outcome: OutcomeName | None
     note: str | None
     sim: SimWorld | None
+
+
+@with_config(CLOSED)
+class Job(JobFields):
+    """A job as the store keeps it: its request, status, times and result."""
+
     result: BatchResult | JobResult | None
 
 
 @with_config(CLOSED)
-class JobSummary(TypedDict):
+class JobSummary(JobFields):
     """A job in a page of GET /jobs: without its result, with the result's mass and error."""
 
-    id: str
-    status: JobStatus
-    request: JobRequest
-    created_at: Annotated[float, Field(description="Unix time")]
-    started_at: float | None
-    finished_at: float | None
-    outcome: OutcomeName | None
-    note: str | None
-    sim: SimWorld | None
     final_mg: float | None
     error_mg: float | None
 
