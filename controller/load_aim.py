@@ -33,7 +33,7 @@ class AimedBand:
 
     @property
     def middle_mg(self) -> float:
-        return (self.lo_mg * self.hi_mg) ** 0.5
+        return float((self.lo_mg * self.hi_mg) ** 0.5)  # float ** float is typed Any (it may be complex)
 
 
 def visible_max_mg(bulk_density_g_per_cm3: float, scoop: ScoopConfig) -> float:

@@ -17,6 +17,7 @@ from test_controller_pinned import Bench, FakeCamera, FakeGripper, FakeScale, Sc
 
 from powderbot.controller import controller as controller_module
 from powderbot.controller.lab.config import load_lab
+from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRejected, JobRequest
 from powderbot.controller.service import daemon as daemon_module
@@ -190,7 +191,7 @@ async def test_abort_while_the_devices_are_built_ends_the_job_aborted_before_any
 ) -> None:
     daemon, store = cell
     building, release = threading.Event(), threading.Event()
-    real = daemon_module.build_devices
+    real = build_devices  # what the daemon calls, until it is patched below
 
     def slow(*args: Any, **kwargs: Any) -> Any:
         building.set()
@@ -1096,7 +1097,7 @@ async def test_a_store_failure_before_the_cell_is_up_holds_it_once_it_is(bay: Ba
 async def test_a_job_that_fails_after_powder_moved_still_takes_it_out_of_the_container(
     bay: Bay, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    class Breaks(daemon_module.WeighingController):
+    class Breaks(controller_module.WeighingController):
         async def run_job(self, request: Any, *args: Any, **kw: Any) -> Any:
             await super().run_job(request, *args, **kw)
             raise RuntimeError("the result could not be read")

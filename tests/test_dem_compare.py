@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from powderbot.controller.research.experiments.dem import cli, compare
+from powderbot.controller.research.experiments.dem import CENTRE, compare
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
 
@@ -74,7 +74,7 @@ def test_sio2_is_among_the_dem_powders_calibrated_to_table_1() -> None:
 
 
 def _resolution_error(dem_rows: list[compare.Residual]) -> float:
-    centre = next(r for r in dem_rows if r.powder == "SiO2" and (r.pitch_deg, r.depth_mm, r.length_mm) == cli.CENTRE)
+    centre = next(r for r in dem_rows if r.powder == "SiO2" and (r.pitch_deg, r.depth_mm, r.length_mm) == CENTRE)
     return compare.resolution_error(DATA_DIR / "resolution.jsonl", centre.dem_mg)
 
 
@@ -90,7 +90,7 @@ def test_the_models_pitch_and_depth_trends_are_within_the_dems_scatter_and_resol
 def test_the_resolved_dem_scoop_fits_in_the_cavity_plus_a_full_heap(dem_rows: list[compare.Residual]) -> None:
     # The bound the model keeps is checked on the data: in bulk volume at the DEM bed's own density,
     # the finest centre scoop of SiO₂ holds no more than cavity + heap, within 3 seed standard errors.
-    scale, mg, bulk = compare.finest_resolution_records(DATA_DIR / "resolution.jsonl")[cli.CENTRE]
+    scale, mg, bulk = compare.finest_resolution_records(DATA_DIR / "resolution.jsonl")[CENTRE]
     assert scale <= 0.5
     m = builtin_library().get("SiO2")
     allowed = 1.0 + compare.SEED_SCATTER_K * compare.pooled_relative_sd(dem_rows, "SiO2")

@@ -254,9 +254,9 @@ async def _light_world_job(
 ) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
     """A job on a world whose spoon carries `carry_scale` of what the planner's model predicts, from a
     container 30 % full: the planner's largest stroke still under-scoops the band."""
-    from powderbot.controller.research.experiments.robustness import full_container_mass_g
     from powderbot.controller.scoop_planner import build_scoop_planner
     from powderbot.drivers.sim import physics
+    from powderbot.drivers.sim.world import full_container_mass_g
 
     m = builtin_library().get(material)
     devices = build_devices(lab, m, LoopClock(), seed=seed, container_mass_g=0.3 * full_container_mass_g(lab, m),

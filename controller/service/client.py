@@ -408,7 +408,7 @@ def _blocking(
 ) -> Callable[Concatenate[Client, P], T]:
     """`AsyncClient.method` as a blocking method of `Client`, with its signature and docstring."""
 
-    def call(self: Client, *args: P.args, **kwargs: P.kwargs) -> T:
+    def call(self: Client, /, *args: P.args, **kwargs: P.kwargs) -> T:
         async def once() -> T:
             async with self._async() as client:
                 return await method(client, *args, **kwargs)
@@ -428,7 +428,7 @@ def _blocking_iter(
 ) -> Callable[Concatenate[Client, P], Iterator[T]]:
     """`AsyncClient.method` (an async iterator) as a blocking iterator method of `Client`."""
 
-    def call(self: Client, *args: P.args, **kwargs: P.kwargs) -> Iterator[T]:
+    def call(self: Client, /, *args: P.args, **kwargs: P.kwargs) -> Iterator[T]:
         portal = _Portal()
         client = self._async()
         items = method(client, *args, **kwargs)

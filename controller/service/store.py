@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.controller.service import wire
@@ -632,14 +632,14 @@ def _request(text: str) -> wire.JobRequest:
     """A stored request; one that is not a JSON object (a damaged row) says so instead of raising.
 
     Not checked field by field: a damaged row reaches the daemon, which fails that job by name."""
-    value: Any  # a JobRequest as the store wrote it (not checked on every read)
+    value: object
     try:
         value = json.loads(text)
     except ValueError:
         value = None
     if not isinstance(value, dict):
         value = {"unreadable": text[:200]}  # not a JobRequest: the daemon fails the job, naming why
-    return value
+    return cast(wire.JobRequest, value)  # taken as the store wrote it: not checked on every read
 
 
 def _job_row(row: sqlite3.Row) -> _Row:

@@ -16,7 +16,7 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.plots import DPI, pyplot
 from powderbot.controller.research.experiments.rig import SimScoopRig
 from powderbot.controller.research.experiments.runner import run_tasks, task_seed
-from powderbot.controller.research.experiments.tables import markdown_table, write_csv
+from powderbot.controller.research.experiments.tables import Row, markdown_table, write_csv
 from powderbot.controller.research.experiments.threshold import MIN_MASS_MG, ThresholdChoice, choose_t_empty
 from powderbot.controller.research.experiments.trials import ScoopTrialSource, SimRigSource
 from powderbot.drivers.clock import run_fast
@@ -29,7 +29,7 @@ TRIALS = 5
 @dataclass(frozen=True)
 class CalibrationResult:
     choice: ThresholdChoice
-    rows: list[dict]
+    rows: list[Row]
     paths: list[Path]
 
 
@@ -40,7 +40,7 @@ async def collect_trials(
     trials: int,
     depth_mm: float,
     length_mm: float,
-) -> list[dict]:
+) -> list[Row]:
     """The (P_fill, mass) pairs of one powder, as CSV rows; the same on the rig and on the robot."""
     rows = []
     for pitch in pitches:
@@ -70,7 +70,7 @@ class _PitchTask:
     seed: int
 
 
-def _run_pitch(task: _PitchTask) -> list[dict]:
+def _run_pitch(task: _PitchTask) -> list[Row]:
     source = SimRigSource(SimScoopRig(task.lab, task.material, task.seed))
     scoop = task.lab.scoop
     rows = run_fast(
@@ -110,7 +110,7 @@ def run_fill_calibration(
 
 
 def write_calibration(
-    rows: list[dict],
+    rows: list[Row],
     out_dir: Path,
     *,
     resolution: float = 1.0,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
@@ -21,7 +21,7 @@ from powderbot.controller.plots import DPI, clipped_sd, pyplot
 from powderbot.controller.policies import load_policy
 from powderbot.controller.research.experiments import paper
 from powderbot.controller.research.experiments.runner import run_tasks, task_seed
-from powderbot.controller.research.experiments.tables import markdown_table, mean_sd, pm, write_csv
+from powderbot.controller.research.experiments.tables import Row, markdown_table, mean_sd, pm, write_csv
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import Material
@@ -29,7 +29,7 @@ from powderbot.drivers.lab.materials import Material
 TARGETS_MG = (15.0, 20.0)  # Tables 2 and 3
 RUNS = 10
 
-_policies: dict[str, object] = {}  # one loaded policy per worker process and spec
+_policies: dict[str, DispensePolicy] = {}  # one loaded policy per worker process and spec
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class JobTask:
     policy: str
 
 
-def _policy(spec: str):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
+def _policy(spec: str) -> DispensePolicy:
     if spec not in _policies:
         _policies[spec] = load_policy(spec)
     return _policies[spec]
@@ -68,7 +68,7 @@ async def _weigh(task: JobTask) -> tuple[JobResult, float | None]:
     return result, float(scoops[-1].detail["mass_mg"]) if scoops else None
 
 
-def run_job(task: JobTask) -> dict:
+def run_job(task: JobTask) -> Row:
     """One weighing job as a CSV row (error 0 − target when nothing reached the vial)."""
     result, scooped = run_fast(_weigh(task))
     final = result.final_mg if result.final_mg is not None else 0.0
@@ -107,7 +107,7 @@ def run_end_to_end(
     workers: int = 1,
     policy: str | None = None,
     progress: bool = False,
-) -> tuple[list[dict], list[Path]]:
+) -> tuple[list[Row], list[Path]]:
     """Tables 2–3: end_to_end.csv (one row per job), end_to_end_summary.csv, end_to_end.png, end_to_end.md."""
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
@@ -130,7 +130,7 @@ def run_end_to_end(
     ]
 
 
-def summarise(rows: Sequence[dict]) -> list[dict]:
+def summarise(rows: Sequence[Row]) -> list[Row]:
     """One row per (target, mode, powder) with the simulated and the paper's mean ± sd."""
     cells = []
     keys = dict.fromkeys((r["target_mg"], r["mode"], r["powder"]) for r in rows)
@@ -158,7 +158,7 @@ def summarise(rows: Sequence[dict]) -> list[dict]:
     return cells
 
 
-def method_overview(rows: Sequence[dict]) -> list[dict]:
+def method_overview(rows: Sequence[Row]) -> list[Row]:
     """Per method over every job of both tables: the paper's 'average error across all trials'."""
     out = []
     for mode in dict.fromkeys(r["mode"] for r in rows):
@@ -179,7 +179,7 @@ def method_overview(rows: Sequence[dict]) -> list[dict]:
     return out
 
 
-def plot_end_to_end(cells: Sequence[dict], path: Path) -> Path:
+def plot_end_to_end(cells: Sequence[Row], path: Path) -> Path:
     plt = pyplot()
     targets = sorted({c["target_mg"] for c in cells})
     modes = list(dict.fromkeys(c["mode"] for c in cells))
@@ -225,7 +225,7 @@ def plot_end_to_end(cells: Sequence[dict], path: Path) -> Path:
     return path
 
 
-def tables_markdown(rows: Sequence[dict]) -> str:
+def tables_markdown(rows: Sequence[Row]) -> str:
     """Tables 2 and 3, each method's simulated row above the paper's, then the per-method overview."""
     cells = summarise(rows)
     powders = list(dict.fromkeys(r["powder"] for r in rows))
@@ -276,7 +276,7 @@ def tables_markdown(rows: Sequence[dict]) -> str:
     return text
 
 
-def _summary_md(rows: Sequence[dict], cells: Sequence[dict], path: Path, seed: int, spec: str, runs: int) -> Path:
+def _summary_md(rows: Sequence[Row], cells: Sequence[Row], path: Path, seed: int, spec: str, runs: int) -> Path:
     attempts = markdown_table(
         ["target", "method", *dict.fromkeys(c["powder"] for c in cells)],
         [

@@ -18,9 +18,9 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.plots import DPI, clipped_sd, pyplot
 from powderbot.controller.research.experiments.rig import SimScoopRig
 from powderbot.controller.research.experiments.runner import run_tasks, task_seed
-from powderbot.controller.research.experiments.tables import markdown_table, mean_sd, write_csv
+from powderbot.controller.research.experiments.tables import Row, markdown_table, mean_sd, write_csv
 from powderbot.controller.research.experiments.threshold import MIN_MASS_MG
-from powderbot.controller.research.experiments.trials import SimRigSource
+from powderbot.controller.research.experiments.trials import ScoopMeasurement, SimRigSource
 from powderbot.drivers.clock import run_fast
 from powderbot.drivers.lab.materials import Material
 
@@ -68,11 +68,11 @@ def lab_for_length(lab: LabConfig, length_mm: float) -> LabConfig:
     return lab.model_copy(update={"locations": loc.model_copy(update={"scoop_start": start}), "container": container})
 
 
-def _run_level(task: GridTask) -> list[dict]:
+def _run_level(task: GridTask) -> list[Row]:
     rig = SimScoopRig(lab_for_length(task.lab, task.length_mm), task.material, task.seed)
     source = SimRigSource(rig)
 
-    async def scoops() -> list:
+    async def scoops() -> list[ScoopMeasurement]:
         return [await source.trial(task.pitch_deg, task.depth_mm, task.length_mm) for _ in range(task.trials)]
 
     return [
@@ -124,7 +124,7 @@ def run_grid_search(
     ]
 
 
-def level_means(rows: Sequence[dict], parameter: str) -> dict[str, list[tuple[float, float, float]]]:
+def level_means(rows: Sequence[Row], parameter: str) -> dict[str, list[tuple[float, float, float]]]:
     """Per powder: (parameter value, mean mass, sd) along one sweep."""
     out: dict[str, list[tuple[float, float, float]]] = {}
     for powder in dict.fromkeys(r["powder"] for r in rows):
@@ -138,7 +138,7 @@ def level_means(rows: Sequence[dict], parameter: str) -> dict[str, list[tuple[fl
     return out
 
 
-def plot_grid(rows: Sequence[dict], path: Path) -> Path:
+def plot_grid(rows: Sequence[Row], path: Path) -> Path:
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), sharey=True)
     for ax, (parameter, tag) in zip(axes, (("pitch_deg", "a"), ("depth_mm", "b"), ("length_mm", "c")), strict=True):
@@ -160,7 +160,7 @@ def plot_grid(rows: Sequence[dict], path: Path) -> Path:
     return path
 
 
-def _summary(rows: Sequence[dict], path: Path, trials: int, seed: int, radius: float, widened: float) -> Path:
+def _summary(rows: Sequence[Row], path: Path, trials: int, seed: int, radius: float, widened: float) -> Path:
     lines = [
         "# Grid search (Section 3.2, Fig. 3) — simulated lab\n",
         f"{trials} trials per level, seed {seed}; others held at θ = 40°, D = 15 mm, L = 25 mm. "

@@ -13,7 +13,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Literal, TypedDict
 
 import numpy as np
 
@@ -23,7 +23,7 @@ from powderbot.controller.research.experiments import paper
 from powderbot.controller.research.experiments.calibration import PITCHES_DEG
 from powderbot.controller.research.experiments.rig import SimScoopRig
 from powderbot.controller.research.experiments.runner import run_tasks, task_seed
-from powderbot.controller.research.experiments.tables import markdown_table, write_csv
+from powderbot.controller.research.experiments.tables import Row, markdown_table, write_csv
 from powderbot.controller.research.experiments.threshold import MIN_MASS_MG
 from powderbot.controller.research.experiments.trials import SimRigSource
 from powderbot.drivers.clock import run_fast
@@ -34,6 +34,35 @@ FAILED_SCOOP_POWDERS = ("flour", "SiO2", "pectin")  # "flour, sand or pectin": t
 FAILED_PITCHES_DEG = (45.0, 50.0, 55.0, 60.0)  # steep strokes shed the most
 LOW_FILL_ABOVE_STROKE_MM = (0.3, 0.8, 1.5, 2.5)  # powder surface this far above the stroke's lowest point
 MAX_DRAWS = 40  # per wanted scoop, before giving up on a class that the sim cannot produce
+
+
+class Confusion(TypedDict):
+    """`P_fill ≥ t_empty ⇒ success` against the mass: the four counts and the two per-class accuracies."""
+
+    tp: int
+    fn: int
+    tn: int
+    fp: int
+    positive_accuracy: float
+    negative_accuracy: float
+
+
+class LightingAccuracy(TypedDict):
+    """At one t_empty: per illuminance (by its `{lux:g}`), over all, and the negatives by source."""
+
+    t_empty: float
+    per_lux: dict[str, Confusion]
+    overall: Confusion
+    negatives_by_kind: dict[str, float]
+
+
+class LightingResult(TypedDict):
+    """lighting.json: the accuracies at the chosen and at the paper's t_empty, and the paper's."""
+
+    seed: int
+    chosen: LightingAccuracy
+    at_paper_t_empty: LightingAccuracy
+    paper: dict[str, float]
 
 
 @dataclass(frozen=True)
@@ -48,11 +77,11 @@ class LightingTask:
     seed: int
 
 
-def _run_task(task: LightingTask) -> list[dict]:
+def _run_task(task: LightingTask) -> list[Row]:
     return run_fast(_collect(task))
 
 
-async def _collect(task: LightingTask) -> list[dict]:
+async def _collect(task: LightingTask) -> list[Row]:
     """At each illuminance, draw scoops until `count` of them fall on the class's side of 20 mg."""
     rng = np.random.default_rng(task.seed)
     lab, rows = task.lab, []
@@ -119,7 +148,7 @@ def lighting_tasks(
     return tasks
 
 
-def confusion(rows: Sequence[dict], t_empty: float) -> dict[str, float]:
+def confusion(rows: Sequence[Row], t_empty: float) -> Confusion:
     """Counts and per-class accuracies of `P_fill ≥ t_empty ⇒ success` against the mass ground truth."""
     tp = sum(r["kind"] == "positive" and r["p_fill"] >= t_empty for r in rows)
     fn = sum(r["kind"] == "positive" and r["p_fill"] < t_empty for r in rows)
@@ -135,7 +164,7 @@ def confusion(rows: Sequence[dict], t_empty: float) -> dict[str, float]:
     }
 
 
-def accuracies(rows: Sequence[dict], t_empty: float) -> dict:
+def accuracies(rows: Sequence[Row], t_empty: float) -> LightingAccuracy:
     """Per illuminance, overall, and per negative source (empty container vs failed scoops)."""
     levels = sorted({r["lux"] for r in rows})
     return {
@@ -160,7 +189,7 @@ def run_lighting(
     progress: bool = False,
     per_class: int = PER_CLASS,
     lux_levels: Sequence[float] = paper.LIGHTING_LUX,
-) -> tuple[dict, list[Path]]:
+) -> tuple[LightingResult, list[Path]]:
     """Fig. 5 on the simulated lab: lighting.csv, lighting_confusion.png, lighting.json, lighting.md."""
     out_dir = Path(out_dir)
     t = lab.scoop.t_empty if t_empty is None else t_empty
@@ -168,7 +197,7 @@ def run_lighting(
     rows = [
         r for chunk in run_tasks(_run_task, tasks, workers=workers, desc="lighting", progress=progress) for r in chunk
     ]
-    result: dict[str, Any] = {
+    result: LightingResult = {
         "seed": seed,
         "chosen": accuracies(rows, t),
         "at_paper_t_empty": accuracies(rows, paper.T_EMPTY),
@@ -185,7 +214,7 @@ def run_lighting(
     ]
 
 
-def plot_confusion(acc: dict, path: Path) -> Path:
+def plot_confusion(acc: LightingAccuracy, path: Path) -> Path:
     plt = pyplot()
     levels = list(acc["per_lux"])
     fig, axes = plt.subplots(1, len(levels), figsize=(4.2 * len(levels), 4))
@@ -215,8 +244,8 @@ def plot_confusion(acc: dict, path: Path) -> Path:
     return path
 
 
-def _accuracy_rows(acc: dict) -> list[list[str]]:
-    rows = [
+def _accuracy_rows(acc: LightingAccuracy) -> list[list[str | int]]:
+    rows: list[list[str | int]] = [
         [
             f"{lux} lux",
             c["tp"],
@@ -243,10 +272,14 @@ def _accuracy_rows(acc: dict) -> list[list[str]]:
     return rows
 
 
-def lighting_markdown(result: dict) -> str:
+def lighting_markdown(result: LightingResult) -> str:
     header = ["illuminance", "TP", "FN", "TN", "FP", "successful scoops correct", "failed scoops correct"]
     text = ""
-    for key, title in (("chosen", "calibrated"), ("at_paper_t_empty", "paper's")):
+    sections: tuple[tuple[Literal["chosen", "at_paper_t_empty"], str], ...] = (
+        ("chosen", "calibrated"),
+        ("at_paper_t_empty", "paper's"),
+    )
+    for key, title in sections:
         acc = result[key]
         if key == "at_paper_t_empty" and acc["t_empty"] == result["chosen"]["t_empty"]:
             continue
@@ -264,7 +297,7 @@ def lighting_markdown(result: dict) -> str:
     )
 
 
-def _summary(result: dict, path: Path) -> Path:
+def _summary(result: LightingResult, path: Path) -> Path:
     path.write_text(
         f"# Lighting robustness (Section 3.3, Fig. 5) — simulated lab\n\nSeed {result['seed']}.\n"
         + lighting_markdown(result)

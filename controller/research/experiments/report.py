@@ -11,9 +11,9 @@ from pathlib import Path
 from powderbot.controller.research.experiments import paper
 from powderbot.controller.research.experiments.calibration import CalibrationResult
 from powderbot.controller.research.experiments.end_to_end import method_overview, tables_markdown
-from powderbot.controller.research.experiments.lighting import lighting_markdown
+from powderbot.controller.research.experiments.lighting import LightingResult, lighting_markdown
 from powderbot.controller.research.experiments.robustness import ROBUSTNESS_NOTE
-from powderbot.controller.research.experiments.tables import markdown_table
+from powderbot.controller.research.experiments.tables import Row, markdown_table
 
 FIGURES = ("grid.png", "fill_calibration.png", "lighting_confusion.png", "end_to_end.png")
 
@@ -27,8 +27,8 @@ class AllResults:
     policy: str
     grid_md: Path
     calibration: CalibrationResult
-    lighting: dict
-    jobs: list[dict]
+    lighting: LightingResult
+    jobs: list[Row]
     wall_s: dict[str, float]
     session_md: Path | None = None  # `experiment session`'s summary, when the run included one
 
@@ -56,7 +56,7 @@ def _checks(results: AllResults) -> list[list[str]]:
     order = sorted(overview, key=lambda mode: overview[mode])
     cohesive = [r for r in results.jobs if r["powder"] in ("pectin", "flour")]
 
-    def mae(mode: str, rows: Sequence[dict]) -> float:
+    def mae(mode: str, rows: Sequence[Row]) -> float:
         errors = [r["abs_error_mg"] for r in rows if r["mode"] == mode]
         return sum(errors) / len(errors) if errors else float("nan")
 

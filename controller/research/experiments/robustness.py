@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
@@ -64,7 +64,7 @@ WORLDS: dict[str, RobustWorld] = {
 }
 OUTCOMES = tuple(o.value for o in Outcome)
 
-_policies: dict[tuple[str, Path | None], object] = {}  # one loaded policy per worker process and spec
+_policies: dict[tuple[str, Path | None], DispensePolicy] = {}  # one loaded policy per worker process and spec
 
 
 def parse_worlds(text: str) -> list[RobustWorld]:
@@ -161,7 +161,7 @@ def handed_over_mg(events: Sequence[WorldEvent]) -> float | None:
     return load
 
 
-def _policy(spec: str, lab_dir: Path | None):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
+def _policy(spec: str, lab_dir: Path | None) -> DispensePolicy:
     if (spec, lab_dir) not in _policies:
         _policies[(spec, lab_dir)] = load_policy(spec, lab_dir)
     return _policies[(spec, lab_dir)]

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
@@ -40,7 +40,9 @@ class JobRow:
     error_mg: float | None
 
 
-async def _one(lab: LabConfig, material: Material, method: str, seed: int, target_mg: float, policy) -> JobRow:  # noqa: ANN001
+async def _one(
+    lab: LabConfig, material: Material, method: str, seed: int, target_mg: float, policy: DispensePolicy
+) -> JobRow:
     devices = build_devices(lab, material, LoopClock(), seed=seed)
     planner = None
     if method == "cem":

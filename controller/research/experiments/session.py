@@ -16,13 +16,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import SimStock, build_devices
 from powderbot.controller.modes import Mode
 from powderbot.controller.policies import load_policy
-from powderbot.controller.research.experiments.tables import markdown_table, write_csv
+from powderbot.controller.research.experiments.tables import Row, markdown_table, write_csv
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.controller.scoop_planner import build_scoop_planner
 from powderbot.drivers.clock import LoopClock, run_fast
@@ -31,10 +31,10 @@ from powderbot.drivers.sim.world import PowderWorld
 
 DEFAULT_JOBS = 20
 
-_policies: dict[str, object] = {}  # one loaded policy per spec
+_policies: dict[str, DispensePolicy] = {}  # one loaded policy per spec
 
 
-def _policy(spec: str):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
+def _policy(spec: str) -> DispensePolicy:
     if spec not in _policies:
         _policies[spec] = load_policy(spec)
     return _policies[spec]
@@ -87,7 +87,7 @@ def run_session(
     policy: str | None = None,
     container_g: float | None = None,
     refill: bool = False,
-) -> tuple[list[dict], list[Path]]:
+) -> tuple[list[Row], list[Path]]:
     """`jobs` jobs in turn (powders round-robin, then targets) on one persistent lab.
 
     `container_g` starts every container at that mass (the operator's fill; default: full).
@@ -102,7 +102,7 @@ def run_session(
     if container_g is not None:
         for m in materials:
             stock.refill(m, container_g)
-    rows: list[dict] = []
+    rows: list[Row] = []
     refill_next: set[str] = set()
     for k in range(jobs):
         material = materials[k % len(materials)]
@@ -125,7 +125,7 @@ def run_session(
     return rows, paths
 
 
-def _row(job: SessionJob, result: JobResult, left_g: float, refilled: bool) -> dict:
+def _row(job: SessionJob, result: JobResult, left_g: float, refilled: bool) -> Row:
     final = result.final_mg if result.final_mg is not None else 0.0
     return {
         "job": job.index,
@@ -145,7 +145,7 @@ def _row(job: SessionJob, result: JobResult, left_g: float, refilled: bool) -> d
     }
 
 
-def session_job(row: dict, materials: Sequence[Material]) -> SessionJob:
+def session_job(row: Row, materials: Sequence[Material]) -> SessionJob:
     """The replayable job of a session.csv row (as written, or as read back as strings)."""
     by_name = {m.name: m for m in materials}
     name = str(row["powder"])
@@ -161,7 +161,7 @@ def session_job(row: dict, materials: Sequence[Material]) -> SessionJob:
     )
 
 
-def _summary_md(rows: Sequence[dict], path: Path, seed: int, spec: str) -> Path:
+def _summary_md(rows: Sequence[Row], path: Path, seed: int, spec: str) -> Path:
     powders = list(dict.fromkeys(r["powder"] for r in rows))
     body = []
     for p in powders:

@@ -10,6 +10,10 @@ from typing import Any
 
 import numpy as np
 
+# One row of an experiment's table as it is written to CSV and JSON: column name → value (a number,
+# text, a flag or "" for none). Each experiment has its own columns and reads them back by name.
+Row = dict[str, Any]
+
 
 def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
     """Rows of dicts with the same keys, in order; floats keep 4 decimals."""

@@ -19,7 +19,7 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.manipulation import Manipulator
 from powderbot.controller.research.experiments.rig import SimScoopRig
 from powderbot.drivers.devices import Devices
-from powderbot.drivers.protocols import DynamicsFactor, Waypoint
+from powderbot.drivers.protocols import Camera, Clock, DynamicsFactor, Waypoint
 
 DUMP_SHAKE_MM = 10.0  # within the FR3's reach at the dump pitch over the vial
 DUMP_MAX_SHAKES = 60
@@ -44,7 +44,7 @@ class ScoopTrialSource(Protocol):
     async def trial(self, pitch_deg: float, depth_mm: float, length_mm: float) -> ScoopMeasurement: ...
 
 
-def fill_sampler(lab: LabConfig, devices_camera, clock) -> FillSampler:  # noqa: ANN001 - protocols
+def fill_sampler(lab: LabConfig, devices_camera: Camera, clock: Clock) -> FillSampler:
     return FillSampler(
         devices_camera, clock, lab.fill, lab.camera, t_empty=lab.scoop.t_empty, t_clumps=lab.scoop.t_clumps
     )

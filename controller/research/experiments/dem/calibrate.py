@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powderbot.controller.research.experiments.dem import jobs, sweep, templates
+from powderbot.controller.research.experiments.dem import jobs, runner, sweep, templates
 
 MU_S = 0.8
 MU_S_SENS = (0.5, 1.0)  # sensitivity in sliding friction, at MU_R_GRID[1]
@@ -38,7 +38,7 @@ def heap_jobs_for(powder: str, p: templates.DemParams, seeds: tuple[int, ...], t
         key = (f"heap|{tag}|{powder}|mus{p.friction:g}|mur{p.rolling_friction:g}|ced{p.cohesion_j_m3:g}"
                f"|rho{p.particle_density_kg_m3:.6g}|s{s}")
 
-        def build(p: templates.DemParams = p, s: int = s):  # noqa: ANN202
+        def build(p: templates.DemParams = p, s: int = s) -> tuple[runner.JobFiles, sweep.Reducer]:
             return jobs.heap_job(p, s), jobs.reduce_heap
 
         out.append(sweep.Job(key, "heap", powder, s, p, {"stage": tag}, build))
@@ -56,7 +56,7 @@ def stage1_jobs() -> list[sweep.Job]:
     return js
 
 
-def _ok(recs: list[dict], **match: object) -> list[dict]:
+def _ok(recs: list[sweep.Record], **match: object) -> list[sweep.Record]:
     return [r for r in recs if r.get("ok") and all(r["settings"].get(k) == v if k == "stage" else
                                                    r["dem"].get(k) == v for k, v in match.items())]
 
@@ -72,7 +72,7 @@ def _interp(xs: list[float], ys: list[float], target: float) -> float:
     return float(np.interp(target, y + np.arange(len(y)) * 1e-9, x))
 
 
-def cohesionless_curve(recs: list[dict]) -> tuple[list[float], list[float], list[float]]:
+def cohesionless_curve(recs: list[sweep.Record]) -> tuple[list[float], list[float], list[float]]:
     g = [r for r in _ok(recs, stage="grid", friction=MU_S) if r["dem"]["cohesion_j_m3"] == 0.0]
     g.sort(key=lambda r: r["dem"]["rolling_friction"])
     return ([r["dem"]["rolling_friction"] for r in g], [r["result"]["angle_deg"] for r in g],
@@ -88,7 +88,7 @@ def stage2_jobs() -> list[sweep.Job]:
     return js
 
 
-def choose(recs: list[dict]) -> dict[str, dict[str, object]]:
+def choose(recs: list[sweep.Record]) -> dict[str, dict[str, object]]:
     """Chosen (μ_s, μ_r, cohesion per density) per powder from the grids, with local sensitivities.
 
     Rule: rolling friction alone where the cohesionless curve reaches the angle, otherwise
@@ -141,7 +141,7 @@ def bed_jobs(chosen: dict[str, dict[str, object]], seed: int = 0) -> list[sweep.
     for name, entry in chosen.items():
         p = ref_params(entry)
 
-        def build(p: templates.DemParams = p):  # noqa: ANN202
+        def build(p: templates.DemParams = p) -> tuple[runner.JobFiles, sweep.Reducer]:
             return jobs.bed_job(p, seed, geom), lambda d: jobs.reduce_bed(d, geom)
 
         key = f"bed|{name}|mur{p.rolling_friction:g}|ced{p.cohesion_j_m3:g}|s{seed}"
@@ -149,7 +149,7 @@ def bed_jobs(chosen: dict[str, dict[str, object]], seed: int = 0) -> list[sweep.
     return js
 
 
-def with_density(chosen: dict[str, dict[str, object]], recs: list[dict]) -> dict[str, dict[str, object]]:
+def with_density(chosen: dict[str, dict[str, object]], recs: list[sweep.Record]) -> dict[str, dict[str, object]]:
     """ρ_p = ρ_bulk / φ_bed, φ_bed measured in the scoop's own bed with the chosen set."""
     for name, entry in chosen.items():
         p = ref_params(entry)
@@ -172,7 +172,7 @@ def verify_jobs(chosen: dict[str, dict[str, object]], seeds: tuple[int, ...] = V
     return js
 
 
-def summarise(chosen: dict[str, dict[str, object]], recs: list[dict]) -> dict[str, dict[str, object]]:
+def summarise(chosen: dict[str, dict[str, object]], recs: list[sweep.Record]) -> dict[str, dict[str, object]]:
     """Add the verification runs' achieved angle (mean, sd over seeds) and the heap-tube bulk density."""
     for name, entry in chosen.items():
         p = params_of(entry)
@@ -192,13 +192,15 @@ def summarise(chosen: dict[str, dict[str, object]], recs: list[dict]) -> dict[st
     return chosen
 
 
-def _current(path: Path, job_list: list[sweep.Job]) -> list[dict]:
+def _current(path: Path, job_list: list[sweep.Job]) -> list[sweep.Record]:
     """Records of exactly these jobs (same key and input hash): stale runs never enter a choice."""
     want = {(j.key, j.sha256()) for j in job_list}
     return [r for r in sweep.read_records(path) if (r.get("key"), r.get("input_sha256")) in want]
 
 
-def calibrate(data_dir: Path, workers: int = 2, timeout_s: float = 300.0, progress: bool = True) -> dict:
+def calibrate(
+    data_dir: Path, workers: int = 2, timeout_s: float = 300.0, progress: bool = True
+) -> dict[str, dict[str, object]]:
     """Run (or resume) the grids, the bed packing and the verification; write calibration.json."""
     heap = data_dir / "heap.jsonl"
     grid = stage1_jobs() + stage2_jobs()

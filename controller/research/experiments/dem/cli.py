@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from powderbot.controller.research.experiments.dem import CENTRE, DEPTHS_MM, LENGTHS_MM, PITCHES_DEG
+
+if TYPE_CHECKING:  # imported where used: the DEM modules load numpy, which `--help` does not need
+    from powderbot.controller.research.experiments.dem import jobs, paths, runner, sweep, templates
 
 
 def _default_data() -> Path:
@@ -83,7 +86,7 @@ def fig3_settings() -> list[tuple[float, float, float]]:
     return out
 
 
-def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None = None) -> list:
+def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None = None) -> list[sweep.Job]:
     """Jobs ordered so that partial data is useful: factor by factor (pitch, depth, length), each
     with all its seeds (the pitch trend needs them), setting by setting, all powders."""
     from powderbot.controller.research.experiments.dem import calibrate, jobs
@@ -91,7 +94,7 @@ def scoop_jobs(data_dir: Path, seeds: tuple[int, ...], powders: list[str] | None
     cal = calibrate.load_calibration(data_dir)
     names = [n for n in cal if powders is None or n in powders]
     geom = jobs.lab_geometry()
-    out = []
+    out: list[sweep.Job] = []
     settings = fig3_settings()
     groups = [settings[:5], settings[5:9], settings[9:]]  # pitch; depth (centre done); length
     for group in groups:
@@ -115,8 +118,8 @@ def export_csv(data_dir: Path) -> Path:
         w = csv.writer(fh)
         w.writerow(cols)
         for r in sweep.read_records(data_dir / "scoop.jsonl"):
-            res: dict[str, Any] = r.get("result") or {}  # type: ignore[assignment]
-            s: dict[str, Any] = r["settings"]  # type: ignore[assignment]
+            res: dict[str, Any] = r.get("result") or {}
+            s: dict[str, Any] = r["settings"]
             acts = res.get("actions") or []
             released = round(sum(a["released_mg"] for a in acts), 3) if acts else ""
             w.writerow([r["powder"], r["seed"], s["pitch_deg"], s["depth_mm"], s["length_mm"], r["ok"],
@@ -126,10 +129,11 @@ def export_csv(data_dir: Path) -> Path:
     return out
 
 
-def _scoop_job(spec: Any, p: Any, geom: Any, bed_half_width_mm: float | None = None) -> Any:
+def _scoop_job(spec: jobs.ScoopSpec, p: templates.DemParams, geom: paths.ScoopGeometry,
+               bed_half_width_mm: float | None = None) -> sweep.Job:
     from powderbot.controller.research.experiments.dem import jobs, sweep
 
-    def build() -> Any:
+    def build() -> tuple[runner.JobFiles, sweep.Reducer]:
         files, meta = jobs.build_scoop(spec, p, geom, bed_half_width_mm)
         return files, lambda d: jobs.reduce_scoop(d, meta)
 
@@ -144,7 +148,7 @@ RESOLUTION_SCALES = (0.7, 0.5)  # sphere radius relative to the calibrated 0.7�
 
 def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0,
                     settings: tuple[tuple[float, float, float], ...] = (CENTRE,),
-                    bed_half_width_mm: float | None = None) -> list:
+                    bed_half_width_mm: float | None = None) -> list[sweep.Job]:
     """One-factor grid settings (θ, D, L; the centre by default) with every sphere radius scaled, no episode.
 
     Why: at the calibrated size a 5.5 mm-wide bowl holds three spheres across, so the scooped mass
@@ -162,7 +166,7 @@ def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str
 
     cal = calibrate.load_calibration(data_dir)
     geom = jobs.lab_geometry()
-    out = []
+    out: list[sweep.Job] = []
     for name in powders:
         if name not in cal:
             raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
@@ -212,9 +216,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     _needs_liggghts()
     result = calibrate.calibrate(Path(args.data), workers=args.workers or 2, timeout_s=args.timeout)
     for name, e in result.items():
+        dem = e["dem"]
+        assert isinstance(dem, dict), "summarise() records the chosen DEM parameters as a dict"
         print(f"{name:10s} angle {e['target_angle_deg']:5.1f}° -> {e.get('achieved_angle_deg', float('nan')):5.1f}°; "
               f"bulk {e['target_bulk_density_g_cm3']} -> {e.get('achieved_bed_bulk_density_g_cm3')} g/cm³; "
-              f"mu_r {e['rolling_friction']}, cohesion {e['dem']['cohesion_j_m3']} J/m³")
+              f"mu_r {e['rolling_friction']}, cohesion {dem['cohesion_j_m3']} J/m³")
     return 0
 
 
@@ -270,7 +276,7 @@ def _non_negative_int(text: str) -> int:
     return _whole_number(text, 0)
 
 
-def register_dem_commands(subparsers: argparse._SubParsersAction) -> None:
+def register_dem_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add `dem calibrate` and `dem sweep` (resumable; skips runs already in the data files)."""
     dem = subparsers.add_parser("dem", help="offline LIGGGHTS DEM: calibration and scoop/tilt-shake sweep")
     sub = dem.add_subparsers(dest="dem_command", required=True)

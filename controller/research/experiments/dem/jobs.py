@@ -119,7 +119,8 @@ def in_bowl(atoms: dict[str, np.ndarray], tcp: tuple[float, float, float]) -> np
     a, b = d.outer_length_mm / 2000.0, d.outer_width_mm / 2000.0
     fx = ((atoms["x"] - tcp[0]) / a) ** 2 + ((atoms["y"] - tcp[1]) / b) ** 2
     dz = atoms["z"] - tcp[2] - d.outer_depth_mm / 1000.0  # height above the rim (the TCP is the bowl's bottom)
-    return (fx <= 1.0) & (dz > -d.cavity_depth_mm / 1000.0) & (dz < 0.015)
+    inside: np.ndarray = (fx <= 1.0) & (dz > -d.cavity_depth_mm / 1000.0) & (dz < 0.015)  # numpy types `&` Any
+    return inside
 
 
 def reduce_scoop(workdir: Path, meta: dict[str, object]) -> dict[str, object]:
@@ -143,7 +144,8 @@ def reduce_scoop(workdir: Path, meta: dict[str, object]) -> dict[str, object]:
     return out
 
 
-def _reduce_episode(frames: list, tcp: tuple[float, float, float], meta: dict[str, object]) -> dict[str, object]:
+def _reduce_episode(frames: list[tuple[int, dict[str, np.ndarray]]], tcp: tuple[float, float, float],
+                    meta: dict[str, object]) -> dict[str, object]:
     """On-spoon mass = spheres less than 12 mm below the TCP; released = its drop per action."""
     dt = float(meta["dt_s"])  # type: ignore[arg-type]
     sched: list[dict[str, float]] = meta["schedule"]  # type: ignore[assignment]

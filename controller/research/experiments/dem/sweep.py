@@ -15,12 +15,18 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
 from powderbot.controller.research.experiments.dem import runner, templates
 
 MAX_WORKERS = 2  # the machine has two cores, shared
+# A finished run's working directory → the numbers its record keeps.
+Reducer = Callable[[Path], dict[str, object]]
+# One JSON line of a sweep's output, as read back: the job's key, settings, DEM parameters and
+# result, whose nested shapes differ by kind (heap, bed, scoop) and are read by name.
+Record = dict[str, Any]
 
 
 @dataclass
@@ -33,11 +39,11 @@ class Job:
     seed: int
     params: templates.DemParams
     settings: dict[str, object]
-    build: Callable[[], tuple[runner.JobFiles, Callable[[Path], dict[str, object]]]]
+    build: Callable[[], tuple[runner.JobFiles, Reducer]]
     _files: runner.JobFiles | None = field(default=None, repr=False)
-    _reduce: Callable[[Path], dict[str, object]] | None = field(default=None, repr=False)
+    _reduce: Reducer | None = field(default=None, repr=False)
 
-    def prepared(self) -> tuple[runner.JobFiles, Callable[[Path], dict[str, object]]]:
+    def prepared(self) -> tuple[runner.JobFiles, Reducer]:
         if self._files is None:
             self._files, self._reduce = self.build()
         assert self._reduce is not None
@@ -73,8 +79,8 @@ def done_keys(path: Path) -> set[tuple[str, str]]:
     return keys
 
 
-def read_records(path: Path) -> list[dict[str, object]]:
-    out = []
+def read_records(path: Path) -> list[Record]:
+    out: list[Record] = []
     if path.exists():
         for line in path.read_text().splitlines():
             try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from powderbot.controller.research.experiments.dem.paths import Segment
 from powderbot.drivers.protocols import ToolPose
 
 # Large primes for LIGGGHTS' random seeds (they must be primes > 10000); index = bed seed.
@@ -351,8 +352,8 @@ class DispenseSetup:
     dump_every_s: float = 0.01
 
 
-def scoop_input(p: DemParams, seed: int, bed: BedSetup, spoon_pose: ToolPose, stroke: list, lift: list,
-                clear_bed_after: int, actions: list[DispenseAction] | None = None,
+def scoop_input(p: DemParams, seed: int, bed: BedSetup, spoon_pose: ToolPose, stroke: list[Segment],
+                lift: list[Segment], clear_bed_after: int, actions: list[DispenseAction] | None = None,
                 dispense: DispenseSetup = DispenseSetup()) -> tuple[str, ToolPose, list[dict[str, float]]]:
     """Bed, then the spatula (created at `spoon_pose`, above the bed) along stroke and lift segments.
 
@@ -414,7 +415,7 @@ def scoop_input(p: DemParams, seed: int, bed: BedSetup, spoon_pose: ToolPose, st
     return text + w.text(), lift_pose, schedule
 
 
-def _emit(w: MotionWriter, seg) -> None:  # seg: paths.Segment (kept untyped to avoid a cycle)
+def _emit(w: MotionWriter, seg: Segment) -> None:
     if abs(seg.dpitch_deg) > 1e-9:
         w.rotate(seg.dpitch_deg, seg.duration_s)
     if any(abs(c) > 0 for c in seg.delta_m):
