@@ -7,7 +7,6 @@ recorded row replays its job, and a depleted container is refilled only when the
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -25,12 +24,12 @@ SUGAR, FLOUR = LIBRARY.get("sugar"), LIBRARY.get("flour")
 
 
 @pytest.fixture(scope="module")
-def four_jobs() -> list[dict[str, Any]]:
+def four_jobs() -> list[session.SessionRow]:
     rows, _ = session.run_session(LAB, [SUGAR, FLOUR], None, jobs=4, seed=3)
     return rows
 
 
-def test_the_container_mass_decreases_across_the_jobs_of_one_run(four_jobs: list[dict[str, Any]]) -> None:
+def test_the_container_mass_decreases_across_the_jobs_of_one_run(four_jobs: list[session.SessionRow]) -> None:
     for powder in ("sugar", "flour"):
         jobs = [r for r in four_jobs if r["powder"] == powder]
         assert len(jobs) == 2
@@ -42,13 +41,13 @@ def test_the_container_mass_decreases_across_the_jobs_of_one_run(four_jobs: list
     assert {r["outcome"] for r in four_jobs} <= {"ok", "out_of_tolerance"}
 
 
-def test_every_job_draws_the_next_seed_of_the_run(four_jobs: list[dict[str, Any]]) -> None:
+def test_every_job_draws_the_next_seed_of_the_run(four_jobs: list[session.SessionRow]) -> None:
     stock = SimStock(LAB, seed=3)
     assert [r["seed"] for r in four_jobs] == [stock.next_seed() for _ in range(4)]
     assert len({r["seed"] for r in four_jobs}) == 4
 
 
-def test_a_recorded_row_replays_its_job(four_jobs: list[dict[str, Any]]) -> None:
+def test_a_recorded_row_replays_its_job(four_jobs: list[session.SessionRow]) -> None:
     later = four_jobs[3]  # flour's second job: its container was no longer full
     result, left_g = session.replay_job(LAB, session.session_job(later, [SUGAR, FLOUR]))
     assert result.final_mg == later["final_mg"]

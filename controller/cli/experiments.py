@@ -11,13 +11,14 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
+from typing import TYPE_CHECKING, ParamSpec, TypeVar
 
 from powderbot.controller.cli.common import from_schema, integer, lab_parent, materials_parent, number, seed_parent, use
 from powderbot.drivers.errors import ConfigError
 
 if TYPE_CHECKING:  # the CLI's start-up imports only argparse; each command imports what it runs
     from powderbot.controller.lab.config import LabConfig
+    from powderbot.controller.research.experiments.calibration import FillTrialRow
     from powderbot.drivers.lab.materials import Material
 
 
@@ -163,7 +164,7 @@ def _run_calibrate_fill(args: argparse.Namespace) -> int:
     return 0
 
 
-def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argparse.Namespace) -> list[dict[str, Any]]:
+def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argparse.Namespace) -> list[FillTrialRow]:
     """The same trials on the robot: the operator puts each powder's container in its holder."""
     import asyncio
 
@@ -172,11 +173,11 @@ def _calibrate_on_hardware(lab: LabConfig, materials: list[Material], args: argp
     from powderbot.controller.research.experiments.trials import DeviceScoopSource
     from powderbot.drivers.clock import real_clock
 
-    rows: list[dict[str, Any]] = []
+    rows: list[FillTrialRow] = []
     for material in materials:
         input(f"Put the {material.name} container in its holder and the spatula in its holder; press Enter ")
 
-        async def one(material: Material = material) -> list[dict[str, Any]]:
+        async def one(material: Material = material) -> list[FillTrialRow]:
             devices = build_devices(lab, material, real_clock())
             source = DeviceScoopSource(lab, devices)
             try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NotRequired, TypedDict
 
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.plots import DPI, pyplot
@@ -26,10 +27,24 @@ PITCHES_DEG = tuple(float(p) for p in range(20, 61, 5))  # Section 3.3
 TRIALS = 5
 
 
+class FillTrialRow(TypedDict):
+    """One calibration scoop of fill_calibration.csv: the motion, P_fill and the mass ("" lumps: unknown)."""
+
+    powder: str
+    pitch_deg: float
+    depth_mm: float
+    length_mm: float
+    trial: int
+    p_fill: float
+    mass_mg: float
+    lumps: int | str
+    seed: NotRequired[int]  # the simulated rig's
+
+
 @dataclass(frozen=True)
 class CalibrationResult:
     choice: ThresholdChoice
-    rows: list[Row]
+    rows: Sequence[Row]
     paths: list[Path]
 
 
@@ -40,9 +55,9 @@ async def collect_trials(
     trials: int,
     depth_mm: float,
     length_mm: float,
-) -> list[Row]:
+) -> list[FillTrialRow]:
     """The (P_fill, mass) pairs of one powder, as CSV rows; the same on the rig and on the robot."""
-    rows = []
+    rows: list[FillTrialRow] = []
     for pitch in pitches:
         for k in range(trials):
             m = await source.trial(pitch, depth_mm, length_mm)
@@ -70,13 +85,13 @@ class _PitchTask:
     seed: int
 
 
-def _run_pitch(task: _PitchTask) -> list[Row]:
+def _run_pitch(task: _PitchTask) -> list[FillTrialRow]:
     source = SimRigSource(SimScoopRig(task.lab, task.material, task.seed))
     scoop = task.lab.scoop
     rows = run_fast(
         collect_trials(source, task.material.name, [task.pitch_deg], task.trials, scoop.depth_init_mm, scoop.length_mm)
     )
-    return [dict(r, seed=task.seed) for r in rows]
+    return [{**r, "seed": task.seed} for r in rows]
 
 
 def run_fill_calibration(
@@ -110,7 +125,7 @@ def run_fill_calibration(
 
 
 def write_calibration(
-    rows: list[Row],
+    rows: Sequence[Row],
     out_dir: Path,
     *,
     resolution: float = 1.0,

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -30,6 +31,59 @@ TARGETS_MG = (15.0, 20.0)  # Tables 2 and 3
 RUNS = 10
 
 _policies: dict[str, DispensePolicy] = {}  # one loaded policy per worker process and spec
+
+
+class JobRow(TypedDict):
+    """One weighing job, a line of end_to_end.csv ("" where the job has no such value)."""
+
+    powder: str
+    mode: str
+    target_mg: float
+    run: int
+    seed: int
+    outcome: str
+    final_mg: float
+    error_mg: float
+    abs_error_mg: float
+    scoop_attempts: int
+    final_pitch_deg: float | str
+    final_depth_mm: float | str
+    final_p_fill: float | str
+    scooped_mg: float | str
+    dispense_velocity: str
+    dispense_steps: int
+    robot_time_s: float
+
+
+class SummaryCell(TypedDict):
+    """One (target, mode, powder) cell of end_to_end_summary.csv, beside the paper's ("" where it has none)."""
+
+    target_mg: float
+    mode: str
+    powder: str
+    runs: int
+    mae_mg: float
+    sd_mg: float
+    mean_signed_error_mg: float
+    ok: int
+    not_dispensed: int
+    scoop_attempts: float
+    robot_time_s: float
+    paper_mae_mg: float | str
+    paper_sd_mg: float | str
+
+
+class MethodOverview(TypedDict):
+    """One method over every job of both tables, beside the paper's overall mean ("" where it has none)."""
+
+    mode: str
+    jobs: int
+    mae_mg: float
+    sd_mg: float
+    scoop_attempts: float
+    robot_time_s: float
+    ok: int
+    paper_mae_mg: float | str
 
 
 @dataclass(frozen=True)
@@ -68,7 +122,7 @@ async def _weigh(task: JobTask) -> tuple[JobResult, float | None]:
     return result, float(scoops[-1].detail["mass_mg"]) if scoops else None
 
 
-def run_job(task: JobTask) -> Row:
+def run_job(task: JobTask) -> JobRow:
     """One weighing job as a CSV row (error 0 − target when nothing reached the vial)."""
     result, scooped = run_fast(_weigh(task))
     final = result.final_mg if result.final_mg is not None else 0.0
@@ -107,7 +161,7 @@ def run_end_to_end(
     workers: int = 1,
     policy: str | None = None,
     progress: bool = False,
-) -> tuple[list[Row], list[Path]]:
+) -> tuple[list[JobRow], list[Path]]:
     """Tables 2–3: end_to_end.csv (one row per job), end_to_end_summary.csv, end_to_end.png, end_to_end.md."""
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
@@ -130,9 +184,9 @@ def run_end_to_end(
     ]
 
 
-def summarise(rows: Sequence[Row]) -> list[Row]:
+def summarise(rows: Sequence[Row]) -> list[SummaryCell]:
     """One row per (target, mode, powder) with the simulated and the paper's mean ± sd."""
-    cells = []
+    cells: list[SummaryCell] = []
     keys = dict.fromkeys((r["target_mg"], r["mode"], r["powder"]) for r in rows)
     for target, mode, powder in keys:
         group = [r for r in rows if (r["target_mg"], r["mode"], r["powder"]) == (target, mode, powder)]
@@ -158,9 +212,9 @@ def summarise(rows: Sequence[Row]) -> list[Row]:
     return cells
 
 
-def method_overview(rows: Sequence[Row]) -> list[Row]:
+def method_overview(rows: Sequence[Row]) -> list[MethodOverview]:
     """Per method over every job of both tables: the paper's 'average error across all trials'."""
-    out = []
+    out: list[MethodOverview] = []
     for mode in dict.fromkeys(r["mode"] for r in rows):
         group = [r for r in rows if r["mode"] == mode]
         mae, sd = mean_sd(r["abs_error_mg"] for r in group)

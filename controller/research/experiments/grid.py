@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -68,7 +69,22 @@ def lab_for_length(lab: LabConfig, length_mm: float) -> LabConfig:
     return lab.model_copy(update={"locations": loc.model_copy(update={"scoop_start": start}), "container": container})
 
 
-def _run_level(task: GridTask) -> list[Row]:
+class GridRow(TypedDict):
+    """One scoop of grid.csv: the sweep it belongs to, the motion and what it scooped."""
+
+    powder: str
+    parameter: str
+    pitch_deg: float
+    depth_mm: float
+    length_mm: float
+    trial: int
+    mass_mg: float
+    p_fill: float
+    lumps: int | None
+    seed: int
+
+
+def _run_level(task: GridTask) -> list[GridRow]:
     rig = SimScoopRig(lab_for_length(task.lab, task.length_mm), task.material, task.seed)
     source = SimRigSource(rig)
 

@@ -65,6 +65,20 @@ class LightingResult(TypedDict):
     paper: dict[str, float]
 
 
+class LightingRow(TypedDict):
+    """One scoop of lighting.csv: its illuminance and class, the motion, the fill estimate and the mass."""
+
+    lux: float
+    kind: str
+    powder: str
+    pitch_deg: float
+    depth_mm: float
+    fill_height_mm: float
+    p_fill: float
+    mass_mg: float
+    seed: int
+
+
 @dataclass(frozen=True)
 class LightingTask:
     """One powder and class at every illuminance; its rigs are relit between levels, not rebuilt."""
@@ -77,14 +91,15 @@ class LightingTask:
     seed: int
 
 
-def _run_task(task: LightingTask) -> list[Row]:
+def _run_task(task: LightingTask) -> list[LightingRow]:
     return run_fast(_collect(task))
 
 
-async def _collect(task: LightingTask) -> list[Row]:
+async def _collect(task: LightingTask) -> list[LightingRow]:
     """At each illuminance, draw scoops until `count` of them fall on the class's side of 20 mg."""
     rng = np.random.default_rng(task.seed)
-    lab, rows = task.lab, []
+    lab = task.lab
+    rows: list[LightingRow] = []
     rigs: dict[float, SimRigSource] = {}
     for lux in task.lux_levels:
         kept, draws = 0, 0

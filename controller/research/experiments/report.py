@@ -10,7 +10,7 @@ from pathlib import Path
 
 from powderbot.controller.research.experiments import paper
 from powderbot.controller.research.experiments.calibration import CalibrationResult
-from powderbot.controller.research.experiments.end_to_end import method_overview, tables_markdown
+from powderbot.controller.research.experiments.end_to_end import JobRow, method_overview, tables_markdown
 from powderbot.controller.research.experiments.lighting import LightingResult, lighting_markdown
 from powderbot.controller.research.experiments.robustness import ROBUSTNESS_NOTE
 from powderbot.controller.research.experiments.tables import Row, markdown_table
@@ -28,7 +28,7 @@ class AllResults:
     grid_md: Path
     calibration: CalibrationResult
     lighting: LightingResult
-    jobs: list[Row]
+    jobs: list[JobRow]
     wall_s: dict[str, float]
     session_md: Path | None = None  # `experiment session`'s summary, when the run included one
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
@@ -38,6 +39,25 @@ def _policy(spec: str) -> DispensePolicy:
     if spec not in _policies:
         _policies[spec] = load_policy(spec)
     return _policies[spec]
+
+
+class SessionRow(TypedDict):
+    """One job of a session, a line of session.csv: enough to replay it (seed, starting container)."""
+
+    job: int
+    powder: str
+    target_mg: float
+    mode: str
+    seed: int
+    refilled_before: bool
+    container_g_before: float
+    container_g_after: float
+    taken_mg: float
+    outcome: str
+    final_mg: float
+    error_mg: float
+    scoop_attempts: int
+    robot_time_s: float
 
 
 @dataclass(frozen=True)
@@ -87,7 +107,7 @@ def run_session(
     policy: str | None = None,
     container_g: float | None = None,
     refill: bool = False,
-) -> tuple[list[Row], list[Path]]:
+) -> tuple[list[SessionRow], list[Path]]:
     """`jobs` jobs in turn (powders round-robin, then targets) on one persistent lab.
 
     `container_g` starts every container at that mass (the operator's fill; default: full).
@@ -102,7 +122,7 @@ def run_session(
     if container_g is not None:
         for m in materials:
             stock.refill(m, container_g)
-    rows: list[Row] = []
+    rows: list[SessionRow] = []
     refill_next: set[str] = set()
     for k in range(jobs):
         material = materials[k % len(materials)]
@@ -125,7 +145,7 @@ def run_session(
     return rows, paths
 
 
-def _row(job: SessionJob, result: JobResult, left_g: float, refilled: bool) -> Row:
+def _row(job: SessionJob, result: JobResult, left_g: float, refilled: bool) -> SessionRow:
     final = result.final_mg if result.final_mg is not None else 0.0
     return {
         "job": job.index,

@@ -10,9 +10,10 @@ from typing import Any
 
 import numpy as np
 
-# One row of an experiment's table as it is written to CSV and JSON: column name → value (a number,
-# text, a flag or "" for none). Each experiment has its own columns and reads them back by name.
-Row = dict[str, Any]
+# A row of an experiment's table as its readers take it: column name → value, as the experiment
+# made it (its own TypedDict: number, text, flag, or "" for none) or as read back from its CSV (text).
+# Readers index the columns they need by name.
+Row = Mapping[str, Any]
 
 
 def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
