@@ -10,10 +10,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
@@ -21,7 +22,7 @@ from powderbot.controller.plots import DPI, clipped_sd, pyplot
 from powderbot.controller.policies import load_policy
 from powderbot.controller.research.experiments import paper
 from powderbot.controller.research.experiments.runner import run_tasks, task_seed
-from powderbot.controller.research.experiments.tables import markdown_table, mean_sd, pm, write_csv
+from powderbot.controller.research.experiments.tables import Row, markdown_table, mean_sd, pm, write_csv
 from powderbot.controller.results import JobRequest, JobResult
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import Material
@@ -29,7 +30,60 @@ from powderbot.drivers.lab.materials import Material
 TARGETS_MG = (15.0, 20.0)  # Tables 2 and 3
 RUNS = 10
 
-_policies: dict[str, object] = {}  # one loaded policy per worker process and spec
+_policies: dict[str, DispensePolicy] = {}  # one loaded policy per worker process and spec
+
+
+class JobRow(TypedDict):
+    """One weighing job, a line of end_to_end.csv ("" where the job has no such value)."""
+
+    powder: str
+    mode: str
+    target_mg: float
+    run: int
+    seed: int
+    outcome: str
+    final_mg: float
+    error_mg: float
+    abs_error_mg: float
+    scoop_attempts: int
+    final_pitch_deg: float | str
+    final_depth_mm: float | str
+    final_p_fill: float | str
+    scooped_mg: float | str
+    dispense_velocity: str
+    dispense_steps: int
+    robot_time_s: float
+
+
+class SummaryCell(TypedDict):
+    """One (target, mode, powder) cell of end_to_end_summary.csv, beside the paper's ("" where it has none)."""
+
+    target_mg: float
+    mode: str
+    powder: str
+    runs: int
+    mae_mg: float
+    sd_mg: float
+    mean_signed_error_mg: float
+    ok: int
+    not_dispensed: int
+    scoop_attempts: float
+    robot_time_s: float
+    paper_mae_mg: float | str
+    paper_sd_mg: float | str
+
+
+class MethodOverview(TypedDict):
+    """One method over every job of both tables, beside the paper's overall mean ("" where it has none)."""
+
+    mode: str
+    jobs: int
+    mae_mg: float
+    sd_mg: float
+    scoop_attempts: float
+    robot_time_s: float
+    ok: int
+    paper_mae_mg: float | str
 
 
 @dataclass(frozen=True)
@@ -43,7 +97,7 @@ class JobTask:
     policy: str
 
 
-def _policy(spec: str):  # noqa: ANN202 - FlipPolicy or ScriptedPolicy
+def _policy(spec: str) -> DispensePolicy:
     if spec not in _policies:
         _policies[spec] = load_policy(spec)
     return _policies[spec]
@@ -68,7 +122,7 @@ async def _weigh(task: JobTask) -> tuple[JobResult, float | None]:
     return result, float(scoops[-1].detail["mass_mg"]) if scoops else None
 
 
-def run_job(task: JobTask) -> dict:
+def run_job(task: JobTask) -> JobRow:
     """One weighing job as a CSV row (error 0 − target when nothing reached the vial)."""
     result, scooped = run_fast(_weigh(task))
     final = result.final_mg if result.final_mg is not None else 0.0
@@ -107,7 +161,7 @@ def run_end_to_end(
     workers: int = 1,
     policy: str | None = None,
     progress: bool = False,
-) -> tuple[list[dict], list[Path]]:
+) -> tuple[list[JobRow], list[Path]]:
     """Tables 2–3: end_to_end.csv (one row per job), end_to_end_summary.csv, end_to_end.png, end_to_end.md."""
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
@@ -130,9 +184,9 @@ def run_end_to_end(
     ]
 
 
-def summarise(rows: Sequence[dict]) -> list[dict]:
+def summarise(rows: Sequence[Row]) -> list[SummaryCell]:
     """One row per (target, mode, powder) with the simulated and the paper's mean ± sd."""
-    cells = []
+    cells: list[SummaryCell] = []
     keys = dict.fromkeys((r["target_mg"], r["mode"], r["powder"]) for r in rows)
     for target, mode, powder in keys:
         group = [r for r in rows if (r["target_mg"], r["mode"], r["powder"]) == (target, mode, powder)]
@@ -158,9 +212,9 @@ def summarise(rows: Sequence[dict]) -> list[dict]:
     return cells
 
 
-def method_overview(rows: Sequence[dict]) -> list[dict]:
+def method_overview(rows: Sequence[Row]) -> list[MethodOverview]:
     """Per method over every job of both tables: the paper's 'average error across all trials'."""
-    out = []
+    out: list[MethodOverview] = []
     for mode in dict.fromkeys(r["mode"] for r in rows):
         group = [r for r in rows if r["mode"] == mode]
         mae, sd = mean_sd(r["abs_error_mg"] for r in group)
@@ -179,7 +233,7 @@ def method_overview(rows: Sequence[dict]) -> list[dict]:
     return out
 
 
-def plot_end_to_end(cells: Sequence[dict], path: Path) -> Path:
+def plot_end_to_end(cells: Sequence[Row], path: Path) -> Path:
     plt = pyplot()
     targets = sorted({c["target_mg"] for c in cells})
     modes = list(dict.fromkeys(c["mode"] for c in cells))
@@ -225,7 +279,7 @@ def plot_end_to_end(cells: Sequence[dict], path: Path) -> Path:
     return path
 
 
-def tables_markdown(rows: Sequence[dict]) -> str:
+def tables_markdown(rows: Sequence[Row]) -> str:
     """Tables 2 and 3, each method's simulated row above the paper's, then the per-method overview."""
     cells = summarise(rows)
     powders = list(dict.fromkeys(r["powder"] for r in rows))
@@ -276,7 +330,7 @@ def tables_markdown(rows: Sequence[dict]) -> str:
     return text
 
 
-def _summary_md(rows: Sequence[dict], cells: Sequence[dict], path: Path, seed: int, spec: str, runs: int) -> Path:
+def _summary_md(rows: Sequence[Row], cells: Sequence[Row], path: Path, seed: int, spec: str, runs: int) -> Path:
     attempts = markdown_table(
         ["target", "method", *dict.fromkeys(c["powder"] for c in cells)],
         [

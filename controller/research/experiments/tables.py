@@ -10,6 +10,11 @@ from typing import Any
 
 import numpy as np
 
+# A row of an experiment's table as its readers take it: column name → value, as the experiment
+# made it (its own TypedDict: number, text, flag, or "" for none) or as read back from its CSV (text).
+# Readers index the columns they need by name.
+Row = Mapping[str, Any]
+
 
 def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
     """Rows of dicts with the same keys, in order; floats keep 4 decimals."""
