@@ -34,7 +34,9 @@ def sim_hostname() -> Iterator[str]:
 
 @pytest.fixture
 async def arm(sim_hostname: str) -> AsyncIterator[FrankaArm]:
-    settings = FrankyArmSettings(driver="franky", hostname=sim_hostname, realtime=False, motion_timeout_s=10)
+    # franky-sim steps MuJoCo on the wall clock: on a busy machine a motion takes longer, so the
+    # driver's motion timeout is only a hang guard here, far above any loaded machine's motion time.
+    settings = FrankyArmSettings(driver="franky", hostname=sim_hostname, realtime=False, motion_timeout_s=300)
     arm = FrankaArm(settings, ZONE)
     await arm.connect()
     try:
