@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 
 import pytest
 
 from powderbot.drivers.clock import FastForwardLoop
+from tests import lab_processes
 
 # sila2 compiles and registers SiLAFramework.proto when it is first imported. Once onnx has loaded
 # protobuf's (upb) descriptor pool first, that registration fails with "duplicate file name
@@ -29,3 +30,12 @@ def pytest_asyncio_loop_factories(
     if item.get_closest_marker("simtime"):
         return {"simtime": FastForwardLoop}
     return {"asyncio": asyncio.SelectorEventLoop}
+
+
+@pytest.fixture(autouse=True)
+def no_daemon_left_behind() -> Iterator[None]:
+    """Stop the daemon subprocesses a test started itself, even when it failed before stopping them."""
+    shared = {id(d) for d in lab_processes.STARTED}  # module-scoped daemons, set up before this fixture
+    yield
+    for d in [d for d in lab_processes.STARTED if id(d) not in shared]:
+        d.stop()

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_fill_estimator import CONTAINER, SPOON, frame, paint
 
 from powderbot.models.fill import estimate_fill, estimate_fill_naive, roi_tuple, warm_up
+from tests.models.test_fill_estimator import CONTAINER, SPOON, frame, paint
 
 
 def test_the_larger_blob_counts_even_when_the_smaller_is_labelled_first() -> None:

@@ -9,11 +9,12 @@ from __future__ import annotations
 import importlib.metadata
 import re
 import tomllib
-from pathlib import Path
 
 import pytest
 
-PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
+from tests import REPO
+
+PYPROJECT = REPO / "pyproject.toml"
 PEERS = (
     "pylabrobot", "pin", "sartorius", "pyrobotiqgripper", "robotiq2f", "mt-sics-emulator", "mettler-toledo-device",
     "serial-interface", "openapi-spec-validator", "openapi-python-client",

@@ -23,10 +23,10 @@ import pytest
 pytest.importorskip("openapi_spec_validator", reason="peer test needs openapi-spec-validator (test extra)")
 pytest.importorskip("openapi_python_client", reason="peer test needs openapi-python-client (test extra)")
 
-from lab_processes import daemon  # noqa: E402
 from openapi_spec_validator import validate  # noqa: E402
 
 from powderbot.controller.service.api import openapi  # noqa: E402
+from tests.lab_processes import daemon  # noqa: E402
 
 
 def test_the_document_is_valid_openapi() -> None:

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import difflib
-from pathlib import Path
 
 from powderbot.statecharts.diagram import mermaid
+from tests import SNAPSHOTS
 
-SNAPSHOT = Path(__file__).parent / "snapshots" / "statechart.mmd"
+SNAPSHOT = SNAPSHOTS / "statechart.mmd"
 REGENERATE = "powderbot statechart --format mermaid --out tests/snapshots/statechart.mmd"
 
 

@@ -17,11 +17,11 @@ from urllib.parse import urlsplit
 
 import jsonschema_rs
 import pytest
-from lab_processes import daemon
 
 from powderbot.controller.service import wire
 from powderbot.controller.service.client import AsyncClient, Client, DaemonError
 from powderbot.controller.service.integrations.daemon_jobs import JobRefused, submit
+from tests.lab_processes import daemon
 
 PROBLEM_KEYS = {"type", "title", "status", "detail", "field", "errors"}
 

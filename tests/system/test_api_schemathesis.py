@@ -20,12 +20,13 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import pytest
-from lab_processes import daemon
 
 from powderbot.controller.service.client import Client, DaemonError
+from tests import TESTS
+from tests.lab_processes import daemon
 
 TOKEN = "schemathesis-token-0123456789"
-CONFIG = Path(__file__).with_name("schemathesis.toml")
+CONFIG = TESTS / "schemathesis.toml"
 MAX_EXAMPLES = 10
 SEED = 1
 

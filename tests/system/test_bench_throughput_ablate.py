@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import importlib.util
-from pathlib import Path
 from types import ModuleType
 
 import pytest
 
 from powderbot.controller.lab.config import LabConfig, load_lab
+from tests import REPO
 
 
 def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "bench_throughput.py"
+    path = REPO / "bench" / "bench_throughput.py"
     spec = importlib.util.spec_from_file_location("bench_throughput", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

@@ -10,10 +10,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from lab_processes import powderbot_process
 
 from powderbot.controller.cli.main import main
 from powderbot.controller.lab.logs import configure_logging
+from tests.lab_processes import powderbot_process
 
 TOKEN = "file-token-0123456789abcdef"
 

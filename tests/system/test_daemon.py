@@ -7,13 +7,9 @@ a high sim speedup, so a job takes about a second of wall time yet stays abortab
 from __future__ import annotations
 
 import asyncio
-import json
-import signal
-import socket
 import subprocess
 import sys
-from collections.abc import AsyncIterator, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,101 +23,13 @@ from powderbot.controller.service.server import check_exposure
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.errors import ConfigError
 from powderbot.statecharts.weighing import WEIGHING
+from tests.lab_processes import WAIT_S, DaemonProcess, free_port
+from tests.system.daemon_api import EventStream, finished, get, in_dispense, open_stream, post, submit
 
-FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
 # A hang guard, not a verdict: every job here computes its whole weighing (its robot time costs
 # no CPU, but its CPU costs wall time), which on a loaded two-core machine is minutes per test.
 pytestmark = pytest.mark.timeout(900)
 TOKEN = "test-token-0123456789abcdef"
-WAIT_S = 600.0  # a hang guard, never a verdict: a job takes ~1-3 s of wall time idle, 30+ s loaded
-
-
-@dataclass
-class DaemonProcess:
-    """A daemon subprocess on a job store that outlives it (for the crash test)."""
-
-    tmp: Path
-    speedup: float = 100.0
-    token: str | None = None
-    port: int = 0  # 0: any free port; fixed when a client must find the daemon again after a restart
-    record: Path | None = None
-    proc: subprocess.Popen[bytes] | None = None
-    url: str = ""
-    starts: int = field(default=0)
-
-    @property
-    def db(self) -> Path:
-        return self.tmp / "jobs.sqlite"
-
-    def start(self) -> DaemonProcess:
-        self.starts += 1
-        cmd = [
-            sys.executable,
-            "-m",
-            "powderbot.controller.cli.main",
-            "daemon",
-            "--port",
-            str(self.port),
-            "--db",
-            str(self.db),
-            "--speedup",
-            str(self.speedup),
-            "--log-file",
-            str(self.tmp / "daemon.jsonl"),
-        ]
-        if self.token:
-            cmd += ["--token", self.token]
-        if self.record:
-            cmd += ["--record", str(self.record)]
-        stderr = open(self.tmp / f"stderr-{self.starts}.txt", "wb")  # noqa: SIM115 - the child owns it
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr)
-        _STARTED.append(self)
-        try:
-            assert self.proc.stdout is not None
-            line = self.proc.stdout.readline().decode()  # the readiness line: "... listening on URL"
-            assert " on http://" in line, (self.tmp / f"stderr-{self.starts}.txt").read_text()[-3000:]
-        except BaseException:
-            self.stop()  # a daemon that did not come up must not outlive the failed start
-            raise
-        self.url = line.rsplit(" on ", 1)[1].strip()
-        return self
-
-    def stop(self) -> None:
-        """End the process whatever state it is in (SIGTERM, then SIGKILL); a no-op once it has exited."""
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(WAIT_S)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(WAIT_S)
-
-    def terminate(self) -> int:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGTERM)
-        return self.proc.wait(WAIT_S)
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.kill()  # SIGKILL: no cleanup at all
-        self.proc.wait(WAIT_S)
-
-    def headers(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
-
-
-_STARTED: list[DaemonProcess] = []  # every daemon a test started, so that none outlives its test
-
-
-@pytest.fixture(autouse=True)
-def _no_daemon_left_behind() -> Iterator[None]:
-    """Stop the daemons a test started itself, even when it failed before stopping them."""
-    shared = {id(d) for d in _STARTED}  # module-scoped daemons, set up before this fixture
-    yield
-    for d in [d for d in _STARTED if id(d) not in shared]:
-        d.stop()
-        _STARTED.remove(d)
 
 
 @pytest.fixture(scope="module")
@@ -133,80 +41,6 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonProcess]:
         assert d.terminate() == 0
     finally:
         d.stop()
-
-
-@pytest.fixture
-async def http() -> AsyncIterator[aiohttp.ClientSession]:
-    async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(total=WAIT_S)) as session:
-        yield session
-
-
-class EventStream:
-    """The daemon's SSE stream, read as (kind, payload) pairs."""
-
-    def __init__(self, response: aiohttp.ClientResponse) -> None:
-        self.response = response
-
-    async def next(self) -> tuple[str, dict[str, Any]]:
-        kind, data = "message", ""
-        while True:
-            line = (await self.response.content.readline()).decode().rstrip("\n")
-            if line.startswith("event:"):
-                kind = line[6:].strip()
-            elif line.startswith("data:"):
-                data = line[5:].strip()
-            elif not line and data:
-                return kind, json.loads(data)
-
-    async def until(self, predicate: Any, timeout_s: float = WAIT_S) -> list[tuple[str, dict[str, Any]]]:
-        """Every event up to and including the first that satisfies `predicate(kind, payload)`."""
-        seen: list[tuple[str, dict[str, Any]]] = []
-        try:
-            async with asyncio.timeout(timeout_s):
-                while True:
-                    kind, payload = await self.next()
-                    seen.append((kind, payload))
-                    if predicate(kind, payload):
-                        return seen
-        except TimeoutError:
-            tail = [(k, p.get("data", p)) for k, p in seen[-8:]]
-            raise TimeoutError(f"no such event in {timeout_s} s; {len(seen)} seen, the last: {tail}") from None
-
-
-async def open_stream(http: aiohttp.ClientSession, d: DaemonProcess) -> EventStream:
-    response = await http.get(f"{d.url}/events", headers=d.headers(), timeout=aiohttp.ClientTimeout(total=None))
-    assert response.status == 200
-    stream = EventStream(response)
-    kind, _ = await stream.next()
-    assert kind == "state"  # subscribed: nothing after this point can be missed
-    return stream
-
-
-def finished(job_id: str) -> Any:
-    return lambda kind, p: kind == "job_status" and p["job_id"] == job_id and p["data"]["status"] in FINISHED
-
-
-def in_dispense(kind: str, payload: dict[str, Any]) -> bool:
-    return kind == "transition" and str(payload["data"].get("state", "")).startswith("execute_dispense")
-
-
-async def submit(http: aiohttp.ClientSession, d: DaemonProcess, **body: Any) -> str:
-    body = {"material": "NaCl", "target_mg": 15.0, **body}
-    async with http.post(f"{d.url}/jobs", json=body, headers=d.headers()) as resp:
-        assert resp.status == 201, await resp.text()
-        job_id: str = (await resp.json())["id"]
-        return job_id
-
-
-async def get(http: aiohttp.ClientSession, d: DaemonProcess, path: str) -> Any:
-    async with http.get(f"{d.url}{path}", headers=d.headers()) as resp:
-        assert resp.status == 200, await resp.text()
-        return await resp.json()
-
-
-async def post(http: aiohttp.ClientSession, d: DaemonProcess, path: str, **kwargs: Any) -> tuple[int, Any]:
-    async with http.post(f"{d.url}{path}", headers=d.headers(), **kwargs) as resp:
-        return resp.status, await resp.json()
 
 
 # --- the queue ---------------------------------------------------------------------------------
@@ -500,16 +334,10 @@ async def test_sigterm_mid_job_aborts_safely_and_exits_0(tmp_path: Path, http: a
     assert "retreat" in kinds and "job_result" in kinds
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 async def test_watch_reconnects_after_a_kill_9_and_reports_the_interrupted_job(
     tmp_path: Path, http: aiohttp.ClientSession
 ) -> None:
-    d = DaemonProcess(tmp_path, speedup=20.0, port=_free_port()).start()
+    d = DaemonProcess(tmp_path, speedup=20.0, port=free_port()).start()
     stream = await open_stream(http, d)
     victim = await submit(http, d, material="flour", target_mg=30.0)
     watch = await asyncio.create_subprocess_exec(

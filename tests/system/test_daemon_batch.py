@@ -8,26 +8,17 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import aiohttp
 import jsonschema_rs
 import pytest
-from test_daemon import (
-    WAIT_S,
-    DaemonProcess,
-    EventStream,
-    _no_daemon_left_behind,  # noqa: F401 - autouse: stops this module's own daemons too, even on failure
-    finished,
-    get,
-    in_dispense,
-    open_stream,
-    post,
-)
 
 from powderbot.controller.lab.config import load_lab
+from tests.lab_processes import DaemonProcess
+from tests.system.daemon_api import EventStream, finished, get, in_dispense, open_stream, post
 
 LAB = load_lab()
 RACK = [(v.x_m, v.y_m) for v in LAB.locations.vials]
@@ -41,12 +32,6 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonProcess]:
         assert d.terminate() == 0
     finally:
         d.stop()
-
-
-@pytest.fixture
-async def http() -> AsyncIterator[aiohttp.ClientSession]:
-    async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(total=WAIT_S)) as session:
-        yield session
 
 
 async def submit_batch(http: aiohttp.ClientSession, d: DaemonProcess, **body: Any) -> str:

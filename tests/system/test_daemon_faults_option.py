@@ -5,9 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from lab_processes import daemon
-
 from powderbot.controller.service.client import Client
+from tests.lab_processes import daemon
 
 
 def test_a_silent_scale_injected_from_the_command_line_ends_the_job_as_a_fault(tmp_path: Path) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import tomllib
-from pathlib import Path
 from typing import Any
 
 import grimp
@@ -22,7 +21,9 @@ from importlinter.contracts.layers import LayersContract
 from importlinter.contracts.protected import ProtectedContract
 from importlinter.domain.contract import Contract
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests import REPO
+
+ROOT = REPO
 CONFIG = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
 CONTRACTS: dict[str, dict[str, Any]] = {c["id"]: c for c in CONFIG["contracts"]}
 TYPES: dict[str, type[Contract]] = {
@@ -82,7 +83,11 @@ def test_no_contract_ignores_an_import() -> None:
         ("powderbot.drivers.kinematics", "powderbot.drivers.safety", "driver-layers"),
         ("powderbot.drivers.balances.mettler", "powderbot.drivers.robotiq.gripper", "driver-layers"),
         ("powderbot.drivers.safety", "pytest", "no-test-code"),
-        ("powderbot.controller.cli.weigh", "conftest", "no-test-code"),
+        ("powderbot.controller.cli.weigh", "tests", "no-test-code"),
+        ("powderbot.drivers.testing", "pytest", "no-test-code"),
+        ("powderbot.controller.lab.devices", "powderbot.drivers.testing", "fakes-for-tests"),
+        ("powderbot.drivers.faults", "powderbot.drivers.testing", "fakes-for-tests"),
+        ("powderbot.drivers.testing", "powderbot.controller.lab.config", "rooms"),
         ("powderbot.models.policy", "torch", "training-stack"),
         ("powderbot.controller.scoop_planner", "powderbot.drivers.sim.world", "sim-hidden-state"),
         ("powderbot.models.fill", "powderbot.drivers.sim.camera", "sim-hidden-state"),

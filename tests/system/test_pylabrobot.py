@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from lab_processes import daemon, free_port
 from pylabrobot.machines.backend import MachineBackend  # type: ignore[import-untyped]
 from pylabrobot.powder_dispensing import PowderDispenser  # type: ignore[import-untyped]
 from pylabrobot.resources import Powder, cor_96_wellplate_360uL_Fb  # type: ignore[import-untyped]
@@ -23,6 +22,7 @@ from pylabrobot.resources import Powder, cor_96_wellplate_360uL_Fb  # type: igno
 from powderbot.controller.service.client import DaemonUnavailable
 from powderbot.controller.service.integrations.daemon_jobs import JobRefused
 from powderbot.controller.service.integrations.pylabrobot_backend import DispenseFailed, PowderbotDispenserBackend
+from tests.lab_processes import daemon, free_port
 
 WAIT_S = 60.0
 SEED = 1  # the simulated world of every job: reproducible doses

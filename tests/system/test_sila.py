@@ -15,12 +15,12 @@ from pathlib import Path
 from typing import Any, cast
 
 import pytest
-from lab_processes import daemon, free_port, powderbot_process
 from sila2.client import SilaClient
 from sila2.framework import DefinedExecutionError
 
 from powderbot.controller.service.integrations.daemon_jobs import DISPENSE_SPAN, Progress, _Tracker
 from powderbot.drivers.lab.materials import builtin_library
+from tests.lab_processes import daemon, free_port, powderbot_process
 
 WAIT_S = 60.0
 

@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Any, cast
 
 import pytest
-from lab_processes import daemon
 
 from powderbot.controller.service import wire
 from powderbot.controller.service.client import Client, DaemonError
+from tests.lab_processes import daemon
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = [

@@ -21,7 +21,9 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests import REPO
+
+ROOT = REPO
 ROOMS = ("controller", "drivers", "models", "statecharts")
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 

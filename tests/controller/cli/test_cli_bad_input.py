@@ -17,8 +17,7 @@ import pytest
 
 from powderbot.controller.cli.main import main
 from powderbot.controller.lab.logs import configure_logging
-
-SESSIONS = Path(__file__).parent / "sessions"
+from tests import SESSIONS
 
 
 @pytest.fixture(autouse=True)
@@ -295,7 +294,7 @@ def test_scoopmodel_without_its_data_file_is_exit_2(
 def test_watch_of_a_job_the_daemon_does_not_have_is_exit_2_not_a_reconnect_loop(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from lab_processes import daemon
+    from tests.lab_processes import daemon
 
     with daemon(tmp_path) as url:
         code, err = run_cli(["watch", "--job", "no-such-job", "--url", url], capsys)

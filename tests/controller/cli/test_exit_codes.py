@@ -21,8 +21,9 @@ from powderbot.controller.cli.exit_codes import (
 from powderbot.controller.cli.main import build_parser, main
 from powderbot.controller.lab.config import default_lab_text
 from powderbot.controller.results import Outcome
+from tests import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 
 
 def _words(text: str) -> str:

@@ -23,8 +23,9 @@ from powderbot.controller.research import regenerate as rg
 from powderbot.controller.research import stamps
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.settings import SIM_SCALE_MODELS
+from tests import REPO
 
-ROOT = next(p for p in Path(__file__).resolve().parents if (p / "pyproject.toml").is_file())
+ROOT = REPO
 INPUTS = stamps.physics_inputs()
 CURRENT = {target.name: rg.target_stamp(target, INPUTS) for target in rg.TARGETS}
 

@@ -13,7 +13,6 @@ from typing import Any
 import pytest
 from aiohttp import web
 from aiohttp.test_utils import TestClient, TestServer
-from test_controller_pinned import ScriptedPolicy
 
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.results import JobRequest
@@ -25,6 +24,7 @@ from powderbot.controller.service.store import JobStore
 from powderbot.controller.service.wire import Job
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
+from tests.controller.cell import ScriptedPolicy
 
 LAB = load_lab()
 LIBRARY = builtin_library()

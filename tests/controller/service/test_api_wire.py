@@ -12,7 +12,6 @@ import jsonschema_rs
 import pytest
 from aiohttp import web
 from aiohttp.test_utils import TestClient, TestServer
-from test_controller_pinned import ScriptedPolicy
 
 from powderbot.controller.lab.config import load_lab
 from powderbot.controller.service import wire
@@ -23,6 +22,7 @@ from powderbot.controller.service.loop_lag import LoopLagMonitor
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
+from tests.controller.cell import ScriptedPolicy
 
 LAB = load_lab()
 LIBRARY = builtin_library()

@@ -5,13 +5,13 @@ shutdown (SIGTERM: the job is aborted) restarts held with the operator's reason,
 from __future__ import annotations
 
 import pytest
-from test_controller_pinned import ScriptedPolicy
-from test_daemon_pinned import LAB, LIBRARY, _bay_daemon, _until
 
 from powderbot.controller.results import JobRequest
 from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
+from tests.controller.cell import ScriptedPolicy
+from tests.controller.service.test_daemon_pinned import LAB, LIBRARY, _bay_daemon, _until
 
 pytestmark = pytest.mark.simtime
 

@@ -13,7 +13,6 @@ from types import SimpleNamespace
 from typing import Any
 
 import pytest
-from test_controller_pinned import Bench, FakeCamera, FakeGripper, FakeScale, ScriptedFills, ScriptedPolicy
 
 from powderbot.controller import controller as controller_module
 from powderbot.controller.lab.config import load_lab
@@ -28,6 +27,8 @@ from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
 from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.testing import FakeBench
+from tests.controller.cell import ScriptedFills, ScriptedPolicy
 
 pytestmark = pytest.mark.simtime
 
@@ -304,7 +305,7 @@ def test_a_cem_planner_the_daemon_cannot_run_is_refused_before_any_job(tmp_path:
 
 
 # --- the daemon on a bench of fakes: jobs in milliseconds, decisions pinned -----------------------------
-# The controller's fake devices (tests/test_controller_pinned.py): each job's cell is a scripted arm,
+# The controller's fake devices (powderbot.drivers.testing): each job's cell is a scripted arm,
 # gripper and balance; the fill of each scoop is scripted, and each shake pours what the test says.
 
 
@@ -315,25 +316,26 @@ class Bay:
         self.daemon, self.store, self.fills = daemon, store, fills
         self.pour_mg: float | list[float] = 5.0
         self.scoop_mg = 1000.0
-        self.benches: list[Bench] = []
+        self.benches: list[FakeBench] = []
         self.built: list[dict[str, Any]] = []
-        self.on_build: Callable[[Bench], None] | None = None
-        self.worlds: list[tuple[Any, Bench, float]] = []  # each job's world, its bench, what it first held
+        self.on_build: Callable[[FakeBench], None] | None = None
+        self.worlds: list[tuple[Any, FakeBench, float]] = []  # each job's world, its bench, what it first held
 
     def build(self, lab: Any, material: Any, clock: Any, seed: Any = None, container_mass_g: Any = None) -> Devices:
-        bench = Bench(lab, self.pour_mg, self.scoop_mg)
+        bench = FakeBench(lab.locations.home.pose(), self.pour_mg, self.scoop_mg)
         if self.on_build is not None:
             self.on_build(bench)
         self.benches.append(bench)
         self.built.append({"material": material.name, "seed": seed, "container_mass_g": container_mass_g, "lab": lab})
-        parts = (bench, FakeGripper(bench), FakeScale(bench), FakeCamera(bench), clock)
         if container_mass_g is None:  # a real lab: no simulated world
-            return Devices(*parts)
+            return bench.devices(clock)
         # The world's container: what it held, less what reached the pan (`settle_worlds`).
         world = SimpleNamespace(material=material, container_mass_mg=container_mass_g * 1000.0)
         sim = SimpleNamespace(camera=SimpleNamespace(prepare=lambda: None), world=world)
         self.worlds.append((world, bench, world.container_mass_mg))
-        return Devices(*parts, sim=sim)  # type: ignore[arg-type]
+        devices = bench.devices(clock)
+        devices.sim = sim  # type: ignore[assignment]
+        return devices
 
     def settle_worlds(self) -> None:
         for world, bench, start_mg in self.worlds:
@@ -450,7 +452,7 @@ async def test_a_depleted_job_is_failed_asks_for_a_refill_and_holds_the_cell(bay
 
 
 async def test_a_device_fault_fails_the_job_and_holds_the_cell_with_its_reason(bay: Bay) -> None:
-    def scale_dies(bench: Bench) -> None:
+    def scale_dies(bench: FakeBench) -> None:
         bench.readings = []
 
         async def read_stable(timeout_s: float = 10.0) -> Any:
@@ -468,7 +470,7 @@ async def test_a_device_fault_fails_the_job_and_holds_the_cell_with_its_reason(b
 
 
 async def test_a_device_that_fails_at_power_on_fails_the_job_as_a_fault_nothing_moved(bay: Bay) -> None:
-    def no_gripper(bench: Bench) -> None:
+    def no_gripper(bench: FakeBench) -> None:
         bench.open_fault = DeviceFault("fake gripper", "not responding")
 
     bay.on_build = no_gripper
@@ -876,7 +878,7 @@ async def test_resume_during_a_job_cancels_the_pending_hold_and_the_queue_goes_o
 
 
 async def test_a_job_whose_devices_cannot_be_built_fails_with_the_error_and_the_next_job_runs(bay: Bay) -> None:
-    def broken(bench: Bench) -> None:
+    def broken(bench: FakeBench) -> None:
         raise RuntimeError("no balance on /dev/ttyUSB0")
 
     bay.on_build = broken
@@ -993,7 +995,7 @@ async def test_a_job_claimed_as_the_daemon_stops_goes_back_to_the_queue(
 async def test_a_batch_aborted_while_its_devices_are_built_queues_nothing_and_says_nothing_moved(bay: Bay) -> None:
     building, release = threading.Event(), threading.Event()
 
-    def slow(bench: Bench) -> None:
+    def slow(bench: FakeBench) -> None:
         building.set()
         release.wait(10)
 
@@ -1014,7 +1016,7 @@ async def test_a_batch_aborted_while_its_devices_are_built_queues_nothing_and_sa
 async def test_a_single_job_aborted_while_its_devices_are_built_keeps_its_own_tolerance(bay: Bay) -> None:
     building, release = threading.Event(), threading.Event()
 
-    def slow(bench: Bench) -> None:
+    def slow(bench: FakeBench) -> None:
         building.set()
         release.wait(10)
 
@@ -1141,7 +1143,7 @@ async def test_shutdown_while_a_job_is_built_ends_it_aborted_before_anything_mov
     bay = _bay_daemon(monkeypatch)
     building, release = threading.Event(), threading.Event()
 
-    def slow(bench: Bench) -> None:
+    def slow(bench: FakeBench) -> None:
         building.set()
         release.wait(10)
 

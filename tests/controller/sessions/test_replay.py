@@ -40,10 +40,10 @@ from powderbot.drivers.replay.recorder import wrap_for_recording
 from powderbot.drivers.replay.replay import ReplayDivergence
 from powderbot.drivers.replay.session import Session, SessionError
 from powderbot.drivers.safety import PathViolation
+from tests import REPO, SESSIONS
 
 pytestmark = pytest.mark.simtime
 
-SESSIONS = Path(__file__).parent / "sessions"
 START = ["execute_loadContainer", "execute_graspTool"]
 END_OK = ["execute_unload", "complete", "idle"]  # settle → unload: a single dose has no next vial
 
@@ -447,7 +447,7 @@ def test_cli_replay_json_and_divergence_exit_code(capsys: pytest.CaptureFixture[
     assert data["state_trace"][-2:] == ["retreat", "held"]
     lab_file = tmp_path / "lab.toml"
     lab_file.write_text(
-        (Path(__file__).parents[1] / "controller" / "lab" / "data" / "sim_lab.toml")
+        (REPO / "controller" / "lab" / "data" / "sim_lab.toml")
         .read_text()
         .replace("pitch_step_deg = 5.0", "pitch_step_deg = 10.0")
     )

@@ -10,6 +10,7 @@ import pytest
 from powderbot.controller.research.experiments.dem import CENTRE, compare
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim import physics
+from tests import REPO
 
 
 def test_the_central_stroke_is_the_sim_labs_reference_stroke() -> None:
@@ -40,7 +41,7 @@ def test_a_deeper_stroke_is_a_larger_model_scoop() -> None:
     assert compare.model_mass_mg("semolina", 40.0, 17.0, 25.0) > compare.model_mass_mg("semolina", 40.0, 13.0, 25.0)
 
 
-DATA_DIR = Path(__file__).resolve().parents[1] / "drivers" / "sim" / "dem_data"
+DATA_DIR = REPO / "drivers" / "sim" / "dem_data"
 DATA = DATA_DIR / "scoop.csv"
 # What the comparison with the committed DEM records may allow, decided before looking at the residual:
 # - only powders whose DEM heap angle is within ±2° of Table 1 are ground truth (the DEM of the others

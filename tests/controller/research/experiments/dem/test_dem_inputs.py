@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 
 import powderbot.controller.research.experiments as _experiments
+from tests import REPO
 
 # An editable install built as a link tree may predate some of these modules; find them in the source.
-_DEM = Path(__file__).resolve().parents[1] / "controller" / "research" / "experiments" / "dem"
+_DEM = REPO / "controller" / "research" / "experiments" / "dem"
 if str(_DEM.parent) not in _experiments.__path__:
     _experiments.__path__.append(str(_DEM.parent))
 import powderbot.controller.research.experiments.dem as _dem  # noqa: E402
