@@ -7,6 +7,8 @@ from collections.abc import Callable, Iterator, Mapping
 
 import pytest
 
+from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.logs import configure_logging
 from powderbot.drivers.clock import FastForwardLoop
 from tests import lab_processes
 
@@ -39,3 +41,17 @@ def no_daemon_left_behind() -> Iterator[None]:
     yield
     for d in [d for d in lab_processes.STARTED if id(d) not in shared]:
         d.stop()
+
+
+@pytest.fixture
+def restore_logging() -> Iterator[None]:
+    """Put logging back to the CLI's default after a test that configured it (`powderbot daemon` switches
+    to JSON lines); modules ask for it with `pytestmark = pytest.mark.usefixtures("restore_logging")`."""
+    yield
+    configure_logging(json=False, level="WARNING")
+
+
+@pytest.fixture(scope="module")
+def lab() -> LabConfig:
+    """The shipped lab file, loaded once a module; a module whose tests need another lab defines its own."""
+    return load_lab(None)

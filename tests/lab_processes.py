@@ -157,6 +157,12 @@ class DaemonProcess:
 STARTED: list[DaemonProcess] = []  # the daemons started and not yet stopped, so that none outlives its test
 
 
+def client_command(url: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """Run `powderbot ARGS --url URL` (a client command against a daemon) as a user would."""
+    cmd = [sys.executable, "-m", "powderbot.controller.cli.main", *args, "--url", url]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S)
+
+
 @contextmanager
 def daemon(tmp: Path, speedup: float = 100.0, extra: tuple[str, ...] = ()) -> Iterator[str]:
     """A daemon on the simulated lab with its own job store for the length of the `with`; yields its URL."""

@@ -12,6 +12,7 @@ import json
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 from powderbot.controller.cli.arg_types import seed_int
 from powderbot.controller.cli.common import integer, json_parent, materials_parent, number, seed_parent, use
@@ -24,6 +25,7 @@ RANDOMISE_HELP = (
     "offset and settle lag), or all, or none (default none: the nominal world). The powder itself (AoR, "
     "density, size) is always drawn. Ranges and their reasons: controller/research/training/worlds.py, docs/policy.md"
 )
+ALGORITHMS = ("sac", "recurrent-ppo")  # training.train.ALGORITHMS, which the parser cannot import (torch)
 HELD_OUT_SEED_HELP = (
     "also judge the policy in a world drawn from this seed beyond the training ranges (every parameter of "
     "the randomised categories, or of all of them, lies outside its range; the same seed, the same world)"
@@ -68,10 +70,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     train = sub.add_parser(
         "train",
         help="train Random FLIP with SAC in the simulated dispensing model",
-        description="Train Random FLIP (SAC, MLP actor) in the simulated dispensing model. With --randomise the "
-        "episodes also draw powder physics, balance and/or sensor parameters within physical ranges; the run "
-        "is then judged in the training world and in held-out worlds it never saw (--held-out-seed, "
-        "--eval-episodes).",
+        description="Train Random FLIP (SAC with an MLP actor, or RecurrentPPO with an LSTM actor) in the "
+        "simulated dispensing model. With --randomise the episodes also draw powder physics, balance and/or "
+        "sensor parameters within physical ranges; the run is then judged in the training world and in "
+        "held-out worlds it never saw (--held-out-seed, --eval-episodes). Writes a run folder under --runs-dir: "
+        "config.json (the command included), model.zip, episodes.csv and curve.png.",
+    )
+    train.add_argument(
+        "--algorithm",
+        choices=ALGORITHMS,
+        default="sac",
+        help="sac: SAC (stable-baselines3), MLP actor; recurrent-ppo: RecurrentPPO (sb3-contrib), LSTM actor "
+        "(default sac; why: docs/decisions/0002-flip-policy-algorithm.md)",
     )
     train.add_argument(
         "--timesteps", type=integer(1, 1_000_000_000), default=60_000, help="environment steps (default 60000)"
@@ -96,8 +106,43 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         action="store_true",
         help="give the actor the previous observation and action as well (one step of history)",
     )
-    train.add_argument("--randomise", default="none", metavar="CATS", help=RANDOMISE_HELP)
+    train.add_argument(
+        "--net-arch",
+        type=integer(1, 65_536),
+        nargs="+",
+        default=None,
+        metavar="WIDTH",
+        help="the actor's (and critic's) hidden layer widths (default 128 128)",
+    )
+    train.add_argument(
+        "--randomise",
+        nargs="?",
+        const="all",
+        default="none",
+        metavar="CATS",
+        help=RANDOMISE_HELP + "; given without a value, all",
+    )
     train.add_argument("--held-out-seed", default=None, metavar="N", help=HELD_OUT_SEED_HELP)
+    train.add_argument(
+        "--max-wall-s",
+        type=number(0, None, lo_open=True),
+        default=None,
+        help="stop learning and save the run after this many wall-clock seconds (default: no limit)",
+    )
+    train.add_argument(
+        "--max-cpu-s",
+        type=number(0, None, lo_open=True),
+        default=None,
+        help="stop learning and save the run after this many seconds of process CPU time (default: no limit)",
+    )
+    train.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="continue this run folder's model (and SAC's replay buffer) for --timesteps more steps, in a new "
+        "run folder; the options must be the run's own (default: a fresh model)",
+    )
     train.add_argument(
         "--eval-episodes",
         default="50",
@@ -194,6 +239,10 @@ def _needs_train_extra() -> None:
 def _run_train(args: argparse.Namespace) -> int:
     randomise, held_out_seed = randomise_option(args.randomise), seed_option(args.held_out_seed)
     eval_episodes = count_option("--eval-episodes", args.eval_episodes, 0)
+    if args.algorithm == "recurrent-ppo" and args.memory:
+        raise ConfigError("--memory is for the SAC MLP actor only: an LSTM actor carries its own memory")
+    if args.resume is not None and not (args.resume / "model.zip").is_file():
+        raise ConfigError(f"--resume {args.resume}: no model.zip (not a finished training run)")
     _needs_train_extra()
     try:
         from powderbot.controller.research.training.train import TrainConfig, train
@@ -202,6 +251,7 @@ def _run_train(args: argparse.Namespace) -> int:
     command = "powderbot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if args.timesteps < 1 or not 0.0 <= args.dual_share <= 1.0:
         raise ConfigError("--timesteps must be ≥ 1 and --dual-share within [0, 1]")
+    extra: dict[str, Any] = {"net_arch": args.net_arch} if args.net_arch else {}
     config = TrainConfig(
         seed=args.seed,
         total_timesteps=args.timesteps,
@@ -210,6 +260,11 @@ def _run_train(args: argparse.Namespace) -> int:
         memory=args.memory,
         randomise=tuple(sorted(randomise)),
         held_out_seed=held_out_seed,
+        algorithm=args.algorithm,
+        max_wall_s=args.max_wall_s,
+        max_cpu_s=args.max_cpu_s,
+        resume_from=None if args.resume is None else str(args.resume),
+        **extra,
     )
     run_dir = train(config, args.runs_dir, command)
     print(f"run directory: {run_dir}")

@@ -8,11 +8,18 @@ from typing import Any
 import pytest
 
 from powderbot.controller import controller as controller_module
-from powderbot.controller.controller import WeighingController
+from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.lab.config import LabConfig
+from powderbot.controller.policies import load_policy
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.testing import FakeBench
 from tests.controller.cell import LAB, Cell, RecordingBus, ScriptedFills, ScriptedPolicy
+
+
+@pytest.fixture(scope="module")
+def policy(lab: LabConfig) -> DispensePolicy:
+    """The lab file's dispensing policy, loaded once a module (each module says which `lab`)."""
+    return load_policy(lab.dispense.policy_model)
 
 
 @pytest.fixture

@@ -12,7 +12,6 @@ from powderbot.controller.controller import DispensePolicy, WeighingController
 from powderbot.controller.events import EventBus
 from powderbot.controller.lab.config import LabConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
-from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRejected, JobRequest, JobResult, Outcome
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
@@ -34,11 +33,6 @@ def lab() -> LabConfig:
     shipped = load_lab()
     paper = shipped.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"})
     return shipped.model_copy(update={"scoop": paper})
-
-
-@pytest.fixture(scope="module")
-def policy(lab: LabConfig) -> DispensePolicy:
-    return load_policy(lab.dispense.policy_model)
 
 
 def make_controller(

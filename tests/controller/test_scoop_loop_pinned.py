@@ -13,7 +13,6 @@ from powderbot.controller.events import EventBus
 from powderbot.controller.fill_sampler import FillMeasurement, FillSampler
 from powderbot.controller.lab.config import LabConfig, ScoopConfig, load_lab
 from powderbot.controller.lab.devices import build_devices
-from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_loop import (
     ScoopParams,
@@ -131,11 +130,6 @@ def lab() -> LabConfig:
         "throughput": shipped.throughput.model_copy(update={"max_topups": 0}),
         "scoop": shipped.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"}),
     })  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def policy(lab: LabConfig) -> DispensePolicy:
-    return load_policy(lab.dispense.policy_model)
 
 
 def _scripted_fill(monkeypatch: pytest.MonkeyPatch, p_fill: float) -> None:

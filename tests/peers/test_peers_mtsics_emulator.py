@@ -21,17 +21,12 @@ from powderbot.drivers.balances.mettler import MettlerScale
 from powderbot.drivers.clock import real_clock
 from powderbot.drivers.errors import DeviceTimeout
 from powderbot.drivers.settings import MtSicsSettings
+from tests.lab_processes import free_port
 
 pytest.importorskip("mtsics.transport.tcp", reason="peer test needs mt-sics-emulator (pinned in the test extra)")
 # Its `mtsics-tcp` script is `mtsics.transport.tcp:main`; run it with this interpreter, so a venv
 # that reuses another's site-packages (without its scripts) finds it too.
 _TCP = [sys.executable, "-c", "import sys; from mtsics.transport.tcp import main; sys.exit(main())"]
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class Peer:
@@ -49,7 +44,7 @@ class Peer:
 
 @pytest.fixture
 def peer() -> Iterator[Peer]:
-    port, control = _free_port(), _free_port()
+    port, control = free_port(), free_port()
     proc = subprocess.Popen(
         [*_TCP, "--host", "127.0.0.1", "--port", str(port), "--control-port", str(control), "--profile", "mt-xs204"],
         stdout=subprocess.DEVNULL,

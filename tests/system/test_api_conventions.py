@@ -7,8 +7,6 @@ from __future__ import annotations
 import asyncio
 import http.client
 import json
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,7 +19,7 @@ import pytest
 from powderbot.controller.service import wire
 from powderbot.controller.service.client import AsyncClient, Client, DaemonError
 from powderbot.controller.service.integrations.daemon_jobs import JobRefused, submit
-from tests.lab_processes import daemon
+from tests.lab_processes import client_command, daemon
 
 PROBLEM_KEYS = {"type", "title", "status", "detail", "field", "errors"}
 
@@ -288,23 +286,18 @@ async def test_async_client_submits_follows_and_pages(url: str) -> None:
     await asyncio.sleep(0)
 
 
-def _cli(url: str, *args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "powderbot.controller.cli.main", *args, "--url", url]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-
-
 def test_cli_plot_writes_the_jobs_png_and_jobs_lists_through_cursors(url: str, tmp_path: Path) -> None:
     client = Client(url)
     job_id = client.submit("NaCl", 15.0, seed=2)["id"]
     wait_done(client, job_id)
     out = tmp_path / "job.png"
-    done = _cli(url, "plot", job_id, "--out", str(out))
+    done = client_command(url, "plot", job_id, "--out", str(out))
     assert done.returncode == 0, done.stderr
     assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 5000
-    missing = _cli(url, "plot", "nope", "--out", str(tmp_path / "x.png"))
+    missing = client_command(url, "plot", "nope", "--out", str(tmp_path / "x.png"))
     assert missing.returncode == 2 and "no job 'nope'" in missing.stderr
-    listed = _cli(url, "jobs", "--limit", "3", "--json")
+    listed = client_command(url, "jobs", "--limit", "3", "--json")
     jobs = json.loads(listed.stdout)["jobs"]
     assert len(jobs) == 3 and jobs[-1]["id"] == client.jobs(order="desc", limit=1)["jobs"][0]["id"]
-    refused = _cli(url, "abort")
+    refused = client_command(url, "abort")
     assert refused.returncode == 1 and "refused" in refused.stderr

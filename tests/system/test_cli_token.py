@@ -6,22 +6,17 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from powderbot.controller.cli.main import main
-from powderbot.controller.lab.logs import configure_logging
 from tests.lab_processes import powderbot_process
 
 TOKEN = "file-token-0123456789abcdef"
 
 
-@pytest.fixture(autouse=True)
-def _restore_logging() -> Iterator[None]:
-    yield
-    configure_logging(json=False, level="WARNING")
+pytestmark = pytest.mark.usefixtures("restore_logging")
 
 
 def _token_file(tmp_path: Path, token: str = TOKEN) -> Path:

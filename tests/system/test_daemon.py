@@ -7,7 +7,6 @@ a high sim speedup, so a job takes about a second of wall time yet stays abortab
 from __future__ import annotations
 
 import asyncio
-import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,7 +22,7 @@ from powderbot.controller.service.server import check_exposure
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.errors import ConfigError
 from powderbot.statecharts.weighing import WEIGHING
-from tests.lab_processes import WAIT_S, DaemonProcess, free_port
+from tests.lab_processes import WAIT_S, DaemonProcess, client_command, free_port
 from tests.system.daemon_api import EventStream, finished, get, in_dispense, open_stream, post, submit
 
 # A hang guard, not a verdict: every job here computes its whole weighing (its robot time costs
@@ -173,29 +172,24 @@ async def test_sse_resumes_after_last_event_id_with_nothing_missed_or_repeated(
         assert bad.status == 422 and (await bad.json())["field"] == "Last-Event-ID"
 
 
-def _cli(d: DaemonProcess, *args: str) -> subprocess.CompletedProcess[str]:
-    """Run a client command against the daemon as a user would."""
-    cmd = [sys.executable, "-m", "powderbot.controller.cli.main", *args, "--url", d.url]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S)
-
-
 async def test_client_commands_submit_and_wait_list_and_explain_errors(
     daemon: DaemonProcess, http: aiohttp.ClientSession
 ) -> None:
     submit_args = ("submit", "--material", "sugar", "--target-mg", "15", "--seed", "1", "--wait")
-    waited = await asyncio.to_thread(_cli, daemon, *submit_args)
+    waited = await asyncio.to_thread(client_command, daemon.url, *submit_args)
     assert waited.returncode == 0, waited.stderr
     job_id = waited.stdout.splitlines()[0].strip()
     assert "scoop 1:" in waited.stdout and "dispense 1:" in waited.stdout
     assert f"job {job_id}: done; sugar 15 mg" in waited.stdout and "outcome ok" in waited.stdout
     assert (await get(http, daemon, f"/jobs/{job_id}"))["outcome"] == "ok"
 
-    listed = await asyncio.to_thread(_cli, daemon, "jobs")
+    listed = await asyncio.to_thread(client_command, daemon.url, "jobs")
     assert listed.returncode == 0 and job_id in listed.stdout and "done" in listed.stdout
 
-    bad = await asyncio.to_thread(_cli, daemon, "submit", "--material", "unobtainium", "--target-mg", "15")
+    unknown = ("submit", "--material", "unobtainium", "--target-mg", "15")
+    bad = await asyncio.to_thread(client_command, daemon.url, *unknown)
     assert bad.returncode == 2 and "unknown material 'unobtainium'" in bad.stderr
-    missing = await asyncio.to_thread(_cli, daemon, "job", "nope")
+    missing = await asyncio.to_thread(client_command, daemon.url, "job", "nope")
     assert missing.returncode == 2 and "no job 'nope'" in missing.stderr
 
 

@@ -4,7 +4,8 @@ RecurrentPPO (sb3-contrib) with an LSTM actor; either with domain randomisation 
 Writes a run directory: `config.json` (everything needed to reproduce it, the command included),
 `model.zip`, `episodes.csv` (return and final error per episode) and `curve.png`.
 Why SAC with an MLP actor: docs/decisions/0002-flip-policy-algorithm.md.
-`python -m powderbot.controller.research.training.train --algorithm recurrent-ppo --randomise --timesteps N`.
+Its command line is `powderbot policy train` (controller/cli/policy.py), e.g.
+`powderbot policy train --algorithm recurrent-ppo --randomise --timesteps N`.
 """
 
 from __future__ import annotations
@@ -271,61 +272,3 @@ def train(config: TrainConfig, runs_dir: Path = Path("runs"), command: str | Non
         writer.writerows(log)
     _plot_curve(log, run_dir / "curve.png")
     return run_dir
-
-
-def _categories_arg(text: str) -> frozenset[str]:
-    import argparse
-
-    try:
-        return worlds.parse_categories(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def main(argv: list[str] | None = None) -> None:
-    import argparse
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algorithm", choices=ALGORITHMS, default="sac")
-    parser.add_argument("--timesteps", type=int, default=60_000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--randomise",
-        nargs="?",
-        const="all",
-        default="none",
-        type=_categories_arg,
-        metavar="CATS",
-        help="domain randomisation (controller/research/training/worlds.py): powder,balance,sensor (any subset), "
-        "all (the default when given without a value) or none",
-    )
-    parser.add_argument("--loads", choices=("range", "scoop-loop", "mass"), default="range")
-    parser.add_argument("--dual-share", type=float, default=0.0)
-    parser.add_argument("--memory", action="store_true")
-    parser.add_argument("--net-arch", type=int, nargs="+", default=None, help="hidden layers (default 128 128)")
-    parser.add_argument("--runs-dir", type=Path, default=Path("runs"))
-    parser.add_argument("--max-wall-s", type=float, default=None, help="stop and save after this wall time")
-    parser.add_argument("--max-cpu-s", type=float, default=None, help="stop and save after this process CPU time")
-    parser.add_argument("--resume", default=None, help="continue this run folder's model for --timesteps more")
-    args = parser.parse_args(argv)
-    extra: dict[str, Any] = {"net_arch": args.net_arch} if args.net_arch else {}
-    config = TrainConfig(
-        seed=args.seed,
-        total_timesteps=args.timesteps,
-        load_source=args.loads,
-        dual_speed_share=args.dual_share,
-        memory=args.memory,
-        randomise=tuple(sorted(args.randomise)),
-        algorithm=args.algorithm,
-        max_wall_s=args.max_wall_s,
-        max_cpu_s=args.max_cpu_s,
-        resume_from=args.resume,
-        **extra,
-    )
-    args_text = " ".join(sys.argv[1:] if argv is None else argv)
-    command = "python -m powderbot.controller.research.training.train " + args_text
-    print(f"run directory: {train(config, args.runs_dir, command)}")
-
-
-if __name__ == "__main__":
-    main()

@@ -27,7 +27,6 @@ from pydantic import BaseModel
 from powderbot.controller.cli.common import schema_bounds
 from powderbot.controller.cli.main import main
 from powderbot.controller.lab import config as lab_config
-from powderbot.controller.lab.logs import configure_logging
 from powderbot.drivers import settings as drv
 from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab import geometry
@@ -37,10 +36,7 @@ POUR = ["sim", "pour", "--material", "flour", "--actions", "10,0"]
 U = ["--url", "http://127.0.0.1:9"]  # nothing listens: a case that got as far as a request would fail
 
 
-@pytest.fixture(autouse=True)
-def _restore_logging() -> Iterator[None]:
-    yield
-    configure_logging(json=False, level="WARNING")
+pytestmark = pytest.mark.usefixtures("restore_logging")
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +117,10 @@ CLI_CASES: list[list[str]] = [
     ["policy", "train", "--seed", "-1"],
     ["policy", "train", "--randomise", "bogus"], ["policy", "train", "--held-out-seed", "x"],
     ["policy", "train", "--eval-episodes", "x"], ["policy", "train", "--loads", "bogus"],
+    ["policy", "train", "--algorithm", "dqn"], ["policy", "train", "--net-arch", "0"],
+    ["policy", "train", "--net-arch", "x"], ["policy", "train", "--max-wall-s", "0"],
+    ["policy", "train", "--max-cpu-s", "nan"], ["policy", "train", "--resume", "/no/run"],
+    ["policy", "train", "--algorithm", "recurrent-ppo", "--memory"],
     ["policy", "eval", "--material", "flour", "--target-mg", "-1"],
     ["policy", "eval", "--material", "flour", "--target-mg", "15", "--episodes", "0"],
     ["policy", "eval", "--material", "bogus", "--target-mg", "15"],

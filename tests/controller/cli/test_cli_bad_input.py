@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import shutil
 import socket
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -16,14 +15,9 @@ import numpy as np
 import pytest
 
 from powderbot.controller.cli.main import main
-from powderbot.controller.lab.logs import configure_logging
 from tests import SESSIONS
 
-
-@pytest.fixture(autouse=True)
-def _restore_logging() -> Iterator[None]:
-    yield  # `powderbot daemon` switches logging to JSON lines
-    configure_logging(json=False, level="WARNING")
+pytestmark = pytest.mark.usefixtures("restore_logging")
 
 
 def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:

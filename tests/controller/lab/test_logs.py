@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import json
 import logging
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -14,11 +13,7 @@ import structlog
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.drivers.errors import ConfigError
 
-
-@pytest.fixture(autouse=True)
-def _restore_logging() -> Iterator[None]:
-    yield
-    configure_logging(json=False, level="WARNING")
+pytestmark = pytest.mark.usefixtures("restore_logging")
 
 
 def _fail_deep_inside() -> None:

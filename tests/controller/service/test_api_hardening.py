@@ -25,16 +25,11 @@ from powderbot.controller.service.wire import Job
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.lab.materials import builtin_library
 from tests.controller.cell import ScriptedPolicy
+from tests.controller.service.bay import job_status
 
 LAB = load_lab()
 LIBRARY = builtin_library()
 BIG = 2**63
-
-
-def _status(store: JobStore, job_id: str) -> str | None:
-    """The stored job's status; None while it is not in the store."""
-    job = store.get(job_id)
-    return None if job is None else job["status"]
 
 
 @pytest.fixture
@@ -134,7 +129,7 @@ def test_a_damaged_queued_request_fails_that_job_and_the_daemon_starts(tmp_path:
         try:
             async with asyncio.timeout(60):
                 while True:
-                    if _status(store, "bad") not in ("queued", "running"):
+                    if job_status(store, "bad") not in ("queued", "running"):
                         break
                     await asyncio.sleep(0.01)
             return store.get("bad") or {}

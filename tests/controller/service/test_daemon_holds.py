@@ -11,35 +11,29 @@ from powderbot.controller.service.daemon import Daemon
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
 from tests.controller.cell import ScriptedPolicy
-from tests.controller.service.test_daemon_pinned import LAB, LIBRARY, _bay_daemon, _until
+from tests.controller.service.bay import LAB, LIBRARY, bay_daemon, job_status, until
 
 pytestmark = pytest.mark.simtime
-
-
-def _status(store: JobStore, job_id: str) -> str | None:
-    """The stored job's status; None while it is not in the store."""
-    job = store.get(job_id)
-    return None if job is None else job["status"]
 
 
 async def test_a_hold_asked_for_during_a_job_survives_a_shutdown_with_its_reason(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    bay = _bay_daemon(monkeypatch)
+    bay = bay_daemon(monkeypatch)
     bay.pour_mg = 0.5  # a long dispense: the job is still running when the hold and the shutdown come
     daemon, store = bay.daemon, bay.store
     await daemon.start()
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: daemon.current_job == first and daemon.controller is not None, "the first job", wall_s=60)
+    await until(lambda: daemon.current_job == first and daemon.controller is not None, "the first job", wall_s=60)
     await daemon.hold("lunch")
     assert store.held_reason() == "lunch"  # on disk before the job ends
     await daemon.stop()
-    assert _status(store, first) == "aborted"
+    assert job_status(store, first) == "aborted"
     again = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     await again.start()
     try:
         assert (again.cell.state, again.cell.held_reason) == ("held", "lunch")
-        assert _status(store, second) == "queued"  # the queue waits for the operator
+        assert job_status(store, second) == "queued"  # the queue waits for the operator
     finally:
         await again.stop()
         store.close()
@@ -61,13 +55,13 @@ async def test_a_crash_keeps_the_operators_hold_reason_and_adds_its_own() -> Non
 
 
 async def test_resume_before_the_job_ends_clears_the_persisted_pending_hold(monkeypatch: pytest.MonkeyPatch) -> None:
-    bay = _bay_daemon(monkeypatch)
+    bay = bay_daemon(monkeypatch)
     bay.pour_mg = 0.5
     daemon, store = bay.daemon, bay.store
     await daemon.start()
     try:
         job_id = bay.submit()
-        await _until(lambda: daemon.current_job == job_id, "the job", wall_s=60)
+        await until(lambda: daemon.current_job == job_id, "the job", wall_s=60)
         await daemon.hold("lunch")
         assert store.held_reason() == "lunch"
         await daemon.resume()

@@ -7,15 +7,13 @@ from __future__ import annotations
 import asyncio
 import sqlite3
 import threading
-import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from types import SimpleNamespace
 from typing import Any
 
 import pytest
 
 from powderbot.controller import controller as controller_module
-from powderbot.controller.lab.config import load_lab
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRejected, JobRequest
@@ -24,18 +22,14 @@ from powderbot.controller.service.batch import BatchRequest, VialSpec
 from powderbot.controller.service.daemon import Conflict, Daemon, JobNotFound
 from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
-from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
-from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.testing import FakeBench
-from tests.controller.cell import ScriptedFills, ScriptedPolicy
+from tests.controller.cell import ScriptedPolicy
+from tests.controller.service.bay import LAB, LIBRARY, Bay, bay_daemon, finished, until
 
 pytestmark = pytest.mark.simtime
 
-LAB = load_lab()
-LIBRARY = builtin_library()
 POLICY = load_policy(LAB.dispense.policy_model)
-FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
 
 
 @pytest.fixture
@@ -51,22 +45,6 @@ async def cell() -> AsyncIterator[tuple[Daemon, JobStore]]:
         store.close()
 
 
-async def _until(cond: Callable[[], bool], what: str, wall_s: float = 600.0) -> None:
-    """Wait on wall time: simulated time races ahead while devices are built in a thread. `wall_s` only
-    catches a hang (no verdict depends on how long the wait took), so it is far above any busy machine's."""
-    deadline = time.monotonic() + wall_s
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-async def _finished(store: JobStore, job_id: str) -> dict[str, Any]:
-    await _until(lambda: store.get(job_id)["status"] in FINISHED, f"job {job_id} to finish")  # type: ignore[index]
-    return store.get(job_id)  # type: ignore[return-value]
-
-
 def _kinds(store: JobStore, job_id: str) -> list[str]:
     return [e["kind"] for e in store.events(job_id)]
 
@@ -80,29 +58,29 @@ def _submit(daemon: Daemon, material: str = "sugar", **kw: Any) -> str:
 async def test_a_hold_requested_during_a_job_waits_for_it_then_stops_the_queue(cell: tuple[Daemon, JobStore]) -> None:
     daemon, store = cell
     first, second = _submit(daemon), _submit(daemon)
-    await _until(lambda: daemon.current_job == first, "the first job to start")
+    await until(lambda: daemon.current_job == first, "the first job to start")
     snapshot = await daemon.hold("lunch")
     assert snapshot["hold_pending"] is True and snapshot["state"] != "held"
-    assert (await _finished(store, first))["status"] == "done"  # the running job is not interrupted
-    await _until(lambda: daemon.cell.state == "held", "the cell to hold")
+    assert (await finished(store, first))["status"] == "done"  # the running job is not interrupted
+    await until(lambda: daemon.cell.state == "held", "the cell to hold")
     assert daemon.snapshot()["held_reason"] == "lunch" and daemon.snapshot()["hold_pending"] is False
     for _ in range(50):
         await asyncio.sleep(1.0)
     assert store.get(second)["status"] == "queued"  # type: ignore[index]
     assert daemon.snapshot()["queued"] == 1
     await daemon.resume()
-    assert (await _finished(store, second))["status"] == "done"
+    assert (await finished(store, second))["status"] == "done"
 
 
 async def test_resume_before_the_job_ends_cancels_the_pending_hold(cell: tuple[Daemon, JobStore]) -> None:
     daemon, store = cell
     first, second = _submit(daemon), _submit(daemon)
-    await _until(lambda: daemon.current_job == first, "the first job to start")
+    await until(lambda: daemon.current_job == first, "the first job to start")
     await daemon.hold()
     snapshot = await daemon.resume()
     assert snapshot["hold_pending"] is False
-    assert (await _finished(store, first))["status"] == "done"
-    assert (await _finished(store, second))["status"] == "done"  # the queue went on: no hold happened
+    assert (await finished(store, first))["status"] == "done"
+    assert (await finished(store, second))["status"] == "done"  # the queue went on: no hold happened
     assert "hold" not in [e["kind"] for e in store.events_after(0, limit=100_000)]
 
 
@@ -117,13 +95,13 @@ async def test_hold_on_an_idle_cell_holds_now_and_twice_is_harmless(cell: tuple[
     assert store.get(job)["status"] == "queued"  # type: ignore[index]
     assert (await daemon.resume())["state"] == "idle"
     assert (await daemon.resume())["state"] == "idle"  # idempotent
-    assert (await _finished(store, job))["status"] == "done"
+    assert (await finished(store, job))["status"] == "done"
 
 
 # --- the status recorded for each outcome ----------------------------------------------------------
 async def test_a_simulated_job_that_runs_to_its_end_is_done_with_its_result(cell: tuple[Daemon, JobStore]) -> None:
     daemon, store = cell
-    job = await _finished(store, _submit(daemon, seed=3))
+    job = await finished(store, _submit(daemon, seed=3))
     # Within tolerance or not (the simulated powder's numbers change), a job that ran to its end is done.
     assert job["status"] == "done" and job["outcome"] in ("ok", "out_of_tolerance")
     assert job["result"]["final_mg"] is not None
@@ -135,7 +113,7 @@ async def test_a_simulated_job_that_runs_to_its_end_is_done_with_its_result(cell
 async def test_a_depleted_container_is_failed_not_done_and_asks_for_a_refill(cell: tuple[Daemon, JobStore]) -> None:
     daemon, store = cell
     daemon.refill("sugar", 0.05)  # a nearly empty container
-    job = await _finished(store, _submit(daemon))
+    job = await finished(store, _submit(daemon))
     assert (job["status"], job["outcome"]) == ("failed", "depleted")
     alerts = [e["data"] for e in store.events(job["id"]) if e["kind"] == "operator_alert"]
     assert any(a.get("alert") == "refill_needed" and "POST /refill" in a["message"] for a in alerts)
@@ -151,21 +129,21 @@ async def test_a_job_whose_devices_cannot_be_built_is_failed_with_the_reason_nev
         raise RuntimeError("no balance on /dev/ttyUSB0")
 
     monkeypatch.setattr(daemon_module, "build_devices", broken)
-    job = await _finished(store, _submit(daemon))
+    job = await finished(store, _submit(daemon))
     assert job["status"] == "failed" and job["outcome"] is None
     assert job["note"] == "RuntimeError: no balance on /dev/ttyUSB0"
     statuses = [e["data"]["status"] for e in store.events(job["id"]) if e["kind"] == "job_status"]
     assert statuses == ["queued", "running", "failed"]
     assert daemon.current_job is None and daemon.cell.state == "idle"  # the next job may run
     monkeypatch.undo()
-    assert (await _finished(store, _submit(daemon)))["status"] == "done"
+    assert (await finished(store, _submit(daemon)))["status"] == "done"
 
 
 # --- cancel and abort ------------------------------------------------------------------------------
 async def test_only_a_queued_job_can_be_cancelled(cell: tuple[Daemon, JobStore]) -> None:
     daemon, store = cell
     running, queued = _submit(daemon), _submit(daemon)
-    await _until(lambda: daemon.current_job == running, "the first job to start")
+    await until(lambda: daemon.current_job == running, "the first job to start")
     with pytest.raises(Conflict, match=f"job {running} is running: only queued jobs can be cancelled"):
         daemon.cancel(running)
     assert daemon.cancel(queued)["status"] == "cancelled"
@@ -173,7 +151,7 @@ async def test_only_a_queued_job_can_be_cancelled(cell: tuple[Daemon, JobStore])
         daemon.cancel(queued)
     with pytest.raises(JobNotFound):
         daemon.cancel("nope")
-    assert (await _finished(store, running))["status"] == "done"
+    assert (await finished(store, running))["status"] == "done"
     for _ in range(20):
         await asyncio.sleep(1.0)
     job = store.get(queued)
@@ -201,10 +179,10 @@ async def test_abort_while_the_devices_are_built_ends_the_job_aborted_before_any
 
     monkeypatch.setattr(daemon_module, "build_devices", slow)
     job_id = _submit(daemon)
-    await _until(building.is_set, "the devices to be built")
+    await until(building.is_set, "the devices to be built")
     assert await daemon.abort() == job_id
     release.set()
-    job = await _finished(store, job_id)
+    job = await finished(store, job_id)
     assert (job["status"], job["outcome"]) == ("aborted", "aborted")
     assert job["note"] == "aborted by operator before the job started (nothing moved)"
     assert "transition" not in _kinds(store, job_id)  # no controller ever ran
@@ -214,12 +192,12 @@ async def test_abort_while_the_devices_are_built_ends_the_job_aborted_before_any
 async def test_abort_of_a_running_job_records_aborted(cell: tuple[Daemon, JobStore]) -> None:
     daemon, store = cell
     job_id = _submit(daemon)
-    await _until(
+    await until(
         lambda: daemon.controller is not None and daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
     )
     assert await daemon.abort() == job_id
-    job = await _finished(store, job_id)
+    job = await finished(store, job_id)
     assert (job["status"], job["outcome"]) == ("aborted", "aborted")
     assert daemon.cell.state == "idle"
 
@@ -230,7 +208,7 @@ async def test_stopping_the_daemon_mid_job_aborts_it_with_a_shutdown_note() -> N
     await daemon.start()
     try:
         job_id = _submit(daemon)
-        await _until(lambda: daemon.controller is not None and daemon.controller.state.startswith("execute"), "execute")
+        await until(lambda: daemon.controller is not None and daemon.controller.state.startswith("execute"), "execute")
     finally:
         await daemon.stop()
     job = store.get(job_id)
@@ -266,7 +244,7 @@ async def test_a_job_left_running_by_a_crash_is_interrupted_and_the_cell_starts_
             await asyncio.sleep(1.0)
         assert store.get("next")["status"] == "queued"  # type: ignore[index]
         await daemon.resume()
-        assert (await _finished(store, "next"))["status"] == "done"
+        assert (await finished(store, "next"))["status"] == "done"
     finally:
         await daemon.stop()
         store.close()
@@ -279,7 +257,7 @@ async def test_a_lab_that_asks_for_the_cem_planner_gets_it_in_the_daemon() -> No
     daemon = Daemon(lab, store, LIBRARY, POLICY, LoopClock())
     await daemon.start()
     try:
-        job = await _finished(store, _submit(daemon))
+        job = await finished(store, _submit(daemon))
         assert job["status"] == "done", job["note"]
         assert "scoop_plan" in _kinds(store, job["id"])  # planned on the bed, not Algorithm 2 alone
     finally:
@@ -309,76 +287,7 @@ def test_a_cem_planner_the_daemon_cannot_run_is_refused_before_any_job(tmp_path:
 # gripper and balance; the fill of each scoop is scripted, and each shake pours what the test says.
 
 
-class Bay:
-    """A daemon whose jobs run on fake devices; `fills`, `pour_mg` … script the next jobs."""
 
-    def __init__(self, daemon: Daemon, store: JobStore, fills: ScriptedFills) -> None:
-        self.daemon, self.store, self.fills = daemon, store, fills
-        self.pour_mg: float | list[float] = 5.0
-        self.scoop_mg = 1000.0
-        self.benches: list[FakeBench] = []
-        self.built: list[dict[str, Any]] = []
-        self.on_build: Callable[[FakeBench], None] | None = None
-        self.worlds: list[tuple[Any, FakeBench, float]] = []  # each job's world, its bench, what it first held
-
-    def build(self, lab: Any, material: Any, clock: Any, seed: Any = None, container_mass_g: Any = None) -> Devices:
-        bench = FakeBench(lab.locations.home.pose(), self.pour_mg, self.scoop_mg)
-        if self.on_build is not None:
-            self.on_build(bench)
-        self.benches.append(bench)
-        self.built.append({"material": material.name, "seed": seed, "container_mass_g": container_mass_g, "lab": lab})
-        if container_mass_g is None:  # a real lab: no simulated world
-            return bench.devices(clock)
-        # The world's container: what it held, less what reached the pan (`settle_worlds`).
-        world = SimpleNamespace(material=material, container_mass_mg=container_mass_g * 1000.0)
-        sim = SimpleNamespace(camera=SimpleNamespace(prepare=lambda: None), world=world)
-        self.worlds.append((world, bench, world.container_mass_mg))
-        devices = bench.devices(clock)
-        devices.sim = sim  # type: ignore[assignment]
-        return devices
-
-    def settle_worlds(self) -> None:
-        for world, bench, start_mg in self.worlds:
-            world.container_mass_mg = start_mg - bench.pan_mg
-
-    def submit(self, material: str = "sugar", target_mg: float = 15.0, **kw: Any) -> str:
-        job_id: str = self.daemon.submit(JobRequest(material, target_mg, **kw))["id"]
-        return job_id
-
-    async def finished(self, job_id: str) -> dict[str, Any]:
-        """Jobs on fake devices take milliseconds of CPU; the wait only catches a hang."""
-        await _until(lambda: self.store.get(job_id)["status"] in FINISHED, f"job {job_id} to finish")  # type: ignore[index]
-        return self.store.get(job_id)  # type: ignore[return-value]
-
-    def statuses(self, job_id: str) -> list[Any]:
-        return [e["data"]["status"] for e in self.store.events(job_id) if e["kind"] == "job_status"]
-
-    def data(self, job_id: str | None, kind: str) -> list[dict[str, Any]]:
-        if job_id is None:
-            return [e["data"] for e in self.store.events_after(0, limit=100_000) if e["kind"] == kind]
-        return [e["data"] for e in self.store.events(job_id) if e["kind"] == kind]
-
-
-@pytest.fixture
-async def bay(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Bay]:
-    """A started daemon on fake devices and an in-memory store; stopped even when the test fails."""
-    bay = _bay_daemon(monkeypatch)
-    daemon, store = bay.daemon, bay.store
-    real_keep = daemon.stock.keep if daemon.stock is not None else None
-
-    def keep(world: Any) -> None:
-        bay.settle_worlds()
-        assert real_keep is not None
-        real_keep(world)
-
-    if daemon.stock is not None:
-        monkeypatch.setattr(daemon.stock, "keep", keep)
-    await daemon.start()
-    try:
-        yield bay
-    finally:
-        await asyncio.wait_for(daemon.stop(), 3600)  # simulated seconds: a stuck job fails the test, not the run
-        store.close()
 
 
 async def test_a_job_on_target_is_done_with_its_statuses_and_sim_world_in_order(bay: Bay) -> None:
@@ -487,7 +396,7 @@ async def test_a_device_that_fails_at_power_on_fails_the_job_as_a_fault_nothing_
 async def test_an_abort_of_a_running_job_retreats_records_aborted_and_the_queue_goes_on(bay: Bay) -> None:
     bay.pour_mg = 0.5
     first, second = bay.submit(), bay.submit()
-    await _until(
+    await until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
     )
@@ -500,7 +409,7 @@ async def test_an_abort_of_a_running_job_retreats_records_aborted_and_the_queue_
 
 async def test_an_abort_while_the_job_powers_on_waits_for_it_to_start_then_aborts(bay: Bay) -> None:
     job_id = bay.submit()
-    await _until(lambda: bay.daemon.controller is not None, "the controller")
+    await until(lambda: bay.daemon.controller is not None, "the controller")
     assert bay.daemon.controller is not None and bay.daemon.controller.job is None
     assert await bay.daemon.abort() == job_id
     job = await bay.finished(job_id)
@@ -510,7 +419,7 @@ async def test_an_abort_while_the_job_powers_on_waits_for_it_to_start_then_abort
 async def test_a_second_abort_of_a_job_already_retreating_is_a_conflict(bay: Bay) -> None:
     bay.pour_mg = 0.5
     job_id = bay.submit()
-    await _until(
+    await until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
     )
@@ -522,14 +431,14 @@ async def test_a_second_abort_of_a_job_already_retreating_is_a_conflict(bay: Bay
 
 
 async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pytest.MonkeyPatch) -> None:
-    bay = _bay_daemon(monkeypatch)
+    bay = bay_daemon(monkeypatch)
     daemon, store = bay.daemon, bay.store
     bay.pour_mg = 0.5
     await daemon.start()
     try:
         job_id = bay.submit()
         executing = lambda: daemon.controller is not None and daemon.controller.state.startswith("execute")  # noqa: E731
-        await _until(executing, "execute")
+        await until(executing, "execute")
     finally:
         await daemon.stop()
     job = store.get(job_id)
@@ -543,11 +452,11 @@ async def test_shutdown_mid_job_aborts_it_with_a_shutdown_note(monkeypatch: pyte
 # --- hold, resume and the hold that outlives a restart -------------------------------------------------
 async def test_a_hold_during_a_job_is_pending_until_it_ends_then_persisted(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job")
+    await until(lambda: bay.daemon.current_job == first, "the first job")
     snapshot = await bay.daemon.hold("lunch")
     assert snapshot["hold_pending"] is True and bay.daemon.hold_pending == "lunch"
     assert (await bay.finished(first))["status"] == "done"
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await until(lambda: bay.daemon.cell.state == "held", "the hold")
     assert bay.daemon.cell.held_reason == "lunch" and bay.store.held_reason() == "lunch"
     assert bay.store.get(second)["status"] == "queued"  # type: ignore[index]
     assert bay.daemon.hold_pending is None
@@ -606,7 +515,7 @@ async def test_take_jobs_before_start_is_an_error_and_a_daemon_started_without_i
 
 async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jobs(bay: Bay) -> None:
     bay.daemon._store_failed("the job store x cannot be written (disk full)")
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await until(lambda: bay.daemon.cell.state == "held", "the hold")
     reason = "the job store x cannot be written (disk full): free space (or release the database), then resume"
     assert bay.daemon.cell.held_reason == reason
     assert bay.data(None, "operator_alert")[-1] == {"alert": "store_write_failed", "message": reason}
@@ -625,12 +534,12 @@ async def test_a_failed_store_write_alerts_and_holds_an_idle_cell_and_refuses_jo
 
 async def test_a_store_failure_during_a_job_holds_the_cell_once_the_job_ends(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job")
+    await until(lambda: bay.daemon.current_job == first, "the first job")
     bay.daemon._store_failed("disk full")
     assert bay.daemon.hold_pending == "disk full: free space (or release the database), then resume"
     assert bay.data(first, "operator_alert")[-1]["alert"] == "store_write_failed"
     await bay.finished(first)
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await until(lambda: bay.daemon.cell.state == "held", "the hold")
     assert bay.store.get(second)["status"] == "queued"  # type: ignore[index]
 
 
@@ -721,7 +630,7 @@ async def test_refill_fills_a_container_for_the_next_job_and_says_what_it_held(b
 async def test_refill_of_the_container_a_job_is_using_waits_for_the_job(bay: Bay) -> None:
     bay.pour_mg = 0.5
     job_id = bay.submit()
-    await _until(lambda: bay.daemon.controller is not None, "the job")
+    await until(lambda: bay.daemon.controller is not None, "the job")
     with pytest.raises(Conflict, match=f"^job {job_id} is using the sugar container: refill after it ends$"):
         bay.daemon.refill("sugar")
     bay.daemon.refill("flour")  # another container: fine
@@ -801,7 +710,7 @@ async def test_an_aborted_batch_queues_nothing(bay: Bay) -> None:
     bay.pour_mg = 0.5
     batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 2)
     bay.daemon.submit(batch)
-    await _until(
+    await until(
         lambda: bay.daemon.controller is not None and bay.daemon.controller.state.startswith("execute_dispense"),
         "dispensing",
     )
@@ -869,7 +778,7 @@ def test_an_event_for_another_job_leaves_the_current_jobs_id(bay: Bay) -> None:
 
 async def test_resume_during_a_job_cancels_the_pending_hold_and_the_queue_goes_on(bay: Bay) -> None:
     first, second = bay.submit(), bay.submit()
-    await _until(lambda: bay.daemon.current_job == first, "the first job")
+    await until(lambda: bay.daemon.current_job == first, "the first job")
     await bay.daemon.hold("later")
     assert (await bay.daemon.resume())["hold_pending"] is False
     assert (await bay.finished(first))["status"] == "done"
@@ -936,7 +845,7 @@ async def test_a_store_failure_reported_from_the_writer_thread_holds_the_cell(ba
     writer = threading.Thread(target=bay.store.on_failure, args=("the job store x cannot be written (disk full)",))
     writer.start()
     writer.join()
-    await _until(lambda: bay.daemon.cell.state == "held", "the hold")
+    await until(lambda: bay.daemon.cell.state == "held", "the hold")
     assert bay.daemon.cell.held_reason.startswith("the job store x cannot be written (disk full): free space")
 
 
@@ -955,7 +864,7 @@ async def test_a_daemon_started_on_a_store_that_already_failed_starts_held() -> 
     daemon = Daemon(LAB, store, LIBRARY, ScriptedPolicy(), LoopClock())
     await daemon.start()
     try:
-        await _until(lambda: daemon.cell.state == "held", "the hold")
+        await until(lambda: daemon.cell.state == "held", "the hold")
         assert daemon.cell.held_reason.startswith("the job store :memory: cannot be written (database or disk is full)")
     finally:
         store.fault_hook = None
@@ -1002,7 +911,7 @@ async def test_a_batch_aborted_while_its_devices_are_built_queues_nothing_and_sa
     bay.on_build = slow
     batch = BatchRequest.of("sugar", [VialSpec(10.0)] * 2)
     bay.daemon.submit(batch)
-    await _until(building.is_set, "the devices to be built")
+    await until(building.is_set, "the devices to be built")
     assert await bay.daemon.abort() == batch.id
     release.set()
     job = await bay.finished(batch.id)
@@ -1022,7 +931,7 @@ async def test_a_single_job_aborted_while_its_devices_are_built_keeps_its_own_to
 
     bay.on_build = slow
     job_id = bay.submit(tolerance_mg=1.5)
-    await _until(building.is_set, "the devices to be built")
+    await until(building.is_set, "the devices to be built")
     await bay.daemon.abort()
     release.set()
     job = await bay.finished(job_id)
@@ -1032,7 +941,7 @@ async def test_a_single_job_aborted_while_its_devices_are_built_keeps_its_own_to
 
 
 async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatch: pytest.MonkeyPatch) -> None:
-    bay = _bay_daemon(monkeypatch)
+    bay = bay_daemon(monkeypatch)
     daemon, store = bay.daemon, bay.store
     bay.pour_mg = 0.5
     await daemon.start()
@@ -1040,7 +949,7 @@ async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatc
     try:
         daemon.submit(batch)
         dispensing = lambda: daemon.controller is not None and daemon.controller.state.startswith("execute_dispense")  # noqa: E731
-        await _until(dispensing, "dispensing")
+        await until(dispensing, "dispensing")
     finally:
         await asyncio.wait_for(daemon.stop(), 3600)
     job = store.get(batch.id)
@@ -1052,17 +961,6 @@ async def test_a_batch_stopped_by_shutdown_queues_its_remaining_vials(monkeypatc
 
 
 # --- more edges of the daemon's lifecycle -------------------------------------------------------------
-def _bay_daemon(monkeypatch: pytest.MonkeyPatch, lab: Any = LAB, store: JobStore | None = None, **kw: Any) -> Bay:
-    """A daemon (not started) whose jobs run on fake devices, for tests that start and stop it themselves."""
-    fills = ScriptedFills([22.0])
-    monkeypatch.setattr(controller_module, "FillSampler", fills)
-    monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: None)
-    store = store or JobStore(":memory:")
-    bay = Bay(Daemon(lab, store, LIBRARY, ScriptedPolicy(), LoopClock(), **kw), store, fills)
-    monkeypatch.setattr(daemon_module, "build_devices", bay.build)
-    return bay
-
-
 async def test_a_restarted_daemon_continues_the_seed_stream_after_the_stored_jobs(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -1071,7 +969,7 @@ async def test_a_restarted_daemon_continues_the_seed_stream_after_the_stored_job
     store = JobStore(":memory:")
     store.add(JobRequest("sugar", 15.0, id="old1"), status="done")
     store.add(JobRequest("sugar", 15.0, id="old2"), status="done")
-    bay = _bay_daemon(monkeypatch, store=store)
+    bay = bay_daemon(monkeypatch, store=store)
     await bay.daemon.start()
     try:
         await bay.finished(bay.submit())
@@ -1121,7 +1019,7 @@ async def test_a_real_labs_depletion_alert_asks_for_a_refill_by_hand(monkeypatch
             "scoop": LAB.scoop.model_copy(update={"max_attempts": 1}),
         }
     )
-    bay = _bay_daemon(monkeypatch, lab=real)
+    bay = bay_daemon(monkeypatch, lab=real)
     bay.fills.fills = [3.0]
     await bay.daemon.start()
     try:
@@ -1140,7 +1038,7 @@ async def test_a_real_labs_depletion_alert_asks_for_a_refill_by_hand(monkeypatch
 async def test_shutdown_while_a_job_is_built_ends_it_aborted_before_anything_moved(
     monkeypatch: pytest.MonkeyPatch, vials: int
 ) -> None:
-    bay = _bay_daemon(monkeypatch)
+    bay = bay_daemon(monkeypatch)
     building, release = threading.Event(), threading.Event()
 
     def slow(bench: FakeBench) -> None:
@@ -1152,11 +1050,11 @@ async def test_shutdown_while_a_job_is_built_ends_it_aborted_before_anything_mov
     request = BatchRequest.of("sugar", [VialSpec(10.0)] * vials) if vials else JobRequest("sugar", 15.0)
     try:
         bay.daemon.submit(request)
-        await _until(building.is_set, "the devices to be built")
+        await until(building.is_set, "the devices to be built")
         stopping = asyncio.ensure_future(bay.daemon.stop())
-        await _until(lambda: bay.daemon.abort_requested, "the abort")
+        await until(lambda: bay.daemon.abort_requested, "the abort")
         release.set()
-        await _until(stopping.done, "the daemon to stop")  # wall time: the build is a thread
+        await until(stopping.done, "the daemon to stop")  # wall time: the build is a thread
         await stopping
     finally:
         release.set()
@@ -1196,7 +1094,7 @@ async def test_each_job_gets_the_scoop_planner_built_for_its_material_devices_an
 async def test_the_lab_folder_given_to_the_daemon_is_where_each_jobs_planner_looks(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Any
 ) -> None:
-    bay = _bay_daemon(monkeypatch, lab_dir=tmp_path)
+    bay = bay_daemon(monkeypatch, lab_dir=tmp_path)
     folders: list[Any] = []
     monkeypatch.setattr(daemon_module, "build_scoop_planner", lambda *args: folders.append(args[4]))
     await bay.daemon.start()

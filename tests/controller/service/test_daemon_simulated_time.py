@@ -28,6 +28,7 @@ from powderbot.drivers.clock import FastForwardLoop, SimulatedTime, run_fast
 from powderbot.drivers.errors import ConfigError
 from powderbot.drivers.lab.materials import builtin_library
 from powderbot.drivers.sim.camera import SimCamera
+from tests.controller.service.bay import job_status
 
 LAB = load_lab()
 LIBRARY = builtin_library()
@@ -61,12 +62,6 @@ def _busy_neighbours() -> Iterator[None]:
             process.kill()
 
 
-def _status(store: JobStore, job_id: str) -> str | None:
-    """The stored job's status; None while it is not in the store."""
-    job = store.get(job_id)
-    return None if job is None else job["status"]
-
-
 def _record(store: JobStore, job_id: str) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
     """What a job left in the store, without the wall-clock stamps: its events and its result
     (with the simulated world it ran in)."""
@@ -84,7 +79,7 @@ async def _daemon_job(speedup: float, seed: int) -> tuple[list[tuple[str, Any]],
         job_id = daemon.submit(JobRequest("sugar", 15.0, seed=seed, id=f"seed-{seed}"))["id"]
         async with asyncio.timeout(HANG_S):
             while True:
-                if _status(store, job_id) in FINISHED:
+                if job_status(store, job_id) in FINISHED:
                     break
                 await asyncio.sleep(0.05)
         return _record(store, job_id)

@@ -7,8 +7,6 @@ from __future__ import annotations
 import asyncio
 import sqlite3
 import threading
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,35 +20,15 @@ from powderbot.controller.service.store import JobStore
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.faults import FaultsConfig
 from powderbot.drivers.lab.materials import builtin_library
+from tests.controller.service.bay import finished, until
 
 LAB = load_lab()
 LIBRARY = builtin_library()
 POLICY = load_policy(LAB.dispense.policy_model)
-FINISHED = {"done", "failed", "aborted", "cancelled", "interrupted"}
 
 
 def _daemon(store: JobStore, **kw: Any) -> Daemon:
     return Daemon(LAB, store, LIBRARY, POLICY, LoopClock(), **kw)
-
-
-async def _until(cond: Callable[[], bool], what: str, wall_s: float = 600.0) -> None:
-    deadline = time.monotonic() + wall_s
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def _status(store: JobStore, job_id: str) -> str | None:
-    """The stored job's status; None while it is not in the store."""
-    job = store.get(job_id)
-    return None if job is None else job["status"]
-
-
-async def _finished(store: JobStore, job_id: str) -> dict[str, Any]:
-    await _until(lambda: _status(store, job_id) in FINISHED, f"job {job_id} to finish")
-    return store.get(job_id)  # type: ignore[return-value]
 
 
 @pytest.mark.simtime
@@ -72,7 +50,7 @@ async def test_an_operator_hold_survives_a_restart_and_the_queued_job_waits_for_
         await asyncio.sleep(2.0)
         assert store.get(job_id)["status"] == "queued"  # type: ignore[index]
         await daemon.resume()
-        assert (await _finished(store, job_id))["status"] == "done"
+        assert (await finished(store, job_id))["status"] == "done"
     finally:
         await daemon.stop()
         store.close()
@@ -108,7 +86,7 @@ async def test_a_fault_hold_survives_a_restart(tmp_path: Path) -> None:
     store = JobStore(db, synchronous="NORMAL")
     daemon = _daemon(store, faults=FaultsConfig(gripper_fault=1.0))
     await daemon.start()
-    job = await _finished(store, daemon.submit(JobRequest("sugar", 15.0))["id"])
+    job = await finished(store, daemon.submit(JobRequest("sugar", 15.0))["id"])
     await daemon.stop()
     store.close()
     # the power-on failure: a fault with the device's own error, not "controller is held"
@@ -137,12 +115,12 @@ async def test_a_full_disk_holds_the_cell_with_an_alert_and_the_queue_recovers_a
     try:
         first = daemon.submit(JobRequest("sugar", 15.0))["id"]
         second = daemon.submit(JobRequest("sugar", 15.0))["id"]
-        await _until(lambda: daemon.current_job == first, "the first job to start")
+        await until(lambda: daemon.current_job == first, "the first job to start")
         pages = store._db.execute("PRAGMA page_count").fetchone()[0]
         store._db.execute(f"PRAGMA max_page_count={pages}")  # SQLITE_FULL from the next new page on
-        await _until(lambda: store.failure is not None, "a failed write")
-        await _until(lambda: daemon.current_job is None, "the first job to end")
-        await _until(lambda: daemon.cell.state == "held", "the cell to hold")
+        await until(lambda: store.failure is not None, "a failed write")
+        await until(lambda: daemon.current_job is None, "the first job to end")
+        await until(lambda: daemon.cell.state == "held", "the cell to hold")
         assert "disk is full" in daemon.cell.held_reason and "then resume" in daemon.cell.held_reason
         while not queue.empty():
             event = queue.get_nowait()
@@ -156,7 +134,7 @@ async def test_a_full_disk_holds_the_cell_with_an_alert_and_the_queue_recovers_a
         assert store.get(second)["status"] == "queued"  # type: ignore[index]
         store._db.execute("PRAGMA max_page_count=1073741823")  # space returns
         await daemon.resume()
-        assert (await _finished(store, second))["status"] == "done"
+        assert (await finished(store, second))["status"] == "done"
     finally:
         await daemon.stop()
         store.close()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from powderbot.controller import motions
-from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.research.experiments.grid import CENTRE, SWEEPS, lab_for_length
 from powderbot.drivers.lab.materials import Material, library_with
 from powderbot.drivers.sim import physics
@@ -24,11 +24,6 @@ LIBRARY = library_with(None)
 POWDERS = [m.name for m in LIBRARY.materials]
 COHESIVE = ("pectin", "flour")
 FREE_FLOWING = ("SiO2", "sugar", "NaCl")
-
-
-@pytest.fixture(scope="module")
-def lab() -> LabConfig:
-    return load_lab(None)
 
 
 def scoops(

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from powderbot.controller.cli.main import main
-from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.research.experiments import robustness
 from powderbot.controller.research.experiments.tables import read_csv
 from powderbot.drivers.lab.materials import library_with
@@ -50,11 +50,6 @@ CELL_KEYS = {
     "outcomes",
     "per_powder_mae_mg",
 }
-
-
-@pytest.fixture(scope="module")
-def lab() -> LabConfig:
-    return load_lab(None)
 
 
 def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from powderbot.controller.cli.main import build_parser
-from powderbot.controller.lab.config import LabConfig, load_lab
+from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.research.experiments import end_to_end, grid, lighting
 from powderbot.controller.research.experiments.runner import task_seed
@@ -70,11 +70,6 @@ GRID_COLUMNS = [
 SAND = [(10.0, 5.0), (15.0, 15.0), (20.0, 25.0), (25.0, 30.0)]  # fails up to 15 %
 SUGAR = [(12.0, 8.0), (18.0, 22.0), (30.0, 40.0)]  # fails up to 12 %
 FLUFFY = [(5.0, 10.0), (14.0, 12.0), (17.0, 15.0)]  # light: fails at every fill it reaches
-
-
-@pytest.fixture(scope="module")
-def lab() -> LabConfig:
-    return load_lab(None)
 
 
 def test_t_empty_is_the_smallest_fill_that_guarantees_20_mg_for_every_powder() -> None:
