@@ -2,7 +2,7 @@
 
 `weighing.py` names the model's guards, actions and activities by string (transitions resolves
 them on the model at run time); `WeighingModel` states them as methods, so mypy checks that the
-controller has each with the right signature, and `tests/test_statechart_model.py` checks that its
+controller has each with the right signature, and `tests/statecharts/test_statechart_model.py` checks that its
 members are exactly the chart's callback names (a renamed guard fails there, not in a job).
 """
 

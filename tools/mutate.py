@@ -33,27 +33,53 @@ SCRATCH = ROOT / "out" / "mutate"
 # module (short name) → (source path, test files that exercise it). Subprocess tests (a daemon
 # started as `powderbot daemon`) would test the unmutated install, so only in-process tests are listed.
 MODULES: dict[str, tuple[str, list[str]]] = {
-    "safety": ("drivers/safety.py", ["tests/test_fr3_kinematics.py", "tests/test_safety_pinned.py"]),
-    "scoop_loop": ("controller/scoop_loop.py", ["tests/test_scoop_loop_pinned.py"]),
+    "safety": ("drivers/safety.py", ["tests/drivers/test_fr3_kinematics.py", "tests/drivers/test_safety_pinned.py"]),
+    "scoop_loop": ("controller/scoop_loop.py", ["tests/controller/test_scoop_loop_pinned.py"]),
     "flip_actions": (
         "models/flip_actions.py",
-        ["tests/test_flip_actions_pinned.py", "tests/test_policy_runtime.py", "tests/test_training_env.py"],
+        [
+            "tests/models/test_flip_actions_pinned.py",
+            "tests/models/test_policy_runtime.py",
+            "tests/controller/research/training/test_training_env.py",
+        ],
     ),
-    "fill": ("models/fill.py", ["tests/test_fill_estimator.py", "tests/test_fill_pinned.py"]),
+    "fill": ("models/fill.py", ["tests/models/test_fill_estimator.py", "tests/models/test_fill_pinned.py"]),
     "weighing": (
         "statecharts/weighing.py",
-        ["tests/test_statechart.py", "tests/test_statechart_snapshot.py", "tests/test_statechart_pinned.py"],
+        [
+            "tests/statecharts/test_statechart.py",
+            "tests/statecharts/test_statechart_snapshot.py",
+            "tests/statecharts/test_statechart_pinned.py",
+        ],
     ),
-    "factory": ("statecharts/factory.py", ["tests/test_statechart.py", "tests/test_factory_pinned.py"]),
+    "factory": (
+        "statecharts/factory.py",
+        ["tests/statecharts/test_statechart.py", "tests/statecharts/test_factory_pinned.py"],
+    ),
     # test_controller.py (whole simulated jobs, ~0.5 s each) is the baseline's; a run with it took over 1 h.
-    "controller": ("controller/controller.py", ["tests/test_controller_pinned.py", "tests/test_statechart.py"]),
+    "controller": (
+        "controller/controller.py",
+        ["tests/controller/test_controller_pinned.py", "tests/statecharts/test_statechart.py"],
+    ),
     # test_persistent_lab.py (12 whole simulated jobs in one test) is the issue's baseline for the daemon.
-    "daemon": ("controller/service/daemon.py", ["tests/test_daemon_pinned.py"]),
-    "store": ("controller/service/store.py", ["tests/test_store_pinned.py"]),
-    "sbi_codec": ("drivers/balances/sbi_codec.py", ["tests/test_sbi_codec.py", "tests/test_codecs_pinned.py"]),
-    "mtsics_codec": ("drivers/balances/mtsics_codec.py", ["tests/test_mtsics_codec.py", "tests/test_codecs_pinned.py"]),
-    "ohaus_codec": ("drivers/balances/ohaus_codec.py", ["tests/test_ohaus_codec.py", "tests/test_codecs_pinned.py"]),
-    "modbus_codec": ("drivers/robotiq/modbus_codec.py", ["tests/test_robotiq.py", "tests/test_codecs_pinned.py"]),
+    "daemon": ("controller/service/daemon.py", ["tests/controller/service/test_daemon_pinned.py"]),
+    "store": ("controller/service/store.py", ["tests/controller/service/test_store_pinned.py"]),
+    "sbi_codec": (
+        "drivers/balances/sbi_codec.py",
+        ["tests/drivers/balances/test_sbi_codec.py", "tests/drivers/test_codecs_pinned.py"],
+    ),
+    "mtsics_codec": (
+        "drivers/balances/mtsics_codec.py",
+        ["tests/drivers/balances/test_mtsics_codec.py", "tests/drivers/test_codecs_pinned.py"],
+    ),
+    "ohaus_codec": (
+        "drivers/balances/ohaus_codec.py",
+        ["tests/drivers/balances/test_ohaus_codec.py", "tests/drivers/test_codecs_pinned.py"],
+    ),
+    "modbus_codec": (
+        "drivers/robotiq/modbus_codec.py",
+        ["tests/drivers/robotiq/test_robotiq.py", "tests/drivers/test_codecs_pinned.py"],
+    ),
 }
 
 PYPROJECT = """\

@@ -5,7 +5,7 @@ happens), runs the physics tests once and records which of them failed. A mutati
 not catch is a hole in them. The table goes into docs/simulation.md ("Tests that can fail").
 
     python tools/physics_mutation.py            # all mutations, markdown table on stdout
-    python tools/physics_mutation.py --only depth_sign --tests tests/test_sim_physics.py
+    python tools/physics_mutation.py --only depth_sign --tests tests/drivers/sim/test_sim_physics.py
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PHYSICS_TESTS = (
-    "tests/test_sim_physics.py",
-    "tests/test_dem_compare.py",
-    "tests/test_sim_scoop_world.py",
-    "tests/test_bed.py",
-    "tests/test_materials.py",
-    "tests/test_dem_inputs.py",
+    "tests/drivers/sim/test_sim_physics.py",
+    "tests/controller/research/experiments/dem/test_dem_compare.py",
+    "tests/drivers/sim/test_sim_scoop_world.py",
+    "tests/drivers/sim/test_bed.py",
+    "tests/drivers/lab/test_materials.py",
+    "tests/controller/research/experiments/dem/test_dem_inputs.py",
 )
 
 

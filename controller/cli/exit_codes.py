@@ -1,5 +1,5 @@
 """The exit codes every `powderbot` command uses: one table, which the README, the docs, `--help`
-and every command that ends with a job's outcome take from here (tests/test_exit_codes.py)."""
+and every command that ends with a job's outcome take from here (tests/controller/cli/test_exit_codes.py)."""
 
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ the doc quotes), the places in the docs whose numbers come from them, and the ph
 commands read (`Target.inputs`: labels of `stamps.physics_inputs()`). `powderbot docs regenerate`
 runs the commands from the source checkout, writes what a command prints into a generated block
 at the target's first place, then writes the target's stamp (the hash of its inputs only) into
-every place of the target. tests/test_doc_stamps.py fails on a stamp that differs from the code's,
+every place of the target. tests/controller/research/test_doc_stamps.py fails on a stamp that differs from the code's,
 except for the targets in `STALE_TARGETS`.
 
 The shipped models and the load-band table are inputs of the stamps, not targets: retraining a
@@ -28,7 +28,7 @@ from powderbot.controller.research.stamps import STAMP_LINE, PhysicsInputs, phys
 from powderbot.drivers.errors import ConfigError
 
 # Targets whose docs still show results measured on older physics and are not regenerated yet:
-# their stamp is `stale`, and tests/test_doc_stamps.py lists them instead of failing. After
+# their stamp is `stale`, and tests/controller/research/test_doc_stamps.py lists them instead of failing. After
 # `powderbot docs regenerate` has remade them, empty this set (the test then fails on any
 # target left here whose stamp is current, so the list cannot outlive the results).
 STALE_TARGETS: frozenset[str] = frozenset(

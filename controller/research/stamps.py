@@ -3,7 +3,7 @@
 A figure or table under docs/ that was measured on the simulated lab belongs to a regeneration
 target (`regenerate.TARGETS`), and carries the stamp of that target's inputs as they were when it
 was made (`<!-- physics-stamp: … -->`, written by `powderbot docs regenerate`).
-tests/test_doc_stamps.py fails when a doc's stamp differs from its target's stamp of today's code:
+tests/controller/research/test_doc_stamps.py fails when a doc's stamp differs from its target's stamp of today's code:
 a result made on other physics says so instead of going stale quietly. Each target declares the
 inputs its commands read (`Target.inputs`, label patterns), and its stamp is the hash of those
 only, so that a DEM record appended for `sim dem compare` stales that comparison and not the

@@ -29,7 +29,7 @@ POWDERS = ["SiO2", "sugar", "NaCl", "semolina", "NaHCO3", "pectin", "flour"]
 @pytest.fixture(scope="module")
 def lab() -> LabConfig:
     """The paper's procedure: Algorithm 2 from point A, judged by the global fill band (`aim = "fill"`);
-    the aimed loop of the shipped lab is pinned in tests/test_scoop_planner.py and test_load_aim.py."""
+    the aimed loop of the shipped lab is pinned in tests/controller/test_scoop_planner.py and test_load_aim.py."""
     shipped = load_lab()
     paper = shipped.scoop.model_copy(update={"planner": "algorithm2", "aim": "fill"})
     return shipped.model_copy(update={"scoop": paper})

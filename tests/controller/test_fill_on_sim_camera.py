@@ -15,7 +15,8 @@ from powderbot.drivers.sim.world import Place
 
 pytestmark = pytest.mark.simtime
 _SHIPPED = load_lab()
-# These tests pin the interval sampling of the authors' code; the "still" sampling is tests/test_throughput.py's.
+# These tests pin the interval sampling of the authors' code; the "still" sampling is
+# tests/controller/test_throughput.py's.
 LAB = _SHIPPED.model_copy(update={"fill": _SHIPPED.fill.model_copy(update={"sampling": "interval"})})
 
 

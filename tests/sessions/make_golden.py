@@ -6,7 +6,7 @@
 Each scenario is a fixed material, target, seed and lab tweak, recorded with the lab's policy
 (default: the shipped ONNX model, embedded in the session so a retrained model does not stale it).
 Run it after a deliberate change of the controller's behaviour, check the new traces in
-`tests/test_replay.py`'s expectations, and commit the sessions with the change.
+`tests/controller/sessions/test_replay.py`'s expectations, and commit the sessions with the change.
 """
 
 from __future__ import annotations

@@ -23,7 +23,6 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from powderbot.controller.research.training import worlds
 from powderbot.controller.research.training.env import FlipDispenseEnv
 from powderbot.models import flip_actions as fa
 

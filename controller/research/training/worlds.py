@@ -6,10 +6,11 @@ as the policy reads it (`SensorParams`). The powder itself is randomised separat
 the report and the tests use the same numbers.
 
 - `NOMINAL`: today's constants and the default sim balance (Entris II, 0.1 mg): the world the
-  shipped model was trained in, and the one `tests/test_policy_accuracy.py` measures.
+  shipped model was trained in, and the one `tests/controller/research/training/test_policy_accuracy.py` measures.
 - `DR_RANGES` / `sample_world`: domain randomisation for training, each range with its reason.
 - `HELD_OUT`: parameter sets outside the training ranges (each one lies beyond a bound of
-  `DR_RANGES` in at least one parameter and is never drawn in training; `tests/test_worlds.py`).
+  `DR_RANGES` in at least one parameter and is never drawn in training;
+  `tests/controller/research/training/test_worlds.py`).
 """
 
 from __future__ import annotations
