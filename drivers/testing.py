@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Sequence
+from typing import Any
 
 from powderbot.drivers.devices import Devices
 from powderbot.drivers.errors import DeviceFault
@@ -52,7 +53,7 @@ class FakeBench:
 
     def __init__(self, home: ToolPose, pour_mg: float | list[float] = 5.0, scoop_mg: float = 1000.0) -> None:
         self.name = "fake arm"
-        self.calls: list[tuple[object, ...]] = []  # every device call in order, named by its first item
+        self.calls: list[tuple[Any, ...]] = []  # every device call in order, named by its first item
         self.pose = home
         self.pan_mg = 0.0  # what lies on the balance's pan
         self.offset_mg = 0.0  # the pan's mass at the last tare
@@ -73,7 +74,7 @@ class FakeBench:
 
     def moves(self) -> list[ToolPose]:
         """The pose each move ended at, in order."""
-        return [c[1] for c in self.calls if c[0] == "move"]  # type: ignore[misc]
+        return [c[1] for c in self.calls if c[0] == "move"]
 
     # The arm ------------------------------------------------------------------------------------
     async def connect(self) -> None:
@@ -190,15 +191,16 @@ class FakeScale:
 
 
 class FakeCamera:
-    """A `Camera` serving `frames` in order, then its last frame again.
+    """A `Camera` serving `frames` in order, then its last frame again (its calls logged on `bench`, if any).
 
     With no frames, reading one is an error: code whose fill readings a test scripts (or that should
     never look) must not read a frame unnoticed.
     """
 
-    name = "fake camera"
-
-    def __init__(self, bench: FakeBench | None = None, frames: Sequence[Frame] = ()) -> None:
+    def __init__(
+        self, bench: FakeBench | None = None, frames: Sequence[Frame] = (), name: str = "fake camera"
+    ) -> None:
+        self.name = name  # what errors about it say
         self.bench = bench
         self.frames = list(frames)
         self.served = 0

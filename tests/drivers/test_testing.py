@@ -75,7 +75,7 @@ async def test_the_scale_reads_the_pan_less_its_tare_plus_the_scripted_offsets()
     bench.pan_mg = 9.5
     bench.readings = [0.3]
     first, second = await scale.read_stable(), await scale.read_stable()
-    assert (first.mass_mg, first.stable) == (pytest.approx(2.8), True)
+    assert first.mass_mg == pytest.approx(2.8) and first.stable
     assert second.mass_mg == pytest.approx(2.5)
     assert (await scale.read()).stable is False
     assert ("scale.tared",) in bench.calls

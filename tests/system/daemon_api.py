@@ -83,3 +83,11 @@ async def post(http: aiohttp.ClientSession, d: DaemonProcess, path: str, **kwarg
         return resp.status, await resp.json()
 
 
+
+
+async def crash_and_restart(http: aiohttp.ClientSession, d: DaemonProcess, stream: EventStream) -> EventStream:
+    """SIGKILL the daemon (a crash: no cleanup), start it again on the same store, and subscribe anew."""
+    d.kill()
+    stream.response.close()
+    d.start()
+    return await open_stream(http, d)

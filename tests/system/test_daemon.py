@@ -23,7 +23,16 @@ from powderbot.controller.service.store import JobStore
 from powderbot.drivers.errors import ConfigError
 from powderbot.statecharts.weighing import WEIGHING
 from tests.lab_processes import WAIT_S, DaemonProcess, client_command, free_port
-from tests.system.daemon_api import EventStream, finished, get, in_dispense, open_stream, post, submit
+from tests.system.daemon_api import (
+    EventStream,
+    crash_and_restart,
+    finished,
+    get,
+    in_dispense,
+    open_stream,
+    post,
+    submit,
+)
 
 # A hang guard, not a verdict: every job here computes its whole weighing (its robot time costs
 # no CPU, but its CPU costs wall time), which on a loaded two-core machine is minutes per test.
@@ -384,11 +393,7 @@ async def test_kill_9_mid_dispense_restarts_held_with_job_interrupted_then_queue
     victim = await submit(http, d, material="flour", target_mg=30.0)
     behind = [await submit(http, d, material="sugar"), await submit(http, d, material="NaCl")]
     await stream.until(in_dispense)
-    d.kill()
-    stream.response.close()
-
-    d.start()
-    stream = await open_stream(http, d)
+    stream = await crash_and_restart(http, d, stream)
     state = await get(http, d, "/state")
     assert state["state"] == "held" and victim in state["held_reason"] and state["queued"] == 2
     job = await get(http, d, f"/jobs/{victim}")

@@ -18,7 +18,7 @@ import pytest
 
 from powderbot.controller.lab.config import load_lab
 from tests.lab_processes import DaemonProcess
-from tests.system.daemon_api import EventStream, finished, get, in_dispense, open_stream, post
+from tests.system.daemon_api import EventStream, crash_and_restart, finished, get, in_dispense, open_stream, post
 
 LAB = load_lab()
 RACK = [(v.x_m, v.y_m) for v in LAB.locations.vials]
@@ -244,11 +244,7 @@ async def test_kill_9_mid_batch_keeps_the_vials_done_and_queues_the_ones_not_sta
     behind = created["id"]
     await stream.until(vial_started(2))
     await stream.until(in_dispense)
-    d.kill()
-    stream.response.close()
-
-    d.start()
-    stream = await open_stream(http, d)
+    stream = await crash_and_restart(http, d, stream)
     state = await get(http, d, "/state")
     assert state["held"] and batch in state["held_reason"] and state["queued"] == 2
     job = await get(http, d, f"/jobs/{batch}")
