@@ -779,3 +779,23 @@ def test_drain_returns_soon_after_the_writer_has_written(tmp_path: Path, monkeyp
     assert store.drain(timeout_s=5.0) is True
     assert naps and max(naps) <= 0.01  # it polls; it does not sleep for long stretches
     store.close()
+
+
+def test_a_write_connection_left_read_only_is_opened_again_on_retry(tmp_path: Path) -> None:
+    # A connection opened while the file was read-only stays read-only after `chmod u+w`; root ignores
+    # file modes, so the connection is made read-only itself (`query_only`), as SQLite reports it alike.
+    import sqlite3
+
+    path = tmp_path / "jobs.sqlite"
+    store = JobStore(path)
+    try:
+        store._db.execute("PRAGMA query_only = ON")
+        store.set_hold("the operator's reason")
+        assert store.failure is not None and "readonly" in store.failure and store.pending == 1
+        assert store.retry() is True  # a fresh write connection, without the read-only state
+        assert store.failure is None and store.pending == 0
+        with sqlite3.connect(path) as other:
+            row = other.execute("SELECT value FROM cell WHERE key='held_reason'").fetchone()
+        assert row == ("the operator's reason",)
+    finally:
+        store.close()
