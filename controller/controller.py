@@ -186,13 +186,7 @@ class WeighingController:
         self.devices = devices
         self.policy = policy
         self.scoop_planner = scoop_planner  # issue 16: plans each stroke of adaptive modes on the height map
-        if lab.scoop.planner == "cem" and scoop_planner is None:
-            log.warning(
-                "scoop_planner_not_built",
-                lab=lab.source,
-                detail="[scoop] planner = cem, but this caller built no planner (see build_scoop_planner): "
-                "Algorithm 2 alone",
-            )
+        self._warned_no_planner = False  # warned once, at the first adaptive job (fixed modes plan nothing)
         self.events = events or EventBus()
         self.clock = devices.clock
         self.hands = Manipulator(lab, devices.arm, devices.gripper)
@@ -417,6 +411,15 @@ class WeighingController:
         return aimed
 
     def _start_goal(self, job: _JobState) -> None:
+        if job.mode.adaptive and self.lab.scoop.planner == "cem" and self.scoop_planner is None:
+            if not self._warned_no_planner:
+                self._warned_no_planner = True
+                log.warning(
+                    "scoop_planner_not_built",
+                    lab=self.lab.source,
+                    detail="[scoop] planner = cem, but this caller built no planner (see build_scoop_planner): "
+                    "Algorithm 2 alone",
+                )
         if self.scoop_planner is not None and job.mode.adaptive:
             if job.band is not None:
                 job.goal_mg = job.band.middle_mg

@@ -1581,20 +1581,25 @@ async def test_a_device_that_fails_at_power_on_holds_the_controller_with_its_err
     assert cell.controller.held_reason == "DeviceFault: fake gripper: not responding"
 
 
-def test_a_lab_that_asks_for_the_cem_planner_warns_when_none_was_built(make_cell: Callable[..., Cell]) -> None:
+async def test_a_lab_that_asks_for_the_cem_planner_warns_once_when_an_adaptive_job_has_none(
+    make_cell: Callable[..., Cell],
+) -> None:
     from structlog.testing import capture_logs
 
     cem = lab_with(scoop={"planner": "cem"})
 
-    def warnings(**kw: Any) -> list[MutableMapping[str, Any]]:
+    async def warnings(modes: list[str], **kw: Any) -> list[MutableMapping[str, Any]]:
         with capture_logs() as logs:
-            make_cell(**kw)
+            cell = make_cell(**kw)
+            for mode in modes:
+                await cell.run(JobRequest("sugar", 15.0, mode=mode))
         return [e for e in logs if e["event"] == "scoop_planner_not_built"]
 
-    warned = warnings(lab=cem)
-    assert len(warned) == 1 and warned[0]["lab"] == "<builtin sim_lab.toml>"
-    assert warnings(lab=cem, scoop_planner=ScriptedPlanner([None])) == []  # a planner was built
-    assert warnings(lab=LAB) == []  # Algorithm 2 asked for
+    warned = await warnings(["adaptive-dual", "adaptive-dual"], lab=cem)
+    assert len(warned) == 1 and warned[0]["lab"] == "<builtin sim_lab.toml>"  # once per controller
+    assert await warnings(["fixed-high"], lab=cem) == []  # a fixed mode plans no stroke
+    assert await warnings(["adaptive-dual"], lab=cem, scoop_planner=ScriptedPlanner([None])) == []  # one built
+    assert await warnings(["adaptive-dual"], lab=LAB) == []  # Algorithm 2 asked for
 
 
 async def test_the_first_stage_is_timed_from_the_jobs_start_not_the_clocks(make_cell: Callable[..., Cell]) -> None:
