@@ -411,15 +411,15 @@ class WeighingController:
         return aimed
 
     def _start_goal(self, job: _JobState) -> None:
-        if job.mode.adaptive and self.lab.scoop.planner == "cem" and self.scoop_planner is None:
-            if not self._warned_no_planner:
-                self._warned_no_planner = True
-                log.warning(
-                    "scoop_planner_not_built",
-                    lab=self.lab.source,
-                    detail="[scoop] planner = cem, but this caller built no planner (see build_scoop_planner): "
-                    "Algorithm 2 alone",
-                )
+        planner_missing = self.lab.scoop.planner == "cem" and self.scoop_planner is None
+        if job.mode.adaptive and planner_missing and not self._warned_no_planner:
+            self._warned_no_planner = True
+            log.warning(
+                "scoop_planner_not_built",
+                lab=self.lab.source,
+                detail="[scoop] planner = cem, but this caller built no planner (see build_scoop_planner): "
+                "Algorithm 2 alone",
+            )
         if self.scoop_planner is not None and job.mode.adaptive:
             if job.band is not None:
                 job.goal_mg = job.band.middle_mg

@@ -137,7 +137,7 @@ def physics_inputs(
     names = {path.stem for path in modules}
     for path in modules:
         tree = ast.parse(path.read_text())
-        out[f"sim/{path.name}"] = _sha(_node_text(tree).encode())
+        out[f"sim/{path.name}"] = _sha(code_fingerprint(tree).encode())
         imports[f"sim/{path.name}"] = frozenset(f"sim/{name}.py" for name in sim_modules_imported(tree, names))
     for path in sorted((sim_dir / "dem_data").glob("*")):
         if path.is_file() and path.name != "README.md":
@@ -174,13 +174,13 @@ def sim_modules_imported(tree: ast.AST, names: Iterable[str]) -> set[str]:
     return found
 
 
-def code_fingerprint(source: str) -> str:
-    """Python source as its syntax tree without docstrings: blind to comments and layout, not to code.
+def code_fingerprint(tree: ast.AST) -> str:
+    """A module's syntax tree without docstrings: blind to comments and layout, not to code.
 
     Serialised by hand, leaving out absent and empty fields, so that the same code gives the same
     text on every Python the project supports (3.12 added fields that 3.11 lacks).
     """
-    return _node_text(ast.parse(source))
+    return _node_text(tree)
 
 
 def _node_text(node: Any) -> str:
