@@ -22,12 +22,14 @@ demo: venv
 
 # mypy runs with pyproject's [tool.mypy] (strict, with its stated exceptions) on the rooms, then on
 # tests/ with the same flags: the tests are type-checked as strictly as the code they test.
+# pytest-xdist spreads the tests over the machine's cores (`-n auto`); no test shares a port, a file
+# or a clock with another, so any order and any split gives the same verdicts.
 test: venv
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/mypy $(addprefix -p powderbot.,$(ROOMS))
 	$(BIN)/mypy tests
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 bench: venv
 	$(BIN)/python bench/run_all.py

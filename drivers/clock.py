@@ -115,14 +115,15 @@ class FastForwardLoop(asyncio.SelectorEventLoop):
     """
 
     def __init__(self, pace: float | None = None) -> None:
-        if pace is not None and not (pace > 0 and math.isfinite(pace)):
-            raise ValueError(f"pace must be positive and finite, got {pace}")
         self.pace = pace
         self._anchor: tuple[float, float] | None = None  # (robot time, wall time) the pace counts from
         self._virtual_now = 0.0
         self._last_turn_wall = time.perf_counter()
         self.max_turn_wall_s = 0.0  # longest wall time one loop turn's callbacks took (the loop's lag)
         super().__init__(_FastForwardSelector(self))
+        if pace is not None and not (pace > 0 and math.isfinite(pace)):
+            self.close()  # a loop that is never used is closed, not left for the collector to warn about
+            raise ValueError(f"pace must be positive and finite, got {pace}")
 
     def reset_lag(self) -> None:
         self._last_turn_wall = time.perf_counter()
