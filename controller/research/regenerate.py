@@ -33,7 +33,6 @@ from powderbot.drivers.errors import ConfigError
 # target left here whose stamp is current, so the list cannot outlive the results).
 STALE_TARGETS: frozenset[str] = frozenset(
     {
-        "throughput-ablation",
         "soak",
         "soak-under-load",
         "audio-eval",
