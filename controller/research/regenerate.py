@@ -33,7 +33,6 @@ from powderbot.drivers.errors import ConfigError
 # target left here whose stamp is current, so the list cannot outlive the results).
 STALE_TARGETS: frozenset[str] = frozenset(
     {
-        "soak",
         "soak-under-load",
         "audio-eval",
         "audio-curve",
@@ -274,8 +273,8 @@ TARGETS: tuple[Target, ...] = (
         "soak",
         (Place("docs/soak.md", "## 1,000 jobs"),),
         (_p("soak", "--jobs", "1000", "--faults", "random", output="text"),),
-        1550,
-        "1,523 s measured (docs/soak.md)",
+        1500,
+        "1,441 s measured beside a DEM run (docs/soak.md)",
         "the daemon under injected faults, 1,000 jobs",
         WEIGHING,
     ),

@@ -88,14 +88,18 @@ def test_the_models_pitch_and_depth_trends_are_within_the_dems_scatter_and_resol
     assert all(t.ok for t in trends), [t for t in trends if not t.ok]
 
 
-def test_the_resolved_dem_scoop_fits_in_the_cavity_plus_a_full_heap(dem_rows: list[compare.Residual]) -> None:
+def test_the_resolved_dem_scoops_fit_in_the_cavity_plus_a_full_heap(dem_rows: list[compare.Residual]) -> None:
     # The bound the model keeps is checked on the data: in bulk volume at the DEM bed's own density,
-    # the finest centre scoop of SiO₂ holds no more than cavity + heap, within 3 seed standard errors.
-    scale, mg, bulk = compare.finest_resolution_records(DATA_DIR / "resolution.jsonl")[CENTRE]
-    assert scale <= 0.5
+    # every resolved (≤ 0.5×) scoop of SiO₂, the centre and each grid end run so far, holds no more
+    # than cavity + heap, within 3 of the DEM's seed-to-seed standard deviations.
+    finest = compare.finest_resolution_records(DATA_DIR / "resolution.jsonl")
+    resolved = {setting: (mg, bulk) for setting, (scale, mg, bulk) in finest.items() if scale <= 0.5}
+    assert CENTRE in resolved
     m = builtin_library().get("SiO2")
     allowed = 1.0 + compare.SEED_SCATTER_K * compare.pooled_relative_sd(dem_rows, "SiO2")
-    assert mg / bulk <= physics.carry_bound_mm3(m) * allowed
+    over = {setting: mg / bulk for setting, (mg, bulk) in resolved.items()
+            if mg / bulk > physics.carry_bound_mm3(m) * allowed}
+    assert not over, f"resolved scoops above the bound (mm³): {over}"
 
 
 def test_each_powders_bulk_density_is_the_one_its_dem_bed_was_built_to() -> None:
