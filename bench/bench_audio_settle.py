@@ -23,6 +23,7 @@ from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult
+from powderbot.controller.scoop_planner import build_scoop_planner
 from powderbot.drivers.clock import LoopClock, run_fast
 from powderbot.drivers.lab.materials import builtin_library
 
@@ -32,9 +33,11 @@ MODES = ("off", "shorten", "skip")
 
 async def _job(lab: LabConfig, material: str, seed: int, target_mg: float) -> tuple[JobResult, list[dict[str, Any]]]:
     """One job; the listener's verdicts beside the vial mass the world added since the last settle."""
-    devices = build_devices(lab, builtin_library().get(material), LoopClock(), seed=seed)
+    powder = builtin_library().get(material)
+    devices = build_devices(lab, powder, LoopClock(), seed=seed)
     events = EventBus(log_events=False)
-    controller = WeighingController(lab, devices, load_policy(lab.dispense.policy_model), events)
+    planner = build_scoop_planner(lab, powder, devices, seed)  # the lab file's planner, as `weigh` builds it
+    controller = WeighingController(lab, devices, load_policy(lab.dispense.policy_model), events, scoop_planner=planner)
     world = devices.sim.world if devices.sim is not None else None
     verdicts: list[dict[str, Any]] = []
     last = {"vial_mg": 0.0}

@@ -17,15 +17,18 @@ from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.logs import configure_logging
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest
+from powderbot.controller.scoop_planner import build_scoop_planner
 from powderbot.drivers.clock import FastForwardLoop, LoopClock, run_fast
 from powderbot.drivers.lab.materials import builtin_library
 
 
 async def one_weighing(material: str, seed: int) -> tuple[float, float, float, str]:
     lab = load_lab()
-    devices = build_devices(lab, builtin_library().get(material), LoopClock(), seed=seed)
+    powder = builtin_library().get(material)
+    devices = build_devices(lab, powder, LoopClock(), seed=seed)
+    planner = build_scoop_planner(lab, powder, devices, seed)  # the lab file's planner, as `weigh` builds it
     controller = WeighingController(
-        lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False)
+        lab, devices, load_policy(lab.dispense.policy_model), EventBus(log_events=False), scoop_planner=planner
     )
     loop = asyncio.get_running_loop()
     assert isinstance(loop, FastForwardLoop)

@@ -34,10 +34,7 @@ from powderbot.drivers.errors import ConfigError
 STALE_TARGETS: frozenset[str] = frozenset(
     {
         "soak-under-load",
-        "audio-eval",
         "audio-curve",
-        "audio-pour",
-        "audio-settle",
         "scoopmodel-eval",
         "scoopmodel-curve",
         "scoopmodel-held-out",
