@@ -178,5 +178,12 @@ def _run_jobs(args: argparse.Namespace) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2))
-    _print(report if args.json else report["summary"], args.json)
+    if args.json:
+        _print(report, True)
+    else:
+        from powderbot.controller.research.experiments.scoop_planner_jobs import summary_markdown
+
+        summary = report["summary"]
+        assert isinstance(summary, list)  # run_jobs's per powder and method rows
+        print(summary_markdown(summary), end="")
     return 0

@@ -38,7 +38,6 @@ STALE_TARGETS: frozenset[str] = frozenset(
         "scoopmodel-eval",
         "scoopmodel-curve",
         "scoopmodel-held-out",
-        "scoopmodel-jobs",
     }
 )
 

@@ -175,6 +175,22 @@ def test_scoopmodel_jobs_compares_the_methods_on_the_same_seed(tmp_path: Path) -
     assert {j["seed"] for j in report["jobs"]} == {1}
 
 
+def test_the_jobs_table_pools_each_method_over_powders_by_job_count() -> None:
+    from powderbot.controller.research.experiments.scoop_planner_jobs import summary_markdown
+
+    def row(material: str, jobs: int, attempts: float, error: float | None) -> dict[str, object]:
+        return {"material": material, "method": "cem", "jobs": jobs, "mean_scoop_attempts": attempts,
+                "mean_robot_s": 50.0, "mean_scoop_loop_s": 10.0, "ok": jobs - 1, "depleted": 1,
+                "mean_abs_error_mg": error}
+
+    table = summary_markdown([row("SiO2", 1, 1.0, 0.5), row("flour", 3, 3.0, 1.5), row("NaCl", 2, 1.0, None)])
+    lines = table.splitlines()
+    assert lines[0].startswith("| powder | method | jobs | scoop attempts |") and len(lines) == 2 + 3 + 1
+    # 6 jobs: attempts (1 + 9 + 2) / 6; the error over the 4 jobs that have one: (0.5 + 4.5) / 4.
+    assert lines[-1] == "| all | cem | 6 | 2.00 | 50.0 | 10.0 | 3/6 | 3 | 1.25 |"
+    assert lines[4] == "| NaCl | cem | 2 | 1.00 | 50.0 | 10.0 | 1/2 | 1 | – |"
+
+
 def test_the_lab_files_scoop_planner_setting_is_honoured(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     source = default_lab_text()
     assert 'planner = "cem"' in source  # the simulated lab plans its strokes

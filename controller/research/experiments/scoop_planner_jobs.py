@@ -20,6 +20,7 @@ from powderbot.controller.lab.config import LabConfig
 from powderbot.controller.lab.devices import build_devices
 from powderbot.controller.lab.surface import bed_surface, carve_sim_bed
 from powderbot.controller.policies import load_policy
+from powderbot.controller.research.experiments.tables import markdown_table
 from powderbot.controller.results import JobRequest, Outcome
 from powderbot.controller.scoop_planner import ScoopPlanner, onnx_predictor
 from powderbot.drivers.clock import LoopClock, run_fast
@@ -110,3 +111,27 @@ def summarise(rows: Sequence[JobRow]) -> list[dict[str, object]]:
             }
         )
     return out
+
+
+def summary_markdown(summary: Sequence[dict[str, object]]) -> str:
+    """The summary as a table a person reads: one row per powder and method, then each method over
+    all powders (means per job, counts summed)."""
+    def row(name: str, method: str, sel: Sequence[dict[str, object]]) -> list[str]:
+        jobs = sum(int(str(r["jobs"])) for r in sel)
+
+        def mean(key: str) -> float:
+            return sum(float(str(r[key])) * int(str(r["jobs"])) for r in sel) / jobs
+
+        errors = [r for r in sel if r["mean_abs_error_mg"] is not None]
+        err = (sum(float(str(r["mean_abs_error_mg"])) * int(str(r["jobs"])) for r in errors)
+               / sum(int(str(r["jobs"])) for r in errors)) if errors else None
+        return [name, method, str(jobs), f"{mean('mean_scoop_attempts'):.2f}", f"{mean('mean_robot_s'):.1f}",
+                f"{mean('mean_scoop_loop_s'):.1f}", f"{sum(int(str(r['ok'])) for r in sel)}/{jobs}",
+                str(sum(int(str(r["depleted"])) for r in sel)), "–" if err is None else f"{err:.2f}"]
+
+    rows = [row(str(r["material"]), str(r["method"]), [r]) for r in summary]
+    rows += [row("all", method, [r for r in summary if r["method"] == method])
+             for method in METHODS if any(r["method"] == method for r in summary)]
+    header = ["powder", "method", "jobs", "scoop attempts", "robot s", "scoop loop s", "ok", "depleted",
+              "mean |error| mg"]
+    return markdown_table(header, rows)
