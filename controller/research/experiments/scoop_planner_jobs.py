@@ -115,19 +115,24 @@ def summarise(rows: Sequence[JobRow]) -> list[dict[str, object]]:
 
 def summary_markdown(summary: Sequence[dict[str, object]]) -> str:
     """The summary as a table a person reads: one row per powder and method, then each method over
-    all powders (means per job, counts summed)."""
+    all powders (means weighted by job count, counts summed)."""
+
+    def num(r: dict[str, object], key: str) -> float:
+        value = r[key]
+        assert isinstance(value, int | float), f"{key}: {value!r}"
+        return float(value)
+
     def row(name: str, method: str, sel: Sequence[dict[str, object]]) -> list[str]:
-        jobs = sum(int(str(r["jobs"])) for r in sel)
+        jobs = sum(num(r, "jobs") for r in sel)
 
-        def mean(key: str) -> float:
-            return sum(float(str(r[key])) * int(str(r["jobs"])) for r in sel) / jobs
+        def mean(key: str, rows: Sequence[dict[str, object]] = sel) -> float:
+            return sum(num(r, key) * num(r, "jobs") for r in rows) / sum(num(r, "jobs") for r in rows)
 
-        errors = [r for r in sel if r["mean_abs_error_mg"] is not None]
-        err = (sum(float(str(r["mean_abs_error_mg"])) * int(str(r["jobs"])) for r in errors)
-               / sum(int(str(r["jobs"])) for r in errors)) if errors else None
-        return [name, method, str(jobs), f"{mean('mean_scoop_attempts'):.2f}", f"{mean('mean_robot_s'):.1f}",
-                f"{mean('mean_scoop_loop_s'):.1f}", f"{sum(int(str(r['ok'])) for r in sel)}/{jobs}",
-                str(sum(int(str(r["depleted"])) for r in sel)), "–" if err is None else f"{err:.2f}"]
+        with_error = [r for r in sel if r["mean_abs_error_mg"] is not None]
+        error = f"{mean('mean_abs_error_mg', with_error):.2f}" if with_error else "–"
+        ok, depleted = sum(num(r, "ok") for r in sel), sum(num(r, "depleted") for r in sel)
+        return [name, method, f"{jobs:g}", f"{mean('mean_scoop_attempts'):.2f}", f"{mean('mean_robot_s'):.1f}",
+                f"{mean('mean_scoop_loop_s'):.1f}", f"{ok:g}/{jobs:g}", f"{depleted:g}", error]
 
     rows = [row(str(r["material"]), str(r["method"]), [r]) for r in summary]
     rows += [row("all", method, [r for r in summary if r["method"] == method])
