@@ -13,8 +13,9 @@ LAYOUT_STAMP := $(VENV)/.layout-$(word 1,$(shell echo '$(MODULES)' | md5sum))
 
 .PHONY: demo test bench mutate system venv clean
 
-# The weighing's exit code (0 ok, 1 out of tolerance, ...: `powderbot weigh --help`) is make's, after
-# the diagram is drawn: an out-of-tolerance dose is an outcome to show, not a reason to stop the demo.
+# The diagram is drawn whatever the dose: an out-of-tolerance dose is an outcome to show, not a reason
+# to stop the demo. The weighing's exit code (0 ok, 1 out of tolerance, ...: `powderbot weigh --help`)
+# ends the recipe, so make reports it ("Error 1") and itself exits 2 when it is not 0.
 demo: venv
 	@$(BIN)/powderbot weigh --material flour --target-mg 15; status=$$?; \
 	$(BIN)/powderbot statechart --format svg --out out/statechart.svg && \
