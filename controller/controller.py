@@ -676,6 +676,11 @@ class WeighingController:
             )
             if job.short_load:
                 self._emit("scoop_short_accepted", mass_mg=job.mass_estimate_mg, need_mg=job.need_mg)
+            # Over with the goal already at the band's low end: the goal goes no lower, so the next plan
+            # would be this stroke again. Dispense it, as Algorithm 2 dispenses an over-scoop at its limit.
+            at_floor = job.band is not None and job.goal_mg <= job.band.lo_mg + 1e-9
+            if job.verdict is ScoopVerdict.OVER and at_floor:
+                job.exhausted = True
         else:
             job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
         attempt = ScoopAttempt(

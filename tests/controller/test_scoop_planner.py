@@ -324,3 +324,38 @@ def test_a_share_of_the_dose_counts_from_its_bound() -> None:
     from powderbot.controller.scoop_loop import carries_share
 
     assert carries_share(10.0, 20.0, 0.5) and not carries_share(9.99, 20.0, 0.5)
+
+
+async def test_an_over_scoop_with_the_goal_at_the_bands_low_end_is_dispensed_not_repeated() -> None:
+    # Pectin, 15 mg, seed 7: from the fourth scoop the goal is the band's low end, the plan is the
+    # smallest stroke and its fill still reads over. A lower goal is refused, so the next plan would
+    # be the same stroke: the loop dispenses it (before, it repeated it up to max_attempts, 20 times).
+    result, seen = await _planned_job("pectin", 15.0, 7)
+    band = next(d for k, d in seen if k == "load_band")
+    plans = [d for k, d in seen if k == "scoop_plan"]
+    assert [a.verdict for a in result.scoop_attempts] == ["under", "over", "over", "over"], result.summary()
+    assert plans[-1]["goal_mg"] == pytest.approx(band["lo_mg"]) and plans[-2]["goal_mg"] > band["lo_mg"]
+    assert result.outcome is Outcome.OK and result.dispense_steps
+
+
+async def _planned_job(material: str, target_mg: float, seed: int) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
+    """One job on the shipped simulated lab, as `powderbot weigh --seed` runs it, with its events."""
+    from powderbot.controller.scoop_planner import build_scoop_planner
+
+    m = builtin_library().get(material)
+    devices = build_devices(LAB, m, LoopClock(), seed=seed)
+    seen: list[tuple[str, dict[str, Any]]] = []
+    events = EventBus(log_events=False)
+    original = events.emit
+
+    def record(kind: str, **data: Any) -> Event:
+        seen.append((kind, data))
+        return original(kind, **data)
+
+    events.emit = record  # type: ignore[method-assign]
+    controller = WeighingController(LAB, devices, POLICY, events, scoop_planner=build_scoop_planner(LAB, m, devices, seed))
+    try:
+        result = await controller.run_job(JobRequest(material, target_mg, seed=seed))
+    finally:
+        await devices.close()
+    return result, seen
