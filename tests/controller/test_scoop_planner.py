@@ -338,7 +338,9 @@ async def test_an_over_scoop_with_the_goal_at_the_bands_low_end_is_dispensed_not
     assert result.outcome is Outcome.OK and result.dispense_steps
 
 
-async def _planned_job(material: str, target_mg: float, seed: int) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
+async def _planned_job(
+    material: str, target_mg: float, seed: int
+) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
     """One job on the shipped simulated lab, as `powderbot weigh --seed` runs it, with its events."""
     from powderbot.controller.scoop_planner import build_scoop_planner
 
@@ -353,7 +355,8 @@ async def _planned_job(material: str, target_mg: float, seed: int) -> tuple[JobR
         return original(kind, **data)
 
     events.emit = record  # type: ignore[method-assign]
-    controller = WeighingController(LAB, devices, POLICY, events, scoop_planner=build_scoop_planner(LAB, m, devices, seed))
+    planner = build_scoop_planner(LAB, m, devices, seed)
+    controller = WeighingController(LAB, devices, POLICY, events, scoop_planner=planner)
     try:
         result = await controller.run_job(JobRequest(material, target_mg, seed=seed))
     finally:
