@@ -39,6 +39,7 @@ from powderbot.controller.scoop_loop import (
     carries_share,
     classify,
     corrected,
+    floor_overs,
     initial_params,
     is_most_aggressive,
     limit_unders,
@@ -125,6 +126,7 @@ class _JobState:
     band: AimedBand | None = None  # `[scoop] aim = "load"`: the loads this job's scoops aim at
     mass_estimate_mg: float | None = None  # the last scoop's mass from its fill (None: saturated)
     at_limit_unders: int = 0  # the planner's largest stroke under-scooping, times in a row
+    floor_overs: int = 0  # over-scoops with the goal at the band's low end, times in a row
     short_load: bool = False  # that stroke's scoop was accepted short of the dose: the vial is topped up
 
 
@@ -676,11 +678,13 @@ class WeighingController:
             )
             if job.short_load:
                 self._emit("scoop_short_accepted", mass_mg=job.mass_estimate_mg, need_mg=job.need_mg)
-            # Over with the goal already at the band's low end: the goal goes no lower, so the next plan
-            # would be this stroke again. Dispense it, as Algorithm 2 dispenses an over-scoop at its limit.
+            # Over with the goal already at the band's low end: a lower goal is refused, so the next plan
+            # may be this stroke again. After a retry, dispense it rather than repeat it to max_attempts.
             at_floor = job.band is not None and job.goal_mg <= job.band.lo_mg + 1e-9
-            if job.verdict is ScoopVerdict.OVER and at_floor:
-                job.exhausted = True
+            job.floor_overs, over_at_floor = floor_overs(
+                job.floor_overs, at_floor, job.verdict, self.lab.scoop.floor_over_confirmations
+            )
+            job.exhausted = job.exhausted or over_at_floor
         else:
             job.exhausted = not corrected(job.params, job.verdict, self.lab.scoop).within(self.lab.scoop)
         attempt = ScoopAttempt(
@@ -697,6 +701,7 @@ class WeighingController:
         job.result.scoop_attempts.append(attempt)
         self._emit("scoop_attempt", **{k: v for k, v in attempt.__dict__.items() if k != "samples"})
         if self.is_scoop_accepted(event):
+            job.floor_overs = 0  # a top-up's scoop loop counts its own
             self._spoon.fill, self._spoon.dispensed_mg, self._spoon.flow_pitch_deg = measurement.p_fill, 0.0, None
             self._spoon.load_mg = self._load_estimate()
             self._durations("scoop_loop")

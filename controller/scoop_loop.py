@@ -72,3 +72,12 @@ def limit_unders(count: int, at_limit: bool, verdict: ScoopVerdict, confirmation
     only after `confirmations` of them, so one misread fill on a carved bed is not a depletion."""
     count = count + 1 if at_limit and verdict is ScoopVerdict.UNDER else 0
     return count, count >= confirmations
+
+
+def floor_overs(count: int, at_floor: bool, verdict: ScoopVerdict, confirmations: int) -> tuple[int, bool]:
+    """Over-scoops with the load goal already at the band's low end, counted in a row. The goal goes
+    no lower, so after `confirmations` of them the bed offers no smaller stroke and the over-scoop is
+    dispensed (as Algorithm 2 dispenses one at its limit); one retry first, because a reading on a
+    carved bed is noisy and the next plan may start elsewhere."""
+    count = count + 1 if at_floor and verdict is ScoopVerdict.OVER else 0
+    return count, count >= confirmations

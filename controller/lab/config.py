@@ -74,6 +74,9 @@ class ScoopConfig(Strict):
     fill_saturation_percent: float = Field(default=27.0, gt=0.0, le=100.0)
     # The planner's largest stroke still under-scooping this many times in a row: the bed is spent.
     depletion_confirmations: int = Field(default=3, ge=1, le=100)
+    # An over-scoop with the load goal at its band's low end this many times in a row: no smaller
+    # stroke is there, so the over-scoop is dispensed rather than repeated up to max_attempts.
+    floor_over_confirmations: int = Field(default=2, ge=1, le=100)
     # ... unless that stroke's scoop still carries this share of the dose left to give: then the
     # bed is not spent, the spoon is (a world that carries less than the model predicts), and the
     # scoop is dispensed and the vial topped up by further scoops ([throughput] max_topups).

@@ -265,6 +265,21 @@ def test_depletion_needs_the_planners_largest_stroke_to_under_scoop_again_and_ag
     assert limit_unders(2, False, ScoopVerdict.UNDER, 3) == (0, False)  # a stroke short of the limit: no count
 
 
+@pytest.mark.parametrize(
+    ("history", "dispensed"),
+    [(["over"], False), (["over", "over"], True), (["over", "accepted"], False),
+     (["over", "under", "over"], False), (["under", "under"], False)],
+)  # fmt: skip
+def test_an_over_scoop_at_the_goals_floor_is_dispensed_after_one_retry(history: list[str], dispensed: bool) -> None:
+    from powderbot.controller.scoop_loop import floor_overs
+
+    count, done = 0, False
+    for verdict in history:
+        count, done = floor_overs(count, True, ScoopVerdict(verdict), LAB.scoop.floor_over_confirmations)
+    assert LAB.scoop.floor_over_confirmations == 2 and done is dispensed
+    assert floor_overs(1, False, ScoopVerdict.OVER, 2) == (0, False)  # the goal can still go lower: no count
+
+
 async def _light_world_job(
     material: str, target_mg: float, seed: int, lab: LabConfig = LAB, carry_scale: float = 1 / 3
 ) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
@@ -328,13 +343,13 @@ def test_a_share_of_the_dose_counts_from_its_bound() -> None:
 
 async def test_an_over_scoop_with_the_goal_at_the_bands_low_end_is_dispensed_not_repeated() -> None:
     # Pectin, 15 mg, seed 7: from the fourth scoop the goal is the band's low end, the plan is the
-    # smallest stroke and its fill still reads over. A lower goal is refused, so the next plan would
-    # be the same stroke: the loop dispenses it (before, it repeated it up to max_attempts, 20 times).
+    # smallest stroke and its fill still reads over. A lower goal is refused, so the next plan is the
+    # same stroke: after one retry the loop dispenses it (before, it repeated it to max_attempts, 20).
     result, seen = await _planned_job("pectin", 15.0, 7)
     band = next(d for k, d in seen if k == "load_band")
     plans = [d for k, d in seen if k == "scoop_plan"]
-    assert [a.verdict for a in result.scoop_attempts] == ["under", "over", "over", "over"], result.summary()
-    assert plans[-1]["goal_mg"] == pytest.approx(band["lo_mg"]) and plans[-2]["goal_mg"] > band["lo_mg"]
+    assert [a.verdict for a in result.scoop_attempts] == ["under", "over", "over", "over", "over"], result.summary()
+    assert [p["goal_mg"] == pytest.approx(band["lo_mg"]) for p in plans] == [False, False, False, True, True]
     assert result.outcome is Outcome.OK and result.dispense_steps
 
 
