@@ -334,6 +334,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         print(f"Relative trends (resolution error {100.0 * err:.1f} %, "
               f"{compare.SEED_SCATTER_K:g} seed standard errors):\n")
         print(compare.trend_markdown(compare.relative_trends(rows, err)))
+        resolved = compare.resolved_records(data / "resolution.jsonl")
+        trends = compare.resolved_trends(resolved, compare.pooled_relative_sd(rows, "SiO2"),
+                                         compare.coarse_bowl_spheres(data / "scoop.jsonl"))
+        centre_r = resolved[CENTRE]
+        print(f"Against the resolved DEM (SiO2, radius scale {centre_r.scale:g}, bed half-width "
+              f"{centre_r.bed_half_width_mm:g} mm; each grid end relative to the centre's "
+              f"{centre_r.mg:.0f} mg; the allowed gap is {compare.SEED_SCATTER_K:g} standard errors of "
+              "counting noise):\n")
+        print(compare.trend_markdown(trends))
     print(compare.markdown(rows))
     print(compare.release_markdown(compare.release_residuals(Path(args.data) / "scoop.jsonl")), end="")
     return 0

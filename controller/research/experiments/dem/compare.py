@@ -290,6 +290,79 @@ def finest_resolution_records(resolution_jsonl: Path) -> dict[tuple[float, float
     return out
 
 
+@dataclass(frozen=True)
+class ResolvedRecord:
+    """One setting's scoop at the finest radius scale run for it (`powderbot sim dem resolution`)."""
+
+    setting: tuple[float, float, float]  # (θ °, D mm, L mm)
+    scale: float
+    bed_half_width_mm: float
+    mg: float
+    spheres: int  # spheres scooped into the bowl
+
+
+def resolved_records(resolution_jsonl: Path, powder: str = "SiO2") -> dict[tuple[float, float, float], ResolvedRecord]:
+    """The finest successful record of `powder` per setting, with its bed and sphere count."""
+    out: dict[tuple[float, float, float], ResolvedRecord] = {}
+    for line in resolution_jsonl.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if not rec.get("ok") or rec.get("powder", "SiO2") != powder:
+            continue
+        s, res = rec["settings"], rec["result"]
+        key = (float(s["pitch_deg"]), float(s["depth_mm"]), float(s["length_mm"]))
+        r = ResolvedRecord(key, float(s["radius_scale"]), float(s.get("bed_half_width_mm", 6.5)),
+                           float(res["scooped_mg"]), int(res["scooped_spheres"]))
+        if key not in out or r.scale < out[key].scale:
+            out[key] = r
+    return out
+
+
+def coarse_bowl_spheres(scoop_jsonl: Path, powder: str = "SiO2") -> float:
+    """Mean spheres scooped into the bowl by the 1× sweep's runs of `powder`: the count its scatter goes with."""
+    counts = []
+    for line in scoop_jsonl.read_text().splitlines():
+        rec = json.loads(line)
+        if rec.get("ok") and rec.get("powder") == powder and "scooped_spheres" in rec.get("result", {}):
+            counts.append(int(rec["result"]["scooped_spheres"]))
+    if not counts:
+        raise ValueError(f"{scoop_jsonl}: no scoop of {powder!r} with a sphere count")
+    return statistics.fmean(counts)
+
+
+def resolved_trends(
+    resolved: dict[tuple[float, float, float], ResolvedRecord], coarse_relative_sd: float, coarse_spheres: float,
+    powder: str = "SiO2",
+) -> list[TrendResidual]:
+    """Each resolved grid end relative to the resolved centre (same radius scale and bed), against the model.
+
+    Bound, from the physics of the count and not from the residual: a scoop's seed-to-seed scatter is
+    counting noise, so a record of n spheres scatters by the 1× sweep's relative sd × √(n_1× / n);
+    the ratio of two records by the root sum of squares, and the model may sit SEED_SCATTER_K of it
+    away. No resolution-error term: both records are at the finest scale run.
+    """
+    centre = resolved.get(CENTRE)
+    if centre is None:
+        raise ValueError("no resolved centre scoop")
+    out = []
+    for key, r in sorted(resolved.items()):
+        if key == CENTRE or (r.scale, r.bed_half_width_mm) != (centre.scale, centre.bed_half_width_mm):
+            continue
+        moved = [i for i in range(3) if key[i] != CENTRE[i]]
+        if len(moved) != 1:
+            continue  # not a one-factor end of the grid
+        factor = FACTORS[moved[0]]
+        ratio = r.mg / centre.mg
+        sd_r = coarse_relative_sd * math.sqrt(coarse_spheres / r.spheres)
+        sd_c = coarse_relative_sd * math.sqrt(coarse_spheres / centre.spheres)
+        se = ratio * math.hypot(sd_r, sd_c)
+        model = model_mass_mg(powder, *key) / model_mass_mg(powder, *CENTRE)
+        out.append(TrendResidual(powder, factor, key[moved[0]], ratio, se, model, SEED_SCATTER_K * se))
+    return sorted(out, key=lambda t: (FACTORS.index(t.factor), t.level))
+
+
 def relative_trends(rows: list[Residual], resolution_err: float) -> list[TrendResidual]:
     """Pitch relative to 20°, depth relative to D 15 mm: DEM against model, with the allowed gap."""
     out = []

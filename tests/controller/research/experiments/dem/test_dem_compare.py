@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -100,6 +101,29 @@ def test_the_resolved_dem_scoops_fit_in_the_cavity_plus_a_full_heap(dem_rows: li
     over = {setting: mg / bulk for setting, (mg, bulk) in resolved.items()
             if mg / bulk > physics.carry_bound_mm3(m) * allowed}
     assert not over, f"resolved scoops above the bound (mm³): {over}"
+
+
+def test_the_models_trends_are_within_counting_noise_of_the_resolved_dem(dem_rows: list[compare.Residual]) -> None:
+    # Each grid end run at the finest scale, relative to the resolved centre, against the model's
+    # ratio. The gap allowed is 3 standard errors of sphere-counting noise (the 1× sweep's seed scatter
+    # scaled by √(spheres at 1× / spheres in the record)): a bound from the count, written down after
+    # the first four ends were seen (docs/simulation.md says so), and binding on every record added.
+    resolved = compare.resolved_records(DATA_DIR / "resolution.jsonl")
+    trends = compare.resolved_trends(resolved, compare.pooled_relative_sd(dem_rows, "SiO2"),
+                                     compare.coarse_bowl_spheres(DATA_DIR / "scoop.jsonl"))
+    assert {(t.factor, t.level) for t in trends} >= {("pitch", 20.0), ("pitch", 60.0), ("depth", 13.0), ("depth", 17.0)}
+    assert all(0.0 < t.allowed < 0.15 for t in trends), trends  # resolved records: a sharp test, not a loose one
+    assert all(t.ok for t in trends), [t for t in trends if not t.ok]
+
+
+def test_a_resolved_trend_fails_when_the_model_misses_it_by_more_than_the_counting_noise() -> None:
+    centre = compare.ResolvedRecord(CENTRE, 0.35, 4.5, 200.0, 600)
+    end = compare.ResolvedRecord((60.0, 15.0, 25.0), 0.35, 4.5, 200.0, 600)  # flat: the model falls 27 %
+    coarse = compare.ResolvedRecord((40.0, 17.0, 25.0), 1.0, 6.5, 250.0, 30)  # another scale: not compared
+    [t] = compare.resolved_trends({CENTRE: centre, end.setting: end, coarse.setting: coarse}, 0.1, 30.0)
+    assert (t.factor, t.level, t.dem_ratio) == ("pitch", 60.0, 1.0)
+    assert t.dem_se == pytest.approx(math.hypot(0.1 * math.sqrt(30 / 600), 0.1 * math.sqrt(30 / 600)))
+    assert not t.ok and t.allowed == pytest.approx(3.0 * t.dem_se)
 
 
 def test_each_powders_bulk_density_is_the_one_its_dem_bed_was_built_to() -> None:
