@@ -272,24 +272,6 @@ def resolution_error(resolution_jsonl: Path, coarse_mg: float) -> float:
     return abs(finest[1] / coarse_mg - 1.0)
 
 
-def finest_resolution_records(resolution_jsonl: Path) -> dict[tuple[float, float, float], tuple[float, float, float]]:
-    """(θ, D, L) -> (radius scale, scooped mg, bed bulk g/cm³) of the finest successful record per setting."""
-    out: dict[tuple[float, float, float], tuple[float, float, float]] = {}
-    for line in resolution_jsonl.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if not rec.get("ok"):
-            continue
-        s, res = rec["settings"], rec["result"]
-        key = (float(s["pitch_deg"]), float(s["depth_mm"]), float(s["length_mm"]))
-        scale = float(s["radius_scale"])
-        if key not in out or scale < out[key][0]:
-            out[key] = (scale, float(res["scooped_mg"]), float(res["bed_bulk_density_g_cm3"]))
-    return out
-
-
 @dataclass(frozen=True)
 class ResolvedRecord:
     """One setting's scoop at the finest radius scale run for it (`powderbot sim dem resolution`)."""
@@ -299,6 +281,7 @@ class ResolvedRecord:
     bed_half_width_mm: float
     mg: float
     spheres: int  # spheres scooped into the bowl
+    bed_bulk_g_cm3: float  # the DEM bed's own bulk density
 
 
 def resolved_records(resolution_jsonl: Path, powder: str = "SiO2") -> dict[tuple[float, float, float], ResolvedRecord]:
@@ -314,10 +297,15 @@ def resolved_records(resolution_jsonl: Path, powder: str = "SiO2") -> dict[tuple
         s, res = rec["settings"], rec["result"]
         key = (float(s["pitch_deg"]), float(s["depth_mm"]), float(s["length_mm"]))
         r = ResolvedRecord(key, float(s["radius_scale"]), float(s.get("bed_half_width_mm", 6.5)),
-                           float(res["scooped_mg"]), int(res["scooped_spheres"]))
+                           float(res["scooped_mg"]), int(res["scooped_spheres"]), float(res["bed_bulk_density_g_cm3"]))
         if key not in out or r.scale < out[key].scale:
             out[key] = r
     return out
+
+
+def finest_resolution_records(resolution_jsonl: Path) -> dict[tuple[float, float, float], tuple[float, float, float]]:
+    """(θ, D, L) -> (radius scale, scooped mg, bed bulk g/cm³) of SiO₂'s finest successful record per setting."""
+    return {k: (r.scale, r.mg, r.bed_bulk_g_cm3) for k, r in resolved_records(resolution_jsonl).items()}
 
 
 def coarse_bowl_spheres(scoop_jsonl: Path, powder: str = "SiO2") -> float:

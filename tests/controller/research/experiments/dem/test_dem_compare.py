@@ -117,9 +117,9 @@ def test_the_models_trends_are_within_counting_noise_of_the_resolved_dem(dem_row
 
 
 def test_a_resolved_trend_fails_when_the_model_misses_it_by_more_than_the_counting_noise() -> None:
-    centre = compare.ResolvedRecord(CENTRE, 0.35, 4.5, 200.0, 600)
-    end = compare.ResolvedRecord((60.0, 15.0, 25.0), 0.35, 4.5, 200.0, 600)  # flat: the model falls 27 %
-    coarse = compare.ResolvedRecord((40.0, 17.0, 25.0), 1.0, 6.5, 250.0, 30)  # another scale: not compared
+    centre = compare.ResolvedRecord(CENTRE, 0.35, 4.5, 200.0, 600, 1.7)
+    end = compare.ResolvedRecord((60.0, 15.0, 25.0), 0.35, 4.5, 200.0, 600, 1.7)  # flat: the model falls 27 %
+    coarse = compare.ResolvedRecord((40.0, 17.0, 25.0), 1.0, 6.5, 250.0, 30, 1.6)  # another scale: not compared
     [t] = compare.resolved_trends({CENTRE: centre, end.setting: end, coarse.setting: coarse}, 0.1, 30.0)
     assert (t.factor, t.level, t.dem_ratio) == ("pitch", 60.0, 1.0)
     assert t.dem_se == pytest.approx(math.hypot(0.1 * math.sqrt(30 / 600), 0.1 * math.sqrt(30 / 600)))
