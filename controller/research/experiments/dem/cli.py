@@ -184,6 +184,34 @@ def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str
     return out
 
 
+def heap_resolution_jobs(
+    data_dir: Path, scales: tuple[float, ...], powders: list[str], seed: int = 0
+) -> list[sweep.Job]:
+    """The lifted-tube heap test of each powder's calibrated parameters with every sphere radius scaled.
+
+    Why: the resolved scoops are ground truth only if the powder still stands at its Table 1 angle
+    at the finer size. For a cohesionless powder rolling friction sets the angle nearly independent
+    of size; this run checks that instead of assuming it (SJKR cohesion does not transfer, so a
+    cohesive powder's angle here says how far it moved, not what it should be). Key `heap|r<scale>|…`.
+    """
+    from dataclasses import replace
+
+    from powderbot.controller.research.experiments.dem import calibrate
+
+    cal = calibrate.load_calibration(data_dir)
+    out: list[sweep.Job] = []
+    for name in powders:
+        if name not in cal:
+            raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
+                             f"(calibrated: {', '.join(sorted(cal))})")
+        for scale in scales:
+            p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
+            for job in calibrate.heap_jobs_for(name, p, (seed,), f"r{scale:g}"):
+                job.settings["radius_scale"] = scale
+                out.append(job)
+    return out
+
+
 def parse_setting(text: str) -> tuple[float, float, float]:
     """'θ,D,L' (degrees, mm, mm) as given to `--at`; one clear error otherwise."""
     parts = text.split(",")
@@ -201,10 +229,18 @@ def _cmd_resolution(args: argparse.Namespace) -> int:
 
     _needs_liggghts()
     data = Path(args.data)
-    jobs_ = resolution_jobs(data, tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"],
-                            settings=tuple(args.at or [CENTRE]), bed_half_width_mm=args.bed_half_width)
+    scales, powders = tuple(args.scale or RESOLUTION_SCALES), args.powder or ["SiO2"]
+    if args.heap:
+        jobs_ = heap_resolution_jobs(data, scales, powders)
+    else:
+        jobs_ = resolution_jobs(data, scales, powders, settings=tuple(args.at or [CENTRE]),
+                                bed_half_width_mm=args.bed_half_width)
     for rec in sweep.run_sweep(jobs_, data / "resolution.jsonl", workers=args.workers, timeout_s=args.timeout):
         res: dict[str, Any] = rec.get("result") or {}  # type: ignore[assignment]
+        if args.heap:
+            print(f"{rec['key']}: ok={rec['ok']} heap angle {res.get('angle_deg')}° from {res.get('n_particles')} "
+                  f"spheres, packing {res.get('packing_fraction')}, {rec['wall_s']} s {rec.get('error') or ''}")
+            continue
         print(f"{rec['key']}: ok={rec['ok']} scooped {res.get('scooped_mg')} mg in {res.get('scooped_spheres')} "
               f"spheres, bed {res.get('bed_bulk_density_g_cm3')} g/cm³, {rec['wall_s']} s {rec.get('error') or ''}")
     return 0
@@ -311,6 +347,8 @@ def register_dem_commands(subparsers: argparse._SubParsersAction[argparse.Argume
                      help="grid setting in °, mm, mm (repeatable; default the centre 40,15,25)")
     res.add_argument("--bed-half-width", type=number(3, 23, lo_open=True), default=None, metavar="MM",
                      help="a local bed: the strip's half-width around the 6 mm spatula (default the sweep's 6.5)")
+    res.add_argument("--heap", action="store_true",
+                     help="run the lifted-tube heap test at each scale instead of a scoop (the angle at that size)")
     res.set_defaults(func=_cmd_resolution)
     compare = sub.add_parser("compare", help="DEM scoop records against the reduced-order model (markdown)")
     compare.add_argument("--data", type=_data_dir, default=DEFAULT_DATA, help="folder of the records")

@@ -292,8 +292,8 @@ def resolved_records(resolution_jsonl: Path, powder: str = "SiO2") -> dict[tuple
             rec = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if not rec.get("ok") or rec.get("powder", "SiO2") != powder:
-            continue
+        if not rec.get("ok") or rec.get("kind", "scoop") != "scoop" or rec.get("powder", "SiO2") != powder:
+            continue  # failed runs, heap tests (`--heap`) and other powders
         s, res = rec["settings"], rec["result"]
         key = (float(s["pitch_deg"]), float(s["depth_mm"]), float(s["length_mm"]))
         r = ResolvedRecord(key, float(s["radius_scale"]), float(s.get("bed_half_width_mm", 6.5)),

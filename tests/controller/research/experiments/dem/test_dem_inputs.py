@@ -178,6 +178,30 @@ def test_resolution_jobs_run_the_chosen_grid_settings() -> None:
             cli.parse_setting(bad)
 
 
+def test_heap_resolution_jobs_run_the_calibrated_heap_test_with_scaled_spheres(tmp_path: Path) -> None:
+    data = Path(_dem.__file__).resolve().parents[4] / "drivers" / "sim" / "dem_data"
+    base = calibrate.load_calibration(data)["SiO2"]
+    jobs_ = cli.heap_resolution_jobs(data, (0.5, 0.35), ["SiO2"])
+    assert [j.key.split("|")[:3] for j in jobs_] == [["heap", "r0.5", "SiO2"], ["heap", "r0.35", "SiO2"]]
+    for job, scale in zip(jobs_, (0.5, 0.35), strict=True):
+        assert job.kind == "heap" and job.settings["radius_scale"] == scale
+        assert job.params.radii_mm == pytest.approx([r * scale for r in base.radii_mm])
+        assert job.params.rolling_friction == base.rolling_friction and job.params.dt_s < base.dt_s
+    with pytest.raises(SystemExit, match="no calibration for powder 'talc'"):
+        cli.heap_resolution_jobs(data, (0.5,), ["talc"])
+    # The resolution file holds both kinds; the scoop comparisons read the scoops only.
+    from powderbot.controller.research.experiments.dem import compare
+
+    scoop = {"ok": True, "kind": "scoop", "powder": "SiO2", "result": {"scooped_mg": 190.0, "scooped_spheres": 600,
+             "bed_bulk_density_g_cm3": 1.7}, "settings": {"pitch_deg": 40.0, "depth_mm": 15.0, "length_mm": 25.0,
+             "radius_scale": 0.35}}
+    heap = {"ok": True, "kind": "heap", "powder": "SiO2", "result": {"angle_deg": 28.0},
+            "settings": {"radius_scale": 0.35}}
+    path = tmp_path / "resolution.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in (scoop, heap)) + "\n")
+    assert list(compare.resolved_records(path)) == [(40.0, 15.0, 25.0)]
+
+
 def test_the_dem_spatula_is_the_sim_labs_spatula() -> None:
     from powderbot.drivers.sim import physics, spatula
 
