@@ -21,10 +21,10 @@ from powderbot.controller.lab.surface import bed_surface
 from powderbot.controller.policies import load_policy
 from powderbot.controller.results import JobRequest, JobResult, Outcome
 from powderbot.controller.scoop_loop import ScoopVerdict
-from powderbot.controller.scoop_planner import ScoopPlanner, constraints_for, onnx_predictor
+from powderbot.controller.scoop_planner import ScoopPlanner, build_scoop_planner, constraints_for, onnx_predictor
 from powderbot.drivers.clock import LoopClock
 from powderbot.drivers.devices import Devices
-from powderbot.drivers.lab.materials import builtin_library
+from powderbot.drivers.lab.materials import Material, builtin_library
 from powderbot.drivers.sim.surface import SimBedSurface
 from powderbot.models.flip_actions import DispenseContext
 from powderbot.models.scoopmodel.planner import MassPredictor
@@ -285,13 +285,19 @@ async def _light_world_job(
 ) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
     """A job on a world whose spoon carries `carry_scale` of what the planner's model predicts, from a
     container 30 % full: the planner's largest stroke still under-scoops the band."""
-    from powderbot.controller.scoop_planner import build_scoop_planner
     from powderbot.drivers.sim import physics
     from powderbot.drivers.sim.world import full_container_mass_g
 
     m = builtin_library().get(material)
     devices = build_devices(lab, m, LoopClock(), seed=seed, container_mass_g=0.3 * full_container_mass_g(lab, m),
                             physics_params=physics.DispenseParams(carry_scale=carry_scale))  # fmt: skip
+    return await _recorded_job(lab, m, devices, target_mg, seed)
+
+
+async def _recorded_job(
+    lab: LabConfig, m: Material, devices: Devices, target_mg: float, seed: int
+) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
+    """One planned job on these devices, with every event it emitted."""
     seen: list[tuple[str, dict[str, Any]]] = []
     events = EventBus(log_events=False)
     original = events.emit
@@ -304,7 +310,7 @@ async def _light_world_job(
     planner = build_scoop_planner(lab, m, devices, seed, None)
     controller = WeighingController(lab, devices, POLICY, events, scoop_planner=planner)
     try:
-        result = await controller.run_job(JobRequest(material, target_mg, seed=seed))
+        result = await controller.run_job(JobRequest(m.name, target_mg, seed=seed))
     finally:
         await devices.close()
     return result, seen
@@ -357,23 +363,5 @@ async def _planned_job(
     material: str, target_mg: float, seed: int
 ) -> tuple[JobResult, list[tuple[str, dict[str, Any]]]]:
     """One job on the shipped simulated lab, as `powderbot weigh --seed` runs it, with its events."""
-    from powderbot.controller.scoop_planner import build_scoop_planner
-
     m = builtin_library().get(material)
-    devices = build_devices(LAB, m, LoopClock(), seed=seed)
-    seen: list[tuple[str, dict[str, Any]]] = []
-    events = EventBus(log_events=False)
-    original = events.emit
-
-    def record(kind: str, **data: Any) -> Event:
-        seen.append((kind, data))
-        return original(kind, **data)
-
-    events.emit = record  # type: ignore[method-assign]
-    planner = build_scoop_planner(LAB, m, devices, seed)
-    controller = WeighingController(LAB, devices, POLICY, events, scoop_planner=planner)
-    try:
-        result = await controller.run_job(JobRequest(material, target_mg, seed=seed))
-    finally:
-        await devices.close()
-    return result, seen
+    return await _recorded_job(LAB, m, build_devices(LAB, m, LoopClock(), seed=seed), target_mg, seed)

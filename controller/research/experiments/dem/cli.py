@@ -160,20 +160,15 @@ def resolution_jobs(data_dir: Path, scales: tuple[float, ...], powders: list[str
     `bed_half_width_mm` narrows the strip to a local bed around the 6 mm spatula (0.35× and finer
     spheres on the sweep's 6.5 mm half-width cost hours); its key gets `|w<mm>`.
     """
-    from dataclasses import replace
+    from powderbot.controller.research.experiments.dem import jobs
 
-    from powderbot.controller.research.experiments.dem import calibrate, jobs
-
-    cal = calibrate.load_calibration(data_dir)
+    cal = _calibrated(data_dir, powders)
     geom = jobs.lab_geometry()
     out: list[sweep.Job] = []
     for name in powders:
-        if name not in cal:
-            raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
-                             f"(calibrated: {', '.join(sorted(cal))})")
         for setting in settings:
             for scale in scales:
-                p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
+                p = _with_radii_scaled(cal[name], scale)
                 spec = jobs.ScoopSpec(name, *setting, seed, episode=False)
                 job = _scoop_job(spec, p, geom, bed_half_width_mm)
                 job.key = f"{spec.key()}|r{scale:g}" + ("" if bed_half_width_mm is None else f"|w{bed_half_width_mm:g}")
@@ -194,22 +189,35 @@ def heap_resolution_jobs(
     of size; this run checks that instead of assuming it (SJKR cohesion does not transfer, so a
     cohesive powder's angle here says how far it moved, not what it should be). Key `heap|r<scale>|…`.
     """
-    from dataclasses import replace
+    from powderbot.controller.research.experiments.dem import calibrate
 
+    cal = _calibrated(data_dir, powders)
+    out: list[sweep.Job] = []
+    for name in powders:
+        for scale in scales:
+            for job in calibrate.heap_jobs_for(name, _with_radii_scaled(cal[name], scale), (seed,), f"r{scale:g}"):
+                job.settings["radius_scale"] = scale
+                out.append(job)
+    return out
+
+
+def _calibrated(data_dir: Path, powders: list[str]) -> dict[str, templates.DemParams]:
+    """The calibrated DEM parameters of every powder asked for; one clear error for an uncalibrated one."""
     from powderbot.controller.research.experiments.dem import calibrate
 
     cal = calibrate.load_calibration(data_dir)
-    out: list[sweep.Job] = []
     for name in powders:
         if name not in cal:
             raise SystemExit(f"powderbot sim dem resolution: no calibration for powder {name!r} "
                              f"(calibrated: {', '.join(sorted(cal))})")
-        for scale in scales:
-            p = replace(cal[name], radii_mm=tuple(round(r * scale, 6) for r in cal[name].radii_mm))
-            for job in calibrate.heap_jobs_for(name, p, (seed,), f"r{scale:g}"):
-                job.settings["radius_scale"] = scale
-                out.append(job)
-    return out
+    return cal
+
+
+def _with_radii_scaled(p: templates.DemParams, scale: float) -> templates.DemParams:
+    """The same powder with every sphere radius × `scale` (friction, cohesion and density kept)."""
+    from dataclasses import replace
+
+    return replace(p, radii_mm=tuple(round(r * scale, 6) for r in p.radii_mm))
 
 
 def parse_setting(text: str) -> tuple[float, float, float]:
