@@ -177,10 +177,15 @@ def aimed_load(
     target_mg: float,
     dispense_params: physics.DispenseParams = physics.DEFAULT_DISPENSE_PARAMS,
 ) -> LoadDraw:
-    """A load the aimed scoop loop would hand over for `target_mg` (log-uniform in the typical band)."""
+    """A load the aimed scoop loop would hand over for `target_mg` (log-uniform in the typical band).
+
+    Never more than this world's spoon holds level (`physics.carry_bound_mm3`): a world whose spoon
+    carries a third (`carry_scale`) is handed at most that, not a load that would spill at once.
+    """
     lo = max(AIMED_LOAD_RANGE_MG[0], 1.25 * target_mg)
     hi = max(AIMED_LOAD_RANGE_MG[1], 1.6 * lo)
-    mass = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    bound_mg = physics.carry_bound_mm3(material, dispense_params) * material.density_mg_per_mm3
+    mass = min(float(math.exp(rng.uniform(math.log(lo), math.log(hi)))), bound_mg)
     stroke = physics.StrokeGeometry(50.0, 8.0, physics.REFERENCE_CHORD_MM)
     kept = lumps_within(physics.scoop(material, stroke, rng, dispense_params).lumps_mg, 0.5 * mass)
     load = physics.SpoonLoad((mass - sum(kept)) / material.density_mg_per_mm3, kept)

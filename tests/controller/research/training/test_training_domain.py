@@ -170,3 +170,21 @@ def test_mass_episodes_carry_the_estimate_in_their_context_and_draw_wide_goals_t
     # The other sources hand the policy the true load.
     plain = domain.new_episode(np.random.default_rng(6))
     assert plain.load_estimate_mg is None and plain.context.load_mg == plain.load.mass_mg(plain.material)
+
+
+@pytest.mark.parametrize("name", ["sugar", "pectin", "flour"])
+def test_an_aimed_load_never_exceeds_what_the_worlds_spoon_holds(name: str) -> None:
+    # The light-loads world's spoon holds a third: an evaluation episode there is handed at most
+    # that (a larger load would spill at the first tilt and count as the policy's overshoot).
+    material = LIBRARY.get(name)
+    light = physics.DispenseParams(carry_scale=1 / 3)
+    bound_mg = physics.carry_bound_mm3(material, light) * material.density_mg_per_mm3
+    light_loads = [domain.aimed_load(material, np.random.default_rng([0, i]), 15.0, light).load.mass_mg(material)
+                   for i in range(40)]
+    assert max(light_loads) <= bound_mg + 1e-6 and min(light_loads) >= 18.75 - 1e-6
+    assert sum(m >= bound_mg - 1e-6 for m in light_loads) > 10  # the cap binds: the band reaches past it
+    # In the nominal world the band (20–90 mg) lies under the bound: the same draws as before the cap.
+    nominal = [domain.aimed_load(material, np.random.default_rng([0, i]), 15.0).load.mass_mg(material)
+               for i in range(40)]
+    assert max(nominal) < physics.carry_bound_mm3(material) * material.density_mg_per_mm3
+    assert len(set(round(m, 6) for m in nominal)) == 40
