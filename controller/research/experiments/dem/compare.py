@@ -335,7 +335,7 @@ def resolved_trends(
     if centre is None:
         raise ValueError("no resolved centre scoop")
     out = []
-    for key, r in sorted(resolved.items()):
+    for key, r in resolved.items():
         if key == CENTRE or (r.scale, r.bed_half_width_mm) != (centre.scale, centre.bed_half_width_mm):
             continue
         moved = [i for i in range(3) if key[i] != CENTRE[i]]
